@@ -1,0 +1,1 @@
+"""Benchmarks: ``python -m coffee.bench detector|descriptor|pipeline``."""
