@@ -1,0 +1,452 @@
+"""``CoffeeModule``: detector + sparse descriptor + matcher, trained from one matching loss.
+
+The paper's "Training" section: the matcher's log-score matrix ``S`` and the ground-truth correspondences
+``G`` (keypoints of view 0 reprojected into view 1 with depth and ``T_0to1``, under one pixel) give the loss,
+and its gradient flows through the matcher into the sparse descriptor. The authors' code adds one random
+scale, shift and rotation of the keypoint positions fed to the matcher, shared by both frames, and skips
+pairs with 64 ground-truth matches or fewer; both are knobs here.
+
+Layers are built from plain dicts of keyword arguments (``detector``, ``descriptor``, ``matcher``), saved as
+hyper-parameters, so that ``CoffeeModule.load_from_checkpoint(path)`` rebuilds the whole model without
+Hydra and a notebook can construct the module directly.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch import nn
+from torchmetrics import CatMetric, MeanMetric, SumMetric
+
+from coffee.checks import check_shape
+from coffee.eval import metrics
+
+__all__ = [
+    "CoffeeModule",
+    "PairOutput",
+    "augment_keypoints",
+    "candidate_matches",
+]
+
+# Hyper-parameters that describe how to train, not what the network is: a weights-only fine-tune
+# (``finetune_pose``) keeps the checkpoint's architecture and takes these from the new config.
+TRAINING_KNOBS = (
+    "loss",
+    "loss_kwargs",
+    "pose_loss_weight",
+    "pose_loss_kwargs",
+    "optimizer",
+    "lr",
+    "weight_decay",
+    "lr_gamma",
+    "gt_threshold",
+    "min_gt_matches",
+    "augment",
+    "augment_scale",
+    "augment_shift",
+    "augment_rotation",
+    "eval_top_k",
+)
+
+
+def _plain(value: Any) -> Any:
+    """Deep-convert mappings and sequences (e.g. an OmegaConf container) to plain dicts and lists."""
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+# --------------------------------------------------------------------------------------------------------
+# Functional pieces (no state): augmentation and the validation metrics
+
+
+def augment_keypoints(
+    kpts0: torch.Tensor,
+    kpts1: torch.Tensor,
+    image_size: tuple[int, int],
+    scale: tuple[float, float] = (0.8, 1.25),
+    shift: float = 0.1,
+    rotation: float = math.pi,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Move the keypoints of both frames by one random similarity per sample (the authors' augmentation).
+
+    Each sample ``b`` draws a scale ``s`` (log-uniform in ``scale``), a rotation ``a`` (uniform in
+    ``[-rotation, rotation]``) about the image centre ``c`` and a shift ``u`` (uniform, up to ``shift``
+    times the image size), and maps ``x -> s R(a) (x - c) + c + u`` in both frames, so that the matcher
+    cannot learn absolute positions while the relative geometry of the pair stays intact.
+
+    Args:
+        kpts0: (B,N,2) xy pixels of view 0.
+        kpts1: (B,M,2) xy pixels of view 1.
+        image_size: (H, W) of the images.
+        scale: (min, max) scale factors, ``min > 0``.
+        shift: the largest shift as a fraction of the image size.
+        rotation: the largest rotation in radians.
+        generator: optional random generator.
+
+    Returns:
+        The moved (B,N,2) and (B,M,2) keypoints.
+    """
+    check_shape(kpts0, ["B", "N", "2"], "kpts0")
+    check_shape(kpts1, ["B", "M", "2"], "kpts1")
+    if kpts0.shape[0] != kpts1.shape[0]:
+        raise ValueError(f"kpts0 and kpts1 batch sizes differ: {kpts0.shape[0]} vs {kpts1.shape[0]}")
+    lo, hi = float(scale[0]), float(scale[1])
+    if not 0 < lo <= hi:
+        raise ValueError(f"scale must satisfy 0 < min <= max, got {scale}")
+    batch, device, dtype = kpts0.shape[0], kpts0.device, kpts0.dtype
+    rand = torch.rand(batch, 4, generator=generator).to(device=device, dtype=dtype)
+    s = torch.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * rand[:, 0])
+    a = (2 * rand[:, 1] - 1) * rotation
+    height, width = image_size
+    size = torch.tensor([width, height], device=device, dtype=dtype)
+    u = (2 * rand[:, 2:] - 1) * shift * size
+    c = (size - 1) / 2
+    cos, sin = torch.cos(a), torch.sin(a)
+    A = s[:, None, None] * torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)
+
+    def move(k: torch.Tensor) -> torch.Tensor:
+        return (k - c) @ A.transpose(-1, -2) + c + u[:, None]
+
+    return move(kpts0), move(kpts1)
+
+
+def candidate_matches(
+    log_assignment: torch.Tensor, mask0: torch.Tensor | None = None, mask1: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every keypoint of view 0 proposes its best partner in view 1, for the K-best precision.
+
+    The row-wise maximum of ``S`` without the dustbins, scored by its probability: the paper's
+    "K-best selection" criterion, which (unlike the matcher's threshold) always yields a proposal per
+    keypoint, so that precision at K is defined from the first epoch on.
+
+    Args:
+        log_assignment: (B,N+1,M+1) log-scores with dustbins.
+        mask0, mask1: optional (B,N), (B,M) bool, False for padding.
+
+    Returns:
+        (B,N) index into view 1 (-1 for padding) and (B,N) scores in [0, 1] (0 for padding).
+    """
+    scores = log_assignment[:, :-1, :-1]
+    if mask1 is not None:
+        scores = scores.masked_fill(~mask1[:, None, :], float("-inf"))
+    best, j = scores.max(-1)
+    valid = torch.isfinite(best)
+    if mask0 is not None:
+        valid = valid & mask0
+    return torch.where(valid, j, torch.full_like(j, -1)), torch.where(
+        valid, best.exp(), torch.zeros_like(best)
+    )
+
+
+def _pairs(matches0: torch.Tensor, scores0: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) matches0 and scores of one pair -> (L,2) ``(i, j)`` pairs and (L,) scores, for coffee.eval."""
+    i = torch.nonzero(matches0 >= 0).squeeze(-1)
+    pairs = torch.stack([i, matches0[i]], -1).cpu().numpy()
+    return pairs, scores0[i].detach().double().cpu().numpy()
+
+
+# --------------------------------------------------------------------------------------------------------
+# The Lightning module
+
+
+@dataclass
+class PairOutput:
+    """Everything one pass over a batch of pairs produces (keypoints, descriptors, matches, ground truth)."""
+
+    keypoints0: Any
+    keypoints1: Any
+    descriptors0: torch.Tensor
+    descriptors1: torch.Tensor
+    matches: Any
+    ground_truth: Any
+
+
+class CoffeeModule(L.LightningModule):
+    """COFFEE's detector, sparse descriptor and LightGlue matcher, trained jointly on pairs.
+
+    Args:
+        detector: keyword arguments of ``coffee.feature.ShadowKeypointDetector`` (e.g. ``max_keypoints``).
+        descriptor: keyword arguments of ``coffee.feature.SparseResNetDescriptor``.
+        matcher: keyword arguments of ``coffee.matching.CoffeeGlue``; its ``descriptor_dim`` must equal
+            the descriptor's output size.
+        loss: ``"paper"`` (cross-entropy ``-sum(S * G)`` with uniform noise on ``G``) or ``"lightglue"``
+            (NLL with dustbins and deep supervision), built by ``coffee.matching.build_matching_loss``.
+        loss_kwargs: extra keyword arguments of that loss.
+        pose_loss_weight: weight of ``coffee.matching.pose_loss.pose_aware_loss``; 0 turns it off.
+        pose_loss_kwargs: extra keyword arguments of the pose-aware loss (e.g. ``top_k``).
+        optimizer: ``"adam"`` (the paper) or ``"adamw"`` (the authors' code).
+        lr: learning rate (the paper: 1e-5).
+        weight_decay: weight decay of the optimizer.
+        lr_gamma: exponential decay of the learning rate per epoch (the paper: 0.95); 1 keeps it constant.
+        gt_threshold: pixel distance under which a reprojected keypoint matches (the paper: 1 px).
+        min_gt_matches: pairs with fewer ground-truth matches get zero weight in the loss (the authors
+            skip pairs with 64 or fewer, i.e. 65 here at 1024 px; scale it down with the image size).
+        augment: move the matcher's keypoint positions by one random similarity shared by both frames.
+        augment_scale: (min, max) scale of that similarity.
+        augment_shift: its largest shift, as a fraction of the image size.
+        augment_rotation: its largest rotation in radians.
+        eval_top_k: the K of the validation's precision at K (the paper reports 100, 200, 500).
+    """
+
+    def __init__(
+        self,
+        detector: Mapping[str, Any] | None = None,
+        descriptor: Mapping[str, Any] | None = None,
+        matcher: Mapping[str, Any] | None = None,
+        loss: str = "paper",
+        loss_kwargs: Mapping[str, Any] | None = None,
+        pose_loss_weight: float = 0.0,
+        pose_loss_kwargs: Mapping[str, Any] | None = None,
+        optimizer: str = "adam",
+        lr: float = 1e-5,
+        weight_decay: float = 0.0,
+        lr_gamma: float = 0.95,
+        gt_threshold: float = 1.0,
+        min_gt_matches: int = 65,
+        augment: bool = True,
+        augment_scale: tuple[float, float] = (0.8, 1.25),
+        augment_shift: float = 0.1,
+        augment_rotation: float = math.pi,
+        eval_top_k: int = 100,
+    ) -> None:
+        super().__init__()
+        from coffee.feature import ShadowKeypointDetector, SparseResNetDescriptor
+        from coffee.matching import CoffeeGlue, build_matching_loss
+
+        if optimizer.lower() not in {"adam", "adamw"}:
+            raise ValueError(f"optimizer must be 'adam' or 'adamw', got {optimizer!r}")
+        if pose_loss_weight < 0:
+            raise ValueError(f"pose_loss_weight must be >= 0, got {pose_loss_weight}")
+        if not 0 < lr_gamma <= 1:
+            raise ValueError(f"lr_gamma must be in (0, 1], got {lr_gamma}")
+        # Plain containers only: hparams must pickle into a checkpoint and reload without Hydra.
+        detector, descriptor, matcher = (
+            _plain(detector or {}),
+            _plain(descriptor or {}),
+            _plain(matcher or {}),
+        )
+        loss_kwargs, pose_loss_kwargs = _plain(loss_kwargs or {}), _plain(pose_loss_kwargs or {})
+        augment_scale = tuple(float(s) for s in augment_scale)
+        self.save_hyperparameters(
+            {
+                "detector": detector,
+                "descriptor": descriptor,
+                "matcher": matcher,
+                "loss": loss,
+                "loss_kwargs": loss_kwargs,
+                "pose_loss_weight": float(pose_loss_weight),
+                "pose_loss_kwargs": pose_loss_kwargs,
+                "optimizer": optimizer.lower(),
+                "lr": float(lr),
+                "weight_decay": float(weight_decay),
+                "lr_gamma": float(lr_gamma),
+                "gt_threshold": float(gt_threshold),
+                "min_gt_matches": int(min_gt_matches),
+                "augment": bool(augment),
+                "augment_scale": augment_scale,
+                "augment_shift": float(augment_shift),
+                "augment_rotation": float(augment_rotation),
+                "eval_top_k": int(eval_top_k),
+            }
+        )
+        self.detector = ShadowKeypointDetector(**detector)
+        self.descriptor = SparseResNetDescriptor(**descriptor)
+        self.matcher = CoffeeGlue(**matcher)
+        self.matching_loss = build_matching_loss(loss, **loss_kwargs)
+        self._pose_loss = None
+        if pose_loss_weight > 0:
+            from coffee.matching.pose_loss import pose_aware_loss
+
+            self._pose_loss = pose_aware_loss
+
+        # Validation, micro-averaged over the epoch and synchronised across processes under DDP.
+        self.val_loss = MeanMetric()
+        self.val_tp, self.val_pred, self.val_gt = SumMetric(), SumMetric(), SumMetric()
+        self.val_k_hit, self.val_k_sel = SumMetric(), SumMetric()
+        self.val_pixel_error = CatMetric()
+
+    # ---- the forward pass shared by training and validation ------------------------------------------
+
+    def forward_pair(self, batch: Mapping[str, torch.Tensor], augment: bool = False) -> PairOutput:
+        """Detect, describe, match and compute the ground truth on a batch of pairs.
+
+        Args:
+            batch: a collated pair dict (``image0, image1, depth0, depth1 (B,1,H,W)``, ``K0, K1 (B,3,3)``,
+                ``T_0to1 (B,4,4)``, ``sun0, sun1 (B,3)``).
+            augment: apply the shared random similarity to the keypoints the matcher sees.
+
+        Returns:
+            A ``PairOutput``; the ground truth is computed on the un-augmented keypoints.
+        """
+        from coffee.matching import ground_truth_matches
+
+        for key in ("image0", "image1", "depth0", "depth1"):
+            check_shape(batch[key], ["B", "1", "H", "W"], key)
+        image0, image1 = batch["image0"], batch["image1"]
+        size0, size1 = tuple(image0.shape[-2:]), tuple(image1.shape[-2:])
+        kp0 = self.detector(image0, batch["K0"], batch["sun0"])
+        kp1 = self.detector(image1, batch["K1"], batch["sun1"])
+        desc0 = self.descriptor(kp0.keypoints, kp0.shadow_size, kp0.mask, size0)
+        desc1 = self.descriptor(kp1.keypoints, kp1.shadow_size, kp1.mask, size1)
+
+        pts0, pts1 = kp0.keypoints, kp1.keypoints
+        if augment:
+            if size0 != size1:
+                raise ValueError(f"augmentation needs equal image sizes, got {size0} and {size1}")
+            h = self.hparams
+            pts0, pts1 = augment_keypoints(
+                pts0, pts1, size0, h.augment_scale, h.augment_shift, h.augment_rotation
+            )
+        batch_size = image0.shape[0]
+        wh0 = image0.new_tensor([size0[1], size0[0]]).expand(batch_size, 2)
+        wh1 = image1.new_tensor([size1[1], size1[0]]).expand(batch_size, 2)
+        out = self.matcher(pts0, pts1, desc0, desc1, wh0, wh1, kp0.mask, kp1.mask)
+        with torch.no_grad():
+            gt = ground_truth_matches(
+                kp0.keypoints,
+                kp1.keypoints,
+                batch["depth0"],
+                batch["depth1"],
+                batch["K0"],
+                batch["K1"],
+                batch["T_0to1"],
+                mask0=kp0.mask,
+                mask1=kp1.mask,
+                threshold=self.hparams.gt_threshold,
+            )
+        return PairOutput(kp0, kp1, desc0, desc1, out, gt)
+
+    def compute_loss(
+        self, pair: PairOutput, batch: Mapping[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The training objective: matching loss over pairs with enough ground truth, plus the pose term.
+
+        Returns:
+            The scalar loss (zero, with the graph kept, when no pair qualifies, so that every process of
+            a DDP run still takes part in the backward pass) and a dict of logged parts.
+        """
+        num_gt = (pair.ground_truth.matches0 >= 0).sum(-1)
+        weight = (num_gt >= self.hparams.min_gt_matches).to(pair.descriptors0.dtype)
+        per_sample = self.matching_loss(pair.matches, pair.ground_truth).per_sample
+        # Zero weight rather than skipping keeps a NaN of a skipped pair out of the sum as well.
+        per_sample = torch.where(weight > 0, per_sample, torch.zeros_like(per_sample))
+        loss = (per_sample * weight).sum() / weight.sum().clamp(min=1)
+        parts = {"matching": loss.detach(), "pairs_used": weight.mean(), "gt_matches": num_gt.float().mean()}
+        if self._pose_loss is not None:
+            pose = self._pose_loss(
+                pair.matches.log_assignment,
+                pair.keypoints0.keypoints,
+                pair.keypoints1.keypoints,
+                batch["K0"],
+                batch["K1"],
+                batch["T_0to1"],
+                mask0=pair.keypoints0.mask,
+                mask1=pair.keypoints1.mask,
+                **self.hparams.pose_loss_kwargs,
+            )
+            loss = loss + self.hparams.pose_loss_weight * pose.total
+            parts["pose"] = pose.total.detach()
+        return loss, parts
+
+    # ---- Lightning hooks -------------------------------------------------------------------------------
+
+    def training_step(self, batch: Mapping[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        pair = self.forward_pair(batch, augment=self.hparams.augment)
+        loss, parts = self.compute_loss(pair, batch)
+        batch_size = batch["image0"].shape[0]
+        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=batch_size)
+        for name, value in parts.items():
+            self.log(f"train/{name}", value, batch_size=batch_size)
+        return loss
+
+    def validation_step(self, batch: Mapping[str, torch.Tensor], batch_idx: int) -> None:
+        pair = self.forward_pair(batch, augment=False)
+        loss, _ = self.compute_loss(pair, batch)
+        gt, out = pair.ground_truth, pair.matches
+        mask0, mask1 = pair.keypoints0.mask, pair.keypoints1.mask
+        self.val_loss.update(loss.detach(), weight=batch["image0"].shape[0])
+        best0, best_scores0 = candidate_matches(out.log_assignment.detach(), mask0, mask1)
+        matches0 = torch.where(mask0, out.matches0, torch.full_like(out.matches0, -1))
+        k = self.hparams.eval_top_k
+        # coffee.eval.metrics is the one home of the paper's P, R, F1, precision at K and pixel error;
+        # the sums are pooled over the epoch (and over processes under DDP) before dividing.
+        tp = pred = pos = k_hit = k_sel = 0
+        errors = []
+        for b in range(matches0.shape[0]):
+            G = gt.assignment[b].cpu().numpy()
+            pairs, _ = _pairs(matches0[b], out.scores0[b])
+            tp += int(metrics.match_correctness(G, pairs).sum())
+            pred, pos = pred + len(pairs), pos + int(G.sum())
+            cand, cand_scores = _pairs(best0[b], best_scores0[b])
+            p, n = metrics.precision_at_k(metrics.match_correctness(G, cand), cand_scores, k)
+            k_hit, k_sel = k_hit + round(p * n), k_sel + n
+            e = metrics.pixel_errors(
+                pair.keypoints0.keypoints[b].detach(),
+                pair.keypoints1.keypoints[b].detach(),
+                pairs,
+                batch["depth0"][b],
+                batch["K0"][b],
+                batch["K1"][b],
+                batch["T_0to1"][b],
+            )
+            errors.append(e[np.isfinite(e)])
+        for metric, value in ((self.val_tp, tp), (self.val_pred, pred), (self.val_gt, pos)):
+            metric.update(torch.tensor(float(value)))
+        self.val_k_hit.update(torch.tensor(float(k_hit)))
+        self.val_k_sel.update(torch.tensor(float(k_sel)))
+        e = torch.from_numpy(np.concatenate(errors)).float() if errors else torch.zeros(0)
+        # CatMetric needs a value on every process; NaN marks "no match here" and is dropped at the end.
+        self.val_pixel_error.update(e if e.numel() else torch.full((1,), float("nan")))
+
+    def on_validation_epoch_end(self) -> None:
+        tp, pred, pos = self.val_tp.compute(), self.val_pred.compute(), self.val_gt.compute()
+        precision = tp / pred.clamp(min=1)
+        recall = tp / pos.clamp(min=1)
+        f1 = 2 * precision * recall / (precision + recall).clamp(min=1e-12)
+        errors = self.val_pixel_error.compute() if self.val_pixel_error.update_count else torch.zeros(0)
+        errors = errors.reshape(-1)
+        errors = errors[torch.isfinite(errors)]
+        p_at_k = self.val_k_hit.compute() / self.val_k_sel.compute().clamp(min=1)
+        k = self.hparams.eval_top_k
+        self.log_dict(
+            {
+                "val/loss": self.val_loss.compute(),
+                "val/precision": precision.float(),
+                "val/recall": recall.float(),
+                f"val/precision@{k}": p_at_k.float(),
+                "val/pixel_error": errors.median() if errors.numel() else torch.tensor(float("nan")),
+            },
+            prog_bar=False,
+        )
+        self.log("val/f1", f1.float(), prog_bar=True)
+        for metric in (
+            self.val_loss,
+            self.val_tp,
+            self.val_pred,
+            self.val_gt,
+            self.val_k_hit,
+            self.val_k_sel,
+        ):
+            metric.reset()
+        self.val_pixel_error.reset()
+
+    def configure_optimizers(self) -> dict[str, Any]:
+        h = self.hparams
+        optimizer_cls = torch.optim.Adam if h.optimizer == "adam" else torch.optim.AdamW
+        optimizer = optimizer_cls(self.parameters(), lr=h.lr, weight_decay=h.weight_decay)
+        scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=h.lr_gamma)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+
+    def trainable_modules(self) -> dict[str, nn.Module]:
+        """The three stages by name (for counting parameters or freezing one)."""
+        return {"detector": self.detector, "descriptor": self.descriptor, "matcher": self.matcher}

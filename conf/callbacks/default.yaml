@@ -1,0 +1,15 @@
+# Each entry is instantiated and handed to the Trainer; remove one with ~callbacks.NAME.
+model_checkpoint:
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.checkpoint_dir}
+  filename: "epoch{epoch:03d}-f1{val/f1:.4f}"
+  auto_insert_metric_name: false
+  monitor: val/f1
+  mode: max
+  save_top_k: 1
+  save_last: true
+lr_monitor:
+  _target_: lightning.pytorch.callbacks.LearningRateMonitor
+  logging_interval: epoch
+progress_bar:
+  _target_: lightning.pytorch.callbacks.RichProgressBar

@@ -1,0 +1,2 @@
+# No callbacks at all (no checkpoints either): for throw-away runs.
+{}

@@ -1,0 +1,24 @@
+# python -m coffee.train [+experiment=NAME] [key=value ...]
+# Groups: data (the dataset engine's pairs), model (CoffeeModule), trainer (Lightning), logger, callbacks.
+# Experiments under experiment/ override them all (`# @package _global_`); pick one with +experiment=NAME.
+defaults:
+  - _self_
+  - data: asteroids
+  - model: coffee
+  - trainer: cpu
+  - logger: csv
+  - callbacks: default
+
+seed: 0             # seeds python, numpy and torch (and dataloader workers)
+ckpt: null          # a checkpoint: resumes training from it (weights, optimiser, epoch)
+ckpt_weights_only: false  # true: load only the network from `ckpt` and start a new run (fine-tuning)
+auto_resume: true   # resume from <output_dir>/checkpoints/last.ckpt when it exists and ckpt is null
+test_after_fit: false
+
+paths:
+  output_dir: ${hydra:runtime.output_dir}   # fix it with hydra.run.dir=DIR to make a run resumable
+  checkpoint_dir: ${paths.output_dir}/checkpoints
+
+hydra:
+  job:
+    chdir: false

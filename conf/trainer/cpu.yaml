@@ -1,0 +1,10 @@
+_target_: lightning.pytorch.Trainer
+accelerator: cpu
+devices: 1
+max_epochs: 50
+precision: 32-true
+log_every_n_steps: 10
+check_val_every_n_epoch: 1
+gradient_clip_val: null
+deterministic: false
+default_root_dir: ${paths.output_dir}
