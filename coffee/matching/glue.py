@@ -1,0 +1,516 @@
+"""CoffeeGlue: LightGlue built from kornia's blocks, with a forward that keeps the graph.
+
+kornia's ``LightGlue.forward`` detaches the input descriptors, so a matching loss could never train the
+sparse descriptor through it. ``CoffeeGlue`` owns the same sub-modules under the same names (a kornia
+``LightGlue`` state dict loads as is, and so do the authors' weights after kornia's key renaming) and runs
+its own forward:
+
+- training: every layer runs on the whole (padded) batch and its ``MatchAssignment`` gives a
+  log-assignment for deep supervision; the token-confidence logits of every layer but the last are kept
+  for the confidence loss;
+- evaluation: LightGlue's adaptive depth (stop when enough tokens are confident) and width (drop points
+  that are confidently unmatchable), both optional.
+
+Keypoints are normalised here, with kornia's formula, and never range-checked: the rotary encoding is
+defined for any position, so augmented keypoints that leave the image are fine; only absurd values are
+clamped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from kornia.feature.lightglue import (
+    LearnableFourierPositionalEncoding,
+    MatchAssignment,
+    TokenConfidence,
+    TransformerLayer,
+    filter_matches,
+)
+from torch import nn
+
+from coffee.checks import check_same_batch, check_shape
+
+__all__ = ["CoffeeGlue", "MatcherOutput", "masked_log_double_softmax", "normalize_keypoints"]
+
+# Pruning costs gathers; like kornia, only prune above this many points (-1: always).
+_PRUNING_MIN_KEYPOINTS = {"cpu": -1, "mps": -1, "cuda": 1024, "flash": 1536}
+
+
+@dataclass
+class MatcherOutput:
+    """What :class:`CoffeeGlue` returns.
+
+    Attributes:
+        log_assignment: (B,N+1,M+1) log-assignment of the last layer run; the last row / column are the
+            dustbins. Entries of padded (or pruned) points hold a large negative value (log 0 in practice),
+            except a pruned point's dustbin entry, which is 0 (certainly unmatched).
+        matches0: (B,N) long, index into image 1 or -1 (unmatched, padded or pruned).
+        matches1: (B,M) long, index into image 0 or -1.
+        scores0: (B,N) probability of each point's mutual nearest neighbour, as in kornia: set also where
+            it is below ``match_threshold`` (so that candidates can be ranked), 0 where there is none.
+        scores1: (B,M).
+        layer_log_assignments: training only, the (B,N+1,M+1) log-assignment of every layer, first to last.
+        confidence_logits0: (B,N) token-confidence logits of each layer run but the last (training: all
+            layers but the last; evaluation: those computed for early stopping).
+        confidence_logits1: (B,M) likewise.
+        stop_layer: number of layers run.
+        match_threshold: the score threshold that ``matches0`` / ``matches1`` used.
+        mask0: (B,N) bool, True for real keypoints (all True when no mask was given).
+        mask1: (B,M) bool.
+    """
+
+    log_assignment: torch.Tensor
+    matches0: torch.Tensor
+    matches1: torch.Tensor
+    scores0: torch.Tensor
+    scores1: torch.Tensor
+    mask0: torch.Tensor
+    mask1: torch.Tensor
+    layer_log_assignments: list[torch.Tensor] = field(default_factory=list)
+    confidence_logits0: list[torch.Tensor] = field(default_factory=list)
+    confidence_logits1: list[torch.Tensor] = field(default_factory=list)
+    stop_layer: int = 0
+    match_threshold: float = 0.1
+
+    @property
+    def confidences0(self) -> list[torch.Tensor]:
+        """Token confidences (probabilities) of image 0, one (B,N) per layer in ``confidence_logits0``."""
+        return [torch.sigmoid(c) for c in self.confidence_logits0]
+
+    @property
+    def confidences1(self) -> list[torch.Tensor]:
+        """Token confidences (probabilities) of image 1, one (B,M) per layer."""
+        return [torch.sigmoid(c) for c in self.confidence_logits1]
+
+
+def normalize_keypoints(kpts: torch.Tensor, image_size: torch.Tensor, bound: float = 4.0) -> torch.Tensor:
+    """Normalise pixel keypoints like kornia's LightGlue, without its [-1, 1] range check.
+
+    ``(k - wh / 2) / (max(w, h) / 2)`` puts keypoints inside the image in [-1, 1]. Keypoints outside it
+    (augmentation) keep their geometry up to ``bound``; beyond it (junk in padding) they are clamped.
+
+    Args:
+        kpts: (B,N,2) xy pixels.
+        image_size: (B,2) width, height in pixels.
+        bound: clamp the normalised coordinates to [-bound, bound].
+
+    Returns:
+        (B,N,2) normalised coordinates.
+    """
+    size = image_size.to(kpts)
+    shift = size / 2
+    scale = size.max(-1).values / 2
+    out = (kpts - shift[:, None]) / scale[:, None, None]
+    return out.nan_to_num(0.0).clamp(-bound, bound)
+
+
+def masked_log_double_softmax(
+    sim: torch.Tensor,
+    z0: torch.Tensor,
+    z1: torch.Tensor,
+    mask0: torch.Tensor | None = None,
+    mask1: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """LightGlue's log double softmax with sigmoid matchability, ignoring padded points.
+
+    Without masks this is kornia's ``sigmoid_log_double_softmax``. With masks, padded columns take no
+    probability from real rows (and the other way round), and entries that involve a padded point are
+    set to a large negative value so that they never win a max and add nothing to ``exp``.
+
+    Args:
+        sim: (B,N,M) similarity.
+        z0: (B,N,1) matchability logits of image 0.
+        z1: (B,M,1) matchability logits of image 1.
+        mask0: (B,N) bool, True for real points, or None.
+        mask1: (B,M) bool, or None.
+
+    Returns:
+        (B,N+1,M+1) log-assignment.
+    """
+    b, n, m = sim.shape
+    neg = torch.finfo(sim.dtype).min / 4  # log 0; finite so that 0 * neg stays 0 in the losses
+    pair = None
+    if mask0 is not None or mask1 is not None:
+        v0 = mask0 if mask0 is not None else sim.new_ones((b, n), dtype=torch.bool)
+        v1 = mask1 if mask1 is not None else sim.new_ones((b, m), dtype=torch.bool)
+        pair = v0[:, :, None] & v1[:, None, :]
+        sim = sim.masked_fill(~pair, neg)
+    certainties = F.logsigmoid(z0) + F.logsigmoid(z1).transpose(1, 2)
+    scores0 = F.log_softmax(sim, 2)
+    scores1 = F.log_softmax(sim.transpose(-1, -2).contiguous(), 2).transpose(-1, -2)
+    core = scores0 + scores1 + certainties
+    row_bin = F.logsigmoid(-z0.squeeze(-1))
+    col_bin = F.logsigmoid(-z1.squeeze(-1))
+    if pair is not None:
+        core = core.masked_fill(~pair, neg)
+        row_bin = row_bin.masked_fill(~v0, neg)
+        col_bin = col_bin.masked_fill(~v1, neg)
+    top = torch.cat([core, row_bin[:, :, None]], dim=2)
+    bottom = torch.cat([col_bin, col_bin.new_zeros((b, 1))], dim=1)[:, None, :]
+    return torch.cat([top, bottom], dim=1)
+
+
+def _assignment(la: MatchAssignment, desc0, desc1, mask0=None, mask1=None) -> torch.Tensor:
+    """Run one kornia ``MatchAssignment`` head with padding masks; returns (B,N+1,M+1)."""
+    mdesc0, mdesc1 = la.final_proj(desc0), la.final_proj(desc1)
+    d = mdesc0.shape[-1]
+    mdesc0, mdesc1 = mdesc0 / d**0.25, mdesc1 / d**0.25
+    sim = torch.einsum("bmd,bnd->bmn", mdesc0, mdesc1)
+    return masked_log_double_softmax(sim, la.matchability(desc0), la.matchability(desc1), mask0, mask1)
+
+
+def _filter(log_assignment: torch.Tensor, threshold: float, mask0, mask1):
+    """Mutual nearest neighbours above ``threshold``; -1 for padded points and empty sides."""
+    b, n1, m1 = log_assignment.shape
+    n, m = n1 - 1, m1 - 1
+    if n == 0 or m == 0:
+        dev, dt = log_assignment.device, log_assignment.dtype
+        return (
+            torch.full((b, n), -1, device=dev, dtype=torch.long),
+            torch.full((b, m), -1, device=dev, dtype=torch.long),
+            torch.zeros((b, n), device=dev, dtype=dt),
+            torch.zeros((b, m), device=dev, dtype=dt),
+        )
+    m0, m1, s0, s1 = filter_matches(log_assignment, threshold)
+    m0_raw, m1_raw = log_assignment[:, :-1, :-1].max(2).indices, log_assignment[:, :-1, :-1].max(1).indices
+    m0 = torch.where(mask0, m0, -1)
+    m1 = torch.where(mask1, m1, -1)
+    # A padded partner can only win when a row has no real partner at all: drop it.
+    m0 = torch.where((m0 >= 0) & mask1.gather(1, m0.clamp(min=0)), m0, -1)
+    m1 = torch.where((m1 >= 0) & mask0.gather(1, m1.clamp(min=0)), m1, -1)
+    # Scores follow kornia: the probability of the mutual nearest neighbour, also below the threshold (useful
+    # to rank candidates), 0 where there is none or it is padding.
+    s0 = torch.where(mask0 & mask1.gather(1, m0_raw.clamp(min=0)), s0, 0.0)
+    s1 = torch.where(mask1 & mask0.gather(1, m1_raw.clamp(min=0)), s1, 0.0)
+    return m0, m1, s0, s1
+
+
+class CoffeeGlue(nn.Module):
+    """LightGlue matcher whose forward keeps the graph back to the input descriptors.
+
+    Sub-module names follow kornia's ``LightGlue`` (``input_proj``, ``posenc``, ``transformers``,
+    ``log_assignment``, ``token_confidence``), so ``load_state_dict`` takes its state dict.
+
+    Args:
+        descriptor_dim: width of the transformer (the paper: 256).
+        n_layers: number of self + cross attention layers (the paper: 9).
+        num_heads: attention heads (the paper: 4).
+        input_dim: width of the input descriptors; a linear projection is added when it differs.
+        flash: let kornia run CUDA attention in float16 (FlashAttention); ignored on CPU.
+        depth_confidence: evaluation only, stop early once this fraction of points is confident;
+            -1 disables adaptive depth.
+        width_confidence: evaluation only, prune points whose matchability is below
+            ``1 - width_confidence``; -1 disables adaptive width.
+        filter_threshold: minimum match probability for ``matches0`` / ``matches1``.
+        keypoint_bound: normalised keypoints are clamped to [-bound, bound] (see ``normalize_keypoints``).
+        pruning_min_keypoints: prune only images with more points than this; None uses kornia's
+            per-device defaults (-1 on CPU: always).
+    """
+
+    def __init__(
+        self,
+        descriptor_dim: int = 256,
+        n_layers: int = 9,
+        num_heads: int = 4,
+        input_dim: int = 256,
+        flash: bool = False,
+        depth_confidence: float = 0.95,
+        width_confidence: float = 0.99,
+        filter_threshold: float = 0.1,
+        keypoint_bound: float = 4.0,
+        pruning_min_keypoints: int | None = None,
+    ) -> None:
+        super().__init__()
+        if descriptor_dim % num_heads != 0:
+            raise ValueError(
+                f"descriptor_dim ({descriptor_dim}) must be divisible by num_heads ({num_heads})"
+            )
+        if n_layers < 1:
+            raise ValueError(f"n_layers must be >= 1, got {n_layers}")
+        self.descriptor_dim = descriptor_dim
+        self.n_layers = n_layers
+        self.num_heads = num_heads
+        self.input_dim = input_dim
+        self.flash = flash
+        self.depth_confidence = depth_confidence
+        self.width_confidence = width_confidence
+        self.filter_threshold = filter_threshold
+        self.keypoint_bound = keypoint_bound
+        self.pruning_min_keypoints = pruning_min_keypoints
+
+        self.input_proj: nn.Module = (
+            nn.Linear(input_dim, descriptor_dim) if input_dim != descriptor_dim else nn.Identity()
+        )
+        head_dim = descriptor_dim // num_heads
+        # Rotary encoding of (x, y) only, as the authors did (no scale or orientation).
+        self.posenc = LearnableFourierPositionalEncoding(2, head_dim, head_dim)
+        self.transformers = nn.ModuleList(
+            [TransformerLayer(descriptor_dim, num_heads, flash) for _ in range(n_layers)]
+        )
+        self.log_assignment = nn.ModuleList([MatchAssignment(descriptor_dim) for _ in range(n_layers)])
+        self.token_confidence = nn.ModuleList([TokenConfidence(descriptor_dim) for _ in range(n_layers - 1)])
+        # LightGlue's schedule: stricter confidence early, 0.8 at the end.
+        thresholds = [min(max(0.8 + 0.1 * math.exp(-4.0 * i / n_layers), 0.0), 1.0) for i in range(n_layers)]
+        self.register_buffer("confidence_thresholds", torch.tensor(thresholds))
+
+    # ----------------------------------------------------------------------------------------------
+    def forward(
+        self,
+        kpts0: torch.Tensor,
+        kpts1: torch.Tensor,
+        desc0: torch.Tensor,
+        desc1: torch.Tensor,
+        image_size0: torch.Tensor,
+        image_size1: torch.Tensor,
+        mask0: torch.Tensor | None = None,
+        mask1: torch.Tensor | None = None,
+    ) -> MatcherOutput:
+        """Match two sets of keypoints.
+
+        Args:
+            kpts0: (B,N,2) xy pixels of image 0.
+            kpts1: (B,M,2) xy pixels of image 1.
+            desc0: (B,N,input_dim) descriptors of image 0 (gradients flow back into them).
+            desc1: (B,M,input_dim).
+            image_size0: (B,2) or (2,) width, height of image 0.
+            image_size1: (B,2) or (2,).
+            mask0: (B,N) bool, False for padding, or None.
+            mask1: (B,M) bool, or None.
+
+        Returns:
+            :class:`MatcherOutput`.
+        """
+        kpts0, kpts1, desc0, desc1, size0, size1, mask0, mask1 = self._check(
+            kpts0, kpts1, desc0, desc1, image_size0, image_size1, mask0, mask1
+        )
+        b, n, m = kpts0.shape[0], kpts0.shape[1], kpts1.shape[1]
+        if n == 0 or m == 0:
+            return self._empty(desc0, desc1, mask0, mask1)
+        k0 = normalize_keypoints(kpts0, size0, self.keypoint_bound)
+        k1 = normalize_keypoints(kpts1, size1, self.keypoint_bound)
+        if self.training:
+            return self._forward_train(k0, k1, desc0, desc1, mask0, mask1)
+        prune = self.width_confidence > 0
+        if prune and b > 1:
+            # Pruning keeps a different number of points per pair: run the pairs one at a time.
+            outs = [
+                self._forward_eval(k0[i : i + 1], k1[i : i + 1], desc0[i : i + 1], desc1[i : i + 1],
+                                   mask0[i : i + 1], mask1[i : i + 1])
+                for i in range(b)
+            ]  # fmt: skip
+            return self._stack(outs)
+        return self._forward_eval(k0, k1, desc0, desc1, mask0, mask1)
+
+    # ----------------------------------------------------------------------------------------------
+    def _check(self, kpts0, kpts1, desc0, desc1, size0, size1, mask0, mask1):
+        check_shape(kpts0, ["B", "N", "2"], "kpts0")
+        check_shape(kpts1, ["B", "M", "2"], "kpts1")
+        check_shape(desc0, ["B", "N", "D"], "desc0")
+        check_shape(desc1, ["B", "M", "D"], "desc1")
+        b = check_same_batch(("kpts0", kpts0), ("kpts1", kpts1), ("desc0", desc0), ("desc1", desc1))
+        if desc0.shape[1] != kpts0.shape[1] or desc1.shape[1] != kpts1.shape[1]:
+            raise ValueError(
+                f"descriptors and keypoints disagree on the number of points: kpts0 {tuple(kpts0.shape)}, "
+                f"desc0 {tuple(desc0.shape)}, kpts1 {tuple(kpts1.shape)}, desc1 {tuple(desc1.shape)}"
+            )
+        for name, d in (("desc0", desc0), ("desc1", desc1)):
+            if d.shape[-1] != self.input_dim:
+                raise ValueError(f"{name} has {d.shape[-1]} channels, the matcher expects {self.input_dim}")
+        sizes = []
+        for name, s in (("image_size0", size0), ("image_size1", size1)):
+            s = torch.as_tensor(s, device=kpts0.device)
+            if s.dim() == 1:
+                s = s[None].expand(b, -1)
+            check_shape(s, [str(b), "2"], name)
+            if bool((s <= 0).any()):
+                raise ValueError(f"{name} must be positive (width, height), got {s.tolist()}")
+            sizes.append(s)
+        masks = []
+        for name, mk, k in (("mask0", mask0, kpts0), ("mask1", mask1, kpts1)):
+            if mk is None:
+                mk = torch.ones(k.shape[:2], dtype=torch.bool, device=k.device)
+            else:
+                check_shape(mk, [str(b), str(k.shape[1])], name)
+                mk = mk.bool()
+            masks.append(mk)
+        return kpts0, kpts1, desc0, desc1, sizes[0], sizes[1], masks[0], masks[1]
+
+    def _empty(self, desc0, desc1, mask0, mask1) -> MatcherOutput:
+        b, n, m = desc0.shape[0], desc0.shape[1], desc1.shape[1]
+        # All mass in the dustbins (log 1 = 0), still attached to the inputs so that backward() works.
+        la = desc0.new_zeros((b, n + 1, m + 1)) + 0.0 * (desc0.sum() + desc1.sum())
+        m0, m1, s0, s1 = _filter(la, self.filter_threshold, mask0, mask1)
+        return MatcherOutput(
+            log_assignment=la,
+            matches0=m0,
+            matches1=m1,
+            scores0=s0,
+            scores1=s1,
+            mask0=mask0,
+            mask1=mask1,
+            layer_log_assignments=[la] * self.n_layers if self.training else [],
+            stop_layer=0,
+            match_threshold=self.filter_threshold,
+        )
+
+    def _encode(self, k0, k1, desc0, desc1):
+        desc0 = self.input_proj(desc0)
+        desc1 = self.input_proj(desc1)
+        dt = self.posenc.Wr.weight.dtype
+        return desc0, desc1, self.posenc(k0.to(dt)), self.posenc(k1.to(dt))
+
+    @staticmethod
+    def _attn_masks(mask0, mask1):
+        # kornia's masked_forward builds mask0 & mask1^T: (B,1,N,1) gives a (B,1,N,M) head-broadcast mask.
+        if bool(mask0.all()) and bool(mask1.all()):
+            return None, None
+        return mask0[:, None, :, None], mask1[:, None, :, None]
+
+    def _token_logits(self, i: int, desc: torch.Tensor) -> torch.Tensor:
+        # Same head as kornia's TokenConfidence, before its sigmoid; detached as in LightGlue.
+        return self.token_confidence[i].token[0](desc.detach()).squeeze(-1)
+
+    def _forward_train(self, k0, k1, desc0, desc1, mask0, mask1) -> MatcherOutput:
+        desc0, desc1, enc0, enc1 = self._encode(k0, k1, desc0, desc1)
+        am0, am1 = self._attn_masks(mask0, mask1)
+        las, c0s, c1s = [], [], []
+        for i in range(self.n_layers):
+            desc0, desc1 = self.transformers[i](desc0, desc1, enc0, enc1, mask0=am0, mask1=am1)
+            las.append(_assignment(self.log_assignment[i], desc0, desc1, mask0, mask1))
+            if i < self.n_layers - 1:
+                c0s.append(self._token_logits(i, desc0))
+                c1s.append(self._token_logits(i, desc1))
+        la = las[-1]
+        m0, m1, s0, s1 = _filter(la, self.filter_threshold, mask0, mask1)
+        return MatcherOutput(
+            log_assignment=la,
+            matches0=m0,
+            matches1=m1,
+            scores0=s0,
+            scores1=s1,
+            mask0=mask0,
+            mask1=mask1,
+            layer_log_assignments=las,
+            confidence_logits0=c0s,
+            confidence_logits1=c1s,
+            stop_layer=self.n_layers,
+            match_threshold=self.filter_threshold,
+        )
+
+    def _min_prune(self, device: torch.device) -> int:
+        if self.pruning_min_keypoints is not None:
+            return self.pruning_min_keypoints
+        if device.type == "cuda" and self.flash:
+            return _PRUNING_MIN_KEYPOINTS["flash"]
+        return _PRUNING_MIN_KEYPOINTS.get(device.type, -1)
+
+    def _forward_eval(self, k0, k1, desc0, desc1, mask0, mask1) -> MatcherOutput:
+        b, n, m = k0.shape[0], k0.shape[1], k1.shape[1]
+        device = k0.device
+        prune = self.width_confidence > 0
+        if prune:
+            # Single pair: drop padding first, so that pruning only sees real points.
+            assert b == 1
+            keep0, keep1 = torch.nonzero(mask0[0]).squeeze(-1), torch.nonzero(mask1[0]).squeeze(-1)
+            if keep0.numel() == 0 or keep1.numel() == 0:
+                return self._empty(desc0, desc1, mask0, mask1)
+            ind0, ind1 = keep0, keep1
+            k0, desc0 = k0[:, ind0], desc0[:, ind0]
+            k1, desc1 = k1[:, ind1], desc1[:, ind1]
+            vm0 = torch.ones((1, ind0.numel()), dtype=torch.bool, device=device)
+            vm1 = torch.ones((1, ind1.numel()), dtype=torch.bool, device=device)
+        else:
+            vm0, vm1 = mask0, mask1
+        desc0, desc1, enc0, enc1 = self._encode(k0, k1, desc0, desc1)
+        am0, am1 = self._attn_masks(vm0, vm1)
+        c0s, c1s = [], []
+        min_prune = self._min_prune(device)
+        i = 0
+        for i in range(self.n_layers):
+            desc0, desc1 = self.transformers[i](desc0, desc1, enc0, enc1, mask0=am0, mask1=am1)
+            if i == self.n_layers - 1:
+                break
+            t0 = t1 = None
+            if self.depth_confidence > 0 or prune:
+                c0, c1 = self._token_logits(i, desc0), self._token_logits(i, desc1)
+                c0s.append(c0)
+                c1s.append(c1)
+                t0, t1 = torch.sigmoid(c0), torch.sigmoid(c1)
+            if self.depth_confidence > 0 and self._should_stop(t0, t1, vm0, vm1, i):
+                break
+            if prune:
+                la = self.log_assignment[i]
+                if desc0.shape[1] > min_prune:
+                    keep = self._keep(t0, la.get_matchability(desc0), i)[0]
+                    ind0, desc0, enc0 = ind0[keep], desc0[:, keep], enc0[..., keep, :]
+                if desc1.shape[1] > min_prune:
+                    keep = self._keep(t1, la.get_matchability(desc1), i)[0]
+                    ind1, desc1, enc1 = ind1[keep], desc1[:, keep], enc1[..., keep, :]
+                vm0 = torch.ones((1, desc0.shape[1]), dtype=torch.bool, device=device)
+                vm1 = torch.ones((1, desc1.shape[1]), dtype=torch.bool, device=device)
+        stop = i + 1
+        if prune and (desc0.shape[1] == 0 or desc1.shape[1] == 0):
+            out = self._empty(desc0.new_zeros((1, n, 1)), desc1.new_zeros((1, m, 1)), mask0, mask1)
+            out.stop_layer = stop
+            return out
+        la = _assignment(self.log_assignment[i], desc0, desc1, vm0, vm1)
+        if prune:
+            la = self._scatter_assignment(la, ind0, ind1, n, m)
+        m0, m1, s0, s1 = _filter(la, self.filter_threshold, mask0, mask1)
+        return MatcherOutput(
+            log_assignment=la,
+            matches0=m0,
+            matches1=m1,
+            scores0=s0,
+            scores1=s1,
+            mask0=mask0,
+            mask1=mask1,
+            # With pruning, each layer's confidences cover a different subset of points: not reported.
+            confidence_logits0=[] if prune else c0s,
+            confidence_logits1=[] if prune else c1s,
+            stop_layer=stop,
+            match_threshold=self.filter_threshold,
+        )
+
+    def _should_stop(self, t0, t1, vm0, vm1, i: int) -> bool:
+        th = self.confidence_thresholds[i]
+        unconfident = ((t0 < th) & vm0).sum(-1) + ((t1 < th) & vm1).sum(-1)
+        num = (vm0.sum(-1) + vm1.sum(-1)).clamp(min=1)
+        ratio = 1.0 - unconfident.float() / num.float()
+        return bool((ratio > self.depth_confidence).all())
+
+    def _keep(self, conf, matchability, i: int) -> torch.Tensor:
+        keep = matchability > (1 - self.width_confidence)
+        return keep | (conf <= self.confidence_thresholds[i])  # unconfident points are never pruned
+
+    @staticmethod
+    def _scatter_assignment(la, ind0, ind1, n, m):
+        """Put a pruned (1,n'+1,m'+1) assignment back at full size; pruned points go to the dustbin."""
+        neg = torch.finfo(la.dtype).min / 4
+        full = la.new_full((1, n + 1, m + 1), neg)
+        full[:, n, m] = 0.0
+        full[:, :n, m] = 0.0
+        full[:, n, :m] = 0.0
+        r = torch.cat([ind0, ind0.new_tensor([n])])
+        c = torch.cat([ind1, ind1.new_tensor([m])])
+        full[:, r[:, None], c[None, :]] = la
+        return full
+
+    @staticmethod
+    def _stack(outs: list[MatcherOutput]) -> MatcherOutput:
+        cat = lambda name: torch.cat([getattr(o, name) for o in outs])
+        return MatcherOutput(
+            log_assignment=cat("log_assignment"),
+            matches0=cat("matches0"),
+            matches1=cat("matches1"),
+            scores0=cat("scores0"),
+            scores1=cat("scores1"),
+            mask0=cat("mask0"),
+            mask1=cat("mask1"),
+            stop_layer=max(o.stop_layer for o in outs),
+            match_threshold=outs[0].match_threshold,
+        )
