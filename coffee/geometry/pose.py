@@ -1,0 +1,446 @@
+"""Relative pose from matches: robust five-point estimation, cheirality, range scale, and pose errors.
+
+The paper's last stage ("Pose Estimation"): correspondences -> essential matrix by Nister's five-point solver
+inside a robust scheme -> ``(R, t)`` by the cheirality check -> metric ``t`` from the ranging sensor.
+
+Conventions (DESIGN.md): ``X1 = R @ X0 + t`` maps camera-0 coordinates into camera 1; pixels are (x, y).
+Every backend gets the points normalised by their own camera (``K^-1 [u, v, 1]``), so the two frames may have
+different intrinsics, and a pixel threshold is converted with the mean focal length of both cameras.
+
+``estimate_relative_pose`` never raises on bad data: it returns ``ok=False``, a human-readable ``reason``,
+``R = I`` and ``t = 0``. Wrong *types or call signatures* (e.g. an unknown backend name) still raise, since
+those are programming errors, not data.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = [
+    "POSE_METHODS",
+    "RelativePose",
+    "RelativePoseEstimator",
+    "estimate_relative_pose",
+    "rotation_error",
+    "translation_angle_error",
+]
+
+POSE_METHODS = ("magsac", "ransac", "kornia", "poselib")
+_MIN_MATCHES = 5
+
+
+@dataclass
+class RelativePose:
+    """The result of :func:`estimate_relative_pose` (numpy, float64).
+
+    Attributes:
+        R: (3,3) rotation, camera 0 -> camera 1. Identity when ``ok`` is False.
+        t: (3,) translation; unit norm, or metric when a range was given. Zeros when ``ok`` is False.
+        inliers: (N,) bool mask over the input matches (all False when no model was found).
+        ok: whether a pose was found.
+        reason: empty when ``ok``; otherwise why there is no pose.
+        num_inliers: inliers of the returned pose (after the cheirality check).
+        E: (3,3) essential matrix ``[t]_x R`` of the unit-norm pose (zeros when ``ok`` is False).
+        scale: the factor applied to the unit ``t`` (1.0 without a range).
+        method: the backend that produced it.
+        time_s: wall time of the call.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    inliers: np.ndarray
+    ok: bool
+    reason: str = ""
+    num_inliers: int = 0
+    E: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    scale: float = 1.0
+    method: str = ""
+    time_s: float = 0.0
+
+    @property
+    def T_0to1(self) -> np.ndarray:
+        """(4,4) homogeneous form of ``(R, t)``."""
+        T = np.eye(4)
+        T[:3, :3] = self.R
+        T[:3, 3] = self.t
+        return T
+
+
+def _failure(n: int, reason: str, method: str, start: float) -> RelativePose:
+    return RelativePose(
+        R=np.eye(3),
+        t=np.zeros(3),
+        inliers=np.zeros(max(n, 0), dtype=bool),
+        ok=False,
+        reason=reason,
+        method=method,
+        time_s=time.perf_counter() - start,
+    )
+
+
+def _as_numpy(x, name: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().to(torch.float64).numpy()
+    return np.asarray(x, dtype=np.float64)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _normalise(points: np.ndarray, K: np.ndarray) -> np.ndarray:
+    h = np.concatenate([points, np.ones((len(points), 1))], axis=1) @ np.linalg.inv(K).T
+    return h[:, :2] / h[:, 2:]
+
+
+def _degeneracy(xn: np.ndarray, tol: float) -> str:
+    """Why a normalised point set cannot support an essential matrix, or '' if it can."""
+    centred = xn - xn.mean(axis=0)
+    s = np.linalg.svd(centred, compute_uv=False)
+    if s[0] <= tol:
+        return "all points are (nearly) identical"
+    if s[1] <= tol * 1e-2 * max(1.0, math.sqrt(len(xn))) or s[1] / s[0] < 1e-6:
+        return "all points are (nearly) collinear"
+    return ""
+
+
+# ---------------------------------------------------------------------------------------------- backends
+# Each takes normalised points (N,2) float64, a threshold in normalised units and returns (E (3,3) or None,
+# inlier mask (N,) bool, R or None, t or None); the cheirality check is applied afterwards for those that
+# return only E.
+
+
+def _opencv(x0, x1, K, thr, confidence, max_iterations, method_flag):
+    # Pixels with a shared K when the cameras agree (OpenCV's USAC is tuned for pixel thresholds and was more
+    # reliable so); normalised points with the identity camera and a scaled threshold otherwise.
+    E, mask = cv2.findEssentialMat(
+        x0, x1, K, method=method_flag, prob=confidence, threshold=thr, maxIters=max_iterations
+    )
+    if E is None or mask is None or E.shape[0] < 3:
+        return None, np.zeros(len(x0), bool), None, None
+    mask = mask.ravel().astype(bool)
+    # OpenCV may stack several solutions (3k x 3): keep the one with most cheirality-consistent inliers.
+    best = (None, mask, None, None, -1)
+    for k in range(E.shape[0] // 3):
+        Ek = E[3 * k : 3 * k + 3]
+        count, R, t, pose_mask = cv2.recoverPose(Ek, x0, x1, K, mask=mask.astype(np.uint8).copy())
+        if count > best[4]:
+            best = (Ek, pose_mask.ravel() > 0, R, t.ravel(), count)
+    return best[:4]
+
+
+def _kornia(x0, x1, thr, confidence, max_iterations, weights, seed):
+    from kornia.geometry.epipolar import motion_from_essential_choose_solution
+    from kornia.geometry.ransac import RANSAC
+
+    p0 = torch.from_numpy(x0)
+    p1 = torch.from_numpy(x1)
+    ransac = RANSAC(
+        model_type="essential", inl_th=thr, max_iter=max_iterations, confidence=confidence, seed=seed
+    )
+    w = None if weights is None else torch.from_numpy(weights)
+    E, inl = ransac(p0, p1, w)
+    if not bool(torch.isfinite(E).all()) or float(E.abs().sum()) == 0.0 or int(inl.sum()) < _MIN_MATCHES:
+        return None, inl.numpy().astype(bool), None, None
+    eye = torch.eye(3, dtype=torch.float64)
+    R, t, X, _ = motion_from_essential_choose_solution(E, eye, eye, p0, p1, mask=inl)
+    # Cheirality inliers: in front of both cameras, among the epipolar inliers (like cv2.recoverPose).
+    X = X.reshape(-1, 3)
+    z1 = (X @ R.reshape(3, 3).T + t.reshape(1, 3))[:, 2]
+    front = (X[:, 2] > 0) & (z1 > 0)
+    mask = (inl & front).numpy().astype(bool)
+    return E.numpy(), mask, R.reshape(3, 3).numpy(), t.reshape(3).numpy()
+
+
+def _poselib(x0, x1, thr, confidence, max_iterations):
+    import poselib
+
+    camera = {"model": "PINHOLE", "width": 2, "height": 2, "params": [1.0, 1.0, 0.0, 0.0]}
+    opts = {"max_epipolar_error": thr, "success_prob": confidence, "max_iterations": max_iterations}
+    pose, info = poselib.estimate_relative_pose(x0, x1, camera, camera, opts, {})
+    inl = np.asarray(info.get("inliers", []), dtype=bool)
+    if inl.shape != (len(x0),) or info.get("num_inliers", 0) < _MIN_MATCHES:
+        return None, np.zeros(len(x0), bool), None, None
+    R, t = np.asarray(pose.R), np.asarray(pose.t)
+    return _skew(t / max(np.linalg.norm(t), 1e-300)) @ R, inl, R, t
+
+
+def _range_scale(x0: np.ndarray, x1: np.ndarray, R: np.ndarray, t: np.ndarray, range_m: float) -> float:
+    """Scale that makes the unit ``t`` metric: the range over the median triangulated inlier depth (camera 0).
+
+    Assumption (documented in docs/pose.md): ``range_m`` is the depth (camera-0 z, along the optical axis) of
+    the observed target surface at frame 0, as a boresighted laser range finder gives it; the median depth
+    of the triangulated inliers stands in for that surface depth.
+    """
+    P0 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P1 = np.hstack([R, t.reshape(3, 1)])
+    Xh = cv2.triangulatePoints(P0, P1, x0.T.copy(), x1.T.copy())
+    z = Xh[2] / Xh[3]
+    z = z[np.isfinite(z) & (z > 0)]
+    if len(z) == 0:
+        return float("nan")
+    return float(range_m / np.median(z))
+
+
+def estimate_relative_pose(
+    kpts0: np.ndarray | torch.Tensor,
+    kpts1: np.ndarray | torch.Tensor,
+    K0: np.ndarray | torch.Tensor,
+    K1: np.ndarray | torch.Tensor,
+    method: str = "magsac",
+    threshold_px: float = 1.0,
+    confidence: float = 0.9999,
+    max_iterations: int = 10000,
+    range_m: float | None = None,
+    weights: np.ndarray | torch.Tensor | None = None,
+    seed: int | None = 0,
+) -> RelativePose:
+    """Robust relative pose of camera 1 w.r.t. camera 0 from pixel correspondences.
+
+    Args:
+        kpts0: (N,2) xy pixels in image 0 (numpy or torch).
+        kpts1: (N,2) xy pixels in image 1, ``kpts1[i]`` matches ``kpts0[i]``.
+        K0: (3,3) intrinsics of camera 0.
+        K1: (3,3) intrinsics of camera 1.
+        method: backend, one of ``"magsac"`` (OpenCV USAC_MAGSAC, the default: most accurate and fastest in
+            ``python -m coffee.bench pose``), ``"ransac"`` (OpenCV RANSAC), ``"kornia"`` (kornia's
+            ``RANSAC(model_type="essential")``) or ``"poselib"`` (PoseLib's LO-RANSAC with refinement).
+        threshold_px: inlier threshold on the epipolar (Sampson) error, in pixels.
+        confidence: RANSAC confidence.
+        max_iterations: RANSAC iteration cap.
+        range_m: optional depth of the target (camera-0 z, along the optical axis) at frame 0; turns the unit
+            translation metric (see :func:`_range_scale`). A non-finite or non-positive range: ``ok=False``.
+        weights: optional (N,) match confidences; matches with weight <= 0 (or non-finite) are left out, and
+            the kornia backend uses them to guide its sampling.
+        seed: random seed of the kornia backend (OpenCV and PoseLib are deterministic).
+
+    Returns:
+        :class:`RelativePose`; ``ok=False`` with a ``reason`` (never an exception) on too few matches, NaN or
+        infinite input, mismatched lengths, singular intrinsics, degenerate geometry (identical or collinear
+        points, or no parallax: a pure rotation whose translation is unobservable) or a failed solver.
+    """
+    start = time.perf_counter()
+    if method not in POSE_METHODS:
+        raise ValueError(f"unknown pose method {method!r}; choose one of {POSE_METHODS}")
+    try:
+        p0, p1 = _as_numpy(kpts0, "kpts0"), _as_numpy(kpts1, "kpts1")
+        K0n, K1n = _as_numpy(K0, "K0"), _as_numpy(K1, "K1")
+        w = None if weights is None else _as_numpy(weights, "weights").reshape(-1)
+    except (TypeError, ValueError) as err:
+        return _failure(0, f"inputs are not numeric arrays: {err}", method, start)
+    n = len(p0) if p0.ndim >= 1 else 0
+
+    # ---- data checks: every failure is a result, not an exception
+    for name, a in (("kpts0", p0), ("kpts1", p1)):
+        if a.ndim != 2 or a.shape[1] != 2:
+            return _failure(n, f"{name} must have shape (N,2), got {a.shape}", method, start)
+    if len(p0) != len(p1):
+        return _failure(n, f"kpts0 and kpts1 have different lengths ({len(p0)} and {len(p1)})", method, start)
+    for name, k in (("K0", K0n), ("K1", K1n)):
+        if k.shape != (3, 3):
+            return _failure(n, f"{name} must have shape (3,3), got {k.shape}", method, start)
+        if not np.isfinite(k).all():
+            return _failure(n, f"{name} contains NaN or infinite values", method, start)
+        if abs(np.linalg.det(k)) < 1e-12:
+            return _failure(n, f"{name} is singular: focal lengths must be non-zero", method, start)
+    if w is not None and w.shape != (n,):
+        return _failure(n, f"weights must have shape ({n},), got {w.shape}", method, start)
+    if range_m is not None and not (np.isfinite(range_m) and range_m > 0):
+        return _failure(n, f"range_m must be a positive finite number, got {range_m}", method, start)
+    finite = np.isfinite(p0).all(axis=1) & np.isfinite(p1).all(axis=1)
+    if not finite.all():
+        return _failure(
+            n, f"{int((~finite).sum())} of {n} matches contain NaN or infinite values", method, start
+        )
+    if n < _MIN_MATCHES:
+        return _failure(
+            n, f"too few matches: {n} < {_MIN_MATCHES} needed by the five-point solver", method, start
+        )
+
+    use = np.ones(n, dtype=bool) if w is None else (np.isfinite(w) & (w > 0))
+    if use.sum() < _MIN_MATCHES:
+        return _failure(
+            n, f"too few matches with positive weight: {int(use.sum())} < {_MIN_MATCHES}", method, start
+        )
+    idx = np.flatnonzero(use)
+    x0, x1 = _normalise(p0[idx], K0n), _normalise(p1[idx], K1n)
+    focal = 0.25 * (K0n[0, 0] + K0n[1, 1] + K1n[0, 0] + K1n[1, 1])
+    thr = threshold_px / abs(focal)
+    for name, xn in (("image 0", x0), ("image 1", x1)):
+        why = _degeneracy(xn, thr)
+        if why:
+            return _failure(n, f"degenerate geometry: {why} in {name}", method, start)
+
+    # ---- robust estimation
+    try:
+        if method in ("magsac", "ransac"):
+            flag = cv2.USAC_MAGSAC if method == "magsac" else cv2.RANSAC
+            if np.allclose(K0n, K1n):
+                args = (p0[idx], p1[idx], K0n, threshold_px)
+            else:
+                args = (x0, x1, np.eye(3), thr)
+            E, inl, R, t = _opencv(*args, confidence, max_iterations, flag)
+        elif method == "kornia":
+            wk = None if w is None else w[idx]
+            E, inl, R, t = _kornia(x0, x1, thr, confidence, max_iterations, wk, seed)
+        else:
+            E, inl, R, t = _poselib(x0, x1, thr, confidence, max_iterations)
+    except (cv2.error, RuntimeError, ValueError, np.linalg.LinAlgError) as err:
+        return _failure(n, f"{method} solver failed: {err}", method, start)
+    if E is None or R is None or t is None or not (np.isfinite(R).all() and np.isfinite(t).all()):
+        return _failure(n, f"{method} found no essential matrix with enough support", method, start)
+    if inl.sum() < _MIN_MATCHES:
+        return _failure(
+            n, f"too few inliers after the cheirality check: {int(inl.sum())} < {_MIN_MATCHES}", method, start
+        )
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64).reshape(3)
+    t = t / np.linalg.norm(t)
+
+    # ---- no parallax: a pure rotation explains the inliers as well as (R, t) does, so t is unobservable
+    b0 = np.concatenate([x0[inl], np.ones((inl.sum(), 1))], axis=1) @ R.T
+    pred = b0[:, :2] / b0[:, 2:]
+    parallax = np.linalg.norm(pred - x1[inl], axis=1)
+    if np.median(parallax) < 2.0 * thr:
+        return _failure(
+            n,
+            "degenerate geometry: no parallax (pure rotation or a distant scene), translation unobservable",
+            method,
+            start,
+        )
+
+    scale = 1.0
+    if range_m is not None:
+        scale = _range_scale(x0[inl], x1[inl], R, t, float(range_m))
+        if not np.isfinite(scale):
+            return _failure(
+                n, "range scaling failed: no inlier triangulates in front of camera 0", method, start
+            )
+
+    inliers = np.zeros(n, dtype=bool)
+    inliers[idx[inl]] = True
+    return RelativePose(
+        R=R,
+        t=t * scale,
+        inliers=inliers,
+        ok=True,
+        reason="",
+        num_inliers=int(inliers.sum()),
+        E=_skew(t) @ R,
+        scale=scale,
+        method=method,
+        time_s=time.perf_counter() - start,
+    )
+
+
+class RelativePoseEstimator(nn.Module):
+    """Module twin of :func:`estimate_relative_pose` holding the backend and its settings.
+
+    Args:
+        method: backend name, see :data:`POSE_METHODS`.
+        threshold_px: inlier threshold in pixels.
+        confidence: RANSAC confidence.
+        max_iterations: RANSAC iteration cap.
+    """
+
+    def __init__(
+        self,
+        method: str = "magsac",
+        threshold_px: float = 1.0,
+        confidence: float = 0.9999,
+        max_iterations: int = 10000,
+    ) -> None:
+        super().__init__()
+        if method not in POSE_METHODS:
+            raise ValueError(f"unknown pose method {method!r}; choose one of {POSE_METHODS}")
+        self.method, self.threshold_px = method, threshold_px
+        self.confidence, self.max_iterations = confidence, max_iterations
+
+    def forward(self, kpts0, kpts1, K0, K1, range_m: float | None = None, weights=None) -> RelativePose:
+        return estimate_relative_pose(
+            kpts0,
+            kpts1,
+            K0,
+            K1,
+            method=self.method,
+            threshold_px=self.threshold_px,
+            confidence=self.confidence,
+            max_iterations=self.max_iterations,
+            range_m=range_m,
+            weights=weights,
+        )
+
+
+# ---------------------------------------------------------------------------------------------- errors
+
+
+def _safe_norm(x: torch.Tensor) -> torch.Tensor:
+    sq = (x * x).sum(-1)
+    ok = sq > 0
+    return torch.where(ok, torch.sqrt(torch.where(ok, sq, torch.ones_like(sq))), torch.zeros_like(sq))
+
+
+def rotation_error(R_est, R_gt):
+    """Geodesic angle between rotations, in radians, in [0, pi].
+
+    Computed as ``atan2(|vee(R - R^T)| / 2, (tr(R) - 1) / 2)`` of ``R = R_est R_gt^T``: accurate near 0 and pi
+    (where ``arccos`` of a clamped cosine loses precision and has an infinite derivative) and with a finite
+    gradient everywhere in torch.
+
+    Args:
+        R_est: (...,3,3) numpy array or tensor.
+        R_gt: (...,3,3), broadcastable with ``R_est``.
+
+    Returns:
+        (...) angles: numpy float64 for numpy inputs, a tensor (differentiable) for torch inputs.
+    """
+    if isinstance(R_est, torch.Tensor) or isinstance(R_gt, torch.Tensor):
+        ref = R_est if isinstance(R_est, torch.Tensor) else R_gt
+        R_est = torch.as_tensor(R_est, dtype=ref.dtype, device=ref.device)
+        R_gt = torch.as_tensor(R_gt, dtype=ref.dtype, device=ref.device)
+        R = R_est @ R_gt.transpose(-1, -2)
+        cos = 0.5 * (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)
+        w = torch.stack(
+            [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1
+        )
+        return torch.atan2(0.5 * _safe_norm(w), cos)
+    R_est, R_gt = np.asarray(R_est, np.float64), np.asarray(R_gt, np.float64)
+    R = R_est @ np.swapaxes(R_gt, -1, -2)
+    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    return np.arctan2(0.5 * np.linalg.norm(w, axis=-1), cos)
+
+
+def translation_angle_error(t_est, t_gt):
+    """Angle between translation directions, in radians, in [0, pi] (sign-aware: ``-t`` is pi away).
+
+    ``atan2(|a x b|, a . b)``: scale-free, accurate for tiny and near-pi angles, finite gradient in torch. A
+    zero vector has no direction: its error is pi/2 (the expectation of a random guess is also pi/2), with a
+    zero gradient.
+
+    Args:
+        t_est: (...,3) numpy array or tensor.
+        t_gt: (...,3), broadcastable with ``t_est``.
+
+    Returns:
+        (...) angles: numpy float64 for numpy inputs, a tensor for torch inputs.
+    """
+    if isinstance(t_est, torch.Tensor) or isinstance(t_gt, torch.Tensor):
+        ref = t_est if isinstance(t_est, torch.Tensor) else t_gt
+        a = torch.as_tensor(t_est, dtype=ref.dtype, device=ref.device)
+        b = torch.as_tensor(t_gt, dtype=ref.dtype, device=ref.device)
+        a, b = torch.broadcast_tensors(a, b)
+        angle = torch.atan2(_safe_norm(torch.linalg.cross(a, b, dim=-1)), (a * b).sum(-1))
+        degenerate = (_safe_norm(a) == 0) | (_safe_norm(b) == 0)
+        return torch.where(degenerate, torch.full_like(angle, math.pi / 2), angle)
+    a, b = np.broadcast_arrays(np.asarray(t_est, np.float64), np.asarray(t_gt, np.float64))
+    angle = np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), (a * b).sum(-1))
+    degenerate = (np.linalg.norm(a, axis=-1) == 0) | (np.linalg.norm(b, axis=-1) == 0)
+    return np.where(degenerate, math.pi / 2, angle)
