@@ -14,7 +14,8 @@ Hydra and a notebook can construct the module directly.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -369,8 +370,19 @@ class CoffeeModule(L.LightningModule):
             self.log(f"train/{name}", value, batch_size=batch_size)
         return loss
 
+    @contextmanager
+    def full_depth_matcher(self) -> Iterator[None]:
+        """Run the matcher without adaptive depth and width, so validation scores the whole network."""
+        saved = self.matcher.depth_confidence, self.matcher.width_confidence
+        self.matcher.depth_confidence, self.matcher.width_confidence = -1.0, -1.0
+        try:
+            yield
+        finally:
+            self.matcher.depth_confidence, self.matcher.width_confidence = saved
+
     def validation_step(self, batch: Mapping[str, torch.Tensor], batch_idx: int) -> None:
-        pair = self.forward_pair(batch, augment=False)
+        with self.full_depth_matcher():
+            pair = self.forward_pair(batch, augment=False)
         loss, _ = self.compute_loss(pair, batch)
         gt, out = pair.ground_truth, pair.matches
         mask0, mask1 = pair.keypoints0.mask, pair.keypoints1.mask

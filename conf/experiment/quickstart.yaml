@@ -1,0 +1,35 @@
+# @package _global_
+# python -m coffee.train +experiment=quickstart
+# The README's main command: on CPU, generates a small dataset when it is missing (64 training and 16
+# validation pairs at 128 px), trains a reduced COFFEE (3-layer 128-d matcher, narrow descriptor) for a
+# few minutes on 2 cores, then prints the validation metrics and where the best checkpoint is.
+defaults:
+  - override /trainer: cpu
+  - override /logger: csv
+
+data:
+  root: data/quickstart        # relative to the working directory; generated on first use
+  image_size: 128
+  batch_size: 4
+  num_workers: 0
+  num_pairs:
+    train: 64
+    val: 16
+  generate_if_missing: true
+
+model:
+  detector:
+    max_keypoints: 256
+  descriptor: {}
+  matcher:
+    descriptor_dim: 256
+    n_layers: 3
+    num_heads: 4
+  optimizer: adamw
+  lr: 1.0e-3                   # far above the paper's 1e-5: minutes, not days
+  lr_gamma: 0.95
+  min_gt_matches: 8            # 65 at 1024 px; a 128 px frame holds far fewer keypoints
+
+trainer:
+  max_epochs: 8
+  log_every_n_steps: 4

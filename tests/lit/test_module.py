@@ -1,0 +1,171 @@
+"""CoffeeModule: augmentation, candidate matches, gradients into the descriptor, and an overfit run."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from coffee.lit import CoffeeModule, augment_keypoints, candidate_matches
+
+SMALL = {
+    "detector": {"max_keypoints": 128},
+    "matcher": {"descriptor_dim": 64, "n_layers": 2, "num_heads": 4},
+    "min_gt_matches": 1,
+}
+
+
+def _batch(root, split: str, indices) -> dict[str, torch.Tensor]:
+    from torch.utils.data import default_collate
+
+    from coffee.data import AsteroidPairs
+
+    data = AsteroidPairs(root, split=split)
+    return default_collate([data[i] for i in indices])
+
+
+# ---- augmentation ----------------------------------------------------------------------------------------
+
+
+def test_augment_shared_similarity(dtype):
+    """One similarity per pair, the same for both frames: pairwise distances scale by one factor."""
+    g = torch.Generator().manual_seed(3)
+    k0 = torch.rand(3, 20, 2, dtype=dtype) * 100
+    k1 = torch.rand(3, 15, 2, dtype=dtype) * 100
+    a0, a1 = augment_keypoints(k0, k1, (100, 100), scale=(0.5, 2.0), shift=0.2, rotation=math.pi, generator=g)
+    assert a0.shape == k0.shape and a1.shape == k1.shape and a0.dtype == dtype
+    both, moved = torch.cat([k0, k1], 1), torch.cat([a0, a1], 1)
+    ratio = torch.cdist(moved, moved)[:, 0, 1:] / torch.cdist(both, both)[:, 0, 1:]
+    assert torch.allclose(ratio, ratio[:, :1].expand_as(ratio), rtol=1e-4)
+    assert not torch.allclose(a0, k0)
+    # Identical keypoints in both frames stay identical: the relative geometry is untouched.
+    b0, b1 = augment_keypoints(k0, k0.clone(), (100, 100), generator=g)
+    assert torch.allclose(b0, b1)
+
+
+def test_augment_identity_and_bad_input():
+    k = torch.rand(2, 5, 2) * 50
+    a0, a1 = augment_keypoints(k, k, (50, 50), scale=(1.0, 1.0), shift=0.0, rotation=0.0)
+    assert torch.allclose(a0, k, atol=1e-5) and torch.allclose(a1, k, atol=1e-5)
+    with pytest.raises(ValueError, match="scale"):
+        augment_keypoints(k, k, (50, 50), scale=(0.0, 1.0))
+    with pytest.raises(ValueError, match="kpts0"):
+        augment_keypoints(k[0], k, (50, 50))
+    with pytest.raises(ValueError, match="batch"):
+        augment_keypoints(k, k[:1], (50, 50))
+
+
+def test_candidate_matches_rowwise_best_and_masks():
+    la = torch.full((1, 4, 4), -10.0)  # 3 x 3 keypoints + dustbins
+    la[0, 0, 2], la[0, 1, 0], la[0, 2, 1] = -0.1, -0.5, -0.2
+    j, s = candidate_matches(la)
+    assert j.tolist() == [[2, 0, 1]]
+    assert torch.allclose(s, torch.tensor([[math.exp(-0.1), math.exp(-0.5), math.exp(-0.2)]]))
+    mask0 = torch.tensor([[True, True, False]])
+    mask1 = torch.tensor([[True, True, False]])
+    j, s = candidate_matches(la, mask0, mask1)
+    assert j[0, 2] == -1 and s[0, 2] == 0 and j[0, 0] != 2
+
+
+def test_bad_configuration_is_refused():
+    with pytest.raises(ValueError, match="optimizer"):
+        CoffeeModule(**SMALL, optimizer="sgd")
+    with pytest.raises(ValueError, match="lr_gamma"):
+        CoffeeModule(**SMALL, lr_gamma=0.0)
+
+
+# ---- the training step -------------------------------------------------------------------------------------
+
+
+def test_gradient_reaches_descriptor_first_layer(tiny_pairs_root):
+    """The matching loss of training_step back-propagates through the matcher into the descriptor's stem."""
+    model = CoffeeModule(**SMALL)
+    model.train()
+    batch = _batch(tiny_pairs_root, "train", [0, 1])
+    loss = model.training_step(batch, 0)
+    assert loss.requires_grad and torch.isfinite(loss)
+    loss.backward()
+    first = next(p for p in model.descriptor.parameters() if p.requires_grad)
+    assert first.grad is not None, "no gradient reached the descriptor's first layer"
+    assert float(first.grad.abs().sum()) > 0
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_pairs_without_enough_ground_truth_get_zero_weight(tiny_pairs_root):
+    model = CoffeeModule(**{**SMALL, "min_gt_matches": 10**6})
+    model.train()
+    batch = _batch(tiny_pairs_root, "train", [0, 1])
+    loss = model.training_step(batch, 0)
+    assert float(loss) == 0.0 and loss.requires_grad  # still part of the graph (DDP needs every process)
+
+
+def test_checkpoint_round_trip(tiny_pairs_root, tmp_path):
+    """load_from_checkpoint rebuilds the same network from the saved plain hyper-parameters."""
+    import lightning as L
+
+    model = CoffeeModule(**SMALL)
+    trainer = L.Trainer(
+        accelerator="cpu", max_steps=1, logger=False, enable_checkpointing=False,
+        enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,
+    )  # fmt: skip
+    from coffee.lit.datamodule import AsteroidDataModule
+
+    dm = AsteroidDataModule(root=tiny_pairs_root, image_size=128, batch_size=2, num_workers=0,
+                            num_pairs={"train": 4, "val": 2}, generate_if_missing=False)  # fmt: skip
+    trainer.fit(model, datamodule=dm)
+    path = tmp_path / "m.ckpt"
+    trainer.save_checkpoint(path)
+    loaded = CoffeeModule.load_from_checkpoint(path, map_location="cpu")
+    assert loaded.hparams.matcher == SMALL["matcher"]
+    for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), name
+
+
+@pytest.mark.slow
+def test_overfit_precision_climbs_far_above_chance(tiny_pairs_root):
+    """~100 steps on 4 pairs: precision at K of the row-wise best matches goes far above chance (1/M)."""
+    from coffee.eval import metrics
+
+    torch.manual_seed(0)
+    model = CoffeeModule(
+        detector={"max_keypoints": 128},
+        matcher={"descriptor_dim": 64, "n_layers": 2, "num_heads": 4},
+        optimizer="adamw",
+        lr=3e-3,
+        lr_gamma=1.0,
+        min_gt_matches=1,
+        augment=False,
+    )
+    batch = _batch(tiny_pairs_root, "train", [0, 1, 2, 3])
+    opt = model.configure_optimizers()["optimizer"]
+
+    def precision() -> tuple[float, float]:
+        model.eval()
+        with torch.no_grad(), model.full_depth_matcher():
+            pair = model.forward_pair(batch)
+        la, gt = pair.matches.log_assignment, pair.ground_truth
+        j, s = candidate_matches(la, pair.keypoints0.mask, pair.keypoints1.mask)
+        hit = sel = 0
+        chance = []
+        for b in range(la.shape[0]):
+            G = gt.assignment[b].numpy()
+            i = torch.nonzero(j[b] >= 0).squeeze(-1)
+            correct = metrics.match_correctness(G, torch.stack([i, j[b, i]], -1))
+            k = min(100, int(G.sum()))
+            p, n = metrics.precision_at_k(correct, s[b, i], max(k, 1))
+            hit, sel = hit + p * n, sel + n
+            chance.append(1.0 / max(int(pair.keypoints1.mask[b].sum()), 1))
+        model.train()
+        return hit / max(sel, 1), sum(chance) / len(chance)
+
+    before, chance = precision()
+    model.train()
+    for _ in range(100):
+        opt.zero_grad()
+        loss = model.training_step(batch, 0)
+        loss.backward()
+        opt.step()
+    after, _ = precision()
+    assert after > max(10 * chance, 0.3), f"precision@K {before:.3f} -> {after:.3f}, chance {chance:.4f}"
+    assert after > before

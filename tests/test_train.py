@@ -1,0 +1,130 @@
+"""``python -m coffee.train``: a fast_dev_run, resume, weights-only fine-tune, typos, and a wheel install."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_pairs_root_for_cli(tmp_path_factory) -> Path:
+    """The smoke experiment's dataset (4 train / 2 val pairs at 128 px), generated once."""
+    from coffee.data import generate_split
+
+    root = tmp_path_factory.mktemp("cli_pairs")
+    generate_split(root, "train", num_pairs=4, image_size=128, seed=0)
+    generate_split(root, "val", num_pairs=2, image_size=128, seed=1)
+    return root
+
+
+def _run(args: list[str], cwd: Path, env: dict | None = None, timeout: int = 600):
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", **(env or {})}
+    return subprocess.run(
+        [sys.executable, "-m", "coffee.train", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def test_config_typo_exits_with_hydra_error(tmp_path):
+    out = _run(["--cfg", "job", "+experiment=smoke", "model.lrr=1"], cwd=tmp_path)
+    assert out.returncode != 0
+    assert "Could not override 'model.lrr'" in out.stderr, out.stderr[-2000:]
+    out = _run(["--cfg", "job", "+experiment=smokee"], cwd=tmp_path)
+    assert out.returncode != 0 and "experiment/smokee" in out.stderr, out.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_fast_dev_run_cli(tiny_pairs_root_for_cli, tmp_path):
+    """One training and one validation batch of the smoke experiment, through the real command line."""
+    run_dir = tmp_path / "run"
+    out = _run(
+        ["+experiment=smoke", "trainer.fast_dev_run=true", f"data.root={tiny_pairs_root_for_cli}",
+         f"hydra.run.dir={run_dir}"],
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert "training done" in out.stdout and "val/f1" in out.stdout, out.stdout[-3000:]
+
+
+@pytest.mark.slow
+def test_train_checkpoint_resume_and_finetune(tiny_pairs_root_for_cli, tmp_path):
+    """Train one epoch, resume it to two from last.ckpt, then fine-tune its weights with the pose loss."""
+    from coffee.lit import CoffeeModule
+
+    root = tiny_pairs_root_for_cli
+    run_dir = tmp_path / "run"
+    common = ["+experiment=smoke", f"data.root={root}", f"hydra.run.dir={run_dir}"]
+    out = _run(common, cwd=tmp_path)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    last = run_dir / "checkpoints" / "last.ckpt"
+    assert last.is_file() and "best checkpoint:" in out.stdout
+    best = out.stdout.split("best checkpoint:")[1].split()[0]
+    assert Path(best).is_file()
+
+    out = _run([*common, "trainer.max_epochs=2"], cwd=tmp_path)  # same run dir: auto-resume
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert f"resuming from {last}" in out.stdout
+    assert CoffeeModule.load_from_checkpoint(last, map_location="cpu") is not None
+
+    import torch
+
+    assert torch.load(last, map_location="cpu", weights_only=False)["epoch"] == 1  # two epochs: 0 and 1
+
+    ft_dir = tmp_path / "ft"
+    out = _run(
+        ["+experiment=finetune_pose", f"ckpt={best}", f"data.root={root}", "data.image_size=128",
+         "data.batch_size=2", "trainer.max_epochs=1", f"hydra.run.dir={ft_dir}", "model.min_gt_matches=1"],
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    tuned = CoffeeModule.load_from_checkpoint(ft_dir / "checkpoints" / "last.ckpt", map_location="cpu")
+    assert tuned.hparams.pose_loss_weight > 0
+    assert (
+        tuned.hparams.matcher == CoffeeModule.load_from_checkpoint(best, map_location="cpu").hparams.matcher
+    )
+
+
+@pytest.mark.slow
+def test_conf_ships_in_the_wheel_and_works_from_a_plain_install(tmp_path):
+    """pip wheel, unpack into a site dir, and compose the quickstart config from outside the checkout."""
+    wheels = tmp_path / "wheels"
+    build = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(wheels),
+         str(REPO)],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert build.returncode == 0, build.stderr[-3000:]
+    (wheel,) = wheels.glob("coffee-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for needed in ["coffee/conf/train.yaml", "coffee/conf/model/coffee.yaml", "coffee/conf/trainer/ddp.yaml",
+                   "coffee/conf/experiment/quickstart.yaml", "coffee/conf/experiment/paper.yaml",
+                   "coffee/conf/experiment/finetune_pose.yaml", "coffee/conf/experiment/smoke.yaml",
+                   "coffee/train.py"]:  # fmt: skip
+        assert needed in names, f"{needed} is not in {wheel.name}"
+
+    site = tmp_path / "site"
+    zipfile.ZipFile(wheel).extractall(site)  # what pip install does with a pure-Python wheel
+    cwd = tmp_path / "elsewhere"
+    cwd.mkdir()
+    env = {"PYTHONPATH": str(site)}
+    where = subprocess.run(
+        [sys.executable, "-c", "import coffee.config as c; print(c.__file__); print(c.config_dir())"],
+        cwd=cwd, env={**os.environ, **env}, capture_output=True, text=True,
+    )  # fmt: skip
+    assert where.returncode == 0, where.stderr
+    assert str(site) in where.stdout.splitlines()[0], "the test imported the checkout, not the wheel"
+    assert where.stdout.splitlines()[1] == str(site / "coffee" / "conf")  # the shipped copy
+    out = _run(["--cfg", "job", "+experiment=quickstart"], cwd=cwd, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "coffee.lit.CoffeeModule" in out.stdout and "n_layers: 3" in out.stdout
