@@ -1,0 +1,413 @@
+"""Baseline feature pipelines behind one interface, so that every method is measured by the same code.
+
+A :class:`FeatureMethod` turns an image into :class:`Features` and two feature sets into scored matches.
+Classical methods (OpenCV SIFT, ORB, AKAZE; kornia SIFT) are matched by brute-force 2-NN with Lowe's
+ratio test (Hamming distance for binary descriptors). Learned kornia models (DISK, ALIKED, XFeat, DeDoDe)
+load weights from a local file only: nothing is downloaded (their ``from_pretrained`` would, so it is
+never called); without a file the method reports ``"unavailable: no weights"``.
+
+Match scores rank matches, higher = better. The default score is the negative descriptor distance of the
+nearest neighbour (``score="distance"``), so that the Lowe ratio is a filter and not the ranking: with
+``score="ratio"`` (``1 - d1/d2``) the K best matches would not depend on the ratio at all.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from coffee.eval import metrics
+
+__all__ = [
+    "LEARNED_METHODS",
+    "FeatureMethod",
+    "Features",
+    "KorniaLearned",
+    "KorniaSIFT",
+    "OpenCVMethod",
+    "TuneResult",
+    "build_method",
+    "match_descriptors",
+    "tune_ratio",
+]
+
+
+@dataclass
+class Features:
+    """One image's features.
+
+    Attributes:
+        keypoints: (N,2) float64 xy pixels, origin at the top-left pixel centre.
+        descriptors: (N,D) float32, or (N,B) uint8 packed bits for binary descriptors.
+        scores: (N,) detection scores, higher = stronger.
+        extra: whatever a method needs to match (e.g. COFFEE's image size); never read by the evaluator.
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    scores: np.ndarray
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+
+def _as_image(image) -> np.ndarray:
+    """(H,W) float [0,1] numpy from numpy/torch (H,W), (1,H,W) or (1,1,H,W)."""
+    if isinstance(image, torch.Tensor):
+        image = image.detach().cpu().numpy()
+    img = np.asarray(image, dtype=np.float32)
+    while img.ndim > 2 and img.shape[0] == 1:
+        img = img[0]
+    if img.ndim != 2:
+        raise ValueError(f"image must be (H,W) grayscale, got shape {np.shape(image)}")
+    if not np.isfinite(img).all():
+        raise ValueError("image contains NaN or infinite values")
+    return img
+
+
+def match_descriptors(
+    desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.8, binary: bool = False, score: str = "distance"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Brute-force nearest neighbours with Lowe's ratio test.
+
+    Keeps ``i -> j`` when ``d1 < ratio * d2`` (d1, d2: distances to the nearest and second nearest
+    descriptor of image B); ``ratio >= 1`` keeps every nearest neighbour. A lone candidate in B passes.
+
+    Args:
+        desc0: (N,D) float32 or (N,B) uint8 (binary).
+        desc1: (M,D) the same kind.
+        ratio: Lowe ratio in (0, 1].
+        binary: Hamming distance on packed bits instead of L2.
+        score: ``"distance"`` (-d1) or ``"ratio"`` (1 - d1/d2).
+
+    Returns:
+        matches (L,2) int64 and scores (L,) float64.
+    """
+    if not ratio > 0:
+        raise ValueError(f"ratio must be positive, got {ratio}")
+    if score not in ("distance", "ratio"):
+        raise ValueError(f"score must be 'distance' or 'ratio', got {score!r}")
+    empty = np.zeros((0, 2), np.int64), np.zeros(0)
+    if len(desc0) == 0 or len(desc1) == 0:
+        return empty
+    if binary:
+        d0, d1, norm = (
+            np.ascontiguousarray(desc0, np.uint8),
+            np.ascontiguousarray(desc1, np.uint8),
+            cv2.NORM_HAMMING,
+        )
+    else:
+        d0, d1, norm = (
+            np.ascontiguousarray(desc0, np.float32),
+            np.ascontiguousarray(desc1, np.float32),
+            cv2.NORM_L2,
+        )
+    if d0.shape[1] != d1.shape[1]:
+        raise ValueError(f"descriptor sizes differ: {d0.shape[1]} vs {d1.shape[1]}")
+    knn = cv2.BFMatcher(norm).knnMatch(d0, d1, k=2)
+    rows, scores = [], []
+    for cand in knn:
+        if not cand:
+            continue
+        best = cand[0]
+        second = cand[1].distance if len(cand) > 1 else math.inf
+        if len(cand) > 1 and ratio < 1 and not best.distance < ratio * second:
+            continue
+        rows.append((best.queryIdx, best.trainIdx))
+        if score == "distance":
+            scores.append(-best.distance)
+        else:
+            scores.append(1.0 - best.distance / second if second > 0 and math.isfinite(second) else 1.0)
+    if not rows:
+        return empty
+    return np.asarray(rows, np.int64), np.asarray(scores, np.float64)
+
+
+class FeatureMethod(ABC):
+    """A feature pipeline under evaluation.
+
+    Attributes:
+        name: the label in tables and plots.
+        ratio: the Lowe ratio used when ``match`` gets none (tuned on validation by :func:`tune_ratio`).
+        tunable: whether a Lowe ratio applies (False for COFFEE, whose matcher scores matches itself).
+        binary: binary descriptors (Hamming).
+        unavailable: None when usable, else why not (e.g. ``"unavailable: no weights"``).
+    """
+
+    name: str = "method"
+    ratio: float = 0.8
+    tunable: bool = True
+    binary: bool = False
+    unavailable: str | None = None
+
+    @abstractmethod
+    def detect_and_describe(self, image, K=None, sun=None) -> Features:
+        """Detect and describe one (H,W) float image in [0,1]; ``K`` (3,3) and ``sun`` (3,) are optional."""
+
+    def match(
+        self, feats0: Features, feats1: Features, ratio: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Match two feature sets: (L,2) int64 ``(i, j)`` and (L,) scores, higher = better."""
+        return match_descriptors(
+            feats0.descriptors, feats1.descriptors, self.ratio if ratio is None else ratio, self.binary
+        )
+
+    def __repr__(self) -> str:
+        state = self.unavailable or f"ratio={self.ratio}"
+        return f"{type(self).__name__}({self.name!r}, {state})"
+
+
+def _cv_features(kps, desc, n_desc_cols: int, binary: bool) -> Features:
+    if desc is None or len(kps) == 0:
+        dtype = np.uint8 if binary else np.float32
+        return Features(np.zeros((0, 2)), np.zeros((0, n_desc_cols), dtype), np.zeros(0))
+    xy = np.array([k.pt for k in kps], np.float64)
+    resp = np.array([k.response for k in kps], np.float64)
+    return Features(xy, desc, resp)
+
+
+class OpenCVMethod(FeatureMethod):
+    """OpenCV SIFT, ORB or AKAZE (AKAZE from ``cv2.xfeatures2d`` in OpenCV 5 contrib, else ``cv2``).
+
+    Args:
+        kind: ``"sift"``, ``"orb"`` or ``"akaze"``.
+        max_keypoints: cap on detections (the strongest by response); AKAZE has no cap of its own.
+        ratio: default Lowe ratio.
+    """
+
+    def __init__(self, kind: str, max_keypoints: int = 2048, ratio: float = 0.8) -> None:
+        kind = kind.lower()
+        self.kind, self.max_keypoints, self.ratio = kind, int(max_keypoints), float(ratio)
+        self.name = {"sift": "SIFT", "orb": "ORB", "akaze": "AKAZE"}.get(kind, kind)
+        if kind == "sift":
+            self._det, self.binary, self._cols = cv2.SIFT_create(nfeatures=self.max_keypoints), False, 128
+        elif kind == "orb":
+            self._det, self.binary, self._cols = cv2.ORB_create(nfeatures=self.max_keypoints), True, 32
+        elif kind == "akaze":
+            create = getattr(cv2, "AKAZE_create", None) or getattr(cv2, "xfeatures2d", None).AKAZE_create
+            self._det, self.binary, self._cols = create(), True, 61
+        else:
+            raise ValueError(f"unknown OpenCV method {kind!r}: choose sift, orb or akaze")
+
+    def detect_and_describe(self, image, K=None, sun=None) -> Features:
+        img8 = np.clip(np.rint(_as_image(image) * 255.0), 0, 255).astype(np.uint8)
+        kps, desc = self._det.detectAndCompute(img8, None)
+        if self.kind == "akaze" and len(kps) > self.max_keypoints:
+            keep = np.argsort([-k.response for k in kps], kind="stable")[: self.max_keypoints]
+            kps, desc = [kps[i] for i in keep], desc[keep]
+        return _cv_features(kps, desc, self._cols, self.binary)
+
+
+class KorniaSIFT(FeatureMethod):
+    """kornia's SIFT (``kornia.feature.SIFTFeature``, no weights), matched like OpenCV's SIFT."""
+
+    def __init__(
+        self, max_keypoints: int = 2048, ratio: float = 0.8, device: str | torch.device = "cpu"
+    ) -> None:
+        import kornia.feature as KF
+
+        self.name, self.ratio, self.device = "kornia-SIFT", float(ratio), torch.device(device)
+        self._model = KF.SIFTFeature(num_features=int(max_keypoints), device=self.device).eval()
+
+    @torch.inference_mode()
+    def detect_and_describe(self, image, K=None, sun=None) -> Features:
+        img = torch.from_numpy(_as_image(image))[None, None].to(self.device)
+        lafs, responses, descs = self._model(img)
+        xy = lafs[0, :, :, 2].double().cpu().numpy()
+        return Features(xy, descs[0].float().cpu().numpy(), responses[0].double().cpu().numpy())
+
+
+def _load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
+    obj = torch.load(str(path), map_location="cpu", weights_only=True)
+    for key in ("extractor", "state_dict", "model"):
+        if isinstance(obj, dict) and key in obj and isinstance(obj[key], dict):
+            obj = obj[key]
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path} does not hold a state dict")
+    return obj
+
+
+def _learned_extractors() -> dict[str, tuple[Callable[[int], torch.nn.Module], Callable]]:
+    """name -> (build(max_keypoints): random init, run(model, img (1,1,H,W), n) -> (xy, desc, score))."""
+    import kornia.feature as KF
+
+    def run_disk(model, img, n):
+        f = model(img.expand(-1, 3, -1, -1), n=n, pad_if_not_divisible=True)[0]
+        return f.keypoints, f.descriptors, f.detection_scores
+
+    def run_aliked(model, img, n):
+        f = model(img)[0]
+        order = torch.argsort(f.keypoint_scores, descending=True)[:n]
+        return f.keypoints[order], f.descriptors[order], f.keypoint_scores[order]
+
+    def run_xfeat(model, img, n):
+        f = model.detectAndCompute(img, top_k=n)[0]
+        return f["keypoints"], f["descriptors"], f["scores"]
+
+    def run_dedode(model, img, n):
+        kp, sc, desc = model(img.expand(-1, 3, -1, -1), n=n)
+        return kp[0], desc[0], sc[0]
+
+    return {
+        "DISK": (lambda n: KF.DISK(), run_disk),
+        "ALIKED": (lambda n: KF.ALIKED(max_num_keypoints=n), run_aliked),
+        "XFeat": (lambda n: KF.XFeat(top_k=n), run_xfeat),
+        "DeDoDe": (lambda n: KF.DeDoDe(descriptor_model="B", amp_dtype=torch.float32), run_dedode),
+    }
+
+
+LEARNED_METHODS = ("DISK", "ALIKED", "XFeat", "DeDoDe")
+
+
+class KorniaLearned(FeatureMethod):
+    """A learned kornia extractor (DISK, ALIKED, XFeat, DeDoDe-L/B) with weights from a local file.
+
+    ``weights=None`` or a missing file leaves the method unavailable (``unavailable`` says why) and it is
+    reported, not run. ``allow_random=True`` builds it with random weights: only for timing and tests.
+
+    Args:
+        kind: one of :data:`LEARNED_METHODS`.
+        weights: path to a state dict (a checkpoint dict with ``extractor``/``state_dict``/``model`` works).
+        max_keypoints: keypoints per image.
+        ratio: default Lowe ratio (descriptors are L2-normalised floats).
+        device: where the model runs.
+        allow_random: accept no weights (random initialisation).
+    """
+
+    def __init__(
+        self,
+        kind: str,
+        weights: str | Path | None = None,
+        max_keypoints: int = 2048,
+        ratio: float = 0.8,
+        device: str | torch.device = "cpu",
+        allow_random: bool = False,
+    ) -> None:
+        table = _learned_extractors()
+        names = {k.lower(): k for k in table}
+        if kind.lower() not in names:
+            raise ValueError(f"unknown learned method {kind!r}: choose one of {list(table)}")
+        self.name = names[kind.lower()]
+        self.ratio, self.max_keypoints, self.device = float(ratio), int(max_keypoints), torch.device(device)
+        self._model = None
+        build, self._run = table[self.name]
+        if weights is None or not Path(weights).is_file():
+            if not allow_random:
+                self.unavailable = "unavailable: no weights" + (f" ({weights} not found)" if weights else "")
+                return
+            self._model = build(self.max_keypoints)
+        else:
+            self._model = build(self.max_keypoints)
+            missing, _unexpected = self._model.load_state_dict(_load_state_dict(weights), strict=False)
+            if missing:
+                raise ValueError(
+                    f"{self.name} weights {weights} miss {len(missing)} keys, e.g. {missing[:3]}"
+                )
+        self._model = self._model.to(self.device).eval()
+
+    @torch.inference_mode()
+    def detect_and_describe(self, image, K=None, sun=None) -> Features:
+        if self._model is None:
+            raise RuntimeError(f"{self.name} is {self.unavailable}")
+        img = torch.from_numpy(_as_image(image))[None, None].to(self.device)
+        xy, desc, sc = self._run(self._model, img, self.max_keypoints)
+        return Features(xy.double().cpu().numpy(), desc.float().cpu().numpy(), sc.double().cpu().numpy())
+
+
+def build_method(
+    name: str,
+    weights: str | Path | None = None,
+    max_keypoints: int = 2048,
+    ratio: float = 0.8,
+    device: str = "cpu",
+) -> FeatureMethod:
+    """A baseline by name: sift, orb, akaze, kornia-sift, disk, aliked, xfeat, dedode (case-insensitive)."""
+    key = name.lower()
+    if key in ("sift", "orb", "akaze"):
+        return OpenCVMethod(key, max_keypoints, ratio)
+    if key in ("kornia-sift", "kornia_sift"):
+        return KorniaSIFT(max_keypoints, ratio, device)
+    if key in {m.lower() for m in LEARNED_METHODS}:
+        return KorniaLearned(key, weights, max_keypoints, ratio, device)
+    raise ValueError(f"unknown method {name!r}")
+
+
+@dataclass
+class TuneResult:
+    """Outcome of :func:`tune_ratio`: the chosen ratio and the objective at every ratio tried."""
+
+    ratio: float
+    objective: str
+    values: dict[float, float]
+
+
+def tune_ratio(
+    method: FeatureMethod,
+    val_pairs: Sequence[dict],
+    ratios: Sequence[float] = (0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0),
+    objective: str = "f1",
+    ground_truth: Callable[[dict, np.ndarray, np.ndarray], np.ndarray] | None = None,
+    set_ratio: bool = True,
+) -> TuneResult:
+    """Pick the Lowe ratio that maximises a validation metric, as the paper tuned each algorithm.
+
+    Each validation image is detected once; only matching is repeated per ratio. Objectives, pooled over
+    the validation pairs: ``"f1"`` (default) the best F1 of the PR sweep over match scores, which weighs
+    precision and recall together; ``"p@K"`` (e.g. ``"p@100"``) precision at the K best matches. Ties go to
+    the larger ratio (more matches for the pose solver).
+
+    Args:
+        method: the method; its ``ratio`` is set to the winner when ``set_ratio``.
+        val_pairs: pair samples (dicts with ``image0, image1`` and whatever ``ground_truth`` reads).
+        ratios: the candidates.
+        objective: ``"f1"`` or ``"p@K"``.
+        ground_truth: ``(sample, kpts0, kpts1) -> G (N,M) bool``; default
+            :func:`coffee.eval.evaluate.ground_truth_matrix` (depth reprojection, 1 px).
+        set_ratio: store the winner in ``method.ratio``.
+
+    Returns:
+        A :class:`TuneResult`.
+    """
+    if not method.tunable:
+        raise ValueError(f"{method.name} has no Lowe ratio to tune")
+    if method.unavailable:
+        raise ValueError(f"{method.name} is {method.unavailable}")
+    if not ratios:
+        raise ValueError("ratios is empty")
+    if objective != "f1" and not (objective.startswith("p@") and objective[2:].isdigit()):
+        raise ValueError(f"objective must be 'f1' or 'p@K', got {objective!r}")
+    if ground_truth is None:
+        from coffee.eval.evaluate import ground_truth_matrix as ground_truth
+    prepared = []
+    for sample in val_pairs:
+        f0 = method.detect_and_describe(sample["image0"], sample.get("K0"), sample.get("sun0"))
+        f1 = method.detect_and_describe(sample["image1"], sample.get("K1"), sample.get("sun1"))
+        prepared.append((f0, f1, np.asarray(ground_truth(sample, f0.keypoints, f1.keypoints), bool)))
+    values: dict[float, float] = {}
+    for r in ratios:
+        correct, scores, n_pos = [], [], 0
+        for f0, f1, G in prepared:
+            m, s = method.match(f0, f1, ratio=r)
+            correct.append(metrics.match_correctness(G, m))
+            scores.append(s)
+            n_pos += int(G.sum())
+        if objective == "f1":
+            values[float(r)] = metrics.pr_curve(correct, scores, n_pos).best_f1
+        else:
+            k = int(objective[2:])
+            hits = sum(int(c[metrics.rank_matches(s)[:k]].sum()) for c, s in zip(correct, scores))
+            chosen = sum(min(k, len(s)) for s in scores)
+            values[float(r)] = hits / chosen if chosen else 0.0
+    best = max(values.items(), key=lambda kv: (kv[1], kv[0]))[0]
+    if set_ratio:
+        method.ratio = best
+    return TuneResult(best, objective, values)
