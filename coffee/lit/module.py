@@ -53,6 +53,7 @@ TRAINING_KNOBS = (
     "augment_shift",
     "augment_rotation",
     "eval_top_k",
+    "train_detector",
 )
 
 
@@ -197,6 +198,8 @@ class CoffeeModule(L.LightningModule):
         augment_shift: its largest shift, as a fraction of the image size.
         augment_rotation: its largest rotation in radians.
         eval_top_k: the K of the validation's precision at K (the paper reports 100, 200, 500).
+        train_detector: let the optimiser move the detector's continuous settings (thresholds,
+            smoothing); the paper trains descriptor and matcher only, pose-aware fine-tuning all three.
     """
 
     def __init__(
@@ -219,6 +222,7 @@ class CoffeeModule(L.LightningModule):
         augment_shift: float = 0.1,
         augment_rotation: float = math.pi,
         eval_top_k: int = 100,
+        train_detector: bool = False,
     ) -> None:
         super().__init__()
         from coffee.feature import ShadowKeypointDetector, SparseResNetDescriptor
@@ -258,9 +262,12 @@ class CoffeeModule(L.LightningModule):
                 "augment_shift": float(augment_shift),
                 "augment_rotation": float(augment_rotation),
                 "eval_top_k": int(eval_top_k),
+                "train_detector": bool(train_detector),
             }
         )
         self.detector = ShadowKeypointDetector(**detector)
+        if hasattr(self.detector, "freeze"):
+            self.detector.freeze(not train_detector)
         self.descriptor = SparseResNetDescriptor(**descriptor)
         self.matcher = CoffeeGlue(**matcher)
         self.matching_loss = build_matching_loss(loss, **loss_kwargs)
@@ -455,7 +462,8 @@ class CoffeeModule(L.LightningModule):
     def configure_optimizers(self) -> dict[str, Any]:
         h = self.hparams
         optimizer_cls = torch.optim.Adam if h.optimizer == "adam" else torch.optim.AdamW
-        optimizer = optimizer_cls(self.parameters(), lr=h.lr, weight_decay=h.weight_decay)
+        params = [p for p in self.parameters() if p.requires_grad]
+        optimizer = optimizer_cls(params, lr=h.lr, weight_decay=h.weight_decay)
         scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=h.lr_gamma)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
 

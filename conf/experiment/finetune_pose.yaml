@@ -9,6 +9,7 @@ ckpt_weights_only: true
 
 model:
   pose_loss_weight: 1.0
+  train_detector: true         # end to end: detector settings, descriptor and matcher
   pose_loss_kwargs:
     top_k: 256
   lr: 1.0e-5

@@ -1,0 +1,139 @@
+"""``python -m coffee.bench train``: training throughput of COFFEE in pairs per second.
+
+Times full training steps (detect both frames, describe, augment, match, ground truth, loss, backward,
+optimiser step) of :class:`coffee.lit.CoffeeModule` on generated pairs, per image size, with a per-stage
+breakdown. Beside it, in the same run and on the same keypoints, the reference: kornia's own LightGlue at
+the same size, forward + backward of its last log-assignment (its forward detaches the descriptors, so
+this is the matcher alone; a COFFEE step minus this is what the detector, descriptor and loss add).
+
+    python -m coffee.bench train --sizes 256 512 --batch 2 --steps 4 --model paper
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+MODELS = {
+    # The paper's sizes (17-layer descriptor, LightGlue 256 x 9 x 4) and the quickstart's reduced model.
+    "paper": {"matcher": {"descriptor_dim": 256, "n_layers": 9, "num_heads": 4}},
+    "quickstart": {"matcher": {"descriptor_dim": 256, "n_layers": 3, "num_heads": 4}},
+}
+
+
+def _pairs(root: Path, size: int, count: int, seed: int) -> dict[str, torch.Tensor]:
+    from torch.utils.data import default_collate
+
+    from coffee.data import AsteroidPairs, generate_split
+
+    split_root = root / f"{size}px"
+    generate_split(split_root, "train", num_pairs=count, image_size=size, seed=seed)
+    data = AsteroidPairs(split_root, split="train")
+    return default_collate([data[i] for i in range(count)])
+
+
+def bench_size(batch: dict[str, torch.Tensor], model_kwargs: dict, keypoints: int, steps: int) -> dict:
+    """Mean seconds per training step of COFFEE (with stages) and of kornia's LightGlue, per pair."""
+    from kornia.feature import LightGlue
+
+    from coffee.lit import CoffeeModule
+    from coffee.lit.module import PairOutput
+    from coffee.matching import ground_truth_matches
+
+    model = CoffeeModule(detector={"max_keypoints": keypoints}, min_gt_matches=1, **model_kwargs)
+    model.train()
+    opt = model.configure_optimizers()["optimizer"]
+    stages = {"detect": 0.0, "describe": 0.0, "match": 0.0, "loss": 0.0, "backward+step": 0.0}
+    n_pairs = batch["image0"].shape[0]
+    kpts = []
+    size = tuple(batch["image0"].shape[-2:])
+    wh = batch["image0"].new_tensor([size[1], size[0]]).expand(n_pairs, 2)
+    for step in range(steps + 1):  # the first step warms up and is not counted
+        opt.zero_grad()
+        t0 = time.perf_counter()
+        kp0 = model.detector(batch["image0"], batch["K0"], batch["sun0"])
+        kp1 = model.detector(batch["image1"], batch["K1"], batch["sun1"])
+        t1 = time.perf_counter()
+        d0 = model.descriptor(kp0.keypoints, kp0.shadow_size, kp0.mask, size)
+        d1 = model.descriptor(kp1.keypoints, kp1.shadow_size, kp1.mask, size)
+        t2 = time.perf_counter()
+        out = model.matcher(kp0.keypoints, kp1.keypoints, d0, d1, wh, wh, kp0.mask, kp1.mask)
+        t3 = time.perf_counter()
+        gt = ground_truth_matches(
+            kp0.keypoints, kp1.keypoints, batch["depth0"], batch["depth1"], batch["K0"], batch["K1"],
+            batch["T_0to1"], mask0=kp0.mask, mask1=kp1.mask,
+        )  # fmt: skip
+        loss = model.compute_loss(PairOutput(kp0, kp1, d0, d1, out, gt), batch)[0]
+        t4 = time.perf_counter()
+        loss.backward()
+        opt.step()
+        t5 = time.perf_counter()
+        if step > 0:
+            for name, dt in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+                stages[name] += dt / steps
+        kpts.append(float(kp0.mask.sum(-1).float().mean() + kp1.mask.sum(-1).float().mean()) / 2)
+
+    m = model.hparams.matcher
+    ref = LightGlue(features=None, input_dim=d0.shape[-1], descriptor_dim=m["descriptor_dim"],
+                    n_layers=m["n_layers"], num_heads=m["num_heads"], depth_confidence=-1,
+                    width_confidence=-1)  # fmt: skip
+    ref.train()
+    ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-5)
+    data = {
+        "image0": {"keypoints": kp0.keypoints.detach(), "descriptors": d0.detach(), "image_size": wh},
+        "image1": {"keypoints": kp1.keypoints.detach(), "descriptors": d1.detach(), "image_size": wh},
+    }
+    ref_time = 0.0
+    for step in range(steps + 1):
+        ref_opt.zero_grad()
+        t0 = time.perf_counter()
+        la = ref(data)["log_assignment"]
+        (-la[:, :-1, :-1].diagonal(dim1=1, dim2=2).mean()).backward()
+        ref_opt.step()
+        if step > 0:
+            ref_time += (time.perf_counter() - t0) / steps
+    total = sum(stages.values())
+    return {
+        "coffee_s_per_pair": total / n_pairs,
+        "stages_s_per_pair": {k: v / n_pairs for k, v in stages.items()},
+        "ref_s_per_pair": ref_time / n_pairs,
+        "keypoints": sum(kpts) / len(kpts),
+    }
+
+
+def main(argv: list[str]) -> None:
+    parser = argparse.ArgumentParser(prog="python -m coffee.bench train", description=__doc__.split("\n")[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[256, 512])
+    parser.add_argument("--batch", type=int, default=2, help="pairs per training step")
+    parser.add_argument("--steps", type=int, default=3, help="timed steps per size (after one warm-up)")
+    parser.add_argument("--model", choices=sorted(MODELS), default="paper")
+    parser.add_argument("--keypoints", type=int, nargs="+", default=None,
+                        help="max keypoints per size (default: 512 at 256 px, 1024 at 512 px)")  # fmt: skip
+    parser.add_argument("--data", type=Path, default=None, help="cache for the generated pairs")
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    keypoints = args.keypoints or [512 if s <= 256 else 1024 for s in args.sizes]
+    if len(keypoints) != len(args.sizes):
+        raise SystemExit("--keypoints needs one value per --sizes entry")
+    torch.manual_seed(0)
+    root = args.data or Path(tempfile.mkdtemp(prefix="coffee-bench-train-"))
+    device = "CPU, no GPU used"
+    threads = torch.get_num_threads()
+    print(f"training throughput: model={args.model}, batch={args.batch}, {threads} threads, {device}")
+    print("COFFEE = full training step; LightGlue = kornia's matcher alone, same size and keypoints; "
+          "ratio = COFFEE time / LightGlue time")  # fmt: skip
+    header = f"{'size':>6} {'kpts':>6} {'COFFEE pairs/s':>15} {'LightGlue pairs/s':>18} {'ratio':>6}  stages"
+    print(header)
+    for size, k in zip(args.sizes, keypoints):
+        batch = _pairs(root, size, args.batch, seed=size)
+        r = bench_size(batch, MODELS[args.model], k, args.steps)
+        stages = ", ".join(f"{n} {1e3 * v:.0f} ms" for n, v in r["stages_s_per_pair"].items())
+        print(f"{size:>6} {r['keypoints']:>6.0f} {1 / r['coffee_s_per_pair']:>15.2f} "
+              f"{1 / r['ref_s_per_pair']:>18.2f} {r['coffee_s_per_pair'] / r['ref_s_per_pair']:>6.2f}  "
+              f"{stages} (per pair)")  # fmt: skip
