@@ -1,0 +1,212 @@
+"""Motion of the asteroid between frames: random relative rotations and torque-free tumbling.
+
+Conventions: a body attitude ``R`` (3,3) maps body-frame coordinates into the inertial (world) frame;
+quaternions are (w, x, y, z), scalar first. The camera and the sun are fixed in the world; only the body
+moves, as in the paper (a rotation of the shape model between the frames of a pair).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+__all__ = [
+    "TumblingSequence",
+    "angular_momentum",
+    "axis_angle_matrix",
+    "euler_rhs",
+    "quat_to_matrix",
+    "random_rotation",
+    "random_rotation_between",
+    "rotation_angle",
+    "rotational_energy",
+    "select_frames",
+    "simulate_tumbling",
+]
+
+
+def axis_angle_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues' formula: the (3,3) rotation of ``angle`` radians about ``axis``."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * Kx + (1.0 - np.cos(angle)) * (Kx @ Kx)
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A rotation drawn uniformly from SO(3) (a normalised Gaussian quaternion)."""
+    q = rng.normal(size=4)
+    return quat_to_matrix(q / np.linalg.norm(q))
+
+
+def random_rotation_between(rng: np.random.Generator, min_deg: float, max_deg: float) -> np.ndarray:
+    """A rotation about a uniformly random axis by an angle drawn from U(min_deg, max_deg) degrees."""
+    if not 0.0 <= min_deg <= max_deg <= 180.0:
+        raise ValueError(f"need 0 <= min_deg <= max_deg <= 180, got {min_deg}, {max_deg}")
+    axis = rng.normal(size=3)
+    return axis_angle_matrix(axis, np.radians(rng.uniform(min_deg, max_deg)))
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """The angle (radians) of a rotation matrix, robust near 0 and pi."""
+    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.arccos(c))
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions (w, x, y, z) to (..., 3, 3) rotation matrices."""
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    R = np.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+        ],
+        axis=-1,
+    )  # fmt: skip
+    return R.reshape(*q.shape[:-1], 3, 3)
+
+
+def euler_rhs(t: float, state: np.ndarray, inertia: np.ndarray) -> np.ndarray:
+    """Time derivative of (omega (3) in the body frame, q (4) body-to-world) for a torque-free body.
+
+    Euler's equations in principal axes, ``I w' = (I w) x w``, and the attitude kinematics
+    ``q' = 0.5 q (0, w)`` (body rates, Hamilton product).
+    """
+    w = state[:3]
+    q = state[3:]
+    dw = np.cross(inertia * w, w) / inertia
+    qw, qx, qy, qz = q
+    wx, wy, wz = w
+    dq = 0.5 * np.array(
+        [
+            -qx * wx - qy * wy - qz * wz,
+            qw * wx + qy * wz - qz * wy,
+            qw * wy - qx * wz + qz * wx,
+            qw * wz + qx * wy - qy * wx,
+        ]
+    )
+    return np.concatenate([dw, dq])
+
+
+def rotational_energy(omega: np.ndarray, inertia: np.ndarray) -> np.ndarray:
+    """(..., 3) body rates -> (...) kinetic energy 0.5 w^T I w (principal axes)."""
+    return 0.5 * np.sum(inertia * omega**2, axis=-1)
+
+
+def angular_momentum(omega: np.ndarray, q: np.ndarray, inertia: np.ndarray) -> np.ndarray:
+    """(..., 3) body rates and (..., 4) attitudes -> (..., 3) angular momentum in the world frame."""
+    return np.einsum("...ij,...j->...i", quat_to_matrix(q), inertia * omega)
+
+
+@dataclass
+class TumblingSequence:
+    """A sampled torque-free tumble.
+
+    Attributes:
+        times: (T,) seconds.
+        omega: (T,3) body-frame angular velocity, rad/s.
+        quat: (T,4) body-to-world attitude quaternions (w, x, y, z).
+        inertia: (3,) principal moments (any unit; only ratios matter).
+    """
+
+    times: np.ndarray
+    omega: np.ndarray
+    quat: np.ndarray
+    inertia: np.ndarray
+
+    @property
+    def rotations(self) -> np.ndarray:
+        """(T,3,3) body-to-world rotation matrices."""
+        return quat_to_matrix(self.quat)
+
+
+# Principal moments of the Apophis radar shape model (Brozovic et al. 2018) at uniform density, computed
+# with trimesh from ../shared/data/shapes/apophis.obj and normalised by the smallest: 1 : 1.297 : 1.369.
+# (Pravec et al. 2014 found Apophis in a short-axis-mode tumble, consistent with distinct moments.)
+APOPHIS_INERTIA = (1.0, 1.297, 1.369)
+
+
+def simulate_tumbling(
+    duration: float,
+    num_samples: int,
+    inertia: tuple[float, float, float] = APOPHIS_INERTIA,
+    spin_rate: float = 2.0 * np.pi / 30.0,
+    perturbation: float = 0.05,
+    q0: np.ndarray | None = None,
+    rtol: float = 1e-11,
+    atol: float = 1e-12,
+) -> TumblingSequence:
+    """Integrate a torque-free tumble that starts near the intermediate axis (Dzhanibekov flips).
+
+    Args:
+        duration: seconds to integrate.
+        num_samples: samples on a uniform time grid over [0, duration] (dense output of the integrator).
+        inertia: principal moments I1 < I2 < I3 (the body frame is the principal frame).
+        spin_rate: |omega| at t = 0, rad/s (default one turn per 30 s).
+        perturbation: the initial rate is ``spin_rate * normalise((e, 1, e))`` about the axes: a small
+            ``e`` means a long quiet spin about the unstable intermediate axis between flips.
+        q0: initial attitude (4,), identity by default.
+        rtol, atol: DOP853 tolerances (energy and momentum are conserved to ~1e-10 relative).
+
+    Returns:
+        ``TumblingSequence`` with unit quaternions.
+    """
+    I = np.asarray(inertia, dtype=np.float64)
+    if I.shape != (3,) or not (np.all(I > 0) and I[0] < I[1] < I[2]):
+        raise ValueError(f"inertia must be 3 increasing positive principal moments, got {inertia}")
+    if not (I[0] + I[1] >= I[2]):
+        raise ValueError(f"inertia {inertia} violates the triangle inequality of a rigid body")
+    w0 = np.array([perturbation, 1.0, perturbation])
+    w0 = spin_rate * w0 / np.linalg.norm(w0)
+    q_init = np.array([1.0, 0.0, 0.0, 0.0]) if q0 is None else np.asarray(q0, dtype=np.float64)
+    q_init = q_init / np.linalg.norm(q_init)
+    times = np.linspace(0.0, duration, num_samples)
+    sol = solve_ivp(
+        euler_rhs,
+        (0.0, duration),
+        np.concatenate([w0, q_init]),
+        method="DOP853",
+        t_eval=times,
+        rtol=rtol,
+        atol=atol,
+        args=(I,),
+    )
+    if not sol.success:
+        raise RuntimeError(f"tumbling integration failed: {sol.message}")
+    omega = sol.y[:3].T
+    quat = sol.y[3:].T
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    return TumblingSequence(times=times, omega=omega, quat=quat, inertia=I)
+
+
+def select_frames(rotations: np.ndarray, min_deg: float, num_frames: int) -> np.ndarray:
+    """Greedily pick frames so that each one is rotated by more than ``min_deg`` from the previous.
+
+    Args:
+        rotations: (T,3,3) finely sampled attitudes (fine enough that one step is well under min_deg).
+        min_deg: the smallest rotation between successive chosen frames.
+        num_frames: how many frames to pick.
+
+    Returns:
+        (num_frames,) indices into ``rotations``.
+
+    Raises:
+        ValueError: when the sequence is too short for ``num_frames`` frames.
+    """
+    chosen = [0]
+    thr = np.radians(min_deg)
+    for i in range(1, len(rotations)):
+        if len(chosen) == num_frames:
+            break
+        if rotation_angle(rotations[chosen[-1]].T @ rotations[i]) > thr:
+            chosen.append(i)
+    if len(chosen) < num_frames:
+        raise ValueError(
+            f"the tumbling sequence gives only {len(chosen)} frames {min_deg} deg apart; "
+            f"{num_frames} requested: integrate for longer"
+        )
+    return np.asarray(chosen)

@@ -1,0 +1,283 @@
+"""Ray-traced renders of a mesh with mitsuba 3: image with hard self-cast shadows and a camera-z depth map.
+
+The scene is built in the OpenCV camera frame (x right, y down, z forward): the caller moves the mesh into
+the camera frame, and the mitsuba sensor sits at the origin looking down +z with ``up = -y``, for which
+mitsuba's camera frame coincides with OpenCV's. The sun is a ``directional`` emitter whose ``direction``
+is the way light travels, ``-sun``. Two passes per frame:
+
+- the image: ``direct`` integrator (the sun is a delta light, so one shadow ray per sample gives exact hard
+  shadows), ``spp`` samples per pixel for antialiasing, box filter so that silhouettes stay one pixel sharp;
+- the depth: ``aov`` integrator's world position (= camera position here) at exactly one sample at each
+  pixel centre (``stratified`` sampler without jitter), so depth is the camera z of the surface seen
+  through the centre of the pixel, with no blending across silhouettes, and 0 where the ray misses.
+
+The BSDF is Lambertian with a low albedo (a regolith stand-in: a Hapke or Lommel-Seeliger law would need
+a Python BSDF plugin, far too slow in the scalar variant). The sun irradiance is set so that a surface
+facing the sun has radiance ``peak``. Optional sensor noise: shot noise (Poisson at ``full_well``
+electrons for radiance 1), Gaussian read noise, and 8-bit quantisation.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import subprocess
+import sys
+import tempfile
+import textwrap
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "RenderSettings",
+    "Renderer",
+    "add_sensor_noise",
+    "intrinsics",
+    "render_frame",
+    "select_variant",
+]
+
+VARIANT_ENV = "COFFEE_MITSUBA_VARIANT"
+_PREFERENCE = ("cuda_ad_rgb", "llvm_ad_rgb", "scalar_rgb")
+
+_PROBE = textwrap.dedent(
+    """
+    import mitsuba as mi, numpy as np, sys
+    mi.set_variant(sys.argv[1])
+    s = mi.load_dict({"type": "scene", "integrator": {"type": "direct"},
+        "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 8, "height": 8,
+                   "rfilter": {"type": "box"}}, "sampler": {"type": "independent", "sample_count": 2}},
+        "sun": {"type": "directional", "direction": [0, 0, 1]},
+        "ball": {"type": "sphere", "center": [0, 0, 3]}})
+    img = np.array(mi.render(s))
+    print("ok" if np.isfinite(img).all() else "nan")
+    """
+)
+
+
+@functools.lru_cache(maxsize=None)
+def _probe(variant: str) -> bool:
+    """Render a tiny scene with ``variant`` in a subprocess: an LLVM backend that aborts cannot kill us.
+
+    Uses an empty Dr.Jit kernel cache so that a cached kernel cannot hide a compiler failure.
+    """
+    with tempfile.TemporaryDirectory() as home:
+        env = dict(os.environ, HOME=home)
+        try:
+            out = subprocess.run(
+                [sys.executable, "-c", _PROBE, variant], env=env, capture_output=True, text=True, timeout=120
+            )
+        except subprocess.TimeoutExpired:
+            return False
+    return out.returncode == 0 and out.stdout.strip().endswith("ok")
+
+
+@functools.lru_cache(maxsize=None)
+def select_variant(preferred: str | None = None) -> str:
+    """Choose and set the mitsuba variant: ``preferred``, else ``$COFFEE_MITSUBA_VARIANT``, else the first
+    of cuda_ad_rgb, llvm_ad_rgb, scalar_rgb that renders (each probed in a subprocess).
+
+    An explicit choice (argument or environment variable) is used without probing and fails loudly if
+    mitsuba does not ship it. Returns the variant's name.
+    """
+    import mitsuba as mi
+
+    choice = preferred or os.environ.get(VARIANT_ENV) or None
+    if choice:
+        if choice not in mi.variants():
+            raise ValueError(f"mitsuba variant {choice!r} is not available; choose one of {mi.variants()}")
+        mi.set_variant(choice)
+        return choice
+    for variant in _PREFERENCE:
+        if variant not in mi.variants():
+            continue
+        if variant == "cuda_ad_rgb" and not _has_cuda():
+            continue
+        if variant == "scalar_rgb" or _probe(variant):
+            mi.set_variant(variant)
+            return variant
+    raise RuntimeError(f"no usable mitsuba RGB variant among {mi.variants()}")
+
+
+def _has_cuda() -> bool:
+    try:
+        import torch
+
+        return torch.cuda.is_available()
+    except Exception:  # torch is optional for the renderer
+        return False
+
+
+def intrinsics(image_size: int | tuple[int, int], fov_deg: float = 30.0) -> np.ndarray:
+    """A (3,3) pinhole K with square pixels, vertical field of view ``fov_deg`` and the principal point at
+    the image centre ((W-1)/2, (H-1)/2 in coordinates whose origin is the top-left pixel centre)."""
+    H, W = (image_size, image_size) if isinstance(image_size, int) else image_size
+    f = 0.5 * H / np.tan(np.radians(fov_deg) / 2.0)
+    return np.array([[f, 0.0, (W - 1) / 2.0], [0.0, f, (H - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How frames are rendered.
+
+    Attributes:
+        spp: samples per pixel of the image pass (antialiasing only: shadows from a delta sun are exact).
+        albedo: Lambertian reflectance of the regolith.
+        peak: radiance of a surface facing the sun, in [0, 1] image units.
+        noise: add shot + read noise and quantise to 8 bit.
+        full_well: electrons at radiance 1 (shot noise sigma = sqrt(x * full_well) / full_well).
+        read_noise: Gaussian read noise sigma, image units.
+        variant: mitsuba variant override (None: automatic, see ``select_variant``).
+    """
+
+    spp: int = 8
+    albedo: float = 0.12
+    peak: float = 0.9
+    noise: bool = True
+    full_well: float = 4000.0
+    read_noise: float = 0.004
+    variant: str | None = None
+
+
+def add_sensor_noise(image: np.ndarray, rng: np.random.Generator, full_well: float, read_noise: float):
+    """Shot noise (Poisson), Gaussian read noise, clipping and 8-bit quantisation of an (H,W) image."""
+    electrons = rng.poisson(np.clip(image, 0.0, None) * full_well).astype(np.float64)
+    noisy = electrons / full_well + rng.normal(0.0, read_noise, size=image.shape)
+    return (np.round(np.clip(noisy, 0.0, 1.0) * 255.0) / 255.0).astype(np.float32)
+
+
+class Renderer:
+    """Renders frames of one mesh (vertices in the body frame) under changing poses.
+
+    Args:
+        vertices: (V,3) body-frame vertices.
+        faces: (F,3) triangle indices.
+        settings: ``RenderSettings``.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, settings: RenderSettings | None = None):
+        self.settings = settings or RenderSettings()
+        self.variant = select_variant(self.settings.variant)
+        self.vertices = np.asarray(vertices, dtype=np.float64)
+        self.faces = np.asarray(faces, dtype=np.uint32)
+        if self.vertices.ndim != 2 or self.vertices.shape[1] != 3:
+            raise ValueError(f"vertices must be (V,3), got {self.vertices.shape}")
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3:
+            raise ValueError(f"faces must be (F,3), got {self.faces.shape}")
+
+    def _mesh(self, R: np.ndarray, t: np.ndarray):
+        import drjit as dr
+        import mitsuba as mi
+
+        verts = (self.vertices @ np.asarray(R).T + np.asarray(t)).astype(np.float32)
+        props = mi.Properties()
+        s = self.settings
+        props["bsdf"] = mi.load_dict(
+            {"type": "diffuse", "reflectance": {"type": "rgb", "value": [s.albedo] * 3}}
+        )
+        mesh = mi.Mesh("asteroid", len(verts), len(self.faces), props, has_vertex_normals=True)
+        params = mi.traverse(mesh)
+        if self.variant.startswith("scalar"):
+            params["vertex_positions"] = dr.scalar.ArrayXf(verts.ravel())
+            params["faces"] = dr.scalar.ArrayXu(self.faces.ravel())
+        else:
+            params["vertex_positions"] = mi.Float(verts.ravel())
+            params["faces"] = mi.UInt32(self.faces.ravel())
+        params.update()
+        mesh.recompute_vertex_normals()  # smooth shading normals; shadows come from the true geometry
+        return mesh
+
+    def render(
+        self,
+        R: np.ndarray,
+        t: np.ndarray,
+        K: np.ndarray,
+        sun: np.ndarray,
+        image_size: tuple[int, int],
+        seed: int = 0,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Render the mesh posed by ``X_cam = R @ X_body + t``.
+
+        Args:
+            R: (3,3) body-to-camera rotation.
+            t: (3,) body origin in the camera frame (z > 0: in front of the camera).
+            K: (3,3) intrinsics, square pixels (fx == fy), no skew.
+            sun: (3,) unit vector towards the sun in the camera frame.
+            image_size: (H, W).
+            seed: seeds the sampler and the sensor noise.
+
+        Returns:
+            image (H,W) float32 in [0,1], depth (H,W) float32 camera z, 0 where there is no surface.
+        """
+        import mitsuba as mi
+
+        H, W = image_size
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape != (3, 3) or abs(K[0, 1]) > 1e-9 or not np.allclose(K[2], [0, 0, 1]):
+            raise ValueError(f"K must be a (3,3) pinhole matrix without skew, got {K.tolist()}")
+        if not np.isclose(K[0, 0], K[1, 1], rtol=1e-6):
+            raise ValueError(f"the renderer needs square pixels (fx == fy), got fx={K[0, 0]}, fy={K[1, 1]}")
+        sun = np.asarray(sun, dtype=np.float64)
+        sun = sun / np.linalg.norm(sun)
+        fov = np.degrees(2.0 * np.arctan(H / (2.0 * K[1, 1])))
+        # Mitsuba's image centre is our ((W-1)/2, (H-1)/2); offsets are fractions of the image size and
+        # grow to the right and downwards in the OpenCV-aligned sensor we build here.
+        off_x = (K[0, 2] - (W - 1) / 2.0) / W
+        off_y = (K[1, 2] - (H - 1) / 2.0) / H
+        s = self.settings
+        mesh = self._mesh(R, t)
+        to_world = mi.ScalarTransform4f().look_at(origin=[0, 0, 0], target=[0, 0, 1], up=[0, -1, 0])
+
+        def scene(integrator: dict, sampler: dict):
+            return mi.load_dict(
+                {
+                    "type": "scene",
+                    "integrator": integrator,
+                    "sensor": {
+                        "type": "perspective",
+                        "fov": float(fov),
+                        "fov_axis": "y",
+                        "principal_point_offset_x": float(-off_x),
+                        "principal_point_offset_y": float(-off_y),
+                        "near_clip": 1e-3,
+                        "far_clip": 1e4,
+                        "to_world": to_world,
+                        "film": {"type": "hdrfilm", "width": W, "height": H, "rfilter": {"type": "box"}},
+                        "sampler": sampler,
+                    },
+                    "sun": {
+                        "type": "directional",
+                        "direction": [float(v) for v in -sun],
+                        "irradiance": float(np.pi * s.peak / s.albedo),
+                    },
+                    "asteroid": mesh,
+                }
+            )
+
+        img = scene({"type": "direct"}, {"type": "independent", "sample_count": int(s.spp)})
+        image = np.array(mi.render(img, seed=int(seed)), dtype=np.float32)[..., 0]
+        aov = scene(
+            {"type": "aov", "aovs": "pp:position"}, {"type": "stratified", "sample_count": 1, "jitter": False}
+        )
+        depth = np.array(mi.render(aov), dtype=np.float32)[..., 2]
+        depth = np.where(depth > 0.0, depth, 0.0).astype(np.float32)
+        image = np.clip(image, 0.0, 1.0)
+        if s.noise:
+            image = add_sensor_noise(image, np.random.default_rng(seed), s.full_well, s.read_noise)
+        return image.astype(np.float32), depth
+
+
+def render_frame(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    K: np.ndarray,
+    sun: np.ndarray,
+    image_size: tuple[int, int],
+    settings: RenderSettings | None = None,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One-call form of ``Renderer(vertices, faces, settings).render(R, t, K, sun, image_size, seed)``."""
+    return Renderer(vertices, faces, settings).render(R, t, K, sun, image_size, seed)
