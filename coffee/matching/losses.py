@@ -13,7 +13,7 @@ The paper's loss (``paper_matching_loss``), ``L = -sum_ij S_ij T_ij`` over the f
   models). ``noise_mode="random"`` scales ``U`` by uniform random numbers, as the authors' code does.
 - normalisation: ``"none"`` (the default, as the authors: the plain sum per pair, so that the loss
   grows with the number of keypoints; the total is the batch mean), or ``"target"``: divided by the
-  target's mass (the number of non-ignored rows plus columns), a per-point cross-entropy.
+  target's total mass ``T.sum()`` (between max(N', M') and N' + M'), about a per-point cross-entropy.
 """
 
 from __future__ import annotations
