@@ -26,6 +26,7 @@ from torch import nn
 from coffee.sparse.kernel_map import (
     KernelMap,
     _pair,
+    default_padding,
     downsample,
     strided_kernel_map,
     submanifold_kernel_map,
@@ -140,7 +141,7 @@ def sparse_conv2d(
         weight: (Cout, Cin, kH, kW), ``nn.Conv2d``'s layout.
         bias: (Cout,) or None.
         stride: the down-sampling factor s.
-        padding: p; default ``dilation * (k - 1) // 2``. Output ``o`` reads input ``o * s + k * d - p``.
+        padding: p; default ``default_padding(k, s, d)``. Output ``o`` reads input ``o * s + k * d - p``.
         dilation: spacing of the kernel taps.
         kernel_map: a shared map; checked against this conv. Default: the cached one.
 
@@ -150,7 +151,7 @@ def sparse_conv2d(
     """
     ks = _check_weight(weight, "sparse_conv2d")
     _check_input(x, weight.shape[1], "sparse_conv2d")
-    pad = _pair(padding, "padding") if padding is not None else tuple(dilation * (k - 1) // 2 for k in ks)
+    pad = _pair(padding, "padding") if padding is not None else default_padding(ks, stride, dilation)
     coarse = downsample(x, stride)
     if kernel_map is None:
         kernel_map, coarse = strided_kernel_map(x, ks, stride, pad, dilation)
@@ -187,7 +188,7 @@ def sparse_conv_transpose2d(
         weight: (Cin, Cout, kH, kW), ``nn.ConvTranspose2d``'s layout.
         bias: (Cout,) or None.
         stride: the up-sampling factor s.
-        padding: p; default ``dilation * (k - 1) // 2``.
+        padding: p; default ``default_padding(k, s, d)``.
         dilation: spacing of the kernel taps.
         kernel_map: a shared strided map from ``target`` to ``x``; checked.
 
@@ -200,7 +201,7 @@ def sparse_conv_transpose2d(
         raise TypeError(
             f"sparse_conv_transpose2d: target must be a SparseTensor, got {type(target).__name__}"
         )
-    pad = _pair(padding, "padding") if padding is not None else tuple(dilation * (k - 1) // 2 for k in ks)
+    pad = _pair(padding, "padding") if padding is not None else default_padding(ks, stride, dilation)
     if kernel_map is None:
         kernel_map, _ = strided_kernel_map(target, ks, stride, pad, dilation, coarse=x)
     kernel_map.check(
@@ -272,7 +273,7 @@ class SparseConv2d(_SparseConvBase):
         out_channels: Cout.
         kernel_size: k or (kH, kW).
         stride: the down-sampling factor.
-        padding: default ``dilation * (k - 1) // 2``.
+        padding: default ``default_padding(k, s, d)``.
         dilation: spacing of the kernel taps.
         bias: learn a (Cout,) bias.
 
@@ -289,7 +290,7 @@ class SparseConv2d(_SparseConvBase):
         self.dilation = int(dilation)
         self.padding = (
             _pair(padding, "padding") if padding is not None
-            else tuple(self.dilation * (k - 1) // 2 for k in self.kernel_size)
+            else default_padding(self.kernel_size, self.stride, self.dilation)
         )  # fmt: skip
         super().__init__((out_channels, in_channels, *self.kernel_size), out_channels, bias)
 
@@ -311,7 +312,7 @@ class SparseConvTranspose2d(_SparseConvBase):
         out_channels: Cout.
         kernel_size: k or (kH, kW).
         stride: the up-sampling factor.
-        padding: default ``dilation * (k - 1) // 2``.
+        padding: default ``default_padding(k, s, d)``.
         dilation: spacing of the kernel taps.
         bias: learn a (Cout,) bias.
 
@@ -329,7 +330,7 @@ class SparseConvTranspose2d(_SparseConvBase):
         self.dilation = int(dilation)
         self.padding = (
             _pair(padding, "padding") if padding is not None
-            else tuple(self.dilation * (k - 1) // 2 for k in self.kernel_size)
+            else default_padding(self.kernel_size, self.stride, self.dilation)
         )  # fmt: skip
         super().__init__((in_channels, out_channels, *self.kernel_size), out_channels, bias)
 

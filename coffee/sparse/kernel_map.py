@@ -24,7 +24,7 @@ import torch
 
 from coffee.sparse.tensor import SparseTensor
 
-__all__ = ["KernelMap", "downsample", "strided_kernel_map", "submanifold_kernel_map"]
+__all__ = ["KernelMap", "default_padding", "downsample", "strided_kernel_map", "submanifold_kernel_map"]
 
 
 def _pair(v: int | tuple[int, int], name: str) -> tuple[int, int]:
@@ -32,6 +32,15 @@ def _pair(v: int | tuple[int, int], name: str) -> tuple[int, int]:
     if len(out) != 2 or min(out) < 0:
         raise ValueError(f"{name} must be a non-negative int or a pair of them, got {v}")
     return out  # type: ignore[return-value]
+
+
+def default_padding(kernel_size: tuple[int, int], stride: int, dilation: int = 1) -> tuple[int, int]:
+    """Padding of a strided layer: centred as far as the window of output ``o`` still covers all of its
+    children ``o * s ... o * s + s - 1`` (possible when ``d * (k - 1) + 1 >= s``).
+
+    Gives 1 for k = 3, s = 2; 0 for k = s; 1 for k = 4, s = 2.
+    """
+    return tuple(max(0, min(dilation * (k - 1) // 2, dilation * (k - 1) - (stride - 1))) for k in kernel_size)
 
 
 @dataclass(frozen=True, eq=False)
@@ -238,8 +247,8 @@ def strided_kernel_map(
         x: the fine tensor.
         kernel_size: k or (kH, kW).
         stride: the down-sampling factor s.
-        padding: p; default ``dilation * (k - 1) // 2`` (0 for k = s = 2, 1 for k = 3), which makes every
-            fine site reach the coarse site ``floor(site / s)`` whenever ``k >= s``.
+        padding: p; default :func:`default_padding` (1 for k = 3, s = 2; 0 for k = s), which makes every
+            fine site reach its coarse site ``floor(site / s)`` whenever ``d * (k - 1) + 1 >= s``.
         dilation: spacing of the kernel taps.
         coarse: output coordinate set; default (and cached) ``downsample(x, stride)``. Any other set with
             the coarse grid's shape is accepted (the map is then built afresh, not cached).
@@ -250,7 +259,7 @@ def strided_kernel_map(
     ks = _pair(kernel_size, "kernel_size")
     if min(ks) < 1 or dilation < 1 or stride < 1:
         raise ValueError(f"kernel_size, stride and dilation must be >= 1, got {ks}, {stride}, {dilation}")
-    pad = _pair(padding, "padding") if padding is not None else tuple(dilation * (k - 1) // 2 for k in ks)
+    pad = _pair(padding, "padding") if padding is not None else default_padding(ks, stride, dilation)
     canonical = downsample(x, stride)
     if coarse is None or coarse.set_id == canonical.set_id:
         coarse, cacheable = canonical, True

@@ -12,7 +12,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coffee.sparse.kernel_map import KernelMap, _pair, downsample, strided_kernel_map, submanifold_kernel_map
+from coffee.sparse.kernel_map import (
+    KernelMap,
+    _pair,
+    default_padding,
+    downsample,
+    strided_kernel_map,
+    submanifold_kernel_map,
+)
 from coffee.sparse.tensor import SparseTensor
 
 __all__ = ["SparseMaxPool2d", "SparseReLU", "sparse_max_pool2d", "sparse_relu"]
@@ -32,7 +39,7 @@ def sparse_max_pool2d(
         x: (N, C) sparse input.
         kernel_size: k or (kH, kW).
         stride: default ``kernel_size`` (first entry); 1 gives a submanifold pool.
-        padding: for stride > 1, default ``dilation * (k - 1) // 2``; for stride 1 it is ``d * (k // 2)``.
+        padding: for stride > 1, default ``default_padding(k, s, d)``; for stride 1 it is ``d * (k // 2)``.
         dilation: spacing of the window taps.
         kernel_map: a shared map; checked.
 
@@ -53,7 +60,7 @@ def sparse_max_pool2d(
             kernel_map = submanifold_kernel_map(x, ks, dilation)
         kind = "submanifold"
     else:
-        pad = _pair(padding, "padding") if padding is not None else tuple(dilation * (k - 1) // 2 for k in ks)
+        pad = _pair(padding, "padding") if padding is not None else default_padding(ks, stride, dilation)
         out_set = downsample(x, stride)
         if kernel_map is None:
             kernel_map, out_set = strided_kernel_map(x, ks, stride, pad, dilation)
