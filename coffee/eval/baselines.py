@@ -172,7 +172,11 @@ def _cv_features(kps, desc, n_desc_cols: int, binary: bool) -> Features:
         return Features(np.zeros((0, 2)), np.zeros((0, n_desc_cols), dtype), np.zeros(0))
     xy = np.array([k.pt for k in kps], np.float64)
     resp = np.array([k.response for k in kps], np.float64)
-    return Features(xy, desc, resp)
+    # SIFT returns one keypoint per dominant orientation at the same position: keep the first, since
+    # duplicates make the ground truth ambiguous and add nothing to point matching.
+    _, first = np.unique(xy, axis=0, return_index=True)
+    keep = np.sort(first)
+    return Features(xy[keep], desc[keep], resp[keep])
 
 
 class OpenCVMethod(FeatureMethod):

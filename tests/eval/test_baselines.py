@@ -102,6 +102,7 @@ def test_bad_image_raises():
         B.build_method("surf")
 
 
+@pytest.mark.slow  # kornia's SIFT takes 1-10 s per image on 2 shared cores
 def test_kornia_sift_on_the_pair(pair):
     method = B.build_method("kornia-sift", max_keypoints=300)
     f0, f1 = (method.detect_and_describe(torch.from_numpy(im)[None]) for im in pair)

@@ -1,0 +1,111 @@
+"""The evaluation loop on analytic scenes, and end to end on a tiny generated split."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from coffee.eval import metrics as M
+from coffee.eval.baselines import build_method
+from coffee.eval.evaluate import ground_truth_matrix, run_evaluation, write_outputs
+from tests.eval.scene import scene_pair
+
+
+@pytest.fixture(scope="module")
+def pairs():
+    return [scene_pair(128, seed) for seed in range(2)]
+
+
+def test_ground_truth_matrix_on_the_scene(pairs):
+    s = pairs[0]
+    xy, valid = M.reproject_keypoints(
+        np.array([[40.0, 50.0], [90.0, 70.0]]), s["depth0"], s["K0"], s["K1"], s["T_0to1"]
+    )
+    assert valid.all()
+    k1 = np.vstack([xy, xy + 5.0])
+    G = ground_truth_matrix(s, np.array([[40.0, 50.0], [90.0, 70.0]]), k1)
+    assert G.shape == (2, 4)
+    np.testing.assert_array_equal(G, [[True, False, False, False], [False, True, False, False]])
+
+
+def test_run_evaluation_numbers_and_outputs(pairs, tmp_path):
+    methods = [
+        build_method("sift", max_keypoints=300),
+        build_method("orb", max_keypoints=300),
+        build_method("disk"),
+    ]
+    ks, pose_ks, counts = (10, 50), (20, 100), (5, 20, 100)
+    results, records = run_evaluation(
+        methods, pairs, ks=ks, pose_ks=pose_ks, pixel_counts=counts, progress=False
+    )
+    sift, orb, disk = (results["methods"][n] for n in ("SIFT", "ORB", "DISK"))
+    assert disk == {"name": "DISK", "unavailable": "unavailable: no weights"}
+    # the summary agrees with the metrics computed from the raw records
+    rec = records["SIFT"]
+    tp = sum(int(c.sum()) for c in rec.correct)
+    assert sift["precision"] == pytest.approx(tp / sum(len(c) for c in rec.correct))
+    assert sift["recall"] == pytest.approx(tp / sum(rec.num_positives))
+    curve = M.pr_curve(rec.correct, rec.scores, rec.num_positives)
+    assert sift["pr_auc"] == pytest.approx(curve.auc) and sift["best_f1"] == pytest.approx(curve.best_f1)
+    # SIFT on a textured, gently curved surface: precise matches and a good pose; ORB is worse
+    assert sift["precision_at_k"]["10"] >= 0.9 and sift["median_pixel_error"]["20"] < 0.5
+    assert sift["rotation_error"]["100"]["mean"] < 0.02 and sift["rotation_error"]["100"]["failures"] == 0
+    assert orb["pr_auc"] < sift["pr_auc"]
+    assert len(sift["rotation_error"]["20"]["per_pair"]) == 2 and sift["fps"] > 0
+    written = write_outputs(results, records, tmp_path)
+    names = {p.name for p in written}
+    expected = {"results.json", "results.md", "pr_curves.png", "pixel_error.png", "runtime_accuracy.png"}
+    assert expected | {"rotation_bias.png", "matches_sift.png", "matches_orb.png"} <= names
+    assert all(p.stat().st_size > 0 for p in written)
+    loaded = json.loads((tmp_path / "results.json").read_text())
+    assert loaded["methods"]["SIFT"]["precision_at_k"]["50"] == pytest.approx(sift["precision_at_k"]["50"])
+    md = (tmp_path / "results.md").read_text()
+    for title in ("Precision for a given number of features", "Best F1-score and PR AUC", "K=100", "Runtime"):
+        assert title in md
+    assert "| DISK | unavailable: no weights |" in md
+
+
+def test_pose_failures_count_as_identity(pairs):
+    # K=3 matches cannot give a five-point pose: every pair fails and scores the true rotation angle
+    results, _ = run_evaluation(
+        [build_method("sift", max_keypoints=200)],
+        pairs,
+        ks=(5,),
+        pose_ks=(3,),
+        pixel_counts=(5,),
+        progress=False,
+    )
+    r = results["methods"]["SIFT"]["rotation_error"]["3"]
+    assert r["failures"] == 2
+    truth = [M.rotation_angle(np.eye(3), p["T_0to1"][:3, :3]) for p in pairs]
+    np.testing.assert_allclose(r["per_pair"], truth, atol=1e-6)
+    assert not math.isnan(r["mean"])
+
+
+@pytest.mark.slow
+def test_evaluate_end_to_end_on_a_generated_split(tmp_path):
+    data = pytest.importorskip("coffee.data")
+    if not hasattr(data, "generate_split") or not hasattr(data, "AsteroidPairs"):
+        pytest.skip("coffee.data.generate_split / AsteroidPairs not on main yet")
+    from coffee.eval.config import default_config
+    from coffee.evaluate import evaluate_from_config
+
+    cfg = default_config(
+        data_root=str(tmp_path / "data"),
+        split="test",
+        num_pairs=2,
+        image_size=128,
+        methods=["coffee", "sift", "orb", "akaze", "disk"],
+        out_dir=str(tmp_path / "out"),
+        val_pairs=1,
+    )
+    results = evaluate_from_config(cfg)
+    out = tmp_path / "out"
+    for name in ("results.json", "results.md", "pr_curves.png", "pixel_error.png", "runtime_accuracy.png",
+                 "rotation_bias.png", "matches_sift.png"):  # fmt: skip
+        assert (out / name).is_file(), name
+    assert results["methods"]["DISK"]["unavailable"] == "unavailable: no weights"
+    assert results["methods"]["SIFT"]["num_pairs"] == 2
