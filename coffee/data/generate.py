@@ -25,15 +25,14 @@ from typing import Any
 import numpy as np
 
 from coffee.data import motion
-from coffee.data.io import DatasetError, check_sample_file, write_json_atomic, write_sample
-from coffee.data.render import RenderSettings, Renderer, intrinsics, select_variant
+from coffee.data.io import MANIFEST, DatasetError, check_sample_file, write_json_atomic, write_sample
+from coffee.data.render import Renderer, RenderSettings, intrinsics, select_variant
 from coffee.data.shapes import build_shape, sample_shape_params
 
 __all__ = ["SPLITS", "GenerateOptions", "default_model_path", "generate_split", "main", "plan_split"]
 
 # Each split draws from its own seed stream (SeedSequence spawn keys), so shapes never repeat across splits.
 SPLITS = {"train": 1, "val": 2, "test": 3, "benchmark": 4}
-MANIFEST = "manifest.json"
 FORMAT_VERSION = 1
 
 
@@ -272,7 +271,8 @@ def plan_split(split: str, num_pairs: int, image_size: int, seed: int, options: 
 
 
 def _tasks(manifest: dict, options: GenerateOptions) -> list[list[int]]:
-    """Pair indices grouped into tasks: one procedural shape each, or ``chunk`` consecutive benchmark pairs."""
+    """Pair indices grouped into tasks: one procedural shape each, or ``chunk`` consecutive benchmark
+    pairs."""
     pairs = manifest["pairs"]
     if manifest["split"] == "benchmark":
         return [

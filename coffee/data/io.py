@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = [
+    "MANIFEST",
     "SAMPLE_KEYS",
     "DatasetError",
     "check_sample_file",
@@ -28,6 +29,7 @@ __all__ = [
 
 # Arrays every pair file holds (see CONTRACTS.md "Data"); images are uint8 (8-bit sensor) or float32.
 SAMPLE_KEYS = ("image0", "image1", "depth0", "depth1", "K0", "K1", "T_0to1", "sun0", "sun1")
+MANIFEST = "manifest.json"
 _FIXED_TIME = (1980, 1, 1, 0, 0, 0)
 
 

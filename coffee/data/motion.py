@@ -155,10 +155,10 @@ def simulate_tumbling(
     Returns:
         ``TumblingSequence`` with unit quaternions.
     """
-    I = np.asarray(inertia, dtype=np.float64)
-    if I.shape != (3,) or not (np.all(I > 0) and I[0] < I[1] < I[2]):
+    moments = np.asarray(inertia, dtype=np.float64)
+    if moments.shape != (3,) or not (np.all(moments > 0) and moments[0] < moments[1] < moments[2]):
         raise ValueError(f"inertia must be 3 increasing positive principal moments, got {inertia}")
-    if not (I[0] + I[1] >= I[2]):
+    if not (moments[0] + moments[1] >= moments[2]):
         raise ValueError(f"inertia {inertia} violates the triangle inequality of a rigid body")
     w0 = np.array([perturbation, 1.0, perturbation])
     w0 = spin_rate * w0 / np.linalg.norm(w0)
@@ -173,14 +173,14 @@ def simulate_tumbling(
         t_eval=times,
         rtol=rtol,
         atol=atol,
-        args=(I,),
+        args=(moments,),
     )
     if not sol.success:
         raise RuntimeError(f"tumbling integration failed: {sol.message}")
     omega = sol.y[:3].T
     quat = sol.y[3:].T
     quat /= np.linalg.norm(quat, axis=1, keepdims=True)
-    return TumblingSequence(times=times, omega=omega, quat=quat, inertia=I)
+    return TumblingSequence(times=times, omega=omega, quat=quat, inertia=moments)
 
 
 def select_frames(rotations: np.ndarray, min_deg: float, num_frames: int) -> np.ndarray:

@@ -26,6 +26,7 @@ import sys
 import tempfile
 import textwrap
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -56,7 +57,7 @@ _PROBE = textwrap.dedent(
 )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _probe(variant: str) -> bool:
     """Render a tiny scene with ``variant`` in a subprocess: an LLVM backend that aborts cannot kill us.
 
@@ -73,7 +74,7 @@ def _probe(variant: str) -> bool:
     return out.returncode == 0 and out.stdout.strip().endswith("ok")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def select_variant(preferred: str | None = None) -> str:
     """Choose and set the mitsuba variant: ``preferred``, else ``$COFFEE_MITSUBA_VARIANT``, else the first
     of cuda_ad_rgb, llvm_ad_rgb, scalar_rgb that renders (each probed in a subprocess).
@@ -92,21 +93,19 @@ def select_variant(preferred: str | None = None) -> str:
     for variant in _PREFERENCE:
         if variant not in mi.variants():
             continue
-        if variant == "cuda_ad_rgb" and not _has_cuda():
+        if variant.startswith("cuda") and not _has_cuda():
             continue
-        if variant == "scalar_rgb" or _probe(variant):
+        if variant.startswith("scalar") or _probe(variant):
             mi.set_variant(variant)
             return variant
     raise RuntimeError(f"no usable mitsuba RGB variant among {mi.variants()}")
 
 
 def _has_cuda() -> bool:
-    try:
-        import torch
+    """A cheap pre-check (no torch import, no CUDA context) before probing the cuda variant."""
+    import ctypes.util
 
-        return torch.cuda.is_available()
-    except Exception:  # torch is optional for the renderer
-        return False
+    return Path("/dev/nvidia0").exists() or ctypes.util.find_library("cuda") is not None
 
 
 def intrinsics(image_size: int | tuple[int, int], fov_deg: float = 30.0) -> np.ndarray:
@@ -148,7 +147,11 @@ def add_sensor_noise(image: np.ndarray, rng: np.random.Generator, full_well: flo
 
 
 class Renderer:
-    """Renders frames of one mesh (vertices in the body frame) under changing poses.
+    """Renders frames of one mesh under changing poses; the scenes are built once and re-posed.
+
+    The mesh stays in its body frame and the camera and the sun move around it: each frame only updates
+    the sensor's and the emitter's transforms (building a scene, i.e. its BVH, costs far more than
+    tracing a small image).
 
     Args:
         vertices: (V,3) body-frame vertices.
@@ -165,17 +168,23 @@ class Renderer:
             raise ValueError(f"vertices must be (V,3), got {self.vertices.shape}")
         if self.faces.ndim != 2 or self.faces.shape[1] != 3:
             raise ValueError(f"faces must be (F,3), got {self.faces.shape}")
+        if len(self.faces) and int(self.faces.max()) >= len(self.vertices):
+            raise ValueError(f"faces index vertex {int(self.faces.max())} of {len(self.vertices)}")
+        self._mesh_obj = None
+        self._scenes: dict[tuple[int, int], tuple] = {}
 
-    def _mesh(self, R: np.ndarray, t: np.ndarray):
+    def _mesh(self):
         import drjit as dr
         import mitsuba as mi
 
-        verts = (self.vertices @ np.asarray(R).T + np.asarray(t)).astype(np.float32)
-        props = mi.Properties()
+        if self._mesh_obj is not None:
+            return self._mesh_obj
         s = self.settings
+        props = mi.Properties()
         props["bsdf"] = mi.load_dict(
             {"type": "diffuse", "reflectance": {"type": "rgb", "value": [s.albedo] * 3}}
         )
+        verts = self.vertices.astype(np.float32)
         mesh = mi.Mesh("asteroid", len(verts), len(self.faces), props, has_vertex_normals=True)
         params = mi.traverse(mesh)
         if self.variant.startswith("scalar"):
@@ -186,7 +195,47 @@ class Renderer:
             params["faces"] = mi.UInt32(self.faces.ravel())
         params.update()
         mesh.recompute_vertex_normals()  # smooth shading normals; shadows come from the true geometry
+        self._mesh_obj = mesh
         return mesh
+
+    def _scene_pair(self, H: int, W: int):
+        import mitsuba as mi
+
+        if (H, W) in self._scenes:
+            return self._scenes[(H, W)]
+        s = self.settings
+
+        def scene(integrator: dict, sampler: dict):
+            sc = mi.load_dict(
+                {
+                    "type": "scene",
+                    "integrator": integrator,
+                    "sensor": {
+                        "type": "perspective",
+                        "fov": 30.0,
+                        "fov_axis": "x",
+                        "near_clip": 1e-3,
+                        "far_clip": 1e4,
+                        "film": {"type": "hdrfilm", "width": W, "height": H, "rfilter": {"type": "box"}},
+                        "sampler": sampler,
+                    },
+                    "sun": {
+                        "type": "directional",
+                        "direction": [0.0, 0.0, 1.0],
+                        "irradiance": float(np.pi * s.peak / s.albedo),
+                    },
+                    "asteroid": self._mesh(),
+                }
+            )
+            return sc, mi.traverse(sc)
+
+        image = scene({"type": "direct"}, {"type": "independent", "sample_count": int(s.spp)})
+        depth = scene(
+            {"type": "aov", "aovs": "pp:position,nn:geo_normal"},
+            {"type": "stratified", "sample_count": 1, "jitter": False},
+        )
+        self._scenes[(H, W)] = (image, depth)
+        return image, depth
 
     def render(
         self,
@@ -212,56 +261,46 @@ class Renderer:
         """
         import mitsuba as mi
 
-        H, W = image_size
+        H, W = (int(v) for v in image_size)
         K = np.asarray(K, dtype=np.float64)
+        R = np.asarray(R, dtype=np.float64)
+        t = np.asarray(t, dtype=np.float64).reshape(3)
         if K.shape != (3, 3) or abs(K[0, 1]) > 1e-9 or not np.allclose(K[2], [0, 0, 1]):
             raise ValueError(f"K must be a (3,3) pinhole matrix without skew, got {K.tolist()}")
         if not np.isclose(K[0, 0], K[1, 1], rtol=1e-6):
             raise ValueError(f"the renderer needs square pixels (fx == fy), got fx={K[0, 0]}, fy={K[1, 1]}")
-        sun = np.asarray(sun, dtype=np.float64)
+        if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise ValueError(f"R must be a (3,3) rotation matrix, got {R.tolist()}")
+        sun = np.asarray(sun, dtype=np.float64).reshape(3)
         sun = sun / np.linalg.norm(sun)
-        fov = np.degrees(2.0 * np.arctan(H / (2.0 * K[1, 1])))
-        # Mitsuba's image centre is our ((W-1)/2, (H-1)/2); offsets are fractions of the image size and
-        # grow to the right and downwards in the OpenCV-aligned sensor we build here.
-        off_x = (K[0, 2] - (W - 1) / 2.0) / W
-        off_y = (K[1, 2] - (H - 1) / 2.0) / H
+        x_fov = float(np.degrees(2.0 * np.arctan(W / (2.0 * K[0, 0]))))
+        # Mitsuba's image centre is our ((W-1)/2, (H-1)/2); an offset of +o moves the image by -o * size.
+        off_x = -(K[0, 2] - (W - 1) / 2.0) / W
+        off_y = -(K[1, 2] - (H - 1) / 2.0) / H
+        # Camera-to-body pose; mitsuba's camera frame is (x left, y up, z forward) = OpenCV diag(-1,-1,1).
+        cam_to_body = np.eye(4)
+        cam_to_body[:3, :3] = R.T
+        cam_to_body[:3, 3] = -R.T @ t
+        sensor_to_world = cam_to_body @ np.diag([-1.0, -1.0, 1.0, 1.0])
+        light = R.T @ -sun  # the way light travels, in the body frame
+        helper = [1.0, 0.0, 0.0] if abs(light[0]) < 0.9 else [0.0, 1.0, 0.0]
+        T = mi.ScalarTransform4f if self.variant.startswith("scalar") else mi.Transform4f
+        sensor_tf = T(sensor_to_world.tolist())
+        sun_tf = T().look_at(origin=[0.0, 0.0, 0.0], target=light.tolist(), up=helper)
+        (img_scene, img_params), (aov_scene, aov_params) = self._scene_pair(H, W)
+        for params in (img_params, aov_params):
+            params["sensor.x_fov"] = x_fov
+            params["sensor.principal_point_offset_x"] = float(off_x)
+            params["sensor.principal_point_offset_y"] = float(off_y)
+            params["sensor.to_world"] = sensor_tf
+            params["sun.to_world"] = sun_tf
+            params.update()
         s = self.settings
-        mesh = self._mesh(R, t)
-        to_world = mi.ScalarTransform4f().look_at(origin=[0, 0, 0], target=[0, 0, 1], up=[0, -1, 0])
-
-        def scene(integrator: dict, sampler: dict):
-            return mi.load_dict(
-                {
-                    "type": "scene",
-                    "integrator": integrator,
-                    "sensor": {
-                        "type": "perspective",
-                        "fov": float(fov),
-                        "fov_axis": "y",
-                        "principal_point_offset_x": float(-off_x),
-                        "principal_point_offset_y": float(-off_y),
-                        "near_clip": 1e-3,
-                        "far_clip": 1e4,
-                        "to_world": to_world,
-                        "film": {"type": "hdrfilm", "width": W, "height": H, "rfilter": {"type": "box"}},
-                        "sampler": sampler,
-                    },
-                    "sun": {
-                        "type": "directional",
-                        "direction": [float(v) for v in -sun],
-                        "irradiance": float(np.pi * s.peak / s.albedo),
-                    },
-                    "asteroid": mesh,
-                }
-            )
-
-        img = scene({"type": "direct"}, {"type": "independent", "sample_count": int(s.spp)})
-        image = np.array(mi.render(img, seed=int(seed)), dtype=np.float32)[..., 0]
-        aov = scene(
-            {"type": "aov", "aovs": "pp:position"}, {"type": "stratified", "sample_count": 1, "jitter": False}
-        )
-        depth = np.array(mi.render(aov), dtype=np.float32)[..., 2]
-        depth = np.where(depth > 0.0, depth, 0.0).astype(np.float32)
+        image = np.array(mi.render(img_scene, seed=int(seed)), dtype=np.float64)[..., 0]
+        aov = np.array(mi.render(aov_scene), dtype=np.float64)
+        hit = np.linalg.norm(aov[..., 3:6], axis=-1) > 0.5  # misses have a zero normal
+        z = aov[..., :3] @ R[2] + t[2]  # body-frame hit point -> camera z
+        depth = np.where(hit, z, 0.0).astype(np.float32)
         image = np.clip(image, 0.0, 1.0)
         if s.noise:
             image = add_sensor_noise(image, np.random.default_rng(seed), s.full_well, s.read_noise)

@@ -194,7 +194,7 @@ def to_principal_axes(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
         raise ValueError("principal axes need a watertight mesh (a closed volume)")
     mesh = mesh.copy()
     mesh.apply_translation(-mesh.center_mass)
-    moments, vectors = np.linalg.eigh(mesh.moment_inertia)  # ascending moments, columns = axes
+    _, vectors = np.linalg.eigh(mesh.moment_inertia)  # ascending moments, columns = axes
     if np.linalg.det(vectors) < 0:
         vectors[:, 2] *= -1.0
     T = np.eye(4)

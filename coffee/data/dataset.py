@@ -1,0 +1,118 @@
+"""``AsteroidPairs``: a torch Dataset over a generated split, and a tiny split made on the fly."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from coffee.data.io import MANIFEST, DatasetError, read_json, read_sample
+
+__all__ = ["AsteroidPairs", "DatasetError", "make_tiny_split"]
+
+
+def _image(a: np.ndarray) -> torch.Tensor:
+    if a.dtype == np.uint8:
+        return torch.from_numpy(a.astype(np.float32) / 255.0)[None]
+    return torch.from_numpy(np.clip(a.astype(np.float32), 0.0, 1.0))[None]
+
+
+class AsteroidPairs(Dataset):
+    """Pairs of a generated split (``root/split/manifest.json`` and its ``pair_XXXXXX.npz`` files).
+
+    Args:
+        root: dataset root given to ``generate_split``.
+        split: ``train``, ``val``, ``test`` or ``benchmark``.
+
+    Each item is a dict of float32 tensors (CONTRACTS.md "Data"): ``image0, image1`` (1,H,W) in [0,1];
+    ``depth0, depth1`` (1,H,W) camera z, 0.0 where there is no surface; ``K0, K1`` (3,3); ``T_0to1`` (4,4)
+    with ``X1 = R @ X0 + t``; ``sun0, sun1`` (3,) unit vectors towards the sun in each camera frame. Also
+    ``index`` (int) and ``shape`` (int, the shape's index in the split).
+
+    Raises:
+        DatasetError: naming the file, if the manifest or a pair file is missing or corrupt.
+    """
+
+    def __init__(self, root: str | Path, split: str = "train"):
+        self.root = Path(root)
+        self.split = split
+        self.dir = self.root / split
+        self.manifest = read_json(self.dir / MANIFEST)
+        if self.manifest.get("split") not in (None, split):
+            raise DatasetError(
+                f"{self.dir / MANIFEST} describes split {self.manifest.get('split')!r}, not {split!r}"
+            )
+        try:
+            self.pairs = self.manifest["pairs"]
+            self.image_size = tuple(self.manifest["image_size"])
+        except (KeyError, TypeError) as e:
+            raise DatasetError(f"malformed manifest {self.dir / MANIFEST}: lacks {e}") from e
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def path(self, index: int) -> Path:
+        """The file of pair ``index``."""
+        return self.dir / self.pairs[index]["file"]
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"pair {index} out of range for {len(self)} pairs in {self.dir}")
+        index = index % len(self)
+        path = self.path(index)
+        a = read_sample(path)
+        H, W = self.image_size
+        for key in ("image0", "image1", "depth0", "depth1"):
+            if a[key].shape != (H, W):
+                raise DatasetError(f"{path}: {key} has shape {a[key].shape}, expected {(H, W)}")
+        for key, shape in (
+            ("K0", (3, 3)),
+            ("K1", (3, 3)),
+            ("T_0to1", (4, 4)),
+            ("sun0", (3,)),
+            ("sun1", (3,)),
+        ):
+            if a[key].shape != shape:
+                raise DatasetError(f"{path}: {key} has shape {a[key].shape}, expected {shape}")
+        out = {
+            "image0": _image(a["image0"]),
+            "image1": _image(a["image1"]),
+            "depth0": torch.from_numpy(a["depth0"].astype(np.float32))[None],
+            "depth1": torch.from_numpy(a["depth1"].astype(np.float32))[None],
+        }
+        for key in ("K0", "K1", "T_0to1", "sun0", "sun1"):
+            out[key] = torch.from_numpy(a[key].astype(np.float32))
+        for key, value in out.items():
+            if not bool(torch.isfinite(value).all()):
+                raise DatasetError(f"{path}: {key} holds NaN or infinite values")
+        out["index"] = index
+        out["shape"] = int(self.pairs[index]["shape"])
+        return out
+
+
+def make_tiny_split(
+    root: str | Path,
+    split: str = "train",
+    num_pairs: int = 4,
+    image_size: int = 128,
+    seed: int = 0,
+    **options,
+) -> Path:
+    """A split small enough to make in seconds on a CPU (tests, quickstart, notebooks).
+
+    Coarse meshes (icosphere level 4: ~5k faces plus boulders; the benchmark model at ~16k faces), 2 spp,
+    2 pairs per shape. Options override these defaults (see ``GenerateOptions``).
+    """
+    from coffee.data.generate import generate_split
+
+    defaults = {
+        "subdivisions": 4,
+        "spp": 2,
+        "pairs_per_shape": 2,
+        "model_min_faces": 16_000,
+        "progress": False,
+    }
+    defaults.update(options)
+    return generate_split(root, split, num_pairs, image_size, seed=seed, workers=1, **defaults)

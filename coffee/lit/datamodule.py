@@ -1,0 +1,140 @@
+"""``AsteroidDataModule``: the synthetic asteroid pairs as a LightningDataModule.
+
+Missing (or unfinished) splits are generated in ``prepare_data`` when ``generate_if_missing`` is set;
+generation is resumable, so an interrupted preparation picks up where it stopped.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+from torch.utils.data import DataLoader
+
+from coffee.data.dataset import AsteroidPairs
+from coffee.data.io import MANIFEST, DatasetError, check_sample_file, read_json
+
+__all__ = ["AsteroidDataModule"]
+
+DEFAULT_PAIRS = {"train": 64, "val": 16, "test": 16}
+
+
+class AsteroidDataModule(L.LightningDataModule):
+    """Train/val/test (and benchmark) loaders over ``coffee.data.AsteroidPairs``.
+
+    Args:
+        root: dataset root (``root/<split>/manifest.json``).
+        image_size: square image side used when generating.
+        batch_size: pairs per batch (fixed-size samples: torch's default collate stacks them).
+        num_workers: DataLoader workers.
+        num_pairs: pairs per split to generate, e.g. ``{"train": 64, "val": 16}``; splits missing from the
+            mapping are not generated (``test`` and ``benchmark`` are loaded only if they exist or are
+            listed).
+        generate_if_missing: generate splits that are missing or incomplete in ``prepare_data``.
+        seed: generation seed.
+        generate_workers: render processes used when generating.
+        generate_options: extra ``GenerateOptions`` fields (e.g. ``{"subdivisions": 5, "spp": 4}``).
+        pin_memory: DataLoader ``pin_memory``.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        image_size: int = 256,
+        batch_size: int = 4,
+        num_workers: int = 0,
+        num_pairs: Mapping[str, int] | None = None,
+        generate_if_missing: bool = True,
+        seed: int = 0,
+        generate_workers: int = 1,
+        generate_options: Mapping[str, Any] | None = None,
+        pin_memory: bool = False,
+    ):
+        super().__init__()
+        self.root = Path(root)
+        self.image_size = int(image_size)
+        self.batch_size = int(batch_size)
+        self.num_workers = int(num_workers)
+        self.num_pairs = dict(DEFAULT_PAIRS if num_pairs is None else num_pairs)
+        self.generate_if_missing = bool(generate_if_missing)
+        self.seed = int(seed)
+        self.generate_workers = int(generate_workers)
+        self.generate_options = dict(generate_options or {})
+        self.pin_memory = bool(pin_memory)
+        self.datasets: dict[str, AsteroidPairs] = {}
+
+    def _complete(self, split: str) -> bool:
+        manifest = self.root / split / MANIFEST
+        if not manifest.is_file():
+            return False
+        m = read_json(manifest)
+        if m.get("num_pairs") != self.num_pairs.get(split, m.get("num_pairs")):
+            return False
+        try:
+            for p in m["pairs"]:
+                check_sample_file(self.root / split / p["file"])
+        except DatasetError:
+            return False
+        return True
+
+    def prepare_data(self) -> None:
+        """Generate every split listed in ``num_pairs`` that is missing or unfinished."""
+        for split, n in self.num_pairs.items():
+            if self._complete(split):
+                continue
+            if not self.generate_if_missing:
+                raise DatasetError(
+                    f"split {split!r} is missing or incomplete under {self.root}: generate it with "
+                    f"`python -m coffee.data.generate root={self.root} split={split} num_pairs={n}` "
+                    f"or set generate_if_missing=True"
+                )
+            from coffee.data.generate import generate_split
+
+            generate_split(
+                self.root,
+                split,
+                int(n),
+                self.image_size,
+                seed=self.seed,
+                workers=self.generate_workers,
+                **self.generate_options,
+            )
+
+    def setup(self, stage: str | None = None) -> None:
+        wanted = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("benchmark",)}
+        for split in wanted.get(stage, ("train", "val", "test", "benchmark")):
+            if split in self.datasets:
+                continue
+            if (self.root / split / MANIFEST).is_file() or split in self.num_pairs:
+                self.datasets[split] = AsteroidPairs(self.root, split)
+
+    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+        if split not in self.datasets:
+            self.setup(None)
+        if split not in self.datasets:
+            raise DatasetError(
+                f"no {split!r} split under {self.root} (expected {self.root / split / MANIFEST})"
+            )
+        return DataLoader(
+            self.datasets[split],
+            batch_size=self.batch_size,
+            shuffle=shuffle,
+            num_workers=self.num_workers,
+            pin_memory=self.pin_memory,
+            drop_last=False,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", shuffle=False)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader("benchmark", shuffle=False)

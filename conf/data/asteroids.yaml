@@ -1,0 +1,16 @@
+# The synthetic asteroid pairs (coffee.data); missing splits are generated in prepare_data.
+_target_: coffee.lit.datamodule.AsteroidDataModule
+root: data/asteroids
+image_size: 256
+batch_size: 4
+num_workers: 0
+num_pairs:
+  train: 64
+  val: 16
+generate_if_missing: true
+seed: 0
+generate_workers: 1
+generate_options:
+  subdivisions: 6
+  spp: 8
+pin_memory: false
