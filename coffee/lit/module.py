@@ -281,7 +281,7 @@ class CoffeeModule(L.LightningModule):
         self.val_loss = MeanMetric()
         self.val_tp, self.val_pred, self.val_gt = SumMetric(), SumMetric(), SumMetric()
         self.val_k_hit, self.val_k_sel = SumMetric(), SumMetric()
-        self.val_pixel_error = CatMetric()
+        self.val_pixel_error = CatMetric(nan_strategy="ignore")
 
     # ---- the forward pass shared by training and validation ------------------------------------------
 
@@ -433,7 +433,8 @@ class CoffeeModule(L.LightningModule):
         recall = tp / pos.clamp(min=1)
         f1 = 2 * precision * recall / (precision + recall).clamp(min=1e-12)
         errors = self.val_pixel_error.compute() if self.val_pixel_error.update_count else torch.zeros(0)
-        errors = errors.reshape(-1)
+        # An epoch of NaN placeholders only (no match anywhere) leaves CatMetric with an empty list.
+        errors = torch.as_tensor(errors).reshape(-1) if len(errors) else torch.zeros(0)
         errors = errors[torch.isfinite(errors)]
         p_at_k = self.val_k_hit.compute() / self.val_k_sel.compute().clamp(min=1)
         k = self.hparams.eval_top_k
