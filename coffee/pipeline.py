@@ -1,0 +1,316 @@
+"""`Coffee`: the whole method in one object, detector + descriptor + matcher + relative pose.
+
+```python
+from coffee import Coffee
+
+model = Coffee.from_pretrained()            # the reference model shipped with the package, or a path
+result = model.relative_pose(image0, image1, K, sun0, sun1)
+if result.ok:
+    print(result.R, result.t)
+else:
+    print("no pose:", result.reason)
+```
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from coffee.feature.descriptor import SparseResNetDescriptor
+from coffee.feature.shadow import ShadowKeypointDetector
+from coffee.geometry.pose import estimate_relative_pose
+from coffee.matching.glue import CoffeeGlue
+
+__all__ = ["Coffee", "CoffeeFeatures", "PoseEstimate", "default_checkpoint"]
+
+ArrayLike = np.ndarray | torch.Tensor
+
+
+def default_checkpoint() -> Path:
+    """Where the reference model ships inside the package."""
+    return Path(__file__).resolve().parent / "weights" / "coffee-reference.ckpt"
+
+
+@dataclass
+class CoffeeFeatures:
+    """Keypoints and descriptors of one frame (batch of one), as the matcher takes them.
+
+    Shapes: keypoints (1,N,2) xy px, shadow_size (1,N), scores (1,N), mask (1,N), descriptors (1,N,D),
+    image_size (1,2) as (width, height).
+    """
+
+    keypoints: torch.Tensor
+    shadow_size: torch.Tensor
+    scores: torch.Tensor
+    mask: torch.Tensor
+    descriptors: torch.Tensor
+    image_size: torch.Tensor
+
+
+@dataclass
+class PoseEstimate:
+    """The relative pose between two frames, ``X1 = R @ X0 + t``, and how it was found.
+
+    ``ok`` is False when there is no pose, with the reason in ``reason``; R is then the identity and t zero.
+    ``matches`` holds index pairs (M,2) into ``keypoints0`` / ``keypoints1``; ``inliers`` (M,) flags the
+    RANSAC inliers among them. ``timings`` gives seconds per stage.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    ok: bool
+    reason: str
+    keypoints0: np.ndarray
+    keypoints1: np.ndarray
+    matches: np.ndarray
+    match_scores: np.ndarray
+    inliers: np.ndarray
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def T_0to1(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R, self.t
+        return T
+
+
+def _no_pose(reason: str, timings: dict[str, float], kpts0=None, kpts1=None) -> PoseEstimate:
+    empty = np.zeros((0, 2))
+    return PoseEstimate(
+        R=np.eye(3),
+        t=np.zeros(3),
+        ok=False,
+        reason=reason,
+        keypoints0=empty if kpts0 is None else kpts0,
+        keypoints1=empty if kpts1 is None else kpts1,
+        matches=np.zeros((0, 2), dtype=np.int64),
+        match_scores=np.zeros(0),
+        inliers=np.zeros(0, dtype=bool),
+        timings=timings,
+    )
+
+
+class Coffee(nn.Module):
+    """Detector, descriptor, matcher and robust relative pose, as one module.
+
+    Args:
+        detector: the sun-aware shadow keypoint detector.
+        descriptor: the sparse ResNet descriptor.
+        matcher: the LightGlue matcher.
+        pose_method: backend of `coffee.geometry.estimate_relative_pose` ("magsac", "poselib", ...).
+        pose_threshold_px: RANSAC inlier threshold in pixels.
+    """
+
+    def __init__(
+        self,
+        detector: ShadowKeypointDetector,
+        descriptor: SparseResNetDescriptor,
+        matcher: CoffeeGlue,
+        pose_method: str = "magsac",
+        pose_threshold_px: float = 1.0,
+    ) -> None:
+        super().__init__()
+        self.detector = detector
+        self.descriptor = descriptor
+        self.matcher = matcher
+        self.pose_method = pose_method
+        self.pose_threshold_px = pose_threshold_px
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path | None = None, map_location: str | torch.device = "cpu", **kwargs):
+        """Load a model trained by ``python -m coffee.train`` (a Lightning checkpoint).
+
+        Args:
+            path: the checkpoint; None loads the reference model shipped with the package.
+            map_location: device to load onto.
+            kwargs: passed to `Coffee` (pose_method, pose_threshold_px).
+        """
+        from coffee.lit.module import CoffeeModule  # Lightning only when a checkpoint is loaded
+
+        ckpt = Path(path) if path is not None else default_checkpoint()
+        if not ckpt.is_file():
+            if path is None:
+                raise FileNotFoundError(
+                    f"no reference model is shipped at {ckpt}. Train one with "
+                    "`python -m coffee.train +experiment=quickstart` and pass the printed checkpoint path "
+                    "to Coffee.from_pretrained(path)."
+                )
+            raise FileNotFoundError(f"checkpoint not found: {ckpt}")
+        module = CoffeeModule.load_from_checkpoint(str(ckpt), map_location=map_location)
+        model = cls(module.detector, module.descriptor, module.matcher, **kwargs)
+        return model.eval()
+
+    # -- stages -------------------------------------------------------------------------------------------
+
+    @staticmethod
+    def _as_image(image: ArrayLike, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+        img = torch.as_tensor(image)
+        if img.dim() == 2:
+            img = img[None, None]
+        elif img.dim() == 3:
+            img = img[None]
+        if img.dim() != 4 or img.shape[:2] != (1, 1):
+            raise ValueError(f"image must be (H,W), (1,H,W) or (1,1,H,W), got {tuple(torch.as_tensor(image).shape)}")
+        if not img.is_floating_point():
+            raise ValueError(f"image must be float in [0, 1], got dtype {img.dtype}")
+        return img.to(device=device, dtype=dtype)
+
+    @staticmethod
+    def _as_batch(x: ArrayLike, shape: tuple[int, ...], name: str, device, dtype) -> torch.Tensor:
+        t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x).to(device=device, dtype=dtype)
+        if tuple(t.shape) == shape:
+            t = t[None]
+        if tuple(t.shape[1:]) != shape or t.shape[0] != 1:
+            raise ValueError(f"{name} must have shape {shape}, got {tuple(t.shape)}")
+        return t
+
+    def _param(self) -> torch.Tensor:
+        return next(self.descriptor.parameters())
+
+    @torch.inference_mode()
+    def extract(self, image: ArrayLike, K: ArrayLike, sun: ArrayLike) -> CoffeeFeatures:
+        """Detect and describe one frame. image (H,W) | (1,H,W) | (1,1,H,W) in [0,1], K (3,3), sun (3,)."""
+        p = self._param()
+        img = self._as_image(image, p.device, p.dtype)
+        K_ = self._as_batch(K, (3, 3), "K", p.device, p.dtype)
+        sun_ = self._as_batch(sun, (3,), "sun", p.device, p.dtype)
+        det = self.detector(img, K_, sun_)
+        h, w = img.shape[-2:]
+        desc = self.descriptor(det.keypoints, det.shadow_size, det.mask, (h, w))
+        size = torch.tensor([[w, h]], device=p.device, dtype=p.dtype)
+        return CoffeeFeatures(det.keypoints, det.shadow_size, det.scores, det.mask, desc, size)
+
+    @torch.inference_mode()
+    def match(self, feats0: CoffeeFeatures, feats1: CoffeeFeatures):
+        """Match two frames' features; returns the matcher's output (matches0, scores0, ...)."""
+        return self.matcher(
+            feats0.keypoints,
+            feats1.keypoints,
+            feats0.descriptors,
+            feats1.descriptors,
+            feats0.image_size,
+            feats1.image_size,
+            feats0.mask,
+            feats1.mask,
+        )
+
+    def _pose_from(
+        self, f0: CoffeeFeatures, f1: CoffeeFeatures, K0, K1, range_m: float | None, timings: dict[str, float]
+    ) -> PoseEstimate:
+        kpts0 = f0.keypoints[0][f0.mask[0]].double().cpu().numpy()
+        kpts1 = f1.keypoints[0][f1.mask[0]].double().cpu().numpy()
+        if len(kpts0) == 0 or len(kpts1) == 0:
+            return _no_pose(f"no keypoints ({len(kpts0)} in frame 0, {len(kpts1)} in frame 1)", timings, kpts0, kpts1)
+        t0 = time.perf_counter()
+        out = self.match(f0, f1)
+        timings["match"] = time.perf_counter() - t0
+        m0 = out.matches0[0].cpu()
+        valid = m0 >= 0
+        idx0 = torch.nonzero(valid).squeeze(1)
+        pairs = torch.stack([idx0, m0[idx0]], dim=1).numpy()
+        scores = out.scores0[0].cpu()[idx0].double().numpy()
+        if len(pairs) < 5:
+            result = _no_pose(f"too few matches ({len(pairs)}, need 5)", timings, kpts0, kpts1)
+            result.matches, result.match_scores = pairs, scores
+            return result
+        t0 = time.perf_counter()
+        pose = estimate_relative_pose(
+            kpts0[pairs[:, 0]],
+            kpts1[pairs[:, 1]],
+            np.asarray(K0, dtype=np.float64),
+            np.asarray(K1, dtype=np.float64),
+            method=self.pose_method,
+            threshold_px=self.pose_threshold_px,
+            range_m=range_m,
+        )
+        timings["pose"] = time.perf_counter() - t0
+        timings["total"] = sum(v for k, v in timings.items() if k != "total")
+        return PoseEstimate(
+            R=pose.R,
+            t=pose.t,
+            ok=pose.ok,
+            reason=pose.reason,
+            keypoints0=kpts0,
+            keypoints1=kpts1,
+            matches=pairs,
+            match_scores=scores,
+            inliers=np.asarray(pose.inliers, dtype=bool),
+            timings=timings,
+        )
+
+    def _timed_extract(self, image, K, sun, timings: dict[str, float], key: str) -> CoffeeFeatures | str:
+        t0 = time.perf_counter()
+        try:
+            feats = self.extract(image, K, sun)
+        except ValueError as err:  # bad input: a "no pose" result with the reason, never a crash
+            return f"{key}: {err}"
+        timings[key] = timings.get(key, 0.0) + time.perf_counter() - t0
+        return feats
+
+    def relative_pose(
+        self,
+        image0: ArrayLike,
+        image1: ArrayLike,
+        K: ArrayLike,
+        sun0: ArrayLike,
+        sun1: ArrayLike,
+        K1: ArrayLike | None = None,
+        range_m: float | None = None,
+    ) -> PoseEstimate:
+        """The pose of camera 1 relative to camera 0 (``X1 = R @ X0 + t``) from two frames.
+
+        Args:
+            image0, image1: numpy (H,W) or torch (1,H,W) / (1,1,H,W) floats in [0, 1].
+            K: (3,3) intrinsics of frame 0 (and of frame 1 unless ``K1`` is given).
+            sun0, sun1: (3,) unit vectors towards the sun, in each frame's camera coordinates.
+            K1: (3,3) intrinsics of frame 1 when they differ.
+            range_m: distance to the target along the optical axis at frame 0 (from a range sensor): scales
+                the unit translation to metric. None keeps t a unit vector.
+
+        Returns:
+            A `PoseEstimate`; ``ok`` is False with a ``reason`` when no pose can be had (bad input, no
+            keypoints, too few matches, degenerate geometry).
+        """
+        K1 = K if K1 is None else K1
+        timings: dict[str, float] = {}
+        f0 = self._timed_extract(image0, K, sun0, timings, "extract0")
+        if isinstance(f0, str):
+            return _no_pose(f0, timings)
+        f1 = self._timed_extract(image1, K1, sun1, timings, "extract1")
+        if isinstance(f1, str):
+            return _no_pose(f1, timings)
+        return self._pose_from(f0, f1, K, K1, range_m, timings)
+
+    def track(
+        self,
+        frames: Sequence[ArrayLike],
+        K: ArrayLike,
+        suns: Sequence[ArrayLike],
+        ranges_m: Sequence[float] | None = None,
+    ) -> list[PoseEstimate]:
+        """Relative poses between successive frames of a sequence, describing every frame once.
+
+        Returns ``len(frames) - 1`` estimates; estimate i maps camera i into camera i+1.
+        """
+        if len(frames) != len(suns):
+            raise ValueError(f"got {len(frames)} frames but {len(suns)} sun vectors")
+        results: list[PoseEstimate] = []
+        prev: CoffeeFeatures | str | None = None
+        for i, (frame, sun) in enumerate(zip(frames, suns)):
+            timings: dict[str, float] = {}
+            feats = self._timed_extract(frame, K, sun, timings, "extract1")
+            if prev is not None:
+                if isinstance(prev, str) or isinstance(feats, str):
+                    results.append(_no_pose(prev if isinstance(prev, str) else feats, timings))
+                else:
+                    r = None if ranges_m is None else ranges_m[i - 1]
+                    results.append(self._pose_from(prev, feats, K, K, r, timings))
+            prev = feats
+        return results

@@ -1,0 +1,31 @@
+site_name: coffee
+site_description: Shadow-aware keypoints, sparse descriptors and LightGlue matching for asteroid relative pose
+repo_name: coffee
+theme:
+  name: material
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          options:
+            show_source: false
+            docstring_style: google
+            members_order: source
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.arithmatex:
+      generic: true
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Concepts: concepts.md
+  - Data: data.md
+  - Training: training.md
+  - Pose: pose.md
+  - Configuration: configuration.md
+  - Results: results.md
+  - API: api.md
