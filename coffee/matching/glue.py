@@ -435,7 +435,8 @@ class CoffeeGlue(nn.Module):
             if i == self.n_layers - 1:
                 break
             t0 = t1 = None
-            if self.depth_confidence > 0 or prune:
+            # As LightGlue: confidences only with early stopping; without it pruning uses matchability alone.
+            if self.depth_confidence > 0:
                 c0, c1 = self._token_logits(i, desc0), self._token_logits(i, desc1)
                 c0s.append(c0)
                 c1s.append(c1)
@@ -485,7 +486,9 @@ class CoffeeGlue(nn.Module):
 
     def _keep(self, conf, matchability, i: int) -> torch.Tensor:
         keep = matchability > (1 - self.width_confidence)
-        return keep | (conf <= self.confidence_thresholds[i])  # unconfident points are never pruned
+        if conf is not None:
+            keep = keep | (conf <= self.confidence_thresholds[i])  # unconfident points are never pruned
+        return keep
 
     @staticmethod
     def _scatter_assignment(la, ind0, ind1, n, m):
