@@ -261,7 +261,8 @@ def run_evaluation(
             if first:
                 # Warm up (lazy initialisation, allocator) so that the first pair's timing is not an outlier.
                 for m in active:
-                    m.detect_and_describe(sample["image0"], sample.get("K0"), sample.get("sun0"))
+                    w0 = m.detect_and_describe(sample["image0"], sample.get("K0"), sample.get("sun0"))
+                    m.match(w0, w0)
                 first = False
             for m in active:
                 bar.update(task, description=f"pair {index} · {m.name}")

@@ -90,22 +90,43 @@ def test_evaluate_end_to_end_on_a_generated_split(tmp_path):
     data = pytest.importorskip("coffee.data")
     if not hasattr(data, "generate_split") or not hasattr(data, "AsteroidPairs"):
         pytest.skip("coffee.data.generate_split / AsteroidPairs not on main yet")
-    from coffee.eval.config import default_config
+    from hydra import compose, initialize_config_dir
+
+    from coffee.config import config_dir
     from coffee.evaluate import evaluate_from_config
 
-    cfg = default_config(
-        data_root=str(tmp_path / "data"),
-        split="test",
-        num_pairs=2,
-        image_size=128,
-        methods=["coffee", "sift", "orb", "akaze", "disk"],
-        out_dir=str(tmp_path / "out"),
-        val_pairs=1,
-    )
-    results = evaluate_from_config(cfg)
     out = tmp_path / "out"
-    for name in ("results.json", "results.md", "pr_curves.png", "pixel_error.png", "runtime_accuracy.png",
-                 "rotation_bias.png", "matches_sift.png"):  # fmt: skip
+    overrides = [
+        f"data.root={tmp_path / 'data'}",
+        "data.generate_if_missing=true",
+        "data.generate.num_pairs=2",
+        "data.generate.val_pairs=2",
+        "data.generate.image_size=128",
+        "data.generate.options.subdivisions=4",
+        "data.generate.options.spp=2",
+        "+data.generate.options.pairs_per_shape=2",
+        "methods=[coffee,sift,orb,akaze,disk]",
+        "allow_random_coffee=true",
+        "+coffee_model.matcher.n_layers=2",
+        "max_keypoints=256",
+        "tune.val_pairs=2",
+        "tune.ratios=[0.8,1.0]",
+        "ks=[10,50]",
+        "pose_ks=[20,100]",
+        "pixel_counts=[5,20,100]",
+        "progress=false",
+        f"out_dir={out}",
+    ]
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose(config_name="evaluate", overrides=overrides)
+    results = evaluate_from_config(cfg)
+    names = ["results.json", "results.md", "pr_curves.png", "pixel_error.png", "runtime_accuracy.png"]
+    for name in [*names, "rotation_bias.png", "matches_sift.png", "matches_orb.png", "matches_akaze.png"]:
         assert (out / name).is_file(), name
-    assert results["methods"]["DISK"]["unavailable"] == "unavailable: no weights"
-    assert results["methods"]["SIFT"]["num_pairs"] == 2
+    methods = results["methods"]
+    assert methods["DISK"]["unavailable"] == "unavailable: no weights"
+    assert methods["SIFT"]["num_pairs"] == 2 and methods["SIFT"]["lowe_ratio"] in (0.8, 1.0)
+    assert set(results["meta"]["tuning"]) == {"SIFT", "ORB", "AKAZE"}
+    if not methods["COFFEE"]["unavailable"]:
+        assert (out / "matches_coffee.png").is_file()
+        assert "RANDOM" in (out / "results.md").read_text()

@@ -1,0 +1,134 @@
+"""``python -m coffee.evaluate [checkpoint=PATH] [split=test|benchmark] [key=value ...]``.
+
+Evaluates COFFEE and the baselines on the same pairs (``conf/evaluate.yaml``; the logic lives in
+:mod:`coffee.eval.evaluate`). ``evaluate_from_config(cfg)`` is the same job without the command line.
+"""
+
+from __future__ import annotations
+
+import platform
+from pathlib import Path
+from typing import Any
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from coffee.config import config_dir
+
+__all__ = ["build_methods", "evaluate_from_config", "main"]
+
+
+def _split(root: Path, split: str, cfg: DictConfig, num_pairs: int):
+    """The AsteroidPairs of a split, generating it first when allowed and missing."""
+    from coffee.data import AsteroidPairs
+
+    if not (root / split / "manifest.json").is_file():
+        if not cfg.data.generate_if_missing:
+            raise FileNotFoundError(
+                f"no split {split!r} under {root}: generate it (python -m coffee.data.generate root={root} "
+                f"split={split} ...) or set data.generate_if_missing=true"
+            )
+        from coffee.data import generate_split
+
+        g = cfg.data.generate
+        options = OmegaConf.to_container(g.options, resolve=True) if g.get("options") else {}
+        generate_split(root, split, num_pairs, int(g.image_size), seed=int(g.seed), **options)
+    return AsteroidPairs(root, split)
+
+
+def build_methods(cfg: DictConfig) -> list:
+    """The configured methods, unavailable ones included (with their reason)."""
+    from coffee.eval.baselines import FeatureMethod, build_method
+
+    methods: list[FeatureMethod] = []
+    weights = cfg.get("weights") or {}
+    for name in cfg.methods:
+        key = str(name).lower()
+        if key == "coffee":
+            from coffee.eval.coffee_method import CoffeeMethod
+
+            try:
+                m = CoffeeMethod(
+                    cfg.checkpoint,
+                    device=cfg.device,
+                    match_threshold=float(cfg.coffee_match_threshold),
+                    module_kwargs=OmegaConf.to_container(cfg.coffee_model, resolve=True),
+                    allow_random=bool(cfg.allow_random_coffee),
+                    max_keypoints=int(cfg.max_keypoints),
+                )
+            except (ImportError, AttributeError, TypeError) as err:  # a layer not on main yet
+                m = CoffeeMethod(None)
+                m.unavailable = f"unavailable: {type(err).__name__}: {err}"
+        else:
+            m = build_method(key, weights.get(key), int(cfg.max_keypoints), float(cfg.ratio), str(cfg.device))
+        methods.append(m)
+    return methods
+
+
+class _Subset:
+    def __init__(self, data, n: int | None) -> None:
+        self.data, self.n = data, len(data) if n is None else min(int(n), len(data))
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        return (self.data[i] for i in range(self.n))
+
+
+def evaluate_from_config(cfg: DictConfig) -> dict[str, Any]:
+    """Tune, evaluate and write every output; returns the results dict (also in ``out_dir/results.json``)."""
+    from coffee.eval.baselines import tune_ratio
+    from coffee.eval.evaluate import run_evaluation, write_outputs
+
+    root = Path(str(cfg.data.root))
+    g = cfg.data.generate
+    test = _Subset(_split(root, str(cfg.split), cfg, int(g.num_pairs)), cfg.data.num_pairs)
+    methods = build_methods(cfg)
+    tuning: dict[str, Any] = {}
+    if cfg.tune.enabled and any(m.tunable and not m.unavailable for m in methods):
+        val = _Subset(_split(root, str(cfg.data.val_split), cfg, int(g.val_pairs)), cfg.tune.val_pairs)
+        val_pairs = list(val)
+        for m in methods:
+            if m.tunable and not m.unavailable:
+                res = tune_ratio(
+                    m, val_pairs, ratios=list(cfg.tune.ratios), objective=str(cfg.tune.objective)
+                )
+                tuning[m.name] = {"ratio": res.ratio, "objective": res.objective, "values": res.values}
+    meta = {
+        "split": str(cfg.split),
+        "num_pairs": len(test),
+        "checkpoint": cfg.checkpoint,
+        "machine": f"{platform.machine()}, {torch.get_num_threads()} torch threads, device {cfg.device}",
+        "tuning": tuning,
+    }
+    coffee = next((m for m in methods if m.name == "COFFEE"), None)
+    if coffee is not None and not coffee.unavailable and getattr(coffee, "random_weights", False):
+        meta["weights_note"] = "COFFEE ran with RANDOM weights (no checkpoint): its accuracy means nothing"
+    results, records = run_evaluation(
+        methods,
+        test,
+        ks=list(cfg.ks),
+        pose_ks=list(cfg.pose_ks),
+        pixel_counts=list(cfg.pixel_counts),
+        pose_method=str(cfg.pose.method),
+        pose_threshold=float(cfg.pose.threshold_px),
+        gt_threshold=float(cfg.gt_threshold),
+        example_pair=int(cfg.example_pair),
+        progress=bool(cfg.progress),
+        meta=meta,
+    )
+    written = write_outputs(results, records, str(cfg.out_dir))
+    print((Path(str(cfg.out_dir)) / "results.md").read_text())
+    print("wrote", ", ".join(str(p) for p in written))
+    return results
+
+
+@hydra.main(config_path=config_dir(), config_name="evaluate", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    evaluate_from_config(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,58 @@
+# python -m coffee.evaluate checkpoint=PATH [split=benchmark] [methods=[coffee,sift,orb]] [weights.disk=FILE]
+# Runs every method on the same pairs and writes results.json, results.md (the paper's tables) and plots.
+checkpoint: null            # a CoffeeModule Lightning checkpoint; null: COFFEE is "unavailable: no checkpoint"
+allow_random_coffee: false  # evaluate COFFEE with random weights when checkpoint is null (smoke tests only)
+coffee_model: {}            # CoffeeModule keyword arguments for that random build
+coffee_match_threshold: 0.0 # minimum match probability of COFFEE's mutual matches (0: let the sweep decide)
+
+split: test                 # test (random relative rotations) | benchmark (the tumbling Apophis sequence)
+data:
+  root: data/asteroids
+  num_pairs: null           # evaluate the first N pairs; null: all of them
+  val_split: val            # where the Lowe ratios are tuned
+  generate_if_missing: false
+  generate:                 # used only when generate_if_missing and a split folder is missing
+    num_pairs: 32
+    val_pairs: 8
+    image_size: 256
+    seed: 0
+    options:                # fields of coffee.data.generate.GenerateOptions
+      subdivisions: 6
+      spp: 8
+
+# Methods by name: coffee, sift, orb, akaze (OpenCV), kornia-sift, and the learned kornia models disk,
+# aliked, xfeat, dedode, which load weights from a local file below and are reported
+# "unavailable: no weights" without one (nothing is ever downloaded).
+methods: [coffee, sift, orb, akaze, kornia-sift, disk, aliked, xfeat, dedode]
+weights:
+  disk: null                # e.g. disk-depth-save.pth (kornia.feature.DISK state dict, or {"extractor": ...})
+  aliked: null
+  xfeat: null
+  dedode: null
+max_keypoints: 2048
+
+ratio: 0.8                  # Lowe ratio when not tuning
+tune:
+  enabled: true             # tune each method's Lowe ratio on the validation split, as the paper did
+  val_pairs: 8
+  ratios: [0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0]
+  objective: f1             # f1 (best F1 of the PR sweep) or p@K, e.g. p@100
+
+ks: [100, 200, 500]         # precision at the K best matches
+pose_ks: [100, 2000]        # rotation error of RANSAC + five-point on the K best matches
+pixel_counts: [10, 20, 50, 100, 200, 500, 1000, 2000]
+pose:
+  method: magsac            # coffee.geometry.estimate_relative_pose backend
+  threshold_px: 1.0
+gt_threshold: 1.0           # ground-truth reprojection distance in pixels (the paper: 1)
+
+device: cpu
+example_pair: 0             # the pair whose matches are drawn for every method
+progress: true
+out_dir: ${hydra:runtime.output_dir}
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S}
