@@ -1,0 +1,384 @@
+"""The sun-aware shadow keypoint detector (paper, "Keypoint Detection").
+
+Walking along the image direction in which light travels (:func:`coffee.geometry.light_direction`), a drop
+from lit to dark (a *negative* edge) is where geometry starts to cast a shadow: that point belongs to the
+body and is a keypoint. The next rise (a *positive* edge) is the shadow's far end, which moves with the sun
+and is never a keypoint; its distance from the keypoint, the shadow size, is the keypoint's feature.
+
+Pipeline (selection is discrete, every value is differentiable w.r.t. the image):
+
+1. Gaussian smoothing (learnable ``sigma``) and central-difference gradients.
+2. Candidates: pixels whose directional derivative along the light is below ``-edge_threshold``, that are
+   maxima of that response along the ray (non-max suppression at +-1 px along the ray) and whose lit side
+   (``lit_distance`` px back along the ray) is brighter than ``lit_threshold``, so that dark-to-darker
+   noise inside shadows is ignored. The ``max_keypoints`` strongest are kept.
+3. For the kept sites only: sub-pixel refinement along the ray (parabola through the response at -1, 0,
+   +1 px), the soft score ``sigmoid((r - edge_threshold) / temperature) * sigmoid((lit - lit_threshold) /
+   lit_temperature)``, and a march of at most ``max_shadow_length`` px along the ray to the first positive
+   edge, where the smoothed brightness rises back through the level halfway between the lit side and the
+   shadow (linear interpolation between march samples): the shadow size in pixels, capped at
+   ``max_shadow_length`` when no positive edge is found inside the image.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from coffee.checks import check_finite, check_same_batch, check_shape
+from coffee.geometry.camera import check_intrinsics
+from coffee.geometry.light import check_sun, light_direction_at
+
+__all__ = ["ShadowKeypointDetector", "ShadowKeypoints", "detect_shadow_keypoints"]
+
+Scalar = float | torch.Tensor
+
+
+@dataclass
+class ShadowKeypoints:
+    """Detected shadow-casting keypoints, best first, padded across the batch.
+
+    Attributes:
+        keypoints: (B,N,2) xy pixels (origin at the top-left pixel centre), sub-pixel along the ray.
+        shadow_size: (B,N) pixels from the keypoint to the shadow's far end (raw, not encoded).
+        scores: (B,N) soft scores in (0, 1).
+        mask: (B,N) bool, False on padding rows (whose other fields are zero).
+    """
+
+    keypoints: torch.Tensor
+    shadow_size: torch.Tensor
+    scores: torch.Tensor
+    mask: torch.Tensor
+
+    def to(self, *args, **kwargs) -> ShadowKeypoints:
+        """Move/cast every field like ``Tensor.to`` (the mask stays bool)."""
+        return ShadowKeypoints(
+            self.keypoints.to(*args, **kwargs),
+            self.shadow_size.to(*args, **kwargs),
+            self.scores.to(*args, **kwargs),
+            self.mask.to(device=self.keypoints.to(*args, **kwargs).device),
+        )
+
+
+def _check_image(image: torch.Tensor) -> None:
+    check_shape(image, ["B", "1", "H", "W"], "image")
+    if not image.is_floating_point():
+        raise ValueError(f"image must be a float tensor in [0, 1], got dtype {image.dtype}")
+    check_finite(image, "image")
+    if image.shape[-2] < 4 or image.shape[-1] < 4:
+        raise ValueError(f"image must be at least 4x4 pixels, got {tuple(image.shape[-2:])}")
+    lo, hi = float(image.detach().min()), float(image.detach().max())
+    if lo < -1e-6 or hi > 1 + 1e-6:
+        raise ValueError(f"image values must lie in [0, 1], got range [{lo:.4g}, {hi:.4g}]")
+
+
+def _as_tensor(x: Scalar, like: torch.Tensor) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x.to(device=like.device, dtype=like.dtype).reshape(())
+    return torch.tensor(float(x), device=like.device, dtype=like.dtype)
+
+
+def _gaussian_blur(image: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """Separable Gaussian blur of (B,1,H,W), differentiable w.r.t. ``sigma`` (a 0-dim tensor)."""
+    sigma = sigma.clamp(min=0.25)
+    radius = max(1, math.ceil(3.0 * float(sigma.detach())))
+    x = torch.arange(-radius, radius + 1, device=image.device, dtype=image.dtype)
+    w = torch.exp(-0.5 * (x / sigma) ** 2)
+    w = w / w.sum()
+    # Replicate padding: a lit border must not look like an edge.
+    out = F.conv2d(F.pad(image, (radius, radius, 0, 0), mode="replicate"), w.view(1, 1, 1, -1))
+    return F.conv2d(F.pad(out, (0, 0, radius, radius), mode="replicate"), w.view(1, 1, -1, 1))
+
+
+def _gradient(image: torch.Tensor) -> torch.Tensor:
+    """Central differences of (B,1,H,W) -> (B,2,H,W) (d/dx, d/dy), one-sided half-steps at borders."""
+    p = F.pad(image, (1, 1, 1, 1), mode="replicate")
+    gx = 0.5 * (p[..., 1:-1, 2:] - p[..., 1:-1, :-2])
+    gy = 0.5 * (p[..., 2:, 1:-1] - p[..., :-2, 1:-1])
+    return torch.cat([gx, gy], dim=1)
+
+
+def _sample(flat: torch.Tensor, b: torch.Tensor, pts: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """Bilinear samples of maps stored as ``flat`` (B*H*W, C) at (…,2) xy points of batch ``b`` (…,).
+
+    Points are clamped to the image; returns (…, C). Uses ``index_select`` (backward: ``index_add``).
+    """
+    x = pts[..., 0].clamp(0, W - 1)
+    y = pts[..., 1].clamp(0, H - 1)
+    x0 = x.detach().floor().clamp(max=W - 2)
+    y0 = y.detach().floor().clamp(max=H - 2)
+    wx = (x - x0).unsqueeze(-1)
+    wy = (y - y0).unsqueeze(-1)
+    i00 = (b * (H * W) + y0.long() * W + x0.long()).reshape(-1)
+    shape = (*pts.shape[:-1], flat.shape[1])
+
+    def at(offset: int) -> torch.Tensor:
+        return flat.index_select(0, i00 + offset).reshape(shape)
+
+    top = at(0) * (1 - wx) + at(1) * wx
+    bottom = at(W) * (1 - wx) + at(W + 1) * wx
+    return top * (1 - wy) + bottom * wy
+
+
+def _parabola_offset(minus: torch.Tensor, centre: torch.Tensor, plus: torch.Tensor) -> torch.Tensor:
+    """Sub-sample offset of a peak through three equally spaced samples, in [-0.5, 0.5]."""
+    den = (minus - 2 * centre + plus).clamp(max=-1e-9)
+    return (0.5 * (minus - plus) / den).clamp(-0.5, 0.5)
+
+
+@torch.no_grad()
+def _select_sites(
+    grad: torch.Tensor,
+    smooth: torch.Tensor,
+    v_h: torch.Tensor,
+    thr: float,
+    lit_thr: float,
+    lit_distance: float,
+    max_keypoints: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Discrete choice of keypoint pixels: (B,N) linear pixel indices and (B,N) validity, strongest first."""
+    B, _, H, W = grad.shape
+    device, dtype = grad.device, grad.dtype
+    grad_flat = grad.permute(0, 2, 3, 1).reshape(B * H * W, 2)
+    smooth_flat = smooth.reshape(B * H * W, 1)
+    # |g . d| <= |g|: the gradient magnitude is a cheap superset filter before any direction is formed.
+    cand = ((grad[:, 0] ** 2 + grad[:, 1] ** 2) > thr * thr).nonzero()
+    b, y, x = cand.unbind(1)
+    lin = b * (H * W) + y * W + x
+    p = torch.stack([x, y], -1).to(dtype)
+    d = light_direction_at(v_h[b], p.unsqueeze(1)).squeeze(1)
+    r = -(grad_flat[lin] * d).sum(-1)
+    keep = r > thr
+    b, lin, p, d, r = b[keep], lin[keep], p[keep], d[keep], r[keep]
+    # Non-max suppression along the ray (ties go to the first pixel met by the light).
+    r_plus = -(_sample(grad_flat, b, p + d, H, W) * d).sum(-1)
+    r_minus = -(_sample(grad_flat, b, p - d, H, W) * d).sum(-1)
+    lit = _sample(smooth_flat, b, p - lit_distance * d, H, W).squeeze(-1)
+    keep = (r >= r_plus) & (r > r_minus) & (lit > lit_thr)
+    b, lin, r = b[keep], lin[keep], r[keep]
+    # Strongest first within each image, then top-k per image, all vectorised.
+    order = torch.argsort(r, descending=True, stable=True)
+    order = order[torch.argsort(b[order], stable=True)]
+    b, lin = b[order], lin[order]
+    counts = torch.bincount(b, minlength=B)
+    starts = torch.cumsum(counts, 0) - counts
+    rank = torch.arange(b.numel(), device=device) - starts[b]
+    keep = rank < max_keypoints
+    b, lin, rank = b[keep], lin[keep], rank[keep]
+    N = int(counts.clamp(max=max_keypoints).max()) if B > 0 else 0
+    site = torch.zeros(B, N, dtype=torch.long, device=device)
+    mask = torch.zeros(B, N, dtype=torch.bool, device=device)
+    site[b, rank] = lin - b * (H * W)
+    mask[b, rank] = True
+
+    return site, mask
+
+
+def detect_shadow_keypoints(
+    image: torch.Tensor,
+    K: torch.Tensor,
+    sun: torch.Tensor,
+    max_keypoints: int = 2048,
+    sigma: Scalar = 1.0,
+    edge_threshold: Scalar = 0.05,
+    temperature: Scalar = 0.02,
+    lit_threshold: Scalar = 0.25,
+    lit_temperature: Scalar = 0.05,
+    lit_distance: float = 3.0,
+    max_shadow_length: float = 64.0,
+    march_step: float = 1.0,
+    sites: torch.Tensor | None = None,
+) -> ShadowKeypoints:
+    """Detect the points that cast shadows, and the size of each shadow.
+
+    Args:
+        image: (B,1,H,W) float in [0, 1].
+        K: (B,3,3) intrinsics.
+        sun: (B,3) vector from the scene towards the sun, camera frame (normalised here).
+        max_keypoints: at most this many keypoints per image, strongest edges first.
+        sigma: Gaussian smoothing scale in pixels (float or 0-dim tensor, differentiable).
+        edge_threshold: minimal drop of the smoothed brightness per pixel along the light (negative edge)
+            and rise (positive edge, the shadow's far end).
+        temperature: softness of the score's edge term.
+        lit_threshold: smoothed brightness that the lit side, ``lit_distance`` px before the edge, must
+            exceed.
+        lit_temperature: softness of the score's lit term.
+        lit_distance: pixels back along the ray at which the lit side is read.
+        max_shadow_length: march length and cap on the shadow size, pixels.
+        march_step: pixels between samples of the march.
+        sites: optional (B,N,2) integer xy pixels that replace the discrete selection (all rows valid,
+            order kept): measures sub-pixel position, score and shadow size there. Training uses it to
+            fix the selection; so does gradcheck.
+
+    Returns:
+        :class:`ShadowKeypoints`, N = the largest count in the batch (N = 0 when no image has a shadow).
+
+    Raises:
+        ValueError: bad image (shape, dtype, NaN, range, smaller than 4x4), K or sun, or batch mismatch.
+    """
+    _check_image(image)
+    check_intrinsics(K)
+    sun = check_sun(sun)
+    check_same_batch(("image", image), ("K", K), ("sun", sun))
+    if int(max_keypoints) < 0:
+        raise ValueError(f"max_keypoints must be >= 0, got {max_keypoints}")
+    if not (max_shadow_length > 0 and march_step > 0):
+        raise ValueError("max_shadow_length and march_step must be positive")
+    B, _, H, W = image.shape
+    dtype, device = image.dtype, image.device
+    sigma_t, thr_t, temp_t = (_as_tensor(v, image) for v in (sigma, edge_threshold, temperature))
+    lit_t, lit_temp_t = _as_tensor(lit_threshold, image), _as_tensor(lit_temperature, image)
+    thr, lit_thr = float(thr_t.detach()), float(lit_t.detach())
+    v_h = (K.to(dtype) @ (-sun.to(dtype)).unsqueeze(-1)).squeeze(-1)  # (B,3) homogeneous vanishing point
+
+    smooth = _gaussian_blur(image, sigma_t)
+    grad = _gradient(smooth)
+    grad_flat = grad.permute(0, 2, 3, 1).reshape(B * H * W, 2)
+    smooth_flat = smooth.reshape(B * H * W, 1)
+
+    if sites is not None:
+        check_shape(sites, ["B", "N", "2"], "sites")
+        if sites.shape[0] != B:
+            raise ValueError(f"sites must have batch size {B}, got {sites.shape[0]}")
+        sx, sy = sites[..., 0].long(), sites[..., 1].long()
+        if bool(((sx < 0) | (sx >= W) | (sy < 0) | (sy >= H)).any()):
+            raise ValueError("sites must lie inside the image")
+        site, N = sy * W + sx, sites.shape[1]
+        mask = torch.ones(B, N, dtype=torch.bool, device=device)
+    else:
+        site, mask = _select_sites(grad, smooth, v_h, thr, lit_thr, lit_distance, int(max_keypoints))
+        N = site.shape[1]
+
+    if N == 0:
+        empty = image.new_zeros(B, 0)
+        return ShadowKeypoints(image.new_zeros(B, 0, 2), empty, empty.clone(), mask)
+
+    # ---- differentiable values at the kept sites ---------------------------------------------------
+    bb = torch.arange(B, device=device).repeat_interleave(N)  # (B*N,)
+    flat_site = site.reshape(-1)
+    p = torch.stack([flat_site % W, flat_site // W], -1).to(dtype)
+    d = light_direction_at(v_h[bb], p.unsqueeze(1)).squeeze(1)
+    g0 = grad_flat.index_select(0, bb * (H * W) + flat_site)
+    r0 = -(g0 * d).sum(-1)
+    r_plus = -(_sample(grad_flat, bb, p + d, H, W) * d).sum(-1)
+    r_minus = -(_sample(grad_flat, bb, p - d, H, W) * d).sum(-1)
+    kp = p + _parabola_offset(r_minus, r0, r_plus).unsqueeze(-1) * d
+    lit = _sample(smooth_flat, bb, kp - lit_distance * d, H, W).squeeze(-1)
+    score = torch.sigmoid((r0 - thr_t) / temp_t.clamp(min=1e-6)) * torch.sigmoid(
+        (lit - lit_t) / lit_temp_t.clamp(min=1e-6)
+    )
+
+    # March from the refined keypoint along its ray (k = 0 is the keypoint) to the shadow's far end: the
+    # first rise of the smoothed brightness back through the level halfway between the lit side and the
+    # shadow (read as far past the edge as the lit side is before it). A level crossing, not the peak of
+    # the derivative: where the ray meets the far edge at a grazing angle (near a shadow's corner) the
+    # derivative is a broad plateau whose peak wanders, while the half level stays put.
+    steps = math.ceil(max_shadow_length / march_step)
+    k = torch.arange(steps + 1, device=device, dtype=dtype) * march_step
+    q = kp.unsqueeze(1) + k.view(1, -1, 1) * d.unsqueeze(1)  # (B*N, S+1, 2)
+    bright = _sample(smooth_flat, bb.unsqueeze(1).expand(-1, steps + 1), q, H, W).squeeze(-1)
+    dark = _sample(smooth_flat, bb, kp + lit_distance * d, H, W).squeeze(-1)
+    level = 0.5 * (lit + dark).unsqueeze(1)
+    with torch.no_grad():
+        inside = (q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0) & (q[..., 1] <= H - 1)
+        below = (bright < level) & inside
+        rise = torch.zeros_like(below)
+        rise[:, 1:] = below[:, :-1] & ~below[:, 1:] & inside[:, 1:]
+        found = rise.any(1)
+        i1 = rise.int().argmax(1, keepdim=True).clamp(min=1)
+    b1 = bright.gather(1, i1).squeeze(1)
+    b0 = bright.gather(1, i1 - 1).squeeze(1)
+    frac = ((level.squeeze(1) - b0) / (b1 - b0).clamp(min=1e-12)).clamp(0, 1)
+    size = march_step * ((i1.squeeze(1) - 1).to(dtype) + frac)
+    size = torch.where(found, size.clamp(max=max_shadow_length), torch.full_like(size, max_shadow_length))
+
+    # Best first by the final score; padding rows are zeroed and go last.
+    m = mask.reshape(-1)
+    zero = torch.zeros((), dtype=dtype, device=device)
+    score = torch.where(m, score, zero).view(B, N)
+    size = torch.where(m, size, zero).view(B, N)
+    kp = torch.where(m.unsqueeze(-1), kp, zero).view(B, N, 2)
+    if sites is not None:
+        return ShadowKeypoints(kp, size, score, mask)
+    order = torch.argsort(torch.where(mask, score.detach(), -1.0), dim=1, descending=True, stable=True)
+    return ShadowKeypoints(
+        keypoints=kp.gather(1, order.unsqueeze(-1).expand(-1, -1, 2)),
+        shadow_size=size.gather(1, order),
+        scores=score.gather(1, order),
+        mask=mask.gather(1, order),
+    )
+
+
+class ShadowKeypointDetector(nn.Module):
+    """Module twin of :func:`detect_shadow_keypoints` whose continuous settings are parameters.
+
+    Args:
+        max_keypoints: at most this many keypoints per image.
+        sigma: initial smoothing scale (px).
+        edge_threshold: initial edge threshold (brightness per px).
+        temperature: initial softness of the score's edge term.
+        lit_threshold: initial brightness the lit side must exceed.
+        lit_temperature: initial softness of the score's lit term.
+        lit_distance: px back along the ray at which the lit side is read (fixed).
+        max_shadow_length: cap on the shadow size and march length, px (fixed).
+        march_step: px between march samples (fixed).
+        trainable: whether the parameters start with ``requires_grad`` (see :meth:`freeze`).
+    """
+
+    def __init__(
+        self,
+        max_keypoints: int = 2048,
+        sigma: float = 1.0,
+        edge_threshold: float = 0.05,
+        temperature: float = 0.02,
+        lit_threshold: float = 0.25,
+        lit_temperature: float = 0.05,
+        lit_distance: float = 3.0,
+        max_shadow_length: float = 64.0,
+        march_step: float = 1.0,
+        trainable: bool = True,
+    ) -> None:
+        super().__init__()
+        self.max_keypoints = int(max_keypoints)
+        self.lit_distance = float(lit_distance)
+        self.max_shadow_length = float(max_shadow_length)
+        self.march_step = float(march_step)
+        self.sigma = nn.Parameter(torch.tensor(float(sigma)))
+        self.edge_threshold = nn.Parameter(torch.tensor(float(edge_threshold)))
+        self.temperature = nn.Parameter(torch.tensor(float(temperature)))
+        self.lit_threshold = nn.Parameter(torch.tensor(float(lit_threshold)))
+        self.lit_temperature = nn.Parameter(torch.tensor(float(lit_temperature)))
+        self.freeze(not trainable)
+
+    def freeze(self, frozen: bool = True) -> ShadowKeypointDetector:
+        """Stop (or, with ``frozen=False``, restart) learning the continuous settings."""
+        for p in self.parameters():
+            p.requires_grad_(not frozen)
+        return self
+
+    def forward(self, image: torch.Tensor, K: torch.Tensor, sun: torch.Tensor) -> ShadowKeypoints:
+        """(B,1,H,W) image, (B,3,3) K, (B,3) sun -> :class:`ShadowKeypoints`."""
+        return detect_shadow_keypoints(
+            image,
+            K,
+            sun,
+            max_keypoints=self.max_keypoints,
+            sigma=self.sigma,
+            edge_threshold=self.edge_threshold,
+            temperature=self.temperature,
+            lit_threshold=self.lit_threshold,
+            lit_temperature=self.lit_temperature,
+            lit_distance=self.lit_distance,
+            max_shadow_length=self.max_shadow_length,
+            march_step=self.march_step,
+        )
+
+    def extra_repr(self) -> str:
+        return (
+            f"max_keypoints={self.max_keypoints}, lit_distance={self.lit_distance}, "
+            f"max_shadow_length={self.max_shadow_length}, march_step={self.march_step}"
+        )

@@ -1,0 +1,404 @@
+"""Shadow keypoint detector on analytic scenes that the test ray-casts itself.
+
+Scene: a pinhole camera at the origin looks at an infinite plane through (0, 0, Z0); boxes stand on the
+plane. The plane's normal is the half-vector between the directions to the camera and to the sun, so both
+see it. Every lit surface is drawn at ``LIT``, every surface that faces away from the sun or lies in a cast
+shadow at ``DARK`` (flat shading: exact, no Lambert gradients), supersampled for antialiasing.
+
+Ground truth is pure geometry: a box's casting edges are its top edges whose neighbouring wall faces away
+from the sun (the terminator); their shadow on the plane, ``T + lambda * D``, is the shadow's far end, and
+``|proj(T + lambda D) - proj(T)|`` is the analytic shadow length seen from the keypoint at ``proj(T)``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+
+from coffee.feature import ShadowKeypointDetector, ShadowKeypoints, detect_shadow_keypoints
+
+LIT, DARK = 0.8, 0.08
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """These images are tiny: on a loaded 2-core machine torch's thread pool only adds barrier waits."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+F_PX, Z0 = 600.0, 40.0
+
+
+@dataclass(frozen=True)
+class Box:
+    u: float  # base centre in the plane's frame (scene units)
+    v: float
+    half_u: float
+    half_v: float
+    height: float
+    angle: float  # rotation about the plane normal, radians
+
+
+@dataclass
+class Scene:
+    image: torch.Tensor  # (1,1,H,W) float64
+    K: torch.Tensor  # (1,3,3)
+    sun: torch.Tensor  # (1,3)
+    casting: list[tuple[np.ndarray, np.ndarray]]  # 3-D terminator top edges (A, B)
+    far: list[tuple[np.ndarray, np.ndarray]]  # their shadows on the plane
+
+
+def _sun_for_phase(phase_deg: float, azimuth_deg: float) -> np.ndarray:
+    """Unit vector towards the sun at ``phase_deg`` from the direction towards the camera (0, 0, -1)."""
+    ph, az = math.radians(phase_deg), math.radians(azimuth_deg)
+    return np.array([math.sin(ph) * math.cos(az), math.sin(ph) * math.sin(az), -math.cos(ph)])
+
+
+def _box_frame(box: Box, origin: np.ndarray, e1: np.ndarray, e2: np.ndarray, n: np.ndarray):
+    c, s = math.cos(box.angle), math.sin(box.angle)
+    a1 = c * e1 + s * e2
+    a2 = np.cross(n, a1)
+    R = np.stack([a1, a2, n], 1)  # columns: local axes in camera coordinates
+    base = origin + box.u * e1 + box.v * e2
+    lo = np.array([-box.half_u, -box.half_v, 0.0])
+    hi = np.array([box.half_u, box.half_v, box.height])
+    return R, base, lo, hi
+
+
+def _hit_box(o: np.ndarray, d: np.ndarray, R, base, lo, hi):
+    """Slab test for rays o + t d (o (M,3) or (3,), d (M,3)): entry t (inf on a miss) and face normal."""
+    ol = (o - base) @ R
+    dl = d @ R
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (lo - ol) / dl
+        t2 = (hi - ol) / dl
+    t1 = np.where(np.isnan(t1), -np.inf, t1)
+    t2 = np.where(np.isnan(t2), np.inf, t2)
+    tnear = np.minimum(t1, t2)
+    tfar = np.maximum(t1, t2)
+    t_in = tnear.max(1)
+    t_out = tfar.min(1)
+    axis = tnear.argmax(1)
+    hit = (t_in <= t_out) & (t_out > 1e-9)
+    t = np.where(hit, np.maximum(t_in, 0.0), np.inf)
+    normal_local = np.zeros_like(dl)
+    normal_local[np.arange(len(dl)), axis] = -np.sign(dl[np.arange(len(dl)), axis])
+    return t, normal_local @ R.T
+
+
+@functools.lru_cache(maxsize=8)
+def render_scene(
+    phase_deg: float, azimuth_deg: float, boxes: tuple[Box, ...], size: int = 128, supersample: int = 3
+) -> Scene:
+    sun = _sun_for_phase(phase_deg, azimuth_deg)
+    D = -sun
+    to_cam = np.array([0.0, 0.0, -1.0])
+    n = (to_cam + sun) / np.linalg.norm(to_cam + sun)
+    # Plane frame: e1 = the light's direction along the plane, e2 across it (boxes set apart along e2
+    # never shadow each other).
+    e1 = D - (D @ n) * n
+    e1 = e1 / np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    origin = np.array([0.0, 0.0, Z0])
+    c = (size - 1) / 2
+    K = np.array([[F_PX, 0, c], [0, F_PX, c], [0, 0, 1.0]])
+
+    s = supersample
+    offs = (np.arange(s) + 0.5) / s - 0.5
+    ys, xs = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
+    shape = (size, size, s, s)
+    xs = np.broadcast_to(xs[..., None, None] + offs[None, None, None, :], shape).reshape(-1)
+    ys = np.broadcast_to(ys[..., None, None] + offs[None, None, :, None], shape).reshape(-1)
+    rays = np.stack([(xs - c) / F_PX, (ys - c) / F_PX, np.ones_like(xs)], 1)
+
+    frames = [_box_frame(b, origin, e1, e2, n) for b in boxes]
+    t_plane = (n @ origin) / (rays @ n)
+    assert bool((t_plane > 0).all()), "the plane must fill the view"
+    t_best = t_plane.copy()
+    normal = np.tile(n, (len(rays), 1))
+    for fr in frames:
+        t, nb = _hit_box(np.zeros(3), rays, *fr)
+        closer = t < t_best
+        t_best = np.where(closer, t, t_best)
+        normal = np.where(closer[:, None], nb, normal)
+    X = rays * t_best[:, None]
+    lit = normal @ sun > 1e-9
+    shadow_o = X + 1e-7 * normal
+    for fr in frames:
+        t, _ = _hit_box(shadow_o, np.tile(sun, (len(X), 1)), *fr)
+        lit &= ~np.isfinite(t)
+    value = np.where(lit, LIT, DARK).reshape(size, size, s * s).mean(-1)
+
+    casting, far = [], []
+    for R, base, lo, hi in frames:
+        h = hi[2]
+        corners = [np.array([lo[0], lo[1]]), np.array([hi[0], lo[1]]), np.array([hi[0], hi[1]])]
+        corners.append(np.array([lo[0], hi[1]]))
+        for i in range(4):
+            a, b = corners[i], corners[(i + 1) % 4]
+            mid = (a + b) / 2
+            outward = np.array([np.sign(mid[0]) if abs(mid[0]) > 1e-12 else 0, 0.0, 0.0])
+            if abs(mid[1]) > 1e-12:
+                outward = np.array([0.0, np.sign(mid[1]), 0.0])
+            if (R @ outward) @ sun <= 0:  # the wall below this top edge is in its own shadow
+                A = base + R @ np.array([a[0], a[1], h])
+                B = base + R @ np.array([b[0], b[1], h])
+                casting.append((A, B))
+                far.append(tuple(P + ((n @ (origin - P)) / (n @ D)) * D for P in (A, B)))
+    return Scene(
+        image=torch.from_numpy(value)[None, None],
+        K=torch.from_numpy(K)[None],
+        sun=torch.from_numpy(sun)[None],
+        casting=casting,
+        far=far,
+    )
+
+
+def _project(K: np.ndarray, P: np.ndarray) -> np.ndarray:
+    q = P @ K.T
+    return q[..., :2] / q[..., 2:]
+
+
+def _segment_distance(points: np.ndarray, segments: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """Distance of (N,2) points to the nearest of the 2-D segments."""
+    best = np.full(len(points), np.inf)
+    for a, b in segments:
+        ab = b - a
+        t = np.clip(((points - a) @ ab) / (ab @ ab), 0, 1)
+        best = np.minimum(best, np.linalg.norm(points - (a + t[:, None] * ab), axis=1))
+    return best
+
+
+def _crossing_sine(K: np.ndarray, sun: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """|sin| of the angle at which the image light direction crosses the 2-D segment a-b (at its middle)."""
+    v_h = K @ -sun
+    d = v_h[:2] - v_h[2] * (a + b) / 2
+    e = (b - a) / np.linalg.norm(b - a)
+    return float(abs(d[0] * e[1] - d[1] * e[0]) / np.linalg.norm(d))
+
+
+def _boxes_for(phase_deg: float) -> tuple[Box, ...]:
+    # Heights chosen so that the shadows are 15-35 px long whatever the phase.
+    h = 1.6 / math.tan(math.radians(phase_deg) / 2)
+    return (
+        Box(-0.6, -1.2, 0.55, 0.45, h, 0.5),
+        Box(0.2, 1.1, 0.4, 0.6, 0.8 * h, -0.3),
+    )
+
+
+def _check_scene(scene: Scene, result: ShadowKeypoints) -> None:
+    K = scene.K[0].numpy()
+    kp = result.keypoints[0][result.mask[0]].detach().double().numpy()
+    size = result.shadow_size[0][result.mask[0]].detach().double().numpy()
+    assert len(kp) >= 10, f"only {len(kp)} keypoints"
+    cast2d = [(_project(K, A), _project(K, B)) for A, B in scene.casting]
+    far2d = [(_project(K, A), _project(K, B)) for A, B in scene.far]
+
+    dist_cast = _segment_distance(kp, cast2d)
+    assert dist_cast.max() <= 1.5, f"keypoints off the casting edges by up to {dist_cast.max():.2f} px"
+    dist_far = _segment_distance(kp, far2d)
+    assert dist_far.min() > 3.0, f"a keypoint sits {dist_far.min():.2f} px from a shadow's far end"
+
+    # Recall: the interior of every casting edge is found, unless the light grazes it in the image (then
+    # its shadow is a sliver along the edge, not a lit-to-dark step).
+    crossed = [_crossing_sine(K, scene.sun[0].numpy(), a2, b2) >= 0.5 for a2, b2 in cast2d]
+    for (a2, b2), ok in zip(cast2d, crossed):
+        if not ok:
+            continue
+        length = np.linalg.norm(b2 - a2)
+        ts = np.linspace(0.15, 0.85, max(3, int(length)))
+        samples = a2 + ts[:, None] * (b2 - a2)
+        near = np.linalg.norm(samples[:, None] - kp[None], axis=-1).min(1)
+        assert (near <= 1.5).mean() >= 0.8, f"casting edge {a2}-{b2} poorly covered"
+
+    # Shadow sizes against the analytic length from the nearest casting point.
+    D = -scene.sun[0].numpy()
+    origin = np.array([0.0, 0.0, Z0])
+    to_cam = np.array([0.0, 0.0, -1.0])
+    n = (to_cam - D) / np.linalg.norm(to_cam - D)
+    checked = 0
+    for p, s in zip(kp, size):
+        best = (np.inf, -1.0, None)
+        for (A, B), ok in zip(scene.casting, crossed):
+            if not ok:
+                continue  # along a grazed edge, 1 px across it is several px along the ray
+            ts = np.linspace(0, 1, 401)
+            P = A + ts[:, None] * (B - A)
+            dd = np.linalg.norm(_project(K, P) - p, axis=1)
+            i = int(dd.argmin())
+            if dd[i] < best[0]:
+                best = (dd[i], ts[i], P[i])
+        _, t, P = best
+        if not 0.1 <= t <= 0.9:
+            continue  # near a corner the ray may leave through the shadow's side
+        S = P + ((n @ (origin - P)) / (n @ D)) * D
+        truth = np.linalg.norm(_project(K, S) - _project(K, P))
+        assert abs(s - truth) <= 0.1 * truth, f"shadow size {s:.2f} px vs analytic {truth:.2f} px at {p}"
+        checked += 1
+    assert checked >= 5
+
+
+@pytest.mark.parametrize(
+    ("phase", "azimuth"),
+    [(30, 20), (60, 200), (90, 110), (90, -35), (130, 60)],
+    ids=["phase30-Dz>0", "phase60-Dz>0", "phase90-Dz=0", "phase90-Dz=0-b", "phase130-Dz<0"],
+)
+def test_analytic_box_scenes(phase: float, azimuth: float) -> None:
+    scene = render_scene(phase, azimuth, _boxes_for(phase))
+    sign = -scene.sun[0, 2].item()
+    assert (sign > 1e-9) if phase < 90 else (sign < -1e-9) if phase > 90 else abs(sign) < 1e-12
+    result = detect_shadow_keypoints(scene.image, scene.K, scene.sun, max_keypoints=4096)
+    _check_scene(scene, result)
+
+
+def test_rotating_sun_about_optical_axis_rotates_keypoints() -> None:
+    """Rotate image and sun by 90 degrees about z (principal point centred): keypoints rotate with them."""
+    scene = render_scene(60, 200, _boxes_for(60))
+    W = scene.image.shape[-1]
+    ref = detect_shadow_keypoints(scene.image, scene.K, scene.sun)
+    # torch.rot90: out[y, x] = in[x, W-1-y], i.e. in-pixel (x', y') lands at (y', W-1-x');
+    # in camera coordinates (X, Y, Z) -> (Y, -X, Z).
+    image = torch.rot90(scene.image, 1, dims=(-2, -1))
+    sun = torch.stack([scene.sun[:, 1], -scene.sun[:, 0], scene.sun[:, 2]], -1)
+    rot = detect_shadow_keypoints(image, scene.K, sun)
+    kp_ref = ref.keypoints[0][ref.mask[0]]
+    expected = torch.stack([kp_ref[:, 1], W - 1 - kp_ref[:, 0]], -1)
+    got = rot.keypoints[0][rot.mask[0]]
+    assert abs(len(got) - len(expected)) <= 2
+    dist, nearest = torch.cdist(expected, got).min(1)
+    assert float((dist < 1e-3).double().mean()) >= 0.95
+    close = dist < 1e-3
+    torch.testing.assert_close(
+        rot.shadow_size[0][rot.mask[0]][nearest[close]],
+        ref.shadow_size[0][ref.mask[0]][close],
+        atol=1e-3,
+        rtol=0,
+    )
+
+
+def _step_image(dtype: torch.dtype, size: int = 16) -> torch.Tensor:
+    """Lit texture with a dark band across x (light travels +x): one casting edge, one far end."""
+    g = torch.Generator().manual_seed(1)
+    x = torch.arange(size, dtype=dtype)
+    band = torch.sigmoid((x - 4.3) * 3) * torch.sigmoid((10.6 - x) * 3)  # antialiased shadow, x in ~[4, 11]
+    image = 0.8 - 0.7 * band.expand(size, size) + 0.02 * torch.rand(size, size, generator=g, dtype=dtype)
+    return image[None, None]
+
+
+def _side_camera(dtype: torch.dtype, size: int = 16) -> tuple[torch.Tensor, torch.Tensor]:
+    c = (size - 1) / 2
+    K = torch.tensor([[[50.0, 0, c], [0, 50.0, c], [0, 0, 1]]], dtype=dtype)
+    return K, torch.tensor([[-1.0, 0.0, 0.0]], dtype=dtype)  # D = +x, D_z = 0
+
+
+def test_gradcheck_scores_and_sizes_with_selection_fixed() -> None:
+    image = _step_image(torch.float64)
+    K, sun = _side_camera(torch.float64)
+    settings = {"max_shadow_length": 12.0, "lit_distance": 2.0}
+    det = detect_shadow_keypoints(image, K, sun, **settings)
+    assert det.mask.sum() >= 8
+    sites = det.keypoints.round().long()[:, :6]
+    assert bool(((sites[..., 0] - 4).abs() <= 1).all()), "the casting edge is the band's left side"
+
+    def fn(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = detect_shadow_keypoints(img, K, sun, sites=sites, **settings)
+        return out.scores, out.shadow_size
+
+    _, size = fn(image)
+    assert bool(((size - 6.3).abs() < 1.0).all()), size
+    assert torch.autograd.gradcheck(fn, (image.clone().requires_grad_(),), eps=1e-6, atol=1e-5)
+
+
+def test_module_parameters_learn_and_freeze() -> None:
+    image = _step_image(torch.float32, 24)
+    K, sun = _side_camera(torch.float32, 24)
+    det = ShadowKeypointDetector(max_keypoints=16)
+    names = {n for n, _ in det.named_parameters()}
+    assert names == {"sigma", "edge_threshold", "temperature", "lit_threshold", "lit_temperature"}
+    out = det(image, K, sun)
+    assert out.keypoints.shape == (1, 16, 2) and bool(out.mask.all())
+    (out.scores.sum() + out.shadow_size.sum()).backward()
+    for name in ("sigma", "edge_threshold", "temperature"):
+        g = getattr(det, name).grad
+        assert g is not None and bool(torch.isfinite(g)) and float(g.abs()) > 0, name
+    det.freeze()
+    assert not any(p.requires_grad for p in det.parameters())
+    assert all(p.requires_grad for p in det.freeze(False).parameters())
+    assert not any(p.requires_grad for p in ShadowKeypointDetector(trainable=False).parameters())
+
+
+def test_no_shadow_gives_zero_keypoints_and_batches_pad(dtype: torch.dtype, device: torch.device) -> None:
+    size = 24
+    K, sun = _side_camera(dtype, size)
+    flat = torch.full((1, 1, size, size), 0.7, dtype=dtype)
+    ramp = torch.linspace(0.9, 0.3, size, dtype=dtype).expand(1, 1, size, size)  # slow: no edge
+    # Dark to darker inside a shadow: a real drop, but its "lit" side is not lit.
+    darker = torch.where(torch.arange(size) < 12, 0.15, 0.02).to(dtype).expand(1, 1, size, size)
+    for img in (flat, ramp, darker):
+        out = detect_shadow_keypoints(img.to(device), K.to(device), sun.to(device))
+        assert out.keypoints.shape == (1, 0, 2) and out.shadow_size.shape == (1, 0)
+        assert out.scores.shape == (1, 0) and out.mask.shape == (1, 0)
+    step = _step_image(dtype, size)
+    batch = torch.cat([flat, step, darker]).to(device)
+    out = detect_shadow_keypoints(batch, K.repeat(3, 1, 1).to(device), sun.repeat(3, 1).to(device))
+    alone = detect_shadow_keypoints(step.to(device), K.to(device), sun.to(device))
+    assert out.mask.shape == (3, alone.mask.shape[1]) and out.keypoints.dtype == dtype
+    assert not bool(out.mask[0].any()) and not bool(out.mask[2].any()) and bool(out.mask[1].all())
+    assert float(out.keypoints[0].abs().sum()) == 0.0 and float(out.scores[2].abs().sum()) == 0.0
+    torch.testing.assert_close(out.keypoints[1], alone.keypoints[0])
+    torch.testing.assert_close(out.shadow_size[1], alone.shadow_size[0])
+    assert bool((out.scores[1][:-1] >= out.scores[1][1:]).all()), "best first"
+    assert out.keypoints.device.type == device.type
+
+
+def test_max_keypoints_caps_and_keeps_the_best() -> None:
+    scene = render_scene(90, 110, _boxes_for(90))
+    full = detect_shadow_keypoints(scene.image, scene.K, scene.sun)
+    few = detect_shadow_keypoints(scene.image, scene.K, scene.sun, max_keypoints=5)
+    assert few.keypoints.shape == (1, 5, 2)
+    assert float(few.scores.min()) >= float(full.scores[0, 5:].max()) - 1e-9
+
+
+def test_float32_matches_float64() -> None:
+    scene = render_scene(130, 60, _boxes_for(130))
+    a = detect_shadow_keypoints(scene.image, scene.K, scene.sun)
+    b = detect_shadow_keypoints(scene.image.float(), scene.K.float(), scene.sun.float())
+    assert b.keypoints.dtype == torch.float32
+    dist = torch.cdist(a.keypoints[0].float(), b.keypoints[0]).min(1).values
+    assert float((dist < 0.1).float().mean()) >= 0.95
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"image": torch.rand(1, 16, 16)}, "shape"),
+        ({"image": torch.rand(1, 3, 16, 16)}, "shape"),
+        ({"image": torch.full((1, 1, 16, 16), math.nan)}, "NaN"),
+        ({"image": torch.full((1, 1, 16, 16), 255.0)}, r"\[0, 1\]"),
+        ({"image": torch.zeros(1, 1, 16, 16, dtype=torch.uint8)}, "float"),
+        ({"image": torch.rand(1, 1, 2, 16)}, "4x4"),
+        ({"sun": torch.zeros(1, 3)}, "non-zero"),
+        ({"sun": torch.tensor([[math.inf, 0.0, 0.0]])}, "NaN"),
+        ({"sun": torch.ones(1, 4)}, "shape"),
+        ({"K": torch.zeros(1, 3, 3)}, "singular"),
+        ({"K": torch.eye(3)}, "shape"),
+        ({"K": torch.eye(3).repeat(2, 1, 1)}, "batch"),
+    ],
+)
+def test_bad_inputs_raise(change: dict, match: str) -> None:
+    args = {
+        "image": torch.rand(1, 1, 16, 16),
+        "K": torch.eye(3)[None],
+        "sun": torch.tensor([[0.0, 0.0, -1.0]]),
+    }
+    args.update(change)
+    with pytest.raises((ValueError, TypeError), match=match):
+        detect_shadow_keypoints(args["image"], args["K"], args["sun"])
