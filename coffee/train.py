@@ -42,6 +42,11 @@ def resolve_resume(cfg: DictConfig) -> str | None:
 
 
 def _build_model(cfg: DictConfig) -> CoffeeModule:
+    if cfg.get("ckpt_weights_only", False) and not cfg.get("ckpt"):
+        raise ValueError(
+            "ckpt_weights_only=true (e.g. +experiment=finetune_pose) fine-tunes a trained network: "
+            "give it with ckpt=PATH/TO/checkpoint.ckpt"
+        )
     if cfg.get("ckpt") and cfg.get("ckpt_weights_only", False):
         path = Path(str(cfg.ckpt)).expanduser()
         if not path.is_file():

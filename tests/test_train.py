@@ -16,11 +16,11 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def tiny_pairs_root_for_cli(tmp_path_factory) -> Path:
     """The smoke experiment's dataset (4 train / 2 val pairs at 128 px), generated once."""
-    from coffee.data import generate_split
+    from coffee.data import make_tiny_split
 
     root = tmp_path_factory.mktemp("cli_pairs")
-    generate_split(root, "train", num_pairs=4, image_size=128, seed=0)
-    generate_split(root, "val", num_pairs=2, image_size=128, seed=1)
+    make_tiny_split(root, "train", num_pairs=4, image_size=128, seed=0)
+    make_tiny_split(root, "val", num_pairs=2, image_size=128, seed=1)
     return root
 
 

@@ -345,11 +345,14 @@ class CoffeeModule(L.LightningModule):
         """
         num_gt = (pair.ground_truth.matches0 >= 0).sum(-1)
         weight = (num_gt >= self.hparams.min_gt_matches).to(pair.descriptors0.dtype)
-        per_sample = self.matching_loss(pair.matches, pair.ground_truth).per_sample
+        matching = self.matching_loss(pair.matches, pair.ground_truth)
+        per_sample = matching.per_sample
         # Zero weight rather than skipping keeps a NaN of a skipped pair out of the sum as well.
         per_sample = torch.where(weight > 0, per_sample, torch.zeros_like(per_sample))
         loss = (per_sample * weight).sum() / weight.sum().clamp(min=1)
         parts = {"matching": loss.detach(), "pairs_used": weight.mean(), "gt_matches": num_gt.float().mean()}
+        for name, term in getattr(matching, "terms", {}).items():
+            parts[f"matching_{name}"] = (term.detach() * weight).sum() / weight.sum().clamp(min=1)
         if self._pose_loss is not None:
             pose = self._pose_loss(
                 pair.matches.log_assignment,

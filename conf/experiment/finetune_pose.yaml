@@ -4,7 +4,7 @@
 # restarts with a fresh optimiser and the pose-aware loss through kornia's differentiable five-point
 # solver added to the matching loss. Only the training knobs of `model` below apply (loss, weights,
 # optimiser, augmentation...): the architecture keys are the checkpoint's.
-ckpt: ???                      # required
+ckpt: null                     # required: ckpt=PATH on the command line (an error otherwise)
 ckpt_weights_only: true
 
 model:

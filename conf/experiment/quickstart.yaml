@@ -16,13 +16,23 @@ data:
     train: 64
     val: 16
   generate_if_missing: true
+  generate_options:            # coarser meshes and fewer samples than the default: seconds per pair
+    subdivisions: 5
+    spp: 4
+    pairs_per_shape: 2
+    progress: true
 
 model:
   detector:
     max_keypoints: 256
-  descriptor: {}
+  descriptor:                  # the paper's 17-layer layout at half width, 128-d out
+    descriptor_dim: 128
+    stem_width: 8
+    block_widths: [16, 32, 64, 128]
+    decoder_widths: [64, 64, 64]
   matcher:
-    descriptor_dim: 256
+    descriptor_dim: 128
+    input_dim: 128
     n_layers: 3
     num_heads: 4
   optimizer: adamw

@@ -1,5 +1,6 @@
 # @package _global_
-# A seconds-long run for tests: a handful of 128 px pairs, a one-layer 64-d matcher, one epoch.
+# A seconds-long run for tests: a handful of 128 px pairs, a narrow descriptor, a one-layer 64-d matcher,
+# one epoch.
 # Point data.root at a scratch directory.
 defaults:
   - override /trainer: cpu
@@ -14,13 +15,23 @@ data:
     train: 4
     val: 2
   generate_if_missing: true
+  generate_options:
+    subdivisions: 4
+    spp: 2
+    pairs_per_shape: 2
+    progress: false
 
 model:
   detector:
     max_keypoints: 128
-  descriptor: {}
+  descriptor:
+    descriptor_dim: 64
+    stem_width: 8
+    block_widths: [8, 16, 32, 64]
+    decoder_widths: [32, 32, 32]
   matcher:
-    descriptor_dim: 256
+    descriptor_dim: 64
+    input_dim: 64
     n_layers: 1
     num_heads: 4
   optimizer: adamw

@@ -32,9 +32,9 @@ def test_every_experiment_is_listed():
 def test_experiment_composes_and_instantiates(name, tmp_path):
     import lightning as L
 
-    extra = [f"ckpt={tmp_path / 'given.ckpt'}"] if name == "finetune_pose" else []
-    # Instantiating the paper's full model is cheap; a GPU trainer is not available here.
-    cfg = _compose(tmp_path, [f"+experiment={name}", "trainer.accelerator=cpu", *extra])
+    # Instantiating the paper's full model is cheap; a GPU trainer is not available here. (finetune_pose
+    # builds its model from a checkpoint in train.build; here the config's own model is instantiated.)
+    cfg = _compose(tmp_path, [f"+experiment={name}", "trainer.accelerator=cpu"])
     OmegaConf.resolve(cfg)
     assert cfg.model._target_ == "coffee.lit.CoffeeModule"
     datamodule = instantiate(cfg.data)
@@ -68,9 +68,15 @@ def test_ddp_trainer_group(tmp_path):
 
 
 def test_finetune_pose_needs_a_checkpoint(tmp_path):
+    from coffee.train import build
+
     cfg = _compose(tmp_path, ["+experiment=finetune_pose"])
-    assert OmegaConf.is_missing(cfg, "ckpt")
-    assert cfg.ckpt_weights_only and cfg.model.pose_loss_weight > 0
+    assert cfg.ckpt_weights_only and cfg.model.pose_loss_weight > 0 and cfg.model.train_detector
+    with pytest.raises(ValueError, match="ckpt=PATH"):
+        build(cfg)
+    cfg = _compose(tmp_path, ["+experiment=finetune_pose", f"ckpt={tmp_path / 'absent.ckpt'}"])
+    with pytest.raises(FileNotFoundError, match=r"absent\.ckpt"):
+        build(cfg)
 
 
 def test_typo_gives_hydra_error(tmp_path):

@@ -9,9 +9,11 @@ import torch
 
 from coffee.lit import CoffeeModule, augment_keypoints, candidate_matches
 
+DESCRIPTOR = {"descriptor_dim": 64, "block_widths": [8, 16, 32, 64], "decoder_widths": [32, 32, 32]}
 SMALL = {
     "detector": {"max_keypoints": 128},
-    "matcher": {"descriptor_dim": 64, "n_layers": 2, "num_heads": 4},
+    "descriptor": DESCRIPTOR,
+    "matcher": {"descriptor_dim": 64, "input_dim": 64, "n_layers": 2, "num_heads": 4},
     "min_gt_matches": 1,
 }
 
@@ -97,9 +99,10 @@ def test_pairs_without_enough_ground_truth_get_zero_weight(tiny_pairs_root):
     model.train()
     batch = _batch(tiny_pairs_root, "train", [0, 1])
     loss = model.training_step(batch, 0)
-    assert float(loss) == 0.0 and loss.requires_grad  # still part of the graph (DDP needs every process)
+    assert float(loss.detach()) == 0.0 and loss.requires_grad  # still part of the graph (DDP needs every process)
 
 
+@pytest.mark.slow
 def test_checkpoint_round_trip(tiny_pairs_root, tmp_path):
     """load_from_checkpoint rebuilds the same network from the saved plain hyper-parameters."""
     import lightning as L
@@ -130,7 +133,8 @@ def test_overfit_precision_climbs_far_above_chance(tiny_pairs_root):
     torch.manual_seed(0)
     model = CoffeeModule(
         detector={"max_keypoints": 128},
-        matcher={"descriptor_dim": 64, "n_layers": 2, "num_heads": 4},
+        descriptor=DESCRIPTOR,
+        matcher={"descriptor_dim": 64, "input_dim": 64, "n_layers": 2, "num_heads": 4},
         optimizer="adamw",
         lr=3e-3,
         lr_gamma=1.0,
