@@ -74,17 +74,25 @@ def _probe(variant: str) -> bool:
     return out.returncode == 0 and out.stdout.strip().endswith("ok")
 
 
-@functools.cache
 def select_variant(preferred: str | None = None) -> str:
     """Choose and set the mitsuba variant: ``preferred``, else ``$COFFEE_MITSUBA_VARIANT``, else the first
-    of cuda_ad_rgb, llvm_ad_rgb, scalar_rgb that renders (each probed in a subprocess).
+    of cuda_ad_rgb, llvm_ad_rgb, scalar_rgb that renders (each probed once per process, in a subprocess).
 
     An explicit choice (argument or environment variable) is used without probing and fails loudly if
     mitsuba does not ship it. Returns the variant's name.
     """
     import mitsuba as mi
 
-    choice = preferred or os.environ.get(VARIANT_ENV) or None
+    variant = _select(preferred or os.environ.get(VARIANT_ENV) or None)
+    if mi.variant() != variant:
+        mi.set_variant(variant)
+    return variant
+
+
+@functools.cache
+def _select(choice: str | None) -> str:
+    import mitsuba as mi
+
     if choice:
         if choice not in mi.variants():
             raise ValueError(f"mitsuba variant {choice!r} is not available; choose one of {mi.variants()}")
