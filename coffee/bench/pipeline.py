@@ -1,0 +1,355 @@
+"""``python -m coffee.bench pipeline``: COFFEE's stages and whole pipeline next to SIFT, ORB and AKAZE.
+
+On the same frames in the same run: frames per second of COFFEE's detector, descriptor, matcher and pose
+stage and of the whole tracking step (describe one new frame, match it with the previous one, solve the
+pose), beside the OpenCV pipelines (detect, describe, brute-force ratio-test match, RANSAC), with peak
+memory, on the CPU and on the GPU when there is one. It prints ratios to SIFT, since absolute times on a
+shared machine are noisy.
+
+Without ``--checkpoint`` COFFEE runs with random weights. The detector and descriptor do not depend on
+weights; the matcher's adaptive depth and width do (random weights rarely stop early, so its time is an
+upper bound; ``--no-adaptive`` turns both off). Every pose stage solves on the same number of best matches
+(``--pose-k``) so that RANSAC sees the same work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["PeakMemory", "StageTimes", "bench_coffee", "bench_opencv", "load_frames", "main"]
+
+
+class PeakMemory:
+    """Peak memory above the level at entry: CUDA allocator peak on a GPU, sampled resident set on CPU.
+
+    The CPU figure samples ``/proc/self/statm`` every millisecond in a thread (the process's resident set,
+    so it includes every library's allocations and is coarse: +-1 MiB).
+    """
+
+    def __init__(self, device: torch.device) -> None:
+        self.device, self.peak_mib = device, 0.0
+        self._stop = threading.Event()
+
+    @staticmethod
+    def _rss() -> int:
+        try:
+            with open("/proc/self/statm") as f:
+                return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+        except (OSError, ValueError):
+            return 0
+
+    def _watch(self) -> None:
+        while not self._stop.is_set():
+            self._max = max(self._max, self._rss())
+            time.sleep(0.001)
+
+    def __enter__(self) -> PeakMemory:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+            torch.cuda.reset_peak_memory_stats(self.device)
+            self._base = torch.cuda.memory_allocated(self.device)
+        else:
+            self._base = self._max = self._rss()
+            self._thread = threading.Thread(target=self._watch, daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+            self.peak_mib = (torch.cuda.max_memory_allocated(self.device) - self._base) / 2**20
+        else:
+            self._stop.set()
+            self._thread.join()
+            self.peak_mib = max(self._max - self._base, 0) / 2**20
+
+
+@dataclass
+class StageTimes:
+    """Per-frame wall times (seconds) of each stage, and the peak memory of the whole run."""
+
+    name: str
+    stages: dict[str, list[float]] = field(default_factory=dict)
+    peak_mib: float = float("nan")
+    note: str = ""
+    keypoints: list[int] = field(default_factory=list)
+    matches: list[int] = field(default_factory=list)
+
+    def add(self, stage: str, seconds: float) -> None:
+        self.stages.setdefault(stage, []).append(seconds)
+
+    def ms(self, stage: str) -> float:
+        v = self.stages.get(stage, [])
+        return 1e3 * float(np.median(v)) if v else float("nan")
+
+    @property
+    def frame_ms(self) -> float:
+        """One tracking step: every stage once (median of each)."""
+        return float(sum(self.ms(s) for s in self.stages))
+
+
+def _timer(device: torch.device) -> Callable[[], float]:
+    if device.type == "cuda":
+
+        def now() -> float:
+            torch.cuda.synchronize(device)
+            return time.perf_counter()
+
+        return now
+    return time.perf_counter
+
+
+def load_frames(data: str | None, split: str, num_pairs: int, size: int, seed: int = 0) -> list[dict]:
+    """Pairs from ``data/split`` (an existing generated split), or a tiny split rendered now."""
+    from coffee.data import AsteroidPairs, make_tiny_split
+
+    if data is not None:
+        ds = AsteroidPairs(data, split)
+    else:
+        root = Path(tempfile.mkdtemp(prefix="coffee-bench-"))
+        make_tiny_split(root, split, num_pairs=num_pairs, image_size=size, seed=seed, progress=False)
+        ds = AsteroidPairs(root, split)
+    return [ds[i] for i in range(min(num_pairs, len(ds)))]
+
+
+def _top(matches: np.ndarray, scores: np.ndarray, k: int) -> np.ndarray:
+    return matches[np.argsort(-scores, kind="stable")[:k]]
+
+
+def bench_coffee(
+    frames: list[dict],
+    device: torch.device,
+    checkpoint: str | None = None,
+    max_keypoints: int = 2048,
+    pose_k: int = 500,
+    adaptive: bool = True,
+    repeats: int = 1,
+) -> StageTimes:
+    """Time COFFEE's stages on every pair (frame 1 described, matched with frame 0, pose solved)."""
+    from coffee.eval.coffee_method import mutual_matches
+    from coffee.geometry import estimate_relative_pose
+
+    if checkpoint:
+        from coffee.pipeline import Coffee
+
+        model = Coffee.from_pretrained(checkpoint, map_location=device)
+        note = f"weights: {checkpoint}"
+    else:
+        from coffee.feature.descriptor import SparseResNetDescriptor
+        from coffee.feature.shadow import ShadowKeypointDetector
+        from coffee.matching.glue import CoffeeGlue
+        from coffee.pipeline import Coffee
+
+        model = Coffee(
+            ShadowKeypointDetector(max_keypoints=max_keypoints), SparseResNetDescriptor(), CoffeeGlue()
+        )
+        note = "random weights (timing of detector/descriptor does not depend on them; matcher: upper bound)"
+    if hasattr(model.detector, "max_keypoints"):
+        model.detector.max_keypoints = max_keypoints
+    if not adaptive:
+        model.matcher.depth_confidence, model.matcher.width_confidence = -1.0, -1.0
+    model = model.to(device).eval()
+    now = _timer(device)
+    rec = StageTimes(f"COFFEE ({device.type})", note=note)
+
+    def prep(x, shape):
+        return torch.as_tensor(x).float().reshape(shape).to(device)
+
+    def one(sample: dict, record: bool) -> None:
+        img0, img1 = prep(sample["image0"], (1, 1, *sample["image0"].shape[-2:])), None
+        img1 = prep(sample["image1"], (1, 1, *sample["image1"].shape[-2:]))
+        K0, K1 = prep(sample["K0"], (1, 3, 3)), prep(sample["K1"], (1, 3, 3))
+        s0, s1 = prep(sample["sun0"], (1, 3)), prep(sample["sun1"], (1, 3))
+        hw = tuple(img1.shape[-2:])
+        with torch.inference_mode():
+            det0 = model.detector(img0, K0, s0)
+            desc0 = model.descriptor(det0.keypoints, det0.shadow_size, det0.mask, hw)
+            t0 = now()
+            det1 = model.detector(img1, K1, s1)
+            t1 = now()
+            desc1 = model.descriptor(det1.keypoints, det1.shadow_size, det1.mask, hw)
+            t2 = now()
+            wh = torch.tensor([[hw[1], hw[0]]], dtype=desc1.dtype, device=device)
+            out = model.matcher(det0.keypoints, det1.keypoints, desc0, desc1, wh, wh, det0.mask, det1.mask)
+            pairs, scores = mutual_matches(out.log_assignment[0])
+            t3 = now()
+        top = _top(pairs, scores, pose_k)
+        k0 = det0.keypoints[0].double().cpu().numpy()
+        k1 = det1.keypoints[0].double().cpu().numpy()
+        estimate_relative_pose(k0[top[:, 0]], k1[top[:, 1]], sample["K0"].numpy(), sample["K1"].numpy())
+        t4 = time.perf_counter()
+        if record:
+            for stage, dt in (
+                ("detector", t1 - t0),
+                ("descriptor", t2 - t1),
+                ("matcher", t3 - t2),
+                ("pose", t4 - t3),
+            ):
+                rec.add(stage, dt)
+
+    one(frames[0], record=False)  # warm-up
+    with PeakMemory(device) as mem:
+        for _ in range(repeats):
+            for sample in frames:
+                one(sample, record=True)
+    rec.peak_mib = mem.peak_mib
+    return rec
+
+
+def bench_opencv(
+    kind: str,
+    frames: list[dict],
+    max_keypoints: int = 2048,
+    ratio: float = 0.8,
+    pose_k: int = 500,
+    repeats: int = 1,
+) -> StageTimes:
+    """Time an OpenCV pipeline: detect, describe, 2-NN ratio-test match, RANSAC five-point."""
+    from coffee.eval.baselines import OpenCVMethod, match_descriptors
+    from coffee.geometry import estimate_relative_pose
+
+    method = OpenCVMethod(kind, max_keypoints, ratio)
+    det = method._det
+    rec = StageTimes(method.name, note="OpenCV, CPU")
+
+    def u8(x) -> np.ndarray:
+        return np.clip(np.rint(np.asarray(x, np.float32).squeeze() * 255), 0, 255).astype(np.uint8)
+
+    def one(sample: dict, record: bool) -> None:
+        f0 = method.detect_and_describe(np.asarray(sample["image0"]).squeeze())
+        img1 = u8(sample["image1"])
+        t0 = time.perf_counter()
+        kps = det.detect(img1, None)
+        if kind == "akaze" and len(kps) > max_keypoints:
+            kps = sorted(kps, key=lambda k: -k.response)[:max_keypoints]
+        t1 = time.perf_counter()
+        kps, desc = det.compute(img1, kps)
+        t2 = time.perf_counter()
+        if desc is None:
+            desc = np.zeros((0, f0.descriptors.shape[1]), f0.descriptors.dtype)
+        matches, scores = match_descriptors(f0.descriptors, desc, ratio, method.binary)
+        t3 = time.perf_counter()
+        k1 = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
+        top = _top(matches, scores, pose_k)
+        estimate_relative_pose(
+            f0.keypoints[top[:, 0]], k1[top[:, 1]], sample["K0"].numpy(), sample["K1"].numpy()
+        )
+        t4 = time.perf_counter()
+        if record:
+            for stage, dt in (
+                ("detector", t1 - t0),
+                ("descriptor", t2 - t1),
+                ("matcher", t3 - t2),
+                ("pose", t4 - t3),
+            ):
+                rec.add(stage, dt)
+
+    one(frames[0], record=False)
+    with PeakMemory(torch.device("cpu")) as mem:
+        for _ in range(repeats):
+            for sample in frames:
+                one(sample, record=True)
+    rec.peak_mib = mem.peak_mib
+    return rec
+
+
+def _fps(ms: float) -> float:
+    return 1e3 / ms if ms > 0 else float("nan")
+
+
+def report(records: list[StageTimes], reference: str = "SIFT") -> str:
+    """The stage table and the pipeline table with ratios to ``reference``."""
+    stages = ("detector", "descriptor", "matcher", "pose")
+    ref = next((r for r in records if r.name == reference), None)
+    lines = ["per-frame stage times [ms] (median) and fps"]
+    lines.append(f"{'method':<16}" + "".join(f"{s:>18}" for s in stages))
+    for r in records:
+        cells = "".join(f"{r.ms(s):>9.1f} ({_fps(r.ms(s)):>6.1f})" for s in stages)
+        lines.append(f"{r.name:<16}{cells}")
+    lines.append("")
+    lines.append(f"{'pipeline':<16}{'ms/frame':>10}{'fps':>9}{'peak MiB':>10}{'fps vs ' + reference:>14}")
+    for r in records:
+        ratio = (ref.frame_ms / r.frame_ms) if ref is not None and r.frame_ms > 0 else float("nan")
+        lines.append(
+            f"{r.name:<16}{r.frame_ms:>10.1f}{_fps(r.frame_ms):>9.1f}{r.peak_mib:>10.1f}{ratio:>13.2f}x"
+        )
+    for r in records:
+        if r.note:
+            lines.append(f"  {r.name}: {r.note}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m coffee.bench pipeline", description=__doc__.splitlines()[0])
+    p.add_argument("--size", type=int, default=512, help="image side when frames are rendered here")
+    p.add_argument("--pairs", type=int, default=4, help="pairs (frames) to time")
+    p.add_argument("--data", default=None, help="root of a generated split to read instead of rendering")
+    p.add_argument("--split", default="test")
+    p.add_argument("--checkpoint", default=None, help="CoffeeModule checkpoint (default: random weights)")
+    p.add_argument("--max-keypoints", type=int, default=2048)
+    p.add_argument("--pose-k", type=int, default=500, help="best matches given to every pose solver")
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="COFFEE devices")
+    p.add_argument("--no-adaptive", action="store_true", help="matcher without adaptive depth/width")
+    p.add_argument("--methods", default="sift,orb,akaze", help="OpenCV pipelines beside COFFEE")
+    args = p.parse_args(argv)
+
+    frames = load_frames(args.data, args.split, args.pairs, args.size)
+    devices = [torch.device("cpu")] if args.device == "cpu" else []
+    if args.device in ("auto", "cuda") and torch.cuda.is_available():
+        devices.append(torch.device("cuda"))
+    if args.device == "auto":
+        devices.insert(0, torch.device("cpu"))
+    if not devices:
+        raise SystemExit("--device cuda but no GPU is visible")
+    h, w = frames[0]["image0"].shape[-2:]
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    print(
+        f"machine: {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} cores, "
+        f"{torch.get_num_threads()} torch threads, {gpu}; {len(frames)} pairs of {w}x{h}, "
+        f"{args.repeats} repeats, {args.max_keypoints} keypoints max, pose on the {args.pose_k} best matches"
+    )
+    records = []
+    for name in [m for m in args.methods.split(",") if m]:
+        records.append(
+            bench_opencv(name, frames, args.max_keypoints, pose_k=args.pose_k, repeats=args.repeats)
+        )
+    for dev in devices:
+        records.insert(
+            len(records) if dev.type == "cuda" else 0,
+            bench_coffee(
+                frames,
+                dev,
+                args.checkpoint,
+                args.max_keypoints,
+                args.pose_k,
+                not args.no_adaptive,
+                args.repeats,
+            ),
+        )
+    print(report(records))
+    cpu = (
+        next(r for r in records if r.name == "COFFEE (cpu)")
+        if any(r.name == "COFFEE (cpu)" for r in records)
+        else None
+    )
+    sift = next((r for r in records if r.name == "SIFT"), None)
+    if cpu is not None and sift is not None:
+        verdict = "yes" if cpu.frame_ms <= sift.frame_ms else "no"
+        ratio = sift.frame_ms / cpu.frame_ms
+        print(f"target (CPU, 512 px; here {w} px): COFFEE at least as fast as SIFT: {verdict} ({ratio:.2f}x)")
+    gpu_rec = next((r for r in records if r.name == "COFFEE (cuda)"), None)
+    if gpu_rec is not None:
+        fps = _fps(gpu_rec.frame_ms)
+        print(f"target (GPU): faster than the paper's 70 fps: {'yes' if fps > 70 else 'no'} ({fps:.1f} fps)")
