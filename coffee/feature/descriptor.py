@@ -1,4 +1,4 @@
-"""The COFFEE descriptor: a sparse submanifold ResNet over the shadow keypoints (paper, "Feature Description").
+"""The COFFEE descriptor: a sparse submanifold ResNet over the shadow keypoints (paper, Feature Description).
 
 Keypoints are quantised to pixel sites; the shadow size of each site is its one input channel. An encoder of
 ResNet bottleneck blocks pools the sparse curve structure to stride 16, a decoder of transposed sparse convs
@@ -8,6 +8,7 @@ site. Only the active sites are ever touched (about one pixel in 500), never the
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import torch
@@ -131,7 +132,9 @@ def keypoints_to_sparse(
     keys, inverse = torch.unique((b_idx * height + y) * width + x, return_inverse=True)
     feats = features[b_idx, n_idx]
     count = torch.bincount(inverse, minlength=keys.numel()).to(feats.dtype)[:, None]
-    site_feats = feats.new_zeros(keys.numel(), feats.shape[1]).index_add_(0, inverse, feats) / count.clamp(min=1)
+    site_feats = feats.new_zeros(keys.numel(), feats.shape[1]).index_add_(0, inverse, feats) / count.clamp(
+        min=1
+    )
     coords = torch.stack([keys // (height * width), (keys // width) % height, keys % width], dim=1)
     sites = SparseTensor(coords, site_feats, (height, width), batch_size=bsz, check=False)
     return sites, b_idx * n + n_idx, inverse
@@ -200,7 +203,9 @@ class SparseResNetDescriptor(nn.Module):
     ) -> None:
         super().__init__()
         if len(block_widths) != len(block_strides):
-            raise ValueError(f"block_widths {block_widths} and block_strides {block_strides} differ in length")
+            raise ValueError(
+                f"block_widths {block_widths} and block_strides {block_strides} differ in length"
+            )
         if any(s not in (1, 2) for s in block_strides):
             raise ValueError(f"block_strides must be 1 or 2, got {block_strides}")
         stages = int(stem_pool) + sum(s == 2 for s in block_strides)
@@ -223,7 +228,7 @@ class SparseResNetDescriptor(nn.Module):
             width = w
         self.blocks = nn.ModuleList(blocks)
         widths = [width, *decoder_widths, descriptor_dim]
-        self.decoder = nn.ModuleList(SparseConvTranspose2d(a, b, 3, 2) for a, b in zip(widths[:-1], widths[1:]))
+        self.decoder = nn.ModuleList(SparseConvTranspose2d(a, b, 3, 2) for a, b in itertools.pairwise(widths))
         self.decoder_norms = nn.ModuleList(_norm(norm, w) for w in decoder_widths)
         if stages == 0:
             # No down-sampling: the "decoder" is one submanifold conv to the descriptor width.
@@ -234,7 +239,11 @@ class SparseResNetDescriptor(nn.Module):
     @classmethod
     def authors_layout(cls, **kwargs) -> SparseResNetDescriptor:
         """The authors' code: stem + pool, three strided blocks 32-64-128, four transposed convs to 256."""
-        defaults = {"block_widths": (32, 64, 128), "block_strides": (2, 2, 2), "decoder_widths": (128, 128, 128)}
+        defaults = {
+            "block_widths": (32, 64, 128),
+            "block_strides": (2, 2, 2),
+            "decoder_widths": (128, 128, 128),
+        }
         return cls(**{**defaults, **kwargs})
 
     @property
@@ -296,7 +305,11 @@ class SparseResNetDescriptor(nn.Module):
         check_shape(mask, [str(bsz), str(n)], "mask")
         if mask.dtype != torch.bool:
             raise TypeError(f"mask must be bool, got {mask.dtype}")
-        size = torch.as_tensor(image_size).flatten().tolist() if isinstance(image_size, torch.Tensor) else image_size
+        size = (
+            torch.as_tensor(image_size).flatten().tolist()
+            if isinstance(image_size, torch.Tensor)
+            else image_size
+        )
         if len(size) != 2 or min(int(s) for s in size) <= 0:
             raise ValueError(f"image_size must be (H, W), two positive ints, got {image_size}")
         height, width = int(size[0]), int(size[1])
