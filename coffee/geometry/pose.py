@@ -130,7 +130,10 @@ def _opencv(x0, x1, K, thr, confidence, max_iterations, method_flag):
     best = (None, mask, None, None, -1)
     for k in range(E.shape[0] // 3):
         Ek = E[3 * k : 3 * k + 3]
-        count, R, t, pose_mask = cv2.recoverPose(Ek, x0, x1, K, mask=mask.astype(np.uint8).copy())
+        # No distance cut: the default (50 baselines) drops a far target seen over a short baseline.
+        count, R, t, pose_mask, _ = cv2.recoverPose(
+            Ek, x0, x1, K, distanceThresh=1e9, mask=mask.astype(np.uint8).copy()
+        )
         if count > best[4]:
             best = (Ek, pose_mask.ravel() > 0, R, t.ravel(), count)
     return best[:4]
@@ -143,8 +146,8 @@ def _kornia(x0, x1, thr, confidence, max_iterations, weights, seed):
     p0 = torch.from_numpy(x0)
     p1 = torch.from_numpy(x1)
     ransac = RANSAC(
-        model_type="essential", inl_th=thr, max_iter=max_iterations, confidence=confidence, seed=seed
-    )
+        model_type="essential", inl_th=thr, confidence=confidence, seed=seed, max_samples=max_iterations
+    )  # max_iter would count batches of 2048 samples: budget the samples themselves, like OpenCV
     w = None if weights is None else torch.from_numpy(weights)
     E, inl = ransac(p0, p1, w)
     if not bool(torch.isfinite(E).all()) or float(E.abs().sum()) == 0.0 or int(inl.sum()) < _MIN_MATCHES:
