@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coffee.checks import check_finite, check_same_batch, check_shape
+from coffee.checks import check_same_batch, check_shape
 from coffee.geometry.camera import check_intrinsics
 from coffee.geometry.light import check_sun, light_direction_at
 
@@ -68,10 +68,12 @@ def _check_image(image: torch.Tensor) -> None:
     check_shape(image, ["B", "1", "H", "W"], "image")
     if not image.is_floating_point():
         raise ValueError(f"image must be a float tensor in [0, 1], got dtype {image.dtype}")
-    check_finite(image, "image")
     if image.shape[-2] < 4 or image.shape[-1] < 4:
         raise ValueError(f"image must be at least 4x4 pixels, got {tuple(image.shape[-2:])}")
-    lo, hi = float(image.detach().min()), float(image.detach().max())
+    # One pass: NaN and inf show in the extremes.
+    lo, hi = (float(v) for v in torch.aminmax(image.detach()))
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError("image contains NaN or infinite values")
     if lo < -1e-6 or hi > 1 + 1e-6:
         raise ValueError(f"image values must lie in [0, 1], got range [{lo:.4g}, {hi:.4g}]")
 
@@ -83,15 +85,27 @@ def _as_tensor(x: Scalar, like: torch.Tensor) -> torch.Tensor:
 
 
 def _gaussian_blur(image: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
-    """Separable Gaussian blur of (B,1,H,W), differentiable w.r.t. ``sigma`` (a 0-dim tensor)."""
+    """Separable Gaussian blur of (B,1,H,W), differentiable w.r.t. ``sigma`` (a 0-dim tensor).
+
+    Written as a weighted sum of shifted slices: for one channel that is several times faster on CPU than
+    ``conv2d`` (which gains nothing from its channel-blocked kernels here).
+    """
     sigma = sigma.clamp(min=0.25)
     radius = max(1, math.ceil(3.0 * float(sigma.detach())))
     x = torch.arange(-radius, radius + 1, device=image.device, dtype=image.dtype)
     w = torch.exp(-0.5 * (x / sigma) ** 2)
     w = w / w.sum()
+    W, H = image.shape[-1], image.shape[-2]
     # Replicate padding: a lit border must not look like an edge.
-    out = F.conv2d(F.pad(image, (radius, radius, 0, 0), mode="replicate"), w.view(1, 1, 1, -1))
-    return F.conv2d(F.pad(out, (0, 0, radius, radius), mode="replicate"), w.view(1, 1, -1, 1))
+    p = F.pad(image, (radius, radius, 0, 0), mode="replicate")
+    out = p[..., :W] * w[0]
+    for i in range(1, 2 * radius + 1):
+        out = out.addcmul_(p[..., i : i + W], w[i])
+    p = F.pad(out, (0, 0, radius, radius), mode="replicate")
+    out = p[..., :H, :] * w[0]
+    for i in range(1, 2 * radius + 1):
+        out = out.addcmul_(p[..., i : i + H, :], w[i])
+    return out
 
 
 def _gradient(image: torch.Tensor) -> torch.Tensor:
@@ -143,22 +157,28 @@ def _select_sites(
     """Discrete choice of keypoint pixels: (B,N) linear pixel indices and (B,N) validity, strongest first."""
     B, _, H, W = grad.shape
     device, dtype = grad.device, grad.dtype
-    grad_flat = grad.permute(0, 2, 3, 1).reshape(B * H * W, 2)
-    smooth_flat = smooth.reshape(B * H * W, 1)
-    # |g . d| <= |g|: the gradient magnitude is a cheap superset filter before any direction is formed.
-    cand = ((grad[:, 0] ** 2 + grad[:, 1] ** 2) > thr * thr).nonzero()
+    # Response r = -(grad . d) on the whole image: d from the vanishing point, a few fused passes.
+    xs = torch.arange(W, device=device, dtype=dtype).view(1, 1, W)
+    ys = torch.arange(H, device=device, dtype=dtype).view(1, H, 1)
+    v = v_h.to(dtype).view(B, 3, 1, 1)
+    dx = v[:, 0] - v[:, 2] * xs
+    dy = v[:, 1] - v[:, 2] * ys
+    norm = torch.sqrt(dx * dx + dy * dy)
+    response = -(grad[:, 0] * dx + grad[:, 1] * dy) / norm.clamp(min=torch.finfo(dtype).tiny)
+    cand = (response > thr).nonzero()  # NaN-free: r = 0 where d vanishes (the vanishing point pixel)
     b, y, x = cand.unbind(1)
     lin = b * (H * W) + y * W + x
     p = torch.stack([x, y], -1).to(dtype)
     d = light_direction_at(v_h[b], p.unsqueeze(1)).squeeze(1)
-    r = -(grad_flat[lin] * d).sum(-1)
-    keep = r > thr
-    b, lin, p, d, r = b[keep], lin[keep], p[keep], d[keep], r[keep]
+    r = response.reshape(-1)[lin]
     # Non-max suppression along the ray (ties go to the first pixel met by the light).
-    r_plus = -(_sample(grad_flat, b, p + d, H, W) * d).sum(-1)
-    r_minus = -(_sample(grad_flat, b, p - d, H, W) * d).sum(-1)
-    lit = _sample(smooth_flat, b, p - lit_distance * d, H, W).squeeze(-1)
-    keep = (r >= r_plus) & (r > r_minus) & (lit > lit_thr)
+    response_flat = response.reshape(B * H * W, 1)
+    r_plus = _sample(response_flat, b, p + d, H, W).squeeze(-1)
+    r_minus = _sample(response_flat, b, p - d, H, W).squeeze(-1)
+    keep = (r >= r_plus) & (r > r_minus)
+    b, lin, p, d, r = b[keep], lin[keep], p[keep], d[keep], r[keep]
+    lit = _sample(smooth.reshape(B * H * W, 1), b, p - lit_distance * d, H, W).squeeze(-1)
+    keep = lit > lit_thr
     b, lin, r = b[keep], lin[keep], r[keep]
     # Strongest first within each image, then top-k per image, all vectorised.
     order = torch.argsort(r, descending=True, stable=True)
@@ -176,6 +196,52 @@ def _select_sites(
     mask[b, rank] = True
 
     return site, mask
+
+
+@torch.no_grad()
+def _march(
+    smooth_flat: torch.Tensor,
+    b: torch.Tensor,
+    start: torch.Tensor,
+    d: torch.Tensor,
+    level: torch.Tensor,
+    steps: int,
+    step: float,
+    H: int,
+    W: int,
+    chunk: int = 16,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """First march index ``i >= 1`` where brightness rises back through ``level`` (sample i-1 below it).
+
+    Marches ``chunk`` samples at a time and drops rows once they have crossed or left the image, so short
+    shadows cost little. Returns (M,) long indices (1 where not found) and (M,) bool found.
+    """
+    M = start.shape[0]
+    device = start.device
+    i1 = torch.ones(M, dtype=torch.long, device=device)
+    found = torch.zeros(M, dtype=torch.bool, device=device)
+    rows = torch.arange(M, device=device)
+    prev_below = torch.zeros(M, dtype=torch.bool, device=device)  # sample 0 sits on the edge itself
+    for k0 in range(0, steps + 1, chunk):
+        if rows.numel() == 0:
+            break
+        ks = torch.arange(k0, min(k0 + chunk, steps + 1), device=device)
+        q = start[rows].unsqueeze(1) + (ks * step).to(start.dtype).view(1, -1, 1) * d[rows].unsqueeze(1)
+        inside = (q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0) & (q[..., 1] <= H - 1)
+        bright = _sample(smooth_flat, b[rows].unsqueeze(1).expand_as(ks.expand(len(rows), -1)), q, H, W)
+        below = (bright.squeeze(-1) < level[rows].unsqueeze(1)) & inside
+        before = torch.cat([prev_below[rows].unsqueeze(1), below[:, :-1]], 1)
+        rise = before & ~below & inside
+        if k0 == 0:
+            rise[:, 0] = False
+        hit = rise.any(1)
+        first = rise.int().argmax(1)
+        i1[rows[hit]] = ks[first[hit]]
+        found[rows[hit]] = True
+        prev_below[rows] = below[:, -1]
+        alive = ~hit & inside[:, -1]
+        rows = rows[alive]
+    return i1, found
 
 
 def detect_shadow_keypoints(
@@ -278,22 +344,15 @@ def detect_shadow_keypoints(
     # the derivative: where the ray meets the far edge at a grazing angle (near a shadow's corner) the
     # derivative is a broad plateau whose peak wanders, while the half level stays put.
     steps = math.ceil(max_shadow_length / march_step)
-    k = torch.arange(steps + 1, device=device, dtype=dtype) * march_step
-    q = kp.unsqueeze(1) + k.view(1, -1, 1) * d.unsqueeze(1)  # (B*N, S+1, 2)
-    bright = _sample(smooth_flat, bb.unsqueeze(1).expand(-1, steps + 1), q, H, W).squeeze(-1)
     dark = _sample(smooth_flat, bb, kp + lit_distance * d, H, W).squeeze(-1)
-    level = 0.5 * (lit + dark).unsqueeze(1)
-    with torch.no_grad():
-        inside = (q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0) & (q[..., 1] <= H - 1)
-        below = (bright < level) & inside
-        rise = torch.zeros_like(below)
-        rise[:, 1:] = below[:, :-1] & ~below[:, 1:] & inside[:, 1:]
-        found = rise.any(1)
-        i1 = rise.int().argmax(1, keepdim=True).clamp(min=1)
-    b1 = bright.gather(1, i1).squeeze(1)
-    b0 = bright.gather(1, i1 - 1).squeeze(1)
-    frac = ((level.squeeze(1) - b0) / (b1 - b0).clamp(min=1e-12)).clamp(0, 1)
-    size = march_step * ((i1.squeeze(1) - 1).to(dtype) + frac)
+    level = 0.5 * (lit + dark)
+    i1, found = _march(smooth_flat, bb, kp.detach(), d.detach(), level.detach(), steps, march_step, H, W)
+    # Only the two samples around the crossing carry the gradient (same positions, same values).
+    q1 = kp + (i1 * march_step).to(dtype).unsqueeze(-1) * d
+    b1 = _sample(smooth_flat, bb, q1, H, W).squeeze(-1)
+    b0 = _sample(smooth_flat, bb, q1 - march_step * d, H, W).squeeze(-1)
+    frac = ((level - b0) / (b1 - b0).clamp(min=1e-12)).clamp(0, 1)
+    size = march_step * ((i1 - 1).to(dtype) + frac)
     size = torch.where(found, size.clamp(max=max_shadow_length), torch.full_like(size, max_shadow_length))
 
     # Best first by the final score; padding rows are zeroed and go last.

@@ -1,0 +1,149 @@
+"""``python -m coffee.bench detector``: shadow keypoint detector vs OpenCV SIFT detection, same frames.
+
+Frames come from ``coffee.data.render`` when it exists; otherwise a synthetic shadowed scene is drawn: a
+lit, textured disc strewn with boulders, each casting a dark shadow along the image light direction.
+Both detectors time the same frames in the same run; the ratio is what to read on a shared machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import platform
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from coffee.feature.shadow import detect_shadow_keypoints
+from coffee.geometry.light import light_direction_at
+
+
+def synthetic_frame(size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A shadowed boulder field on a lit disc.
+
+    Returns:
+        image (H,W) float32 in [0, 1], K (3,3) float64, sun (3,) unit float64.
+    """
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    f = 1.0 * size
+    c = (size - 1) / 2
+    K = np.array([[f, 0, c], [0, f, c], [0, 0, 1.0]])
+    sun = np.array([0.8, -0.35, -0.5])
+    sun /= np.linalg.norm(sun)
+    v_h = torch.from_numpy(K @ -sun)[None]
+
+    coarse = rng.random((12, 12)).astype(np.float32)
+    albedo = 0.55 + 0.25 * cv2.resize(coarse, (size, size), interpolation=cv2.INTER_CUBIC)
+    albedo += 0.03 * rng.standard_normal((size, size)).astype(np.float32)
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float32)
+    disc = (xs - c) ** 2 + (ys - c) ** 2 <= (0.46 * size) ** 2
+    image = np.where(disc, albedo, 0.0).astype(np.float32)
+
+    count = int(300 * (size / 512) ** 2)
+    for _ in range(count):
+        r = rng.uniform(0.004, 0.015) * size
+        ang = rng.uniform(0, 2 * np.pi)
+        rad = 0.42 * size * np.sqrt(rng.random())
+        cx, cy = c + rad * np.cos(ang), c + rad * np.sin(ang)
+        d = light_direction_at(v_h, torch.tensor([[[cx, cy]]], dtype=torch.float64))[0, 0].numpy()
+        length = rng.uniform(1.0, 3.0) * r
+        x0, x1 = (
+            int(max(0, min(cx, cx + length * d[0]) - r - 2)),
+            int(min(size, max(cx, cx + length * d[0]) + r + 3)),
+        )
+        y0, y1 = (
+            int(max(0, min(cy, cy + length * d[1]) - r - 2)),
+            int(min(size, max(cy, cy + length * d[1]) + r + 3)),
+        )
+        px, py = xs[y0:y1, x0:x1] - cx, ys[y0:y1, x0:x1] - cy
+        t = np.clip(px * d[0] + py * d[1], 0, length)
+        capsule = (px - t * d[0]) ** 2 + (py - t * d[1]) ** 2 <= r * r
+        boulder = px**2 + py**2 <= r * r
+        patch = image[y0:y1, x0:x1]
+        patch[capsule & disc[y0:y1, x0:x1]] = 0.04
+        patch[boulder] = np.minimum(1.0, albedo[y0:y1, x0:x1][boulder] + 0.1)
+    image = cv2.GaussianBlur(image, (0, 0), 0.6)
+    return np.clip(image, 0, 1), K, sun
+
+
+def rendered_frame(size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """A rendered asteroid from ``coffee.data.render`` if that module offers ``render_frame``; else None."""
+    if importlib.util.find_spec("coffee.data.render") is None:
+        return None
+    from coffee.data import render
+
+    fn = getattr(render, "render_frame", None)
+    if fn is None:
+        return None
+    try:
+        out = fn(image_size=size, seed=seed)
+        return np.asarray(out["image"], np.float32).squeeze(), np.asarray(out["K"]), np.asarray(out["sun"])
+    except Exception as err:  # the renderer is another room's: fall back, but say so
+        print(f"coffee.data.render failed ({err!r}); using the synthetic scene")
+        return None
+
+
+def _time(fn, repeats: int) -> float:
+    fn()  # warm-up
+    runs = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        runs.append(time.perf_counter() - t)
+    return statistics.median(runs)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m coffee.bench detector", description=__doc__)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[512, 1024])
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--max-keypoints", type=int, default=2048)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args(argv)
+
+    import cv2
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    sift = cv2.SIFT_create()
+    print(
+        f"machine: {platform.machine()} {platform.processor() or ''} cpu_count={torch.get_num_threads()} torch "
+        f"threads, cv2 threads={cv2.getNumThreads()}, device={device}"
+    )
+    print(f"{'size':>6} {'frames':>10} {'coffee ms':>10} {'kpts':>6} {'sift ms':>9} {'kpts':>6} {'ratio':>7}")
+    for size in args.sizes:
+        frame = rendered_frame(size)
+        source = "rendered"
+        if frame is None:
+            frame, source = synthetic_frame(size), "synthetic"
+        image, K, sun = frame
+        img_t = torch.from_numpy(image)[None, None].to(device)
+        K_t = torch.from_numpy(K).float()[None].to(device)
+        sun_t = torch.from_numpy(sun).float()[None].to(device)
+        img_u8 = (image * 255).round().astype(np.uint8)
+
+        def coffee_run(img_t=img_t, K_t=K_t, sun_t=sun_t):
+            with torch.no_grad():
+                out = detect_shadow_keypoints(img_t, K_t, sun_t, max_keypoints=args.max_keypoints)
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            return out
+
+        def sift_run(img_u8=img_u8):
+            return sift.detect(img_u8, None)
+
+        t_coffee = _time(coffee_run, args.repeats)
+        t_sift = _time(sift_run, args.repeats)
+        n_coffee = int(coffee_run().mask.sum())
+        n_sift = len(sift_run())
+        print(
+            f"{size:>6} {source:>10} {1e3 * t_coffee:>10.1f} {n_coffee:>6} {1e3 * t_sift:>9.1f} {n_sift:>6} "
+            f"{t_coffee / t_sift:>7.3f}"
+        )
+    print("ratio = coffee time / SIFT detect time (target <= 0.25), medians over repeats")
