@@ -169,7 +169,6 @@ class Renderer:
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, settings: RenderSettings | None = None):
         self.settings = settings or RenderSettings()
-        self.variant = select_variant(self.settings.variant)
         self.vertices = np.asarray(vertices, dtype=np.float64)
         self.faces = np.asarray(faces, dtype=np.uint32)
         if self.vertices.ndim != 2 or self.vertices.shape[1] != 3:
@@ -178,6 +177,7 @@ class Renderer:
             raise ValueError(f"faces must be (F,3), got {self.faces.shape}")
         if len(self.faces) and int(self.faces.max()) >= len(self.vertices):
             raise ValueError(f"faces index vertex {int(self.faces.max())} of {len(self.vertices)}")
+        self.variant = select_variant(self.settings.variant)
         self._mesh_obj = None
         self._scenes: dict[tuple[int, int], tuple] = {}
 
