@@ -1,6 +1,7 @@
 """``python -m coffee.bench detector``: shadow keypoint detector vs OpenCV SIFT detection, same frames.
 
-Frames come from ``coffee.data.render`` when it exists; otherwise a synthetic shadowed scene is drawn: a
+Frames are procedural asteroids rendered by ``coffee.data.render`` (mitsuba); if rendering fails, or with
+``--synthetic``, a synthetic shadowed scene is drawn: a
 lit, textured disc strewn with boulders, each casting a dark shadow along the image light direction.
 Both detectors time the same frames in the same run; the ratio is what to read on a shared machine.
 """
@@ -8,7 +9,7 @@ Both detectors time the same frames in the same run; the ratio is what to read o
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import os
 import platform
 import statistics
 import time
@@ -71,19 +72,34 @@ def synthetic_frame(size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, n
 
 
 def rendered_frame(size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """A rendered asteroid from ``coffee.data.render`` if that module offers ``render_frame``; else None."""
-    if importlib.util.find_spec("coffee.data.render") is None:
-        return None
-    from coffee.data import render
+    """A procedural asteroid rendered by ``coffee.data.render`` (mitsuba), or None if that is unavailable.
 
-    fn = getattr(render, "render_frame", None)
-    if fn is None:
-        return None
+    Returns:
+        image (H,W) float32 in [0, 1], K (3,3), sun (3,) unit; the sun is at about 60 degrees phase.
+    """
     try:
-        out = fn(image_size=size, seed=seed)
-        return np.asarray(out["image"], np.float32).squeeze(), np.asarray(out["K"]), np.asarray(out["sun"])
+        from coffee.data.render import intrinsics, render_frame
+        from coffee.data.shapes import procedural_asteroid, sample_shape_params
+
+        rng = np.random.default_rng(seed)
+        mesh = procedural_asteroid(sample_shape_params(rng), seed=seed, subdivisions=6)
+        K = intrinsics(size)
+        distance = 1.15 / np.tan(np.radians(30.0) / 2)  # the unit-radius body fills most of the view
+        sun = np.array([0.75, -0.3, -0.6])
+        sun /= np.linalg.norm(sun)
+        image, _ = render_frame(
+            np.asarray(mesh.vertices),
+            np.asarray(mesh.faces),
+            np.eye(3),
+            np.array([0, 0, distance]),
+            K,
+            sun,
+            (size, size),
+            seed=seed,
+        )
+        return np.clip(np.asarray(image, np.float32), 0, 1), K, sun
     except Exception as err:  # the renderer is another room's: fall back, but say so
-        print(f"coffee.data.render failed ({err!r}); using the synthetic scene")
+        print(f"rendering failed ({err!r}); using the synthetic scene")
         return None
 
 
@@ -104,6 +120,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--max-keypoints", type=int, default=2048)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--synthetic", action="store_true", help="draw the synthetic scene, do not render")
     args = parser.parse_args(argv)
 
     import cv2
@@ -113,12 +130,12 @@ def main(argv: list[str] | None = None) -> None:
     device = torch.device(args.device)
     sift = cv2.SIFT_create()
     print(
-        f"machine: {platform.machine()} {platform.processor() or ''} cpu_count={torch.get_num_threads()} torch "
-        f"threads, cv2 threads={cv2.getNumThreads()}, device={device}"
+        f"machine: {platform.machine()}, {os.cpu_count()} cpus, torch threads={torch.get_num_threads()}, "
+        f"cv2 threads={cv2.getNumThreads()}, device={device}"
     )
     print(f"{'size':>6} {'frames':>10} {'coffee ms':>10} {'kpts':>6} {'sift ms':>9} {'kpts':>6} {'ratio':>7}")
     for size in args.sizes:
-        frame = rendered_frame(size)
+        frame = None if args.synthetic else rendered_frame(size)
         source = "rendered"
         if frame is None:
             frame, source = synthetic_frame(size), "synthetic"

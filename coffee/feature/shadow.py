@@ -138,6 +138,13 @@ def _sample(flat: torch.Tensor, b: torch.Tensor, pts: torch.Tensor, H: int, W: i
     return top * (1 - wy) + bottom * wy
 
 
+def _sample_nearest(flat: torch.Tensor, b: torch.Tensor, pts: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """Nearest-pixel samples of ``flat`` (B*H*W,) at (M,2) xy points: for the discrete choices only."""
+    x = pts[:, 0].round().clamp(0, W - 1).long()
+    y = pts[:, 1].round().clamp(0, H - 1).long()
+    return flat[b * (H * W) + y * W + x]
+
+
 def _parabola_offset(minus: torch.Tensor, centre: torch.Tensor, plus: torch.Tensor) -> torch.Tensor:
     """Sub-sample offset of a peak through three equally spaced samples, in [-0.5, 0.5]."""
     den = (minus - 2 * centre + plus).clamp(max=-1e-9)
@@ -172,12 +179,13 @@ def _select_sites(
     d = light_direction_at(v_h[b], p.unsqueeze(1)).squeeze(1)
     r = response.reshape(-1)[lin]
     # Non-max suppression along the ray (ties go to the first pixel met by the light).
+    # Bilinear, not nearest: rounding p +- d can land beside the ray, on the same edge, and tie.
     response_flat = response.reshape(B * H * W, 1)
     r_plus = _sample(response_flat, b, p + d, H, W).squeeze(-1)
     r_minus = _sample(response_flat, b, p - d, H, W).squeeze(-1)
     keep = (r >= r_plus) & (r > r_minus)
     b, lin, p, d, r = b[keep], lin[keep], p[keep], d[keep], r[keep]
-    lit = _sample(smooth.reshape(B * H * W, 1), b, p - lit_distance * d, H, W).squeeze(-1)
+    lit = _sample_nearest(smooth.reshape(-1), b, p - lit_distance * d, H, W)  # a coarse yes/no
     keep = lit > lit_thr
     b, lin, r = b[keep], lin[keep], r[keep]
     # Strongest first within each image, then top-k per image, all vectorised.
