@@ -1,0 +1,251 @@
+"""Pose-aware loss: fine-tune the matcher (and what feeds it) on the relative pose its matches give.
+
+Two terms, both weighted by the matcher's confidences of its top-k candidate pairs (the row-wise maximum of
+``exp(log_assignment[:, :-1, :-1])``):
+
+- ``epipolar``: the confidence-weighted mean of the pixel Sampson error of each candidate pair under the
+  ground-truth essential matrix of ``T_0to1``, capped at ``max_epipolar_px`` and divided by it (so in [0, 1]).
+  Its gradient moves confidence from pairs that break the true epipolar geometry to pairs that keep it.
+- ``pose``: a weighted least-squares Nister five-point fit (kornia's solver on the confidence-weighted
+  epipolar design rows; kornia's ``find_essential`` ignores weights, so the rows are weighted here), the
+  candidate with the lowest weighted Sampson error, the cheirality check of
+  ``kornia.geometry.epipolar.motion_from_essential_choose_solution``, and its rotation plus
+  translation-direction error (radians) against ``T_0to1``.
+
+Degenerate samples (fewer than ``min_matches`` pairs with positive confidence, everything masked out,
+identical points, a solver with no real root) get a zero loss with a zero gradient: their inputs are swapped
+for a fixed well-posed problem before the solver (so no NaN is born in the backward pass either), the result
+is discarded with ``torch.where``, and gradient hooks turn any non-finite gradient of the solver into zero.
+"""
+
+from __future__ import annotations
+
+import torch
+from kornia.geometry.epipolar import motion_from_essential_choose_solution
+from kornia.geometry.epipolar.essential import _least_squares_candidates
+from torch import nn
+
+from coffee.checks import check_shape
+from coffee.geometry.camera import check_intrinsics
+from coffee.geometry.epipolar import essential_from_pose, fundamental_from_essential, sampson_error
+from coffee.geometry.pose import rotation_error, translation_angle_error
+from coffee.matching.losses import LossOutput
+
+__all__ = ["PoseAwareLoss", "pose_aware_loss"]
+
+POSE_LOSS_MODES = ("both", "epipolar", "pose")
+
+
+def _normalise(points: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    h = torch.cat([points, torch.ones_like(points[..., :1])], -1) @ torch.linalg.inv(K).transpose(-1, -2)
+    return h[..., :2] / h[..., 2:]
+
+
+def _zero_nonfinite_grad(x: torch.Tensor) -> torch.Tensor:
+    if x.requires_grad:
+        x.register_hook(lambda g: torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0))
+    return x
+
+
+def _safe_problem(k: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """A fixed, well-posed set of ``k`` normalised correspondences: a random cloud seen from two poses."""
+    g = torch.Generator().manual_seed(0)
+    X = torch.cat([torch.rand(k, 2, generator=g) - 0.5, 2 + torch.rand(k, 1, generator=g)], -1).double()
+    c, s = torch.cos(torch.tensor(0.1)).item(), torch.sin(torch.tensor(0.1)).item()
+    R = torch.tensor([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=torch.float64)
+    X1 = X @ R.T + torch.tensor([0.3, 0.05, 0.1], dtype=torch.float64)
+    x0, x1 = X[:, :2] / X[:, 2:], X1[:, :2] / X1[:, 2:]
+    return x0.to(device, dtype), x1.to(device, dtype)
+
+
+def pose_aware_loss(
+    log_assignment: torch.Tensor,
+    kpts0: torch.Tensor,
+    kpts1: torch.Tensor,
+    K0: torch.Tensor,
+    K1: torch.Tensor,
+    T_0to1: torch.Tensor,
+    mask0: torch.Tensor | None = None,
+    mask1: torch.Tensor | None = None,
+    top_k: int = 256,
+    mode: str = "both",
+    epipolar_weight: float = 1.0,
+    pose_weight: float = 1.0,
+    max_epipolar_px: float = 10.0,
+    min_matches: int = 8,
+) -> LossOutput:
+    """Differentiable pose loss of a matcher's soft assignment.
+
+    Args:
+        log_assignment: (B,N+1,M+1) log assignment with dustbins (LightGlue's output).
+        kpts0: (B,N,2) xy pixels of image 0.
+        kpts1: (B,M,2) xy pixels of image 1.
+        K0: (B,3,3) intrinsics of camera 0.
+        K1: (B,3,3) intrinsics of camera 1.
+        T_0to1: (B,4,4) ground-truth relative pose, ``X1 = R X0 + t``.
+        mask0: (B,N) bool, False at padded keypoints of image 0.
+        mask1: (B,M) bool, False at padded keypoints of image 1.
+        top_k: candidate pairs per sample (the most confident rows).
+        mode: ``"both"``, ``"epipolar"`` (the Sampson term only) or ``"pose"`` (the solver term only).
+        epipolar_weight: weight of the epipolar term in ``"both"``.
+        pose_weight: weight of the pose term in ``"both"``.
+        max_epipolar_px: cap of the Sampson error (pixels); also its normaliser.
+        min_matches: a sample needs this many pairs with positive confidence, else its loss is 0.
+
+    Returns:
+        ``LossOutput(per_sample (B,), total ())`` with ``terms``: ``epipolar``, ``rotation``, ``translation``
+        (radians) and ``valid`` (1.0 where the sample had a usable problem), each (B,).
+    """
+    if mode not in POSE_LOSS_MODES:
+        raise ValueError(f"mode must be one of {POSE_LOSS_MODES}, got {mode!r}")
+    check_shape(log_assignment, ["B", "N1", "M1"], "log_assignment")
+    check_shape(kpts0, ["B", "N", "2"], "kpts0")
+    check_shape(kpts1, ["B", "M", "2"], "kpts1")
+    check_intrinsics(K0, "K0")
+    check_intrinsics(K1, "K1")
+    check_shape(T_0to1, ["B", "4", "4"], "T_0to1")
+    B, N, M = kpts0.shape[0], kpts0.shape[1], kpts1.shape[1]
+    if log_assignment.shape != (B, N + 1, M + 1):
+        raise ValueError(
+            f"log_assignment must be (B,N+1,M+1) = {(B, N + 1, M + 1)}, got {log_assignment.shape}"
+        )
+    dtype, device = kpts0.dtype, kpts0.device
+    mask0 = torch.ones(B, N, dtype=torch.bool, device=device) if mask0 is None else mask0.bool()
+    mask1 = torch.ones(B, M, dtype=torch.bool, device=device) if mask1 is None else mask1.bool()
+    K0, K1, T_0to1 = K0.to(dtype), K1.to(dtype), T_0to1.to(dtype)
+
+    zero = torch.zeros(B, dtype=dtype, device=device)
+    if N == 0 or M == 0:
+        total = log_assignment.sum() * 0.0  # keeps the graph, zero gradient
+        terms = {"epipolar": zero, "rotation": zero, "translation": zero, "valid": zero}
+        return LossOutput(per_sample=zero + total, total=total, terms=terms)
+
+    # ---- confidences of the top-k candidate pairs
+    finite0 = torch.isfinite(kpts0).all(-1) & mask0
+    finite1 = torch.isfinite(kpts1).all(-1) & mask1
+    P = torch.nan_to_num(log_assignment[:, :-1, :-1].to(dtype), nan=-torch.inf).exp()
+    P = torch.where(finite0[:, :, None] & finite1[:, None, :], P, torch.zeros_like(P))
+    conf, col = P.max(dim=2)  # (B,N): each row's best column and its probability
+    k = min(top_k, N)
+    idx = conf.detach().topk(k, dim=1).indices  # (B,k)
+    w = conf.gather(1, idx)
+    j = col.gather(1, idx)
+    safe0 = torch.nan_to_num(kpts0, nan=0.0, posinf=0.0, neginf=0.0)
+    safe1 = torch.nan_to_num(kpts1, nan=0.0, posinf=0.0, neginf=0.0)
+    p0 = safe0.gather(1, idx[..., None].expand(-1, -1, 2))
+    p1 = safe1.gather(1, j[..., None].expand(-1, -1, 2))
+    pair_ok = finite0.gather(1, idx) & finite1.gather(1, j) & (w > 0)
+    w = torch.where(pair_ok, w, torch.zeros_like(w))
+    wsum = w.sum(1)
+    enough = (pair_ok.sum(1) >= max(min_matches, 5)) & (wsum > torch.finfo(dtype).eps)
+    wsum_safe = torch.where(enough, wsum, torch.ones_like(wsum))
+
+    # ---- epipolar term: confidence-weighted Sampson error (pixels) under the true geometry
+    F_gt = fundamental_from_essential(essential_from_pose(T_0to1), K0, K1)
+    err_px = sampson_error(p0, p1, F_gt, squared=False)
+    err = torch.clamp(err_px, max=max_epipolar_px) / max_epipolar_px
+    epipolar = torch.where(enough, (w * err).sum(1) / wsum_safe, zero)
+
+    rot_err = zero
+    trans_err = zero
+    pose_ok = enough
+    if mode in ("both", "pose"):
+        x0, x1 = _normalise(p0, K0), _normalise(p1, K1)
+        # Identical or collinear points give a design of rank < 8: no unique essential matrix.
+        spread_ok = torch.ones_like(enough)
+        for x in (x0, x1):
+            c = x - (w[..., None] * x).sum(1, keepdim=True) / wsum_safe[:, None, None]
+            cov = (w[..., None, None] * c[..., :, None] * c[..., None, :]).sum(1) / wsum_safe[:, None, None]
+            ev = torch.linalg.eigvalsh(cov.detach().double())
+            spread_ok &= ev[:, 0] > 1e-12 * ev[:, 1].clamp(min=1e-30)
+            spread_ok &= ev[:, 1] > 1e-14
+        solvable = enough & spread_ok
+        # Swap unusable samples for a fixed problem before the solver, so that nothing non-finite is created.
+        sx0, sx1 = _safe_problem(k, dtype, device)
+        use = solvable[:, None, None]
+        x0s = torch.where(use, x0, sx0.expand(B, -1, -1))
+        x1s = torch.where(use, x1, sx1.expand(B, -1, -1))
+        ws = torch.where(
+            solvable[:, None], w / torch.amax(w, 1, keepdim=True).clamp(min=1e-30), torch.ones_like(w)
+        )
+        h0 = torch.cat([x0s, torch.ones_like(x0s[..., :1])], -1)
+        h1 = torch.cat([x1s, torch.ones_like(x1s[..., :1])], -1)
+        design = (h1[..., :, None] * h0[..., None, :]).reshape(B, k, 9) * ws[..., None]
+        if k < 9:  # zero rows leave the least-squares null space unchanged and keep kornia on its SVD path
+            design = torch.cat([design, design.new_zeros(B, 9 - k, 9)], 1)
+        design = _zero_nonfinite_grad(design)
+        cands = _zero_nonfinite_grad(_least_squares_candidates(design).to(dtype))  # (B,10,3,3), NaN = no root
+        # Choose the candidate with the lowest weighted Sampson error (a discrete, detached choice).
+        real = torch.isfinite(cands).flatten(2).all(-1)  # (B,10)
+        c_safe = torch.where(real[..., None, None], cands, torch.eye(3, dtype=dtype, device=device))
+        cost = torch.stack(
+            [(ws * sampson_error(x0s, x1s, c_safe[:, s])).sum(1) for s in range(cands.shape[1])], 1
+        ).detach()
+        cost = torch.where(real, cost, torch.full_like(cost, torch.inf))
+        best = cost.argmin(1)
+        pose_ok = solvable & real.any(1)
+        E = c_safe[torch.arange(B, device=device), best]
+        fallback_E = torch.tensor(
+            [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]], dtype=dtype, device=device
+        )
+        E = torch.where(pose_ok[:, None, None], E, fallback_E)
+        eye = torch.eye(3, dtype=dtype, device=device).expand(B, 3, 3)
+        R, t, _, _ = motion_from_essential_choose_solution(E, eye, eye, x0s, x1s, mask=ws > 0)
+        R, t = _zero_nonfinite_grad(R), _zero_nonfinite_grad(t)
+        rot = rotation_error(R, T_0to1[:, :3, :3])
+        tra = translation_angle_error(t.reshape(B, 3), T_0to1[:, :3, 3])
+        rot_err = torch.where(pose_ok & torch.isfinite(rot), rot, zero)
+        trans_err = torch.where(pose_ok & torch.isfinite(tra), tra, zero)
+
+    pose_term = rot_err + trans_err
+    if mode == "epipolar":
+        per_sample = epipolar
+    elif mode == "pose":
+        per_sample = pose_term
+    else:
+        per_sample = epipolar_weight * epipolar + pose_weight * pose_term
+    per_sample = torch.where(torch.isfinite(per_sample), per_sample, zero)
+    # Keep the graph connected (zero gradient) when every sample is degenerate.
+    per_sample = per_sample + 0.0 * log_assignment.sum(dim=(1, 2)).nan_to_num(0.0, 0.0, 0.0).to(dtype)
+    valid = (pose_ok if mode != "epipolar" else enough).to(dtype)
+    terms = {"epipolar": epipolar.detach(), "rotation": rot_err.detach(), "translation": trans_err.detach()}
+    terms["valid"] = valid
+    return LossOutput(per_sample=per_sample, total=per_sample.mean(), terms=terms)
+
+
+class PoseAwareLoss(nn.Module):
+    """Module twin of :func:`pose_aware_loss` holding its settings (see there for the arguments)."""
+
+    def __init__(
+        self,
+        top_k: int = 256,
+        mode: str = "both",
+        epipolar_weight: float = 1.0,
+        pose_weight: float = 1.0,
+        max_epipolar_px: float = 10.0,
+        min_matches: int = 8,
+    ) -> None:
+        super().__init__()
+        if mode not in POSE_LOSS_MODES:
+            raise ValueError(f"mode must be one of {POSE_LOSS_MODES}, got {mode!r}")
+        self.top_k, self.mode = top_k, mode
+        self.epipolar_weight, self.pose_weight = epipolar_weight, pose_weight
+        self.max_epipolar_px, self.min_matches = max_epipolar_px, min_matches
+
+    def forward(self, log_assignment, kpts0, kpts1, K0, K1, T_0to1, mask0=None, mask1=None) -> LossOutput:
+        return pose_aware_loss(
+            log_assignment,
+            kpts0,
+            kpts1,
+            K0,
+            K1,
+            T_0to1,
+            mask0,
+            mask1,
+            top_k=self.top_k,
+            mode=self.mode,
+            epipolar_weight=self.epipolar_weight,
+            pose_weight=self.pose_weight,
+            max_epipolar_px=self.max_epipolar_px,
+            min_matches=self.min_matches,
+        )
