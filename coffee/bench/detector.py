@@ -118,7 +118,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[512, 1024])
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--max-keypoints", type=int, default=2048)
-    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (default 1: on a loaded 2-core machine more threads mostly wait at barriers; "
+        "0 keeps torch's default)",
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--synthetic", action="store_true", help="draw the synthetic scene, do not render")
     args = parser.parse_args(argv)
