@@ -61,7 +61,7 @@ def random_curve_keypoints(
             continue
         pts.append(path[:stop])
         total += stop
-    xy = torch.cat(pts)[:num].float()
+    xy = torch.cat(pts)[:num].float() if pts else torch.zeros(0, 2)
     sizes = 1.0 + torch.rand(num, generator=g) * 30.0
     return xy, sizes
 
