@@ -234,3 +234,14 @@ def test_dense_round_trip():
     back = SparseTensor.from_dense(x.dense(), x.dense().abs().sum(1) > 0)
     order = torch.argsort(x.keys())
     assert torch.equal(back.coords, x.coords[order]) and torch.equal(back.feats, x.feats[order])
+
+
+def test_torch_compile_does_not_break_it():
+    """Map building is excluded from tracing (data-dependent shapes); the result must not change."""
+    x = random_sparse(2, 4, 16, 16, requires_grad=False)
+    subm, down, up = SubmanifoldConv2d(4, 8, 3), SparseConv2d(8, 8, 3), SparseConvTranspose2d(8, 4, 3)
+    fn = lambda t: up(down(subm(t)), t).feats
+    ref = fn(x)
+    torch._dynamo.reset()
+    out = torch.compile(fn, backend="eager")(x)
+    torch.testing.assert_close(out, ref)
