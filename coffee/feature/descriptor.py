@@ -317,5 +317,5 @@ class SparseResNetDescriptor(nn.Module):
         sites, flat, inverse = keypoints_to_sparse(keypoints, encoded, mask, (height, width))
         desc = F.normalize(self.forward_sparse(sites).feats, dim=1)
         out = desc.new_zeros(bsz * n, self.descriptor_dim)
-        out = out.index_copy(0, flat, desc.index_select(0, inverse))
+        out.index_copy_(0, flat, desc.index_select(0, inverse))  # in place on fresh zeros: no clone
         return out.view(bsz, n, self.descriptor_dim)
