@@ -14,15 +14,18 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import hydra
-import lightning as L
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from coffee.config import config_dir
-from coffee.lit.module import TRAINING_KNOBS, CoffeeModule
+
+if TYPE_CHECKING:  # Lightning and the model load when a job runs, not for --help or --cfg.
+    import lightning as L
+
+    from coffee.lit.module import CoffeeModule
 
 __all__ = ["build", "main", "resolve_resume", "train"]
 
@@ -42,6 +45,8 @@ def resolve_resume(cfg: DictConfig) -> str | None:
 
 
 def _build_model(cfg: DictConfig) -> CoffeeModule:
+    from coffee.lit.module import TRAINING_KNOBS, CoffeeModule
+
     if cfg.get("ckpt_weights_only", False) and not cfg.get("ckpt"):
         raise ValueError(
             "ckpt_weights_only=true (e.g. +experiment=finetune_pose) fine-tunes a trained network: "
@@ -69,8 +74,10 @@ def build(cfg: DictConfig) -> tuple[L.LightningDataModule, CoffeeModule, L.Train
 
 
 def _best_checkpoint(trainer: L.Trainer) -> tuple[str | None, str | None]:
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
     for callback in trainer.callbacks:
-        if isinstance(callback, L.pytorch.callbacks.ModelCheckpoint):
+        if isinstance(callback, ModelCheckpoint):
             return callback.best_model_path or None, callback.last_model_path or None
     return None, None
 
@@ -82,6 +89,8 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         A dict with ``metrics`` (the final ``val/*`` values as floats), ``best_checkpoint``,
         ``last_checkpoint`` and ``wall_time_s``.
     """
+    import lightning as L
+
     start = time.perf_counter()
     L.seed_everything(int(cfg.seed), workers=True)
     datamodule, model, trainer = build(cfg)

@@ -36,6 +36,7 @@ def _run(args: list[str], cwd: Path, env: dict | None = None, timeout: int = 600
     )
 
 
+@pytest.mark.slow  # two interpreter starts: ~10 s idle, much more on a loaded 2-core machine
 def test_config_typo_exits_with_hydra_error(tmp_path):
     out = _run(["--cfg", "job", "+experiment=smoke", "model.lrr=1"], cwd=tmp_path)
     assert out.returncode != 0
