@@ -12,6 +12,7 @@ from coffee.sparse import (
     SparseMaxPool2d,
     SparseReLU,
     SparseTensor,
+    sparse_batch_norm,
     sparse_instance_norm,
     sparse_max_pool2d,
     submanifold_kernel_map,
@@ -59,6 +60,14 @@ def test_batch_norm_equals_masked_dense(device, dtype):
     bn.eval()
     ref_eval = (x.feats - bn.running_mean) / torch.sqrt(bn.running_var + bn.eps) * bn.weight + bn.bias
     torch.testing.assert_close(bn(x).feats, ref_eval, **_tol(dtype))
+
+
+def test_batch_norm_gradcheck():
+    x = random_sparse(2, 3, 5, 6, dtype=torch.float64)
+    w = torch.rand(3, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(3, dtype=torch.float64, requires_grad=True)
+    fn = lambda f, w_, b_: sparse_batch_norm(x.replace_feats(f), None, None, w_, b_, training=True).feats
+    assert torch.autograd.gradcheck(fn, (x.feats, w, b))
 
 
 def test_batch_norm_one_or_no_site_in_training():
