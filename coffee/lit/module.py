@@ -367,6 +367,8 @@ class CoffeeModule(L.LightningModule):
             )
             loss = loss + self.hparams.pose_loss_weight * pose.total
             parts["pose"] = pose.total.detach()
+            for name, term in getattr(pose, "terms", {}).items():
+                parts[f"pose_{name}"] = term.detach().float().mean()
         return loss, parts
 
     # ---- Lightning hooks -------------------------------------------------------------------------------
