@@ -78,7 +78,10 @@ def _best_checkpoint(trainer: L.Trainer) -> tuple[str | None, str | None]:
 
     for callback in trainer.callbacks:
         if isinstance(callback, ModelCheckpoint):
-            return callback.best_model_path or None, callback.last_model_path or None
+            best, last = callback.best_model_path, callback.last_model_path
+            return (best if best and Path(best).is_file() else None), (
+                last if last and Path(last).is_file() else None
+            )
     return None, None
 
 

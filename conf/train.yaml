@@ -22,3 +22,6 @@ paths:
 hydra:
   job:
     chdir: false
+  job_logging:
+    root:
+      handlers: [file]   # <output_dir>/train.log; Lightning prints to the console itself (no duplicates)
