@@ -99,10 +99,21 @@ def test_train_checkpoint_resume_and_finetune(tiny_pairs_root_for_cli, tmp_path)
 @pytest.mark.slow
 def test_conf_ships_in_the_wheel_and_works_from_a_plain_install(tmp_path):
     """pip wheel, unpack into a site dir, and compose the quickstart config from outside the checkout."""
+    import shutil
+
+    # Build from a clean copy: setuptools leaves build/ behind, and a stale one would leak into the wheel.
+    src = tmp_path / "src"
+    top = {".git", "build", "dist", "outputs", "data", "notebooks", "multirun"}
+
+    def junk(folder: str, names: list[str]) -> set[str]:
+        here = {n for n in names if n.endswith(".egg-info") or n == "__pycache__" or n.startswith(".")}
+        return here | (top & set(names) if Path(folder) == REPO else set())
+
+    shutil.copytree(REPO, src, ignore=junk)
     wheels = tmp_path / "wheels"
     build = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(wheels),
-         str(REPO)],
+         str(src)],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert build.returncode == 0, build.stderr[-3000:]

@@ -99,7 +99,8 @@ def test_pairs_without_enough_ground_truth_get_zero_weight(tiny_pairs_root):
     model.train()
     batch = _batch(tiny_pairs_root, "train", [0, 1])
     loss = model.training_step(batch, 0)
-    assert float(loss.detach()) == 0.0 and loss.requires_grad  # still part of the graph (DDP needs every process)
+    # Still part of the graph: under DDP every process must take part in the backward pass.
+    assert float(loss.detach()) == 0.0 and loss.requires_grad
 
 
 @pytest.mark.slow
@@ -127,14 +128,17 @@ def test_checkpoint_round_trip(tiny_pairs_root, tmp_path):
 
 @pytest.mark.slow
 def test_overfit_precision_climbs_far_above_chance(tiny_pairs_root):
-    """~100 steps on 4 pairs: precision at K of the row-wise best matches goes far above chance (1/M)."""
+    """60 steps on 4 pairs: precision at K of the row-wise best matches goes far above chance (1/M).
+
+    K = min(100, number of ground-truth matches). Measured here: 0.0 before, about 0.97 after 30 steps.
+    """
     from coffee.eval import metrics
 
     torch.manual_seed(0)
     model = CoffeeModule(
         detector={"max_keypoints": 128},
         descriptor=DESCRIPTOR,
-        matcher={"descriptor_dim": 64, "input_dim": 64, "n_layers": 2, "num_heads": 4},
+        matcher={"descriptor_dim": 64, "input_dim": 64, "n_layers": 1, "num_heads": 4},
         optimizer="adamw",
         lr=3e-3,
         lr_gamma=1.0,
@@ -165,11 +169,11 @@ def test_overfit_precision_climbs_far_above_chance(tiny_pairs_root):
 
     before, chance = precision()
     model.train()
-    for _ in range(100):
+    for _ in range(60):
         opt.zero_grad()
         loss = model.training_step(batch, 0)
         loss.backward()
         opt.step()
     after, _ = precision()
-    assert after > max(10 * chance, 0.3), f"precision@K {before:.3f} -> {after:.3f}, chance {chance:.4f}"
+    assert after > max(20 * chance, 0.5), f"precision@K {before:.3f} -> {after:.3f}, chance {chance:.4f}"
     assert after > before
