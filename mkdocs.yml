@@ -11,6 +11,11 @@ plugins:
           options:
             show_source: false
             docstring_style: google
+            docstring_options:
+              # Shapes, not types, are what these docstrings state; several params share one entry
+              # ("image0, image1: ..."), which griffe renders as one row but cannot map to a name.
+              warn_missing_types: false
+              warn_unknown_params: false
             members_order: source
 markdown_extensions:
   - admonition
@@ -19,6 +24,9 @@ markdown_extensions:
       permalink: true
   - pymdownx.arithmatex:
       generic: true
+  - pymdownx.snippets:
+      base_path: [docs]
+      check_paths: false
 nav:
   - Home: index.md
   - Getting started: getting-started.md
