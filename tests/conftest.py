@@ -7,8 +7,9 @@ import os
 import pytest
 import torch
 
-# Two cores: keep torch from oversubscribing them while mitsuba or OpenCV run beside it.
-torch.set_num_threads(int(os.environ.get("COFFEE_TEST_THREADS", "2")))
+# One thread by default: small test tensors run far slower with two threads contending for two cores
+# (mitsuba and OpenCV run beside torch); COFFEE_TEST_THREADS overrides.
+torch.set_num_threads(int(os.environ.get("COFFEE_TEST_THREADS", "1")))
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 DTYPES = [torch.float32, torch.float64]

@@ -10,6 +10,7 @@ from coffee.matching.losses import (
     lightglue_nll_loss,
     paper_matching_loss,
 )
+from coffee.matching.pose_loss import PoseAwareLoss, pose_aware_loss
 
 __all__ = [
     "CoffeeGlue",
@@ -19,6 +20,7 @@ __all__ = [
     "LossOutput",
     "MatcherOutput",
     "PaperMatchingLoss",
+    "PoseAwareLoss",
     "build_matching_loss",
     "ground_truth_matches",
     "lightglue_nll_loss",
@@ -28,12 +30,3 @@ __all__ = [
     "pose_aware_loss",
     "sample_depth",
 ]
-
-
-def __getattr__(name: str):
-    # pose_loss.py is written in another room; import it on first use so this package loads without it.
-    if name == "pose_aware_loss":
-        from coffee.matching.pose_loss import pose_aware_loss
-
-        return pose_aware_loss
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -112,7 +112,9 @@ def sample_depth(
     return torch.where(valid, val, torch.zeros_like(val)), valid
 
 
-def _one_way(kpts0, kpts1, depth0, depth1, K0, K1, T, mask0, mask1, threshold, ignore_threshold, tol, mode):
+def _one_way(
+    kpts0, kpts1, depth0, depth1, K0, K1, T, mask0, mask1, threshold, ignore_threshold, tol, mode, margin
+):
     """Candidates of view 0 in view 1: (B,N) index / -1 / -2, projections, errors, visibility."""
     b, n, m = kpts0.shape[0], kpts0.shape[1], kpts1.shape[1]
     h1, w1 = depth1.shape[-2:]
@@ -144,7 +146,9 @@ def _one_way(kpts0, kpts1, depth0, depth1, K0, K1, T, mask0, mask1, threshold, i
     lab = torch.full((b, n), UNMATCHED, dtype=torch.long, device=kpts0.device)
     hit = visible & (d1st <= threshold)
     lab = torch.where(hit, j1st, lab)
-    lab = torch.where(visible & (d2nd <= band), IGNORE, lab)  # two keypoints within reach: ambiguous
+    # Shadow keypoints lie on curves about a pixel apart, so a second keypoint within reach is the rule, not
+    # the exception: only a near tie between the two nearest is ambiguous; otherwise the nearest counts.
+    lab = torch.where(visible & (d2nd <= band) & (d2nd - d1st <= margin), IGNORE, lab)
     lab = torch.where(visible & ~hit & (d1st <= band), IGNORE, lab)  # in the ignore band
     lab = torch.where(~ok0 | undecided | ~mask0, IGNORE, lab)
     err = torch.where(ok0 & in_front, d1st, torch.full_like(d1st, float("inf")))
@@ -166,6 +170,7 @@ def ground_truth_matches(
     depth_tolerance: float = 0.02,
     ignore_threshold: float | None = None,
     sampling: str = "bilinear",
+    ambiguity_margin: float = 0.25,
 ) -> GroundTruth:
     """Ground-truth matches between two keypoint sets from depth and the relative pose.
 
@@ -185,6 +190,10 @@ def ground_truth_matches(
         ignore_threshold: if set (> threshold), a nearest keypoint between ``threshold`` and this
             distance gives -2 instead of -1 (glue-factory's ignore band); None: no band (the paper).
         sampling: depth interpolation, "bilinear" or "nearest".
+        ambiguity_margin: a reprojection whose second-nearest keypoint is also within ``threshold`` and no
+            more than this many pixels farther than the nearest is ambiguous (-2); a clear nearest
+            neighbour is kept (the authors' unique nearest neighbour). ``>= threshold``: any second
+            keypoint within ``threshold`` makes it ambiguous.
 
     Returns:
         :class:`GroundTruth`.
@@ -203,6 +212,8 @@ def ground_truth_matches(
     )  # fmt: skip
     if threshold <= 0:
         raise ValueError(f"threshold must be positive, got {threshold}")
+    if ambiguity_margin < 0:
+        raise ValueError(f"ambiguity_margin must be non-negative, got {ambiguity_margin}")
     n, m = kpts0.shape[1], kpts1.shape[1]
     dev = kpts0.device
     if mask0 is None:
@@ -218,7 +229,7 @@ def ground_truth_matches(
     T_inv = torch.linalg.inv(T)
 
     with torch.no_grad():
-        args = (threshold, ignore_threshold, depth_tolerance, sampling)
+        args = (threshold, ignore_threshold, depth_tolerance, sampling, ambiguity_margin)
         f0, p0, e0, v0 = _one_way(kpts0, kpts1, depth0, depth1, K0, K1, T, mask0, mask1, *args)
         f1, p1, e1, v1 = _one_way(kpts1, kpts0, depth1, depth0, K1, K0, T_inv, mask1, mask0, *args)
 
@@ -273,8 +284,10 @@ class GroundTruthMatcher(nn.Module):
         depth_tolerance: float = 0.02,
         ignore_threshold: float | None = None,
         sampling: str = "bilinear",
+        ambiguity_margin: float = 0.25,
     ) -> None:
         super().__init__()
+        self.ambiguity_margin = ambiguity_margin
         self.threshold = threshold
         self.depth_tolerance = depth_tolerance
         self.ignore_threshold = ignore_threshold
@@ -286,4 +299,5 @@ class GroundTruthMatcher(nn.Module):
             kpts0, kpts1, depth0, depth1, K0, K1, T_0to1, mask0, mask1,
             threshold=self.threshold, depth_tolerance=self.depth_tolerance,
             ignore_threshold=self.ignore_threshold, sampling=self.sampling,
+            ambiguity_margin=self.ambiguity_margin,
         )  # fmt: skip

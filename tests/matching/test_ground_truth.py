@@ -88,15 +88,36 @@ def test_occluded_missing_depth_and_duplicates() -> None:
     depth0 = depth0.clone()
     x, y = kpts0[0, 2].floor().long().tolist()
     depth0[..., y - 1 : y + 3, x - 1 : x + 3] = 0.0
-    # Point 3: two keypoints in view 1 within the threshold of its reprojection.
+    # Point 3: two keypoints in view 1 within the threshold of its reprojection, 0.4 px apart: ambiguous
+    # with a margin over 0.4 px.
     dup = exact[:, 3:4] + torch.tensor([0.4, 0.0], dtype=dtype)
     kpts1 = torch.cat([exact[:, :6], dup], 1)
-    gt = ground_truth_matches(kpts0, kpts1, depth0, depth1, K, K, T)
+    gt = ground_truth_matches(kpts0, kpts1, depth0, depth1, K, K, T, ambiguity_margin=0.5)
     assert gt.matches0[0].tolist() == [0, -1, -2, -2, 4, 5, -1]
     # View 1: 1 is inconsistent (in front of view 0's surface), 2 reprojects onto the hole of depth 0
     # (unknown), 3 and its duplicate are ambiguous.
     assert gt.matches1[0].tolist() == [0, -2, -2, -2, 4, 5, -2]
     assert not bool(gt.visible0[0, 1])  # occluded
+
+
+def test_clear_nearest_neighbour_on_a_curve_is_kept() -> None:
+    """Keypoints along a shadow outline sit about a pixel apart: the clearly nearest one is the match."""
+    dtype = torch.float64
+    K, T, depth0, depth1, kpts0, exact = _scene(dtype)
+    # Beside each exact reprojection, a neighbour 0.9 px away (0.9 px farther than the nearest).
+    kpts1 = torch.cat([exact[:, :6], exact[:, :6] + torch.tensor([0.9, 0.0], dtype=dtype)], 1)
+    gt = ground_truth_matches(kpts0, kpts1, depth0, depth1, K, K, T)
+    assert gt.matches0[0, :6].tolist() == [0, 1, 2, 3, 4, 5]
+    # The strict rule (any second keypoint within the threshold) gives up on all of them.
+    strict = ground_truth_matches(kpts0, kpts1, depth0, depth1, K, K, T, ambiguity_margin=1.0)
+    assert strict.matches0[0, :6].tolist() == [-2] * 6
+    # A near tie (the neighbour 0.1 px farther) stays ambiguous under the default margin.
+    tie = torch.cat([exact[:, :6] + torch.tensor([0.45, 0.0], dtype=dtype),
+                     exact[:, :6] - torch.tensor([0.5, 0.0], dtype=dtype)], 1)  # fmt: skip
+    gt = ground_truth_matches(kpts0, tie, depth0, depth1, K, K, T)
+    assert gt.matches0[0, :6].tolist() == [-2] * 6
+    with pytest.raises(ValueError, match="ambiguity_margin"):
+        ground_truth_matches(kpts0, kpts1, depth0, depth1, K, K, T, ambiguity_margin=-1.0)
 
 
 def test_symmetry_swapping_views() -> None:
@@ -108,8 +129,10 @@ def test_symmetry_swapping_views() -> None:
     kpts1 = torch.cat([exact[:, :5] + 0.3 * torch.rand(1, 5, 2, generator=g, dtype=dtype),
                        torch.rand(1, 4, 2, generator=g, dtype=dtype) * 63], 1)  # fmt: skip
     kpts1 = torch.cat([kpts1, kpts1[:, 2:3] + 0.5], 1)  # an ambiguous pair too
-    a = ground_truth_matches(kpts0, kpts1, depth0, depth1, K, K1, T, threshold=1.0)
-    b = ground_truth_matches(kpts1, kpts0, depth1, depth0, K1, K, torch.linalg.inv(T), threshold=1.0)
+    a = ground_truth_matches(kpts0, kpts1, depth0, depth1, K, K1, T, threshold=1.0, ambiguity_margin=1.0)
+    b = ground_truth_matches(
+        kpts1, kpts0, depth1, depth0, K1, K, torch.linalg.inv(T), threshold=1.0, ambiguity_margin=1.0
+    )
     assert torch.equal(a.assignment, b.assignment.transpose(1, 2))
     assert torch.equal(a.matches0, b.matches1)
     assert torch.equal(a.matches1, b.matches0)
