@@ -16,7 +16,7 @@ options:              # fields of coffee.data.generate.GenerateOptions
   subdivisions: 6         # icosphere level: 4 = 5k faces (tests), 6 = 82k faces (256-512 px)
   model_path: null        # benchmark shape model (null: the bundled Apophis radar model)
   model_min_faces: 60000  # Loop-subdivide the benchmark model to at least this many faces
-  fov_deg: 30.0
+  fov_deg: 53.13
   fill: [0.55, 0.85]      # fraction of the image height spanned by the body's bounding sphere
   rotation_deg: [5.0, 30.0]   # relative rotation between the frames of a training pair
   phase_deg: [10.0, 100.0]    # sun phase angle

@@ -63,7 +63,9 @@ class GenerateOptions:
     subdivisions: int = 6
     model_path: str | None = None
     model_min_faces: int = 60_000
-    fov_deg: float = 30.0
+    # f = image size, as the authors rendered (1024 px at f = 1024 px): the wide field of view keeps the
+    # five-point problem well conditioned; at 30 degrees sub-pixel noise costs a tenth of a radian.
+    fov_deg: float = 53.13
     fill: tuple[float, float] = (0.55, 0.85)
     rotation_deg: tuple[float, float] = (5.0, 30.0)
     phase_deg: tuple[float, float] = (10.0, 100.0)

@@ -116,7 +116,7 @@ def _has_cuda() -> bool:
     return Path("/dev/nvidia0").exists() or ctypes.util.find_library("cuda") is not None
 
 
-def intrinsics(image_size: int | tuple[int, int], fov_deg: float = 30.0) -> np.ndarray:
+def intrinsics(image_size: int | tuple[int, int], fov_deg: float = 53.13) -> np.ndarray:
     """A (3,3) pinhole K with square pixels, vertical field of view ``fov_deg`` and the principal point at
     the image centre ((W-1)/2, (H-1)/2 in coordinates whose origin is the top-left pixel centre)."""
     H, W = (image_size, image_size) if isinstance(image_size, int) else image_size

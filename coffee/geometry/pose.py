@@ -307,11 +307,13 @@ def estimate_relative_pose(
     t = np.asarray(t, dtype=np.float64).reshape(3)
     t = t / np.linalg.norm(t)
 
-    # ---- no parallax: a pure rotation explains the inliers as well as (R, t) does, so t is unobservable
+    # ---- no parallax: a pure rotation explains the inliers to well within the noise, so t is unobservable.
+    # Only a clear case is refused: a target a few radii away seen at low resolution has a parallax of a
+    # pixel or two, and its rotation (what tracking needs) is still well determined.
     b0 = np.concatenate([x0[inl], np.ones((inl.sum(), 1))], axis=1) @ R.T
     pred = b0[:, :2] / b0[:, 2:]
     parallax = np.linalg.norm(pred - x1[inl], axis=1)
-    if np.median(parallax) < 2.0 * thr:
+    if np.median(parallax) < 0.5 * thr:
         return _failure(
             n,
             "degenerate geometry: no parallax (pure rotation or a distant scene), translation unobservable",

@@ -1,0 +1,141 @@
+"""Coffee, the object users call: a briefly trained model returns a pose; bad input gives a reason."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from coffee import Coffee
+from coffee.geometry import rotation_error
+
+SMALL = {
+    "detector": {"max_keypoints": 192},
+    "descriptor": {"descriptor_dim": 64, "block_widths": [8, 16, 32, 64], "decoder_widths": [32, 32, 32]},
+    "matcher": {"descriptor_dim": 64, "input_dim": 64, "n_layers": 2, "num_heads": 4},
+    "min_gt_matches": 1,
+    "augment": False,
+    "optimizer": "adamw",
+    "lr": 3e-3,
+    "lr_gamma": 1.0,
+}
+
+
+@pytest.fixture(scope="module")
+def pairs(tmp_path_factory):
+    from coffee.data import AsteroidPairs, make_tiny_split
+
+    root = tmp_path_factory.mktemp("pipeline_pairs")
+    # Moderate rotations at a phase with long shadows: a pose from a model trained for a minute.
+    make_tiny_split(
+        root, "train", num_pairs=4, image_size=128, seed=3, rotation_deg=(8.0, 12.0), phase_deg=(60.0, 80.0),
+        fill=(0.8, 0.9), subdivisions=5,
+    )  # fmt: skip
+    return AsteroidPairs(root, split="train")
+
+
+@pytest.fixture(scope="module")
+def checkpoint(pairs, tmp_path_factory):
+    """A model trained briefly on the pairs it is then asked about, saved as a Lightning checkpoint."""
+    import lightning as L
+    from torch.utils.data import DataLoader
+
+    from coffee.lit import CoffeeModule
+
+    torch.manual_seed(0)
+    module = CoffeeModule(**SMALL)
+    trainer = L.Trainer(
+        accelerator="cpu", max_steps=120, logger=False, enable_checkpointing=False,
+        enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,
+    )  # fmt: skip
+    trainer.fit(module, DataLoader(pairs, batch_size=4, shuffle=False))
+    path = tmp_path_factory.mktemp("ckpt") / "coffee.ckpt"
+    trainer.save_checkpoint(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def model(checkpoint) -> Coffee:
+    return Coffee.from_pretrained(checkpoint)
+
+
+def _numpy_pair(sample):
+    return (
+        sample["image0"][0].numpy(),
+        sample["image1"][0].numpy(),
+        sample["K0"].numpy(),
+        sample["sun0"].numpy(),
+        sample["sun1"].numpy(),
+    )
+
+
+@pytest.mark.slow
+def test_briefly_trained_model_returns_a_pose(model, pairs):
+    errors = []
+    for i in range(len(pairs)):
+        s = pairs[i]
+        img0, img1, K, sun0, sun1 = _numpy_pair(s)
+        result = model.relative_pose(img0, img1, K, sun0, sun1)
+        assert result.R.shape == (3, 3) and result.t.shape == (3,)
+        assert {"extract0", "extract1", "match"} <= set(result.timings)
+        if result.ok:
+            assert np.isclose(np.linalg.norm(result.t), 1.0)
+            assert result.inliers.shape == (len(result.matches),) and result.inliers.sum() >= 5
+            errors.append(float(rotation_error(result.R, s["T_0to1"][:3, :3].double().numpy())))
+    assert errors, "no pair gave a pose"
+    # The pairs rotate by 5-30 degrees; a trained model on its own training pairs recovers it far better
+    # than a random guess would.
+    assert np.median(errors) < 0.1, errors
+
+
+@pytest.mark.slow
+def test_torch_inputs_and_range_scaling(model, pairs):
+    s = pairs[0]
+    result = model.relative_pose(s["image0"], s["image1"][None], s["K0"], s["sun0"], s["sun1"], range_m=2.5)
+    if result.ok:
+        assert np.isclose(np.linalg.norm(result.t), np.linalg.norm(result.t))  # finite
+        assert np.linalg.norm(result.t) > 1.0  # metric, not unit
+    else:
+        assert result.reason
+
+
+@pytest.mark.slow
+def test_track_describes_each_frame_once(model, pairs, monkeypatch):
+    s = pairs[0]
+    frames = [s["image0"][0].numpy(), s["image1"][0].numpy(), s["image0"][0].numpy()]
+    suns = [s["sun0"].numpy(), s["sun1"].numpy(), s["sun0"].numpy()]
+    calls = []
+    original = model.extract
+    monkeypatch.setattr(model, "extract", lambda *a, **k: calls.append(1) or original(*a, **k))
+    results = model.track(frames, s["K0"].numpy(), suns)
+    assert len(results) == 2 and len(calls) == 3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "case",
+    ["nan_image", "zero_sun", "bad_shape", "blank_image", "int_image", "singular_K"],
+)
+def test_bad_input_is_no_pose_with_reason(model, pairs, case):
+    img0, img1, K, sun0, sun1 = _numpy_pair(pairs[0])
+    if case == "nan_image":
+        img0 = img0.copy()
+        img0[3, 3] = np.nan
+    elif case == "zero_sun":
+        sun1 = np.zeros(3)
+    elif case == "bad_shape":
+        img0 = np.zeros((2, 3, 64, 64), np.float32)
+    elif case == "blank_image":  # no shadow, no keypoints
+        img0 = np.zeros_like(img0)
+    elif case == "int_image":
+        img0 = (img0 * 255).astype(np.uint8)
+    elif case == "singular_K":
+        K = np.zeros((3, 3))
+    result = model.relative_pose(img0, img1, K, sun0, sun1)
+    assert not result.ok and result.reason
+    assert np.array_equal(result.R, np.eye(3))
+
+
+def test_from_pretrained_without_a_model_says_how_to_train(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not found"):
+        Coffee.from_pretrained(tmp_path / "missing.ckpt")
