@@ -90,13 +90,18 @@ def test_briefly_trained_model_returns_a_pose(model, pairs):
 
 @pytest.mark.slow
 def test_torch_inputs_and_range_scaling(model, pairs):
-    s = pairs[0]
-    result = model.relative_pose(s["image0"], s["image1"][None], s["K0"], s["sun0"], s["sun1"], range_m=2.5)
-    if result.ok:
-        assert np.isclose(np.linalg.norm(result.t), np.linalg.norm(result.t))  # finite
-        assert np.linalg.norm(result.t) > 1.0  # metric, not unit
-    else:
-        assert result.reason
+    """Torch (1,H,W) / (1,1,H,W) inputs work; a range measurement makes t metric (here in body radii)."""
+    s = pairs[3]
+    unit = model.relative_pose(s["image0"], s["image1"][None], s["K0"], s["sun0"], s["sun1"])
+    depth = s["depth0"][s["depth0"] > 0]
+    ranged = model.relative_pose(
+        s["image0"], s["image1"][None], s["K0"], s["sun0"], s["sun1"], range_m=float(depth.median())
+    )
+    assert unit.ok and ranged.ok, (unit.reason, ranged.reason)
+    assert np.isclose(np.linalg.norm(unit.t), 1.0)
+    assert np.allclose(ranged.t / np.linalg.norm(ranged.t), unit.t, atol=1e-6)
+    true_norm = float(s["T_0to1"][:3, 3].norm())
+    assert 0.6 < np.linalg.norm(ranged.t) / true_norm < 1.6, (np.linalg.norm(ranged.t), true_norm)
 
 
 @pytest.mark.slow
