@@ -33,6 +33,7 @@ __all__ = [
     "PairOutput",
     "augment_keypoints",
     "candidate_matches",
+    "concatenated",
 ]
 
 # Hyper-parameters that describe how to train, not what the network is: a weights-only fine-tune
@@ -148,6 +149,19 @@ def candidate_matches(
     return torch.where(valid, j, torch.full_like(j, -1)), torch.where(
         valid, best.exp(), torch.zeros_like(best)
     )
+
+
+def concatenated(metric: CatMetric) -> torch.Tensor:
+    """A ``CatMetric``'s finite values as one (P,) tensor.
+
+    Its ``compute`` gives a list when nothing (or only NaN, dropped) was added and a 0-d tensor for a
+    single value; both are normalised here.
+    """
+    values = metric.compute() if metric.update_count else []
+    if isinstance(values, (list, tuple)):
+        values = torch.cat([torch.as_tensor(v).reshape(-1) for v in values]) if values else torch.zeros(0)
+    values = values.reshape(-1)
+    return values[torch.isfinite(values)]
 
 
 def _pairs(matches0: torch.Tensor, scores0: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -437,10 +451,7 @@ class CoffeeModule(L.LightningModule):
         precision = tp / pred.clamp(min=1)
         recall = tp / pos.clamp(min=1)
         f1 = 2 * precision * recall / (precision + recall).clamp(min=1e-12)
-        errors = self.val_pixel_error.compute() if self.val_pixel_error.update_count else torch.zeros(0)
-        # An epoch of NaN placeholders only (no match anywhere) leaves CatMetric with an empty list.
-        errors = torch.as_tensor(errors).reshape(-1) if len(errors) else torch.zeros(0)
-        errors = errors[torch.isfinite(errors)]
+        errors = concatenated(self.val_pixel_error)
         p_at_k = self.val_k_hit.compute() / self.val_k_sel.compute().clamp(min=1)
         k = self.hparams.eval_top_k
         self.log_dict(

@@ -70,6 +70,21 @@ def test_candidate_matches_rowwise_best_and_masks():
     assert j[0, 2] == -1 and s[0, 2] == 0 and j[0, 0] != 2
 
 
+@pytest.mark.parametrize("values", [[], [float("nan")], [2.5], [1.0, float("nan"), 3.0, 4.0]])
+def test_concatenated_pixel_errors(values):
+    """Epochs with no, one or many matches (NaN = a batch without any) all reduce to a 1-D tensor."""
+    from torchmetrics import CatMetric
+
+    from coffee.lit.module import concatenated
+
+    metric = CatMetric(nan_strategy="ignore")
+    for v in values:
+        metric.update(torch.tensor([v]))
+    out = concatenated(metric)
+    finite = [v for v in values if v == v]
+    assert out.dim() == 1 and out.tolist() == finite
+
+
 def test_bad_configuration_is_refused():
     with pytest.raises(ValueError, match="optimizer"):
         CoffeeModule(**SMALL, optimizer="sgd")
