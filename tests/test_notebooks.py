@@ -38,7 +38,6 @@ def test_notebook_executes(name, tmp_path, monkeypatch):
     shutil.copy(NOTEBOOKS / name, tmp_path / name)
     monkeypatch.setenv("COFFEE_NB_FAST", "1")
     monkeypatch.setenv("COFFEE_NB_DATA", str(tmp_path / "data"))
-    monkeypatch.setenv("MPLBACKEND", "Agg")
     monkeypatch.delenv("COFFEE_CHECKPOINT", raising=False)
     nb = nbformat.read(tmp_path / name, as_version=4)
     client = nbclient.NotebookClient(
