@@ -1,0 +1,48 @@
+# @package _global_
+# python -m coffee.train +experiment=reference
+# The reference model shipped as coffee/weights/coffee-reference.ckpt, trained on 2 CPU cores in under an
+# hour: 320 training and 32 validation pairs at 256 px, 512 keypoints, the paper's 17-layer descriptor at
+# half width (128-d) and a 5-layer 128-d LightGlue. Everything else is the paper's recipe but the learning
+# rate (AdamW at 1e-3 with the paper's 0.95 decay per epoch: an hour, not days). The data is generated on
+# first use with the same seeds, so the run is reproducible end to end.
+defaults:
+  - override /trainer: cpu
+  - override /logger: csv
+
+data:
+  root: data/reference
+  image_size: 256
+  batch_size: 4
+  num_workers: 0
+  num_pairs:
+    train: 320
+    val: 32
+  generate_if_missing: true
+  generate_workers: 2
+  generate_options:
+    subdivisions: 6
+    spp: 4
+    progress: true
+
+model:
+  detector:
+    max_keypoints: 512
+  descriptor:
+    descriptor_dim: 128
+    stem_width: 8
+    block_widths: [16, 32, 64, 128]
+    decoder_widths: [64, 64, 64]
+  matcher:
+    descriptor_dim: 128
+    input_dim: 128
+    n_layers: 5
+    num_heads: 4
+  optimizer: adamw
+  lr: 1.0e-3
+  lr_gamma: 0.95
+  min_gt_matches: 16           # 65 at 1024 px; a 256 px frame with 512 keypoints holds fewer
+
+trainer:
+  max_epochs: 30
+  max_time: "00:00:40:00"      # stop cleanly within the hour on 2 cores (the last checkpoint is kept)
+  log_every_n_steps: 10
