@@ -7,7 +7,15 @@ model_checkpoint:
   monitor: val/f1
   mode: max
   save_top_k: 1
-  save_last: true
+  save_last: false      # Lightning 2.6 refreshes last.ckpt only when the best one changes: see below
+last_checkpoint:        # every epoch, so that a resumed run (auto_resume, ckpt=) redoes at most one epoch
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.checkpoint_dir}
+  filename: last
+  monitor: null
+  save_top_k: 1
+  every_n_epochs: 1
+  enable_version_counter: false
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: epoch
