@@ -18,4 +18,6 @@ def config_dir() -> str:
     for candidate in (package / "conf", package.parent / "conf"):
         if (candidate / "__init__.py").is_file():
             return str(candidate)
-    raise FileNotFoundError("coffee's Hydra configuration was not found: reinstall the package (pip install .)")
+    raise FileNotFoundError(
+        "coffee's Hydra configuration was not found: reinstall the package (pip install .)"
+    )

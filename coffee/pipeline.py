@@ -124,7 +124,9 @@ class Coffee(nn.Module):
         self.pose_threshold_px = pose_threshold_px
 
     @classmethod
-    def from_pretrained(cls, path: str | Path | None = None, map_location: str | torch.device = "cpu", **kwargs):
+    def from_pretrained(
+        cls, path: str | Path | None = None, map_location: str | torch.device = "cpu", **kwargs
+    ):
         """Load a model trained by ``python -m coffee.train`` (a Lightning checkpoint).
 
         Args:
@@ -157,14 +159,18 @@ class Coffee(nn.Module):
         elif img.dim() == 3:
             img = img[None]
         if img.dim() != 4 or img.shape[:2] != (1, 1):
-            raise ValueError(f"image must be (H,W), (1,H,W) or (1,1,H,W), got {tuple(torch.as_tensor(image).shape)}")
+            raise ValueError(
+                f"image must be (H,W), (1,H,W) or (1,1,H,W), got {tuple(torch.as_tensor(image).shape)}"
+            )
         if not img.is_floating_point():
             raise ValueError(f"image must be float in [0, 1], got dtype {img.dtype}")
         return img.to(device=device, dtype=dtype)
 
     @staticmethod
     def _as_batch(x: ArrayLike, shape: tuple[int, ...], name: str, device, dtype) -> torch.Tensor:
-        t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x).to(device=device, dtype=dtype)
+        t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x).to(
+            device=device, dtype=dtype
+        )
         if tuple(t.shape) == shape:
             t = t[None]
         if tuple(t.shape[1:]) != shape or t.shape[0] != 1:
@@ -207,7 +213,9 @@ class Coffee(nn.Module):
         kpts0 = f0.keypoints[0][f0.mask[0]].double().cpu().numpy()
         kpts1 = f1.keypoints[0][f1.mask[0]].double().cpu().numpy()
         if len(kpts0) == 0 or len(kpts1) == 0:
-            return _no_pose(f"no keypoints ({len(kpts0)} in frame 0, {len(kpts1)} in frame 1)", timings, kpts0, kpts1)
+            return _no_pose(
+                f"no keypoints ({len(kpts0)} in frame 0, {len(kpts1)} in frame 1)", timings, kpts0, kpts1
+            )
         t0 = time.perf_counter()
         out = self.match(f0, f1)
         timings["match"] = time.perf_counter() - t0
