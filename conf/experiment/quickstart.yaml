@@ -40,6 +40,11 @@ model:
   lr_gamma: 0.95
   min_gt_matches: 8            # 65 at 1024 px; a 128 px frame holds far fewer keypoints
 
+callbacks:
+  model_checkpoint:            # F1 at the matcher's 0.1 threshold stays 0 for the first epochs: rank by P@100
+    monitor: val/precision@100
+    filename: "epoch{epoch:03d}-p100{val/precision@100:.4f}"
+
 trainer:
   max_epochs: 8
   log_every_n_steps: 4

@@ -42,6 +42,11 @@ model:
   lr_gamma: 0.95
   min_gt_matches: 16           # 65 at 1024 px; a 256 px frame with 512 keypoints holds fewer
 
+callbacks:
+  model_checkpoint:            # F1 at the matcher's 0.1 threshold stays 0 for the first epochs: rank by P@100
+    monitor: val/precision@100
+    filename: "epoch{epoch:03d}-p100{val/precision@100:.4f}"
+
 trainer:
   max_epochs: 30
   max_time: "00:00:40:00"      # stop cleanly within the hour on 2 cores (the last checkpoint is kept)
