@@ -476,6 +476,7 @@ def generate_split(
     if o.progress:
         print(msg)
     generate_split.last_stats = {**stats, "wall_s": wall, "renders_per_s": rps, "skipped": skipped}
+    generate_split.last_summary = msg
     return out
 
 
@@ -522,6 +523,8 @@ def main() -> None:
             num_shards=cfg.num_shards,
             **options,
         )
+        if not options.get("progress", True):  # the command line always ends with its summary
+            print(generate_split.last_summary)
 
     _main()
 
