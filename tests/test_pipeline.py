@@ -141,6 +141,22 @@ def test_bad_input_is_no_pose_with_reason(model, pairs, case):
     assert np.array_equal(result.R, np.eye(3))
 
 
+def test_shipped_reference_model_loads_and_runs(pairs):
+    """Coffee.from_pretrained() with no path loads the reference model inside the package."""
+    import json
+
+    from coffee.pipeline import default_checkpoint
+
+    meta = json.loads(default_checkpoint().with_suffix(".json").read_text())
+    assert meta["data"]["seed"] == 0 and "val/precision@100" in meta["validation"]
+    model = Coffee.from_pretrained()
+    assert model.matcher.n_layers == 5 and not model.training
+    img0, img1, K, sun0, sun1 = _numpy_pair(pairs[0])
+    result = model.relative_pose(img0, img1, K, sun0, sun1)
+    assert result.ok or result.reason  # a pose, or an explicit reason why not
+    assert len(result.keypoints0) > 0 and {"extract0", "extract1"} <= set(result.timings)
+
+
 def test_from_pretrained_without_a_model_says_how_to_train(tmp_path):
     with pytest.raises(FileNotFoundError, match="not found"):
         Coffee.from_pretrained(tmp_path / "missing.ckpt")

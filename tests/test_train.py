@@ -122,7 +122,9 @@ def test_conf_ships_in_the_wheel_and_works_from_a_plain_install(tmp_path):
     for needed in ["coffee/conf/train.yaml", "coffee/conf/model/coffee.yaml", "coffee/conf/trainer/ddp.yaml",
                    "coffee/conf/experiment/quickstart.yaml", "coffee/conf/experiment/paper.yaml",
                    "coffee/conf/experiment/finetune_pose.yaml", "coffee/conf/experiment/smoke.yaml",
-                   "coffee/train.py"]:  # fmt: skip
+                   "coffee/train.py", "coffee/data/models/apophis.obj",
+                   "coffee/weights/coffee-reference.ckpt",
+                   "coffee/weights/coffee-reference.json"]:  # fmt: skip
         assert needed in names, f"{needed} is not in {wheel.name}"
 
     site = tmp_path / "site"
