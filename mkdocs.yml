@@ -1,6 +1,9 @@
 site_name: coffee
 site_description: Shadow-aware keypoints, sparse descriptors and LightGlue matching for asteroid relative pose
 repo_name: coffee
+# Included into results.md by pymdownx.snippets, not a page of its own.
+exclude_docs: |
+  results/results.md
 theme:
   name: material
 plugins:
