@@ -236,8 +236,13 @@ def _march(
         ks = torch.arange(k0, min(k0 + chunk, steps + 1), device=device)
         q = start[rows].unsqueeze(1) + (ks * step).to(start.dtype).view(1, -1, 1) * d[rows].unsqueeze(1)
         inside = (q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0) & (q[..., 1] <= H - 1)
-        bright = _sample(smooth_flat, b[rows].unsqueeze(1).expand_as(ks.expand(len(rows), -1)), q, H, W)
-        below = (bright.squeeze(-1) < level[rows].unsqueeze(1)) & inside
+        bq = b[rows].unsqueeze(1).expand_as(ks.expand(len(rows), -1))
+        if k0 == 0:  # by the edge, rounding to a pixel can step back onto the lit side: bilinear
+            bright = _sample(smooth_flat, bq, q, H, W).squeeze(-1)
+        else:  # farther out, nearest-pixel reads (one gather, not four); settled bilinearly below
+            bright = _sample_nearest(smooth_flat.view(-1), bq.reshape(-1), q.reshape(-1, 2), H, W)
+            bright = bright.view(q.shape[:-1])
+        below = (bright < level[rows].unsqueeze(1)) & inside
         before = torch.cat([prev_below[rows].unsqueeze(1), below[:, :-1]], 1)
         rise = before & ~below & inside
         if k0 == 0:
@@ -249,6 +254,18 @@ def _march(
         prev_below[rows] = below[:, -1]
         alive = ~hit & inside[:, -1]
         rows = rows[alive]
+    # Settle the crossings found by nearest reads on bilinear samples: the first rise in i1-3 .. i1+1.
+    late = found & (i1 >= chunk)
+    if bool(late.any()):
+        idx = torch.nonzero(late).squeeze(1)
+        ks = (i1[idx].unsqueeze(1) + torch.arange(-3, 2, device=device).view(1, -1)).clamp(min=0)
+        q = start[idx].unsqueeze(1) + (ks * step).to(start.dtype).unsqueeze(-1) * d[idx].unsqueeze(1)
+        bright = _sample(smooth_flat, b[idx].unsqueeze(1).expand_as(ks), q, H, W).squeeze(-1)
+        below = bright < level[idx].unsqueeze(1)
+        rise = below[:, :-1] & ~below[:, 1:] & (ks[:, 1:] >= 1)
+        has = rise.any(1)
+        first = rise.int().argmax(1)
+        i1[idx[has]] = ks[:, 1:].gather(1, first.unsqueeze(1)).squeeze(1)[has]
     return i1, found
 
 
