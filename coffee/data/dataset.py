@@ -26,7 +26,7 @@ class AsteroidPairs(Dataset):
         root: dataset root given to ``generate_split``.
         split: ``train``, ``val``, ``test`` or ``benchmark``.
 
-    Each item is a dict of float32 tensors (CONTRACTS.md "Data"): ``image0, image1`` (1,H,W) in [0,1];
+    Each item is a dict of float32 tensors (docs/data.md): ``image0, image1`` (1,H,W) in [0,1];
     ``depth0, depth1`` (1,H,W) camera z, 0.0 where there is no surface; ``K0, K1`` (3,3); ``T_0to1`` (4,4)
     with ``X1 = R @ X0 + t``; ``sun0, sun1`` (3,) unit vectors towards the sun in each camera frame. Also
     ``index`` (int) and ``shape`` (int, the shape's index in the split).
