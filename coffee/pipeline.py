@@ -81,6 +81,11 @@ class PoseEstimate:
         return T
 
 
+def _total(timings: dict[str, float]) -> dict[str, float]:
+    timings["total"] = sum(v for k, v in timings.items() if k != "total")
+    return timings
+
+
 def _no_pose(reason: str, timings: dict[str, float], kpts0=None, kpts1=None) -> PoseEstimate:
     empty = np.zeros((0, 2))
     return PoseEstimate(
@@ -93,7 +98,7 @@ def _no_pose(reason: str, timings: dict[str, float], kpts0=None, kpts1=None) -> 
         matches=np.zeros((0, 2), dtype=np.int64),
         match_scores=np.zeros(0),
         inliers=np.zeros(0, dtype=bool),
-        timings=timings,
+        timings=_total(timings),
     )
 
 
@@ -239,7 +244,7 @@ class Coffee(nn.Module):
             range_m=range_m,
         )
         timings["pose"] = time.perf_counter() - t0
-        timings["total"] = sum(v for k, v in timings.items() if k != "total")
+        _total(timings)
         return PoseEstimate(
             R=pose.R,
             t=pose.t,

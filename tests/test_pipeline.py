@@ -77,7 +77,7 @@ def test_briefly_trained_model_returns_a_pose(model, pairs):
         img0, img1, K, sun0, sun1 = _numpy_pair(s)
         result = model.relative_pose(img0, img1, K, sun0, sun1)
         assert result.R.shape == (3, 3) and result.t.shape == (3,)
-        assert {"extract0", "extract1", "match"} <= set(result.timings)
+        assert {"extract0", "extract1", "match", "total"} <= set(result.timings)
         if result.ok:
             assert np.isclose(np.linalg.norm(result.t), 1.0)
             assert result.inliers.shape == (len(result.matches),) and result.inliers.sum() >= 5
@@ -138,7 +138,7 @@ def test_bad_input_is_no_pose_with_reason(model, pairs, case):
         K = np.zeros((3, 3))
     result = model.relative_pose(img0, img1, K, sun0, sun1)
     assert not result.ok and result.reason
-    assert np.array_equal(result.R, np.eye(3))
+    assert np.array_equal(result.R, np.eye(3)) and "total" in result.timings
 
 
 def test_shipped_reference_model_loads_and_runs(pairs):
