@@ -64,7 +64,7 @@ class GenerateOptions:
     model_path: str | None = None
     model_min_faces: int = 60_000
     # f = image size, as the authors rendered (1024 px at f = 1024 px): the wide field of view keeps the
-    # five-point problem well conditioned; at 30 degrees sub-pixel noise costs a tenth of a radian.
+    # five-point problem well conditioned (narrow, a small rotation and a sideways shift look alike).
     fov_deg: float = 53.13
     fill: tuple[float, float] = (0.55, 0.85)
     rotation_deg: tuple[float, float] = (5.0, 30.0)
