@@ -29,6 +29,8 @@ from coffee.data.io import MANIFEST, DatasetError, check_sample_file, write_json
 from coffee.data.render import Renderer, RenderSettings, intrinsics, select_variant
 from coffee.data.shapes import build_shape, sample_shape_params
 
+_RENDER = RenderSettings()
+
 __all__ = ["SPLITS", "GenerateOptions", "default_model_path", "generate_split", "main", "plan_split"]
 
 # Each split draws from its own seed stream (SeedSequence spawn keys), so shapes never repeat across splits.
@@ -73,28 +75,21 @@ class GenerateOptions:
     spin_period_s: float = 30.0
     perturbation: float = 0.05
     chunk: int = 8
-    spp: int = 8
-    albedo: float = 0.12
-    peak: float = 0.9
-    noise: bool = True
-    full_well: float = 4000.0
-    read_noise: float = 0.004
-    variant: str | None = None
+    # The renderer's settings, with RenderSettings' own defaults (one home for them).
+    spp: int = _RENDER.spp
+    albedo: float = _RENDER.albedo
+    peak: float = _RENDER.peak
+    noise: bool = _RENDER.noise
+    full_well: float = _RENDER.full_well
+    read_noise: float = _RENDER.read_noise
+    variant: str | None = _RENDER.variant
     shard: int = 0
     num_shards: int = 1
     threads: int | None = None
     progress: bool = True
 
     def render_settings(self) -> RenderSettings:
-        return RenderSettings(
-            spp=self.spp,
-            albedo=self.albedo,
-            peak=self.peak,
-            noise=self.noise,
-            full_well=self.full_well,
-            read_noise=self.read_noise,
-            variant=self.variant,
-        )
+        return RenderSettings(**{f.name: getattr(self, f.name) for f in dataclasses.fields(RenderSettings)})
 
     def plan_dict(self) -> dict:
         """The options that change the data (not how or where it is computed)."""
