@@ -89,6 +89,12 @@ class StageTimes:
     def add(self, stage: str, seconds: float) -> None:
         self.stages.setdefault(stage, []).append(seconds)
 
+    def add_pipeline(self, t0: float, t1: float, t2: float, t3: float, t4: float) -> None:
+        """One frame's detector, descriptor, matcher and pose times from five time stamps."""
+        stamps = (t0, t1, t2, t3, t4)
+        for i, stage in enumerate(("detector", "descriptor", "matcher", "pose")):
+            self.add(stage, stamps[i + 1] - stamps[i])
+
     def ms(self, stage: str) -> float:
         v = self.stages.get(stage, [])
         return 1e3 * float(np.median(v)) if v else float("nan")
@@ -190,13 +196,7 @@ def bench_coffee(
         estimate_relative_pose(k0[top[:, 0]], k1[top[:, 1]], sample["K0"].numpy(), sample["K1"].numpy())
         t4 = time.perf_counter()
         if record:
-            for stage, dt in (
-                ("detector", t1 - t0),
-                ("descriptor", t2 - t1),
-                ("matcher", t3 - t2),
-                ("pose", t4 - t3),
-            ):
-                rec.add(stage, dt)
+            rec.add_pipeline(t0, t1, t2, t3, t4)
 
     one(frames[0], record=False)  # warm-up
     with PeakMemory(device) as mem:
@@ -247,13 +247,7 @@ def bench_opencv(
         )
         t4 = time.perf_counter()
         if record:
-            for stage, dt in (
-                ("detector", t1 - t0),
-                ("descriptor", t2 - t1),
-                ("matcher", t3 - t2),
-                ("pose", t4 - t3),
-            ):
-                rec.add(stage, dt)
+            rec.add_pipeline(t0, t1, t2, t3, t4)
 
     one(frames[0], record=False)
     with PeakMemory(torch.device("cpu")) as mem:
