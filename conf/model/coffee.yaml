@@ -3,6 +3,7 @@ _target_: coffee.lit.CoffeeModule
 _convert_: all          # layers get plain dicts and lists, never a DictConfig
 detector:
   max_keypoints: 2048   # the authors keep 4096 at 1024 px
+  nms_radius: 1         # px: keypoints >= 2 px apart, so that most 1 px correspondences are unique
 descriptor: {}          # SparseResNetDescriptor defaults: the paper's net, 256-d out
 matcher:
   descriptor_dim: 256   # must equal the descriptor's output size

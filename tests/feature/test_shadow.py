@@ -194,7 +194,7 @@ def _boxes_for(phase_deg: float) -> tuple[Box, ...]:
     )
 
 
-def _check_scene(scene: Scene, result: ShadowKeypoints) -> None:
+def _check_scene(scene: Scene, result: ShadowKeypoints, coverage: float = 1.5) -> None:
     K = scene.K[0].numpy()
     kp = result.keypoints[0][result.mask[0]].detach().double().numpy()
     size = result.shadow_size[0][result.mask[0]].detach().double().numpy()
@@ -217,7 +217,7 @@ def _check_scene(scene: Scene, result: ShadowKeypoints) -> None:
         ts = np.linspace(0.15, 0.85, max(3, int(length)))
         samples = a2 + ts[:, None] * (b2 - a2)
         near = np.linalg.norm(samples[:, None] - kp[None], axis=-1).min(1)
-        assert (near <= 1.5).mean() >= 0.8, f"casting edge {a2}-{b2} poorly covered"
+        assert (near <= coverage).mean() >= 0.8, f"casting edge {a2}-{b2} poorly covered"
 
     # Shadow sizes against the analytic length from the nearest casting point.
     D = -scene.sun[0].numpy()
@@ -255,8 +255,24 @@ def test_analytic_box_scenes(phase: float, azimuth: float) -> None:
     scene = render_scene(phase, azimuth, _boxes_for(phase))
     sign = -scene.sun[0, 2].item()
     assert (sign > 1e-9) if phase < 90 else (sign < -1e-9) if phase > 90 else abs(sign) < 1e-12
-    result = detect_shadow_keypoints(scene.image, scene.K, scene.sun, max_keypoints=4096)
+    result = detect_shadow_keypoints(scene.image, scene.K, scene.sun, max_keypoints=4096, nms_radius=0)
     _check_scene(scene, result)
+
+
+@pytest.mark.parametrize(("phase", "radius"), [(30, 1), (90, 2), (130, 1)])
+def test_nms_spaces_keypoints_along_the_casting_edges(phase: float, radius: int) -> None:
+    scene = render_scene(phase, 20.0, _boxes_for(phase))
+    dense = detect_shadow_keypoints(scene.image, scene.K, scene.sun, max_keypoints=4096, nms_radius=0)
+    result = detect_shadow_keypoints(scene.image, scene.K, scene.sun, max_keypoints=4096, nms_radius=radius)
+    # Same geometry, with the edges covered every few pixels instead of every pixel.
+    _check_scene(scene, result, coverage=1.5 + radius)
+    n, n_dense = int(result.mask.sum()), int(dense.mask.sum())
+    assert n < 0.7 * n_dense, f"NMS kept {n} of {n_dense} keypoints"
+    # Kept sites lie more than `radius` px apart (Chebyshev); sub-pixel refinement then moves each by at
+    # most half a pixel per axis.
+    kp = result.keypoints[0][result.mask[0]]
+    cheb = (kp[:, None] - kp[None]).abs().amax(-1) + torch.eye(len(kp), dtype=kp.dtype) * 1e9
+    assert float(cheb.min()) > radius - 1e-6
 
 
 def test_rotating_sun_about_optical_axis_rotates_keypoints() -> None:
@@ -302,7 +318,7 @@ def _side_camera(dtype: torch.dtype, size: int = 16) -> tuple[torch.Tensor, torc
 def test_gradcheck_scores_and_sizes_with_selection_fixed() -> None:
     image = _step_image(torch.float64)
     K, sun = _side_camera(torch.float64)
-    settings = {"max_shadow_length": 12.0, "lit_distance": 2.0}
+    settings = {"max_shadow_length": 12.0, "lit_distance": 2.0, "nms_radius": 0}
     det = detect_shadow_keypoints(image, K, sun, **settings)
     assert det.mask.sum() >= 8
     sites = det.keypoints.round().long()[:, :6]
@@ -320,7 +336,7 @@ def test_gradcheck_scores_and_sizes_with_selection_fixed() -> None:
 def test_module_parameters_learn_and_freeze() -> None:
     image = _step_image(torch.float32, 24)
     K, sun = _side_camera(torch.float32, 24)
-    det = ShadowKeypointDetector(max_keypoints=16)
+    det = ShadowKeypointDetector(max_keypoints=16, nms_radius=0)
     names = {n for n, _ in det.named_parameters()}
     assert names == {"sigma", "edge_threshold", "temperature", "lit_threshold", "lit_temperature"}
     out = det(image, K, sun)
