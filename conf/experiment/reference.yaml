@@ -1,9 +1,9 @@
 # @package _global_
 # python -m coffee.train +experiment=reference
-# The reference model shipped as coffee/weights/coffee-reference.ckpt, trained on 2 CPU cores in under an
-# hour: 320 training and 32 validation pairs at 256 px, 512 keypoints, the paper's 17-layer descriptor at
+# The reference model shipped as coffee/weights/coffee-reference.ckpt, trained on one CPU core in under two
+# hours: 1280 training and 32 validation pairs at 256 px, 512 keypoints, the paper's 17-layer descriptor at
 # half width (128-d) and a 5-layer 128-d LightGlue. Everything else is the paper's recipe but the learning
-# rate (AdamW at 1e-3 with the paper's 0.95 decay per epoch: an hour, not days). The data is generated on
+# rate (AdamW at 1e-3 with the paper's 0.95 decay per epoch: two hours, not days). The data is generated on
 # first use with the same seeds, so the run is reproducible end to end.
 defaults:
   - override /trainer: cpu
@@ -15,7 +15,7 @@ data:
   batch_size: 4
   num_workers: 0
   num_pairs:
-    train: 320
+    train: 1280               # 320 overfitted after 9 epochs; rendering 960 more took 4 min on 2 cores
     val: 32
   generate_if_missing: true
   generate_workers: 2
@@ -49,5 +49,5 @@ callbacks:
 
 trainer:
   max_epochs: 30
-  max_time: "00:00:40:00"      # stop cleanly within the hour on 2 cores (the last checkpoint is kept)
+  max_time: "00:01:45:00"      # stop cleanly within two hours (the last checkpoint is kept)
   log_every_n_steps: 10

@@ -66,6 +66,10 @@ def test_run_evaluation_numbers_and_outputs(pairs, tmp_path):
     for title in ("Precision for a given number of features", "Best F1-score and PR AUC", "K=100", "Runtime"):
         assert title in md
     assert "| DISK | unavailable: no weights |" in md
+    # The paper's figures sit beside the measured rows: its K=100 rotation error and its precision at
+    # K = 100 (not reported at K = 10 or 50: blank), for the evaluated methods only.
+    assert "| SIFT (paper) | 0.290 | 0.370 |  |" in md and "| DISK (paper) | n/a | n/a |" in md
+    assert "COFFEE (paper)" not in md and "AKAZE (paper)" not in md
 
 
 def test_pose_failures_count_as_identity(pairs):
