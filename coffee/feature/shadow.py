@@ -112,40 +112,55 @@ def _gaussian_blur(image: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def _gradient(image: torch.Tensor) -> torch.Tensor:
-    """Central differences of (B,1,H,W) -> (B,2,H,W) (d/dx, d/dy), one-sided half-steps at borders."""
-    p = F.pad(image, (1, 1, 1, 1), mode="replicate")
-    gx = 0.5 * (p[..., 1:-1, 2:] - p[..., 1:-1, :-2])
-    gy = 0.5 * (p[..., 2:, 1:-1] - p[..., :-2, 1:-1])
-    return torch.cat([gx, gy], dim=1)
+def _differences(smooth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Twice the central differences of (B,1,H,W) along x and y, one-sided at the borders, flattened.
+
+    The factor 1/2 of the gradient is applied to the few values read back (exact in floating point), not
+    to the whole image, and the two maps stay apart: a stacked (B*H*W, 2) map would cost two more passes.
+    """
+    p = F.pad(smooth, (1, 1, 1, 1), mode="replicate")
+    dx = p[..., 1:-1, 2:] - p[..., 1:-1, :-2]
+    dy = p[..., 2:, 1:-1] - p[..., :-2, 1:-1]
+    return dx.reshape(-1), dy.reshape(-1)
 
 
-def _sample(flat: torch.Tensor, b: torch.Tensor, pts: torch.Tensor, H: int, W: int) -> torch.Tensor:
-    """Bilinear samples of maps stored as ``flat`` (B*H*W, C) at (…,2) xy points of batch ``b`` (…,).
+def _corners(
+    b: torch.Tensor, pts: torch.Tensor, H: int, W: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Bilinear footprint of (…,2) xy points of batch ``b`` (…,), clamped to the image.
 
-    Points are clamped to the image; returns (…, C). Uses ``index_select`` (backward: ``index_add``).
+    Returns (…,4) linear pixel indices (top-left, top-right, bottom-left, bottom-right) and the (…,) x and
+    y weights of the right and bottom pixels; see :func:`_lerp`.
     """
     x = pts[..., 0].clamp(0, W - 1)
     y = pts[..., 1].clamp(0, H - 1)
     x0 = x.detach().floor().clamp(max=W - 2)
     y0 = y.detach().floor().clamp(max=H - 2)
-    wx = (x - x0).unsqueeze(-1)
-    wy = (y - y0).unsqueeze(-1)
-    i00 = (b * (H * W) + y0.long() * W + x0.long()).reshape(-1)
-    shape = (*pts.shape[:-1], flat.shape[1])
+    i00 = b * (H * W) + y0.long() * W + x0.long()
+    step = torch.tensor([0, 1, W, W + 1], device=pts.device)
+    return i00.unsqueeze(-1) + step, x - x0, y - y0
 
-    def at(offset: int) -> torch.Tensor:
-        return flat.index_select(0, i00 + offset).reshape(shape)
 
-    top = at(0) * (1 - wx) + at(1) * wx
-    bottom = at(W) * (1 - wx) + at(W + 1) * wx
+def _lerp(v: torch.Tensor, wx: torch.Tensor, wy: torch.Tensor) -> torch.Tensor:
+    """Bilinear blend of (…,4) corner values (order of :func:`_corners`) with weights broadcastable to (…)."""
+    top = v[..., 0] * (1 - wx) + v[..., 1] * wx
+    bottom = v[..., 2] * (1 - wx) + v[..., 3] * wx
     return top * (1 - wy) + bottom * wy
 
 
+def _sample(flat: torch.Tensor, b: torch.Tensor, pts: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """Bilinear samples of a map stored as ``flat`` (B*H*W,) at (…,2) xy points of batch ``b`` (…,).
+
+    One gather for the four corners of every point (backward: one ``index_add``); returns (…).
+    """
+    idx, wx, wy = _corners(b, pts, H, W)
+    return _lerp(flat.index_select(0, idx.reshape(-1)).view(idx.shape), wx, wy)
+
+
 def _sample_nearest(flat: torch.Tensor, b: torch.Tensor, pts: torch.Tensor, H: int, W: int) -> torch.Tensor:
-    """Nearest-pixel samples of ``flat`` (B*H*W,) at (M,2) xy points: for the discrete choices only."""
-    x = pts[:, 0].round().clamp(0, W - 1).long()
-    y = pts[:, 1].round().clamp(0, H - 1).long()
+    """Nearest-pixel samples of ``flat`` (B*H*W,) at (…,2) xy points: for the discrete choices only."""
+    x = pts[..., 0].round().clamp(0, W - 1).long()
+    y = pts[..., 1].round().clamp(0, H - 1).long()
     return flat[b * (H * W) + y * W + x]
 
 
@@ -156,89 +171,90 @@ def _parabola_offset(minus: torch.Tensor, centre: torch.Tensor, plus: torch.Tens
 
 
 @torch.no_grad()
-def _greedy_nms(lin: torch.Tensor, r: torch.Tensor, B: int, H: int, W: int, radius: int) -> torch.Tensor:
-    """Greedy 2D non-max suppression of sparse candidates: (M,) linear pixel indices and responses -> keep.
+def _greedy_nms(
+    lin: torch.Tensor, x: torch.Tensor, y: torch.Tensor, r: torch.Tensor, B: int, H: int, W: int, radius: int
+) -> torch.Tensor:
+    """Greedy 2D non-max suppression of sparse candidates -> (M,) bool keep.
 
-    Same result as visiting the candidates strongest first and dropping every one within a square window
-    of ``radius`` px of one already kept, computed in parallel rounds over each candidate's window
-    neighbours: a candidate is kept once it beats every undecided neighbour, dropped once a neighbour is
-    kept. A single max-pool pass would instead keep one point per monotone stretch of an edge.
+    Candidates are given by (M,) linear pixel indices ``lin`` (batch included), their integer pixel
+    coordinates ``x``, ``y`` and responses ``r``. Same result as visiting them strongest first and dropping
+    every one within a square window of ``radius`` px of one already kept, computed in parallel rounds:
+    with states kept = 1, undecided = 0 and dropped = -1, a candidate's next state is minus the largest
+    state among its stronger window neighbours (kept once all of them are dropped, dropped once one is
+    kept). States only ever go from undecided to final, so the rounds stop when nothing changes. A single
+    max-pool pass would instead keep one point per monotone stretch of an edge.
     """
     M = lin.numel()
     device = lin.device
-    ids = torch.full((B * H * W,), -1, dtype=torch.long, device=device)
-    ids[lin] = torch.arange(M, device=device)
-    # Rank = strength order with ties broken by index, so that every comparison is strict.
-    rank = torch.empty(M, dtype=torch.long, device=device)
-    rank[torch.argsort(r, descending=True, stable=True)] = torch.arange(M, device=device)
+    ids = torch.full((B * H * W,), M, dtype=torch.int32, device=device)
+    ids[lin] = torch.arange(M, dtype=torch.int32, device=device)
     off = torch.arange(-radius, radius + 1, device=device)
     dy, dx = torch.meshgrid(off, off, indexing="ij")
     ring = (dy != 0) | (dx != 0)
     dy, dx = dy[ring], dx[ring]
-    x, y = lin % W, (lin // W) % H
     nx, ny = x.unsqueeze(1) + dx, y.unsqueeze(1) + dy
     inside = (nx >= 0) & (nx < W) & (ny >= 0) & (ny < H)
-    nb = ids[(lin - y * W - x).unsqueeze(1) + ny.clamp(0, H - 1) * W + nx.clamp(0, W - 1)]
-    nb = torch.where(inside, nb, -1)
-    # Only stronger neighbours can suppress a candidate: drop the others once, then iterate on a
-    # (M, <= (2 radius + 1)^2 - 1) table of stronger-neighbour ids.
-    stronger = (nb >= 0) & (rank[nb.clamp(min=0)] < rank.unsqueeze(1))
-    nb = torch.where(stronger, nb, -1)
-    state = torch.zeros(M + 1, dtype=torch.int8, device=device)  # 0 undecided, 1 kept, 2 dropped; M: pad
-    state[M] = 2
-    nb = torch.where(nb >= 0, nb, M)
-    todo = torch.arange(M, device=device)
-    while todo.numel() > 0:
-        s = state[nb[todo]]
-        kept_nb = (s == 1).any(1)
-        free = (s == 2).all(1)
-        state[todo[kept_nb]] = 2
-        state[todo[free & ~kept_nb]] = 1
-        todo = todo[~(kept_nb | free)]
-    return state[:M] == 1
+    nb = ids.take((lin.unsqueeze(1) + (dy * W + dx)).clamp_(0, B * H * W - 1))
+    nb = torch.where(inside, nb, M).long()  # (M, (2 radius + 1)^2 - 1), M: no candidate there
+    # Only stronger neighbours matter (strength order, ties to the lower index): keep just those.
+    r_nb = torch.cat([r, r.new_full((1,), -math.inf)]).take(nb)
+    r_i = r.unsqueeze(1)
+    lower = nb < torch.arange(M, device=device).unsqueeze(1)
+    nb = torch.where((r_nb > r_i) | ((r_nb == r_i) & lower), nb, M)
+    state = torch.zeros(M + 1, dtype=torch.int8, device=device)
+    state[M] = -1  # padding counts as a dropped neighbour
+    while True:
+        new = state.take(nb).amax(1).neg_()
+        if torch.equal(new, state[:M]):
+            return new == 1
+        state[:M] = new
 
 
 @torch.no_grad()
 def _select_sites(
-    grad: torch.Tensor,
-    smooth: torch.Tensor,
+    diff: tuple[torch.Tensor, torch.Tensor],
+    smooth_flat: torch.Tensor,
     v_h: torch.Tensor,
     thr: float,
     lit_thr: float,
     lit_distance: float,
     max_keypoints: int,
-    nms_radius: int = 0,
+    nms_radius: int,
+    shape: tuple[int, int, int],
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Discrete choice of keypoint pixels: (B,N) linear pixel indices and (B,N) validity, strongest first."""
-    B, _, H, W = grad.shape
-    device, dtype = grad.device, grad.dtype
-    # Response r = -(grad . d) on the whole image: d from the vanishing point, a few fused passes.
-    xs = torch.arange(W, device=device, dtype=dtype).view(1, 1, W)
-    ys = torch.arange(H, device=device, dtype=dtype).view(1, H, 1)
+    B, H, W = shape
+    device, dtype = smooth_flat.device, smooth_flat.dtype
     v = v_h.to(dtype).view(B, 3, 1, 1)
-    dx = v[:, 0] - v[:, 2] * xs
-    dy = v[:, 1] - v[:, 2] * ys
-    norm = torch.sqrt(dx * dx + dy * dy)
-    response = -(grad[:, 0] * dx + grad[:, 1] * dy) / norm.clamp(min=torch.finfo(dtype).tiny)
-    cand = (response > thr).nonzero()  # NaN-free: r = 0 where d vanishes (the vanishing point pixel)
-    b, y, x = cand.unbind(1)
-    lin = b * (H * W) + y * W + x
+    # Response r = -(grad . d) on the whole image, d from the vanishing point, in few passes: the light
+    # direction's x part varies along rows only and its y part along columns only, so only its norm is a
+    # 2-D map; the gradient's factor 1/2 goes into the divisor (a power of two: the same values as with
+    # the gradient itself).
+    neg_dx = v[:, 2] * torch.arange(W, device=device, dtype=dtype).view(1, 1, W) - v[:, 0]  # (B,1,W)
+    neg_dy = v[:, 2] * torch.arange(H, device=device, dtype=dtype).view(1, H, 1) - v[:, 1]  # (B,H,1)
+    den = (4 * neg_dx * neg_dx + 4 * neg_dy * neg_dy).sqrt_().clamp_(min=2 * torch.finfo(dtype).tiny)
+    response = diff[0].view(B, H, W) * neg_dx
+    response = response.add_(diff[1].view(B, H, W) * neg_dy).div_(den)
+    response_flat = response.view(-1)
+    lin = (response_flat > thr).nonzero().squeeze(1)  # NaN-free: r = 0 where d vanishes
+    r = response_flat.index_select(0, lin)
+    b = lin // (H * W)
+    x = lin % W
+    y = (lin - b * (H * W)) // W
     p = torch.stack([x, y], -1).to(dtype)
-    d = light_direction_at(v_h[b], p.unsqueeze(1)).squeeze(1)
-    r = response.reshape(-1)[lin]
+    d = light_direction_at(v_h[b].to(dtype), p.unsqueeze(1)).squeeze(1)
+    # The lit side, a coarse yes/no, before the costlier test along the ray: both must hold.
+    lit = _sample_nearest(smooth_flat, b, p - lit_distance * d, H, W)
+    keep = (lit > lit_thr).nonzero().squeeze(1)
+    b, x, y, lin, r, p, d = (t.index_select(0, keep) for t in (b, x, y, lin, r, p, d))
     # Non-max suppression along the ray (ties go to the first pixel met by the light).
     # Bilinear, not nearest: rounding p +- d can land beside the ray, on the same edge, and tie.
-    response_flat = response.reshape(B * H * W, 1)
-    r_plus = _sample(response_flat, b, p + d, H, W).squeeze(-1)
-    r_minus = _sample(response_flat, b, p - d, H, W).squeeze(-1)
-    keep = (r >= r_plus) & (r > r_minus)
-    b, lin, p, d, r = b[keep], lin[keep], p[keep], d[keep], r[keep]
-    lit = _sample_nearest(smooth.reshape(-1), b, p - lit_distance * d, H, W)  # a coarse yes/no
-    keep = lit > lit_thr
-    b, lin, r = b[keep], lin[keep], r[keep]
+    r_pm = _sample(response_flat, b.unsqueeze(1), p.unsqueeze(1) + torch.stack([d, -d], 1), H, W)
+    keep = ((r >= r_pm[:, 0]) & (r > r_pm[:, 1])).nonzero().squeeze(1)
+    b, x, y, lin, r = (t.index_select(0, keep) for t in (b, x, y, lin, r))
     if nms_radius > 0 and r.numel() > 0:
-        keep = _greedy_nms(lin, r, B, H, W, nms_radius)
-        b, lin, r = b[keep], lin[keep], r[keep]
+        keep = _greedy_nms(lin, x, y, r, B, H, W, nms_radius).nonzero().squeeze(1)
+        b, lin, r = b.index_select(0, keep), lin.index_select(0, keep), r.index_select(0, keep)
     # Strongest first within each image, then top-k per image, all vectorised.
     order = torch.argsort(r, descending=True, stable=True)
     order = order[torch.argsort(b[order], stable=True)]
@@ -253,7 +269,6 @@ def _select_sites(
     mask = torch.zeros(B, N, dtype=torch.bool, device=device)
     site[b, rank] = lin - b * (H * W)
     mask[b, rank] = True
-
     return site, mask
 
 
@@ -268,12 +283,16 @@ def _march(
     step: float,
     H: int,
     W: int,
-    chunk: int = 16,
+    near: int = 16,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """First march index ``i >= 1`` where brightness rises back through ``level`` (sample i-1 below it).
 
-    Marches ``chunk`` samples at a time and drops rows once they have crossed or left the image, so short
-    shadows cost little. Returns (M,) long indices (1 where not found) and (M,) bool found.
+    Two passes: the first ``near`` samples of every row, read bilinearly (by the edge, rounding to a pixel
+    can step back onto the lit side); then, for the rows that neither crossed nor left the image there,
+    all the remaining samples at once, read at the nearest pixel (one gather, not four; the caller settles
+    those crossings bilinearly). Most shadows end in the first pass, and two passes cost far fewer ops
+    than a loop of short chunks. A ray leaves the rectangle once and for all, so samples past its exit
+    never count. Returns (M,) long indices (1 where not found) and (M,) bool found.
     """
     M = start.shape[0]
     device = start.device
@@ -281,42 +300,23 @@ def _march(
     found = torch.zeros(M, dtype=torch.bool, device=device)
     rows = torch.arange(M, device=device)
     prev_below = torch.zeros(M, dtype=torch.bool, device=device)  # sample 0 sits on the edge itself
-    for k0 in range(0, steps + 1, chunk):
-        if rows.numel() == 0:
+    for k0, k1 in ((0, min(near, steps + 1)), (near, steps + 1)):
+        if k0 >= k1 or rows.numel() == 0:
             break
-        ks = torch.arange(k0, min(k0 + chunk, steps + 1), device=device)
+        ks = torch.arange(k0, k1, device=device)
         q = start[rows].unsqueeze(1) + (ks * step).to(start.dtype).view(1, -1, 1) * d[rows].unsqueeze(1)
         inside = (q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0) & (q[..., 1] <= H - 1)
-        bq = b[rows].unsqueeze(1).expand_as(ks.expand(len(rows), -1))
-        if k0 == 0:  # by the edge, rounding to a pixel can step back onto the lit side: bilinear
-            bright = _sample(smooth_flat, bq, q, H, W).squeeze(-1)
-        else:  # farther out, nearest-pixel reads (one gather, not four); settled bilinearly below
-            bright = _sample_nearest(smooth_flat.view(-1), bq.reshape(-1), q.reshape(-1, 2), H, W)
-            bright = bright.view(q.shape[:-1])
+        bq = b[rows].unsqueeze(1).expand(-1, len(ks))
+        read = _sample if k0 == 0 else _sample_nearest
+        bright = read(smooth_flat, bq, q, H, W)
         below = (bright < level[rows].unsqueeze(1)) & inside
-        before = torch.cat([prev_below[rows].unsqueeze(1), below[:, :-1]], 1)
-        rise = before & ~below & inside
-        if k0 == 0:
-            rise[:, 0] = False
+        before = torch.cat([prev_below.unsqueeze(1), below[:, :-1]], 1)
+        rise = before & ~below & inside  # never at k = 0: nothing is below before it
         hit = rise.any(1)
-        first = rise.int().argmax(1)
-        i1[rows[hit]] = ks[first[hit]]
+        i1[rows[hit]] = ks[rise.int().argmax(1)[hit]]
         found[rows[hit]] = True
-        prev_below[rows] = below[:, -1]
         alive = ~hit & inside[:, -1]
-        rows = rows[alive]
-    # Settle the crossings found by nearest reads on bilinear samples: the first rise in i1-3 .. i1+1.
-    late = found & (i1 >= chunk)
-    if bool(late.any()):
-        idx = torch.nonzero(late).squeeze(1)
-        ks = (i1[idx].unsqueeze(1) + torch.arange(-3, 2, device=device).view(1, -1)).clamp(min=0)
-        q = start[idx].unsqueeze(1) + (ks * step).to(start.dtype).unsqueeze(-1) * d[idx].unsqueeze(1)
-        bright = _sample(smooth_flat, b[idx].unsqueeze(1).expand_as(ks), q, H, W).squeeze(-1)
-        below = bright < level[idx].unsqueeze(1)
-        rise = below[:, :-1] & ~below[:, 1:] & (ks[:, 1:] >= 1)
-        has = rise.any(1)
-        first = rise.int().argmax(1)
-        i1[idx[has]] = ks[:, 1:].gather(1, first.unsqueeze(1)).squeeze(1)[has]
+        rows, prev_below = rows[alive], below[alive, -1]
     return i1, found
 
 
@@ -382,9 +382,8 @@ def detect_shadow_keypoints(
     v_h = (K.to(dtype) @ (-sun.to(dtype)).unsqueeze(-1)).squeeze(-1)  # (B,3) homogeneous vanishing point
 
     smooth = _gaussian_blur(image, sigma_t)
-    grad = _gradient(smooth)
-    grad_flat = grad.permute(0, 2, 3, 1).reshape(B * H * W, 2)
-    smooth_flat = smooth.reshape(B * H * W, 1)
+    smooth_flat = smooth.reshape(-1)
+    diff = _differences(smooth)
 
     if sites is not None:
         check_shape(sites, ["B", "N", "2"], "sites")
@@ -397,7 +396,7 @@ def detect_shadow_keypoints(
         mask = torch.ones(B, N, dtype=torch.bool, device=device)
     else:
         site, mask = _select_sites(
-            grad, smooth, v_h, thr, lit_thr, lit_distance, int(max_keypoints), int(nms_radius)
+            diff, smooth_flat, v_h, thr, lit_thr, lit_distance, int(max_keypoints), int(nms_radius), (B, H, W)
         )
         N = site.shape[1]
 
@@ -410,12 +409,20 @@ def detect_shadow_keypoints(
     flat_site = site.reshape(-1)
     p = torch.stack([flat_site % W, flat_site // W], -1).to(dtype)
     d = light_direction_at(v_h[bb], p.unsqueeze(1)).squeeze(1)
-    g0 = grad_flat.index_select(0, bb * (H * W) + flat_site)
-    r0 = -(g0 * d).sum(-1)
-    r_plus = -(_sample(grad_flat, bb, p + d, H, W) * d).sum(-1)
-    r_minus = -(_sample(grad_flat, bb, p - d, H, W) * d).sum(-1)
-    kp = p + _parabola_offset(r_minus, r0, r_plus).unsqueeze(-1) * d
-    lit = _sample(smooth_flat, bb, kp - lit_distance * d, H, W).squeeze(-1)
+    # The gradient at the site and, bilinearly, one pixel before and after it along the ray: one gather
+    # per difference map for all nine pixels.
+    idx, wx, wy = _corners(bb.unsqueeze(1).expand(-1, 2), p.unsqueeze(1) + torch.stack([d, -d], 1), H, W)
+    idx = torch.cat([(bb * (H * W) + flat_site).unsqueeze(1), idx.reshape(-1, 8)], 1)
+    g = 0.5 * torch.stack([m.index_select(0, idx.reshape(-1)).view(-1, 9) for m in diff], -1)  # (BN,9,2)
+    g_pm = _lerp(g[:, 1:].reshape(-1, 2, 4, 2).transpose(-1, -2), wx.unsqueeze(-1), wy.unsqueeze(-1))
+    r0 = -(g[:, 0] * d).sum(-1)
+    r_pm = -(g_pm * d.unsqueeze(1)).sum(-1)  # (BN,2): +d, -d
+    kp = p + _parabola_offset(r_pm[:, 1], r0, r_pm[:, 0]).unsqueeze(-1) * d
+    # The lit side and the shadow, as far before and after the edge: the score and the march's level.
+    offsets = torch.tensor([-lit_distance, lit_distance], device=device, dtype=dtype).view(1, 2, 1)
+    lit, dark = _sample(
+        smooth_flat, bb.unsqueeze(1).expand(-1, 2), kp.unsqueeze(1) + offsets * d.unsqueeze(1), H, W
+    ).unbind(1)
     score = torch.sigmoid((r0 - thr_t) / temp_t.clamp(min=1e-6)) * torch.sigmoid(
         (lit - lit_t) / lit_temp_t.clamp(min=1e-6)
     )
@@ -426,13 +433,25 @@ def detect_shadow_keypoints(
     # the derivative: where the ray meets the far edge at a grazing angle (near a shadow's corner) the
     # derivative is a broad plateau whose peak wanders, while the half level stays put.
     steps = math.ceil(max_shadow_length / march_step)
-    dark = _sample(smooth_flat, bb, kp + lit_distance * d, H, W).squeeze(-1)
     level = 0.5 * (lit + dark)
-    i1, found = _march(smooth_flat, bb, kp.detach(), d.detach(), level.detach(), steps, march_step, H, W)
-    # Only the two samples around the crossing carry the gradient (same positions, same values).
-    q1 = kp + (i1 * march_step).to(dtype).unsqueeze(-1) * d
-    b1 = _sample(smooth_flat, bb, q1, H, W).squeeze(-1)
-    b0 = _sample(smooth_flat, bb, q1 - march_step * d, H, W).squeeze(-1)
+    near = 16
+    i1, found = _march(
+        smooth_flat, bb, kp.detach(), d.detach(), level.detach(), steps, march_step, H, W, near=near
+    )
+    # Bilinear samples at march indices i1-3 .. i1+1: they settle the crossings that the march found on
+    # nearest-pixel reads (the first rise in that window), and the two around the crossing carry the
+    # gradient.
+    ks = (i1.unsqueeze(1) + torch.arange(-3, 2, device=device)).clamp(min=0)  # (BN,5)
+    q = kp.unsqueeze(1) + (ks * march_step).to(dtype).unsqueeze(-1) * d.unsqueeze(1)
+    bright = _sample(smooth_flat, bb.unsqueeze(1).expand_as(ks), q, H, W)
+    with torch.no_grad():
+        below = bright < level.unsqueeze(1)
+        rise = below[:, :-1] & ~below[:, 1:] & (ks[:, 1:] >= 1)
+        settle = rise.any(1) & found & (i1 >= near)
+        first = torch.where(settle, rise.int().argmax(1), 2).unsqueeze(1)  # 2: keep i1 = ks[:, 3]
+        i1 = ks.gather(1, first + 1).squeeze(1)
+    b0 = bright.gather(1, first).squeeze(1)
+    b1 = bright.gather(1, first + 1).squeeze(1)
     frac = ((level - b0) / (b1 - b0).clamp(min=1e-12)).clamp(0, 1)
     size = march_step * ((i1 - 1).to(dtype) + frac)
     size = torch.where(found, size.clamp(max=max_shadow_length), torch.full_like(size, max_shadow_length))
