@@ -210,6 +210,23 @@ def _greedy_nms(
         state[:M] = new
 
 
+def _nonzero_above(x: torch.Tensor, thr: float, block: int = 64) -> torch.Tensor:
+    """Ascending indices where the flat ``x`` exceeds ``thr``: ``(x > thr).nonzero()``, often faster.
+
+    A full-size comparison and ``nonzero`` cost several passes of a block maximum; where few blocks hold
+    a candidate (edges are sparse), only those blocks are compared. NaN compares false either way.
+    """
+    nb = x.numel() // block
+    head = x[: nb * block].view(nb, block)
+    blocks = (head.amax(1) > thr).nonzero().squeeze(1)
+    if 2 * blocks.numel() > nb:  # busy image: the plain pass is cheaper
+        return (x > thr).nonzero().squeeze(1)
+    k, j = (head.index_select(0, blocks) > thr).nonzero().unbind(1)
+    idx = blocks.index_select(0, k) * block + j
+    tail = (x[nb * block :] > thr).nonzero().squeeze(1) + nb * block
+    return torch.cat([idx, tail]) if tail.numel() > 0 else idx
+
+
 @torch.no_grad()
 def _select_sites(
     diff: tuple[torch.Tensor, torch.Tensor],
@@ -232,11 +249,15 @@ def _select_sites(
     # the gradient itself).
     neg_dx = v[:, 2] * torch.arange(W, device=device, dtype=dtype).view(1, 1, W) - v[:, 0]  # (B,1,W)
     neg_dy = v[:, 2] * torch.arange(H, device=device, dtype=dtype).view(1, H, 1) - v[:, 1]  # (B,H,1)
-    den = (4 * neg_dx * neg_dx + 4 * neg_dy * neg_dy).sqrt_().clamp_(min=2 * torch.finfo(dtype).tiny)
+    den_x, den_y = 4 * neg_dx * neg_dx, 4 * neg_dy * neg_dy
+    den = (den_x + den_y).sqrt_()
+    tiny = 2 * torch.finfo(dtype).tiny
+    if float(den_x.amin() + den_y.amin()) < tiny:  # the vanishing point on a pixel: a pass to guard it
+        den = den.clamp_(min=tiny)
     response = diff[0].view(B, H, W) * neg_dx
     response = response.add_(diff[1].view(B, H, W) * neg_dy).div_(den)
     response_flat = response.view(-1)
-    lin = (response_flat > thr).nonzero().squeeze(1)  # NaN-free: r = 0 where d vanishes
+    lin = _nonzero_above(response_flat, thr)  # NaN-free: r = 0 where d vanishes
     r = response_flat.index_select(0, lin)
     b = lin // (H * W)
     x = lin % W
@@ -294,29 +315,28 @@ def _march(
     than a loop of short chunks. A ray leaves the rectangle once and for all, so samples past its exit
     never count. Returns (M,) long indices (1 where not found) and (M,) bool found.
     """
-    M = start.shape[0]
-    device = start.device
-    i1 = torch.ones(M, dtype=torch.long, device=device)
-    found = torch.zeros(M, dtype=torch.bool, device=device)
-    rows = torch.arange(M, device=device)
-    prev_below = torch.zeros(M, dtype=torch.bool, device=device)  # sample 0 sits on the edge itself
-    for k0, k1 in ((0, min(near, steps + 1)), (near, steps + 1)):
-        if k0 >= k1 or rows.numel() == 0:
-            break
-        ks = torch.arange(k0, k1, device=device)
-        q = start[rows].unsqueeze(1) + (ks * step).to(start.dtype).view(1, -1, 1) * d[rows].unsqueeze(1)
-        inside = (q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0) & (q[..., 1] <= H - 1)
-        bq = b[rows].unsqueeze(1).expand(-1, len(ks))
-        read = _sample if k0 == 0 else _sample_nearest
-        bright = read(smooth_flat, bq, q, H, W)
-        below = (bright < level[rows].unsqueeze(1)) & inside
-        before = torch.cat([prev_below.unsqueeze(1), below[:, :-1]], 1)
-        rise = before & ~below & inside  # never at k = 0: nothing is below before it
+    dtype = start.dtype
+    hi = torch.tensor([W - 1, H - 1], device=start.device, dtype=dtype)
+    k1 = min(near, steps + 1)  # >= 2: steps >= 1
+    ks = (torch.arange(k1, device=start.device) * step).to(dtype).view(1, -1, 1)
+    q = start.unsqueeze(1) + ks * d.unsqueeze(1)  # (M,k1,2)
+    inside = ((q >= 0) & (q <= hi)).all(-1)
+    below = (_sample(smooth_flat, b.unsqueeze(1).expand(-1, k1), q, H, W) < level.unsqueeze(1)) & inside
+    rise = below[:, :-1] & ~below[:, 1:] & inside[:, 1:]  # at k = 1 .. k1-1: nothing is below before 0
+    found = rise.any(1)
+    i1 = torch.where(found, rise.int().argmax(1) + 1, 1)
+    rows = (~found & inside[:, -1]).nonzero().squeeze(1)
+    if steps + 1 > k1 and rows.numel() > 0:
+        ks = (torch.arange(k1, steps + 1, device=start.device) * step).to(dtype).view(1, -1, 1)
+        q = start[rows].unsqueeze(1) + ks * d[rows].unsqueeze(1)
+        inside = ((q >= 0) & (q <= hi)).all(-1)
+        bq = b[rows].unsqueeze(1).expand(-1, ks.shape[1])
+        far = (_sample_nearest(smooth_flat, bq, q, H, W) < level[rows].unsqueeze(1)) & inside
+        before = torch.cat([below[rows, -1:], far[:, :-1]], 1)
+        rise = before & ~far & inside
         hit = rise.any(1)
-        i1[rows[hit]] = ks[rise.int().argmax(1)[hit]]
-        found[rows[hit]] = True
-        alive = ~hit & inside[:, -1]
-        rows, prev_below = rows[alive], below[alive, -1]
+        i1[rows] = torch.where(hit, rise.int().argmax(1) + k1, 1)
+        found[rows] = hit
     return i1, found
 
 
