@@ -129,23 +129,24 @@ def _corners(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Bilinear footprint of (…,2) xy points of batch ``b`` (…,), clamped to the image.
 
-    Returns (…,4) linear pixel indices (top-left, top-right, bottom-left, bottom-right) and the (…,) x and
-    y weights of the right and bottom pixels; see :func:`_lerp`.
+    Returns (4,…) linear pixel indices (top-left, top-right, bottom-left, bottom-right) and the (…,) x and
+    y weights of the right and bottom pixels; see :func:`_lerp`. Corners come first so that each
+    corner's values are contiguous in memory for the blend.
     """
     x = pts[..., 0].clamp(0, W - 1)
     y = pts[..., 1].clamp(0, H - 1)
-    x0 = x.detach().floor().clamp(max=W - 2)
-    y0 = y.detach().floor().clamp(max=H - 2)
-    i00 = b * (H * W) + y0.long() * W + x0.long()
-    step = torch.tensor([0, 1, W, W + 1], device=pts.device)
-    return i00.unsqueeze(-1) + step, x - x0, y - y0
+    x0 = x.detach().floor().clamp_(max=W - 2)
+    y0 = y.detach().floor().clamp_(max=H - 2)
+    i00 = torch.add(x0.long(), y0.long(), alpha=W).add_(b, alpha=H * W)
+    step = torch.tensor([0, 1, W, W + 1], device=pts.device).view(4, *([1] * i00.dim()))
+    return i00 + step, x - x0, y - y0
 
 
 def _lerp(v: torch.Tensor, wx: torch.Tensor, wy: torch.Tensor) -> torch.Tensor:
-    """Bilinear blend of (…,4) corner values (order of :func:`_corners`) with weights broadcastable to (…)."""
-    top = v[..., 0] * (1 - wx) + v[..., 1] * wx
-    bottom = v[..., 2] * (1 - wx) + v[..., 3] * wx
-    return top * (1 - wy) + bottom * wy
+    """Bilinear blend of (4,…) corner values (order of :func:`_corners`) with weights broadcastable to (…)."""
+    v = v.unflatten(0, (2, 2))  # (top, bottom) x (left, right)
+    rows = v[:, 0] * (1 - wx) + v[:, 1] * wx
+    return rows[0] * (1 - wy) + rows[1] * wy
 
 
 def _sample(flat: torch.Tensor, b: torch.Tensor, pts: torch.Tensor, H: int, W: int) -> torch.Tensor:
@@ -159,9 +160,9 @@ def _sample(flat: torch.Tensor, b: torch.Tensor, pts: torch.Tensor, H: int, W: i
 
 def _sample_nearest(flat: torch.Tensor, b: torch.Tensor, pts: torch.Tensor, H: int, W: int) -> torch.Tensor:
     """Nearest-pixel samples of ``flat`` (B*H*W,) at (…,2) xy points: for the discrete choices only."""
-    x = pts[..., 0].round().clamp(0, W - 1).long()
-    y = pts[..., 1].round().clamp(0, H - 1).long()
-    return flat[b * (H * W) + y * W + x]
+    x = pts[..., 0].round().clamp_(0, W - 1).long()
+    y = pts[..., 1].round().clamp_(0, H - 1).long()
+    return flat[torch.add(x, y, alpha=W).add_(b, alpha=H * W)]
 
 
 def _parabola_offset(minus: torch.Tensor, centre: torch.Tensor, plus: torch.Tensor) -> torch.Tensor:
@@ -188,23 +189,21 @@ def _greedy_nms(
     device = lin.device
     ids = torch.full((B * H * W,), M, dtype=torch.int32, device=device)
     ids[lin] = torch.arange(M, dtype=torch.int32, device=device)
-    off = torch.arange(-radius, radius + 1, device=device)
-    dy, dx = torch.meshgrid(off, off, indexing="ij")
-    ring = (dy != 0) | (dx != 0)
-    dy, dx = dy[ring], dx[ring]
-    nx, ny = x.unsqueeze(1) + dx, y.unsqueeze(1) + dy
+    window = [(oy, ox) for oy in range(-radius, radius + 1) for ox in range(-radius, radius + 1)]
+    window.remove((0, 0))
+    dy, dx = torch.tensor(window, device=device).unsqueeze(-1).unbind(1)  # (K,1) each
+    nx, ny = x + dx, y + dy
     inside = (nx >= 0) & (nx < W) & (ny >= 0) & (ny < H)
-    nb = ids.take((lin.unsqueeze(1) + (dy * W + dx)).clamp_(0, B * H * W - 1))
-    nb = torch.where(inside, nb, M).long()  # (M, (2 radius + 1)^2 - 1), M: no candidate there
+    nb = ids.take((lin + (dy * W + dx)).clamp_(0, B * H * W - 1))
+    nb = torch.where(inside, nb, M).long()  # (K, M), K = (2 radius + 1)^2 - 1; M: no candidate there
     # Only stronger neighbours matter (strength order, ties to the lower index): keep just those.
     r_nb = torch.cat([r, r.new_full((1,), -math.inf)]).take(nb)
-    r_i = r.unsqueeze(1)
-    lower = nb < torch.arange(M, device=device).unsqueeze(1)
-    nb = torch.where((r_nb > r_i) | ((r_nb == r_i) & lower), nb, M)
+    lower = nb < torch.arange(M, device=device)
+    nb = torch.where((r_nb > r) | ((r_nb == r) & lower), nb, M)
     state = torch.zeros(M + 1, dtype=torch.int8, device=device)
     state[M] = -1  # padding counts as a dropped neighbour
     while True:
-        new = state.take(nb).amax(1).neg_()
+        new = state.take(nb).amax(0).neg_()
         if torch.equal(new, state[:M]):
             return new == 1
         state[:M] = new
@@ -431,12 +430,13 @@ def detect_shadow_keypoints(
     d = light_direction_at(v_h[bb], p.unsqueeze(1)).squeeze(1)
     # The gradient at the site and, bilinearly, one pixel before and after it along the ray: one gather
     # per difference map for all nine pixels.
-    idx, wx, wy = _corners(bb.unsqueeze(1).expand(-1, 2), p.unsqueeze(1) + torch.stack([d, -d], 1), H, W)
-    idx = torch.cat([(bb * (H * W) + flat_site).unsqueeze(1), idx.reshape(-1, 8)], 1)
-    g = 0.5 * torch.stack([m.index_select(0, idx.reshape(-1)).view(-1, 9) for m in diff], -1)  # (BN,9,2)
-    g_pm = _lerp(g[:, 1:].reshape(-1, 2, 4, 2).transpose(-1, -2), wx.unsqueeze(-1), wy.unsqueeze(-1))
-    r0 = -(g[:, 0] * d).sum(-1)
-    r_pm = -(g_pm * d.unsqueeze(1)).sum(-1)  # (BN,2): +d, -d
+    site_lin = bb * (H * W) + flat_site
+    idx, wx, wy = _corners(bb.unsqueeze(1), p.unsqueeze(1) + torch.stack([d, -d], 1), H, W)  # (4,BN,2)
+    idx = torch.cat([site_lin, idx.reshape(-1)])
+    (g0x, gx), (g0y, gy) = ((0.5 * m.index_select(0, idx)).split([B * N, 8 * B * N]) for m in diff)
+    g_pm = torch.stack([_lerp(g.view(4, -1, 2), wx, wy) for g in (gx, gy)], -1)  # (BN,2,2): +d, -d
+    r0 = -(torch.stack([g0x, g0y], -1) * d).sum(-1)
+    r_pm = -(g_pm * d.unsqueeze(1)).sum(-1)
     kp = p + _parabola_offset(r_pm[:, 1], r0, r_pm[:, 0]).unsqueeze(-1) * d
     # The lit side and the shadow, as far before and after the edge: the score and the march's level.
     offsets = torch.tensor([-lit_distance, lit_distance], device=device, dtype=dtype).view(1, 2, 1)
