@@ -237,8 +237,11 @@ def _select_sites(
     max_keypoints: int,
     nms_radius: int,
     shape: tuple[int, int, int],
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Discrete choice of keypoint pixels: (B,N) linear pixel indices and (B,N) validity, strongest first."""
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Discrete choice of keypoint pixels, strongest first.
+
+    Returns (B,N) linear pixel indices, (B,N) validity and (B,N,2) the unit light direction there.
+    """
     B, H, W = shape
     device, dtype = smooth_flat.device, smooth_flat.dtype
     v = v_h.to(dtype).view(B, 3, 1, 1)
@@ -271,25 +274,29 @@ def _select_sites(
     # Bilinear, not nearest: rounding p +- d can land beside the ray, on the same edge, and tie.
     r_pm = _sample(response_flat, b.unsqueeze(1), p.unsqueeze(1) + torch.stack([d, -d], 1), H, W)
     keep = ((r >= r_pm[:, 0]) & (r > r_pm[:, 1])).nonzero().squeeze(1)
-    b, x, y, lin, r = (t.index_select(0, keep) for t in (b, x, y, lin, r))
+    b, x, y, lin, r, d = (t.index_select(0, keep) for t in (b, x, y, lin, r, d))
     if nms_radius > 0 and r.numel() > 0:
         keep = _greedy_nms(lin, x, y, r, B, H, W, nms_radius).nonzero().squeeze(1)
-        b, lin, r = b.index_select(0, keep), lin.index_select(0, keep), r.index_select(0, keep)
+        b, lin, r, d = (t.index_select(0, keep) for t in (b, lin, r, d))
     # Strongest first within each image, then top-k per image, all vectorised.
     order = torch.argsort(r, descending=True, stable=True)
     order = order[torch.argsort(b[order], stable=True)]
-    b, lin = b[order], lin[order]
     counts = torch.bincount(b, minlength=B)
     starts = torch.cumsum(counts, 0) - counts
+    b = b[order]
     rank = torch.arange(b.numel(), device=device) - starts[b]
-    keep = rank < max_keypoints
-    b, lin, rank = b[keep], lin[keep], rank[keep]
+    keep = order[rank < max_keypoints]
+    b, lin, d = b[rank < max_keypoints], lin[keep], d[keep]
+    rank = rank[rank < max_keypoints]
     N = int(counts.clamp(max=max_keypoints).max()) if B > 0 else 0
     site = torch.zeros(B, N, dtype=torch.long, device=device)
     mask = torch.zeros(B, N, dtype=torch.bool, device=device)
+    direction = torch.zeros(B, N, 2, dtype=dtype, device=device)
+    direction[..., 0] = 1.0  # padding rows: any unit vector (their values are zeroed)
     site[b, rank] = lin - b * (H * W)
     mask[b, rank] = True
-    return site, mask
+    direction[b, rank] = d
+    return site, mask, direction
 
 
 @torch.no_grad()
@@ -413,8 +420,9 @@ def detect_shadow_keypoints(
             raise ValueError("sites must lie inside the image")
         site, N = sy * W + sx, sites.shape[1]
         mask = torch.ones(B, N, dtype=torch.bool, device=device)
+        direction = light_direction_at(v_h, torch.stack([sx, sy], -1).to(dtype))
     else:
-        site, mask = _select_sites(
+        site, mask, direction = _select_sites(
             diff, smooth_flat, v_h, thr, lit_thr, lit_distance, int(max_keypoints), int(nms_radius), (B, H, W)
         )
         N = site.shape[1]
@@ -427,7 +435,7 @@ def detect_shadow_keypoints(
     bb = torch.arange(B, device=device).repeat_interleave(N)  # (B*N,)
     flat_site = site.reshape(-1)
     p = torch.stack([flat_site % W, flat_site // W], -1).to(dtype)
-    d = light_direction_at(v_h[bb], p.unsqueeze(1)).squeeze(1)
+    d = direction.reshape(-1, 2)
     # The gradient at the site and, bilinearly, one pixel before and after it along the ray: one gather
     # per difference map for all nine pixels.
     site_lin = bb * (H * W) + flat_site
