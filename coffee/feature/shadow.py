@@ -100,12 +100,14 @@ def _gaussian_blur(image: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
     w = torch.exp(-0.5 * (x / sigma) ** 2)
     w = w / w.sum()
     W, H = image.shape[-1], image.shape[-2]
-    # Replicate padding: a lit border must not look like an edge.
-    p = F.pad(image, (radius, radius, 0, 0), mode="replicate")
+    w = w.unbind()
+    # Replicate padding: a lit border must not look like an edge. One pad on both axes: the horizontal
+    # pass over the padded rows is the vertical padding of its own result, so no second pad is needed.
+    p = F.pad(image, (radius, radius, radius, radius), mode="replicate")
     out = p[..., :W] * w[0]
     for i in range(1, 2 * radius + 1):
         out = out.addcmul_(p[..., i : i + W], w[i])
-    p = F.pad(out, (0, 0, radius, radius), mode="replicate")
+    p = out
     out = p[..., :H, :] * w[0]
     for i in range(1, 2 * radius + 1):
         out = out.addcmul_(p[..., i : i + H, :], w[i])
