@@ -308,28 +308,28 @@ def _march(
     start: torch.Tensor,
     d: torch.Tensor,
     level: torch.Tensor,
+    q_near: torch.Tensor,
+    bright_near: torch.Tensor,
     steps: int,
     step: float,
     H: int,
     W: int,
-    near: int = 16,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """First march index ``i >= 1`` where brightness rises back through ``level`` (sample i-1 below it).
 
-    Two passes: the first ``near`` samples of every row, read bilinearly (by the edge, rounding to a pixel
-    can step back onto the lit side); then, for the rows that neither crossed nor left the image there,
-    all the remaining samples at once, read at the nearest pixel (one gather, not four; the caller settles
-    those crossings bilinearly). Most shadows end in the first pass, and two passes cost far fewer ops
-    than a loop of short chunks. A ray leaves the rectangle once and for all, so samples past its exit
-    never count. Returns (M,) long indices (1 where not found) and (M,) bool found.
+    Two passes: the first samples ``k = 0 .. k1-1`` of every row, read bilinearly by the caller (by the
+    edge, rounding to a pixel can step back onto the lit side) and given as their (M,k1,2) points
+    ``q_near`` and (M,k1) values ``bright_near``; then, for the rows that neither crossed nor left the
+    image there, all the remaining samples at once, read at the nearest pixel (one gather, not four; the
+    caller settles those crossings bilinearly). Most shadows end in the first pass, and two passes cost
+    far fewer ops than a loop of short chunks. A ray leaves the rectangle once and for all, so samples
+    past its exit never count. Returns (M,) long indices (1 where not found) and (M,) bool found.
     """
     dtype = start.dtype
     hi = torch.tensor([W - 1, H - 1], device=start.device, dtype=dtype)
-    k1 = min(near, steps + 1)  # >= 2: steps >= 1
-    ks = (torch.arange(k1, device=start.device) * step).to(dtype).view(1, -1, 1)
-    q = start.unsqueeze(1) + ks * d.unsqueeze(1)  # (M,k1,2)
-    inside = ((q >= 0) & (q <= hi)).all(-1)
-    below = (_sample(smooth_flat, b.unsqueeze(1).expand(-1, k1), q, H, W) < level.unsqueeze(1)) & inside
+    k1 = q_near.shape[1]  # >= 2: steps >= 1
+    inside = ((q_near >= 0) & (q_near <= hi)).all(-1)
+    below = (bright_near < level.unsqueeze(1)) & inside
     rise = below[:, :-1] & ~below[:, 1:] & inside[:, 1:]  # at k = 1 .. k1-1: nothing is below before 0
     found = rise.any(1)
     i1 = torch.where(found, rise.int().argmax(1) + 1, 1)
@@ -449,10 +449,14 @@ def detect_shadow_keypoints(
     r_pm = -(g_pm * d.unsqueeze(1)).sum(-1)
     kp = p + _parabola_offset(r_pm[:, 1], r0, r_pm[:, 0]).unsqueeze(-1) * d
     # The lit side and the shadow, as far before and after the edge: the score and the march's level.
-    offsets = torch.tensor([-lit_distance, lit_distance], device=device, dtype=dtype).view(1, 2, 1)
-    lit, dark = _sample(
-        smooth_flat, bb.unsqueeze(1).expand(-1, 2), kp.unsqueeze(1) + offsets * d.unsqueeze(1), H, W
-    ).unbind(1)
+    # One gather serves both and the march's first, bilinear samples (k = 0 is the keypoint, see below).
+    steps = math.ceil(max_shadow_length / march_step)
+    near = min(16, steps + 1)
+    ks = (torch.arange(near, device=device) * march_step).to(dtype)
+    offsets = torch.cat([torch.tensor([-lit_distance, lit_distance], device=device, dtype=dtype), ks])
+    q = kp.unsqueeze(1) + offsets.view(1, -1, 1) * d.unsqueeze(1)  # (BN,2+near,2)
+    bright = _sample(smooth_flat, bb.unsqueeze(1).expand(-1, q.shape[1]), q, H, W)
+    lit, dark = bright[:, 0], bright[:, 1]
     score = torch.sigmoid((r0 - thr_t) / temp_t.clamp(min=1e-6)) * torch.sigmoid(
         (lit - lit_t) / lit_temp_t.clamp(min=1e-6)
     )
@@ -462,11 +466,19 @@ def detect_shadow_keypoints(
     # shadow (read as far past the edge as the lit side is before it). A level crossing, not the peak of
     # the derivative: where the ray meets the far edge at a grazing angle (near a shadow's corner) the
     # derivative is a broad plateau whose peak wanders, while the half level stays put.
-    steps = math.ceil(max_shadow_length / march_step)
     level = 0.5 * (lit + dark)
-    near = 16
     i1, found = _march(
-        smooth_flat, bb, kp.detach(), d.detach(), level.detach(), steps, march_step, H, W, near=near
+        smooth_flat,
+        bb,
+        kp.detach(),
+        d.detach(),
+        level.detach(),
+        q[:, 2:].detach(),
+        bright[:, 2:].detach(),
+        steps,
+        march_step,
+        H,
+        W,
     )
     # Bilinear samples at march indices i1-3 .. i1+1: they settle the crossings that the march found on
     # nearest-pixel reads (the first rise in that window), and the two around the crossing carry the
