@@ -175,40 +175,42 @@ def _parabola_offset(minus: torch.Tensor, centre: torch.Tensor, plus: torch.Tens
 
 @torch.no_grad()
 def _greedy_nms(
-    lin: torch.Tensor, x: torch.Tensor, y: torch.Tensor, r: torch.Tensor, B: int, H: int, W: int, radius: int
+    b: torch.Tensor, x: torch.Tensor, y: torch.Tensor, r: torch.Tensor, B: int, H: int, W: int, radius: int
 ) -> torch.Tensor:
     """Greedy 2D non-max suppression of sparse candidates -> (M,) bool keep.
 
-    Candidates are given by (M,) linear pixel indices ``lin`` (batch included), their integer pixel
-    coordinates ``x``, ``y`` and responses ``r``. Same result as visiting them strongest first and dropping
-    every one within a square window of ``radius`` px of one already kept, computed in parallel rounds:
-    with states kept = 1, undecided = 0 and dropped = -1, a candidate's next state is minus the largest
-    state among its stronger window neighbours (kept once all of them are dropped, dropped once one is
-    kept). States only ever go from undecided to final, so the rounds stop when nothing changes. A single
-    max-pool pass would instead keep one point per monotone stretch of an edge.
+    Candidates are given by (M,) batch indices ``b``, integer pixel coordinates ``x``, ``y`` and responses
+    ``r``. Same result as visiting them strongest first and dropping every one within a square window of
+    ``radius`` px of one already kept, computed in parallel rounds: with states kept = 1, undecided = 0
+    and dropped = -1, a candidate's next state is minus the largest state among its stronger window
+    neighbours (kept once all of them are dropped, dropped once one is kept). States only ever go from
+    undecided to final, and the strongest undecided candidate is decided in the next round, so the rounds
+    stop once none is undecided. A single max-pool pass would instead keep one point per monotone stretch
+    of an edge.
     """
-    M = lin.numel()
-    device = lin.device
-    ids = torch.full((B * H * W,), M, dtype=torch.int32, device=device)
-    ids[lin] = torch.arange(M, dtype=torch.int32, device=device)
-    window = [(oy, ox) for oy in range(-radius, radius + 1) for ox in range(-radius, radius + 1)]
-    window.remove((0, 0))
-    dy, dx = torch.tensor(window, device=device).unsqueeze(-1).unbind(1)  # (K,1) each
-    nx, ny = x + dx, y + dy
-    inside = (nx >= 0) & (nx < W) & (ny >= 0) & (ny < H)
-    nb = ids.take((lin + (dy * W + dx)).clamp_(0, B * H * W - 1))
-    nb = torch.where(inside, nb, M).long()  # (K, M), K = (2 radius + 1)^2 - 1; M: no candidate there
+    M = r.numel()
+    device = r.device
+    # Candidate ids on a grid with a ``radius`` border, so that window neighbours off the image need no
+    # bounds test: they read the border, which holds M (no candidate).
+    Hp, Wp = H + 2 * radius, W + 2 * radius
+    at = torch.add(x + radius, y + radius, alpha=Wp).add_(b, alpha=Hp * Wp)
+    ids = torch.full((B * Hp * Wp,), M, dtype=torch.int32, device=device)
+    ids[at] = torch.arange(M, dtype=torch.int32, device=device)
+    window = [oy * Wp + ox for oy in range(-radius, radius + 1) for ox in range(-radius, radius + 1)]
+    window.remove(0)
+    nb = ids.take(at + torch.tensor(window, device=device).unsqueeze(1)).long()  # (K,M), K = window - 1
     # Only stronger neighbours matter (strength order, ties to the lower index): keep just those.
     r_nb = torch.cat([r, r.new_full((1,), -math.inf)]).take(nb)
     lower = nb < torch.arange(M, device=device)
     nb = torch.where((r_nb > r) | ((r_nb == r) & lower), nb, M)
     state = torch.zeros(M + 1, dtype=torch.int8, device=device)
     state[M] = -1  # padding counts as a dropped neighbour
+    decided = state[:M]
     while True:
-        new = state.take(nb).amax(0).neg_()
-        if torch.equal(new, state[:M]):
-            return new == 1
-        state[:M] = new
+        for _ in range(4):  # a few rounds per (synchronising) check; extra rounds change nothing
+            torch.amax(state.take(nb), 0, out=decided).neg_()
+        if not bool((decided == 0).any()):
+            return decided == 1
 
 
 def _nonzero_above(x: torch.Tensor, thr: float, block: int = 64) -> torch.Tensor:
@@ -278,7 +280,7 @@ def _select_sites(
     keep = ((r >= r_pm[:, 0]) & (r > r_pm[:, 1])).nonzero().squeeze(1)
     b, x, y, lin, r, d = (t.index_select(0, keep) for t in (b, x, y, lin, r, d))
     if nms_radius > 0 and r.numel() > 0:
-        keep = _greedy_nms(lin, x, y, r, B, H, W, nms_radius).nonzero().squeeze(1)
+        keep = _greedy_nms(b, x, y, r, B, H, W, nms_radius).nonzero().squeeze(1)
         b, lin, r, d = (t.index_select(0, keep) for t in (b, lin, r, d))
     # Strongest first within each image, then top-k per image, all vectorised.
     order = torch.argsort(r, descending=True, stable=True)
