@@ -482,20 +482,22 @@ def detect_shadow_keypoints(
         H,
         W,
     )
-    # Bilinear samples at march indices i1-3 .. i1+1: they settle the crossings that the march found on
-    # nearest-pixel reads (the first rise in that window), and the two around the crossing carry the
-    # gradient.
+    # Bilinear samples at march indices i1-3 .. i1+1 settle the crossings that the march found on
+    # nearest-pixel reads (the first rise in that window). The two around the crossing carry the gradient:
+    # the one at the crossing from that window, the one before it a step back from there (read along, one
+    # gather for all).
     ks = (i1.unsqueeze(1) + torch.arange(-3, 2, device=device)).clamp(min=0)  # (BN,5)
     q = kp.unsqueeze(1) + (ks * march_step).to(dtype).unsqueeze(-1) * d.unsqueeze(1)
-    bright = _sample(smooth_flat, bb.unsqueeze(1).expand_as(ks), q, H, W)
+    q = torch.cat([q, q[:, 1:] - march_step * d.unsqueeze(1)], 1)  # (BN,9,2)
+    bright = _sample(smooth_flat, bb.unsqueeze(1).expand(-1, 9), q, H, W)
     with torch.no_grad():
-        below = bright < level.unsqueeze(1)
+        below = bright[:, :5] < level.unsqueeze(1)
         rise = below[:, :-1] & ~below[:, 1:] & (ks[:, 1:] >= 1)
         settle = rise.any(1) & found & (i1 >= near)
         first = torch.where(settle, rise.int().argmax(1), 2).unsqueeze(1)  # 2: keep i1 = ks[:, 3]
         i1 = ks.gather(1, first + 1).squeeze(1)
-    b0 = bright.gather(1, first).squeeze(1)
     b1 = bright.gather(1, first + 1).squeeze(1)
+    b0 = bright.gather(1, first + 5).squeeze(1)
     frac = ((level - b0) / (b1 - b0).clamp(min=1e-12)).clamp(0, 1)
     size = march_step * ((i1 - 1).to(dtype) + frac)
     size = torch.where(found, size.clamp(max=max_shadow_length), torch.full_like(size, max_shadow_length))
