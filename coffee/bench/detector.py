@@ -3,7 +3,8 @@
 Frames are procedural asteroids rendered by ``coffee.data.render`` (mitsuba); if rendering fails, or with
 ``--synthetic``, a synthetic shadowed scene is drawn: a
 lit, textured disc strewn with boulders, each casting a dark shadow along the image light direction.
-Both detectors time the same frames in the same run; the ratio is what to read on a shared machine.
+Both detectors time the same frames in the same run, with the same number of threads (``--threads``,
+default 1); the ratio is what to read on a shared machine.
 """
 
 from __future__ import annotations
@@ -122,8 +123,9 @@ def main(argv: list[str] | None = None) -> None:
         "--threads",
         type=int,
         default=1,
-        help="torch threads (default 1: on a loaded 2-core machine more threads mostly wait at barriers; "
-        "0 keeps torch's default)",
+        help="threads for both torch and OpenCV, so that neither side gets more cores than the other "
+        "(default 1: on a loaded 2-core machine more threads mostly wait at barriers; 0 keeps each "
+        "library's default)",
     )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--synthetic", action="store_true", help="draw the synthetic scene, do not render")
@@ -133,12 +135,15 @@ def main(argv: list[str] | None = None) -> None:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+        cv2.setNumThreads(args.threads)
     device = torch.device(args.device)
     sift = cv2.SIFT_create()
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cpus, torch threads={torch.get_num_threads()}, "
         f"cv2 threads={cv2.getNumThreads()}, device={device}"
     )
+    if torch.get_num_threads() != cv2.getNumThreads():
+        print("note: torch and OpenCV run with different thread counts: the ratio is not like for like")
     print(f"{'size':>6} {'frames':>10} {'coffee ms':>10} {'kpts':>6} {'sift ms':>9} {'kpts':>6} {'ratio':>7}")
     for size in args.sizes:
         frame = None if args.synthetic else rendered_frame(size)

@@ -191,14 +191,17 @@ def _greedy_nms(
     M = r.numel()
     device = r.device
     # Candidate ids on a grid with a ``radius`` border, so that window neighbours off the image need no
-    # bounds test: they read the border, which holds M (no candidate).
+    # bounds test. Only the cells that are read are written (M: no candidate there; then the ids), not
+    # the whole grid.
     Hp, Wp = H + 2 * radius, W + 2 * radius
     at = torch.add(x + radius, y + radius, alpha=Wp).add_(b, alpha=Hp * Wp)
-    ids = torch.full((B * Hp * Wp,), M, dtype=torch.int32, device=device)
-    ids[at] = torch.arange(M, dtype=torch.int32, device=device)
     window = [oy * Wp + ox for oy in range(-radius, radius + 1) for ox in range(-radius, radius + 1)]
     window.remove(0)
-    nb = ids.take(at + torch.tensor(window, device=device).unsqueeze(1)).long()  # (K,M), K = window - 1
+    around = at + torch.tensor(window, device=device).unsqueeze(1)  # (K,M), K = window - 1
+    ids = torch.empty(B * Hp * Wp, dtype=torch.int32, device=device)
+    ids[around] = M
+    ids[at] = torch.arange(M, dtype=torch.int32, device=device)
+    nb = ids.take(around).long()
     # Only stronger neighbours matter (strength order, ties to the lower index): keep just those.
     r_nb = torch.cat([r, r.new_full((1,), -math.inf)]).take(nb)
     lower = nb < torch.arange(M, device=device)
