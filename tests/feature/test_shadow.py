@@ -1,18 +1,24 @@
 """Shadow keypoint detector on analytic scenes that the test ray-casts itself.
 
-Scene: a pinhole camera at the origin looks at an infinite plane through (0, 0, Z0); boxes stand on the
-plane. The plane's normal is the half-vector between the directions to the camera and to the sun, so both
-see it. Every lit surface is drawn at ``LIT``, every surface that faces away from the sun or lies in a cast
-shadow at ``DARK`` (flat shading: exact, no Lambert gradients), supersampled for antialiasing.
+Scene: a pinhole camera at the origin looks at an infinite plane through (0, 0, Z0); boxes or upright
+cylinders stand on the plane. The plane's normal is the half-vector between the directions to the camera
+and to the sun, so both see it. Every lit surface is drawn at ``LIT``, every surface that faces away from
+the sun or lies in a cast shadow at ``DARK`` (flat shading: exact, no Lambert gradients), supersampled for
+antialiasing.
 
 Ground truth is pure geometry: a box's casting edges are its top edges whose neighbouring wall faces away
-from the sun (the terminator); their shadow on the plane, ``T + lambda * D``, is the shadow's far end, and
-``|proj(T + lambda D) - proj(T)|`` is the analytic shadow length seen from the keypoint at ``proj(T)``.
+from the sun (the terminator); a cylinder's are the half of its top rim above the wall that faces away
+from the sun (a curved edge, drawn as a fine polyline) and the two generatrices where the wall turns from
+the sun (its silhouette lines as seen from the sun). The shadow of a casting point ``T`` on the plane,
+``T + lambda * D``, is the shadow's far end (for the cylinder, the rim's shadow; a generatrix's shadow is
+the shadow's side, which starts at the cylinder's foot), and ``|proj(T + lambda D) - proj(T)|`` is the
+analytic shadow length seen from the keypoint at ``proj(T)``.
 """
 
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -47,13 +53,27 @@ class Box:
     angle: float  # rotation about the plane normal, radians
 
 
+@dataclass(frozen=True)
+class Cylinder:
+    u: float  # base centre in the plane's frame (scene units)
+    v: float
+    radius: float
+    height: float  # the axis is the plane's normal
+
+
 @dataclass
 class Scene:
     image: torch.Tensor  # (1,1,H,W) float64
     K: torch.Tensor  # (1,3,3)
     sun: torch.Tensor  # (1,3)
-    casting: list[tuple[np.ndarray, np.ndarray]]  # 3-D terminator top edges (A, B)
-    far: list[tuple[np.ndarray, np.ndarray]]  # their shadows on the plane
+    casting: list[tuple[np.ndarray, np.ndarray]]  # 3-D casting edges (A, B), curved ones as polylines
+    # Each casting segment's stretch (t0, t1) of its whole edge, in [0, 1], and the part of the edge at
+    # either end where shadow sizes are not checked (the ray may leave through the shadow's side there;
+    # along a rim, whose shadow's far end turns edge-on to the camera towards the rim's ends, more so).
+    # None for a cylinder's generatrix: its shadow is the shadow's side, along which the light runs, so
+    # it has no step across the light to recall and no shadow size.
+    span: list[tuple[float, float, float] | None]
+    far: list[tuple[np.ndarray, np.ndarray]]  # shadows on the plane of the top edges (the far ends)
 
 
 def _sun_for_phase(phase_deg: float, azimuth_deg: float) -> np.ndarray:
@@ -94,16 +114,69 @@ def _hit_box(o: np.ndarray, d: np.ndarray, R, base, lo, hi):
     return t, normal_local @ R.T
 
 
+def _cylinder_frame(cyl: Cylinder, origin: np.ndarray, e1: np.ndarray, e2: np.ndarray, n: np.ndarray):
+    R = np.stack([e1, e2, n], 1)  # columns: local axes in camera coordinates, z along the axis
+    return R, origin + cyl.u * e1 + cyl.v * e2, cyl.radius, cyl.height
+
+
+def _hit_cylinder(o: np.ndarray, d: np.ndarray, R, base, radius, height):
+    """Rays o + t d against a capped upright cylinder: entry t (inf on a miss) and outward normal.
+
+    Ray origins lie outside the solid (the camera, or surface points nudged along their normal).
+    """
+    dl = d @ R
+    ol = np.broadcast_to((o - base) @ R, dl.shape)
+    # Wall: |xy(t)| = radius, entry root, between foot and top.
+    a = dl[:, 0] ** 2 + dl[:, 1] ** 2
+    b = 2 * (ol[:, 0] * dl[:, 0] + ol[:, 1] * dl[:, 1])
+    c = ol[:, 0] ** 2 + ol[:, 1] ** 2 - radius**2
+    disc = b * b - 4 * a * c
+    ok = (a > 1e-15) & (disc >= 0)
+    t_wall = np.where(ok, (-b - np.sqrt(np.where(ok, disc, 0))) / (2 * np.where(ok, a, 1)), np.inf)
+    z = ol[:, 2] + t_wall * dl[:, 2]
+    wall = ok & (t_wall > 1e-9) & (z >= 0) & (z <= height)
+    t = np.where(wall, t_wall, np.inf)
+    normal_local = np.zeros_like(dl)
+    normal_local[:, :2] = np.where(wall[:, None], (ol[:, :2] + t_wall[:, None] * dl[:, :2]) / radius, 0)
+    # Top and bottom caps.
+    for z_cap, n_z in ((height, 1.0), (0.0, -1.0)):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_cap = (z_cap - ol[:, 2]) / dl[:, 2]
+        xy = ol[:, :2] + np.where(np.isfinite(t_cap), t_cap, 0)[:, None] * dl[:, :2]
+        cap = np.isfinite(t_cap) & (t_cap > 1e-9) & ((xy**2).sum(1) <= radius**2) & (t_cap < t)
+        t = np.where(cap, t_cap, t)
+        normal_local[cap] = (0.0, 0.0, n_z)
+    return t, normal_local @ R.T
+
+
+def _cylinder_casting_edges(R, base, radius, height, sun: np.ndarray, segments: int = 48):
+    """Casting edges of a cylinder: its top rim's half above the wall that faces away from the sun, as a
+    polyline, then the two generatrices where the wall turns from the sun (foot to top)."""
+    s = R.T @ sun
+    phi_sun = math.atan2(s[1], s[0])  # the sun's azimuth about the axis
+    phis = phi_sun + np.linspace(math.pi / 2, 3 * math.pi / 2, segments + 1)
+    rim = [base + R @ np.array([radius * math.cos(f), radius * math.sin(f), height]) for f in phis]
+    edges = list(itertools.pairwise(rim))
+    for f in (phi_sun - math.pi / 2, phi_sun + math.pi / 2):
+        foot = base + R @ np.array([radius * math.cos(f), radius * math.sin(f), 0.0])
+        edges.append((foot, foot + height * R[:, 2]))
+    return edges, segments
+
+
 @functools.lru_cache(maxsize=8)
 def render_scene(
-    phase_deg: float, azimuth_deg: float, boxes: tuple[Box, ...], size: int = 128, supersample: int = 3
+    phase_deg: float,
+    azimuth_deg: float,
+    occluders: tuple[Box | Cylinder, ...],
+    size: int = 128,
+    supersample: int = 3,
 ) -> Scene:
     sun = _sun_for_phase(phase_deg, azimuth_deg)
     D = -sun
     to_cam = np.array([0.0, 0.0, -1.0])
     n = (to_cam + sun) / np.linalg.norm(to_cam + sun)
-    # Plane frame: e1 = the light's direction along the plane, e2 across it (boxes set apart along e2
-    # never shadow each other).
+    # Plane frame: e1 = the light's direction along the plane, e2 across it (occluders set apart along
+    # e2 never shadow each other).
     e1 = D - (D @ n) * n
     e1 = e1 / np.linalg.norm(e1)
     e2 = np.cross(n, e1)
@@ -119,26 +192,41 @@ def render_scene(
     ys = np.broadcast_to(ys[..., None, None] + offs[None, None, :, None], shape).reshape(-1)
     rays = np.stack([(xs - c) / F_PX, (ys - c) / F_PX, np.ones_like(xs)], 1)
 
-    frames = [_box_frame(b, origin, e1, e2, n) for b in boxes]
+    solids = []  # (hit function, frame) per occluder
+    for occ in occluders:
+        if isinstance(occ, Box):
+            solids.append((_hit_box, _box_frame(occ, origin, e1, e2, n)))
+        else:
+            solids.append((_hit_cylinder, _cylinder_frame(occ, origin, e1, e2, n)))
     t_plane = (n @ origin) / (rays @ n)
     assert bool((t_plane > 0).all()), "the plane must fill the view"
     t_best = t_plane.copy()
     normal = np.tile(n, (len(rays), 1))
-    for fr in frames:
-        t, nb = _hit_box(np.zeros(3), rays, *fr)
+    for hit, fr in solids:
+        t, nb = hit(np.zeros(3), rays, *fr)
         closer = t < t_best
         t_best = np.where(closer, t, t_best)
         normal = np.where(closer[:, None], nb, normal)
     X = rays * t_best[:, None]
     lit = normal @ sun > 1e-9
     shadow_o = X + 1e-7 * normal
-    for fr in frames:
-        t, _ = _hit_box(shadow_o, np.tile(sun, (len(X), 1)), *fr)
+    for hit, fr in solids:
+        t, _ = hit(shadow_o, np.tile(sun, (len(X), 1)), *fr)
         lit &= ~np.isfinite(t)
     value = np.where(lit, LIT, DARK).reshape(size, size, s * s).mean(-1)
 
-    casting, far = [], []
-    for R, base, lo, hi in frames:
+    def on_plane(P: np.ndarray) -> np.ndarray:
+        return P + ((n @ (origin - P)) / (n @ D)) * D
+
+    casting, span, far = [], [], []
+    for hit, fr in solids:
+        if hit is _hit_cylinder:
+            edges, rim = _cylinder_casting_edges(*fr, sun)
+            casting += edges
+            span += [(i / rim, (i + 1) / rim, 0.25) for i in range(rim)] + [None] * (len(edges) - rim)
+            far += [(on_plane(A), on_plane(B)) for A, B in edges[:rim]]
+            continue
+        R, base, lo, hi = fr
         h = hi[2]
         corners = [np.array([lo[0], lo[1]]), np.array([hi[0], lo[1]]), np.array([hi[0], hi[1]])]
         corners.append(np.array([lo[0], hi[1]]))
@@ -152,12 +240,14 @@ def render_scene(
                 A = base + R @ np.array([a[0], a[1], h])
                 B = base + R @ np.array([b[0], b[1], h])
                 casting.append((A, B))
-                far.append(tuple(P + ((n @ (origin - P)) / (n @ D)) * D for P in (A, B)))
+                span.append((0.0, 1.0, 0.1))
+                far.append((on_plane(A), on_plane(B)))
     return Scene(
         image=torch.from_numpy(value)[None, None],
         K=torch.from_numpy(K)[None],
         sun=torch.from_numpy(sun)[None],
         casting=casting,
+        span=span,
         far=far,
     )
 
@@ -194,6 +284,12 @@ def _boxes_for(phase_deg: float) -> tuple[Box, ...]:
     )
 
 
+def _cylinders_for(phase_deg: float) -> tuple[Cylinder, ...]:
+    # As for the boxes: shadows 15-35 px long whatever the phase, the cylinders apart across the light.
+    h = 1.6 / math.tan(math.radians(phase_deg) / 2)
+    return (Cylinder(-0.4, -1.3, 0.7, h), Cylinder(0.3, 1.3, 0.55, 0.8 * h))
+
+
 def _check_scene(scene: Scene, result: ShadowKeypoints, coverage: float = 1.5) -> None:
     K = scene.K[0].numpy()
     kp = result.keypoints[0][result.mask[0]].detach().double().numpy()
@@ -210,8 +306,8 @@ def _check_scene(scene: Scene, result: ShadowKeypoints, coverage: float = 1.5) -
     # Recall: the interior of every casting edge is found, unless the light grazes it in the image (then
     # its shadow is a sliver along the edge, not a lit-to-dark step).
     crossed = [_crossing_sine(K, scene.sun[0].numpy(), a2, b2) >= 0.5 for a2, b2 in cast2d]
-    for (a2, b2), ok in zip(cast2d, crossed):
-        if not ok:
+    for (a2, b2), ok, sp in zip(cast2d, crossed, scene.span):
+        if not ok or sp is None:
             continue
         length = np.linalg.norm(b2 - a2)
         ts = np.linspace(0.15, 0.85, max(3, int(length)))
@@ -226,19 +322,20 @@ def _check_scene(scene: Scene, result: ShadowKeypoints, coverage: float = 1.5) -
     n = (to_cam - D) / np.linalg.norm(to_cam - D)
     checked = 0
     for p, s in zip(kp, size):
-        best = (np.inf, -1.0, None)
-        for (A, B), ok in zip(scene.casting, crossed):
-            if not ok:
+        best = (np.inf, -1.0, 0.0, None)
+        for (A, B), sp, ok in zip(scene.casting, scene.span, crossed):
+            if not ok and sp is not None:
                 continue  # along a grazed edge, 1 px across it is several px along the ray
+            t0, t1, margin = sp or (-1.0, -1.0, 0.0)  # a generatrix: skip the keypoints nearest to it
             ts = np.linspace(0, 1, 401)
             P = A + ts[:, None] * (B - A)
             dd = np.linalg.norm(_project(K, P) - p, axis=1)
             i = int(dd.argmin())
             if dd[i] < best[0]:
-                best = (dd[i], ts[i], P[i])
-        _, t, P = best
-        if not 0.1 <= t <= 0.9:
-            continue  # near a corner the ray may leave through the shadow's side
+                best = (dd[i], t0 + ts[i] * (t1 - t0), margin, P[i])
+        _, t, margin, P = best
+        if not margin <= t <= 1 - margin:
+            continue  # near a corner (an end of the edge) the ray may leave through the shadow's side
         S = P + ((n @ (origin - P)) / (n @ D)) * D
         truth = np.linalg.norm(_project(K, S) - _project(K, P))
         assert abs(s - truth) <= 0.1 * truth, f"shadow size {s:.2f} px vs analytic {truth:.2f} px at {p}"
@@ -255,6 +352,18 @@ def test_analytic_box_scenes(phase: float, azimuth: float) -> None:
     scene = render_scene(phase, azimuth, _boxes_for(phase))
     sign = -scene.sun[0, 2].item()
     assert (sign > 1e-9) if phase < 90 else (sign < -1e-9) if phase > 90 else abs(sign) < 1e-12
+    result = detect_shadow_keypoints(scene.image, scene.K, scene.sun, max_keypoints=4096, nms_radius=0)
+    _check_scene(scene, result)
+
+
+@pytest.mark.parametrize(
+    ("phase", "azimuth"),
+    [(30, 20), (60, 200), (90, 110), (130, 60)],
+    ids=["phase30-Dz>0", "phase60-Dz>0", "phase90-Dz=0", "phase130-Dz<0"],
+)
+def test_analytic_cylinder_scenes(phase: float, azimuth: float) -> None:
+    """A curved casting edge: keypoints follow the top rim's casting half (and the silhouette lines)."""
+    scene = render_scene(phase, azimuth, _cylinders_for(phase))
     result = detect_shadow_keypoints(scene.image, scene.K, scene.sun, max_keypoints=4096, nms_radius=0)
     _check_scene(scene, result)
 
