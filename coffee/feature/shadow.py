@@ -331,9 +331,13 @@ def _march(
     past its exit never count. Returns (M,) long indices (1 where not found) and (M,) bool found.
     """
     dtype = start.dtype
-    hi = torch.tensor([W - 1, H - 1], device=start.device, dtype=dtype)
+
+    def within(q: torch.Tensor) -> torch.Tensor:
+        x, y = q[..., 0], q[..., 1]
+        return (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)
+
     k1 = q_near.shape[1]  # >= 2: steps >= 1
-    inside = ((q_near >= 0) & (q_near <= hi)).all(-1)
+    inside = within(q_near)
     below = (bright_near < level.unsqueeze(1)) & inside
     rise = below[:, :-1] & ~below[:, 1:] & inside[:, 1:]  # at k = 1 .. k1-1: nothing is below before 0
     found = rise.any(1)
@@ -342,7 +346,7 @@ def _march(
     if steps + 1 > k1 and rows.numel() > 0:
         ks = (torch.arange(k1, steps + 1, device=start.device) * step).to(dtype).view(1, -1, 1)
         q = start[rows].unsqueeze(1) + ks * d[rows].unsqueeze(1)
-        inside = ((q >= 0) & (q <= hi)).all(-1)
+        inside = within(q)
         bq = b[rows].unsqueeze(1).expand(-1, ks.shape[1])
         far = (_sample_nearest(smooth_flat, bq, q, H, W) < level[rows].unsqueeze(1)) & inside
         before = torch.cat([below[rows, -1:], far[:, :-1]], 1)
