@@ -219,8 +219,9 @@ def _greedy_nms(
 def _nonzero_above(x: torch.Tensor, thr: float, block: int = 64) -> torch.Tensor:
     """Ascending indices where the flat ``x`` exceeds ``thr``: ``(x > thr).nonzero()``, often faster.
 
-    A full-size comparison and ``nonzero`` cost several passes of a block maximum; where few blocks hold
-    a candidate (edges are sparse), only those blocks are compared. NaN compares false either way.
+    A full-size comparison and ``nonzero`` cost as much as several passes of a maximum over blocks of
+    ``block`` values; where few blocks hold a candidate (edges are sparse), only those blocks are compared.
+    NaN compares false either way.
     """
     nb = x.numel() // block
     head = x[: nb * block].view(nb, block)
@@ -292,9 +293,9 @@ def _select_sites(
     starts = torch.cumsum(counts, 0) - counts
     b = b[order]
     rank = torch.arange(b.numel(), device=device) - starts[b]
-    keep = order[rank < max_keypoints]
-    b, lin, d = b[rank < max_keypoints], lin[keep], d[keep]
-    rank = rank[rank < max_keypoints]
+    top = rank < max_keypoints
+    b, rank, keep = b[top], rank[top], order[top]
+    lin, d = lin[keep], d[keep]
     N = int(counts.clamp(max=max_keypoints).max()) if B > 0 else 0
     site = torch.zeros(B, N, dtype=torch.long, device=device)
     mask = torch.zeros(B, N, dtype=torch.bool, device=device)
