@@ -10,7 +10,8 @@ from coffee import Coffee
 from coffee.geometry import rotation_error
 
 SMALL = {
-    "detector": {"max_keypoints": 192},
+    # Dense edges (no NMS): at 128 px a minute's training needs every keypoint it can get.
+    "detector": {"max_keypoints": 192, "nms_radius": 0},
     "descriptor": {"descriptor_dim": 64, "block_widths": [8, 16, 32, 64], "decoder_widths": [32, 32, 32]},
     "matcher": {"descriptor_dim": 64, "input_dim": 64, "n_layers": 2, "num_heads": 4},
     "min_gt_matches": 1,
