@@ -1,16 +1,18 @@
 """Assemble docs/results/results.md from `python -m coffee.evaluate` run directories and bench logs.
 
-    python docs/results/make_results.py --test RUN_DIR --benchmark RUN_DIR \
+    python docs/results/make_results.py --test RUN_DIR --benchmark RUN_DIR [--metrics METRICS_CSV] \
         --bench "COMMAND=LOG" [--bench "COMMAND=LOG" ...]
 
 Each run directory's generated ``results.md`` is included with its headings demoted under a title for the
 split, its ``results.json`` and plots are copied beside it, and each bench log is quoted verbatim under the
-command that wrote it. Nothing here computes a number: it only gathers what the commands printed.
+command that wrote it, and the reference run's validation curve is plotted from its Lightning CSV log.
+Nothing here computes a new number: it only gathers what the commands printed and logged.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import re
 import shutil
 from pathlib import Path
@@ -44,6 +46,41 @@ def _split_section(split: str, run: Path, checkpoint_label: str) -> str:
     return f"### {TITLES[split]}\n\n{md.strip()}\n\n{figures}"
 
 
+def _training_curve(metrics: Path) -> str:
+    """Plot the validation precision@100 and loss per epoch of a Lightning CSV log; return the markdown."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs, p100, loss = [], [], []
+    with metrics.open() as f:
+        for row in csv.DictReader(f):
+            if row.get("val/precision@100"):
+                epochs.append(int(row["epoch"]))
+                p100.append(100 * float(row["val/precision@100"]))
+                loss.append(float(row["val/loss"]))
+    if not epochs:
+        raise SystemExit(f"{metrics}: no val/precision@100 rows")
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    ax.plot(epochs, p100, "o-", color="tab:orange")
+    ax.set(xlabel="epoch", ylabel="val precision@100 [%]", title="Reference model: validation per epoch")
+    ax.grid(alpha=0.3)
+    twin = ax.twinx()
+    twin.plot(epochs, loss, "s--", color="tab:blue", alpha=0.6)
+    twin.set_ylabel("val loss", color="tab:blue")
+    fig.tight_layout()
+    fig.savefig(HERE / "training.png", dpi=110)
+    plt.close(fig)
+    best = max(range(len(epochs)), key=p100.__getitem__)
+    return (
+        "### Training curve of the reference model\n\n"
+        f"Best validation precision@100: {p100[best]:.1f} % at epoch {epochs[best]} "
+        f"({len(epochs)} epochs validated).\n\n"
+        "![validation precision@100 and loss per epoch](results/training.png)"
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--test", type=Path, required=True, help="coffee.evaluate run directory, split=test")
@@ -51,6 +88,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--checkpoint-label", default="coffee/weights/coffee-reference.ckpt")
     parser.add_argument("--machine", default="x86_64, 2 CPU cores, no GPU")
     parser.add_argument("--bench", action="append", default=[], help='"COMMAND=LOG_FILE", repeatable')
+    parser.add_argument("--metrics", type=Path, help="the reference run's logs/metrics.csv: training curve")
     args = parser.parse_args(argv)
     for run in (args.test, args.benchmark):
         if not (run / "results.md").is_file():
@@ -60,6 +98,7 @@ def main(argv: list[str] | None = None) -> None:
         "docs/results/make_results.py; see the commands above. -->",
         _split_section("test", args.test, args.checkpoint_label),
         _split_section("benchmark", args.benchmark, args.checkpoint_label),
+        *([_training_curve(args.metrics)] if args.metrics else []),
         f"### Speed on the same machine ({args.machine})",
     ]
     for spec in args.bench:
