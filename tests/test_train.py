@@ -81,6 +81,14 @@ def test_train_checkpoint_resume_and_finetune(tiny_pairs_root_for_cli, tmp_path)
     import torch
 
     assert torch.load(last, map_location="cpu", weights_only=False)["epoch"] == 1  # two epochs: 0 and 1
+    # Each start logs into its own folder: the resumed run keeps the first one's metrics.
+    import csv
+
+    logged = {}
+    for version in ("version_0", "version_1"):
+        with (run_dir / "logs" / version / "metrics.csv").open() as f:
+            logged[version] = {int(r["epoch"]) for r in csv.DictReader(f) if r.get("val/f1")}
+    assert logged == {"version_0": {0}, "version_1": {1}}, logged
 
     ft_dir = tmp_path / "ft"
     out = _run(

@@ -1,6 +1,6 @@
 """Assemble docs/results/results.md from `python -m coffee.evaluate` run directories and bench logs.
 
-    python docs/results/make_results.py --test RUN_DIR --benchmark RUN_DIR [--metrics METRICS_CSV] \
+    python docs/results/make_results.py --test RUN_DIR --benchmark RUN_DIR [--metrics CSV ...] \
         --bench "COMMAND=LOG" [--bench "COMMAND=LOG" ...]
 
 Each run directory's generated ``results.md`` is included with its headings demoted under a title for the
@@ -46,22 +46,28 @@ def _split_section(split: str, run: Path, checkpoint_label: str) -> str:
     return f"### {TITLES[split]}\n\n{md.strip()}\n\n{figures}"
 
 
-def _training_curve(metrics: Path) -> str:
-    """Plot the validation precision@100 and loss per epoch of a Lightning CSV log; return the markdown."""
+def _training_curve(metrics: list[Path]) -> str:
+    """Plot the validation precision@100 and loss per epoch of Lightning CSV logs; return the markdown.
+
+    A resumed run logs each start into its own ``version_N`` folder: pass them all, in order (a later
+    file wins for an epoch logged twice).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    epochs, p100, loss = [], [], []
-    with metrics.open() as f:
-        for row in csv.DictReader(f):
-            if row.get("val/precision@100"):
-                epochs.append(int(row["epoch"]))
-                p100.append(100 * float(row["val/precision@100"]))
-                loss.append(float(row["val/loss"]))
-    if not epochs:
-        raise SystemExit(f"{metrics}: no val/precision@100 rows")
+    by_epoch: dict[int, tuple[float, float]] = {}
+    for path in metrics:
+        with path.open() as f:
+            for row in csv.DictReader(f):
+                if row.get("val/precision@100"):
+                    by_epoch[int(row["epoch"])] = (100 * float(row["val/precision@100"]), float(row["val/loss"]))
+    if not by_epoch:
+        raise SystemExit(f"{', '.join(map(str, metrics))}: no val/precision@100 rows")
+    epochs = sorted(by_epoch)
+    p100 = [by_epoch[e][0] for e in epochs]
+    loss = [by_epoch[e][1] for e in epochs]
     fig, ax = plt.subplots(figsize=(6, 3.2))
     ax.plot(epochs, p100, "o-", color="tab:orange")
     ax.set(xlabel="epoch", ylabel="val precision@100 [%]", title="Reference model: validation per epoch")
@@ -88,7 +94,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--checkpoint-label", default="coffee/weights/coffee-reference.ckpt")
     parser.add_argument("--machine", default="x86_64, 2 CPU cores, no GPU")
     parser.add_argument("--bench", action="append", default=[], help='"COMMAND=LOG_FILE", repeatable')
-    parser.add_argument("--metrics", type=Path, help="the reference run's logs/metrics.csv: training curve")
+    parser.add_argument(
+        "--metrics", type=Path, nargs="+", help="the reference run's logs/version_*/metrics.csv: training curve"
+    )
     args = parser.parse_args(argv)
     for run in (args.test, args.benchmark):
         if not (run / "results.md").is_file():
