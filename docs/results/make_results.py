@@ -62,7 +62,8 @@ def _training_curve(metrics: list[Path]) -> str:
         with path.open() as f:
             for row in csv.DictReader(f):
                 if row.get("val/precision@100"):
-                    by_epoch[int(row["epoch"])] = (100 * float(row["val/precision@100"]), float(row["val/loss"]))
+                    p100 = 100 * float(row["val/precision@100"])
+                    by_epoch[int(row["epoch"])] = (p100, float(row["val/loss"]))
     if not by_epoch:
         raise SystemExit(f"{', '.join(map(str, metrics))}: no val/precision@100 rows")
     epochs = sorted(by_epoch)
@@ -95,7 +96,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--machine", default="x86_64, 2 CPU cores, no GPU")
     parser.add_argument("--bench", action="append", default=[], help='"COMMAND=LOG_FILE", repeatable')
     parser.add_argument(
-        "--metrics", type=Path, nargs="+", help="the reference run's logs/version_*/metrics.csv: training curve"
+        "--metrics", type=Path, nargs="+", help="the run's logs/version_*/metrics.csv: training curve"
     )
     args = parser.parse_args(argv)
     for run in (args.test, args.benchmark):
