@@ -62,8 +62,8 @@ def _training_curve(metrics: list[Path]) -> str:
         with path.open() as f:
             for row in csv.DictReader(f):
                 if row.get("val/precision@100"):
-                    p100 = 100 * float(row["val/precision@100"])
-                    by_epoch[int(row["epoch"])] = (p100, float(row["val/loss"]))
+                    value = 100 * float(row["val/precision@100"])
+                    by_epoch[int(row["epoch"])] = (value, float(row["val/loss"]))
     if not by_epoch:
         raise SystemExit(f"{', '.join(map(str, metrics))}: no val/precision@100 rows")
     epochs = sorted(by_epoch)
