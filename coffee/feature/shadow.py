@@ -14,8 +14,8 @@ Pipeline (selection is discrete, every value is differentiable w.r.t. the image)
    noise inside shadows is ignored. Then a 2D non-max suppression over ``nms_radius`` px keeps one
    keypoint per stretch of a casting edge: without it the edge's pixels are keypoints a pixel apart, and
    a 1 px correspondence between two views becomes ambiguous (the paper's ground truth cannot tell them
-   apart: on 12 generated 256 px pairs, 46 % of the keypoints had no unique counterpart at radius 0,
-   19 % at radius 1, the default). The ``max_keypoints`` strongest are kept.
+   apart: on rendered 256 px pairs about half of the keypoints have no unique counterpart at radius 0,
+   about a fifth at radius 1, the default). The ``max_keypoints`` strongest are kept.
 3. For the kept sites only: sub-pixel refinement along the ray (parabola through the response at -1, 0,
    +1 px), the soft score ``sigmoid((r - edge_threshold) / temperature) * sigmoid((lit - lit_threshold) /
    lit_temperature)``, and a march of at most ``max_shadow_length`` px along the ray to the first positive

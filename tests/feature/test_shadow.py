@@ -527,3 +527,35 @@ def test_bad_inputs_raise(change: dict, match: str) -> None:
     args.update(change)
     with pytest.raises((ValueError, TypeError), match=match):
         detect_shadow_keypoints(args["image"], args["K"], args["sun"])
+
+
+def test_nms_makes_ground_truth_correspondences_unique(tmp_path) -> None:
+    """On rendered asteroid pairs, edge pixels a pixel apart leave many keypoints without a unique 1 px
+    counterpart (ground truth "unknown"); the default NMS removes most of that ambiguity and keeps most
+    of the matches."""
+    from coffee.data import AsteroidPairs, make_tiny_split
+    from coffee.matching.ground_truth import IGNORE, ground_truth_matches
+
+    make_tiny_split(tmp_path, "train", num_pairs=2, image_size=256, seed=0, subdivisions=6)
+    stats = {}
+    for radius in (0, 1):
+        unknown = total = matches = 0
+        for s in AsteroidPairs(tmp_path, "train"):
+            det = [
+                detect_shadow_keypoints(s[f"image{v}"][None], s[f"K{v}"][None], s[f"sun{v}"][None],
+                                        max_keypoints=4096, nms_radius=radius)
+                for v in "01"
+            ]  # fmt: skip
+            gt = ground_truth_matches(
+                det[0].keypoints, det[1].keypoints, s["depth0"][None], s["depth1"][None], s["K0"][None],
+                s["K1"][None], s["T_0to1"][None], det[0].mask, det[1].mask,
+            )  # fmt: skip
+            valid = det[0].mask[0]
+            unknown += int((gt.matches0[0][valid] == IGNORE).sum())
+            total += int(valid.sum())
+            matches += int(gt.num_matches[0])
+        stats[radius] = (unknown / total, matches)
+    (dense_unknown, dense_matches), (nms_unknown, nms_matches) = stats[0], stats[1]
+    assert dense_unknown > 0.35, stats
+    assert nms_unknown < 0.6 * dense_unknown, stats
+    assert nms_matches > 0.5 * dense_matches, stats
