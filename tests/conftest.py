@@ -28,3 +28,18 @@ def dtype(request) -> torch.dtype:
 @pytest.fixture(autouse=True)
 def _seed() -> None:
     torch.manual_seed(0)
+
+
+@pytest.fixture(scope="session")
+def quiet_trainer():
+    """Factory of a silent CPU Lightning trainer for ``max_steps`` steps, no logger, no validation."""
+
+    def make(max_steps: int):
+        import lightning as L
+
+        return L.Trainer(
+            accelerator="cpu", max_steps=max_steps, logger=False, enable_checkpointing=False,
+            enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,
+        )  # fmt: skip
+
+    return make

@@ -36,19 +36,15 @@ def pairs(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def checkpoint(pairs, tmp_path_factory):
+def checkpoint(pairs, tmp_path_factory, quiet_trainer):
     """A model trained briefly on the pairs it is then asked about, saved as a Lightning checkpoint."""
-    import lightning as L
     from torch.utils.data import DataLoader
 
     from coffee.lit import CoffeeModule
 
     torch.manual_seed(0)
     module = CoffeeModule(**SMALL)
-    trainer = L.Trainer(
-        accelerator="cpu", max_steps=120, logger=False, enable_checkpointing=False,
-        enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,
-    )  # fmt: skip
+    trainer = quiet_trainer(120)
     trainer.fit(module, DataLoader(pairs, batch_size=4, shuffle=False))
     path = tmp_path_factory.mktemp("ckpt") / "coffee.ckpt"
     trainer.save_checkpoint(path)

@@ -17,18 +17,14 @@ SMALL = {
 
 
 @pytest.mark.slow
-def test_export_round_trip(tiny_pairs_root, tmp_path):
-    import lightning as L
+def test_export_round_trip(tiny_pairs_root, tmp_path, quiet_trainer):
     from torch.utils.data import DataLoader
 
     from coffee.data import AsteroidPairs
     from coffee.pipeline import Coffee
 
     model = CoffeeModule(**SMALL)
-    trainer = L.Trainer(
-        accelerator="cpu", max_steps=2, logger=False, enable_checkpointing=False,
-        enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,
-    )  # fmt: skip
+    trainer = quiet_trainer(2)
     trainer.fit(model, DataLoader(AsteroidPairs(tiny_pairs_root, "train"), batch_size=2))
     full = tmp_path / "full.ckpt"
     trainer.save_checkpoint(full)

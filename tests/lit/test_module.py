@@ -119,15 +119,10 @@ def test_pairs_without_enough_ground_truth_get_zero_weight(tiny_pairs_root):
 
 
 @pytest.mark.slow
-def test_checkpoint_round_trip(tiny_pairs_root, tmp_path):
+def test_checkpoint_round_trip(tiny_pairs_root, tmp_path, quiet_trainer):
     """load_from_checkpoint rebuilds the same network from the saved plain hyper-parameters."""
-    import lightning as L
-
     model = CoffeeModule(**SMALL)
-    trainer = L.Trainer(
-        accelerator="cpu", max_steps=1, logger=False, enable_checkpointing=False,
-        enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,
-    )  # fmt: skip
+    trainer = quiet_trainer(1)
     from coffee.lit.datamodule import AsteroidDataModule
 
     dm = AsteroidDataModule(root=tiny_pairs_root, image_size=128, batch_size=2, num_workers=0,
