@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> None:
         f"### Speed on the same machine ({args.machine})",
     ]
     for spec in args.bench:
-        command, sep, log = spec.partition("=")
+        command, sep, log = spec.rpartition("=")  # commands hold "=", log paths do not
         if not sep or not Path(log).is_file():
             raise SystemExit(f"--bench expects COMMAND=LOG_FILE with an existing log, got {spec!r}")
         lines = [ln for ln in Path(log).read_text().splitlines() if not ln.startswith(("WARNING", "INFO"))]
