@@ -559,3 +559,25 @@ def test_nms_makes_ground_truth_correspondences_unique(tmp_path) -> None:
     assert dense_unknown > 0.35, stats
     assert nms_unknown < 0.6 * dense_unknown, stats
     assert nms_matches > 0.5 * dense_matches, stats
+
+
+@pytest.mark.parametrize("radius", [1, 2, 3])
+def test_greedy_nms_equals_the_sequential_greedy(radius: int) -> None:
+    """The parallel-rounds NMS against the textbook loop: strongest first (ties to the lower index), drop
+    every candidate within the square window of one already kept; random sites with many ties, 2 images."""
+    from coffee.feature.shadow import _greedy_nms
+
+    g = torch.Generator().manual_seed(radius)
+    B, H, W, M = 2, 20, 24, 300
+    lin = torch.randperm(B * H * W, generator=g)[:M]
+    b, x, y = lin // (H * W), lin % W, (lin // W) % H
+    r = torch.randint(0, 6, (M,), generator=g).float()  # few levels: many ties
+    keep = _greedy_nms(b, x, y, r, B, H, W, radius)
+    order = sorted(range(M), key=lambda i: (-float(r[i]), i))
+    expected, kept = torch.zeros(M, dtype=torch.bool), []
+    for i in order:
+        if all(b[i] != b[j] or max(abs(x[i] - x[j]), abs(y[i] - y[j])) > radius for j in kept):
+            kept.append(i)
+            expected[i] = True
+    assert torch.equal(keep, expected)
+    assert 0 < int(keep.sum()) < M
