@@ -16,7 +16,7 @@ options:              # fields of coffee.data.generate.GenerateOptions
   subdivisions: 6         # icosphere level: 4 = 5k faces (tests), 6 = 82k faces (256-512 px)
   model_path: null        # benchmark shape model (null: the bundled Apophis radar model)
   model_min_faces: 60000  # Loop-subdivide the benchmark model to at least this many faces
-  fov_deg: 53.13
+  fov_deg: 53.13          # vertical field of view; f = image_size / (2 tan(fov/2)) px (53.13: f = image_size)
   fill: [0.55, 0.85]      # fraction of the image height spanned by the body's bounding sphere
   rotation_deg: [5.0, 30.0]   # relative rotation between the frames of a training pair
   phase_deg: [10.0, 100.0]    # sun phase angle
@@ -27,9 +27,10 @@ options:              # fields of coffee.data.generate.GenerateOptions
   spp: 8                  # samples per pixel (antialiasing; the sun's shadows are exact)
   albedo: 0.12
   peak: 0.9               # radiance of a surface facing the sun
-  noise: true             # shot + read noise, 8-bit quantisation (images stored as uint8)
+  noise: true             # shot + read noise, quantised to bit_depth bits
   full_well: 4000.0
   read_noise: 0.004
+  bit_depth: 8            # 8 | 16: images stored as uint8 | uint16 (with noise on; float32 without)
   variant: null           # mitsuba variant (null: cuda_ad_rgb > llvm_ad_rgb > scalar_rgb; env COFFEE_MITSUBA_VARIANT)
   threads: null           # render threads per worker (null: cores / workers)
   progress: true

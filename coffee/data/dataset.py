@@ -13,9 +13,12 @@ from coffee.data.io import MANIFEST, DatasetError, read_json, read_sample
 __all__ = ["AsteroidPairs", "DatasetError", "make_tiny_split"]
 
 
-def _image(a: np.ndarray) -> torch.Tensor:
-    if a.dtype == np.uint8:
-        return torch.from_numpy(a.astype(np.float32) / 255.0)[None]
+def _image(a: np.ndarray, path: Path, key: str) -> torch.Tensor:
+    """(1,H,W) float32 in [0,1]: sensor integers (uint8, uint16) over their type's maximum, floats clipped."""
+    if a.dtype in (np.uint8, np.uint16):
+        return torch.from_numpy(a.astype(np.float32) / float(np.iinfo(a.dtype).max))[None]
+    if a.dtype.kind != "f":
+        raise DatasetError(f"{path}: {key} has dtype {a.dtype}; expected uint8, uint16 or float")
     return torch.from_numpy(np.clip(a.astype(np.float32), 0.0, 1.0))[None]
 
 
@@ -26,7 +29,8 @@ class AsteroidPairs(Dataset):
         root: dataset root given to ``generate_split``.
         split: ``train``, ``val``, ``test`` or ``benchmark``.
 
-    Each item is a dict of float32 tensors (docs/data.md): ``image0, image1`` (1,H,W) in [0,1];
+    Each item is a dict of float32 tensors (docs/data.md): ``image0, image1`` (1,H,W) in [0,1] (8- and
+    16-bit frames divided by 255 and 65535);
     ``depth0, depth1`` (1,H,W) camera z, 0.0 where there is no surface; ``K0, K1`` (3,3); ``T_0to1`` (4,4)
     with ``X1 = R @ X0 + t``; ``sun0, sun1`` (3,) unit vectors towards the sun in each camera frame. Also
     ``index`` (int) and ``shape`` (int, the shape's index in the split).
@@ -77,8 +81,8 @@ class AsteroidPairs(Dataset):
             if a[key].shape != shape:
                 raise DatasetError(f"{path}: {key} has shape {a[key].shape}, expected {shape}")
         out = {
-            "image0": _image(a["image0"]),
-            "image1": _image(a["image1"]),
+            "image0": _image(a["image0"], path, "image0"),
+            "image1": _image(a["image1"], path, "image1"),
             "depth0": torch.from_numpy(a["depth0"].astype(np.float32))[None],
             "depth1": torch.from_numpy(a["depth1"].astype(np.float32))[None],
         }

@@ -26,7 +26,7 @@ import numpy as np
 
 from coffee.data import motion
 from coffee.data.io import MANIFEST, DatasetError, check_sample_file, write_json_atomic, write_sample
-from coffee.data.render import Renderer, RenderSettings, intrinsics, select_variant
+from coffee.data.render import Renderer, RenderSettings, intrinsics, quantised_dtype, select_variant
 from coffee.data.shapes import build_shape, sample_shape_params
 
 _RENDER = RenderSettings()
@@ -55,7 +55,8 @@ class GenerateOptions:
         spin_period_s: benchmark: initial spin period of the tumble.
         perturbation: benchmark: off-intermediate-axis rate fraction at t = 0 (smaller: later flips).
         chunk: benchmark: consecutive pairs per worker task (their shared frames are rendered once).
-        spp, albedo, peak, noise, full_well, read_noise, variant: see ``RenderSettings``.
+        spp, albedo, peak, noise, full_well, read_noise, bit_depth, variant: see ``RenderSettings``; with
+            noise on, images are stored as ``bit_depth`` unsigned integers (uint8 or uint16).
         shard, num_shards: generate only tasks ``j`` with ``j % num_shards == shard`` (fan-out).
         threads: render threads per worker (default: cores / workers).
         progress: show a progress bar.
@@ -82,11 +83,15 @@ class GenerateOptions:
     noise: bool = _RENDER.noise
     full_well: float = _RENDER.full_well
     read_noise: float = _RENDER.read_noise
+    bit_depth: int = _RENDER.bit_depth
     variant: str | None = _RENDER.variant
     shard: int = 0
     num_shards: int = 1
     threads: int | None = None
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.render_settings()  # RenderSettings checks its fields: a bad option fails here, not mid-render
 
     def render_settings(self) -> RenderSettings:
         return RenderSettings(**{f.name: getattr(self, f.name) for f in dataclasses.fields(RenderSettings)})
@@ -313,6 +318,15 @@ def _relative_pose(f0: dict, f1: dict) -> np.ndarray:
     return T
 
 
+def _storage(settings: RenderSettings):
+    """How a rendered float frame is stored: the sensor's integers with noise on, float32 without."""
+    if not settings.noise:
+        return lambda im: im
+    dtype = quantised_dtype(settings.bit_depth)
+    levels = float(np.iinfo(dtype).max)
+    return lambda im: np.round(im * levels).astype(dtype)
+
+
 def _run_task(job: dict) -> dict:
     """Render and write the pairs of one task; returns counts and seconds."""
     t_start = time.perf_counter()
@@ -341,7 +355,7 @@ def _run_task(job: dict) -> dict:
             out.append(rendered[f["id"]])
         (im0, d0), (im1, d1) = out
         f0, f1 = pair["frames"]
-        to_store = (lambda im: np.round(im * 255.0).astype(np.uint8)) if settings.noise else (lambda im: im)
+        to_store = _storage(settings)
         write_sample(
             Path(job["out"]) / pair["file"],
             {

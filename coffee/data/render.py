@@ -14,7 +14,7 @@ is the way light travels, ``-sun``. Two passes per frame:
 The BSDF is Lambertian with a low albedo (a regolith stand-in: a Hapke or Lommel-Seeliger law would need
 a Python BSDF plugin, far too slow in the scalar variant). The sun irradiance is set so that a surface
 facing the sun has radiance ``peak``. Optional sensor noise: shot noise (Poisson at ``full_well``
-electrons for radiance 1), Gaussian read noise, and 8-bit quantisation.
+electrons for radiance 1), Gaussian read noise, and quantisation to ``bit_depth`` bits (8 or 16).
 """
 
 from __future__ import annotations
@@ -31,15 +31,18 @@ from pathlib import Path
 import numpy as np
 
 __all__ = [
+    "BIT_DEPTHS",
     "RenderSettings",
     "Renderer",
     "add_sensor_noise",
     "intrinsics",
+    "quantised_dtype",
     "render_frame",
     "select_variant",
 ]
 
 VARIANT_ENV = "COFFEE_MITSUBA_VARIANT"
+BIT_DEPTHS = (8, 16)
 _PREFERENCE = ("cuda_ad_rgb", "llvm_ad_rgb", "scalar_rgb")
 
 _PROBE = textwrap.dedent(
@@ -132,10 +135,14 @@ class RenderSettings:
         spp: samples per pixel of the image pass (antialiasing only: shadows from a delta sun are exact).
         albedo: Lambertian reflectance of the regolith.
         peak: radiance of a surface facing the sun, in [0, 1] image units.
-        noise: add shot + read noise and quantise to 8 bit.
+        noise: add shot + read noise and quantise to ``bit_depth`` bits.
         full_well: electrons at radiance 1 (shot noise sigma = sqrt(x * full_well) / full_well).
         read_noise: Gaussian read noise sigma, image units.
+        bit_depth: sensor quantisation with noise on, 8 or 16 bits (the generator stores uint8 / uint16).
         variant: mitsuba variant override (None: automatic, see ``select_variant``).
+
+    Raises:
+        ValueError: for a ``bit_depth`` other than 8 or 16.
     """
 
     spp: int = 8
@@ -144,14 +151,37 @@ class RenderSettings:
     noise: bool = True
     full_well: float = 4000.0
     read_noise: float = 0.004
+    bit_depth: int = 8
     variant: str | None = None
 
+    def __post_init__(self) -> None:
+        if self.bit_depth not in BIT_DEPTHS:
+            raise ValueError(f"bit_depth must be one of {BIT_DEPTHS}, got {self.bit_depth!r}")
 
-def add_sensor_noise(image: np.ndarray, rng: np.random.Generator, full_well: float, read_noise: float):
-    """Shot noise (Poisson), Gaussian read noise, clipping and 8-bit quantisation of an (H,W) image."""
+
+def add_sensor_noise(
+    image: np.ndarray,
+    rng: np.random.Generator,
+    full_well: float,
+    read_noise: float,
+    bit_depth: int = 8,
+) -> np.ndarray:
+    """Shot noise (Poisson), Gaussian read noise, clipping and quantisation of an (H,W) image.
+
+    Returns float32 in [0,1] on the ``2**bit_depth - 1`` levels, so that ``round(x * levels)`` recovers
+    the stored integer exactly.
+    """
+    levels = float(2**bit_depth - 1)
     electrons = rng.poisson(np.clip(image, 0.0, None) * full_well).astype(np.float64)
     noisy = electrons / full_well + rng.normal(0.0, read_noise, size=image.shape)
-    return (np.round(np.clip(noisy, 0.0, 1.0) * 255.0) / 255.0).astype(np.float32)
+    return (np.round(np.clip(noisy, 0.0, 1.0) * levels) / levels).astype(np.float32)
+
+
+def quantised_dtype(bit_depth: int) -> type[np.unsignedinteger]:
+    """The integer type that stores a frame of ``bit_depth`` bits (8: uint8, 16: uint16)."""
+    if bit_depth not in BIT_DEPTHS:
+        raise ValueError(f"bit_depth must be one of {BIT_DEPTHS}, got {bit_depth!r}")
+    return np.uint8 if bit_depth == 8 else np.uint16
 
 
 class Renderer:
@@ -311,7 +341,9 @@ class Renderer:
         depth = np.where(hit, z, 0.0).astype(np.float32)
         image = np.clip(image, 0.0, 1.0)
         if s.noise:
-            image = add_sensor_noise(image, np.random.default_rng(seed), s.full_well, s.read_noise)
+            image = add_sensor_noise(
+                image, np.random.default_rng(seed), s.full_well, s.read_noise, s.bit_depth
+            )
         return image.astype(np.float32), depth
 
 

@@ -118,6 +118,22 @@ def test_errors_name_the_file(root, tmp_path):
     assert issubclass(DatasetError, ValueError)
 
 
+def test_16_bit_storage(tmp_path):
+    out = generate_split(tmp_path, "test", 2, 48, seed=2, bit_depth=16, **TINY)
+    raw = np.load(out / "pair_000000.npz")["image0"]
+    assert raw.dtype == np.uint16 and raw.max() > 255  # the 16-bit range is used, not 8-bit values widened
+    s = AsteroidPairs(tmp_path, "test")[0]
+    assert s["image0"].dtype == torch.float32 and 0.3 < float(s["image0"].max()) <= 1.0
+    assert torch.equal(s["image0"][0], torch.from_numpy(raw.astype(np.float32) / 65535.0))
+    # Same plan and noise draws as 8 bit: the two differ by quantisation only.
+    generate_split(tmp_path / "b8", "test", 2, 48, seed=2, **TINY)
+    s8 = AsteroidPairs(tmp_path / "b8", "test")[0]
+    assert float((s["image0"] - s8["image0"]).abs().max()) <= 0.5 / 255 + 0.5 / 65535 + 1e-6
+    assert json.loads((out / "manifest.json").read_text())["options"]["bit_depth"] == 16
+    with pytest.raises(ValueError, match="bit_depth"):
+        generate_split(tmp_path, "test", 2, 48, bit_depth=10, **TINY)
+
+
 def test_no_shape_in_two_splits():
     o = GenerateOptions(pairs_per_shape=1)
     seeds = {

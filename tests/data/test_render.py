@@ -69,12 +69,18 @@ def test_self_shadow_is_ray_traced():
     assert lit_left > 0.3 and shadow < 0.05 * lit_left
 
 
-def test_sensor_noise_is_8bit():
+@pytest.mark.parametrize("bits", [8, 16])
+def test_sensor_noise_is_quantised(bits):
     rng = np.random.default_rng(0)
     x = np.full((32, 32), 0.5, dtype=np.float32)
-    y = add_sensor_noise(x, rng, 4000.0, 0.004)
-    assert np.allclose(y * 255.0, np.round(y * 255.0), atol=1e-4)
+    y = add_sensor_noise(x, rng, 4000.0, 0.004, bit_depth=bits)
+    levels = 2**bits - 1
+    assert np.allclose(y * levels, np.round(y * levels), atol=1e-2)
     assert 0.004 < y.std() < 0.03 and abs(y.mean() - 0.5) < 0.01
+    if bits == 16:  # finer than 8 bit: most values fall between the 8-bit levels
+        assert np.mean(np.abs(y * 255.0 - np.round(y * 255.0)) > 1e-3) > 0.5
+    with pytest.raises(ValueError, match="bit_depth"):
+        RenderSettings(bit_depth=12)
 
 
 def test_variant_override_and_bad_inputs(ball, monkeypatch):
