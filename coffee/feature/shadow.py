@@ -51,20 +51,26 @@ class ShadowKeypoints:
         shadow_size: (B,N) pixels from the keypoint to the shadow's far end (raw, not encoded).
         scores: (B,N) soft scores in (0, 1).
         mask: (B,N) bool, False on padding rows (whose other fields are zero).
+        directions: (B,N,2) unit image direction in which light travels at each keypoint's site (the ray
+            the detector walked): a repeatable orientation for describing the keypoint, since it turns
+            with the camera and the sun, not with the image axes. Zero on padding rows.
     """
 
     keypoints: torch.Tensor
     shadow_size: torch.Tensor
     scores: torch.Tensor
     mask: torch.Tensor
+    directions: torch.Tensor
 
     def to(self, *args, **kwargs) -> ShadowKeypoints:
         """Move/cast every field like ``Tensor.to`` (the mask stays bool)."""
+        kp = self.keypoints.to(*args, **kwargs)
         return ShadowKeypoints(
-            self.keypoints.to(*args, **kwargs),
+            kp,
             self.shadow_size.to(*args, **kwargs),
             self.scores.to(*args, **kwargs),
-            self.mask.to(device=self.keypoints.to(*args, **kwargs).device),
+            self.mask.to(device=kp.device),
+            self.directions.to(*args, **kwargs),
         )
 
 
@@ -441,7 +447,7 @@ def detect_shadow_keypoints(
 
     if N == 0:
         empty = image.new_zeros(B, 0)
-        return ShadowKeypoints(image.new_zeros(B, 0, 2), empty, empty.clone(), mask)
+        return ShadowKeypoints(image.new_zeros(B, 0, 2), empty, empty.clone(), mask, image.new_zeros(B, 0, 2))
 
     # ---- differentiable values at the kept sites ---------------------------------------------------
     bb = torch.arange(B, device=device).repeat_interleave(N)  # (B*N,)
@@ -516,14 +522,17 @@ def detect_shadow_keypoints(
     score = torch.where(m, score, zero).view(B, N)
     size = torch.where(m, size, zero).view(B, N)
     kp = torch.where(m.unsqueeze(-1), kp, zero).view(B, N, 2)
+    d = torch.where(m.unsqueeze(-1), d.detach(), zero).view(B, N, 2)
     if sites is not None:
-        return ShadowKeypoints(kp, size, score, mask)
+        return ShadowKeypoints(kp, size, score, mask, d)
     order = torch.argsort(torch.where(mask, score.detach(), -1.0), dim=1, descending=True, stable=True)
+    order2 = order.unsqueeze(-1).expand(-1, -1, 2)
     return ShadowKeypoints(
-        keypoints=kp.gather(1, order.unsqueeze(-1).expand(-1, -1, 2)),
+        keypoints=kp.gather(1, order2),
         shadow_size=size.gather(1, order),
         scores=score.gather(1, order),
         mask=mask.gather(1, order),
+        directions=d.gather(1, order2),
     )
 
 

@@ -581,3 +581,21 @@ def test_greedy_nms_equals_the_sequential_greedy(radius: int) -> None:
             expected[i] = True
     assert torch.equal(keep, expected)
     assert 0 < int(keep.sum()) < M
+
+
+def test_directions_are_the_light_direction_at_each_site():
+    from coffee.geometry.light import light_direction_at
+
+    g = torch.Generator().manual_seed(3)
+    image = (torch.rand(2, 1, 40, 40, generator=g) > 0.5).float() * 0.8 + 0.1
+    K = torch.tensor([[40.0, 0, 19.5], [0, 40.0, 19.5], [0, 0, 1]]).expand(2, 3, 3)
+    sun = torch.tensor([[0.3, -0.2, 0.9], [-0.5, 0.1, -0.4]])
+    out = detect_shadow_keypoints(image, K, sun, max_keypoints=64)
+    assert out.directions.shape == out.keypoints.shape and out.mask.any()
+    v_h = (K @ (-torch.nn.functional.normalize(sun, dim=-1)).unsqueeze(-1)).squeeze(-1)
+    # The direction is the one of the integer site the detector walked from (within half a pixel).
+    expected = light_direction_at(v_h, out.keypoints.round())
+    m = out.mask
+    assert (out.directions[m] * expected[m]).sum(-1).min() > 0.99
+    torch.testing.assert_close(out.directions[m].norm(dim=-1), torch.ones(int(m.sum())))
+    assert torch.equal(out.directions[~m], torch.zeros_like(out.directions[~m]))
