@@ -1,0 +1,525 @@
+"""``python -m coffee.pose``: the relative pose between your own frames, from the command line.
+
+Two frames::
+
+    python -m coffee.pose IMAGE0 IMAGE1 --K FX FY CX CY --sun X Y Z [--sun1 X Y Z]
+        [--checkpoint PATH] [--json OUT.json] [--plot OUT.png] [--white VALUE]
+
+A sequence (a folder or a glob of frames, sorted by name; one pose per successive pair)::
+
+    python -m coffee.pose --sequence DIR_OR_GLOB --K FX FY CX CY (--sun X Y Z | --suns suns.csv)
+        [--csv OUT.csv]
+
+Frames are PNG or TIFF (anything OpenCV reads works too), 8 or 16 bit, grey or RGB(A): colour becomes
+Rec. 709 luma, alpha is dropped, and integers are divided by their type's maximum (or by ``--white``, e.g.
+4095 for a 12-bit sensor in 16-bit files) into float [0, 1]. ``--sun`` is the vector from the scene
+towards the sun in camera coordinates (OpenCV frame: x right, y down, z forward; any length).
+
+Exit status: 0 a pose was found (sequence: the sequence was processed), 1 no pose (the reason is printed
+and written), 2 bad input (missing or unreadable file, bad K, zero sun vector, ...): one line on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import glob
+import json
+import math
+import re
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "InputError",
+    "axis_angle_deg",
+    "check_intrinsics",
+    "check_sun",
+    "list_frames",
+    "main",
+    "plot_matches",
+    "read_frame",
+    "read_suns_csv",
+    "result_dict",
+]
+
+PROG = "python -m coffee.pose"
+# Rec. 709 luma weights (those of skimage.color.rgb2gray), applied to the stored values.
+_LUMA = np.array([0.2126, 0.7152, 0.0722])
+_TIFF = (".tif", ".tiff")
+_FRAME_SUFFIXES = (".png", *_TIFF)
+_STATUS_POSE, _STATUS_NO_POSE, _STATUS_BAD_INPUT = 0, 1, 2
+
+
+class InputError(Exception):
+    """Bad user input (a file, K, a sun vector): reported as one line, exit status 2."""
+
+
+def _one_line(err: BaseException | str, limit: int = 300) -> str:
+    text = " ".join(str(err).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# --- reading frames ------------------------------------------------------------------------------------
+
+
+def _read_raw(path: Path) -> np.ndarray:
+    """The stored array: (H,W) or (H,W,C) in RGB(A) order, the file's own dtype."""
+    if path.suffix.lower() in _TIFF:
+        import tifffile
+
+        with tifffile.TiffFile(path) as tif:
+            page = tif.pages[0]
+            a = page.asarray()
+            if a.ndim == 3 and page.planarconfig == tifffile.PLANARCONFIG.SEPARATE:
+                a = np.moveaxis(a, 0, -1)
+            if page.photometric == tifffile.PHOTOMETRIC.MINISWHITE and a.dtype.kind == "u":
+                a = np.iinfo(a.dtype).max - a
+        return a
+    import cv2
+
+    # OpenCV, not Pillow: Pillow silently reduces 16-bit RGB PNGs to 8 bits.
+    a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if a is None:
+        raise ValueError("not an image OpenCV can decode")
+    if a.ndim == 3 and a.shape[2] >= 3:
+        a = np.concatenate([a[..., 2::-1], a[..., 3:]], axis=2)  # BGR(A) -> RGB(A)
+    return a
+
+
+def read_frame(path: str | Path, white: float | None = None) -> np.ndarray:
+    """Read one frame as the pipeline takes it: (H,W) float32 in [0, 1].
+
+    Args:
+        path: a PNG or TIFF file (8/16-bit integers or float; grey, grey+alpha, RGB or RGBA).
+        white: the stored value that maps to 1.0 (default: the integer type's maximum, 1.0 for floats);
+            brighter values clip to 1.
+
+    Returns:
+        (H,W) float32: Rec. 709 luma of colour frames, alpha dropped.
+
+    Raises:
+        InputError: naming the file, if it is missing, unreadable, not 2-D, or holds values out of range.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"no such file: {path}")
+    try:
+        a = _read_raw(path)
+    except Exception as err:  # every decoder fails in its own way; the user needs the file and the why
+        raise InputError(f"cannot read {path}: {_one_line(err)}") from err
+    if a.ndim == 3 and a.shape[2] in (2, 4):
+        a = a[..., :-1]  # alpha
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    if a.ndim != 2 and not (a.ndim == 3 and a.shape[2] == 3):
+        raise InputError(f"{path}: expected a grey or RGB frame, got an array of shape {a.shape}")
+    if a.dtype.kind == "u" or a.dtype.kind == "i":
+        if a.dtype.kind == "i" and a.min() < 0:
+            raise InputError(f"{path}: negative pixel values ({a.min()}) in a {a.dtype} frame")
+        scale = float(np.iinfo(a.dtype).max) if white is None else float(white)
+    elif a.dtype.kind == "f":
+        scale = 1.0 if white is None else float(white)
+    else:
+        raise InputError(f"{path}: unsupported pixel type {a.dtype}")
+    img = a.astype(np.float64) / scale
+    if img.ndim == 3:
+        img = img @ _LUMA
+    if not np.isfinite(img).all():
+        raise InputError(f"{path}: NaN or infinite pixel values")
+    if white is None and (img.min() < 0.0 or img.max() > 1.0):
+        raise InputError(
+            f"{path}: float pixel values span [{img.min():.3g}, {img.max():.3g}], not [0, 1]; "
+            "pass --white VALUE (the value that maps to 1) or store integers"
+        )
+    return np.clip(img, 0.0, 1.0).astype(np.float32)
+
+
+def _natural_key(path: Path) -> list:
+    """Sort key: digit runs compare as numbers (frame_2 before frame_10)."""
+    return [int(s) if s.isdigit() else s for s in re.split(r"(\d+)", path.name)]
+
+
+def list_frames(spec: str | Path) -> list[Path]:
+    """The frames of a sequence: the PNG/TIFF files of a folder, or the files matching a glob.
+
+    Sorted by name, digit runs as numbers. Raises ``InputError`` when fewer than two frames are found.
+    """
+    p = Path(spec)
+    if p.is_dir():
+        files = [f for f in p.iterdir() if f.is_file() and f.suffix.lower() in _FRAME_SUFFIXES]
+        where = f"PNG/TIFF files in {p}"
+    else:
+        files = [Path(f) for f in glob.glob(str(spec)) if Path(f).is_file()]
+        where = f"files matching {spec!r}"
+    files.sort(key=_natural_key)
+    if len(files) < 2:
+        raise InputError(f"a sequence needs at least 2 frames, found {len(files)} {where}")
+    return files
+
+
+class _LazyFrames(Sequence):
+    """Frames read on access, so that a long sequence is never all in memory."""
+
+    def __init__(self, paths: list[Path], white: float | None, shape: tuple[int, int]) -> None:
+        self.paths, self.white, self.shape = paths, white, shape
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        img = read_frame(self.paths[i], self.white)
+        _check_same_size(img.shape, self.shape, self.paths[i], self.paths[0])
+        return img
+
+
+def _check_same_size(shape, ref, path, ref_path) -> None:
+    if tuple(shape) != tuple(ref):
+        raise InputError(
+            f"{path} is {shape[1]}x{shape[0]} px but {ref_path} is {ref[1]}x{ref[0]}: one --K describes "
+            "one camera"
+        )
+
+
+# --- camera and sun --------------------------------------------------------------------------------------
+
+
+def check_intrinsics(values: Sequence[float]) -> np.ndarray:
+    """(3,3) K from ``FX FY CX CY``; ``InputError`` for a non-positive or non-finite focal length."""
+    if len(values) != 4:
+        raise InputError(f"--K takes 4 numbers FX FY CX CY, got {len(values)}")
+    fx, fy, cx, cy = (float(v) for v in values)
+    if not all(math.isfinite(v) for v in (fx, fy, cx, cy)):
+        raise InputError(f"--K must be finite, got {fx} {fy} {cx} {cy}")
+    if fx <= 0 or fy <= 0:
+        raise InputError(f"--K focal lengths must be positive pixels, got fx={fx} fy={fy}")
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def check_sun(values: Sequence[float], name: str = "--sun") -> np.ndarray:
+    """The unit sun vector from 3 numbers; ``InputError`` for a zero or non-finite vector."""
+    if len(values) != 3:
+        raise InputError(f"{name} takes 3 numbers X Y Z, got {len(values)}")
+    v = np.asarray([float(x) for x in values], dtype=np.float64)
+    if not np.isfinite(v).all():
+        raise InputError(f"{name} must be finite, got {' '.join(map(str, v))}")
+    n = float(np.linalg.norm(v))
+    if n < 1e-12:
+        raise InputError(f"{name} is the zero vector: it has no direction")
+    return v / n
+
+
+def read_suns_csv(path: str | Path, frames: Sequence[Path]) -> list[np.ndarray]:
+    """Sun vectors of a sequence from a CSV file, one per frame.
+
+    Rows are ``x,y,z`` in frame order, or ``name,x,y,z`` with the frame's file name (any order). Blank lines,
+    ``#`` comments and one header row are skipped.
+
+    Raises:
+        InputError: naming the file and the row, for a missing file, a bad row, a zero vector, or a count or
+            names that do not cover the frames.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"no such file: {path}")
+    try:
+        with path.open(newline="") as f:
+            rows = [(n, r) for n, r in enumerate(csv.reader(f), 1) if r and not r[0].lstrip().startswith("#")]
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise InputError(f"cannot read {path}: {_one_line(err)}") from err
+    if rows and not _is_number(rows[0][1][-1]):
+        rows = rows[1:]  # header
+    if not rows:
+        raise InputError(f"{path}: no sun vectors")
+    widths = {len(r) for _, r in rows}
+    if not widths <= {3} and not widths <= {4}:
+        raise InputError(
+            f"{path}: rows must all be x,y,z or all be name,x,y,z (got {sorted(widths)} columns)"
+        )
+    suns: dict[str, np.ndarray] = {}
+    ordered: list[np.ndarray] = []
+    for n, r in rows:
+        try:
+            v = check_sun([float(x) for x in r[-3:]], f"{path} row {n}")
+        except ValueError as err:
+            raise InputError(f"{path} row {n}: not three numbers: {','.join(r)}") from err
+        if len(r) == 4:
+            suns[r[0].strip()] = v
+        else:
+            ordered.append(v)
+    if suns:
+        missing = [f.name for f in frames if f.name not in suns]
+        if missing:
+            raise InputError(f"{path} has no sun vector for {len(missing)} frame(s), e.g. {missing[0]}")
+        return [suns[f.name] for f in frames]
+    if len(ordered) != len(frames):
+        raise InputError(f"{path} holds {len(ordered)} sun vectors for {len(frames)} frames")
+    return ordered
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+    except ValueError:
+        return False
+    return True
+
+
+# --- results ---------------------------------------------------------------------------------------------
+
+
+def axis_angle_deg(R: np.ndarray) -> tuple[np.ndarray, float]:
+    """The unit rotation axis and the angle in degrees of a rotation matrix (axis zeros at angle 0)."""
+    from scipy.spatial.transform import Rotation
+
+    rotvec = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec(degrees=True)
+    angle = float(np.linalg.norm(rotvec))
+    return (rotvec / angle if angle > 1e-12 else np.zeros(3)), angle
+
+
+def _num_inliers(est) -> int:
+    return int(np.count_nonzero(est.inliers)) if est.ok else 0
+
+
+def result_dict(est) -> dict[str, Any]:
+    """The JSON form of a ``PoseEstimate``: ``ok, reason, R (3x3), t (3), num_matches, num_inliers,
+    timings`` (seconds), and the axis-angle and keypoint counts."""
+    axis, angle = axis_angle_deg(est.R)
+    return {
+        "ok": bool(est.ok),
+        "reason": str(est.reason),
+        "R": np.asarray(est.R, dtype=float).tolist(),
+        "t": np.asarray(est.t, dtype=float).reshape(3).tolist(),
+        "num_matches": len(est.matches),
+        "num_inliers": _num_inliers(est),
+        "timings": {k: float(v) for k, v in est.timings.items()},
+        "rotation_axis": axis.tolist(),
+        "rotation_angle_deg": angle,
+        "num_keypoints": [len(est.keypoints0), len(est.keypoints1)],
+    }
+
+
+def _format_result(est) -> str:
+    lines = []
+    if est.ok:
+        axis, angle = axis_angle_deg(est.R)
+        lines.append("rotation R (camera 0 -> camera 1, X1 = R @ X0 + t):")
+        lines += ["  [" + "  ".join(f"{v:+.6f}" for v in row) + "]" for row in np.asarray(est.R)]
+        lines.append(f"  axis-angle: {angle:.3f} deg about [{', '.join(f'{v:+.4f}' for v in axis)}]")
+        lines.append(f"translation t (unit): [{', '.join(f'{v:+.6f}' for v in np.asarray(est.t))}]")
+    else:
+        lines.append(f"no pose: {est.reason}")
+    lines.append(
+        f"matches: {len(est.matches)}, inliers: {_num_inliers(est)}, "
+        f"keypoints: {len(est.keypoints0)} / {len(est.keypoints1)}"
+    )
+    lines.append("timings [ms]: " + ", ".join(f"{k} {1e3 * v:.1f}" for k, v in est.timings.items()))
+    return "\n".join(lines)
+
+
+def plot_matches(image0: np.ndarray, image1: np.ndarray, est, path: str | Path, title: str = "") -> Path:
+    """Draw the two frames side by side: keypoints (gold), a line per match (inliers green, others red)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    h, w = image0.shape
+    gap = max(4, w // 50)
+    canvas = np.ones((max(h, image1.shape[0]), w + gap + image1.shape[1]), np.float32)
+    canvas[:h, :w] = image0
+    canvas[: image1.shape[0], w + gap :] = image1
+    fig_w = 12.0
+    fig, ax = plt.subplots(figsize=(fig_w, fig_w * canvas.shape[0] / canvas.shape[1] + 0.6))
+    ax.imshow(canvas, cmap="gray", vmin=0.0, vmax=max(float(canvas.max()), 1e-6), interpolation="nearest")
+    m = np.asarray(est.matches, dtype=np.int64).reshape(-1, 2)
+    inl = (
+        np.asarray(est.inliers, dtype=bool)
+        if est.ok and len(est.inliers) == len(m)
+        else np.zeros(len(m), bool)
+    )
+    if len(m):
+        p0 = np.asarray(est.keypoints0)[m[:, 0]]
+        p1 = np.asarray(est.keypoints1)[m[:, 1]] + [w + gap, 0.0]
+        segs = np.stack([p0, p1], axis=1)
+        ax.add_collection(LineCollection(segs[~inl], colors="tab:red", linewidths=0.5, alpha=0.6))
+        ax.add_collection(LineCollection(segs[inl], colors="lime", linewidths=0.8))
+    for kp, dx in ((est.keypoints0, 0.0), (est.keypoints1, w + gap)):
+        kp = np.asarray(kp).reshape(-1, 2)
+        ax.scatter(kp[:, 0] + dx, kp[:, 1], s=3.0, c="gold", linewidths=0)
+    status = (
+        f"{axis_angle_deg(est.R)[1]:.2f} deg, {int(inl.sum())} inliers of {len(m)} matches"
+        if est.ok
+        else f"no pose: {est.reason}"
+    )
+    ax.set_title(f"{title}  {status}".strip(), fontsize=9)
+    ax.set_axis_off()
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+# --- command line ---------------------------------------------------------------------------------------
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, not argparse's usage block
+        self.exit(_STATUS_BAD_INPUT, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog=PROG, description=__doc__.replace("``", ""), formatter_class=argparse.RawTextHelpFormatter
+    )
+    p.add_argument("images", nargs="*", metavar="IMAGE", help="the two frames (PNG/TIFF), unless --sequence")
+    p.add_argument("--sequence", metavar="DIR_OR_GLOB", help="a folder or a quoted glob of frames")
+    p.add_argument("--K", nargs=4, type=float, required=True, metavar=("FX", "FY", "CX", "CY"),
+                   help="pinhole intrinsics in pixels (origin: the top-left pixel centre)")  # fmt: skip
+    p.add_argument("--sun", nargs=3, type=float, metavar=("X", "Y", "Z"),
+                   help="towards the sun, camera frame of frame 0 (sequence: of every frame)")  # fmt: skip
+    p.add_argument("--sun1", nargs=3, type=float, metavar=("X", "Y", "Z"), help="frame 1's (default: --sun)")
+    p.add_argument("--suns", metavar="CSV", help="sequence: one sun vector per frame (x,y,z or name,x,y,z)")
+    p.add_argument("--checkpoint", help="model weights (default: the reference model shipped with coffee)")
+    p.add_argument("--white", type=float, help="stored value that maps to 1.0 (default: the type's maximum)")
+    p.add_argument("--json", metavar="OUT", help="write the result as JSON")
+    p.add_argument("--plot", metavar="OUT.png", help="draw the frames and their matches")
+    p.add_argument("--csv", metavar="OUT", help="sequence: write the rows here instead of to stdout")
+    return p
+
+
+def _check_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> None:
+    if a.sequence is None:
+        if len(a.images) != 2:
+            p.error(f"give two frames IMAGE0 IMAGE1 (or --sequence), got {len(a.images)}")
+        if a.sun is None:
+            p.error("--sun X Y Z is required")
+        for flag in ("suns", "csv"):
+            if getattr(a, flag) is not None:
+                p.error(f"--{flag} belongs to --sequence")
+    else:
+        if a.images:
+            p.error("--sequence takes no IMAGE arguments")
+        if (a.sun is None) == (a.suns is None):
+            p.error("--sequence needs one of --sun X Y Z or --suns CSV")
+        for flag in ("sun1", "json", "plot"):
+            if getattr(a, flag) is not None:
+                p.error(f"--{flag} belongs to the two-frame form")
+    if a.white is not None and not (math.isfinite(a.white) and a.white > 0):
+        p.error(f"--white must be a positive number, got {a.white}")
+
+
+def _load_model(checkpoint: str | None):
+    from coffee.pipeline import Coffee
+
+    if checkpoint is not None and not Path(checkpoint).is_file():
+        raise InputError(f"no such checkpoint: {checkpoint}")
+    try:
+        return Coffee.from_pretrained(checkpoint)
+    except Exception as err:  # a corrupt or foreign file: say which and why, not a traceback
+        raise InputError(
+            f"cannot load the model from {checkpoint or 'the package'}: {_one_line(err)}"
+        ) from err
+
+
+def _write(path: str | Path, text: str) -> None:
+    try:
+        Path(path).write_text(text)
+    except OSError as err:
+        raise InputError(f"cannot write {path}: {_one_line(err)}") from err
+
+
+def _run_pair(a: argparse.Namespace) -> int:
+    K = check_intrinsics(a.K)
+    sun0 = check_sun(a.sun, "--sun")
+    sun1 = sun0 if a.sun1 is None else check_sun(a.sun1, "--sun1")
+    p0, p1 = Path(a.images[0]), Path(a.images[1])
+    img0, img1 = read_frame(p0, a.white), read_frame(p1, a.white)
+    _check_same_size(img1.shape, img0.shape, p1, p0)
+    t0 = time.perf_counter()
+    model = _load_model(a.checkpoint)
+    load_s = time.perf_counter() - t0
+    est = model.relative_pose(img0, img1, K, sun0, sun1)
+    print(f"frames: {p0} -> {p1} ({img0.shape[1]}x{img0.shape[0]} px); model loaded in {load_s:.1f} s")
+    print(_format_result(est))
+    if a.json:
+        out = {**result_dict(est), "image0": str(p0), "image1": str(p1), "K": K.tolist(),
+               "sun0": sun0.tolist(), "sun1": sun1.tolist()}  # fmt: skip
+        _write(a.json, json.dumps(out, indent=2) + "\n")
+    if a.plot:
+        try:
+            plot_matches(img0, img1, est, a.plot, title=f"{p0.name} -> {p1.name}")
+        except OSError as err:
+            raise InputError(f"cannot write {a.plot}: {_one_line(err)}") from err
+    return _STATUS_POSE if est.ok else _STATUS_NO_POSE
+
+
+SEQUENCE_COLUMNS = (
+    ["i", "j", "frame0", "frame1", "ok", "reason"]
+    + [f"r{r}{c}" for r in range(3) for c in range(3)]
+    + ["rotvec_x_deg", "rotvec_y_deg", "rotvec_z_deg", "angle_deg", "tx", "ty", "tz"]
+    + ["num_matches", "num_inliers", "time_s"]
+)
+
+
+def _sequence_row(i: int, frames: list[Path], est) -> list:
+    axis, angle = axis_angle_deg(est.R)
+    t = est.timings
+    total = t.get("total", sum(v for k, v in t.items() if k != "total"))
+    return [
+        i, i + 1, frames[i].name, frames[i + 1].name, int(bool(est.ok)), est.reason,
+        *(f"{v:.9f}" for v in np.asarray(est.R).ravel()),
+        *(f"{v:.6f}" for v in axis * angle), f"{angle:.6f}",
+        *(f"{v:.9f}" for v in np.asarray(est.t).ravel()),
+        len(est.matches), _num_inliers(est), f"{total:.4f}",
+    ]  # fmt: skip
+
+
+def _run_sequence(a: argparse.Namespace) -> int:
+    K = check_intrinsics(a.K)
+    frames = list_frames(a.sequence)
+    suns = read_suns_csv(a.suns, frames) if a.suns else [check_sun(a.sun, "--sun")] * len(frames)
+    first = read_frame(frames[0], a.white)  # fail on a bad first frame before loading the model
+    model = _load_model(a.checkpoint)
+    results = model.track(_LazyFrames(frames, a.white, first.shape), K, suns)
+    rows = [SEQUENCE_COLUMNS] + [_sequence_row(i, frames, est) for i, est in enumerate(results)]
+    if a.csv:
+        try:
+            with open(a.csv, "w", newline="") as f:
+                csv.writer(f).writerows(rows)
+        except OSError as err:
+            raise InputError(f"cannot write {a.csv}: {_one_line(err)}") from err
+    else:
+        csv.writer(sys.stdout).writerows(rows)
+    ok = sum(bool(r.ok) for r in results)
+    # The summary goes beside the rows, never into them: stderr when the rows go to stdout.
+    print(
+        f"{len(frames)} frames, {ok}/{len(results)} pairs with a pose",
+        file=sys.stdout if a.csv else sys.stderr,
+    )
+    return _STATUS_POSE
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0 pose, 1 no pose, 2 bad input)."""
+    p = _parser()
+    a = p.parse_args(argv)
+    _check_args(p, a)
+    try:
+        return _run_sequence(a) if a.sequence is not None else _run_pair(a)
+    except InputError as err:
+        print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
+        return _STATUS_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())
