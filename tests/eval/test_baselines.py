@@ -1,4 +1,5 @@
-"""Baselines on a synthetic textured pair related by a known homography."""
+"""Classical baselines on a synthetic textured pair related by a known homography (learned ones:
+test_learned.py)."""
 
 from __future__ import annotations
 
@@ -109,34 +110,6 @@ def test_kornia_sift_on_the_pair(pair):
     matches, _ = method.match(f0, f1, ratio=0.8)
     p, _, _ = M.precision_recall_f1(_homography_gt(f0.keypoints, f1.keypoints), matches)
     assert len(matches) >= 15 and p > 0.7, (len(matches), p)
-
-
-def test_disk_unavailable_without_weights(tmp_path):
-    disk = B.build_method("disk")
-    assert disk.unavailable == "unavailable: no weights"
-    missing = B.KorniaLearned("disk", weights=tmp_path / "nope.pth")
-    assert missing.unavailable.startswith("unavailable: no weights")
-    with pytest.raises(RuntimeError, match="unavailable"):
-        disk.detect_and_describe(np.zeros((32, 32)))
-    with pytest.raises(ValueError, match="unavailable"):
-        B.tune_ratio(disk, [])
-    for kind in B.LEARNED_METHODS:
-        assert B.build_method(kind).unavailable == "unavailable: no weights"
-
-
-def test_disk_loads_a_local_file(tmp_path):
-    import kornia.feature as KF
-
-    path = tmp_path / "disk.pth"
-    torch.save({"extractor": KF.DISK().state_dict()}, path)
-    disk = B.KorniaLearned("disk", weights=path, max_keypoints=64)
-    assert disk.unavailable is None
-    feats = disk.detect_and_describe(np.random.default_rng(0).random((40, 48)))
-    n = len(feats)  # NMS may leave fewer than asked on a 40x48 image
-    assert 0 < n <= 64 and feats.keypoints.shape == (n, 2) and feats.descriptors.shape == (n, 128)
-    torch.save({"nothing": torch.zeros(1)}, path)
-    with pytest.raises(ValueError, match="miss"):
-        B.KorniaLearned("disk", weights=path)
 
 
 def test_tune_ratio_picks_the_best_on_validation(pair):

@@ -35,14 +35,15 @@ def test_run_evaluation_numbers_and_outputs(pairs, tmp_path):
     methods = [
         build_method("sift", max_keypoints=300),
         build_method("orb", max_keypoints=300),
-        build_method("disk"),
+        build_method("dedode"),  # no package ships its weights: unavailable everywhere
     ]
     ks, pose_ks, counts = (10, 50), (20, 100), (5, 20, 100)
     results, records = run_evaluation(
         methods, pairs, ks=ks, pose_ks=pose_ks, pixel_counts=counts, progress=False
     )
-    sift, orb, disk = (results["methods"][n] for n in ("SIFT", "ORB", "DISK"))
-    assert disk == {"name": "DISK", "unavailable": "unavailable: no weights"}
+    sift, orb, dedode = (results["methods"][n] for n in ("SIFT", "ORB", "DeDoDe+MNN"))
+    assert set(dedode) == {"name", "unavailable"}
+    assert dedode["unavailable"].startswith("unavailable: no weights")
     # the summary agrees with the metrics computed from the raw records
     rec = records["SIFT"]
     tp = sum(int(c.sum()) for c in rec.correct)
@@ -65,10 +66,10 @@ def test_run_evaluation_numbers_and_outputs(pairs, tmp_path):
     md = (tmp_path / "results.md").read_text()
     for title in ("Precision for a given number of features", "Best F1-score and PR AUC", "K=100", "Runtime"):
         assert title in md
-    assert "| DISK | unavailable: no weights |" in md
+    assert "| DeDoDe+MNN | unavailable: no weights" in md
     # The paper's figures sit beside the measured rows: its K=100 rotation error and its precision at
     # K = 100 (not reported at K = 10 or 50: blank), for the evaluated methods only.
-    assert "| SIFT (paper) | 0.290 | 0.370 |  |" in md and "| DISK (paper) | n/a | n/a |" in md
+    assert "| SIFT (paper) | 0.290 | 0.370 |  |" in md and "| ORB (paper) | n/a | n/a |" in md
     assert "COFFEE (paper)" not in md and "AKAZE (paper)" not in md
 
 
@@ -109,7 +110,7 @@ def test_evaluate_end_to_end_on_a_generated_split(tmp_path):
         "data.generate.options.subdivisions=4",
         "data.generate.options.spp=2",
         "+data.generate.options.pairs_per_shape=2",
-        "methods=[coffee,sift,orb,akaze,disk]",
+        "methods=[coffee,sift,orb,akaze,dedode]",
         "allow_random_coffee=true",
         "+coffee_model.matcher.n_layers=2",
         "max_keypoints=256",
@@ -128,7 +129,7 @@ def test_evaluate_end_to_end_on_a_generated_split(tmp_path):
     for name in [*names, "rotation_bias.png", "matches_sift.png", "matches_orb.png", "matches_akaze.png"]:
         assert (out / name).is_file(), name
     methods = results["methods"]
-    assert methods["DISK"]["unavailable"] == "unavailable: no weights"
+    assert methods["DeDoDe+MNN"]["unavailable"].startswith("unavailable: no weights")
     assert methods["SIFT"]["num_pairs"] == 2 and methods["SIFT"]["lowe_ratio"] in (0.8, 1.0)
     assert set(results["meta"]["tuning"]) == {"SIFT", "ORB", "AKAZE"}
     if not methods["COFFEE"]["unavailable"]:
