@@ -1,0 +1,369 @@
+"""``python -m coffee.bench cameras``: COFFEE's pose beside SIFT + MAGSAC on cameras it was not trained on.
+
+Renders test pairs of the project's test distribution (procedural shapes, 5-30 degree rotations, 10-100
+degree phase) through other cameras than the training one (256 px at f = 256 px, 8 bit): by default 512 px
+at a 30 degree field of view (f = 955 px) and 1024 px at 15 degrees (f = 3889 px), 16 bit, with a seed
+never used for training. Renders are cached under ``--root`` (one folder per camera and render recipe), so
+a rerun only measures. For every pair, on the same frames:
+
+- COFFEE: ``Coffee.from_pretrained(--checkpoint).relative_pose(image0, image1, K, sun0, sun1)``, the path a
+  user calls;
+- SIFT: OpenCV SIFT (``coffee.eval.baselines``, 2048 keypoints, Lowe ratio 0.8 untuned), the ``--pose-k``
+  best matches by score into ``coffee.geometry.estimate_relative_pose`` (MAGSAC, 1 px), as
+  ``coffee.evaluate`` does.
+
+The rotation error is ``coffee.geometry.rotation_error`` against the ground truth. A pair without a pose
+counts with the identity rotation in the mean and median (``coffee.evaluate``'s rule: a tracker that cannot
+update keeps its last attitude); "ok med" is the median over the pairs with a pose, and the reasons for no
+pose are counted under the table. Times are wall seconds per pair (two frames described, matched, pose),
+after one warm-up pair per camera, with ``--threads`` threads for both torch and OpenCV.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import platform
+import re
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "DEFAULT_CAMERAS",
+    "TRAINING_CAMERA",
+    "Camera",
+    "MethodRun",
+    "format_table",
+    "main",
+    "parse_camera",
+    "reason_kind",
+    "render_camera",
+    "run_coffee",
+    "run_sift",
+]
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A square pinhole camera of the generator: side in pixels, vertical field of view, bit depth."""
+
+    size: int
+    fov_deg: float
+    bit_depth: int = 16
+
+    def __post_init__(self) -> None:
+        if self.size < 16 or not 0.0 < self.fov_deg < 180.0 or self.bit_depth not in (8, 16):
+            raise ValueError(
+                f"camera needs size >= 16 px, 0 < fov < 180 deg and 8 or 16 bit, got {self.size} px, "
+                f"{self.fov_deg} deg, {self.bit_depth} bit"
+            )
+
+    @property
+    def name(self) -> str:
+        return f"{self.size}px-{self.fov_deg:g}deg-{self.bit_depth}bit"
+
+    @property
+    def focal_px(self) -> float:
+        return 0.5 * self.size / math.tan(math.radians(self.fov_deg) / 2.0)
+
+
+TRAINING_CAMERA = Camera(256, 53.13, 8)
+DEFAULT_CAMERAS = (Camera(512, 30.0, 16), Camera(1024, 15.0, 16))
+
+
+def parse_camera(spec: str) -> Camera:
+    """``SIZE:FOV[:BITS]`` (e.g. ``512:30``, ``256:53.13:8``; 16 bit unless given) -> `Camera`."""
+    parts = spec.split(":")
+    try:
+        if len(parts) not in (2, 3):
+            raise ValueError("expected SIZE:FOV[:BITS]")
+        return Camera(int(parts[0]), float(parts[1]), int(parts[2]) if len(parts) == 3 else 16)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"bad camera {spec!r}: {err}") from err
+
+
+def render_camera(
+    root: str | Path,
+    camera: Camera,
+    pairs: int,
+    seed: int = 7,
+    workers: int = 1,
+    progress: bool = True,
+    **options: Any,
+) -> Path:
+    """Render (or finish, or reuse) ``pairs`` test pairs through ``camera`` under ``root``.
+
+    The folder is named after the camera, the seed and a hash of the options, so that a cache never mixes
+    renders of different recipes (the generator's resume checks only file integrity and image size).
+
+    Args:
+        root: cache root.
+        camera: the camera.
+        pairs: number of pairs.
+        seed: the generator's master seed.
+        workers: render processes.
+        progress: show the generator's progress bar and summary.
+        **options: other ``GenerateOptions`` fields (spp, subdivisions, fill, ...).
+
+    Returns:
+        The dataset root of this camera (``AsteroidPairs(returned, "test")`` reads it).
+    """
+    from coffee.data.generate import generate_split
+
+    recipe = {"fov_deg": camera.fov_deg, "bit_depth": camera.bit_depth, **options}
+    digest = hashlib.sha1(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:8]
+    out = Path(root) / f"{camera.name}-seed{seed}-{digest}"
+    generate_split(out, "test", pairs, camera.size, seed=seed, workers=workers, progress=progress, **recipe)
+    return out
+
+
+@dataclass
+class MethodRun:
+    """One method's per-pair results on one camera (rotation errors in degrees, identity when no pose)."""
+
+    method: str
+    ok: list[bool] = field(default_factory=list)
+    rotation_error_deg: list[float] = field(default_factory=list)
+    seconds: list[float] = field(default_factory=list)
+    matches: list[int] = field(default_factory=list)
+    reasons: Counter = field(default_factory=Counter)
+
+    def add(
+        self, ok: bool, R: np.ndarray, R_gt: np.ndarray, seconds: float, matches: int, reason: str
+    ) -> None:
+        from coffee.geometry import rotation_error
+
+        self.ok.append(bool(ok))
+        # No pose: the identity, as coffee.evaluate scores it (the last attitude is kept).
+        err = rotation_error(np.asarray(R, np.float64) if ok else np.eye(3), np.asarray(R_gt, np.float64))
+        self.rotation_error_deg.append(float(np.degrees(err)))
+        self.seconds.append(float(seconds))
+        self.matches.append(int(matches))
+        if not ok:
+            self.reasons[reason_kind(reason)] += 1
+
+    def summary(self) -> dict[str, float]:
+        e = np.asarray(self.rotation_error_deg)
+        ok = np.asarray(self.ok, bool)
+        nan = float("nan")
+        return {
+            "pairs": len(e),
+            "ok_rate": float(ok.mean()) if len(ok) else nan,
+            "mean_deg": float(e.mean()) if len(e) else nan,
+            "median_deg": float(np.median(e)) if len(e) else nan,
+            "median_ok_deg": float(np.median(e[ok])) if ok.any() else nan,
+            "mean_matches": float(np.mean(self.matches)) if self.matches else nan,
+            "ms_per_pair": 1e3 * float(np.mean(self.seconds)) if self.seconds else nan,
+        }
+
+
+def reason_kind(reason: str) -> str:
+    """A no-pose reason without its numbers: "too few matches (0, need 5)" -> "too few matches"."""
+    text = re.sub(r"\([^)]*\)", "", reason or "unknown")
+    text = re.split(r"\d", text, maxsplit=1)[0]
+    return " ".join(text.split()).rstrip(" :,<=") or "unknown"
+
+
+def _np(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+
+
+def _frames(sample: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(image0, image1) (H,W) float32, K0, K1 (3,3) float64, and the ground-truth rotation, of a sample."""
+    return (
+        _np(sample["image0"]).squeeze().astype(np.float32),
+        _np(sample["image1"]).squeeze().astype(np.float32),
+        _np(sample["K0"]).astype(np.float64),
+        _np(sample["K1"]).astype(np.float64),
+        _np(sample["T_0to1"]).astype(np.float64)[:3, :3],
+        _np(sample["sun0"]).astype(np.float64),
+    )
+
+
+def _timed_runs(samples: Sequence[dict], name: str, one: Callable[[dict], tuple]) -> MethodRun:
+    """``one(sample) -> (ok, R, num_matches, reason)`` over every sample after a warm-up on the first."""
+    run = MethodRun(name)
+    if samples:
+        one(samples[0])  # lazy initialisation and allocations at this frame size stay out of the times
+    for s in samples:
+        t0 = time.perf_counter()
+        ok, R, n, reason = one(s)
+        run.add(ok, R, _frames(s)[4], time.perf_counter() - t0, n, reason)
+    return run
+
+
+def run_coffee(model, samples: Sequence[dict]) -> MethodRun:
+    """COFFEE through the user's path, ``model.relative_pose(image0, image1, K, sun0, sun1)``."""
+
+    def one(s: dict) -> tuple:
+        im0, im1, K0, _, _, sun0 = _frames(s)
+        est = model.relative_pose(im0, im1, K0, sun0, _np(s["sun1"]).astype(np.float64))
+        return est.ok, est.R, len(est.matches), est.reason
+
+    return _timed_runs(samples, "COFFEE", one)
+
+
+def run_sift(
+    samples: Sequence[dict], pose_k: int = 2000, max_keypoints: int = 2048, ratio: float = 0.8
+) -> MethodRun:
+    """OpenCV SIFT, ratio-test matches, the ``pose_k`` best into MAGSAC five-point, as coffee.evaluate."""
+    from coffee.eval import metrics
+    from coffee.eval.baselines import OpenCVMethod
+    from coffee.geometry import estimate_relative_pose
+
+    sift = OpenCVMethod("sift", max_keypoints, ratio)
+
+    def one(s: dict) -> tuple:
+        im0, im1, K0, K1, _, _ = _frames(s)
+        f0, f1 = sift.detect_and_describe(im0), sift.detect_and_describe(im1)
+        matches, scores = sift.match(f0, f1)
+        top = matches[metrics.rank_matches(scores)[:pose_k]]
+        pose = estimate_relative_pose(
+            f0.keypoints[top[:, 0]], f1.keypoints[top[:, 1]], K0, K1, method="magsac", threshold_px=1.0
+        )
+        return pose.ok, pose.R, len(matches), pose.reason
+
+    return _timed_runs(samples, "SIFT", one)
+
+
+def _cell(v: float, width: int, digits: int) -> str:
+    return f"{v:{width}.{digits}f}" if math.isfinite(v) else "n/a".rjust(width)
+
+
+def format_table(rows: Sequence[tuple[Camera, MethodRun, MethodRun]]) -> str:
+    """The table: one row per camera, COFFEE and SIFT side by side, then the no-pose reasons."""
+    sub = f"{'ok':>5} {'mean':>6} {'median':>6} {'ok med':>6} {'match':>6} {'ms/pair':>8}"
+    head = (
+        f"{'camera':<20} {'f [px]':>7} {'pairs':>5} | {'COFFEE':^{len(sub)}} | {'SIFT + MAGSAC':^{len(sub)}}"
+    )
+    cols = f"{'':<20} {'':>7} {'':>5} | {sub} | {sub}"
+    lines = [head, cols, "-" * len(cols)]
+    for cam, coffee, sift in rows:
+        cells = []
+        for run in (coffee, sift):
+            s = run.summary()
+            cells.append(
+                f"{_cell(100 * s['ok_rate'], 4, 0)}% {_cell(s['mean_deg'], 6, 2)} "
+                f"{_cell(s['median_deg'], 6, 2)} {_cell(s['median_ok_deg'], 6, 2)} "
+                f"{_cell(s['mean_matches'], 6, 0)} {_cell(s['ms_per_pair'], 8, 0)}"
+            )
+        lines.append(f"{cam.name:<20} {cam.focal_px:>7.0f} {len(coffee.ok):>5} | {cells[0]} | {cells[1]}")
+    lines.append("rotation errors in degrees; no pose counts as the identity in mean/median; 'ok med' over")
+    lines.append(
+        "pairs with a pose; 'match': mean matches found (before RANSAC); ms/pair: 2 frames + match + pose"
+    )
+    reasons = [
+        f"  {cam.name} {run.method}: " + ", ".join(f"{k} x{n}" for k, n in run.reasons.most_common())
+        for cam, *runs in rows
+        for run in runs
+        if run.reasons
+    ]
+    lines += ["no pose, by reason:", *reasons] if reasons else ["no pose: none"]
+    return "\n".join(lines)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m coffee.bench cameras", description=__doc__.splitlines()[0])
+    p.add_argument("--root", default="data/bench-cameras", help="render cache (one folder per camera)")
+    p.add_argument(
+        "--cameras",
+        nargs="+",
+        type=parse_camera,
+        default=list(DEFAULT_CAMERAS),
+        metavar="SIZE:FOV[:BITS]",
+        help="cameras to test (default: 512:30 1024:15, 16 bit)",
+    )
+    p.add_argument("--reference", action="store_true", help="add the training camera (256:53.13:8)")
+    p.add_argument("--pairs", type=int, default=12, help="test pairs per camera")
+    p.add_argument("--seed", type=int, default=7, help="generator seed (training used 0)")
+    p.add_argument("--checkpoint", default=None, help="COFFEE weights (default: the shipped reference)")
+    p.add_argument("--spp", type=int, default=4, help="samples per pixel (the reference data used 4)")
+    p.add_argument("--subdivisions", type=int, default=6, help="icosphere level of the shapes")
+    p.add_argument(
+        "--fill",
+        nargs=2,
+        type=float,
+        default=None,
+        metavar=("LO", "HI"),
+        help="fraction of the frame height the body spans (default: the generator's 0.55 0.85)",
+    )
+    p.add_argument("--workers", type=int, default=1, help="render processes")
+    p.add_argument("--pose-k", type=int, default=2000, help="SIFT: best matches given to MAGSAC")
+    p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (0: leave as they are)")
+    p.add_argument("--json", default=None, help="also write every per-pair number here")
+    p.add_argument("--quiet", action="store_true", help="no render progress")
+    return p
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the benchmark, print the table, and return its numbers (also written with ``--json``)."""
+    import cv2
+    import torch
+
+    from coffee.data import AsteroidPairs
+    from coffee.pipeline import Coffee
+
+    args = _parser().parse_args(argv)
+    if args.pairs < 1:
+        raise SystemExit("--pairs must be at least 1")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+        cv2.setNumThreads(args.threads)
+    cameras = ([TRAINING_CAMERA] if args.reference else []) + list(args.cameras)
+    options: dict[str, Any] = {"spp": args.spp, "subdivisions": args.subdivisions}
+    if args.fill is not None:
+        options["fill"] = tuple(args.fill)
+    roots = {}
+    for cam in cameras:
+        t0 = time.perf_counter()
+        roots[cam] = render_camera(
+            args.root, cam, args.pairs, args.seed, args.workers, progress=not args.quiet, **options
+        )
+        if not args.quiet:
+            print(f"{cam.name}: frames ready in {time.perf_counter() - t0:.1f} s ({roots[cam]})")
+    model = Coffee.from_pretrained(args.checkpoint)
+    rows = []
+    for cam in cameras:
+        ds = AsteroidPairs(roots[cam], "test")
+        samples = [ds[i] for i in range(args.pairs)]
+        rows.append((cam, run_coffee(model, samples), run_sift(samples, args.pose_k)))
+    print(
+        f"cameras benchmark: {args.pairs} test pairs per camera (seed {args.seed}, spp {args.spp}, "
+        f"subdivisions {args.subdivisions}), COFFEE weights: {args.checkpoint or 'the shipped reference'}; "
+        f"{platform.machine()}, {os.cpu_count()} cores, torch threads {torch.get_num_threads()}, "
+        f"cv2 threads {cv2.getNumThreads()}"
+    )
+    print(format_table(rows))
+    result = {
+        "args": {k: (v if k != "cameras" else [c.name for c in v]) for k, v in vars(args).items()},
+        "cameras": [
+            {
+                "camera": {**asdict(cam), "name": cam.name, "focal_px": cam.focal_px},
+                **{
+                    run.method: {**run.summary(), "reasons": dict(run.reasons), **_per_pair(run)}
+                    for run in runs
+                },
+            }
+            for cam, *runs in rows
+        ],
+    }
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    return result
+
+
+def _per_pair(run: MethodRun) -> dict[str, list]:
+    return {"ok": run.ok, "rotation_error_deg": run.rotation_error_deg, "seconds": run.seconds}
+
+
+if __name__ == "__main__":
+    main()
