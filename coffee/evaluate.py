@@ -38,7 +38,11 @@ def _split(root: Path, split: str, cfg: DictConfig, num_pairs: int):
 
 
 def build_methods(cfg: DictConfig) -> list:
-    """The configured methods, unavailable ones included (with their reason)."""
+    """The configured methods, unavailable ones included (with their reason).
+
+    COFFEE is the model as it ships (its keypoint budget and match rule, unless ``coffee_max_keypoints``
+    says otherwise); ``coffee_rules`` adds labelled rows with other match rules beside it.
+    """
     from coffee.eval.baselines import FeatureMethod, build_method
 
     methods: list[FeatureMethod] = []
@@ -48,21 +52,22 @@ def build_methods(cfg: DictConfig) -> list:
         if key == "coffee":
             from coffee.eval.coffee_method import CoffeeMethod
 
-            try:
-                m = CoffeeMethod(
-                    cfg.checkpoint,
-                    device=cfg.device,
-                    match_threshold=float(cfg.coffee_match_threshold),
-                    module_kwargs=OmegaConf.to_container(cfg.coffee_model, resolve=True),
-                    allow_random=bool(cfg.allow_random_coffee),
-                    max_keypoints=int(cfg.max_keypoints),
+            budget = cfg.get("coffee_max_keypoints")
+            common = {
+                "device": cfg.device,
+                "model_config": OmegaConf.to_container(cfg.coffee_model, resolve=True),
+                "allow_random": bool(cfg.allow_random_coffee),
+                "max_keypoints": None if budget is None else int(budget),
+            }
+            methods.append(CoffeeMethod(cfg.checkpoint, **common))
+            rules = OmegaConf.to_container(cfg.get("coffee_rules") or {}, resolve=True)
+            for label, rule in rules.items():
+                methods.append(
+                    CoffeeMethod(cfg.checkpoint, match_rule=rule, name=f"COFFEE [{label}]", **common)
                 )
-            except (ImportError, AttributeError, TypeError) as err:  # a layer not on main yet
-                m = CoffeeMethod(None)
-                m.unavailable = f"unavailable: {type(err).__name__}: {err}"
         else:
             m = build_method(key, weights.get(key), int(cfg.max_keypoints), float(cfg.ratio), str(cfg.device))
-        methods.append(m)
+            methods.append(m)
     return methods
 
 
@@ -104,8 +109,14 @@ def evaluate_from_config(cfg: DictConfig) -> dict[str, Any]:
         "tuning": tuning,
     }
     coffee = next((m for m in methods if m.name == "COFFEE"), None)
-    if coffee is not None and not coffee.unavailable and getattr(coffee, "random_weights", False):
-        meta["weights_note"] = "COFFEE ran with RANDOM weights (no checkpoint): its accuracy means nothing"
+    if coffee is not None and not coffee.unavailable:
+        model = coffee.coffee.model
+        meta["checkpoint"] = f"{cfg.checkpoint or 'the shipped reference'} ({model.match_rule})"
+        meta["coffee_config"] = model.config
+        if coffee.random_weights:
+            meta["weights_note"] = (
+                "COFFEE ran with RANDOM weights (no checkpoint): its accuracy means nothing"
+            )
     results, records = run_evaluation(
         methods,
         test,

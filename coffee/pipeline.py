@@ -23,10 +23,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from coffee.feature.descriptor import SparseResNetDescriptor
-from coffee.feature.shadow import ShadowKeypointDetector
 from coffee.geometry.pose import estimate_relative_pose
-from coffee.matching.glue import CoffeeGlue
+from coffee.matching.glue import MatcherOutput
+from coffee.model import CoffeeFeatures, CoffeeModel, load_weights, save_weights
 
 __all__ = ["Coffee", "CoffeeFeatures", "PoseEstimate", "default_checkpoint"]
 
@@ -34,24 +33,8 @@ ArrayLike = np.ndarray | torch.Tensor
 
 
 def default_checkpoint() -> Path:
-    """Where the reference model ships inside the package."""
-    return Path(__file__).resolve().parent / "weights" / "coffee-reference.ckpt"
-
-
-@dataclass
-class CoffeeFeatures:
-    """Keypoints and descriptors of one frame (batch of one), as the matcher takes them.
-
-    Shapes: keypoints (1,N,2) xy px, shadow_size (1,N), scores (1,N), mask (1,N), descriptors (1,N,D),
-    image_size (1,2) as (width, height).
-    """
-
-    keypoints: torch.Tensor
-    shadow_size: torch.Tensor
-    scores: torch.Tensor
-    mask: torch.Tensor
-    descriptors: torch.Tensor
-    image_size: torch.Tensor
+    """The reference model's weights file inside the package (its provenance: the .json beside it)."""
+    return Path(__file__).resolve().parent / "weights" / "coffee-reference.pt"
 
 
 @dataclass
@@ -103,56 +86,66 @@ def _no_pose(reason: str, timings: dict[str, float], kpts0=None, kpts1=None) -> 
 
 
 class Coffee(nn.Module):
-    """Detector, descriptor, matcher and robust relative pose, as one module.
+    """COFFEE's :class:`~coffee.model.CoffeeModel` and the robust relative pose, as one module.
+
+    Every stage runs through the model's ``extract`` / ``match`` / ``select_matches`` (the same calls as
+    training, validation and evaluation), here under ``torch.inference_mode``; keypoints go back to the
+    caller's pixels and the pose solver uses the caller's ``K``.
 
     Args:
-        detector: the sun-aware shadow keypoint detector.
-        descriptor: the sparse ResNet descriptor.
-        matcher: the LightGlue matcher.
+        model: the two-view model (detector, descriptor, matcher, match rule, working scale).
         pose_method: backend of `coffee.geometry.estimate_relative_pose` ("magsac", "poselib", ...).
-        pose_threshold_px: RANSAC inlier threshold in pixels.
+        pose_threshold_px: RANSAC inlier threshold in pixels of the model's working frame (the frames it
+            was trained at); converted to each pair's own pixels by :meth:`pose_threshold`.
     """
 
     def __init__(
-        self,
-        detector: ShadowKeypointDetector,
-        descriptor: SparseResNetDescriptor,
-        matcher: CoffeeGlue,
-        pose_method: str = "magsac",
-        pose_threshold_px: float = 1.0,
+        self, model: CoffeeModel, pose_method: str = "magsac", pose_threshold_px: float = 1.0
     ) -> None:
         super().__init__()
-        self.detector = detector
-        self.descriptor = descriptor
-        self.matcher = matcher
+        if not isinstance(model, CoffeeModel):
+            raise TypeError(f"Coffee wraps a CoffeeModel, got {type(model).__name__}")
+        self.model = model
         self.pose_method = pose_method
-        self.pose_threshold_px = pose_threshold_px
+        self.pose_threshold_px = float(pose_threshold_px)
+
+    # The layers, for inspection and for setting knobs (e.g. ``coffee.detector.max_keypoints``).
+    @property
+    def detector(self) -> nn.Module:
+        return self.model.detector
+
+    @property
+    def descriptor(self) -> nn.Module:
+        return self.model.descriptor
+
+    @property
+    def matcher(self) -> nn.Module:
+        return self.model.matcher
 
     @classmethod
     def from_pretrained(
         cls, path: str | Path | None = None, map_location: str | torch.device = "cpu", **kwargs
-    ):
-        """Load a model trained by ``python -m coffee.train`` (a Lightning checkpoint).
+    ) -> Coffee:
+        """Load a weights file of :meth:`save_pretrained` or a checkpoint of ``python -m coffee.train``.
 
         Args:
-            path: the checkpoint; None loads the reference model shipped with the package.
+            path: a ``.pt`` weights file or a Lightning ``.ckpt`` (converted on the fly; no Lightning
+                needed); None loads the reference model shipped with the package.
             map_location: device to load onto.
             kwargs: passed to `Coffee` (pose_method, pose_threshold_px).
         """
-        from coffee.lit.module import CoffeeModule  # Lightning only when a checkpoint is loaded
+        weights = Path(path) if path is not None else default_checkpoint()
+        if path is None and not weights.is_file():
+            raise FileNotFoundError(
+                f"no reference model is shipped at {weights}. Train one with "
+                "`python -m coffee.train +experiment=quickstart` and pass the printed checkpoint path "
+                "to Coffee.from_pretrained(path)."
+            )
+        return cls(load_weights(weights, map_location), **kwargs).eval()
 
-        ckpt = Path(path) if path is not None else default_checkpoint()
-        if not ckpt.is_file():
-            if path is None:
-                raise FileNotFoundError(
-                    f"no reference model is shipped at {ckpt}. Train one with "
-                    "`python -m coffee.train +experiment=quickstart` and pass the printed checkpoint path "
-                    "to Coffee.from_pretrained(path)."
-                )
-            raise FileNotFoundError(f"checkpoint not found: {ckpt}")
-        module = CoffeeModule.load_from_checkpoint(str(ckpt), map_location=map_location)
-        model = cls(module.detector, module.descriptor, module.matcher, **kwargs)
-        return model.eval()
+    def save_pretrained(self, path: str | Path) -> Path:
+        """Write the model's config and weights to ``path`` (a plain ``torch.save``; see coffee.model)."""
+        return save_weights(self.model, path)
 
     # -- stages -------------------------------------------------------------------------------------------
 
@@ -168,7 +161,10 @@ class Coffee(nn.Module):
                 f"image must be (H,W), (1,H,W) or (1,1,H,W), got {tuple(torch.as_tensor(image).shape)}"
             )
         if not img.is_floating_point():
-            raise ValueError(f"image must be float in [0, 1], got dtype {img.dtype}")
+            raise ValueError(
+                f"image must be float in [0, 1], got dtype {img.dtype} (divide 8-bit frames by 255, "
+                "16-bit ones by 65535)"
+            )
         return img.to(device=device, dtype=dtype)
 
     @staticmethod
@@ -183,52 +179,93 @@ class Coffee(nn.Module):
         return t
 
     def _param(self) -> torch.Tensor:
-        return next(self.descriptor.parameters())
+        return next(self.model.descriptor.parameters())
 
     @torch.inference_mode()
-    def extract(self, image: ArrayLike, K: ArrayLike, sun: ArrayLike) -> CoffeeFeatures:
-        """Detect and describe one frame. image (H,W) | (1,H,W) | (1,1,H,W) in [0,1], K (3,3), sun (3,)."""
+    def extract(
+        self, image: ArrayLike, K: ArrayLike, sun: ArrayLike, timings: dict[str, float] | None = None
+    ) -> CoffeeFeatures:
+        """Detect and describe one frame: image (H,W) | (1,H,W) | (1,1,H,W) in [0,1], K (3,3), sun (3,).
+
+        Raises:
+            ValueError: bad input, or no body in the frame (``NoBodyError``).
+        """
         p = self._param()
         img = self._as_image(image, p.device, p.dtype)
         K_ = self._as_batch(K, (3, 3), "K", p.device, p.dtype)
         sun_ = self._as_batch(sun, (3,), "sun", p.device, p.dtype)
-        det = self.detector(img, K_, sun_)
-        h, w = img.shape[-2:]
-        desc = self.descriptor(det.keypoints, det.shadow_size, det.mask, (h, w))
-        size = torch.tensor([[w, h]], device=p.device, dtype=p.dtype)
-        return CoffeeFeatures(det.keypoints, det.shadow_size, det.scores, det.mask, desc, size)
+        return self.model.extract(img, K_, sun_, timings=timings)
 
     @torch.inference_mode()
-    def match(self, feats0: CoffeeFeatures, feats1: CoffeeFeatures):
-        """Match two frames' features; returns the matcher's output (matches0, scores0, ...)."""
-        return self.matcher(
-            feats0.keypoints,
-            feats1.keypoints,
-            feats0.descriptors,
-            feats1.descriptors,
-            feats0.image_size,
-            feats1.image_size,
-            feats0.mask,
-            feats1.mask,
-        )
+    def match(self, f0: CoffeeFeatures, f1: CoffeeFeatures) -> tuple[np.ndarray, np.ndarray]:
+        """The selected matches of two frames (batch of one each): the matcher, then the model's rule.
+
+        Returns:
+            (L,2) int64 index pairs into the frames' valid keypoints (:meth:`keypoints`), best first, and
+            their (L,) probabilities.
+        """
+        return self.select(self.model.match(f0, f1), f0, f1)
+
+    def select(
+        self, output: MatcherOutput, f0: CoffeeFeatures, f1: CoffeeFeatures
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`match`'s second half: the model's match rule on a matcher output, as numpy pairs."""
+        ((pairs, scores),) = self.model.select_matches(output, f0, f1)
+        # Rows of the padded batch -> positions among the valid keypoints.
+        pos0, pos1 = f0.mask[0].cumsum(0) - 1, f1.mask[0].cumsum(0) - 1
+        pairs = torch.stack([pos0[pairs[:, 0]], pos1[pairs[:, 1]]], 1)
+        return pairs.cpu().numpy().astype(np.int64), scores.double().cpu().numpy()
+
+    @staticmethod
+    def keypoints(f: CoffeeFeatures) -> np.ndarray:
+        """(N,2) float64 valid keypoints of a frame (batch of one) in the caller's pixels."""
+        return f.image_keypoints[0][f.mask[0]].double().cpu().numpy()
+
+    def pose_threshold(
+        self, f0: CoffeeFeatures, f1: CoffeeFeatures, threshold_px: float | None = None
+    ) -> float:
+        """The pose solver's inlier threshold in the caller's pixels for this pair.
+
+        ``threshold_px`` (default: :attr:`pose_threshold_px`) is in working-frame pixels, where the
+        keypoints were localised; divided by the pair's mean working scale it is the same in input pixels.
+        """
+        thr = self.pose_threshold_px if threshold_px is None else float(threshold_px)
+        scale = 0.5 * float(f0.frame.scale[0] + f1.frame.scale[0])
+        return thr / scale
 
     def _pose_from(
         self, f0: CoffeeFeatures, f1: CoffeeFeatures, K0, K1, range_m: float | None, timings: dict[str, float]
     ) -> PoseEstimate:
-        kpts0 = f0.keypoints[0][f0.mask[0]].double().cpu().numpy()
-        kpts1 = f1.keypoints[0][f1.mask[0]].double().cpu().numpy()
-        if len(kpts0) == 0 or len(kpts1) == 0:
-            return _no_pose(
-                f"no keypoints ({len(kpts0)} in frame 0, {len(kpts1)} in frame 1)", timings, kpts0, kpts1
-            )
+        if not (f0.mask.any() and f1.mask.any()):
+            n0, n1 = int(f0.mask.sum()), int(f1.mask.sum())
+            kpts0, kpts1 = self.keypoints(f0), self.keypoints(f1)
+            return _no_pose(f"no keypoints ({n0} in frame 0, {n1} in frame 1)", timings, kpts0, kpts1)
         t0 = time.perf_counter()
-        out = self.match(f0, f1)
+        pairs, scores = self.match(f0, f1)
         timings["match"] = time.perf_counter() - t0
-        m0 = out.matches0[0].cpu()
-        valid = m0 >= 0
-        idx0 = torch.nonzero(valid).squeeze(1)
-        pairs = torch.stack([idx0, m0[idx0]], dim=1).numpy()
-        scores = out.scores0[0].cpu()[idx0].double().numpy()
+        return self.pose_from_matches(f0, f1, pairs, scores, K0, K1, range_m, timings)
+
+    def pose_from_matches(
+        self,
+        f0: CoffeeFeatures,
+        f1: CoffeeFeatures,
+        pairs: np.ndarray,
+        scores: np.ndarray,
+        K0: ArrayLike,
+        K1: ArrayLike,
+        range_m: float | None = None,
+        timings: dict[str, float] | None = None,
+    ) -> PoseEstimate:
+        """The pose solver on selected matches (:meth:`match`), in the caller's pixels and intrinsics.
+
+        Args:
+            f0, f1: the frames' features; pairs (L,2) and scores (L,) from :meth:`match`.
+            K0, K1: (3,3) intrinsics of the caller's frames.
+            range_m: see :meth:`relative_pose`.
+            timings: stage times so far (``pose`` and ``total`` are added).
+        """
+        timings = {} if timings is None else timings
+        kpts0, kpts1 = self.keypoints(f0), self.keypoints(f1)
         if len(pairs) < 5:
             result = _no_pose(f"too few matches ({len(pairs)}, need 5)", timings, kpts0, kpts1)
             result.matches, result.match_scores = pairs, scores
@@ -240,7 +277,7 @@ class Coffee(nn.Module):
             np.asarray(K0, dtype=np.float64),
             np.asarray(K1, dtype=np.float64),
             method=self.pose_method,
-            threshold_px=self.pose_threshold_px,
+            threshold_px=self.pose_threshold(f0, f1),
             range_m=range_m,
         )
         timings["pose"] = time.perf_counter() - t0
@@ -262,7 +299,7 @@ class Coffee(nn.Module):
         t0 = time.perf_counter()
         try:
             feats = self.extract(image, K, sun)
-        except ValueError as err:  # bad input: a "no pose" result with the reason, never a crash
+        except ValueError as err:  # bad input or no body: a "no pose" result with the reason, never a crash
             return f"{key}: {err}"
         timings[key] = timings.get(key, 0.0) + time.perf_counter() - t0
         return feats

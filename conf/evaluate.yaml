@@ -1,9 +1,11 @@
-# python -m coffee.evaluate checkpoint=PATH [split=benchmark] [methods=[coffee,sift,orb]] [weights.disk=FILE]
+# python -m coffee.evaluate [checkpoint=PATH] [split=benchmark] [methods=[coffee,sift,orb]] [weights.disk=FILE]
 # Runs every method on the same pairs and writes results.json, results.md (the paper's tables) and plots.
-checkpoint: null            # a CoffeeModule Lightning checkpoint; null: COFFEE is "unavailable: no checkpoint"
-allow_random_coffee: false  # evaluate COFFEE with random weights when checkpoint is null (smoke tests only)
-coffee_model: {}            # CoffeeModule keyword arguments for that random build
-coffee_match_threshold: 0.0 # minimum match probability of COFFEE's mutual matches (0: let the sweep decide)
+# COFFEE runs as it ships: Coffee.extract / Coffee.match, i.e. the model's working scale and match rule.
+checkpoint: null            # COFFEE's weights (.pt of Coffee.save_pretrained, or a Lightning .ckpt); null: the shipped reference
+allow_random_coffee: false  # with checkpoint null, random weights instead of the shipped model (smoke tests only)
+coffee_model: {}            # CoffeeModel config of that random build (e.g. {matcher: {n_layers: 2}})
+coffee_max_keypoints: null  # override COFFEE's keypoint budget (null: the model's own, as the pipeline runs it)
+coffee_rules: {}            # extra, labelled COFFEE rows with other match rules, e.g. {all-mutual: {min_score: 0.0, max_matches: 100000, min_matches: 0}}
 
 split: test                 # test (random relative rotations) | benchmark (the tumbling Apophis sequence)
 data:

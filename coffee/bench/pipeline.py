@@ -137,66 +137,64 @@ def bench_coffee(
     frames: list[dict],
     device: torch.device,
     checkpoint: str | None = None,
-    max_keypoints: int = 2048,
+    max_keypoints: int | None = None,
     pose_k: int = 500,
     adaptive: bool = True,
     repeats: int = 1,
 ) -> StageTimes:
-    """Time COFFEE's stages on every pair (frame 1 described, matched with frame 0, pose solved)."""
-    from coffee.eval.coffee_method import mutual_matches
+    """Time COFFEE's stages on every pair (frame 1 described, matched with frame 0, pose solved).
+
+    Every stage is the one model's: ``CoffeeModel.extract`` (resampling to the working scale, detector,
+    descriptor, timed inside it), ``match`` + ``select_matches`` (the matcher and the shipped match rule),
+    then the pose solver on the rule's best ``pose_k`` matches with the pipeline's threshold.
+    """
     from coffee.geometry import estimate_relative_pose
+    from coffee.model import CoffeeModel
+    from coffee.pipeline import Coffee
 
     if checkpoint:
-        from coffee.pipeline import Coffee
-
-        model = Coffee.from_pretrained(checkpoint, map_location=device)
+        coffee = Coffee.from_pretrained(checkpoint, map_location=device)
         note = f"weights: {checkpoint}"
     else:
-        from coffee.feature.descriptor import SparseResNetDescriptor
-        from coffee.feature.shadow import ShadowKeypointDetector
-        from coffee.matching.glue import CoffeeGlue
-        from coffee.pipeline import Coffee
-
-        model = Coffee(
-            ShadowKeypointDetector(max_keypoints=max_keypoints), SparseResNetDescriptor(), CoffeeGlue()
-        )
+        coffee = Coffee(CoffeeModel())
         note = "random weights (timing of detector/descriptor does not depend on them; matcher: upper bound)"
-    if hasattr(model.detector, "max_keypoints"):
-        model.detector.max_keypoints = max_keypoints
+    if max_keypoints is not None:
+        coffee.detector.max_keypoints = max_keypoints
     if not adaptive:
-        model.matcher.depth_confidence, model.matcher.width_confidence = -1.0, -1.0
-    model = model.to(device).eval()
+        coffee.matcher.depth_confidence, coffee.matcher.width_confidence = -1.0, -1.0
+    coffee = coffee.to(device).eval()
+    model = coffee.model
     now = _timer(device)
-    rec = StageTimes(f"COFFEE ({device.type})", note=note)
+    rec = StageTimes(f"COFFEE ({device.type})", note=note + "; resample: to the working scale")
 
     def prep(x, shape):
         return torch.as_tensor(x).float().reshape(shape).to(device)
 
     def one(sample: dict, record: bool) -> None:
-        img0, img1 = prep(sample["image0"], (1, 1, *sample["image0"].shape[-2:])), None
+        img0 = prep(sample["image0"], (1, 1, *sample["image0"].shape[-2:]))
         img1 = prep(sample["image1"], (1, 1, *sample["image1"].shape[-2:]))
         K0, K1 = prep(sample["K0"], (1, 3, 3)), prep(sample["K1"], (1, 3, 3))
         s0, s1 = prep(sample["sun0"], (1, 3)), prep(sample["sun1"], (1, 3))
-        hw = tuple(img1.shape[-2:])
+        stages: dict[str, float] = {}
         with torch.inference_mode():
-            det0 = model.detector(img0, K0, s0)
-            desc0 = model.descriptor(det0.keypoints, det0.shadow_size, det0.mask, hw)
-            t0 = now()
-            det1 = model.detector(img1, K1, s1)
-            t1 = now()
-            desc1 = model.descriptor(det1.keypoints, det1.shadow_size, det1.mask, hw)
+            f0 = model.extract(img0, K0, s0)
+            f1 = model.extract(img1, K1, s1, timings=stages)
             t2 = now()
-            wh = torch.tensor([[hw[1], hw[0]]], dtype=desc1.dtype, device=device)
-            out = model.matcher(det0.keypoints, det1.keypoints, desc0, desc1, wh, wh, det0.mask, det1.mask)
-            pairs, scores = mutual_matches(out.log_assignment[0])
+            ((pairs, scores),) = model.select_matches(model.match(f0, f1), f0, f1)
             t3 = now()
-        top = _top(pairs, scores, pose_k)
-        k0 = det0.keypoints[0].double().cpu().numpy()
-        k1 = det1.keypoints[0].double().cpu().numpy()
-        estimate_relative_pose(k0[top[:, 0]], k1[top[:, 1]], sample["K0"].numpy(), sample["K1"].numpy())
+        top = _top(pairs.cpu().numpy(), scores.cpu().numpy(), pose_k)
+        k0 = f0.image_keypoints[0].double().cpu().numpy()
+        k1 = f1.image_keypoints[0].double().cpu().numpy()
+        threshold = coffee.pose_threshold(f0, f1)
+        estimate_relative_pose(
+            k0[top[:, 0]], k1[top[:, 1]], sample["K0"].numpy(), sample["K1"].numpy(), threshold_px=threshold
+        )
         t4 = time.perf_counter()
         if record:
-            rec.add_pipeline(t0, t1, t2, t3, t4)
+            for stage, seconds in {**stages, "matcher": t3 - t2, "pose": t4 - t3}.items():
+                rec.add(stage, seconds)
+            rec.keypoints.append(int(f1.mask.sum()))
+            rec.matches.append(len(pairs))
 
     one(frames[0], record=False)  # warm-up
     with PeakMemory(device) as mem:
@@ -264,12 +262,14 @@ def _fps(ms: float) -> float:
 
 def report(records: list[StageTimes], reference: str = "SIFT") -> str:
     """The stage table and the pipeline table with ratios to ``reference``."""
-    stages = ("detector", "descriptor", "matcher", "pose")
+    stages = ("resample", "detector", "descriptor", "matcher", "pose")
     ref = next((r for r in records if r.name == reference), None)
     lines = ["per-frame stage times [ms] (median) and fps"]
     lines.append(f"{'method':<16}" + "".join(f"{s:>18}" for s in stages))
     for r in records:
-        cells = "".join(f"{r.ms(s):>9.1f} ({_fps(r.ms(s)):>6.1f})" for s in stages)
+        cells = "".join(
+            f"{r.ms(s):>9.1f} ({_fps(r.ms(s)):>6.1f})" if s in r.stages else f"{'-':>18}" for s in stages
+        )
         lines.append(f"{r.name:<16}{cells}")
     lines.append("")
     lines.append(f"{'pipeline':<16}{'ms/frame':>10}{'fps':>9}{'peak MiB':>10}{'fps vs ' + reference:>14}")
@@ -290,8 +290,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--pairs", type=int, default=4, help="pairs (frames) to time")
     p.add_argument("--data", default=None, help="root of a generated split to read instead of rendering")
     p.add_argument("--split", default="test")
-    p.add_argument("--checkpoint", default=None, help="CoffeeModule checkpoint (default: random weights)")
-    p.add_argument("--max-keypoints", type=int, default=2048)
+    p.add_argument(
+        "--checkpoint", default=None, help="COFFEE weights, .pt or .ckpt (default: random weights)"
+    )
+    p.add_argument("--max-keypoints", type=int, default=2048, help="keypoint budget of every method")
     p.add_argument("--pose-k", type=int, default=500, help="best matches given to every pose solver")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="COFFEE devices")

@@ -24,50 +24,20 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from coffee.eval import metrics
-from coffee.eval.baselines import FeatureMethod, Features
+
+# G lives in the metrics (re-exported here for callers that import it from the evaluation).
+from coffee.eval.metrics import ground_truth_matrix
+
+if TYPE_CHECKING:  # only the interface: the baselines import this module, not the other way round
+    from coffee.eval.baselines import FeatureMethod, Features
 
 __all__ = ["MethodRecord", "ground_truth_matrix", "run_evaluation", "summarise", "write_outputs"]
-
-
-def _t(x, dtype=torch.float32) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x).to(dtype)
-
-
-def ground_truth_matrix(sample: dict, kpts0, kpts1, threshold: float = 1.0) -> np.ndarray:
-    """The paper's G (N,M) bool for one pair sample and two keypoint sets.
-
-    Args:
-        sample: a pair dict (``depth0, depth1 (1,H,W)``, ``K0, K1 (3,3)``, ``T_0to1 (4,4)``).
-        kpts0: (N,2) xy pixels in image 0; kpts1: (M,2) in image 1.
-        threshold: reprojection distance in pixels (the paper: 1).
-
-    Returns:
-        (N,M) bool.
-    """
-    from coffee.matching import ground_truth_matches
-
-    k0, k1 = _t(kpts0).reshape(1, -1, 2), _t(kpts1).reshape(1, -1, 2)
-    if k0.shape[1] == 0 or k1.shape[1] == 0:
-        return np.zeros((k0.shape[1], k1.shape[1]), bool)
-    d0, d1 = _t(sample["depth0"]), _t(sample["depth1"])
-    d0, d1 = d0.reshape(1, 1, *d0.shape[-2:]), d1.reshape(1, 1, *d1.shape[-2:])
-    gt = ground_truth_matches(
-        k0,
-        k1,
-        d0,
-        d1,
-        _t(sample["K0"]).reshape(1, 3, 3),
-        _t(sample["K1"]).reshape(1, 3, 3),
-        _t(sample["T_0to1"]).reshape(1, 4, 4),
-        threshold=threshold,
-    )
-    return gt.assignment[0].cpu().numpy().astype(bool)
 
 
 @dataclass
@@ -104,7 +74,7 @@ def _evaluate_pair(
     gt_threshold: float,
     keep_example: bool,
 ) -> None:
-    from coffee.geometry import estimate_relative_pose, rotation_error
+    from coffee.geometry import estimate_relative_pose
 
     t0 = time.perf_counter()
     f0: Features = method.detect_and_describe(sample["image0"], sample.get("K0"), sample.get("sun0"))
@@ -125,6 +95,10 @@ def _evaluate_pair(
     rec.t_detect.extend([t1 - t0, t2 - t1])
     rec.t_match.append(t3 - t2)
     order = metrics.rank_matches(scores)
+    # COFFEE localises keypoints in its working frame: the threshold its pipeline uses, in this pair's pixels.
+    threshold = pose_threshold
+    if hasattr(method, "pose_threshold"):
+        threshold = method.pose_threshold(f0, f1, pose_threshold)
     for k in pose_ks:
         top = matches[order[:k]]
         s = time.perf_counter()
@@ -134,12 +108,12 @@ def _evaluate_pair(
             K0,
             K1,
             method=pose_method,
-            threshold_px=pose_threshold,
+            threshold_px=threshold,
         )
         rec.t_pose.setdefault(k, []).append(time.perf_counter() - s)
         # No pose: the identity (RelativePose.R is the identity when ok is False).
         R = pose.R if pose.ok else np.eye(3)
-        rec.rotation_errors.setdefault(k, []).append(float(rotation_error(R, T[:3, :3])))
+        rec.rotation_errors.setdefault(k, []).append(float(metrics.rotation_error(R, T[:3, :3])))
         rec.pose_ok.setdefault(k, []).append(bool(pose.ok))
     if keep_example:
         rec.example = {

@@ -15,6 +15,10 @@ Aggregation across pairs, stated once for every metric:
   selected, summed); the mean of per-pair values is reported beside it.
 - the median pixel error at n matches is the median over the union of every pair's n best matches.
 - rotation errors are per pair; mean and standard deviation are over pairs.
+
+A leaf of ``coffee.eval``: no OpenCV and nothing from the baselines or the evaluation loop, so that training
+validation and ``python -m coffee.evaluate`` share it. The rotation error is ``coffee.geometry``'s and the
+depth reprojection the ground truth's (``coffee.matching.ground_truth.reproject``): one of each.
 """
 
 from __future__ import annotations
@@ -26,11 +30,15 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from coffee.geometry.pose import rotation_error
+from coffee.matching.ground_truth import ground_truth_matches, reproject
+
 __all__ = [
     "PRCurve",
     "average_precision",
     "f1_score",
     "fps",
+    "ground_truth_matrix",
     "match_correctness",
     "median_pixel_error_curve",
     "pixel_errors",
@@ -39,7 +47,7 @@ __all__ = [
     "precision_recall_f1",
     "rank_matches",
     "reproject_keypoints",
-    "rotation_angle",
+    "rotation_error",
     "rotation_error_stats",
 ]
 
@@ -62,6 +70,30 @@ def _check_matches(matches, scores=None) -> tuple[np.ndarray, np.ndarray | None]
         if not np.isfinite(s).all():
             raise ValueError("scores contain NaN or infinite values")
     return m, s
+
+
+def ground_truth_matrix(sample: dict, kpts0, kpts1, threshold: float = 1.0) -> np.ndarray:
+    """The paper's G (N,M) bool for one pair sample and two keypoint sets (``ground_truth_matches``).
+
+    Args:
+        sample: a pair dict (``depth0, depth1 (1,H,W)``, ``K0, K1 (3,3)``, ``T_0to1 (4,4)``).
+        kpts0: (N,2) xy pixels in image 0; kpts1: (M,2) in image 1.
+        threshold: reprojection distance in pixels (the paper: 1).
+
+    Returns:
+        (N,M) bool.
+    """
+    f32 = torch.float32  # as training computes G
+    k0, k1 = (_batch_of_one(_np(k, np.float64).reshape(-1, 2), f32) for k in (kpts0, kpts1))
+    if k0.shape[1] == 0 or k1.shape[1] == 0:
+        return np.zeros((k0.shape[1], k1.shape[1]), bool)
+    d0, d1 = (
+        _batch_of_one(_np(sample[k]).reshape(1, *_np(sample[k]).shape[-2:]), f32)
+        for k in ("depth0", "depth1")
+    )
+    K0, K1, T = (_batch_of_one(sample[k], f32) for k in ("K0", "K1", "T_0to1"))
+    gt = ground_truth_matches(k0, k1, d0, d1, K0, K1, T, threshold=threshold)
+    return gt.assignment[0].cpu().numpy().astype(bool)
 
 
 def match_correctness(G, matches) -> np.ndarray:
@@ -243,11 +275,18 @@ def pr_curve(correct: Sequence, scores: Sequence, num_positives: Sequence[int] |
     )
 
 
+def _batch_of_one(x, dtype=torch.float64) -> torch.Tensor:
+    """A (1, ...) tensor of an array; (N,2) points stay (1,N,2) even when N = 0."""
+    a = _np(x, np.float64)
+    return torch.from_numpy(a).to(dtype)[None]
+
+
 def reproject_keypoints(kpts0, depth0, K0, K1, T_0to1) -> tuple[np.ndarray, np.ndarray]:
     """Where the keypoints of image A land in image B, from A's depth and the relative pose.
 
-    Depth is read at the nearest pixel (bilinear reads would blend the asteroid with the background at its
-    limb). Keypoints on pixels without surface (depth <= 0) or landing behind camera B get no reprojection.
+    The ground truth's reprojection (:func:`coffee.matching.ground_truth.reproject`, bilinear depth), so
+    that a match's pixel error and its correctness in G come from the same numbers. Keypoints without
+    trustworthy depth (background, a silhouette or an occluding edge) or landing behind camera B get none.
 
     Args:
         kpts0: (N,2) xy pixels in A.
@@ -258,23 +297,17 @@ def reproject_keypoints(kpts0, depth0, K0, K1, T_0to1) -> tuple[np.ndarray, np.n
     Returns:
         (N,2) xy pixels in B (nan where invalid) and (N,) bool validity.
     """
-    k = _np(kpts0, np.float64).reshape(-1, 2)
-    d = _np(depth0, np.float64)
-    d = d.reshape(d.shape[-2:])
     K0, K1, T = (_np(a, np.float64) for a in (K0, K1, T_0to1))
     if K0.shape != (3, 3) or K1.shape != (3, 3) or T.shape != (4, 4):
         raise ValueError(f"K0, K1 must be (3,3) and T_0to1 (4,4), got {K0.shape}, {K1.shape}, {T.shape}")
-    h, w = d.shape
-    xi = np.clip(np.rint(k[:, 0]).astype(np.int64), 0, w - 1)
-    yi = np.clip(np.rint(k[:, 1]).astype(np.int64), 0, h - 1)
-    inside = (k[:, 0] > -0.5) & (k[:, 0] < w - 0.5) & (k[:, 1] > -0.5) & (k[:, 1] < h - 0.5)
-    z = np.where(inside, d[yi, xi], 0.0)
-    rays = np.c_[k, np.ones(len(k))] @ np.linalg.inv(K0).T
-    X1 = (rays * z[:, None]) @ T[:3, :3].T + T[:3, 3]
-    valid = (z > 0) & (X1[:, 2] > 1e-9)
-    uvw = X1 @ K1.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xy = uvw[:, :2] / uvw[:, 2:3]
+    depth = _np(depth0, np.float64)
+    xy, z1, valid = reproject(
+        _batch_of_one(_np(kpts0, np.float64).reshape(-1, 2)),
+        _batch_of_one(depth.reshape(1, *depth.shape[-2:])),
+        *(_batch_of_one(a) for a in (K0, K1, T)),
+    )
+    valid = (valid & (z1 > 1e-9))[0].numpy()
+    xy = xy[0].numpy().copy()
     xy[~valid] = np.nan
     return xy, valid
 
@@ -324,18 +357,6 @@ def median_pixel_error_curve(errors: Sequence, scores: Sequence, counts: Sequenc
         pooled = pooled[np.isfinite(pooled)]
         out.append(float(np.median(pooled)) if len(pooled) else math.nan)
     return np.asarray(out)
-
-
-def rotation_angle(R_est, R_gt) -> float:
-    """Geodesic angle in radians between two rotations: ``arccos((trace(R_est^T R_gt) - 1) / 2)``.
-
-    Used when :func:`coffee.geometry.rotation_error` is not importable; the two agree.
-    """
-    a, b = _np(R_est, np.float64), _np(R_gt, np.float64)
-    if a.shape != (3, 3) or b.shape != (3, 3):
-        raise ValueError(f"rotations must be (3,3), got {a.shape} and {b.shape}")
-    c = (np.trace(a.T @ b) - 1.0) / 2.0
-    return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
 def rotation_error_stats(errors) -> tuple[float, float]:

@@ -18,7 +18,6 @@ import math
 import time
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 import torch
 from torch import nn
@@ -118,6 +117,8 @@ def _degeneracy(xn: np.ndarray, tol: float) -> str:
 
 
 def _opencv(x0, x1, K, thr, confidence, max_iterations, method_flag):
+    import cv2  # on use: the pose errors below (imported by coffee.eval.metrics) need no OpenCV
+
     # Pixels with a shared K when the cameras agree (OpenCV's USAC is tuned for pixel thresholds and was more
     # reliable so); normalised points with the identity camera and a scaled threshold otherwise.
     E, mask = cv2.findEssentialMat(
@@ -182,6 +183,8 @@ def _range_scale(x0: np.ndarray, x1: np.ndarray, R: np.ndarray, t: np.ndarray, r
     the observed target surface at frame 0, as a boresighted laser range finder gives it; the median depth
     of the triangulated inliers stands in for that surface depth.
     """
+    import cv2
+
     P0 = np.hstack([np.eye(3), np.zeros((3, 1))])
     P1 = np.hstack([R, t.reshape(3, 1)])
     Xh = cv2.triangulatePoints(P0, P1, x0.T.copy(), x1.T.copy())
@@ -282,6 +285,8 @@ def estimate_relative_pose(
             return _failure(n, f"degenerate geometry: {why} in {name}", method, start)
 
     # ---- robust estimation
+    import cv2
+
     try:
         if method in ("magsac", "ransac"):
             flag = cv2.USAC_MAGSAC if method == "magsac" else cv2.RANSAC

@@ -6,9 +6,12 @@ and its gradient flows through the matcher into the sparse descriptor. The autho
 scale, shift and rotation of the keypoint positions fed to the matcher, shared by both frames, and skips
 pairs with 64 ground-truth matches or fewer; both are knobs here.
 
-Layers are built from plain dicts of keyword arguments (``detector``, ``descriptor``, ``matcher``), saved as
-hyper-parameters, so that ``CoffeeModule.load_from_checkpoint(path)`` rebuilds the whole model without
-Hydra and a notebook can construct the module directly.
+The network is a ``coffee.model.CoffeeModel`` (``self.model``), built from plain dicts of keyword arguments
+(``detector``, ``descriptor``, ``matcher``, plus the ``match_rule`` and ``working_scale`` it ships with),
+saved as hyper-parameters, so that ``CoffeeModule.load_from_checkpoint(path)`` rebuilds the whole model
+without Hydra and a notebook can construct the module directly. Training and validation call the model's
+``extract`` / ``match`` / ``select_matches``, as inference does; checkpoints of the earlier layout (layers at
+the top level: ``detector.*``, ...) load through :meth:`CoffeeModule.on_load_checkpoint`.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ from torchmetrics import CatMetric, MeanMetric, SumMetric
 
 from coffee.checks import check_shape
 from coffee.eval import metrics
+from coffee.geometry.working_frame import WorkingScale
+from coffee.model import REFERENCE_WORKING_SCALE, CoffeeModel, MatchRule, to_plain
 
 __all__ = [
     "CoffeeModule",
@@ -56,15 +61,6 @@ TRAINING_KNOBS = (
     "eval_top_k",
     "train_detector",
 )
-
-
-def _plain(value: Any) -> Any:
-    """Deep-convert mappings and sequences (e.g. an OmegaConf container) to plain dicts and lists."""
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -177,7 +173,12 @@ def _pairs(matches0: torch.Tensor, scores0: torch.Tensor) -> tuple[np.ndarray, n
 
 @dataclass
 class PairOutput:
-    """Everything one pass over a batch of pairs produces (keypoints, descriptors, matches, ground truth)."""
+    """Everything one pass over a batch of pairs produces.
+
+    ``keypoints0`` / ``keypoints1`` are the frames' features (:class:`~coffee.model.CoffeeFeatures`, or the
+    detector's output: anything with ``keypoints`` (B,N,2) and ``mask`` (B,N)), ``matches`` the matcher's
+    output and ``ground_truth`` the correspondences on the un-augmented keypoints.
+    """
 
     keypoints0: Any
     keypoints1: Any
@@ -214,6 +215,10 @@ class CoffeeModule(L.LightningModule):
         eval_top_k: the K of the validation's precision at K (the paper reports 100, 200, 500).
         train_detector: let the optimiser move the detector's continuous settings (thresholds,
             smoothing); the paper trains descriptor and matcher only, pose-aware fine-tuning all three.
+        match_rule: the model's :class:`~coffee.model.MatchRule` (its dict; None: the defaults), which the
+            validation's precision, recall, F1 and pixel error use, as inference does.
+        working_scale: the working scale the model ships with (its dict; default: the reference training
+            distribution's; None: none). Training and validation use their frames as they are.
     """
 
     def __init__(
@@ -237,10 +242,11 @@ class CoffeeModule(L.LightningModule):
         augment_rotation: float = math.pi,
         eval_top_k: int = 100,
         train_detector: bool = False,
+        match_rule: Mapping[str, Any] | None = None,
+        working_scale: Mapping[str, Any] | WorkingScale | None = REFERENCE_WORKING_SCALE,
     ) -> None:
         super().__init__()
-        from coffee.feature import ShadowKeypointDetector, SparseResNetDescriptor
-        from coffee.matching import CoffeeGlue, build_matching_loss
+        from coffee.matching import build_matching_loss
 
         if optimizer.lower() not in {"adam", "adamw"}:
             raise ValueError(f"optimizer must be 'adam' or 'adamw', got {optimizer!r}")
@@ -250,12 +256,14 @@ class CoffeeModule(L.LightningModule):
             raise ValueError(f"lr_gamma must be in (0, 1], got {lr_gamma}")
         # Plain containers only: hparams must pickle into a checkpoint and reload without Hydra.
         detector, descriptor, matcher = (
-            _plain(detector or {}),
-            _plain(descriptor or {}),
-            _plain(matcher or {}),
+            to_plain(detector or {}),
+            to_plain(descriptor or {}),
+            to_plain(matcher or {}),
         )
-        loss_kwargs, pose_loss_kwargs = _plain(loss_kwargs or {}), _plain(pose_loss_kwargs or {})
+        loss_kwargs, pose_loss_kwargs = to_plain(loss_kwargs or {}), to_plain(pose_loss_kwargs or {})
         augment_scale = tuple(float(s) for s in augment_scale)
+        rule = MatchRule.from_config(to_plain(match_rule))
+        scale = WorkingScale.from_config(working_scale)
         self.save_hyperparameters(
             {
                 "detector": detector,
@@ -277,13 +285,12 @@ class CoffeeModule(L.LightningModule):
                 "augment_rotation": float(augment_rotation),
                 "eval_top_k": int(eval_top_k),
                 "train_detector": bool(train_detector),
+                "match_rule": rule.config,
+                "working_scale": None if scale is None else scale.config,
             }
         )
-        self.detector = ShadowKeypointDetector(**detector)
-        if hasattr(self.detector, "freeze"):
-            self.detector.freeze(not train_detector)
-        self.descriptor = SparseResNetDescriptor(**descriptor)
-        self.matcher = CoffeeGlue(**matcher)
+        self.model = CoffeeModel(detector, descriptor, matcher, rule, scale)
+        self.detector.freeze(not train_detector)
         self.matching_loss = build_matching_loss(loss, **loss_kwargs)
         self._pose_loss = None
         if pose_loss_weight > 0:
@@ -296,6 +303,25 @@ class CoffeeModule(L.LightningModule):
         self.val_tp, self.val_pred, self.val_gt = SumMetric(), SumMetric(), SumMetric()
         self.val_k_hit, self.val_k_sel = SumMetric(), SumMetric()
         self.val_pixel_error = CatMetric(nan_strategy="ignore")
+
+    # The model's layers by their old names (scripts, callbacks and ``full_depth_matcher`` use them).
+    @property
+    def detector(self) -> nn.Module:
+        return self.model.detector
+
+    @property
+    def descriptor(self) -> nn.Module:
+        return self.model.descriptor
+
+    @property
+    def matcher(self) -> nn.Module:
+        return self.model.matcher
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Move the layers of the earlier layout (``detector.*``, ``descriptor.*``, ...) into the model."""
+        state = checkpoint.get("state_dict", {})
+        for key in [k for k in state if k.split(".", 1)[0] in ("detector", "descriptor", "matcher")]:
+            state[f"model.{key}"] = state.pop(key)
 
     # ---- the forward pass shared by training and validation ------------------------------------------
 
@@ -314,39 +340,34 @@ class CoffeeModule(L.LightningModule):
 
         for key in ("image0", "image1", "depth0", "depth1"):
             check_shape(batch[key], ["B", "1", "H", "W"], key)
-        image0, image1 = batch["image0"], batch["image1"]
-        size0, size1 = tuple(image0.shape[-2:]), tuple(image1.shape[-2:])
-        kp0 = self.detector(image0, batch["K0"], batch["sun0"])
-        kp1 = self.detector(image1, batch["K1"], batch["sun1"])
-        desc0 = self.descriptor(kp0.keypoints, kp0.shadow_size, kp0.mask, size0)
-        desc1 = self.descriptor(kp1.keypoints, kp1.shadow_size, kp1.mask, size1)
-
-        pts0, pts1 = kp0.keypoints, kp1.keypoints
+        # Training frames are the training distribution: no resampling to the working scale.
+        f0 = self.model.extract(batch["image0"], batch["K0"], batch["sun0"], working_scale=False)
+        f1 = self.model.extract(batch["image1"], batch["K1"], batch["sun1"], working_scale=False)
+        m0, m1 = f0, f1
         if augment:
+            size0, size1 = tuple(batch["image0"].shape[-2:]), tuple(batch["image1"].shape[-2:])
             if size0 != size1:
                 raise ValueError(f"augmentation needs equal image sizes, got {size0} and {size1}")
             h = self.hparams
             pts0, pts1 = augment_keypoints(
-                pts0, pts1, size0, h.augment_scale, h.augment_shift, h.augment_rotation
+                f0.keypoints, f1.keypoints, size0, h.augment_scale, h.augment_shift, h.augment_rotation
             )
-        batch_size = image0.shape[0]
-        wh0 = image0.new_tensor([size0[1], size0[0]]).expand(batch_size, 2)
-        wh1 = image1.new_tensor([size1[1], size1[0]]).expand(batch_size, 2)
-        out = self.matcher(pts0, pts1, desc0, desc1, wh0, wh1, kp0.mask, kp1.mask)
+            m0, m1 = f0.with_keypoints(pts0), f1.with_keypoints(pts1)
+        out = self.model.match(m0, m1)
         with torch.no_grad():
             gt = ground_truth_matches(
-                kp0.keypoints,
-                kp1.keypoints,
+                f0.image_keypoints,
+                f1.image_keypoints,
                 batch["depth0"],
                 batch["depth1"],
                 batch["K0"],
                 batch["K1"],
                 batch["T_0to1"],
-                mask0=kp0.mask,
-                mask1=kp1.mask,
+                mask0=f0.mask,
+                mask1=f1.mask,
                 threshold=self.hparams.gt_threshold,
             )
-        return PairOutput(kp0, kp1, desc0, desc1, out, gt)
+        return PairOutput(f0, f1, f0.descriptors, f1.descriptors, out, gt)
 
     def compute_loss(
         self, pair: PairOutput, batch: Mapping[str, torch.Tensor]
@@ -368,6 +389,7 @@ class CoffeeModule(L.LightningModule):
         for name, term in getattr(matching, "terms", {}).items():
             parts[f"matching_{name}"] = (term.detach() * weight).sum() / weight.sum().clamp(min=1)
         if self._pose_loss is not None:
+            # Training frames are not resampled, so the features' keypoints are the image's (K0, K1).
             pose = self._pose_loss(
                 pair.matches.log_assignment,
                 pair.keypoints0.keypoints,
@@ -411,26 +433,27 @@ class CoffeeModule(L.LightningModule):
             pair = self.forward_pair(batch, augment=False)
         loss, _ = self.compute_loss(pair, batch)
         gt, out = pair.ground_truth, pair.matches
-        mask0, mask1 = pair.keypoints0.mask, pair.keypoints1.mask
+        f0, f1 = pair.keypoints0, pair.keypoints1
         self.val_loss.update(loss.detach(), weight=batch["image0"].shape[0])
-        best0, best_scores0 = candidate_matches(out.log_assignment.detach(), mask0, mask1)
-        matches0 = torch.where(mask0, out.matches0, torch.full_like(out.matches0, -1))
+        # P, R, F1 and pixel error of the matches the model ships (its rule, as inference selects them);
+        # P@K of every keypoint's row-wise best candidate (the paper's K-best criterion), defined from the
+        # first epoch on. coffee.eval.metrics is the one home of these numbers; the sums are pooled over the
+        # epoch (and over processes under DDP) before dividing.
+        selected = self.model.select_matches(out, f0, f1)
+        best0, best_scores0 = candidate_matches(out.log_assignment.detach(), f0.mask, f1.mask)
         k = self.hparams.eval_top_k
-        # coffee.eval.metrics is the one home of the paper's P, R, F1, precision at K and pixel error;
-        # the sums are pooled over the epoch (and over processes under DDP) before dividing.
         tp = pred = pos = k_hit = k_sel = 0
         errors = []
-        for b in range(matches0.shape[0]):
+        for b, (pairs, _) in enumerate(selected):
             G = gt.assignment[b].cpu().numpy()
-            pairs, _ = _pairs(matches0[b], out.scores0[b])
             tp += int(metrics.match_correctness(G, pairs).sum())
             pred, pos = pred + len(pairs), pos + int(G.sum())
             cand, cand_scores = _pairs(best0[b], best_scores0[b])
             p, n = metrics.precision_at_k(metrics.match_correctness(G, cand), cand_scores, k)
             k_hit, k_sel = k_hit + round(p * n), k_sel + n
             e = metrics.pixel_errors(
-                pair.keypoints0.keypoints[b].detach(),
-                pair.keypoints1.keypoints[b].detach(),
+                f0.image_keypoints[b].detach(),
+                f1.image_keypoints[b].detach(),
                 pairs,
                 batch["depth0"][b],
                 batch["K0"][b],

@@ -19,7 +19,7 @@ from torch import nn
 from coffee.checks import check_finite, check_same_batch, check_shape
 from coffee.geometry.camera import check_intrinsics, project, transform_points, unproject
 
-__all__ = ["GroundTruth", "GroundTruthMatcher", "ground_truth_matches", "sample_depth"]
+__all__ = ["GroundTruth", "GroundTruthMatcher", "ground_truth_matches", "reproject", "sample_depth"]
 
 UNMATCHED = -1
 IGNORE = -2
@@ -112,15 +112,43 @@ def sample_depth(
     return torch.where(valid, val, torch.zeros_like(val)), valid
 
 
+def reproject(
+    points: torch.Tensor,
+    depth0: torch.Tensor,
+    K0: torch.Tensor,
+    K1: torch.Tensor,
+    T_0to1: torch.Tensor,
+    depth_tolerance: float = 0.02,
+    sampling: str = "bilinear",
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Where points of view 0 land in view 1: lift with view 0's depth, move by ``T_0to1``, project.
+
+    The one depth reprojection of the project (ground truth, pixel errors): depth is read by
+    :func:`sample_depth`, so points at a silhouette or an occluding edge have none.
+
+    Args:
+        points: (B,N,2) xy pixels in view 0.
+        depth0: (B,1,H,W) camera z of view 0, 0 where there is no surface.
+        K0, K1: (B,3,3) intrinsics.
+        T_0to1: (B,4,4) pose, ``X1 = R @ X0 + t``.
+        depth_tolerance, sampling: as in :func:`sample_depth`.
+
+    Returns:
+        (B,N,2) xy pixels in view 1, (B,N) their depth in camera 1, and (B,N) bool: view 0's depth is valid
+        (where it is not, the projection is meaningless).
+    """
+    z0, valid = sample_depth(depth0, points, depth_tolerance, sampling)
+    p01, z01 = project(transform_points(T_0to1, unproject(points, z0, K0)), K1)
+    return p01, z01, valid
+
+
 def _one_way(
     kpts0, kpts1, depth0, depth1, K0, K1, T, mask0, mask1, threshold, ignore_threshold, tol, mode, margin
 ):
     """Candidates of view 0 in view 1: (B,N) index / -1 / -2, projections, errors, visibility."""
     b, n, m = kpts0.shape[0], kpts0.shape[1], kpts1.shape[1]
     h1, w1 = depth1.shape[-2:]
-    z0, ok0 = sample_depth(depth0, kpts0, tol, mode)
-    X1 = transform_points(T, unproject(kpts0, z0, K0))
-    p01, z01 = project(X1, K1)
+    p01, z01, ok0 = reproject(kpts0, depth0, K0, K1, T, tol, mode)
     in_front = z01 > 0
     x, y = p01[..., 0], p01[..., 1]
     in_view = in_front & (x >= -0.5) & (x <= w1 - 0.5) & (y >= -0.5) & (y <= h1 - 0.5)

@@ -85,7 +85,7 @@ def test_pose_failures_count_as_identity(pairs):
     )
     r = results["methods"]["SIFT"]["rotation_error"]["3"]
     assert r["failures"] == 2
-    truth = [M.rotation_angle(np.eye(3), p["T_0to1"][:3, :3]) for p in pairs]
+    truth = [M.rotation_error(np.eye(3), p["T_0to1"][:3, :3]) for p in pairs]
     np.testing.assert_allclose(r["per_pair"], truth, atol=1e-6)
     assert not math.isnan(r["mean"])
 

@@ -160,19 +160,48 @@ def test_median_pixel_error_curve_hand_case():
     np.testing.assert_allclose(M.median_pixel_error_curve(errors, scores, [1, 2]), [1.0, 2.0])
 
 
-def test_rotation_angle_hand_case_and_opencv():
+def test_rotation_error_hand_case_and_opencv():
+    """The metrics' rotation error is coffee.geometry's (one function), against OpenCV's Rodrigues."""
+    from coffee.geometry import rotation_error
+
+    assert M.rotation_error is rotation_error
     c, s = math.cos(0.3), math.sin(0.3)
     Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-    assert M.rotation_angle(Rz, np.eye(3)) == pytest.approx(0.3)
-    assert M.rotation_angle(np.eye(3), np.eye(3)) == pytest.approx(0.0, abs=1e-7)
+    assert M.rotation_error(Rz, np.eye(3)) == pytest.approx(0.3)
+    assert M.rotation_error(np.eye(3), np.eye(3)) == pytest.approx(0.0, abs=1e-7)
     rng = np.random.default_rng(2)
     for _ in range(5):
         r1, r2 = rng.normal(size=3), rng.normal(size=3) * 0.5
         R1, R2 = cv2.Rodrigues(r1)[0], cv2.Rodrigues(r2)[0]
         ref = np.linalg.norm(cv2.Rodrigues(R1.T @ R2)[0])
-        assert M.rotation_angle(R1, R2) == pytest.approx(ref, abs=1e-6)
-    with pytest.raises(ValueError, match="3,3"):
-        M.rotation_angle(np.eye(2), np.eye(3))
+        assert M.rotation_error(R1, R2) == pytest.approx(ref, abs=1e-6)
+
+
+def test_metrics_is_a_leaf_without_opencv():
+    """Validation imports the metrics: they pull in neither OpenCV nor the baselines nor the evaluation."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, coffee.eval.metrics\n"
+        "bad = [m for m in ('cv2', 'coffee.eval.baselines', 'coffee.eval.evaluate') if m in sys.modules]\n"
+        "print(bad)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_reprojection_is_the_ground_truths():
+    """One depth reprojection: the metrics' is coffee.matching.ground_truth.reproject, bilinear depth."""
+    from coffee.matching.ground_truth import reproject
+
+    K, depth, T = _scene()
+    kpts0 = np.array([[10.3, 20.6], [40.5, 70.2], [79.4, 3.0]])  # the last straddles the surface's edge
+    xy, valid = M.reproject_keypoints(kpts0, depth, K, K, T)
+    t = torch.from_numpy
+    ref, _, ok = reproject(t(kpts0)[None], t(depth).double()[None], t(K)[None], t(K)[None], t(T)[None])
+    assert valid.tolist() == ok[0].tolist() == [True, True, False]
+    np.testing.assert_allclose(xy[:2], ref[0, :2].numpy())
 
 
 def test_rotation_error_stats_and_fps():

@@ -1,0 +1,161 @@
+"""Where the model config's numbers come from: ``python -m coffee.eval.calibrate {working-scale,match-rule}``.
+
+``working-scale ROOT [--split val]``
+    The working scale (``coffee.geometry.working_frame``) measured on a split's frames with the estimator
+    the pipeline applies to every frame: the median body extent and robust maximum, and their spread.
+    ``coffee.model.REFERENCE_WORKING_SCALE`` holds its result on the reference validation split.
+
+``match-rule ROOT [--split val] [--checkpoint PATH]``
+    A sweep of :class:`~coffee.model.MatchRule` (probability floor x at most x at least) through the real
+    pose solver, the pipeline's own: each pair is described and matched once, every rule selects from the
+    same matcher output, and ``Coffee.pose_from_matches`` solves. Rules that give a pose on at least 90 %
+    of the pairs come first (a rule that refuses most pairs scores well on error alone, and helps no one);
+    among them the lowest mean rotation error wins, a pair without a pose counted as the identity (the rule
+    of ``python -m coffee.evaluate``), then the most poses. The winner is ``MatchRule``'s default;
+    docs/pose.md records the sweep.
+
+Run on the validation split only: the test split stays for the final numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["RuleScore", "main", "sweep_match_rules"]
+
+MIN_SCORES = (0.0, 0.02, 0.05, 0.1, 0.2, 0.3)
+MAX_MATCHES = (32, 64, 100, 200, 400, 1000)
+MIN_MATCHES = (0, 16, 32, 64, 128, 256)
+MIN_OK = 0.9  # fraction of pairs a rule must give a pose on (issue 12's bar for the shipped path)
+
+
+@dataclass
+class RuleScore:
+    """One rule's result on the sweep's pairs (rotation errors in degrees)."""
+
+    rule: dict
+    ok: int
+    pairs: int
+    mean_deg: float  # no pose counted as the identity
+    median_deg: float  # same rule
+    median_ok_deg: float  # over the pairs with a pose
+    mean_matches: float
+
+    @property
+    def objective(self) -> tuple[bool, float, int]:
+        """Sort key, smaller is better: poses on >= 90 % of the pairs, mean error, number of poses."""
+        return (self.ok < MIN_OK * self.pairs, self.mean_deg, -self.ok)
+
+
+def sweep_match_rules(
+    coffee,
+    samples: Sequence[dict],
+    min_scores: Sequence[float] = MIN_SCORES,
+    max_matches: Sequence[int] = MAX_MATCHES,
+    min_matches: Sequence[int] = MIN_MATCHES,
+) -> list[RuleScore]:
+    """Every rule of the grid (``min_matches <= max_matches``) on the same pairs, best first.
+
+    Args:
+        coffee: a ``coffee.pipeline.Coffee``; its model's rule is swapped per rule and restored.
+        samples: pair dicts (``coffee.data.AsteroidPairs`` items).
+        min_scores, max_matches, min_matches: the grid.
+    """
+    from coffee.geometry import rotation_error
+    from coffee.model import MatchRule
+
+    cached = []
+    for s in samples:
+        f0 = coffee.extract(s["image0"], s["K0"], s["sun0"])
+        f1 = coffee.extract(s["image1"], s["K1"], s["sun1"])
+        with torch.inference_mode():
+            out = coffee.model.match(f0, f1)
+        R_gt = np.asarray(s["T_0to1"], np.float64)[:3, :3]
+        cached.append((f0, f1, out, np.asarray(s["K0"], np.float64), np.asarray(s["K1"], np.float64), R_gt))
+    shipped = coffee.model.match_rule
+    results = []
+    try:
+        for floor, most, least in itertools.product(min_scores, max_matches, min_matches):
+            if least > most:
+                continue
+            coffee.model.match_rule = MatchRule(floor, most, least)
+            errors, ok_errors, counts = [], [], []
+            for f0, f1, out, K0, K1, R_gt in cached:
+                pairs, scores = coffee.select(out, f0, f1)
+                pose = coffee.pose_from_matches(f0, f1, pairs, scores, K0, K1)
+                errors.append(math.degrees(float(rotation_error(pose.R, R_gt))))  # R = I without a pose
+                if pose.ok:
+                    ok_errors.append(errors[-1])
+                counts.append(len(pairs))
+            e = np.asarray(errors)
+            results.append(
+                RuleScore(
+                    rule=coffee.model.match_rule.config,
+                    ok=len(ok_errors),
+                    pairs=len(cached),
+                    mean_deg=float(e.mean()),
+                    median_deg=float(np.median(e)),
+                    median_ok_deg=float(np.median(ok_errors)) if ok_errors else math.nan,
+                    mean_matches=float(np.mean(counts)),
+                )
+            )
+    finally:
+        coffee.model.match_rule = shipped
+    return sorted(results, key=lambda r: r.objective)
+
+
+def _samples(root: Path, split: str, num_pairs: int | None) -> list[dict]:
+    from coffee.data import AsteroidPairs
+
+    ds = AsteroidPairs(root, split)
+    return [ds[i] for i in range(len(ds) if num_pairs is None else min(num_pairs, len(ds)))]
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m coffee.eval.calibrate", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="what", required=True)
+    ws = sub.add_parser("working-scale", help="measure the working scale on a split's frames")
+    mr = sub.add_parser("match-rule", help="sweep the match rule through the pose solver")
+    for q in (ws, mr):
+        q.add_argument("root", type=Path, help="root of generated splits (python -m coffee.data.generate)")
+        q.add_argument("--split", default="val")
+        q.add_argument("--pairs", type=int, default=None, help="first N pairs (default: all)")
+    mr.add_argument("--checkpoint", default=None, help="weights (.pt or .ckpt); default: the shipped model")
+    mr.add_argument("--top", type=int, default=15, help="rules to print")
+    mr.add_argument("--json", type=Path, default=None, help="write every rule's result here")
+    args = p.parse_args(argv)
+    samples = _samples(args.root, args.split, args.pairs)
+    if args.what == "working-scale":
+        from coffee.geometry.working_frame import calibrate_working_scale
+
+        frames = [s[k] for s in samples for k in ("image0", "image1")]
+        print(json.dumps(calibrate_working_scale(frames), indent=2))
+        return
+    from coffee.pipeline import Coffee
+
+    coffee = Coffee.from_pretrained(args.checkpoint)
+    results = sweep_match_rules(coffee, samples)
+    print(f"{len(results)} rules on {len(samples)} pairs of {args.root}/{args.split}; errors in degrees")
+    head = ("min_score", "max", "min", "ok", "mean", "median", "med ok", "matches")
+    print("{:>9} {:>5} {:>5} {:>6} {:>7} {:>7} {:>7} {:>8}".format(*head))
+    for r in results[: args.top]:
+        print(
+            f"{r.rule['min_score']:>9.2f} {r.rule['max_matches']:>5d} {r.rule['min_matches']:>5d} "
+            f"{r.ok:>3d}/{r.pairs:<2d} {r.mean_deg:>7.2f} {r.median_deg:>7.2f} {r.median_ok_deg:>7.2f} "
+            f"{r.mean_matches:>8.1f}"
+        )
+    if args.json is not None:
+        args.json.write_text(json.dumps([r.__dict__ for r in results], indent=2))
+
+
+if __name__ == "__main__":
+    main()

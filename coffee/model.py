@@ -1,0 +1,453 @@
+"""``CoffeeModel``: the one two-view model, detector + descriptor + matcher + the match rule.
+
+Everything that runs COFFEE (``Coffee.relative_pose``, the LightningModule's training and validation, the
+evaluation's COFFEE method, ``python -m coffee.bench pipeline``) calls the same three methods:
+
+```python
+model = CoffeeModel.from_config(config)                    # plain dicts, see CoffeeModel.config
+f0 = model.extract(image0, K0, sun0)                       # CoffeeFeatures, passed whole
+f1 = model.extract(image1, K1, sun1)
+out = model.match(f0, f1)                                  # the matcher's MatcherOutput
+(pairs, scores), = model.select_matches(out, f0, f1)       # the shipped match rule, per pair
+```
+
+``extract`` and ``match`` keep the autograd graph (training uses them); ``coffee.pipeline.Coffee`` wraps them
+in ``torch.inference_mode`` for users. Before detection ``extract`` resamples each frame to the model's
+working scale (``coffee.geometry.working_frame``); features live in that working frame and
+``CoffeeFeatures.image_keypoints`` maps them back to the caller's pixels.
+
+The weights file (:func:`save_weights` / :func:`load_weights`) is a plain ``torch.save`` of
+``{"format": "coffee-model", "version": 1, "config": ..., "state_dict": ...}``; a Lightning checkpoint of
+``coffee.lit.CoffeeModule`` is converted on load. Nothing here imports Lightning.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from coffee.checks import check_shape
+from coffee.feature.descriptor import SparseResNetDescriptor
+from coffee.feature.shadow import ShadowKeypointDetector, ShadowKeypoints
+from coffee.geometry.working_frame import WorkingFrame, WorkingFrameSampler, WorkingScale
+from coffee.matching.glue import CoffeeGlue, MatcherOutput
+
+__all__ = [
+    "REFERENCE_WORKING_SCALE",
+    "CoffeeFeatures",
+    "CoffeeModel",
+    "MatchRule",
+    "load_weights",
+    "mutual_nearest_neighbours",
+    "save_weights",
+    "to_plain",
+]
+
+WEIGHTS_FORMAT, WEIGHTS_VERSION = "coffee-model", 1
+
+# The training distribution's working scale: ``python -m coffee.eval.calibrate working-scale`` on the 64
+# frames of the reference validation split (data/reference val: 256 px, f = 256 px, the body's bounding
+# sphere over 0.55-0.85 of the height). Body extent (the estimator's bounding box of the pixels above
+# 0.15 x the robust maximum): median 133 px, 5-95 % 97-176 px; robust maximum: median 0.867, 5-95 %
+# 0.68-0.89. So a training frame is resampled by 0.76-1.37, the median one by 1.
+REFERENCE_WORKING_SCALE = WorkingScale(extent=133.0, peak=0.867, size=256, fraction=0.15)
+
+
+# --------------------------------------------------------------------------------------------- match rule
+
+
+def mutual_nearest_neighbours(
+    log_assignment: torch.Tensor, mask0: torch.Tensor | None = None, mask1: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mutual nearest neighbours of the log-assignment without its dustbins, scored by probability.
+
+    Args:
+        log_assignment: (B,N+1,M+1) log-scores, dustbin row and column last.
+        mask0: (B,N) bool, False for padding, or None.
+        mask1: (B,M) bool, or None.
+
+    Returns:
+        (B,N) index into view 1 (-1: no mutual partner, padding, or probability 0) and (B,N) probability.
+    """
+    check_shape(log_assignment, ["B", "N", "M"], "log_assignment")
+    s = log_assignment[:, :-1, :-1]
+    b, n, m = s.shape
+    if n == 0 or m == 0:
+        return s.new_full((b, n), -1, dtype=torch.long), s.new_zeros((b, n))
+    if mask0 is not None:
+        s = s.masked_fill(~mask0.bool()[:, :, None], float("-inf"))
+    if mask1 is not None:
+        s = s.masked_fill(~mask1.bool()[:, None, :], float("-inf"))
+    best, j = s.max(2)
+    i_of_j = s.max(1).indices  # (B,M)
+    prob = best.exp()
+    mutual = (i_of_j.gather(1, j) == torch.arange(n, device=s.device)) & (prob > 0)
+    return torch.where(mutual, j, torch.full_like(j, -1)), torch.where(mutual, prob, torch.zeros_like(prob))
+
+
+@dataclass(frozen=True)
+class MatchRule:
+    """Which of the matcher's proposals go to the pose solver: the one rule every caller uses.
+
+    The candidates are the mutual nearest neighbours of the final log-assignment (dustbins left out),
+    ranked by probability. The rule keeps the best ``n`` of them with
+    ``n = clamp(#{probability >= min_score}, min_matches, max_matches)``: all the confident ones up to
+    ``max_matches``, and, when fewer than ``min_matches`` pass the floor, the best ones below it too, so
+    that the pose solver gets enough whenever the model has them (its robust estimator sorts them out).
+
+    The defaults were chosen on the reference validation split (32 pairs, the shipped model, working scale
+    on) through the real pose solver: ``python -m coffee.eval.calibrate match-rule data/reference``, a grid
+    of min_score {0, .02, .05, .1, .2, .3} x max_matches {32, 64, 100, 200, 400, 1000} x min_matches
+    {0, 16, 32, 64, 128, 256}, ranked by the mean rotation error (identity where no pose) among the rules
+    with a pose on >= 90 % of the pairs. Winner: the best 100 mutual matches (poses 32/32, mean 17.6 deg,
+    median 15.6; 200 matches: 18.7 / 15.4; 64: 19.4 / 15.7). The reference model's probabilities are low
+    (a floor of 0.1 leaves 6 matches a pair: poses on 12/32, median error 7.3 deg where there is one) and
+    its poses barely beat the identity (17.1 deg, the mean true rotation), so the leading rules are within
+    noise of each other: re-run the sweep for a new model.
+
+    Attributes:
+        min_score: probability floor of a confident match.
+        max_matches: at most this many matches (the best by probability).
+        min_matches: top up to this many with the best mutual matches below the floor.
+    """
+
+    min_score: float = 0.0
+    max_matches: int = 100
+    min_matches: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.min_score <= 1:
+            raise ValueError(f"min_score must be in [0, 1], got {self.min_score}")
+        if not 0 <= self.min_matches <= self.max_matches:
+            raise ValueError(
+                f"need 0 <= min_matches <= max_matches, got {self.min_matches} and {self.max_matches}"
+            )
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any] | MatchRule | None) -> MatchRule:
+        """A rule from its dict (None: the defaults)."""
+        if isinstance(config, MatchRule):
+            return config
+        return cls(**dict(config or {}))
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def select(
+        self,
+        log_assignment: torch.Tensor,
+        mask0: torch.Tensor | None = None,
+        mask1: torch.Tensor | None = None,
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Apply the rule to each pair of a batch.
+
+        Args:
+            log_assignment: (B,N+1,M+1) log-scores with dustbins.
+            mask0: (B,N) bool, or None; mask1: (B,M) bool, or None.
+
+        Returns:
+            Per pair, (L,2) int64 ``(i, j)`` rows into the (padded) keypoints of view 0 and view 1, best
+            first, and their (L,) probabilities; detached.
+        """
+        j, prob = mutual_nearest_neighbours(log_assignment.detach(), mask0, mask1)
+        out = []
+        for jb, pb in zip(j, prob):
+            i = torch.nonzero(jb >= 0).squeeze(1)
+            p = pb[i]
+            order = torch.argsort(p, descending=True, stable=True)
+            confident = int((p >= self.min_score).sum())
+            n = min(max(confident, self.min_matches), self.max_matches, len(order))
+            keep = i[order[:n]]
+            out.append((torch.stack([keep, jb[keep]], 1), pb[keep]))
+        return out
+
+
+# ---------------------------------------------------------------------------------------------- features
+
+
+@dataclass
+class CoffeeFeatures:
+    """Keypoints and descriptors of a batch of frames, in the working frame, passed whole to ``match``.
+
+    Attributes:
+        detections: the detector's output in the working frame (keypoints (B,N,2) xy px, shadow_size,
+            scores, mask (B,N), and whatever else the detector returns, e.g. light directions).
+        descriptors: (B,N,D) unit descriptors, zero rows on padding.
+        image_size: (B,2) (width, height) of the working frame: what the matcher normalises by.
+        frame: the map between the working frame and the caller's image (identity without resampling).
+    """
+
+    detections: ShadowKeypoints
+    descriptors: torch.Tensor
+    image_size: torch.Tensor
+    frame: WorkingFrame
+
+    @property
+    def keypoints(self) -> torch.Tensor:
+        """(B,N,2) xy pixels of the working frame."""
+        return self.detections.keypoints
+
+    @property
+    def shadow_size(self) -> torch.Tensor:
+        """(B,N) shadow sizes in working-frame pixels."""
+        return self.detections.shadow_size
+
+    @property
+    def scores(self) -> torch.Tensor:
+        return self.detections.scores
+
+    @property
+    def mask(self) -> torch.Tensor:
+        """(B,N) bool, False on padding rows."""
+        return self.detections.mask
+
+    @property
+    def image_keypoints(self) -> torch.Tensor:
+        """(B,N,2) xy pixels of the caller's image (what ground truth and the pose solver use)."""
+        return self.frame.to_image(self.keypoints)
+
+    def with_keypoints(self, keypoints: torch.Tensor) -> CoffeeFeatures:
+        """The same features with other (B,N,2) working-frame positions (training's augmentation)."""
+        check_shape(keypoints, [str(s) for s in self.keypoints.shape], "keypoints")
+        return dataclasses.replace(self, detections=dataclasses.replace(self.detections, keypoints=keypoints))
+
+
+# ---------------------------------------------------------------------------------------------- the model
+
+
+def to_plain(value: Any) -> Any:
+    """Deep-convert mappings and sequences (e.g. an OmegaConf container) to plain dicts and lists."""
+    if isinstance(value, Mapping):
+        return {str(k): to_plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_plain(v) for v in value]
+    return value
+
+
+class CoffeeModel(nn.Module):
+    """COFFEE's shadow detector, sparse descriptor and LightGlue matcher, with the match rule.
+
+    Args:
+        detector: keyword arguments of ``coffee.feature.ShadowKeypointDetector``.
+        descriptor: keyword arguments of ``coffee.feature.SparseResNetDescriptor``.
+        matcher: keyword arguments of ``coffee.matching.CoffeeGlue``.
+        match_rule: :class:`MatchRule` or its dict (None: the defaults).
+        working_scale: :class:`~coffee.geometry.working_frame.WorkingScale` or its dict, the scale the
+            layers were trained at (default: the reference training distribution); None uses frames as
+            they come.
+    """
+
+    def __init__(
+        self,
+        detector: Mapping[str, Any] | None = None,
+        descriptor: Mapping[str, Any] | None = None,
+        matcher: Mapping[str, Any] | None = None,
+        match_rule: Mapping[str, Any] | MatchRule | None = None,
+        working_scale: Mapping[str, Any] | WorkingScale | None = REFERENCE_WORKING_SCALE,
+    ) -> None:
+        super().__init__()
+        layers = {"detector": detector, "descriptor": descriptor, "matcher": matcher}
+        self._layers = {name: to_plain(kw or {}) for name, kw in layers.items()}
+        self.detector = ShadowKeypointDetector(**self._layers["detector"])
+        self.descriptor = SparseResNetDescriptor(**self._layers["descriptor"])
+        self.matcher = CoffeeGlue(**self._layers["matcher"])
+        if self.descriptor.descriptor_dim != self.matcher.input_dim:
+            raise ValueError(
+                f"the descriptor outputs {self.descriptor.descriptor_dim} channels but the matcher takes "
+                f"{self.matcher.input_dim}: set matcher.input_dim (and descriptor_dim) to match"
+            )
+        self.match_rule = MatchRule.from_config(match_rule)
+        scale = WorkingScale.from_config(working_scale)
+        self.working = None if scale is None else WorkingFrameSampler(scale)
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> CoffeeModel:
+        """Build from the dict of :attr:`config` (unknown keys raise)."""
+        return cls(**dict(config))
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """Plain dict that rebuilds this model: layer kwargs, match rule and working scale."""
+        return {
+            **{name: to_plain(kw) for name, kw in self._layers.items()},
+            "match_rule": self.match_rule.config,
+            "working_scale": None if self.working is None else self.working.scale.config,
+        }
+
+    # ---- the three stages -----------------------------------------------------------------------------
+
+    def extract(
+        self,
+        image: torch.Tensor,
+        K: torch.Tensor,
+        sun: torch.Tensor,
+        working_scale: bool = True,
+        timings: dict[str, float] | None = None,
+    ) -> CoffeeFeatures:
+        """Detect and describe a batch of frames (keeps the autograd graph).
+
+        Args:
+            image: (B,1,H,W) float frames in [0, 1].
+            K: (B,3,3) intrinsics.
+            sun: (B,3) vectors towards the sun, camera coordinates.
+            working_scale: resample to the model's working scale first (when it has one). Training passes
+                False: its frames are the training distribution as they are.
+            timings: when given, seconds per stage (``resample``, ``detector``, ``descriptor``) are added.
+
+        Returns:
+            :class:`CoffeeFeatures` in the working frame.
+
+        Raises:
+            ValueError: bad shapes or values; ``NoBodyError`` (a ValueError) when a frame holds no body.
+        """
+        check_shape(image, ["B", "1", "H", "W"], "image")
+        if not image.is_floating_point():
+            raise ValueError(f"image must be float in [0, 1], got dtype {image.dtype}")
+        clock = _Clock(timings, image.device)
+        if self.working is not None and working_scale:
+            image, K, frame = self.working(image, K)
+        else:
+            frame = WorkingFrame.identity(image)
+        clock.lap("resample")
+        detections = self.detector(image, K, sun)
+        clock.lap("detector")
+        descriptors = self._describe(image, K, sun, detections, frame.size)
+        clock.lap("descriptor")
+        return CoffeeFeatures(detections, descriptors, frame.size, frame)
+
+    def _describe(
+        self,
+        image: torch.Tensor,
+        K: torch.Tensor,
+        sun: torch.Tensor,
+        detections: ShadowKeypoints,
+        image_size: torch.Tensor,
+    ) -> torch.Tensor:
+        """(B,N,D) descriptors of the detections: the one place the descriptor is called.
+
+        Args:
+            image: (B,1,H,W) working frame; K (B,3,3) and sun (B,3) as the detector saw them.
+            detections: the detector's output.
+            image_size: (B,2) (W,H) of the working frame.
+        """
+        # The descriptor reads an oriented image patch when built with patch_size > 0 (else ignores both).
+        return self.descriptor(
+            detections.keypoints,
+            detections.shadow_size,
+            detections.mask,
+            image.shape[-2:],
+            image=image,
+            directions=detections.directions,
+        )
+
+    def match(self, f0: CoffeeFeatures, f1: CoffeeFeatures) -> MatcherOutput:
+        """The matcher on two frames' features (keeps the autograd graph)."""
+        return self.matcher(
+            f0.keypoints, f1.keypoints, f0.descriptors, f1.descriptors,
+            f0.image_size, f1.image_size, f0.mask, f1.mask,
+        )  # fmt: skip
+
+    def select_matches(
+        self, output: MatcherOutput, f0: CoffeeFeatures, f1: CoffeeFeatures
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The match rule on the matcher's output: per pair, (L,2) int64 rows into f0/f1 and (L,) scores."""
+        return self.match_rule.select(output.log_assignment, f0.mask, f1.mask)
+
+
+class _Clock:
+    """Adds lap times to a dict when one is given (synchronising CUDA so that a lap is its stage's)."""
+
+    def __init__(self, timings: dict[str, float] | None, device: torch.device) -> None:
+        self.timings, self.cuda = timings, device.type == "cuda"
+        self.t = self._now() if timings is not None else 0.0
+
+    def _now(self) -> float:
+        if self.cuda:
+            torch.cuda.synchronize()
+        return time.perf_counter()
+
+    def lap(self, key: str) -> None:
+        if self.timings is not None:
+            t = self._now()
+            self.timings[key] = self.timings.get(key, 0.0) + t - self.t
+            self.t = t
+
+
+# ---------------------------------------------------------------------------------------------- weights
+
+
+def save_weights(model: CoffeeModel, path: str | Path) -> Path:
+    """Write ``{"format", "version", "config", "state_dict"}`` to ``path`` with ``torch.save``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    blob = {
+        "format": WEIGHTS_FORMAT,
+        "version": WEIGHTS_VERSION,
+        "config": model.config,
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+    }
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+    return path
+
+
+_LAYERS = ("detector", "descriptor", "matcher")
+
+
+def convert_lightning_checkpoint(ckpt: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """(config, state_dict) of a ``CoffeeModule`` Lightning checkpoint dict, old or new key layout.
+
+    Old checkpoints hold ``detector.* / descriptor.* / matcher.*`` and no match rule or working scale (the
+    defaults apply); new ones ``model.*`` and both.
+    """
+    if not isinstance(ckpt, Mapping) or "state_dict" not in ckpt or "hyper_parameters" not in ckpt:
+        raise ValueError("not a CoffeeModule checkpoint (no state_dict / hyper_parameters)")
+    hp = ckpt["hyper_parameters"]
+    config: dict[str, Any] = {name: to_plain(hp.get(name) or {}) for name in _LAYERS}
+    config["match_rule"] = MatchRule.from_config(hp.get("match_rule")).config
+    scale = WorkingScale.from_config(hp.get("working_scale", REFERENCE_WORKING_SCALE))
+    config["working_scale"] = None if scale is None else scale.config
+    state = {}
+    for key, value in ckpt["state_dict"].items():
+        key = key.removeprefix("model.")
+        if key.split(".", 1)[0] in _LAYERS:
+            state[key] = value
+    return config, state
+
+
+def load_weights(path: str | Path, map_location: str | torch.device = "cpu") -> CoffeeModel:
+    """A :class:`CoffeeModel` from a weights file of :func:`save_weights` or a Lightning checkpoint.
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        ValueError: the file is neither (or of a newer format version).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"weights not found: {path}")
+    blob = torch.load(path, map_location=map_location, weights_only=True)
+    if isinstance(blob, Mapping) and blob.get("format") == WEIGHTS_FORMAT:
+        if int(blob.get("version", 0)) > WEIGHTS_VERSION:
+            raise ValueError(
+                f"{path} is format version {blob['version']}; this coffee reads up to {WEIGHTS_VERSION}"
+            )
+        config, state = blob["config"], blob["state_dict"]
+    else:
+        try:
+            config, state = convert_lightning_checkpoint(blob)
+        except ValueError as err:
+            raise ValueError(
+                f"{path} is neither a coffee-model weights file nor a CoffeeModule checkpoint"
+            ) from err
+    model = CoffeeModel.from_config(config)
+    model.load_state_dict(state)
+    return model.to(map_location)
