@@ -25,8 +25,8 @@ authors' code): kornia's XFeat loads the same weights but departs on purpose fro
 
 Every image is fed at its own size (the authors' ``extract`` resizes to 1024 px by default), grayscale
 repeated to RGB where the network wants three channels. LightGlue keeps its adaptive depth and width and
-returns all mutual matches (``match_threshold=0``, as COFFEE's matches): the score sweep and the K best
-decide, as for every method here.
+its own filter (mutual matches of match probability above ``match_threshold``, the authors' 0.1), which
+plays the part of the Lowe ratio tuned for the descriptor matchers.
 """
 
 from __future__ import annotations
@@ -271,7 +271,7 @@ def lightglue_state_dict(state: dict[str, torch.Tensor], n_layers: int) -> dict[
 
 
 def load_lightglue(
-    features: str, path: str | Path, match_threshold: float = 0.0, device: str | torch.device = "cpu"
+    features: str, path: str | Path, match_threshold: float = 0.1, device: str | torch.device = "cpu"
 ) -> torch.nn.Module:
     """kornia's ``LightGlue`` with the configuration of ``features`` and the weights of ``path``.
 
@@ -356,7 +356,8 @@ class LearnedMethod(FeatureMethod):
             works); None: the packaged one.
         max_keypoints: keypoints per image (a cap for ALIKED, whose score threshold decides below it).
         ratio: default Lowe ratio of the mutual-nearest-neighbour matcher (tuned like SIFT's).
-        match_threshold: LightGlue's minimum match probability (0: every mutual match, ranked by it).
+        match_threshold: LightGlue's minimum match probability (the authors' 0.1; 0 keeps every mutual
+            match).
         device: where the networks run.
         allow_random: accept a missing extractor file (random initialisation).
     """
@@ -368,7 +369,7 @@ class LearnedMethod(FeatureMethod):
         weights: str | Path | None = None,
         max_keypoints: int = 2048,
         ratio: float = 0.8,
-        match_threshold: float = 0.0,
+        match_threshold: float = 0.1,
         device: str | torch.device = "cpu",
         allow_random: bool = False,
     ) -> None:
@@ -384,7 +385,8 @@ class LearnedMethod(FeatureMethod):
         self.name = f"{spec.name}+{glue}"
         self.kind, self.matcher_kind = key, matcher
         self.tunable = matcher == "mnn"
-        self.ratio, self.max_keypoints, self.device = float(ratio), int(max_keypoints), torch.device(device)
+        self.max_keypoints, self.device = int(max_keypoints), torch.device(device)
+        self.ratio = float(ratio) if self.tunable else float("nan")  # LightGlue filters by its own score
         self._extract: Extract | None = None
         self._glue: torch.nn.Module | None = None
         try:
