@@ -14,9 +14,11 @@ a rerun only measures. For every pair, on the same frames:
 
 The rotation error is ``coffee.geometry.rotation_error`` against the ground truth. A pair without a pose
 counts with the identity rotation in the mean and median (``coffee.evaluate``'s rule: a tracker that cannot
-update keeps its last attitude); "ok med" is the median over the pairs with a pose, and the reasons for no
-pose are counted under the table. Times are wall seconds per pair (two frames described, matched, pose),
-after one warm-up pair per camera, with ``--threads`` threads for both torch and OpenCV.
+update keeps its last attitude); "ok med" is the median over the pairs with a pose, "<5deg" the share of
+pairs with a pose within ``--good-deg`` (a pose that is found is not always right), "true" the median
+ground-truth rotation (what answering "no motion" would score), and the reasons for no pose are counted
+under the table. Times are wall milliseconds per pair (two frames described, matched, pose), after one
+warm-up pair per camera, with ``--threads`` threads for both torch and OpenCV.
 """
 
 from __future__ import annotations
@@ -76,6 +78,7 @@ class Camera:
         return 0.5 * self.size / math.tan(math.radians(self.fov_deg) / 2.0)
 
 
+GOOD_DEG = 5.0  # a pose this close counts as right in the "<5deg" column
 TRAINING_CAMERA = Camera(256, 53.13, 8)
 DEFAULT_CAMERAS = (Camera(512, 30.0, 16), Camera(1024, 15.0, 16))
 
@@ -133,6 +136,7 @@ class MethodRun:
     method: str
     ok: list[bool] = field(default_factory=list)
     rotation_error_deg: list[float] = field(default_factory=list)
+    true_angle_deg: list[float] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
     matches: list[int] = field(default_factory=list)
     reasons: Counter = field(default_factory=Counter)
@@ -144,25 +148,30 @@ class MethodRun:
 
         self.ok.append(bool(ok))
         # No pose: the identity, as coffee.evaluate scores it (the last attitude is kept).
-        err = rotation_error(np.asarray(R, np.float64) if ok else np.eye(3), np.asarray(R_gt, np.float64))
+        R_gt = np.asarray(R_gt, np.float64)
+        err = rotation_error(np.asarray(R, np.float64) if ok else np.eye(3), R_gt)
         self.rotation_error_deg.append(float(np.degrees(err)))
+        self.true_angle_deg.append(float(np.degrees(rotation_error(np.eye(3), R_gt))))
         self.seconds.append(float(seconds))
         self.matches.append(int(matches))
         if not ok:
             self.reasons[reason_kind(reason)] += 1
 
-    def summary(self) -> dict[str, float]:
+    def summary(self, good_deg: float = GOOD_DEG) -> dict[str, float]:
+        """Rates, errors (deg), mean matches and ms per pair; ``good_rate``: a pose within ``good_deg``."""
         e = np.asarray(self.rotation_error_deg)
         ok = np.asarray(self.ok, bool)
         nan = float("nan")
         return {
             "pairs": len(e),
             "ok_rate": float(ok.mean()) if len(ok) else nan,
+            "good_rate": float((ok & (e < good_deg)).mean()) if len(ok) else nan,
             "mean_deg": float(e.mean()) if len(e) else nan,
             "median_deg": float(np.median(e)) if len(e) else nan,
             "median_ok_deg": float(np.median(e[ok])) if ok.any() else nan,
             "mean_matches": float(np.mean(self.matches)) if self.matches else nan,
             "ms_per_pair": 1e3 * float(np.mean(self.seconds)) if self.seconds else nan,
+            "median_true_angle_deg": float(np.median(self.true_angle_deg)) if self.true_angle_deg else nan,
         }
 
 
@@ -239,28 +248,34 @@ def _cell(v: float, width: int, digits: int) -> str:
     return f"{v:{width}.{digits}f}" if math.isfinite(v) else "n/a".rjust(width)
 
 
-def format_table(rows: Sequence[tuple[Camera, MethodRun, MethodRun]]) -> str:
+def format_table(rows: Sequence[tuple[Camera, MethodRun, MethodRun]], good_deg: float = GOOD_DEG) -> str:
     """The table: one row per camera, COFFEE and SIFT side by side, then the no-pose reasons."""
-    sub = f"{'ok':>5} {'mean':>6} {'median':>6} {'ok med':>6} {'match':>6} {'ms/pair':>8}"
-    head = (
-        f"{'camera':<20} {'f [px]':>7} {'pairs':>5} | {'COFFEE':^{len(sub)}} | {'SIFT + MAGSAC':^{len(sub)}}"
-    )
-    cols = f"{'':<20} {'':>7} {'':>5} | {sub} | {sub}"
+    good = f"<{good_deg:g}deg"
+    sub = f"{'ok':>5} {good:>6} {'mean':>6} {'median':>6} {'ok med':>6} {'match':>5} {'ms/pair':>7}"
+    cam_cols = f"{'camera':<19} {'f [px]':>6} {'pairs':>5} {'true':>5}"
+    head = f"{cam_cols} | {'COFFEE':^{len(sub)}} | {'SIFT + MAGSAC':^{len(sub)}}"
+    cols = f"{'':<{len(cam_cols)}} | {sub} | {sub}"
     lines = [head, cols, "-" * len(cols)]
     for cam, coffee, sift in rows:
         cells = []
         for run in (coffee, sift):
-            s = run.summary()
+            s = run.summary(good_deg)
             cells.append(
-                f"{_cell(100 * s['ok_rate'], 4, 0)}% {_cell(s['mean_deg'], 6, 2)} "
-                f"{_cell(s['median_deg'], 6, 2)} {_cell(s['median_ok_deg'], 6, 2)} "
-                f"{_cell(s['mean_matches'], 6, 0)} {_cell(s['ms_per_pair'], 8, 0)}"
+                f"{_cell(100 * s['ok_rate'], 4, 0)}% {_cell(100 * s['good_rate'], 5, 0)}% "
+                f"{_cell(s['mean_deg'], 6, 2)} {_cell(s['median_deg'], 6, 2)} "
+                f"{_cell(s['median_ok_deg'], 6, 2)} {_cell(s['mean_matches'], 5, 0)} "
+                f"{_cell(s['ms_per_pair'], 7, 0)}"
             )
-        lines.append(f"{cam.name:<20} {cam.focal_px:>7.0f} {len(coffee.ok):>5} | {cells[0]} | {cells[1]}")
-    lines.append("rotation errors in degrees; no pose counts as the identity in mean/median; 'ok med' over")
-    lines.append(
-        "pairs with a pose; 'match': mean matches found (before RANSAC); ms/pair: 2 frames + match + pose"
-    )
+        true = _cell(coffee.summary()["median_true_angle_deg"], 5, 1)
+        lines.append(
+            f"{cam.name:<19} {cam.focal_px:>6.0f} {len(coffee.ok):>5} {true} | {cells[0]} | {cells[1]}"
+        )
+    lines += [
+        "degrees; true: median ground-truth rotation (the error of answering 'no motion'); ok: a pose;",
+        f"{good}: a pose within {good_deg:g} deg; no pose counts as the identity in mean/median; 'ok med':",
+        "median over pairs with a pose; match: mean matches found (before RANSAC); ms/pair: 2 frames",
+        "described + match + pose",
+    ]
     reasons = [
         f"  {cam.name} {run.method}: " + ", ".join(f"{k} x{n}" for k, n in run.reasons.most_common())
         for cam, *runs in rows
@@ -299,6 +314,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="render processes")
     p.add_argument("--pose-k", type=int, default=2000, help="SIFT: best matches given to MAGSAC")
     p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (0: leave as they are)")
+    p.add_argument("--good-deg", type=float, default=GOOD_DEG, help="rotation error of a right pose")
     p.add_argument("--json", default=None, help="also write every per-pair number here")
     p.add_argument("--quiet", action="store_true", help="no render progress")
     return p
@@ -342,7 +358,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         f"{platform.machine()}, {os.cpu_count()} cores, torch threads {torch.get_num_threads()}, "
         f"cv2 threads {cv2.getNumThreads()}"
     )
-    print(format_table(rows))
+    print(format_table(rows, args.good_deg))
     result = {
         "args": {k: (v if k != "cameras" else [c.name for c in v]) for k, v in vars(args).items()},
         "cameras": [
@@ -362,7 +378,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 def _per_pair(run: MethodRun) -> dict[str, list]:
-    return {"ok": run.ok, "rotation_error_deg": run.rotation_error_deg, "seconds": run.seconds}
+    return {
+        "ok": run.ok,
+        "rotation_error_deg": run.rotation_error_deg,
+        "true_angle_deg": run.true_angle_deg,
+        "seconds": run.seconds,
+    }
 
 
 if __name__ == "__main__":

@@ -43,6 +43,7 @@ def test_no_pose_counts_as_identity():
     assert run.rotation_error_deg == pytest.approx([0.0, 90.0], abs=1e-6)
     assert s["ok_rate"] == 0.5 and s["mean_deg"] == pytest.approx(45.0) and s["median_ok_deg"] == 0.0
     assert s["ms_per_pair"] == pytest.approx(200.0) and run.reasons == {"too few matches": 1}
+    assert s["good_rate"] == 0.5 and s["median_true_angle_deg"] == pytest.approx(90.0)
     text = C.format_table([(C.Camera(64, 30.0), run, C.MethodRun("SIFT"))])
     assert "64px-30deg-16bit" in text and "too few matches x1" in text and "n/a" in text
 
@@ -63,7 +64,7 @@ def test_bench_cameras_end_to_end(tmp_path, capsys):
     res = C.main(["--root", str(tmp_path), "--cameras", "64:30", "96:15", "--pairs", "2", "--spp", "1",
                   "--subdivisions", "3", "--quiet", "--json", str(tmp_path / "r.json")])  # fmt: skip
     out = capsys.readouterr().out
-    for name in ("64px-30deg-16bit", "96px-15deg-16bit", "COFFEE", "SIFT + MAGSAC", "ms/pair"):
+    for name in ("64px-30deg-16bit", "96px-15deg-16bit", "COFFEE", "SIFT + MAGSAC", "ms/pair", "<5deg"):
         assert name in out, name
     assert [c["camera"]["name"] for c in res["cameras"]] == ["64px-30deg-16bit", "96px-15deg-16bit"]
     for cam in res["cameras"]:
