@@ -325,7 +325,17 @@ def _format_result(est) -> str:
 
 
 def plot_matches(image0: np.ndarray, image1: np.ndarray, est, path: str | Path, title: str = "") -> Path:
-    """Draw the two frames side by side: keypoints (gold), a line per match (inliers green, others red)."""
+    """Draw the two frames side by side: keypoints (gold), a line per match (inliers green, others red).
+
+    Args:
+        image0, image1: (H,W) frames in [0, 1].
+        est: a ``PoseEstimate`` (keypoints, matches, inliers, ok, reason, R).
+        path: the PNG to write.
+        title: prefix of the title (the pose or the reason follows).
+
+    Returns:
+        ``path``.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -339,7 +349,9 @@ def plot_matches(image0: np.ndarray, image1: np.ndarray, est, path: str | Path, 
     canvas[: image1.shape[0], w + gap :] = image1
     fig_w = 12.0
     fig, ax = plt.subplots(figsize=(fig_w, fig_w * canvas.shape[0] / canvas.shape[1] + 0.6))
-    ax.imshow(canvas, cmap="gray", vmin=0.0, vmax=max(float(canvas.max()), 1e-6), interpolation="nearest")
+    # Stretched to the frames' own highlights: dark 16-bit frames stay visible (the white gap clips).
+    vmax = max(float(np.percentile(np.concatenate([image0.ravel(), image1.ravel()]), 99.9)), 1e-6)
+    ax.imshow(canvas, cmap="gray", vmin=0.0, vmax=vmax, interpolation="nearest")
     m = np.asarray(est.matches, dtype=np.int64).reshape(-1, 2)
     inl = (
         np.asarray(est.inliers, dtype=bool)
