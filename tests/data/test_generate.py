@@ -115,6 +115,14 @@ def test_errors_name_the_file(root, tmp_path):
         ds[2]
     with pytest.raises(DatasetError, match=r"manifest\.json"):
         AsteroidPairs(tmp_path, "test")
+    from coffee.data.io import read_sample, write_sample
+
+    arrays = read_sample(tmp_path / "train" / "pair_000003.npz")
+    write_sample(
+        tmp_path / "train" / "pair_000003.npz", {**arrays, "image1": arrays["image1"].astype(np.int32)}
+    )
+    with pytest.raises(DatasetError, match=r"pair_000003\.npz: image1 has dtype int32"):
+        ds[3]
     assert issubclass(DatasetError, ValueError)
 
 
