@@ -52,10 +52,10 @@ __all__ = [
 
 WEIGHTS_FORMAT, WEIGHTS_VERSION = "coffee-model", 1
 
-# The training distribution's working scale: ``python -m coffee.eval.calibrate working-scale`` on the 64
-# frames of the reference validation split (data/reference val: 256 px, f = 256 px, the body's bounding
-# sphere over 0.55-0.85 of the height). Body extent (the estimator's bounding box of the pixels above
-# 0.15 x the robust maximum): median 133 px, 5-95 % 97-176 px; robust maximum: median 0.867, 5-95 %
+# The reference data's working scale, which the shipped model carries: ``python -m coffee.eval.calibrate
+# working-scale data/reference`` on the 64 frames of its validation split (256 px, f = 256 px, the body's
+# bounding sphere over 0.55-0.85 of the height). Body extent (the estimator's bounding box of the pixels
+# above 0.15 x the robust maximum): median 133 px, 5-95 % 97-176 px; robust maximum: median 0.867, 5-95 %
 # 0.68-0.89. So a training frame is resampled by 0.76-1.37, the median one by 1.
 REFERENCE_WORKING_SCALE = WorkingScale(extent=133.0, peak=0.867, size=256, fraction=0.15)
 
@@ -240,9 +240,10 @@ class CoffeeModel(nn.Module):
         descriptor: keyword arguments of ``coffee.feature.SparseResNetDescriptor``.
         matcher: keyword arguments of ``coffee.matching.CoffeeGlue``.
         match_rule: :class:`MatchRule` or its dict (None: the defaults).
-        working_scale: :class:`~coffee.geometry.working_frame.WorkingScale` or its dict, the scale the
-            layers were trained at (default: the reference training distribution); None uses frames as
-            they come.
+        working_scale: :class:`~coffee.geometry.working_frame.WorkingScale` or its dict: the scale the
+            layers were trained at, to which every frame is resampled first (``coffee.lit.CoffeeModule``
+            measures it on its training frames; :data:`REFERENCE_WORKING_SCALE` is the reference data's).
+            None uses frames as they come.
     """
 
     def __init__(
@@ -251,7 +252,7 @@ class CoffeeModel(nn.Module):
         descriptor: Mapping[str, Any] | None = None,
         matcher: Mapping[str, Any] | None = None,
         match_rule: Mapping[str, Any] | MatchRule | None = None,
-        working_scale: Mapping[str, Any] | WorkingScale | None = REFERENCE_WORKING_SCALE,
+        working_scale: Mapping[str, Any] | WorkingScale | None = None,
     ) -> None:
         super().__init__()
         layers = {"detector": detector, "descriptor": descriptor, "matcher": matcher}
@@ -406,16 +407,17 @@ _LAYERS = ("detector", "descriptor", "matcher")
 def convert_lightning_checkpoint(ckpt: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """(config, state_dict) of a ``CoffeeModule`` Lightning checkpoint dict, old or new key layout.
 
-    Old checkpoints hold ``detector.* / descriptor.* / matcher.*`` and no match rule or working scale (the
-    defaults apply); new ones ``model.*`` and both.
+    Old checkpoints hold ``detector.* / descriptor.* / matcher.*`` and no match rule (the default applies)
+    or working scale (none: frames as they come, as those models ran); new ones ``model.*`` and both (a
+    working scale still ``"auto"``, never measured because the run never trained, counts as none).
     """
     if not isinstance(ckpt, Mapping) or "state_dict" not in ckpt or "hyper_parameters" not in ckpt:
         raise ValueError("not a CoffeeModule checkpoint (no state_dict / hyper_parameters)")
     hp = ckpt["hyper_parameters"]
     config: dict[str, Any] = {name: to_plain(hp.get(name) or {}) for name in _LAYERS}
     config["match_rule"] = MatchRule.from_config(hp.get("match_rule")).config
-    scale = WorkingScale.from_config(hp.get("working_scale", REFERENCE_WORKING_SCALE))
-    config["working_scale"] = None if scale is None else scale.config
+    scale = hp.get("working_scale")
+    config["working_scale"] = None if scale in (None, "auto") else WorkingScale.from_config(scale).config
     state = {}
     for key, value in ckpt["state_dict"].items():
         key = key.removeprefix("model.")

@@ -19,6 +19,10 @@ SMALL = {
     "optimizer": "adamw",
     "lr": 3e-3,
     "lr_gamma": 1.0,
+    # A minute's training memorises these frames pixel for pixel (even an integer shift of the crop moves
+    # the sparse descriptor's stride grid): asked about them as they are, not resampled to a working scale.
+    # The working scale's own tests are in tests/test_model.py and tests/geometry/test_working_frame.py.
+    "working_scale": None,
 }
 
 
@@ -157,3 +161,39 @@ def test_shipped_reference_model_loads_and_runs(pairs):
 def test_from_pretrained_without_a_model_says_how_to_train(tmp_path):
     with pytest.raises(FileNotFoundError, match="not found"):
         Coffee.from_pretrained(tmp_path / "missing.ckpt")
+
+
+def test_weights_file_round_trip_and_the_lightning_checkpoint_converts(tmp_path):
+    """save_pretrained -> from_pretrained rebuilds the model; the shipped .ckpt converts to the same model."""
+    from coffee.pipeline import default_checkpoint
+
+    shipped = Coffee.from_pretrained()
+    path = shipped.save_pretrained(tmp_path / "copy.pt")
+    blob = torch.load(path, weights_only=True)
+    assert (
+        blob["format"] == "coffee-model" and blob["version"] == 1 and blob["config"] == shipped.model.config
+    )
+    for other in (
+        Coffee.from_pretrained(path),
+        Coffee.from_pretrained(default_checkpoint().with_suffix(".ckpt")),
+    ):
+        assert other.model.config["detector"] == shipped.model.config["detector"]
+        for (name, a), (_, b) in zip(shipped.state_dict().items(), other.state_dict().items()):
+            assert torch.equal(a, b), name
+
+
+def test_the_inference_path_imports_no_lightning():
+    """Flight software imports coffee.pipeline and loads weights without Lightning or the training code."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import coffee.pipeline, coffee.model\n"
+        "from coffee import Coffee\n"
+        "Coffee.from_pretrained()\n"
+        "print([m for m in sys.modules if m == 'lightning' or m.startswith(('lightning.', 'coffee.lit'))])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout

@@ -21,8 +21,9 @@ vanishing point, and with it every shadow direction, is where it belongs in the 
 found there go back to input pixels with the inverse map before the pose solver, which uses the caller's
 own ``K``.
 
-``extent`` and ``peak`` are measured on training frames with the same estimator
-(:func:`calibrate_working_scale`), so that a frame of the training distribution is resampled by about 1.
+``extent`` and ``peak`` are measured on training frames with the same estimator (:class:`WorkingScaleMeter`:
+``coffee.lit.CoffeeModule`` runs one over its first training epoch; :func:`calibrate_working_scale` over a
+split), so that a frame of the training distribution is resampled by about 1.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ __all__ = [
     "WorkingFrame",
     "WorkingFrameSampler",
     "WorkingScale",
+    "WorkingScaleMeter",
     "calibrate_working_scale",
     "measure_body",
     "to_working_frame",
@@ -205,7 +207,10 @@ def _crop(image: torch.Tensor, x0: int, y0: int, side: int) -> torch.Tensor:
 
 
 def to_working_frame(
-    image: torch.Tensor, K: torch.Tensor, scale: WorkingScale
+    image: torch.Tensor,
+    K: torch.Tensor,
+    scale: WorkingScale,
+    factor: torch.Tensor | float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, WorkingFrame]:
     """Resample frames to the working scale and adjust their intrinsics.
 
@@ -213,6 +218,9 @@ def to_working_frame(
         image: (B,1,H,W) float frames in [0, 1].
         K: (B,3,3) their intrinsics.
         scale: the target :class:`WorkingScale`.
+        factor: (B,) or one number, working pixels per input pixel to use instead of each frame's own
+            ``scale.extent / extent`` (e.g. the other frame's of a pair); the crop stays centred on each
+            frame's body.
 
     Returns:
         The (B,1,S,S) working frames (S = ``scale.size``), their (B,3,3) intrinsics and the
@@ -241,7 +249,9 @@ def to_working_frame(
     crops, scales, origins = [], [], []
     for i in range(image.shape[0]):
         # A whole number of input pixels per crop, so that the resampling map (and K') is exact.
-        c = max(1, round(side * float(body.extent[i]) / scale.extent))
+        own = scale.extent / float(body.extent[i])
+        want = own if factor is None else float(torch.as_tensor(factor).reshape(-1).expand(image.shape[0])[i])
+        c = max(1, round(side / want))
         cx, cy = (float(v) for v in body.centre[i])
         x0, y0 = round(cx - (c - 1) / 2), round(cy - (c - 1) / 2)
         crop = _crop(image[i], x0, y0, c)[None]
@@ -280,13 +290,69 @@ class WorkingFrameSampler(nn.Module):
         return ", ".join(f"{k}={v}" for k, v in self.scale.config.items())
 
 
+class WorkingScaleMeter:
+    """Accumulates :func:`measure_body` over training frames; :meth:`compute` gives their working scale.
+
+    ``extent`` and ``peak`` are the medians over the frames, so that the typical training frame is
+    resampled by 1 and the spread of the training distribution stays around it.
+
+    Args:
+        fraction: the estimator's threshold (see :func:`measure_body`).
+        max_frames: frames kept (the first ones; the medians settle long before).
+    """
+
+    def __init__(self, fraction: float = 0.15, max_frames: int = 4096) -> None:
+        self.fraction, self.max_frames = float(fraction), int(max_frames)
+        self.extents: list[float] = []
+        self.peaks: list[float] = []
+        self.size = 0
+
+    def __len__(self) -> int:
+        return len(self.extents)
+
+    @torch.no_grad()
+    def update(self, image: torch.Tensor) -> None:
+        """Measure a (B,1,H,W) batch of frames (those without a body are left out)."""
+        if len(self) >= self.max_frames:
+            return
+        body = measure_body(image.detach(), self.fraction)
+        keep = body.found
+        self.extents += body.extent[keep].tolist()
+        self.peaks += body.robust_max[keep].tolist()
+        self.size = max(self.size, *image.shape[-2:])
+
+    def compute(self, size: int | None = None) -> dict[str, Any]:
+        """The :class:`WorkingScale` fields (``extent``, ``peak``, ``size``, ``fraction``) and, for the
+        record, ``extent_quantiles`` / ``peak_quantiles`` (5, 25, 50, 75, 95 %) and ``num_frames``.
+
+        Args:
+            size: working frame side; None takes the frames' larger side.
+        """
+        if not self.extents:
+            raise ValueError("no frame with a body to calibrate on")
+        q = torch.tensor([0.05, 0.25, 0.5, 0.75, 0.95], dtype=torch.float64)
+        e = torch.tensor(self.extents, dtype=torch.float64)
+        p = torch.tensor(self.peaks, dtype=torch.float64)
+        return {
+            "extent": round(float(e.median()), 1),
+            "peak": round(float(p.median()), 3),
+            "size": int(size if size is not None else self.size),
+            "fraction": self.fraction,
+            "extent_quantiles": [round(float(v), 1) for v in torch.quantile(e, q)],
+            "peak_quantiles": [round(float(v), 3) for v in torch.quantile(p, q)],
+            "num_frames": len(self),
+        }
+
+    def working_scale(self) -> WorkingScale:
+        """:meth:`compute` as a :class:`WorkingScale`."""
+        cal = self.compute()
+        return WorkingScale(cal["extent"], cal["peak"], cal["size"], cal["fraction"])
+
+
 def calibrate_working_scale(
     images: Iterable[torch.Tensor], fraction: float = 0.15, size: int | None = None
 ) -> dict[str, Any]:
     """Measure a working scale on training frames, with the estimator :func:`to_working_frame` uses.
-
-    ``extent`` and ``peak`` are the medians over the frames, so that the typical training frame is
-    resampled by 1 and the spread of the training distribution stays around it.
 
     Args:
         images: frames (H,W), (1,H,W) or (1,1,H,W) of the training distribution, one at a time.
@@ -294,28 +360,10 @@ def calibrate_working_scale(
         size: working frame side; None takes the frames' larger side.
 
     Returns:
-        A dict with ``extent``, ``peak``, ``size``, ``fraction`` (the :class:`WorkingScale` fields) and, for
-        the record, ``extent_quantiles`` / ``peak_quantiles`` (5, 25, 50, 75, 95 %) and ``num_frames``.
+        :meth:`WorkingScaleMeter.compute` over the frames.
     """
-    extents, peaks, sides = [], [], []
+    meter = WorkingScaleMeter(fraction, max_frames=2**62)
     for img in images:
         img = torch.as_tensor(img, dtype=torch.float64)
-        img = img.reshape(1, 1, *img.shape[-2:])
-        body = measure_body(img, fraction)
-        if bool(body.found[0]):
-            extents.append(float(body.extent[0]))
-            peaks.append(float(body.robust_max[0]))
-            sides.append(max(img.shape[-2:]))
-    if not extents:
-        raise ValueError("no frame with a body to calibrate on")
-    q = torch.tensor([0.05, 0.25, 0.5, 0.75, 0.95], dtype=torch.float64)
-    e, p = torch.tensor(extents, dtype=torch.float64), torch.tensor(peaks, dtype=torch.float64)
-    return {
-        "extent": round(float(e.median()), 1),
-        "peak": round(float(p.median()), 3),
-        "size": int(size if size is not None else max(sides)),
-        "fraction": fraction,
-        "extent_quantiles": [round(float(v), 1) for v in torch.quantile(e, q)],
-        "peak_quantiles": [round(float(v), 3) for v in torch.quantile(p, q)],
-        "num_frames": len(extents),
-    }
+        meter.update(img.reshape(1, 1, *img.shape[-2:]))
+    return meter.compute(size)

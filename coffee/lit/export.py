@@ -1,5 +1,8 @@
 """Ship a trained model: ``python -m coffee.lit.export CKPT OUT.pt`` (or ``OUT.ckpt``) ``[--meta JSON]``.
 
+The shipped reference was converted with ``python -m coffee.lit.export coffee/weights/coffee-reference.ckpt
+coffee/weights/coffee-reference.pt --working-scale reference`` (it predates the measured working scale).
+
 A Lightning checkpoint carries the optimiser's moments, the schedulers and the callbacks' states, three
 times the size of the network. Inference needs the model's config and weights only:
 
@@ -59,21 +62,31 @@ def export_checkpoint(src: str | Path, dst: str | Path, metadata: dict | None = 
     return dst
 
 
-def export_weights(src: str | Path, dst: str | Path, metadata: dict | None = None) -> Path:
+def export_weights(
+    src: str | Path, dst: str | Path, metadata: dict | None = None, working_scale: str = "checkpoint"
+) -> Path:
     """Convert the Lightning checkpoint ``src`` into the weights file ``dst`` of ``Coffee.save_pretrained``.
 
     Args:
         src: a ``CoffeeModule`` checkpoint, of the current or the earlier key layout.
         dst: the weights file (``Coffee.from_pretrained(dst)`` loads it).
         metadata: written as ``dst`` with the suffix ``.json`` when given.
+        working_scale: ``"checkpoint"`` (the one the run measured; none for a checkpoint of the earlier
+            layout), ``"reference"`` (``coffee.model.REFERENCE_WORKING_SCALE``, the reference data's: for
+            models trained on it before the scale was measured in training) or ``"none"``.
 
     Raises:
-        ValueError: naming ``src`` if it is not a CoffeeModule checkpoint.
+        ValueError: naming ``src`` if it is not a CoffeeModule checkpoint, or a bad ``working_scale``.
     """
-    from coffee.model import CoffeeModel, convert_lightning_checkpoint, save_weights
+    from coffee.model import REFERENCE_WORKING_SCALE, CoffeeModel, convert_lightning_checkpoint, save_weights
 
+    choices = {"reference": REFERENCE_WORKING_SCALE.config, "none": None}
+    if working_scale != "checkpoint" and working_scale not in choices:
+        raise ValueError(f"working_scale must be 'checkpoint', 'reference' or 'none', got {working_scale!r}")
     src = Path(src)
     config, state = convert_lightning_checkpoint(_load(src))
+    if working_scale != "checkpoint":
+        config["working_scale"] = choices[working_scale]
     model = CoffeeModel.from_config(config)
     model.load_state_dict(state)  # strict: every layer's weights are there, and nothing else
     out = save_weights(model, dst)
@@ -86,10 +99,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("src", type=Path, help="checkpoint written by python -m coffee.train")
     parser.add_argument("dst", type=Path, help="weights file to write: .pt (plain) or .ckpt (slim Lightning)")
     parser.add_argument("--meta", type=Path, default=None, help="JSON of provenance to write beside it")
+    parser.add_argument(
+        "--working-scale",
+        choices=("checkpoint", "reference", "none"),
+        default="checkpoint",
+        help=".pt only: the run's measured working scale, the reference data's, or none",
+    )
     args = parser.parse_args(argv)
     meta = json.loads(args.meta.read_text()) if args.meta else None
-    export = export_checkpoint if args.dst.suffix == ".ckpt" else export_weights
-    out = export(args.src, args.dst, meta)
+    if args.dst.suffix == ".ckpt":
+        out = export_checkpoint(args.src, args.dst, meta)
+    else:
+        out = export_weights(args.src, args.dst, meta, args.working_scale)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
 
 

@@ -30,8 +30,8 @@ from torchmetrics import CatMetric, MeanMetric, SumMetric
 
 from coffee.checks import check_shape
 from coffee.eval import metrics
-from coffee.geometry.working_frame import WorkingScale
-from coffee.model import REFERENCE_WORKING_SCALE, CoffeeModel, MatchRule, to_plain
+from coffee.geometry.working_frame import WorkingFrameSampler, WorkingScale, WorkingScaleMeter
+from coffee.model import CoffeeModel, MatchRule, to_plain
 
 __all__ = [
     "CoffeeModule",
@@ -217,8 +217,10 @@ class CoffeeModule(L.LightningModule):
             smoothing); the paper trains descriptor and matcher only, pose-aware fine-tuning all three.
         match_rule: the model's :class:`~coffee.model.MatchRule` (its dict; None: the defaults), which the
             validation's precision, recall, F1 and pixel error use, as inference does.
-        working_scale: the working scale the model ships with (its dict; default: the reference training
-            distribution's; None: none). Training and validation use their frames as they are.
+        working_scale: the working scale the model ships with, to which inference resamples every frame:
+            ``"auto"`` measures it on the training frames over the first epoch (``WorkingScaleMeter``, the
+            estimator inference applies) and stores it in the hyper-parameters; a dict sets it; None: none.
+            Training and validation use their frames as they are.
     """
 
     def __init__(
@@ -243,7 +245,7 @@ class CoffeeModule(L.LightningModule):
         eval_top_k: int = 100,
         train_detector: bool = False,
         match_rule: Mapping[str, Any] | None = None,
-        working_scale: Mapping[str, Any] | WorkingScale | None = REFERENCE_WORKING_SCALE,
+        working_scale: Mapping[str, Any] | WorkingScale | str | None = "auto",
     ) -> None:
         super().__init__()
         from coffee.matching import build_matching_loss
@@ -263,7 +265,10 @@ class CoffeeModule(L.LightningModule):
         loss_kwargs, pose_loss_kwargs = to_plain(loss_kwargs or {}), to_plain(pose_loss_kwargs or {})
         augment_scale = tuple(float(s) for s in augment_scale)
         rule = MatchRule.from_config(to_plain(match_rule))
-        scale = WorkingScale.from_config(working_scale)
+        if isinstance(working_scale, str) and working_scale != "auto":
+            raise ValueError(f"working_scale must be 'auto', a dict or None, got {working_scale!r}")
+        auto = working_scale == "auto"
+        scale = None if auto else WorkingScale.from_config(working_scale)
         self.save_hyperparameters(
             {
                 "detector": detector,
@@ -286,10 +291,11 @@ class CoffeeModule(L.LightningModule):
                 "eval_top_k": int(eval_top_k),
                 "train_detector": bool(train_detector),
                 "match_rule": rule.config,
-                "working_scale": None if scale is None else scale.config,
+                "working_scale": "auto" if auto else (None if scale is None else scale.config),
             }
         )
         self.model = CoffeeModel(detector, descriptor, matcher, rule, scale)
+        self._working_meter = WorkingScaleMeter() if auto else None
         self.detector.freeze(not train_detector)
         self.matching_loss = build_matching_loss(loss, **loss_kwargs)
         self._pose_loss = None
@@ -316,6 +322,33 @@ class CoffeeModule(L.LightningModule):
     @property
     def matcher(self) -> nn.Module:
         return self.model.matcher
+
+    # ---- the working scale, measured on the training frames ---------------------------------------------
+
+    def calibrate_working_scale(self) -> WorkingScale | None:
+        """Fix the working scale measured so far (``working_scale="auto"``) into the model and hparams.
+
+        Called at the end of the first training epoch and of fitting; a no-op once fixed or before any
+        training frame was seen. Returns the model's working scale.
+        """
+        if self._working_meter is not None and len(self._working_meter):
+            scale = self._working_meter.working_scale()
+            self.model.working = WorkingFrameSampler(scale)
+            self.hparams["working_scale"] = scale.config
+            self._working_meter = None
+        return None if self.model.working is None else self.model.working.scale
+
+    def on_train_epoch_end(self) -> None:
+        self.calibrate_working_scale()
+
+    def on_fit_end(self) -> None:
+        self.calibrate_working_scale()
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # A checkpoint within the first epoch carries the scale measured so far (and keeps measuring).
+        meter = self._working_meter
+        if meter is not None and len(meter) and "hyper_parameters" in checkpoint:
+            checkpoint["hyper_parameters"]["working_scale"] = meter.working_scale().config
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Move the layers of the earlier layout (``detector.*``, ``descriptor.*``, ...) into the model."""
@@ -410,6 +443,9 @@ class CoffeeModule(L.LightningModule):
     # ---- Lightning hooks -------------------------------------------------------------------------------
 
     def training_step(self, batch: Mapping[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        if self._working_meter is not None:
+            self._working_meter.update(batch["image0"])
+            self._working_meter.update(batch["image1"])
         pair = self.forward_pair(batch, augment=self.hparams.augment)
         loss, parts = self.compute_loss(pair, batch)
         batch_size = batch["image0"].shape[0]

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from coffee.lit import CoffeeModule
-from coffee.lit.export import export_checkpoint
+from coffee.lit.export import export_checkpoint, export_weights, main
 
 SMALL = {
     "detector": {"max_keypoints": 64},
@@ -36,6 +36,15 @@ def test_export_round_trip(tiny_pairs_root, tmp_path, quiet_trainer):
     for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
         assert torch.equal(a, b), name
     assert Coffee.from_pretrained(slim).matcher.n_layers == 1
+    # The plain weights file: the same layers, and the working scale the run measured on its frames.
+    pt = export_weights(full, tmp_path / "model.pt")
+    coffee = Coffee.from_pretrained(pt)
+    assert (
+        coffee.matcher.n_layers == 1 and coffee.model.config["working_scale"] == model.hparams.working_scale
+    )
+    assert coffee.model.working.scale.size == 128  # the training frames' size
+    for (name, a), (_, b) in zip(model.model.state_dict().items(), coffee.model.state_dict().items()):
+        assert torch.equal(a, b), name
 
 
 def test_export_refuses_what_is_not_a_checkpoint(tmp_path):
@@ -43,3 +52,27 @@ def test_export_refuses_what_is_not_a_checkpoint(tmp_path):
     torch.save({"weights": torch.zeros(3)}, bad)
     with pytest.raises(ValueError, match="not a CoffeeModule checkpoint"):
         export_checkpoint(bad, tmp_path / "out.ckpt")
+
+
+def test_the_shipped_weights_are_the_converted_reference_checkpoint(tmp_path, capsys):
+    """coffee-reference.pt is `python -m coffee.lit.export ...ckpt OUT.pt --working-scale reference`."""
+    from coffee.model import REFERENCE_WORKING_SCALE
+    from coffee.pipeline import default_checkpoint
+
+    shipped = torch.load(default_checkpoint(), weights_only=True)
+    main(
+        [
+            str(default_checkpoint().with_suffix(".ckpt")),
+            str(tmp_path / "ref.pt"),
+            "--working-scale",
+            "reference",
+        ]
+    )
+    assert "wrote" in capsys.readouterr().out
+    again = torch.load(tmp_path / "ref.pt", weights_only=True)
+    assert again["config"] == shipped["config"]
+    assert shipped["config"]["working_scale"] == REFERENCE_WORKING_SCALE.config
+    assert all(torch.equal(again["state_dict"][k], v) for k, v in shipped["state_dict"].items())
+    # Without the flag an old checkpoint carries no working scale (it never measured one).
+    assert export_weights(default_checkpoint().with_suffix(".ckpt"), tmp_path / "plain.pt").is_file()
+    assert torch.load(tmp_path / "plain.pt", weights_only=True)["config"]["working_scale"] is None

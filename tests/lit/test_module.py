@@ -187,3 +187,48 @@ def test_overfit_precision_climbs_far_above_chance(tiny_pairs_root):
     after, _ = precision()
     assert after > max(20 * chance, 0.5), f"precision@K {before:.3f} -> {after:.3f}, chance {chance:.4f}"
     assert after > before
+
+
+# ---- one model: the old checkpoint layout, the working scale, validation through the rule ------------------
+
+
+def test_the_old_checkpoint_layout_loads():
+    """The shipped .ckpt holds detector.*, descriptor.*, matcher.*: it loads into the model's layers."""
+    from coffee.pipeline import Coffee, default_checkpoint
+
+    module = CoffeeModule.load_from_checkpoint(default_checkpoint().with_suffix(".ckpt"), map_location="cpu")
+    assert module.matcher is module.model.matcher and module.hparams.match_rule is not None
+    shipped = Coffee.from_pretrained()
+    for (name, a), (_, b) in zip(shipped.model.state_dict().items(), module.model.state_dict().items()):
+        assert torch.equal(a, b), name
+
+
+def test_working_scale_is_measured_on_the_training_frames(tiny_pairs_root):
+    model = CoffeeModule(**SMALL)
+    assert model.hparams.working_scale == "auto" and model.model.working is None
+    model.train()
+    model.training_step(_batch(tiny_pairs_root, "train", [0, 1]), 0)
+    scale = model.calibrate_working_scale()
+    # 128 px frames whose body spans about half the reference's 133 px.
+    assert scale.size == 128 and 40 < scale.extent < 100 and 0.5 < scale.peak <= 1
+    assert model.hparams.working_scale == scale.config == model.model.config["working_scale"]
+    fixed = CoffeeModule(**SMALL, working_scale=None)
+    assert fixed.calibrate_working_scale() is None and fixed.hparams.working_scale is None
+    with pytest.raises(ValueError, match="working_scale"):
+        CoffeeModule(**SMALL, working_scale="reference")
+
+
+def test_validation_scores_the_shipped_rule(tiny_pairs_root):
+    """val/precision counts the matches of the model's rule (what inference hands the pose solver)."""
+    from coffee.model import MatchRule
+
+    model = CoffeeModule(**SMALL, match_rule={"max_matches": 5})
+    model.eval()
+    batch = _batch(tiny_pairs_root, "val", [0, 1])
+    with torch.no_grad():
+        model.validation_step(batch, 0)
+        with model.full_depth_matcher():
+            pair = model.forward_pair(batch)
+    selected = model.model.select_matches(pair.matches, pair.keypoints0, pair.keypoints1)
+    assert model.model.match_rule == MatchRule(max_matches=5)
+    assert float(model.val_pred.compute()) == sum(len(p) for p, _ in selected) <= 10

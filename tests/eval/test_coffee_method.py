@@ -1,0 +1,74 @@
+"""The evaluation measures what users get: COFFEE's evaluation method and ``Coffee.relative_pose`` agree."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from coffee.eval.coffee_method import CoffeeMethod
+from coffee.eval.evaluate import run_evaluation
+from coffee.geometry import rotation_error
+from coffee.pipeline import Coffee, default_checkpoint
+
+
+@pytest.fixture(scope="module")
+def samples(tmp_path_factory):
+    from coffee.data import AsteroidPairs, make_tiny_split
+
+    root = tmp_path_factory.mktemp("coffee_method")
+    make_tiny_split(root, "test", num_pairs=2, image_size=192, seed=11)
+    ds = AsteroidPairs(root, "test")
+    return [ds[i] for i in range(len(ds))]
+
+
+def _pipeline(coffee: Coffee, s: dict):
+    return coffee.relative_pose(
+        s["image0"][0].numpy(), s["image1"][0].numpy(), s["K0"].numpy(), s["sun0"].numpy(), s["sun1"].numpy()
+    )
+
+
+def test_evaluation_and_pipeline_select_the_same_matches(samples):
+    """Same pair through both paths -> identical keypoints, matches, scores and pose threshold."""
+    coffee = Coffee.from_pretrained()
+    # Built apart, from the shipped file: a second path, not a shared object.
+    method = CoffeeMethod(default_checkpoint())
+    assert method.name == "COFFEE" and not method.unavailable and not method.random_weights
+    for s in samples:
+        result = _pipeline(coffee, s)
+        f0 = method.detect_and_describe(s["image0"], s["K0"], s["sun0"])
+        f1 = method.detect_and_describe(s["image1"], s["K1"], s["sun1"])
+        matches, scores = method.match(f0, f1)
+        assert len(matches) >= 5
+        np.testing.assert_array_equal(f0.keypoints, result.keypoints0)
+        np.testing.assert_array_equal(f1.keypoints, result.keypoints1)
+        np.testing.assert_array_equal(matches, result.matches)
+        np.testing.assert_array_equal(scores, result.match_scores)
+        e0, e1 = f0.extra["features"], f1.extra["features"]
+        assert method.pose_threshold(f0, f1, coffee.pose_threshold_px) == coffee.pose_threshold(e0, e1)
+
+
+def test_evaluation_pose_is_the_pipelines_pose(samples):
+    """With K at least the rule's match budget, the evaluation solves on exactly the pipeline's matches."""
+    coffee = Coffee.from_pretrained()
+    budget = coffee.model.match_rule.max_matches
+    results, _ = run_evaluation(
+        [CoffeeMethod(coffee=coffee)],
+        samples,
+        ks=(10,),
+        pose_ks=(budget,),
+        pixel_counts=(10,),
+        progress=False,
+    )
+    per_pair = results["methods"]["COFFEE"]["rotation_error"][str(budget)]["per_pair"]
+    for s, err in zip(samples, per_pair):
+        result = _pipeline(coffee, s)
+        R = result.R if result.ok else np.eye(3)
+        assert err == pytest.approx(float(rotation_error(R, s["T_0to1"][:3, :3].double().numpy())), abs=1e-9)
+
+
+def test_other_rules_are_labelled_rows_and_missing_weights_unavailable(tmp_path):
+    other = CoffeeMethod(match_rule={"max_matches": 7}, name="COFFEE [7]")
+    assert other.coffee.model.match_rule.max_matches == 7 and other.name == "COFFEE [7]"
+    assert CoffeeMethod().coffee.model.match_rule.max_matches != 7  # its own model, not the shipped one
+    missing = CoffeeMethod(tmp_path / "none.pt")
+    assert missing.unavailable.startswith("unavailable") and "not found" in missing.unavailable
