@@ -7,5 +7,8 @@ accelerator: gpu
 strategy: ddp
 devices: 4
 num_nodes: 1
-sync_batchnorm: true   # the descriptor's batch norms see every process's sites
+# Per-process batch statistics: Lightning's sync_batchnorm swaps every nn.BatchNorm subclass, the
+# descriptor's SparseBatchNorm included, for torch's dense SyncBatchNorm, which cannot take a
+# SparseTensor (and refuses CPU modules).
+sync_batchnorm: false
 use_distributed_sampler: true

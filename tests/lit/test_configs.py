@@ -64,7 +64,7 @@ def test_paper_recipe_is_the_papers(tmp_path):
 
 def test_ddp_trainer_group(tmp_path):
     cfg = _compose(tmp_path, ["trainer=ddp", "trainer.devices=8", "trainer.num_nodes=2"])
-    assert cfg.trainer.strategy == "ddp" and cfg.trainer.num_nodes == 2 and cfg.trainer.sync_batchnorm
+    assert cfg.trainer.strategy == "ddp" and cfg.trainer.num_nodes == 2 and not cfg.trainer.sync_batchnorm
 
 
 def test_finetune_pose_needs_a_checkpoint(tmp_path):
