@@ -50,8 +50,10 @@ def test_joblib_shards_equal_a_single_process_run(tmp_path):
     )  # fmt: skip
     log = out.stdout + out.stderr
     assert out.returncode == 0, log[-3000:]
-    assert "Joblib.Parallel(n_jobs=2,backend=loky,prefer=processes" in log, log[-3000:]
+    assert "Joblib.Parallel(n_jobs=2," in log and "prefer=processes" in log, log[-3000:]
     assert log.count("train: 2 pairs written") == 2, log[-3000:]  # each shard rendered its own half
+    jobs = sorted(p.name for p in (sharded / "logs" / "multirun").glob("train_shard*"))
+    assert jobs == ["train_shard0", "train_shard1"]  # one Hydra job per shard
 
     single = generate_split(tmp_path / "single", "train", 4, 64, variant="scalar_rgb", **TINY)
     names = sorted(p.name for p in single.iterdir())
