@@ -60,7 +60,7 @@ def build_methods(cfg: DictConfig) -> list:
                 "max_keypoints": None if budget is None else int(budget),
             }
             methods.append(CoffeeMethod(cfg.checkpoint, **common))
-            rules = OmegaConf.to_container(cfg.get("coffee_rules") or {}, resolve=True)
+            rules = OmegaConf.to_container(cfg.coffee_rules, resolve=True) if cfg.get("coffee_rules") else {}
             for label, rule in rules.items():
                 methods.append(
                     CoffeeMethod(cfg.checkpoint, match_rule=rule, name=f"COFFEE [{label}]", **common)

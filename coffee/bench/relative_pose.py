@@ -1,0 +1,100 @@
+"""``python -m coffee.bench relative_pose --data ROOT [--split test]``: the user's pose on a split on disk.
+
+What ``Coffee.from_pretrained(--checkpoint).relative_pose(image0, image1, K, sun0, sun1)`` gives on every pair
+of a generated split (e.g. the reference test split, ``data/reference test``), beside OpenCV SIFT + MAGSAC
+on the same pairs: the same per-method runs, table and rules as ``python -m coffee.bench cameras``
+(``coffee.bench.cameras.run_coffee`` / ``run_sift``; no pose counts as the identity in the mean and median,
+"ok med" over the pairs with a pose). ``--compare-working-scale`` adds COFFEE with its working scale off
+(frames as they come), to show what the resampling does on this split.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+from pathlib import Path
+from typing import Any
+
+__all__ = ["main", "split_camera"]
+
+
+def split_camera(root: str | Path, split: str):
+    """The ``coffee.bench.cameras.Camera`` a generated split was rendered with (from its manifest)."""
+    from coffee.bench.cameras import Camera
+
+    manifest = json.loads((Path(root) / split / "manifest.json").read_text())
+    options = manifest.get("options", {})
+    return Camera(
+        int(max(manifest["image_size"])), float(options["fov_deg"]), int(options.get("bit_depth", 8))
+    )
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m coffee.bench relative_pose", description=__doc__.splitlines()[0]
+    )
+    p.add_argument("--data", required=True, help="root of generated splits (python -m coffee.data.generate)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--pairs", type=int, default=None, help="first N pairs (default: all)")
+    p.add_argument(
+        "--checkpoint", default=None, help="COFFEE weights, .pt or .ckpt (default: the shipped one)"
+    )
+    p.add_argument("--pose-k", type=int, default=2000, help="SIFT: best matches given to MAGSAC")
+    p.add_argument(
+        "--compare-working-scale", action="store_true", help="also COFFEE without its working scale"
+    )
+    p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (0: leave as they are)")
+    p.add_argument("--json", default=None, help="also write every per-pair number here")
+    return p
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run, print the table, and return the numbers (also written with ``--json``)."""
+    import cv2
+    import torch
+
+    from coffee.bench.cameras import format_table, run_coffee, run_sift
+    from coffee.data import AsteroidPairs
+    from coffee.pipeline import Coffee
+
+    args = _parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+        cv2.setNumThreads(args.threads)
+    ds = AsteroidPairs(args.data, args.split)
+    samples = [ds[i] for i in range(len(ds) if args.pairs is None else min(args.pairs, len(ds)))]
+    camera = split_camera(args.data, args.split)
+    coffee = Coffee.from_pretrained(args.checkpoint)
+    rule = coffee.model.match_rule
+    runs = {"COFFEE": run_coffee(coffee, samples), "SIFT": run_sift(samples, args.pose_k)}
+    if args.compare_working_scale:
+        coffee.model.working = None
+        runs["COFFEE, no working scale"] = run_coffee(coffee, samples)
+    print(
+        f"relative_pose benchmark: {len(samples)} pairs of {args.data}/{args.split}, COFFEE weights: "
+        f"{args.checkpoint or 'the shipped reference'} ({rule}); "
+        f"{platform.machine()}, {os.cpu_count()} cores, torch threads {torch.get_num_threads()}, "
+        f"cv2 threads {cv2.getNumThreads()}"
+    )
+    print(format_table([(camera, runs["COFFEE"], runs["SIFT"])]))
+    if "COFFEE, no working scale" in runs:
+        s = runs["COFFEE, no working scale"].summary()
+        print(
+            f"COFFEE without its working scale: ok {100 * s['ok_rate']:.0f} %, mean {s['mean_deg']:.2f}, "
+            f"median {s['median_deg']:.2f}, ok median {s['median_ok_deg']:.2f} deg"
+        )
+    result = {
+        "args": vars(args),
+        "camera": {"name": camera.name, "focal_px": camera.focal_px},
+        **{name: {**run.summary(), "reasons": dict(run.reasons), "ok": run.ok,
+                  "rotation_error_deg": run.rotation_error_deg} for name, run in runs.items()},
+    }  # fmt: skip
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,22 @@
+"""``python -m coffee.bench relative_pose`` on a split on disk: COFFEE's user path beside SIFT + MAGSAC."""
+
+from __future__ import annotations
+
+import json
+
+from coffee.bench import relative_pose as R
+
+
+def test_relative_pose_bench_on_a_tiny_split(tmp_path, capsys):
+    from coffee.data import make_tiny_split
+
+    make_tiny_split(tmp_path / "data", "test", num_pairs=2, image_size=128, seed=4)
+    assert R.split_camera(tmp_path / "data", "test").size == 128
+    out = R.main(
+        ["--data", str(tmp_path / "data"), "--compare-working-scale", "--json", str(tmp_path / "r.json")]
+    )
+    text = capsys.readouterr().out
+    for needle in ("COFFEE", "SIFT + MAGSAC", "128px", "COFFEE without its working scale", "MatchRule("):
+        assert needle in text, needle
+    assert out["COFFEE"]["pairs"] == 2 and len(out["SIFT"]["rotation_error_deg"]) == 2
+    assert json.loads((tmp_path / "r.json").read_text())["COFFEE"]["pairs"] == 2
