@@ -44,6 +44,7 @@ __all__ = [
     "CoffeeFeatures",
     "CoffeeModel",
     "MatchRule",
+    "ModelLayers",
     "load_weights",
     "mutual_nearest_neighbours",
     "save_weights",
@@ -230,6 +231,24 @@ def to_plain(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [to_plain(v) for v in value]
     return value
+
+
+class ModelLayers:
+    """The three layers of ``self.model`` (a :class:`CoffeeModel`) by name, for the classes that hold one."""
+
+    model: CoffeeModel
+
+    @property
+    def detector(self) -> ShadowKeypointDetector:
+        return self.model.detector
+
+    @property
+    def descriptor(self) -> SparseResNetDescriptor:
+        return self.model.descriptor
+
+    @property
+    def matcher(self) -> CoffeeGlue:
+        return self.model.matcher
 
 
 class CoffeeModel(nn.Module):

@@ -25,7 +25,7 @@ from torch import nn
 
 from coffee.geometry.pose import estimate_relative_pose
 from coffee.matching.glue import MatcherOutput
-from coffee.model import CoffeeFeatures, CoffeeModel, load_weights, save_weights
+from coffee.model import CoffeeFeatures, CoffeeModel, ModelLayers, load_weights, save_weights
 
 __all__ = ["Coffee", "CoffeeFeatures", "PoseEstimate", "default_checkpoint"]
 
@@ -85,12 +85,13 @@ def _no_pose(reason: str, timings: dict[str, float], kpts0=None, kpts1=None) -> 
     )
 
 
-class Coffee(nn.Module):
+class Coffee(ModelLayers, nn.Module):
     """COFFEE's :class:`~coffee.model.CoffeeModel` and the robust relative pose, as one module.
 
     Every stage runs through the model's ``extract`` / ``match`` / ``select_matches`` (the same calls as
     training, validation and evaluation), here under ``torch.inference_mode``; keypoints go back to the
-    caller's pixels and the pose solver uses the caller's ``K``.
+    caller's pixels and the pose solver uses the caller's ``K``. ``detector``, ``descriptor`` and
+    ``matcher`` are the model's layers (e.g. ``coffee.detector.max_keypoints`` sets the keypoint budget).
 
     Args:
         model: the two-view model (detector, descriptor, matcher, match rule, working scale).
@@ -108,19 +109,6 @@ class Coffee(nn.Module):
         self.model = model
         self.pose_method = pose_method
         self.pose_threshold_px = float(pose_threshold_px)
-
-    # The layers, for inspection and for setting knobs (e.g. ``coffee.detector.max_keypoints``).
-    @property
-    def detector(self) -> nn.Module:
-        return self.model.detector
-
-    @property
-    def descriptor(self) -> nn.Module:
-        return self.model.descriptor
-
-    @property
-    def matcher(self) -> nn.Module:
-        return self.model.matcher
 
     @classmethod
     def from_pretrained(

@@ -31,7 +31,7 @@ from torchmetrics import CatMetric, MeanMetric, SumMetric
 from coffee.checks import check_shape
 from coffee.eval import metrics
 from coffee.geometry.working_frame import WorkingFrameSampler, WorkingScale, WorkingScaleMeter
-from coffee.model import CoffeeModel, MatchRule, to_plain
+from coffee.model import CoffeeModel, MatchRule, ModelLayers, to_plain
 
 __all__ = [
     "CoffeeModule",
@@ -188,8 +188,11 @@ class PairOutput:
     ground_truth: Any
 
 
-class CoffeeModule(L.LightningModule):
+class CoffeeModule(ModelLayers, L.LightningModule):
     """COFFEE's detector, sparse descriptor and LightGlue matcher, trained jointly on pairs.
+
+    The network is ``self.model``, a :class:`~coffee.model.CoffeeModel`; ``detector``, ``descriptor`` and
+    ``matcher`` are its layers.
 
     Args:
         detector: keyword arguments of ``coffee.feature.ShadowKeypointDetector`` (e.g. ``max_keypoints``).
@@ -309,19 +312,6 @@ class CoffeeModule(L.LightningModule):
         self.val_tp, self.val_pred, self.val_gt = SumMetric(), SumMetric(), SumMetric()
         self.val_k_hit, self.val_k_sel = SumMetric(), SumMetric()
         self.val_pixel_error = CatMetric(nan_strategy="ignore")
-
-    # The model's layers by their old names (scripts, callbacks and ``full_depth_matcher`` use them).
-    @property
-    def detector(self) -> nn.Module:
-        return self.model.detector
-
-    @property
-    def descriptor(self) -> nn.Module:
-        return self.model.descriptor
-
-    @property
-    def matcher(self) -> nn.Module:
-        return self.model.matcher
 
     # ---- the working scale, measured on the training frames ---------------------------------------------
 
