@@ -4,6 +4,7 @@
 # (add hydra/launcher=joblib or hydra/launcher=submitit_slurm when those plugins are installed).
 root: data/asteroids
 split: train          # train | val | test (random relative rotations) | benchmark (tumbling Apophis)
+                      # | bias (a low-relief body in a steady spin under a fixed sun)
 num_pairs: 64
 image_size: 256
 seed: 0               # with the split name, fixes every shape, pose, sun and noise sample
@@ -20,10 +21,10 @@ options:              # fields of coffee.data.generate.GenerateOptions
   fill: [0.55, 0.85]      # fraction of the image height spanned by the body's bounding sphere
   rotation_deg: [5.0, 30.0]   # relative rotation between the frames of a training pair
   phase_deg: [10.0, 100.0]    # sun phase angle
-  step_deg: 12.0          # benchmark: smallest rotation between successive frames
+  step_deg: 12.0          # benchmark: smallest rotation between successive frames; bias: the spin a frame
   spin_period_s: 30.0     # benchmark: initial spin period
   perturbation: 0.05      # benchmark: off-intermediate-axis rate fraction (Dzhanibekov flips)
-  chunk: 8                # benchmark: consecutive pairs per worker task
+  chunk: 8                # benchmark, bias: consecutive pairs per worker task
   spp: 8                  # samples per pixel (antialiasing; the sun's shadows are exact)
   albedo: 0.12
   peak: 0.9               # radiance of a surface facing the sun

@@ -131,7 +131,11 @@ def render_camera(
 
 @dataclass
 class MethodRun:
-    """One method's per-pair results on one camera (rotation errors in degrees, identity when no pose)."""
+    """One method's per-pair results on one set of pairs (rotation errors in degrees, identity when no pose).
+
+    ``R_est`` keeps each estimated rotation (None where there is no pose) and ``R_gt`` the truth, for
+    measures beyond the geodesic error (``coffee.bench.bias``'s signed error).
+    """
 
     method: str
     ok: list[bool] = field(default_factory=list)
@@ -140,6 +144,8 @@ class MethodRun:
     seconds: list[float] = field(default_factory=list)
     matches: list[int] = field(default_factory=list)
     reasons: Counter = field(default_factory=Counter)
+    R_est: list[np.ndarray | None] = field(default_factory=list)
+    R_gt: list[np.ndarray] = field(default_factory=list)
 
     def add(
         self, ok: bool, R: np.ndarray, R_gt: np.ndarray, seconds: float, matches: int, reason: str
@@ -154,6 +160,8 @@ class MethodRun:
         self.true_angle_deg.append(float(np.degrees(rotation_error(np.eye(3), R_gt))))
         self.seconds.append(float(seconds))
         self.matches.append(int(matches))
+        self.R_est.append(np.asarray(R, np.float64) if ok else None)
+        self.R_gt.append(R_gt)
         if not ok:
             self.reasons[reason_kind(reason)] += 1
 
@@ -226,10 +234,10 @@ def run_sift(
 ) -> MethodRun:
     """OpenCV SIFT, ratio-test matches, the ``pose_k`` best into MAGSAC five-point, as coffee.evaluate."""
     from coffee.eval import metrics
-    from coffee.eval.baselines import OpenCVMethod
+    from coffee.eval.baselines import build_method
     from coffee.geometry import estimate_relative_pose
 
-    sift = OpenCVMethod("sift", max_keypoints, ratio)
+    sift = build_method("sift", max_keypoints=max_keypoints, ratio=ratio)
 
     def one(s: dict) -> tuple:
         im0, im1, K0, K1, _, _ = _frames(s)

@@ -1,4 +1,4 @@
-"""Motion of the asteroid between frames: random relative rotations and torque-free tumbling.
+"""Motion of the asteroid between frames: random relative rotations, torque-free tumbling, steady spin.
 
 Conventions: a body attitude ``R`` (3,3) maps body-frame coordinates into the inertial (world) frame;
 quaternions are (w, x, y, z), scalar first. The camera and the sun are fixed in the world; only the body
@@ -21,9 +21,11 @@ __all__ = [
     "random_rotation",
     "random_rotation_between",
     "rotation_angle",
+    "rotation_vector",
     "rotational_energy",
     "select_frames",
     "simulate_tumbling",
+    "steady_spin",
 ]
 
 
@@ -53,6 +55,17 @@ def rotation_angle(R: np.ndarray) -> float:
     """The angle (radians) of a rotation matrix, robust near 0 and pi."""
     c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
     return float(np.arccos(c))
+
+
+def rotation_vector(R: np.ndarray) -> np.ndarray:
+    """The log map: (..., 3, 3) rotations to (..., 3) rotation vectors ``angle * axis`` (radians, <= pi).
+
+    ``axis_angle_matrix(v, |v|)`` gives ``R`` back; accurate near the identity (via scipy's quaternions).
+    """
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(R, dtype=np.float64)
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(*R.shape[:-2], 3)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -181,6 +194,37 @@ def simulate_tumbling(
     quat = sol.y[3:].T
     quat /= np.linalg.norm(quat, axis=1, keepdims=True)
     return TumblingSequence(times=times, omega=omega, quat=quat, inertia=moments)
+
+
+def steady_spin(
+    axis: np.ndarray, step_deg: float, num_frames: int, R0: np.ndarray | None = None
+) -> np.ndarray:
+    """Attitudes of a body spinning at a constant rate about a fixed axis, sampled once per frame.
+
+    Kinematics only (torque-free only where ``axis`` is a principal axis of the largest or smallest moment):
+    the simplest motion whose every relative rotation is known. Frame ``k`` is turned by ``k * step_deg``
+    about ``axis`` from ``R0``, so each successive pair differs by exactly ``step_deg`` about ``axis``.
+
+    Args:
+        axis: (3,) spin axis in the frame ``R0`` maps into (any length but zero).
+        step_deg: rotation between successive frames, degrees (a negative step spins the other way).
+        num_frames: frames to return (>= 1).
+        R0: (3,3) attitude of frame 0, identity by default.
+
+    Returns:
+        (num_frames, 3, 3) attitudes ``Rot(axis, k * step) @ R0``.
+
+    Raises:
+        ValueError: for a zero axis or fewer than one frame.
+    """
+    a = np.asarray(axis, dtype=np.float64)
+    if a.shape != (3,) or not np.linalg.norm(a) > 0.0:
+        raise ValueError(f"the spin axis must be a non-zero 3-vector, got {axis}")
+    if num_frames < 1:
+        raise ValueError(f"need at least one frame, got {num_frames}")
+    start = np.eye(3) if R0 is None else np.asarray(R0, dtype=np.float64)
+    step = np.radians(step_deg)
+    return np.stack([axis_angle_matrix(a, k * step) @ start for k in range(num_frames)])
 
 
 def select_frames(rotations: np.ndarray, min_deg: float, num_frames: int) -> np.ndarray:

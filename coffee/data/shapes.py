@@ -26,6 +26,7 @@ import numpy as np
 import trimesh
 
 __all__ = [
+    "FEW_LARGE_FEATURES",
     "ShapeParams",
     "build_shape",
     "enhance_mesh",
@@ -51,6 +52,7 @@ PAPER_DISTRIBUTIONS: dict[str, tuple[float, float]] = {
     "small_rock_size": (0.001, 0.003),
 }
 CRATER_COUNT = (10, 60)  # not in the paper's table: our choice
+CRATER_RADIUS = (0.03, 0.3)  # body radii, log-uniform: our choice too
 
 
 @dataclass(frozen=True)
@@ -71,7 +73,7 @@ class ShapeParams:
             0.05-0.25, the range of fresh to degraded craters). Each crater is a parabolic bowl
             ``h = d ((s/R)^2 - 1)`` for ``s < R`` plus a raised rim ``0.15 d exp(-((s - R) / 0.35 R)^2)``,
             with ``s`` the distance to its centre, applied along the vertex normals.
-        crater_count: U(10, 60) craters (our addition), radii log-uniform in [0.03, 0.3] body radii.
+        crater_count: U(10, 60) craters (our addition), radii log-uniform in ``crater_radius``.
         large_rock_count, medium_rock_count, small_rock_count: U(1, 10), U(10, 100), U(100, 1000)
             boulders in three classes.
         large_rock_size, medium_rock_size, small_rock_size: U(0.01, 0.03), U(0.003, 0.01),
@@ -79,6 +81,8 @@ class ShapeParams:
             (a jittered, flattened icosphere of 80 faces, 20 for small ones), randomly rotated and half
             embedded at a random surface point: merged into the body it casts real shadows at any mesh
             resolution, where a displaced bump would be smaller than a triangle.
+        crater_radius: (low, high) body radii of the log-uniform crater radius draw; (0.03, 0.3) for the
+            paper's distributions (our choice), larger for a body with a few large craters.
     """
 
     roughness: float
@@ -92,11 +96,42 @@ class ShapeParams:
     large_rock_size: float
     medium_rock_size: float
     small_rock_size: float
+    crater_radius: tuple[float, float] = CRATER_RADIUS
+
+    def __post_init__(self) -> None:
+        lo, hi = (float(r) for r in self.crater_radius)
+        if not 0.0 < lo <= hi:
+            raise ValueError(f"crater_radius needs 0 < low <= high, got {self.crater_radius}")
+        # A manifest holds lists: tuples again, so that params read back compare and hash equal.
+        object.__setattr__(self, "scale_factor", tuple(float(x) for x in self.scale_factor))
+        object.__setattr__(self, "crater_radius", (lo, hi))
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["scale_factor"] = list(self.scale_factor)
+        d["crater_radius"] = list(self.crater_radius)
         return d
+
+
+# The bias experiment's body (the paper's "fictitious asteroid with little surface roughness and large
+# features"): a gently lumpy, mildly elongated body, almost smooth (roughness 0.5, below the paper's range
+# of 2-10), with a dozen large craters (0.1-0.25 body radii, deep) and a dozen large boulders (0.05, above
+# the paper's 0.01-0.03) and nothing smaller: at 256 px a frame shows a handful of features whose long
+# shadows dominate it.
+FEW_LARGE_FEATURES = ShapeParams(
+    roughness=0.5,
+    scale_factor=(1.3, 1.0, 1.15),
+    deform=2.0,
+    crater_depth=0.5,
+    crater_count=12,
+    large_rock_count=12,
+    medium_rock_count=0,
+    small_rock_count=0,
+    large_rock_size=0.05,
+    medium_rock_size=0.005,
+    small_rock_size=0.002,
+    crater_radius=(0.1, 0.25),
+)
 
 
 def sample_shape_params(rng: np.random.Generator) -> ShapeParams:
@@ -210,14 +245,19 @@ def _displace(mesh: trimesh.Trimesh, height: np.ndarray) -> trimesh.Trimesh:
 
 
 def _crater_heights(
-    verts: np.ndarray, rng: np.random.Generator, count: int, depth: float, surface: np.ndarray
+    verts: np.ndarray,
+    rng: np.random.Generator,
+    count: int,
+    depth: float,
+    surface: np.ndarray,
+    radius: tuple[float, float],
 ) -> np.ndarray:
     """Sum of bowl-and-rim crater profiles at (N,3) vertices; centres drawn from ``surface`` points."""
     height = np.zeros(len(verts))
     if count == 0:
         return height
     centres = surface[rng.integers(0, len(surface), size=count)]
-    radii = np.exp(rng.uniform(np.log(0.03), np.log(0.3), size=count))
+    radii = np.exp(rng.uniform(np.log(radius[0]), np.log(radius[1]), size=count))
     for c, R in zip(centres, radii):  # a loop over <= 60 craters; each step is vectorised over vertices
         s = np.linalg.norm(verts - c, axis=1) / R
         near = s < 3.0
@@ -287,7 +327,9 @@ def enhance_mesh(
         A new mesh: the displaced body followed by the boulders' vertices and faces.
     """
     verts = np.asarray(mesh.vertices, dtype=np.float64)
-    craters = _crater_heights(verts, rng, params.crater_count, params.crater_depth, verts)
+    craters = _crater_heights(
+        verts, rng, params.crater_count, params.crater_depth, verts, params.crater_radius
+    )
     body = _displace(mesh, craters)
     rough = 0.0015 * params.roughness * fractal_noise(body.vertices, rng, 6.0, 5)
     body = _displace(body, rough)
@@ -334,16 +376,14 @@ def procedural_asteroid(params: ShapeParams, seed: int, subdivisions: int = 6) -
 
 
 def build_shape(spec: dict) -> trimesh.Trimesh:
-    """Build a mesh from a JSON-able spec, as stored in a split's manifest.
+    """Build a mesh from a JSON-able spec, as stored in a split's manifest (older ones lack crater_radius).
 
     ``{"kind": "procedural", "seed": int, "params": ShapeParams dict, "subdivisions": int}`` or
     ``{"kind": "model", "path": str, "seed": int, "params": ..., "min_faces": int, "principal_axes": bool}``
     (a real model, optionally turned into its principal axes, enhanced with the params' craters, roughness
     and boulders; its scale factor and deform are not used, the real shape is kept).
     """
-    params = dict(spec["params"])
-    params["scale_factor"] = tuple(params["scale_factor"])
-    p = ShapeParams(**params)
+    p = ShapeParams(**spec["params"])
     if spec["kind"] == "procedural":
         return procedural_asteroid(p, int(spec["seed"]), int(spec.get("subdivisions", 6)))
     if spec["kind"] == "model":

@@ -9,11 +9,14 @@ from coffee.data.motion import (
     APOPHIS_INERTIA,
     angular_momentum,
     axis_angle_matrix,
+    random_rotation,
     random_rotation_between,
     rotation_angle,
+    rotation_vector,
     rotational_energy,
     select_frames,
     simulate_tumbling,
+    steady_spin,
 )
 
 
@@ -69,3 +72,28 @@ def test_bad_inertia_raises():
     with pytest.raises(ValueError, match="triangle"):
         simulate_tumbling(10.0, 11, inertia=(1.0, 1.1, 3.0))
     assert APOPHIS_INERTIA[0] < APOPHIS_INERTIA[1] < APOPHIS_INERTIA[2]
+
+
+def test_rotation_vector_inverts_axis_angle():
+    rng = np.random.default_rng(3)
+    for angle in (1e-9, 1e-3, 0.7, 3.0):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        assert np.allclose(rotation_vector(axis_angle_matrix(axis, angle)), angle * axis, atol=1e-12)
+    stack = np.stack([axis_angle_matrix([0, 0, 1], 0.5), np.eye(3)])
+    assert np.allclose(rotation_vector(stack), [[0, 0, 0.5], [0, 0, 0]], atol=1e-12)
+
+
+def test_steady_spin_turns_by_the_step_about_the_axis():
+    axis, R0 = np.array([0.0, -0.94, -0.34]), random_rotation(np.random.default_rng(0))
+    Rs = steady_spin(axis, 12.0, 5, R0)
+    assert Rs.shape == (5, 3, 3) and np.allclose(Rs[0], R0)
+    for k in range(4):
+        step = rotation_vector(Rs[k + 1] @ Rs[k].T)  # the relative rotation of each successive pair
+        assert np.allclose(step, np.radians(12.0) * axis / np.linalg.norm(axis), atol=1e-12)
+    back = steady_spin(axis, -12.0, 2)
+    assert np.allclose(rotation_vector(back[1]), -np.radians(12.0) * axis / np.linalg.norm(axis))
+    with pytest.raises(ValueError, match="non-zero"):
+        steady_spin(np.zeros(3), 12.0, 3)
+    with pytest.raises(ValueError, match="at least one frame"):
+        steady_spin(axis, 12.0, 0)

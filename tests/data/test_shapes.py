@@ -8,6 +8,7 @@ import trimesh
 
 from coffee.data.generate import default_model_path
 from coffee.data.shapes import (
+    FEW_LARGE_FEATURES,
     PAPER_DISTRIBUTIONS,
     ShapeParams,
     build_shape,
@@ -96,3 +97,27 @@ def test_build_shape_rejects_unknown_kind_and_missing_file(tmp_path):
         build_shape({"kind": "model", "path": str(tmp_path / "nowhere.obj"), "seed": 0, "params": params})
     with pytest.raises(ValueError, match="subdivisions"):
         procedural_asteroid(ShapeParams(**{**params, "scale_factor": (1, 1, 1)}), 0, subdivisions=0)
+
+
+def test_crater_radius_is_a_parameter_and_old_manifests_still_read():
+    sphere = trimesh.creation.icosphere(subdivisions=5)
+    d = FEW_LARGE_FEATURES.to_dict()
+    assert d["crater_radius"] == [0.1, 0.25] and ShapeParams(**d) == FEW_LARGE_FEATURES  # JSON round trip
+    d.update(crater_count=1, roughness=0.0, crater_radius=(0.2, 0.2))
+    out = enhance_mesh(sphere, ShapeParams(**d), np.random.default_rng(5), rocks=False)
+    depth = 1.0 - np.linalg.norm(out.vertices, axis=1).min()
+    assert depth == pytest.approx(0.5 * 0.2, rel=0.1)  # one crater of radius 0.2 at depth 0.5 R
+    old = sample_shape_params(np.random.default_rng(6)).to_dict()
+    del old["crater_radius"]  # a manifest written before the field existed
+    assert ShapeParams(**old).crater_radius == (0.03, 0.3)
+    with pytest.raises(ValueError, match="crater_radius"):
+        ShapeParams(**{**old, "crater_radius": (0.3, 0.1)})
+
+
+def test_few_large_features_body_is_smooth_with_few_large_rocks():
+    p = FEW_LARGE_FEATURES
+    assert p.roughness < PAPER_DISTRIBUTIONS["roughness"][0]  # below the paper's least rough body
+    assert p.medium_rock_count == p.small_rock_count == 0 and 0 < p.large_rock_count <= 20
+    assert p.large_rock_size > PAPER_DISTRIBUTIONS["large_rock_size"][1] and p.crater_radius[0] >= 0.1
+    mesh = procedural_asteroid(p, seed=0, subdivisions=3)
+    assert len(mesh.faces) == 20 * 4**3 + 80 * p.large_rock_count  # the body and its large rocks only
