@@ -10,6 +10,11 @@ if result.ok:
 else:
     print("no pose:", result.reason)
 ```
+
+Frames of any size and bit depth (as floats in [0, 1]) work: each is resampled to the model's working scale
+first (``coffee.geometry.working_frame``), and keypoints, matches and pose come back in the caller's pixels
+and camera. ``Coffee.model`` is the :class:`~coffee.model.CoffeeModel` that training, validation and the
+evaluation run too; ``Coffee.save_pretrained`` / ``from_pretrained`` read and write its weights file.
 """
 
 from __future__ import annotations
@@ -305,7 +310,8 @@ class Coffee(ModelLayers, nn.Module):
         """The pose of camera 1 relative to camera 0 (``X1 = R @ X0 + t``) from two frames.
 
         Args:
-            image0, image1: numpy (H,W) or torch (1,H,W) / (1,1,H,W) floats in [0, 1].
+            image0, image1: numpy (H,W) or torch (1,H,W) / (1,1,H,W) floats in [0, 1], any size (each is
+                resampled to the model's working scale; the results are in these frames' pixels).
             K: (3,3) intrinsics of frame 0 (and of frame 1 unless ``K1`` is given).
             sun0, sun1: (3,) unit vectors towards the sun, in each frame's camera coordinates.
             K1: (3,3) intrinsics of frame 1 when they differ.
@@ -313,8 +319,8 @@ class Coffee(ModelLayers, nn.Module):
                 the unit translation to metric. None keeps t a unit vector.
 
         Returns:
-            A `PoseEstimate`; ``ok`` is False with a ``reason`` when no pose can be had (bad input, no
-            keypoints, too few matches, degenerate geometry).
+            A `PoseEstimate`; ``ok`` is False with a ``reason`` when no pose can be had (bad input, no body
+            in a frame, no keypoints, too few matches, degenerate geometry).
         """
         K1 = K if K1 is None else K1
         timings: dict[str, float] = {}
