@@ -10,12 +10,15 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from coffee.eval.baselines import FeatureMethod, Features
+
+if TYPE_CHECKING:
+    from coffee.pipeline import Coffee
 
 __all__ = ["CoffeeMethod"]
 
@@ -47,7 +50,7 @@ class CoffeeMethod(FeatureMethod):
         max_keypoints: int | None = None,
         match_rule: Mapping[str, Any] | None = None,
         name: str = "COFFEE",
-        coffee=None,
+        coffee: Coffee | None = None,
     ) -> None:
         from coffee.model import CoffeeModel, MatchRule
         from coffee.pipeline import Coffee
