@@ -1,10 +1,10 @@
 """``python -m coffee.bench bias``: the paper's bias experiment, COFFEE's signed rotation error beside SIFT's.
 
 The paper ("bias" figures) renders a rotating body with little surface roughness and a few large features
-and shows that SIFT + RANSAC five-point under-estimates its rotation by a steady -0.18 rad, because the
-self-cast shadows it tracks stay with the sun instead of turning with the body; COFFEE, which keys on the
-points that cast the shadows, is meant to be free of that bias. This benchmark reproduces the setting with
-the generator's ``bias`` split (``coffee.data.generate``): ``shapes.FEW_LARGE_FEATURES`` (roughness 0.5, a
+and reports that SIFT + RANSAC five-point has a strong bias of -0.18 rad there, because the self-cast
+shadows it tracks stay with the sun instead of turning with the body; COFFEE, which keys on the points that
+cast the shadows, is meant to be free of it. This benchmark reproduces the setting with the generator's
+``bias`` split (``coffee.data.generate``): ``shapes.FEW_LARGE_FEATURES`` (roughness 2, the paper's least; a
 dozen large craters and a dozen large boulders, nothing smaller) in a steady spin of ``--step-deg`` per
 frame about a fixed axis (the image's up, tipped 20 degrees towards the camera), the camera and the sun
 fixed (75 degrees phase, from the side): every pair k = (frame k, frame k+1) has the same true rotation.
@@ -22,11 +22,13 @@ The signed rotation error of a pair (`signed_rotation_error`) is the component o
 the true angle of rotation about it, so a negative ``e`` means the estimate turned less than the body did
 (the shadow lag); error about axes perpendicular to ``a`` does not enter. Here ``a`` is the spin axis in
 every pair, so ``e`` is also the error's component along the spin axis. Per method the table gives the
-bias (mean ``e`` over the pairs with a pose), its standard error (sample std / sqrt(n); successive pairs
-share a frame, so it is optimistic), the median and mean absolute ``e``, the mean geodesic error
-(``coffee.geometry.rotation_error``, every axis), the pairs without a pose (counted, shown in the figure,
-and left out of those means) and the bias when a pair without a pose counts as the identity
-(``e = -theta``: a tracker that keeps its last attitude, ``coffee.evaluate``'s rule).
+pairs without a pose (counted, drawn as crosses at zero in the figure, and left out of the means below),
+the poses within 5 degrees (geodesic), the bias (mean ``e`` over the pairs with a pose), its standard error
+(sample std / sqrt(n); successive pairs share a frame, so it is optimistic), the median and mean absolute
+``e``, the mean geodesic error (``coffee.geometry.rotation_error``, every axis) and the bias when a pair
+without a pose counts as the identity (``e = -theta``: a tracker that keeps its last attitude,
+``coffee.evaluate``'s rule). The figure's dotted line is that ``-theta``: where an estimate of "no motion"
+lands.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from coffee.bench.cameras import GOOD_DEG, MethodRun, run_coffee, run_sift
+from coffee.bench.cameras import GOOD_DEG, MethodRun, format_cell, no_pose_lines, run_coffee, run_sift
 
 __all__ = [
     "DEFAULT_FRAMES",
@@ -129,10 +131,6 @@ def bias_summary(run: MethodRun) -> dict[str, float]:
     }
 
 
-def _cell(v: float, width: int, digits: int) -> str:
-    return f"{v:{width}.{digits}f}" if math.isfinite(v) else "n/a".rjust(width)
-
-
 def format_table(runs: Sequence[MethodRun]) -> str:
     """One row per method: the bias and its spread, the failures, then the no-pose reasons."""
     good = f"<{GOOD_DEG:g}deg"
@@ -154,7 +152,7 @@ def format_table(runs: Sequence[MethodRun]) -> str:
     lines = [head, "-" * len(head)]
     for run in runs:
         s = bias_summary(run)
-        cells = [f"{s[key]:>{w}}" if d is None else _cell(s[key], w, d) for _, key, w, d in columns]
+        cells = [f"{s[key]:>{w}}" if d is None else format_cell(s[key], w, d) for _, key, w, d in columns]
         name = "SIFT + MAGSAC" if run.method == "SIFT" else run.method
         lines.append(f"{name:<14} " + " ".join(cells))
     lines += [
@@ -163,12 +161,7 @@ def format_table(runs: Sequence[MethodRun]) -> str:
         "s.e. its standard error; median and mean|e| of e; geodesic: mean full rotation error; bias*: mean e",
         "with no pose counted as the identity (e = -true angle); ms/pair: 2 frames described + match + pose",
     ]
-    reasons = [
-        f"  {run.method}: " + ", ".join(f"{k} x{n}" for k, n in run.reasons.most_common())
-        for run in runs
-        if run.reasons
-    ]
-    lines += ["no pose, by reason:", *reasons] if reasons else ["no pose: none"]
+    lines += no_pose_lines((run.method, run) for run in runs)
     return "\n".join(lines)
 
 
@@ -292,9 +285,18 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _weights_label(checkpoint: str | None) -> str:
+    """The weights measured, with a digest of the file: the shipped reference changes as it is retrained."""
+    from coffee.pipeline import default_checkpoint
+
+    path = Path(checkpoint) if checkpoint else default_checkpoint()
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:12] if path.is_file() else "missing"
+    return f"{path.name} (sha256 {digest}{'' if checkpoint else ', the shipped reference'})"
+
+
 def _describe(manifest: dict, args: argparse.Namespace, threads: str) -> str:
     spin = manifest["tumbling"]
-    weights = args.checkpoint or "the shipped reference"
+    weights = _weights_label(args.checkpoint)
     return (
         f"bias benchmark: {len(manifest['pairs'])} pairs ({args.frames} frames at {args.size} px, steady "
         f"spin of {spin['step_deg']:g} deg a frame, sun fixed at {spin['phase_deg']:g} deg phase; seed "

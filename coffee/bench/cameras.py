@@ -32,7 +32,7 @@ import platform
 import re
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,8 +44,10 @@ __all__ = [
     "TRAINING_CAMERA",
     "Camera",
     "MethodRun",
+    "format_cell",
     "format_table",
     "main",
+    "no_pose_lines",
     "parse_camera",
     "reason_kind",
     "render_camera",
@@ -252,8 +254,19 @@ def run_sift(
     return _timed_runs(samples, "SIFT", one)
 
 
-def _cell(v: float, width: int, digits: int) -> str:
+def format_cell(v: float, width: int, digits: int) -> str:
+    """A number right-aligned in ``width`` with ``digits`` decimals, or "n/a" when it is not finite."""
     return f"{v:{width}.{digits}f}" if math.isfinite(v) else "n/a".rjust(width)
+
+
+def no_pose_lines(runs: Iterable[tuple[str, MethodRun]]) -> list[str]:
+    """The table's last lines: each labelled run's no-pose reasons with their counts, or "no pose: none"."""
+    reasons = [
+        f"  {label}: " + ", ".join(f"{k} x{n}" for k, n in run.reasons.most_common())
+        for label, run in runs
+        if run.reasons
+    ]
+    return ["no pose, by reason:", *reasons] if reasons else ["no pose: none"]
 
 
 def format_table(rows: Sequence[tuple[Camera, MethodRun, MethodRun]], good_deg: float = GOOD_DEG) -> str:
@@ -269,12 +282,12 @@ def format_table(rows: Sequence[tuple[Camera, MethodRun, MethodRun]], good_deg: 
         for run in (coffee, sift):
             s = run.summary(good_deg)
             cells.append(
-                f"{_cell(100 * s['ok_rate'], 4, 0)}% {_cell(100 * s['good_rate'], 5, 0)}% "
-                f"{_cell(s['mean_deg'], 6, 2)} {_cell(s['median_deg'], 6, 2)} "
-                f"{_cell(s['median_ok_deg'], 6, 2)} {_cell(s['mean_matches'], 5, 0)} "
-                f"{_cell(s['ms_per_pair'], 7, 0)}"
+                f"{format_cell(100 * s['ok_rate'], 4, 0)}% {format_cell(100 * s['good_rate'], 5, 0)}% "
+                f"{format_cell(s['mean_deg'], 6, 2)} {format_cell(s['median_deg'], 6, 2)} "
+                f"{format_cell(s['median_ok_deg'], 6, 2)} {format_cell(s['mean_matches'], 5, 0)} "
+                f"{format_cell(s['ms_per_pair'], 7, 0)}"
             )
-        true = _cell(coffee.summary()["median_true_angle_deg"], 5, 1)
+        true = format_cell(coffee.summary()["median_true_angle_deg"], 5, 1)
         lines.append(
             f"{cam.name:<19} {cam.focal_px:>6.0f} {len(coffee.ok):>5} {true} | {cells[0]} | {cells[1]}"
         )
@@ -284,13 +297,7 @@ def format_table(rows: Sequence[tuple[Camera, MethodRun, MethodRun]], good_deg: 
         "median over pairs with a pose; match: mean matches found (before RANSAC); ms/pair: 2 frames",
         "described + match + pose",
     ]
-    reasons = [
-        f"  {cam.name} {run.method}: " + ", ".join(f"{k} x{n}" for k, n in run.reasons.most_common())
-        for cam, *runs in rows
-        for run in runs
-        if run.reasons
-    ]
-    lines += ["no pose, by reason:", *reasons] if reasons else ["no pose: none"]
+    lines += no_pose_lines((f"{cam.name} {run.method}", run) for cam, *runs in rows for run in runs)
     return "\n".join(lines)
 
 

@@ -114,12 +114,14 @@ class ShapeParams:
 
 
 # The bias experiment's body (the paper's "fictitious asteroid with little surface roughness and large
-# features"): a gently lumpy, mildly elongated body, almost smooth (roughness 0.5, below the paper's range
-# of 2-10), with a dozen large craters (0.1-0.25 body radii, deep) and a dozen large boulders (0.05, above
-# the paper's 0.01-0.03) and nothing smaller: at 256 px a frame shows a handful of features whose long
-# shadows dominate it.
+# features"): a gently lumpy, mildly elongated body with the least roughness of the paper's range (2, of
+# U(2, 10)), a dozen large craters (0.1-0.25 body radii, deep) and a dozen large boulders (0.05, above the
+# paper's 0.01-0.03) and nothing smaller (the paper's bodies carry 110-1100 medium and small rocks): at
+# 256 px a frame shows a handful of features whose long shadows dominate it. Smoother still (roughness
+# 0.5-1) leaves SIFT too little texture to find any motion at all (measured: its estimates sit at "no
+# rotation" on nearly every pair), which measures nothing.
 FEW_LARGE_FEATURES = ShapeParams(
-    roughness=0.5,
+    roughness=2.0,
     scale_factor=(1.3, 1.0, 1.15),
     deform=2.0,
     crater_depth=0.5,

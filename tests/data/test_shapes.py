@@ -116,7 +116,7 @@ def test_crater_radius_is_a_parameter_and_old_manifests_still_read():
 
 def test_few_large_features_body_is_smooth_with_few_large_rocks():
     p = FEW_LARGE_FEATURES
-    assert p.roughness < PAPER_DISTRIBUTIONS["roughness"][0]  # below the paper's least rough body
+    assert p.roughness == PAPER_DISTRIBUTIONS["roughness"][0]  # the paper's least rough body
     assert p.medium_rock_count == p.small_rock_count == 0 and 0 < p.large_rock_count <= 20
     assert p.large_rock_size > PAPER_DISTRIBUTIONS["large_rock_size"][1] and p.crater_radius[0] >= 0.1
     mesh = procedural_asteroid(p, seed=0, subdivisions=3)
