@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["PeakMemory", "StageTimes", "bench_coffee", "bench_opencv", "load_frames", "main"]
+__all__ = ["PeakMemory", "StageTimes", "bench_coffee", "bench_opencv", "load_frames", "main", "run_frames"]
 
 
 class PeakMemory:
@@ -129,6 +129,19 @@ def load_frames(data: str | None, split: str, num_pairs: int, size: int, seed: i
     return [ds[i] for i in range(min(num_pairs, len(ds)))]
 
 
+def run_frames(
+    rec: StageTimes, one: Callable[[dict, bool], None], frames: list[dict], device: torch.device, repeats: int
+) -> StageTimes:
+    """``one(sample, record)`` on one warm-up frame, then ``repeats`` passes over ``frames`` (peak memory)."""
+    one(frames[0], False)  # lazy initialisation and allocations stay out of the times
+    with PeakMemory(device) as mem:
+        for _ in range(repeats):
+            for sample in frames:
+                one(sample, True)
+    rec.peak_mib = mem.peak_mib
+    return rec
+
+
 def _top(matches: np.ndarray, scores: np.ndarray, k: int) -> np.ndarray:
     return matches[np.argsort(-scores, kind="stable")[:k]]
 
@@ -196,13 +209,7 @@ def bench_coffee(
             rec.keypoints.append(int(f1.mask.sum()))
             rec.matches.append(len(pairs))
 
-    one(frames[0], record=False)  # warm-up
-    with PeakMemory(device) as mem:
-        for _ in range(repeats):
-            for sample in frames:
-                one(sample, record=True)
-    rec.peak_mib = mem.peak_mib
-    return rec
+    return run_frames(rec, one, frames, device, repeats)
 
 
 def bench_opencv(
@@ -247,13 +254,7 @@ def bench_opencv(
         if record:
             rec.add_pipeline(t0, t1, t2, t3, t4)
 
-    one(frames[0], record=False)
-    with PeakMemory(torch.device("cpu")) as mem:
-        for _ in range(repeats):
-            for sample in frames:
-                one(sample, record=True)
-    rec.peak_mib = mem.peak_mib
-    return rec
+    return run_frames(rec, one, frames, torch.device("cpu"), repeats)
 
 
 def _fps(ms: float) -> float:
