@@ -39,4 +39,5 @@ nav:
   - Pose: pose.md
   - Configuration: configuration.md
   - Results: results.md
+  - Baselines: baselines.md
   - API: api.md
