@@ -1,4 +1,5 @@
-"""Evaluation: the paper's metrics (``metrics``), baselines (``baselines``, ``coffee_method``), the evaluation
+"""Evaluation: the paper's metrics (``metrics``), baselines (``baselines``, ``learned``,
+``coffee_method``; ``install_baselines`` installs the learned ones' weights), the evaluation
 loop (``evaluate``), tables (``report``), figures (``plots``) and where the model config's numbers come from
 (``calibrate``: the working scale and the match rule). ``python -m coffee.evaluate`` runs the evaluation.
 
