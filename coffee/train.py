@@ -3,7 +3,9 @@
 The configuration is ``conf/train.yaml`` (shipped in the wheel as ``coffee.conf``) with the groups data,
 model, trainer, logger and callbacks; ``conf/experiment/*.yaml`` bundles recipes (quickstart, paper,
 finetune_pose, smoke). ``ckpt=PATH`` resumes a run from a checkpoint; with ``ckpt_weights_only=true`` only
-the network is taken from it and a new run starts (what ``finetune_pose`` does). Without ``ckpt``, a run
+the network is taken from it and a new run starts (what ``finetune_pose`` and ``quickstart`` do): then
+``ckpt`` may also be a weights file of ``Coffee.save_pretrained`` or ``reference``, the model shipped in
+the package. Without ``ckpt``, a run
 whose output directory already holds ``checkpoints/last.ckpt`` resumes from it (fix the directory with
 ``hydra.run.dir=DIR``).
 
@@ -12,6 +14,7 @@ whose output directory already holds ``checkpoints/last.ckpt`` resumes from it (
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -53,13 +56,20 @@ def _build_model(cfg: DictConfig) -> CoffeeModule:
             "give it with ckpt=PATH/TO/checkpoint.ckpt"
         )
     if cfg.get("ckpt") and cfg.get("ckpt_weights_only", False):
-        path = Path(str(cfg.ckpt)).expanduser()
+        from coffee.model import load_weights
+        from coffee.pipeline import default_checkpoint
+
+        path = default_checkpoint() if str(cfg.ckpt) == "reference" else Path(str(cfg.ckpt)).expanduser()
         if not path.is_file():
-            raise FileNotFoundError(f"ckpt={cfg.ckpt} does not exist")
-        # The checkpoint's architecture, this config's way of training it (loss, pose term, optimiser, ...).
+            raise FileNotFoundError(f"ckpt={cfg.ckpt} does not exist ({path})")
+        # The weights' architecture, match rule and working scale; this config's way of training them
+        # (loss, pose term, optimiser, ...). Lightning checkpoints and weights files load the same way.
+        network = load_weights(path)
         knobs = OmegaConf.to_container(cfg.model, resolve=True)
         overrides = {k: v for k, v in knobs.items() if k in TRAINING_KNOBS}
-        return CoffeeModule.load_from_checkpoint(path, map_location="cpu", **overrides)
+        module = CoffeeModule(**network.config, **overrides)
+        module.model.load_state_dict(network.state_dict())
+        return module
     return instantiate(cfg.model)
 
 
@@ -104,9 +114,54 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
     best, last = _best_checkpoint(trainer)
     wall = time.perf_counter() - start
+    comparison = None
     if trainer.is_global_zero:
         _report(metrics, best, last, wall, trainer)
-    return {"metrics": metrics, "best_checkpoint": best, "last_checkpoint": last, "wall_time_s": wall}
+        if cfg.get("compare_with"):
+            comparison = compare_on_validation(model, datamodule, list(cfg.compare_with))
+    return {
+        "metrics": metrics,
+        "best_checkpoint": best,
+        "last_checkpoint": last,
+        "wall_time_s": wall,
+        "comparison": comparison,
+    }
+
+
+def compare_on_validation(model: CoffeeModule, datamodule, baselines: list[str]) -> dict[str, dict]:
+    """The trained model beside baseline methods on the validation pairs, measured by the evaluation.
+
+    COFFEE runs as users get it (``coffee.pipeline.Coffee`` with the model's match rule and working scale),
+    the baselines as in ``python -m coffee.evaluate`` (untuned Lowe ratio): the same pairs, ground truth,
+    P@100, best F1 and rotation error of five-point MAGSAC on the 100 best matches. Prints one table.
+
+    Returns:
+        The evaluation's summary per method name.
+    """
+    from coffee.eval.baselines import build_method
+    from coffee.eval.coffee_method import CoffeeMethod
+    from coffee.eval.evaluate import run_evaluation
+    from coffee.pipeline import Coffee
+
+    pairs = datamodule.datasets["val"]
+    coffee = Coffee(model.model).eval()
+    methods = [CoffeeMethod(coffee=coffee), *(build_method(name) for name in baselines)]
+    results, _ = run_evaluation(methods, pairs, ks=(100,), pose_ks=(100,), progress=False)
+    summary = results["methods"]
+    print(f"\non the {len(pairs)} validation pairs, as `python -m coffee.evaluate` measures them:")
+    head = f"{'method':<10} {'P@100':>7} {'best F1':>8} {'rot. err. mean / median (deg)':>31} {'no pose':>8}"
+    print(f"  {head}")
+    for name, m in summary.items():
+        if m.get("unavailable"):
+            print(f"  {name:<10} {m['unavailable']}")
+            continue
+        rot = m["rotation_error"]["100"]
+        print(
+            f"  {name:<10} {m['precision_at_k']['100']:>7.3f} {m['best_f1']:>8.3f} "
+            f"{math.degrees(rot['mean']):>17.2f} / {math.degrees(rot['median']):<11.2f} "
+            f"{rot['failures']:>5}/{m['num_pairs']}"
+        )
+    return summary
 
 
 def _report(metrics: dict[str, float], best: str | None, last: str | None, wall: float, trainer) -> None:

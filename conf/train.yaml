@@ -11,8 +11,10 @@ defaults:
 
 seed: 0             # seeds python, numpy and torch (and dataloader workers)
 ckpt: null          # a checkpoint: resumes training from it (weights, optimiser, epoch)
-ckpt_weights_only: false  # true: load only the network from `ckpt` and start a new run (fine-tuning)
+ckpt_weights_only: false  # true: take only the network from `ckpt` (also a weights file, or `reference`:
+                          # the shipped model) and start a new run (fine-tuning)
 auto_resume: true   # resume from <output_dir>/checkpoints/last.ckpt when it exists and ckpt is null
+compare_with: []    # after training, evaluate the model beside these methods (e.g. [sift]) on the val pairs
 
 paths:
   output_dir: ${hydra:runtime.output_dir}   # fix it with hydra.run.dir=DIR to make a run resumable

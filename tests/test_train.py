@@ -150,3 +150,53 @@ def test_conf_ships_in_the_wheel_and_works_from_a_plain_install(tmp_path):
     out = _run(["--cfg", "job", "+experiment=quickstart"], cwd=cwd, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "coffee.lit.CoffeeModule" in out.stdout and "n_layers: 3" in out.stdout
+
+
+def test_weights_only_start_from_the_shipped_model(tmp_path):
+    """``ckpt=reference ckpt_weights_only=true`` (the quickstart) starts from the shipped weights exactly,
+    with the weights' architecture and this config's training knobs."""
+    import torch
+    from hydra import compose, initialize_config_dir
+
+    from coffee.config import config_dir
+    from coffee.model import load_weights
+    from coffee.pipeline import default_checkpoint
+    from coffee.train import _build_model
+
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose(
+            config_name="train",
+            overrides=["+experiment=quickstart", f"paths.output_dir={tmp_path}", "model.lr=3e-5"],
+        )
+    module = _build_model(cfg)
+    shipped = load_weights(default_checkpoint())
+    assert module.hparams.lr == 3e-5
+    assert module.model.config == shipped.config
+    theirs = shipped.state_dict()
+    for key, value in module.model.state_dict().items():
+        assert torch.equal(value, theirs[key]), key
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose(
+            config_name="train",
+            overrides=["+experiment=quickstart", f"paths.output_dir={tmp_path}", f"ckpt={tmp_path}/no.pt"],
+        )
+    with pytest.raises(FileNotFoundError, match=r"no\.pt"):
+        _build_model(cfg)
+
+
+@pytest.mark.slow
+def test_quickstart_prints_coffee_beside_sift(tiny_pairs_root_for_cli, tmp_path):
+    """The quickstart's recipe on the tiny split: fine-tunes the shipped model, then one table of COFFEE
+    and SIFT measured by the evaluation on the same validation pairs."""
+    out = _run(
+        ["+experiment=quickstart", f"data.root={tiny_pairs_root_for_cli}", "data.image_size=128",
+         "data.batch_size=2", "model.min_gt_matches=1", f"hydra.run.dir={tmp_path / 'run'}"],
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    table = out.stdout.split("as `python -m coffee.evaluate` measures them:")[1].splitlines()
+    rows = {line.split()[0]: line.split() for line in table[2:] if line.strip()}
+    assert {"COFFEE", "SIFT"} <= set(rows), out.stdout[-2000:]
+    for name in ("COFFEE", "SIFT"):
+        assert 0.0 <= float(rows[name][1]) <= 1.0  # P@100
+        assert rows[name][-1].endswith("/2")  # failures out of the 2 validation pairs

@@ -19,9 +19,22 @@ from pathlib import Path
 import torch
 
 MODELS = {
-    # The paper's sizes (17-layer descriptor, LightGlue 256 x 9 x 4) and the quickstart's reduced model.
+    # The paper's sizes (17-layer descriptor, LightGlue 256 x 9 x 4) and the shipped reference's
+    # (conf/experiment/reference.yaml: half-width descriptor reading oriented patches, LightGlue 128 x 5 x 4).
     "paper": {"matcher": {"descriptor_dim": 256, "n_layers": 9, "num_heads": 4}},
-    "quickstart": {"matcher": {"descriptor_dim": 256, "n_layers": 3, "num_heads": 4}},
+    "reference": {
+        "descriptor": {
+            "descriptor_dim": 128,
+            "stem_width": 8,
+            "block_widths": [16, 32, 64, 128],
+            "decoder_widths": [64, 64, 64],
+            "feature_scale": 16.0,
+            "patch_size": 5,
+        },
+        "matcher": {"descriptor_dim": 128, "input_dim": 128, "n_layers": 5, "num_heads": 4},
+        "optimizer": "adamw",
+        "lr": 1e-3,
+    },
 }
 
 
@@ -37,45 +50,49 @@ def _pairs(root: Path, size: int, count: int, seed: int) -> dict[str, torch.Tens
 
 
 def bench_size(batch: dict[str, torch.Tensor], model_kwargs: dict, keypoints: int, steps: int) -> dict:
-    """Mean seconds per training step of COFFEE (with stages) and of kornia's LightGlue, per pair."""
+    """Mean seconds per training step of COFFEE (with stages) and of kornia's LightGlue, per pair.
+
+    The step is :meth:`coffee.lit.CoffeeModule.forward_pair` taken apart only to time it: the model's own
+    ``extract`` (its detector and descriptor laps), ``match``, the ground truth and loss, backward + step.
+    """
     from kornia.feature import LightGlue
 
     from coffee.lit import CoffeeModule
     from coffee.lit.module import PairOutput
     from coffee.matching import ground_truth_matches
 
-    model = CoffeeModule(detector={"max_keypoints": keypoints}, min_gt_matches=1, **model_kwargs)
+    detector = {**model_kwargs.get("detector", {}), "max_keypoints": keypoints}
+    model = CoffeeModule(**{**model_kwargs, "detector": detector}, min_gt_matches=1, working_scale=None)
     model.train()
+    net = model.model
     opt = model.configure_optimizers()["optimizer"]
     stages = {"detect": 0.0, "describe": 0.0, "match": 0.0, "loss": 0.0, "backward+step": 0.0}
     n_pairs = batch["image0"].shape[0]
     kpts = []
-    size = tuple(batch["image0"].shape[-2:])
-    wh = batch["image0"].new_tensor([size[1], size[0]]).expand(n_pairs, 2)
     for step in range(steps + 1):  # the first step warms up and is not counted
         opt.zero_grad()
-        t0 = time.perf_counter()
-        kp0 = model.detector(batch["image0"], batch["K0"], batch["sun0"])
-        kp1 = model.detector(batch["image1"], batch["K1"], batch["sun1"])
-        t1 = time.perf_counter()
-        d0 = model.descriptor(kp0.keypoints, kp0.shadow_size, kp0.mask, size)
-        d1 = model.descriptor(kp1.keypoints, kp1.shadow_size, kp1.mask, size)
+        laps: dict[str, float] = {}
+        f0 = net.extract(batch["image0"], batch["K0"], batch["sun0"], working_scale=False, timings=laps)
+        f1 = net.extract(batch["image1"], batch["K1"], batch["sun1"], working_scale=False, timings=laps)
         t2 = time.perf_counter()
-        out = model.matcher(kp0.keypoints, kp1.keypoints, d0, d1, wh, wh, kp0.mask, kp1.mask)
+        out = net.match(f0, f1)
         t3 = time.perf_counter()
         gt = ground_truth_matches(
-            kp0.keypoints, kp1.keypoints, batch["depth0"], batch["depth1"], batch["K0"], batch["K1"],
-            batch["T_0to1"], mask0=kp0.mask, mask1=kp1.mask,
+            f0.keypoints, f1.keypoints, batch["depth0"], batch["depth1"], batch["K0"], batch["K1"],
+            batch["T_0to1"], mask0=f0.mask, mask1=f1.mask,
         )  # fmt: skip
-        loss = model.compute_loss(PairOutput(kp0, kp1, d0, d1, out, gt), batch)[0]
+        loss = model.compute_loss(PairOutput(f0, f1, f0.descriptors, f1.descriptors, out, gt), batch)[0]
         t4 = time.perf_counter()
         loss.backward()
         opt.step()
         t5 = time.perf_counter()
         if step > 0:
-            for name, dt in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+            times = (laps["detector"], laps["descriptor"], t3 - t2, t4 - t3, t5 - t4)
+            for name, dt in zip(stages, times):
                 stages[name] += dt / steps
-        kpts.append(float(kp0.mask.sum(-1).float().mean() + kp1.mask.sum(-1).float().mean()) / 2)
+        kpts.append(float(f0.mask.sum(-1).float().mean() + f1.mask.sum(-1).float().mean()) / 2)
+    kp0, kp1, d0, d1 = f0.keypoints, f1.keypoints, f0.descriptors, f1.descriptors
+    wh = f0.image_size
 
     m = model.hparams.matcher
     ref = LightGlue(features=None, input_dim=d0.shape[-1], descriptor_dim=m["descriptor_dim"],
@@ -84,8 +101,8 @@ def bench_size(batch: dict[str, torch.Tensor], model_kwargs: dict, keypoints: in
     ref.train()
     ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-5)
     data = {
-        "image0": {"keypoints": kp0.keypoints.detach(), "descriptors": d0.detach(), "image_size": wh},
-        "image1": {"keypoints": kp1.keypoints.detach(), "descriptors": d1.detach(), "image_size": wh},
+        "image0": {"keypoints": kp0.detach(), "descriptors": d0.detach(), "image_size": wh},
+        "image1": {"keypoints": kp1.detach(), "descriptors": d1.detach(), "image_size": wh},
     }
     ref_time = 0.0
     for step in range(steps + 1):

@@ -1,50 +1,44 @@
 # @package _global_
 # python -m coffee.train +experiment=quickstart
 # The README's main command: on CPU, generates a small dataset when it is missing (64 training and 16
-# validation pairs at 128 px), trains a reduced COFFEE (3-layer 128-d matcher, narrow descriptor) for a
-# few minutes on 2 cores, then prints the validation metrics and where the best checkpoint is.
+# validation pairs at 256 px, the reference model's scale), fine-tunes the model shipped in the package on it
+# for one epoch, then prints the validation metrics and, measured by the evaluation on the same validation
+# pairs, COFFEE (as `Coffee.relative_pose` runs it) beside OpenCV SIFT. About two minutes on 2 cores.
 defaults:
   - override /trainer: cpu
   - override /logger: csv
 
+ckpt: reference                # the shipped weights (architecture, match rule, working scale) ...
+ckpt_weights_only: true        # ... as the start of a new run
+compare_with: [sift]
+
 data:
   root: data/quickstart        # relative to the working directory; generated on first use
-  image_size: 128
+  image_size: 256
   batch_size: 4
   num_workers: 0
   num_pairs:
     train: 64
     val: 16
   generate_if_missing: true
-  generate_options:            # coarser meshes and fewer samples than the default: seconds per pair
-    subdivisions: 5
+  generate_workers: 2
+  generate_options:            # the reference data's settings (a different seed: pairs it never saw)
+    subdivisions: 6
     spp: 4
-    pairs_per_shape: 2
     progress: true
+  seed: 1
 
-model:
-  detector:
-    max_keypoints: 256
-  descriptor:                  # the paper's 17-layer layout at half width, 128-d out
-    descriptor_dim: 128
-    stem_width: 8
-    block_widths: [16, 32, 64, 128]
-    decoder_widths: [64, 64, 64]
-  matcher:
-    descriptor_dim: 128
-    input_dim: 128
-    n_layers: 3
-    num_heads: 4
+model:                         # how to fine-tune; the architecture comes from the weights
   optimizer: adamw
-  lr: 1.0e-3                   # far above the paper's 1e-5: minutes, not days
-  lr_gamma: 0.95
-  min_gt_matches: 8            # 65 at 1024 px; a 128 px frame holds far fewer keypoints
+  lr: 1.0e-4
+  lr_gamma: 1.0
+  min_gt_matches: 16
 
 callbacks:
-  model_checkpoint:            # F1 at the matcher's 0.1 threshold stays 0 for the first epochs: rank by P@100
+  model_checkpoint:
     monitor: val/precision@100
     filename: "epoch{epoch:03d}-p100{val/precision@100:.4f}"
 
 trainer:
-  max_epochs: 8
+  max_epochs: 1
   log_every_n_steps: 4
