@@ -21,7 +21,6 @@ import numpy as np
 import torch
 
 from coffee.bench.pipeline import (
-    PeakMemory,
     StageTimes,
     _timer,
     _top,
@@ -29,6 +28,7 @@ from coffee.bench.pipeline import (
     bench_opencv,
     load_frames,
     report,
+    run_frames,
 )
 
 __all__ = ["bench_method", "main"]
@@ -73,13 +73,7 @@ def bench_method(method, frames: list[dict], pose_k: int = 500, repeats: int = 1
             rec.keypoints.append(len(f1))
             rec.matches.append(len(matches))
 
-    one(frames[0], record=False)  # warm-up
-    with PeakMemory(device) as mem:
-        for _ in range(repeats):
-            for sample in frames:
-                one(sample, record=True)
-    rec.peak_mib = mem.peak_mib
-    return rec
+    return run_frames(rec, one, frames, device, repeats)
 
 
 def main(argv: list[str] | None = None) -> None:
