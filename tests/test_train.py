@@ -131,7 +131,7 @@ def test_conf_ships_in_the_wheel_and_works_from_a_plain_install(tmp_path):
                    "coffee/conf/experiment/quickstart.yaml", "coffee/conf/experiment/paper.yaml",
                    "coffee/conf/experiment/finetune_pose.yaml", "coffee/conf/experiment/smoke.yaml",
                    "coffee/train.py", "coffee/data/models/apophis.obj",
-                   "coffee/weights/coffee-reference.ckpt",
+                   "coffee/weights/coffee-reference.pt",
                    "coffee/weights/coffee-reference.json"]:  # fmt: skip
         assert needed in names, f"{needed} is not in {wheel.name}"
 
@@ -149,7 +149,7 @@ def test_conf_ships_in_the_wheel_and_works_from_a_plain_install(tmp_path):
     assert where.stdout.splitlines()[1] == str(site / "coffee" / "conf")  # the shipped copy
     out = _run(["--cfg", "job", "+experiment=quickstart"], cwd=cwd, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert "coffee.lit.CoffeeModule" in out.stdout and "n_layers: 3" in out.stdout
+    assert "coffee.lit.CoffeeModule" in out.stdout and "ckpt: reference" in out.stdout
 
 
 def test_weights_only_start_from_the_shipped_model(tmp_path):
