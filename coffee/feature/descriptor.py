@@ -279,6 +279,22 @@ class SparseResNetDescriptor(nn.Module):
             raise ValueError(f"feature_scale must be positive, got {feature_scale}")
         if patch_size < 0 or (patch_size and patch_size % 2 == 0):
             raise ValueError(f"patch_size must be 0 or a positive odd integer, got {patch_size}")
+        # The constructor's arguments, to build a copy (see with_patches).
+        self._config = {
+            "in_channels": int(in_channels),
+            "descriptor_dim": int(descriptor_dim),
+            "stem_width": int(stem_width),
+            "block_widths": [int(w) for w in block_widths],
+            "block_strides": [int(s) for s in block_strides],
+            "decoder_widths": [int(w) for w in decoder_widths],
+            "expansion": int(expansion),
+            "norm": norm,
+            "stem_pool": bool(stem_pool),
+            "shortcut_kernel": int(shortcut_kernel),
+            "feature_scale": float(feature_scale),
+            "patch_size": int(patch_size),
+            "patch_spacing": float(patch_spacing),
+        }
         self.in_channels = int(in_channels)
         self.descriptor_dim = int(descriptor_dim)
         self.feature_scale = float(feature_scale)
@@ -311,6 +327,34 @@ class SparseResNetDescriptor(nn.Module):
             "decoder_widths": (128, 128, 128),
         }
         return cls(**{**defaults, **kwargs})
+
+    @property
+    def config(self) -> dict:
+        """The constructor's arguments as plain values."""
+        return dict(self._config)
+
+    def with_patches(self, patch_size: int = 5, patch_spacing: float = 2.0) -> SparseResNetDescriptor:
+        """A copy that also reads :func:`oriented_patches`, describing exactly as this one does at first.
+
+        The copy's stem takes the new patch channels with zero weights and every other weight from this
+        net, so that its descriptors equal this one's until training moves them: a trained shadow-size
+        descriptor grows the patch input without starting over (how the shipped reference was made).
+
+        Raises:
+            ValueError: this descriptor already reads patches, or a bad ``patch_size``.
+        """
+        if self.patch_size:
+            raise ValueError(f"this descriptor already reads {self.patch_size}x{self.patch_size} patches")
+        grown = SparseResNetDescriptor(
+            **{**self._config, "patch_size": patch_size, "patch_spacing": patch_spacing}
+        )
+        state = self.state_dict()
+        old = state["stem.weight"]
+        state["stem.weight"] = torch.cat(
+            [old, old.new_zeros(old.shape[0], grown.stem.weight.shape[1] - old.shape[1], *old.shape[2:])], 1
+        )
+        grown.load_state_dict(state)
+        return grown.train(self.training)
 
     @property
     def num_conv_layers(self) -> int:

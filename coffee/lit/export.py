@@ -63,7 +63,11 @@ def export_checkpoint(src: str | Path, dst: str | Path, metadata: dict | None = 
 
 
 def export_weights(
-    src: str | Path, dst: str | Path, metadata: dict | None = None, working_scale: str = "checkpoint"
+    src: str | Path,
+    dst: str | Path,
+    metadata: dict | None = None,
+    working_scale: str = "checkpoint",
+    add_patches: tuple[int, float] | None = None,
 ) -> Path:
     """Convert the Lightning checkpoint ``src`` into the weights file ``dst`` of ``Coffee.save_pretrained``.
 
@@ -74,6 +78,9 @@ def export_weights(
         working_scale: ``"checkpoint"`` (the one the run measured; none for a checkpoint of the earlier
             layout), ``"reference"`` (``coffee.model.REFERENCE_WORKING_SCALE``, the reference data's: for
             models trained on it before the scale was measured in training) or ``"none"``.
+        add_patches: ``(size, spacing)`` grows a shadow-size descriptor to read oriented image patches
+            too (``SparseResNetDescriptor.with_patches``: the same descriptors until fine-tuning moves them),
+            the start of the reference model's patch fine-tuning.
 
     Raises:
         ValueError: naming ``src`` if it is not a CoffeeModule checkpoint, or a bad ``working_scale``.
@@ -89,6 +96,14 @@ def export_weights(
         config["working_scale"] = choices[working_scale]
     model = CoffeeModel.from_config(config)
     model.load_state_dict(state)  # strict: every layer's weights are there, and nothing else
+    if add_patches is not None:
+        size, spacing = int(add_patches[0]), float(add_patches[1])
+        grown = model.descriptor.with_patches(size, spacing)
+        config["descriptor"] = {**config["descriptor"], "patch_size": size, "patch_spacing": spacing}
+        model = CoffeeModel.from_config(config)
+        model.load_state_dict({**model.state_dict(), **state, **{
+            f"descriptor.{k}": v for k, v in grown.state_dict().items()
+        }})  # fmt: skip
     out = save_weights(model, dst)
     _write_meta(out, metadata)
     return out
@@ -105,12 +120,22 @@ def main(argv: list[str] | None = None) -> None:
         default="checkpoint",
         help=".pt only: the run's measured working scale, the reference data's, or none",
     )
+    parser.add_argument(
+        "--add-patches",
+        nargs=2,
+        metavar=("SIZE", "SPACING"),
+        default=None,
+        help=".pt only: grow the descriptor to read SIZE x SIZE oriented patches, SPACING px apart",
+    )
     args = parser.parse_args(argv)
     meta = json.loads(args.meta.read_text()) if args.meta else None
     if args.dst.suffix == ".ckpt":
+        if args.add_patches:
+            parser.error("--add-patches writes a .pt weights file")
         out = export_checkpoint(args.src, args.dst, meta)
     else:
-        out = export_weights(args.src, args.dst, meta, args.working_scale)
+        patches = None if args.add_patches is None else (int(args.add_patches[0]), float(args.add_patches[1]))
+        out = export_weights(args.src, args.dst, meta, args.working_scale, patches)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
 
 

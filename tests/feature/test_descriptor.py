@@ -225,3 +225,19 @@ def test_patch_descriptor_needs_the_image_and_gets_its_gradient():
     with torch.no_grad():
         d2 = net(kp, sizes, None, (32, 32), torch.rand(1, 1, 32, 32), u)
     assert (d.detach() - d2).abs().max() > 1e-3
+
+
+def test_with_patches_starts_as_the_same_function_and_learns_from_the_patch():
+    net = _small().eval()
+    grown = net.with_patches(5, 2.0)
+    assert grown.patch_size == 5 and grown.config == {**net.config, "patch_size": 5, "patch_spacing": 2.0}
+    image = torch.rand(1, 1, 32, 32)
+    kp, sizes = _curves(1, 40, 32)
+    u = F.normalize(torch.randn(1, 40, 2), dim=-1)
+    with torch.no_grad():
+        torch.testing.assert_close(grown(kp, sizes, None, (32, 32), image, u), net(kp, sizes, None, (32, 32)))
+    grown.train()
+    grown(kp, sizes, None, (32, 32), image, u)[..., 0].sum().backward()
+    assert grown.stem.weight.grad[:, 1:].abs().sum() > 0  # the zero patch weights get a gradient
+    with pytest.raises(ValueError, match="already reads"):
+        grown.with_patches()

@@ -76,3 +76,25 @@ def test_the_shipped_weights_are_the_converted_reference_checkpoint(tmp_path, ca
     # Without the flag an old checkpoint carries no working scale (it never measured one).
     assert export_weights(default_checkpoint().with_suffix(".ckpt"), tmp_path / "plain.pt").is_file()
     assert torch.load(tmp_path / "plain.pt", weights_only=True)["config"]["working_scale"] is None
+
+
+def test_add_patches_grows_the_descriptor_without_changing_its_output(tmp_path):
+    """``--add-patches``: the weights file reads oriented patches, and describes as before until trained."""
+    from coffee.model import load_weights
+
+    module = CoffeeModule(**SMALL, working_scale=None).eval()
+    src = tmp_path / "run.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, src)
+    main([str(src), str(tmp_path / "grown.pt"), "--add-patches", "5", "2.0"])
+    grown = load_weights(tmp_path / "grown.pt").eval()
+    assert grown.config["descriptor"]["patch_size"] == 5
+    image = torch.rand(1, 1, 48, 48) * 0.8
+    K = torch.tensor([[[48.0, 0, 23.5], [0, 48.0, 23.5], [0, 0, 1]]])
+    sun = torch.tensor([[0.5, -0.3, 0.8]])
+    with torch.no_grad():
+        a = module.model.extract(image, K, sun, working_scale=False)
+        b = grown.extract(image, K, sun, working_scale=False)
+    assert a.mask.any()
+    torch.testing.assert_close(b.descriptors, a.descriptors)
+    with pytest.raises(SystemExit):
+        main([str(src), str(tmp_path / "grown.ckpt"), "--add-patches", "5", "2.0"])
