@@ -31,6 +31,21 @@ def _seed() -> None:
 
 
 @pytest.fixture(scope="session")
+def learned_packages() -> None:
+    """Skip without the learned baselines' packages, except under CI (which installs them), where a skip
+    would hide a missing step."""
+    from coffee.eval import learned as L
+
+    try:
+        for name in L.WEIGHT_FILES:
+            L.weight_file(name)
+    except L.BaselineUnavailable:
+        if os.environ.get("CI"):
+            pytest.fail(f"CI must install the learned baselines: {L.INSTALL_COMMAND}")
+        pytest.skip(f"learned baselines not installed ({L.INSTALL_COMMAND})")
+
+
+@pytest.fixture(scope="session")
 def quiet_trainer():
     """Factory of a silent CPU Lightning trainer for ``max_steps`` steps, no logger, no validation."""
 

@@ -1,10 +1,15 @@
-"""``python -m coffee.bench pipeline``: COFFEE's stages and whole pipeline next to SIFT, ORB and AKAZE.
+"""``python -m coffee.bench pipeline``: COFFEE's stages and whole pipeline beside OpenCV's and learned ones.
 
-On the same frames in the same run: frames per second of COFFEE's detector, descriptor, matcher and pose
-stage and of the whole tracking step (describe one new frame, match it with the previous one, solve the
-pose), beside the OpenCV pipelines (detect, describe, brute-force ratio-test match, RANSAC), with peak
-memory, on the CPU and on the GPU when there is one. It prints ratios to SIFT, since absolute times on a
-shared machine are noisy.
+On the same frames in the same run: per-frame times of COFFEE's stages (resample, detector, descriptor,
+matcher, pose) and of the whole tracking step (describe one new frame, match it with the previous one, solve
+the pose), beside the OpenCV pipelines (detect, describe, brute-force ratio-test match, RANSAC) and the
+learned ones, DISK+LightGlue, ALIKED+LightGlue and XFeat+LighterGlue (:mod:`coffee.eval.learned`, one network
+pass for detect + describe, then the matcher and the same pose solver; ``--no-learned`` skips them, they
+take seconds a frame on a CPU), with peak memory, on the CPU and on the GPU when there is one. It prints
+ratios to SIFT and to COFFEE on the same device, since absolute times on a shared machine are noisy: the
+paper's "an order of magnitude faster than deep learning pipelines" is the ``COFFEE faster by`` column of
+the learned rows. The methods take turns, one pass over the frames each per round (``--repeats`` rounds),
+so that a change of a shared machine's load weighs on all of them alike.
 
 Without ``--checkpoint`` COFFEE runs with random weights. The detector and descriptor do not depend on
 weights; the matcher's adaptive depth and width do (random weights rarely stop early, so its time is an
@@ -27,7 +32,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["PeakMemory", "StageTimes", "bench_coffee", "bench_opencv", "load_frames", "main", "run_frames"]
+__all__ = [
+    "DETECT_DESCRIBE",
+    "PeakMemory",
+    "StageTimes",
+    "bench_coffee",
+    "bench_opencv",
+    "load_frames",
+    "main",
+    "run_benchmarks",
+    "run_frames",
+    "run_rounds",
+]
+
+# One stage for methods whose network detects and describes in one pass (the learned baselines); for the
+# others it is the sum of their resample, detector and descriptor stages.
+DETECT_DESCRIBE = "detect+describe"
+_PARTS = ("resample", "detector", "descriptor")
 
 
 class PeakMemory:
@@ -83,6 +104,7 @@ class StageTimes:
     stages: dict[str, list[float]] = field(default_factory=dict)
     peak_mib: float = float("nan")
     note: str = ""
+    device: str = "cpu"
     keypoints: list[int] = field(default_factory=list)
     matches: list[int] = field(default_factory=list)
 
@@ -96,8 +118,19 @@ class StageTimes:
             self.add(stage, stamps[i + 1] - stamps[i])
 
     def ms(self, stage: str) -> float:
+        """Median of a stage in ms (``detect+describe``: the sum of the parts where it is not one stage)."""
+        if stage == DETECT_DESCRIBE and stage not in self.stages and any(s in self.stages for s in _PARTS):
+            return sum(self.ms(s) for s in _PARTS if s in self.stages)
         v = self.stages.get(stage, [])
         return 1e3 * float(np.median(v)) if v else float("nan")
+
+    def extend(self, other: StageTimes) -> None:
+        """Add another run's frames of the same method (one more round)."""
+        for stage, seconds in other.stages.items():
+            self.stages.setdefault(stage, []).extend(seconds)
+        self.keypoints += other.keypoints
+        self.matches += other.matches
+        self.peak_mib = float(np.nanmax([self.peak_mib, other.peak_mib]))
 
     @property
     def frame_ms(self) -> float:
@@ -142,6 +175,23 @@ def run_frames(
     return rec
 
 
+def run_rounds(benches: list[Callable[[], StageTimes]], rounds: int) -> list[StageTimes]:
+    """Each bench once per round, in turn, its records merged over the rounds.
+
+    Round-robin rather than one method after the other, so that a change of the machine's load (a shared
+    machine) reaches every method alike; the report takes medians over all the frames of all rounds.
+    """
+    records: list[StageTimes] = []
+    for _ in range(rounds):
+        for i, bench in enumerate(benches):
+            rec = bench()
+            if len(records) <= i:
+                records.append(rec)
+            else:
+                records[i].extend(rec)
+    return records
+
+
 def _top(matches: np.ndarray, scores: np.ndarray, k: int) -> np.ndarray:
     return matches[np.argsort(-scores, kind="stable")[:k]]
 
@@ -178,7 +228,9 @@ def bench_coffee(
     coffee = coffee.to(device).eval()
     model = coffee.model
     now = _timer(device)
-    rec = StageTimes(f"COFFEE ({device.type})", note=note + "; resample: to the working scale")
+    rec = StageTimes(
+        f"COFFEE ({device.type})", note=note + "; resample: to the working scale", device=device.type
+    )
 
     def prep(x, shape):
         return torch.as_tensor(x).float().reshape(shape).to(device)
@@ -253,6 +305,8 @@ def bench_opencv(
         t4 = time.perf_counter()
         if record:
             rec.add_pipeline(t0, t1, t2, t3, t4)
+            rec.keypoints.append(len(kps))
+            rec.matches.append(len(matches))
 
     return run_frames(rec, one, frames, torch.device("cpu"), repeats)
 
@@ -261,23 +315,47 @@ def _fps(ms: float) -> float:
     return 1e3 / ms if ms > 0 else float("nan")
 
 
-def report(records: list[StageTimes], reference: str = "SIFT") -> str:
-    """The stage table and the pipeline table with ratios to ``reference``."""
-    stages = ("resample", "detector", "descriptor", "matcher", "pose")
+def _ratio(num: StageTimes | None, den: StageTimes | None) -> float:
+    """``num.frame_ms / den.frame_ms``: how many times ``den``'s step fits into ``num``'s."""
+    if num is None or den is None or not den.frame_ms > 0:
+        return float("nan")
+    return num.frame_ms / den.frame_ms
+
+
+def report(records: list[StageTimes], reference: str = "SIFT", coffee: str = "COFFEE") -> str:
+    """The stage table and the pipeline table with ratios to ``reference`` and to COFFEE.
+
+    ``fps vs <reference>``: a row's frame rate over the reference's. ``COFFEE faster by``: the row's time
+    per frame over COFFEE's on the same device (the record named ``"<coffee> (<device>)"``; OpenCV runs on
+    the CPU), i.e. how many times faster COFFEE is than that pipeline.
+    """
+    stages = (*_PARTS, DETECT_DESCRIBE, "matcher", "pose")
     ref = next((r for r in records if r.name == reference), None)
-    lines = ["per-frame stage times [ms] (median) and fps"]
-    lines.append(f"{'method':<16}" + "".join(f"{s:>18}" for s in stages))
+    coffees = {r.device: r for r in records if r.name == f"{coffee} ({r.device})"}
+    width = max([16, *(len(r.name) + 2 for r in records)])
+    lines = [
+        "per-frame stage times [ms] (median) and fps; detect+describe = resample + detector + descriptor"
+    ]
+    lines.append(f"{'method':<{width}}" + "".join(f"{s:>19}" for s in stages))
     for r in records:
         cells = "".join(
-            f"{r.ms(s):>9.1f} ({_fps(r.ms(s)):>6.1f})" if s in r.stages else f"{'-':>18}" for s in stages
+            f"{r.ms(s):>9.1f} ({_fps(r.ms(s)):>7.1f})"
+            if s in r.stages or s == DETECT_DESCRIBE
+            else f"{'-':>19}"
+            for s in stages
         )
-        lines.append(f"{r.name:<16}{cells}")
+        lines.append(f"{r.name:<{width}}{cells}")
     lines.append("")
-    lines.append(f"{'pipeline':<16}{'ms/frame':>10}{'fps':>9}{'peak MiB':>10}{'fps vs ' + reference:>14}")
+    lines.append(
+        f"{'pipeline':<{width}}{'ms/frame':>10}{'fps':>9}{'peak MiB':>10}{'fps vs ' + reference:>14}"
+        f"{coffee + ' faster by':>18}{'keypoints':>11}{'matches':>9}"
+    )
     for r in records:
-        ratio = (ref.frame_ms / r.frame_ms) if ref is not None and r.frame_ms > 0 else float("nan")
+        kp = f"{np.mean(r.keypoints):>11.0f}" if r.keypoints else f"{'-':>11}"
+        nm = f"{np.mean(r.matches):>9.0f}" if r.matches else f"{'-':>9}"
         lines.append(
-            f"{r.name:<16}{r.frame_ms:>10.1f}{_fps(r.frame_ms):>9.1f}{r.peak_mib:>10.1f}{ratio:>13.2f}x"
+            f"{r.name:<{width}}{r.frame_ms:>10.1f}{_fps(r.frame_ms):>9.1f}{r.peak_mib:>10.1f}"
+            f"{_ratio(ref, r):>13.2f}x{_ratio(r, coffees.get(r.device)):>17.2f}x{kp}{nm}"
         )
     for r in records:
         if r.note:
@@ -285,8 +363,9 @@ def report(records: list[StageTimes], reference: str = "SIFT") -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m coffee.bench pipeline", description=__doc__.splitlines()[0])
+def bench_parser(prog: str, description: str) -> argparse.ArgumentParser:
+    """The options every pipeline-style bench shares (frames, COFFEE, budgets, rounds, devices, threads)."""
+    p = argparse.ArgumentParser(prog=prog, description=description)
     p.add_argument("--size", type=int, default=512, help="image side when frames are rendered here")
     p.add_argument("--pairs", type=int, default=4, help="pairs (frames) to time")
     p.add_argument("--data", default=None, help="root of a generated split to read instead of rendering")
@@ -296,57 +375,101 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--max-keypoints", type=int, default=2048, help="keypoint budget of every method")
     p.add_argument("--pose-k", type=int, default=500, help="best matches given to every pose solver")
-    p.add_argument("--repeats", type=int, default=2)
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="COFFEE devices")
-    p.add_argument("--no-adaptive", action="store_true", help="matcher without adaptive depth/width")
-    p.add_argument("--methods", default="sift,orb,akaze", help="OpenCV pipelines beside COFFEE")
-    args = p.parse_args(argv)
+    p.add_argument("--repeats", type=int, default=2, help="rounds: each method once over the frames")
+    p.add_argument(
+        "--device", default="auto", choices=["auto", "cpu", "cuda"], help="COFFEE and learned devices"
+    )
+    p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads, the same for all")
+    p.add_argument("--no-adaptive", action="store_true", help="COFFEE's matcher without adaptive depth/width")
+    return p
 
-    frames = load_frames(args.data, args.split, args.pairs, args.size)
-    devices = [torch.device("cpu")] if args.device == "cpu" else []
-    if args.device in ("auto", "cuda") and torch.cuda.is_available():
+
+def _devices(choice: str) -> list[torch.device]:
+    devices = [torch.device("cpu")] if choice in ("auto", "cpu") else []
+    if choice in ("auto", "cuda") and torch.cuda.is_available():
         devices.append(torch.device("cuda"))
-    if args.device == "auto":
-        devices.insert(0, torch.device("cpu"))
     if not devices:
         raise SystemExit("--device cuda but no GPU is visible")
+    return devices
+
+
+def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[str]) -> list[StageTimes]:
+    """COFFEE and the ``learned`` methods on every device, the ``opencv`` ones on the CPU, in rounds; prints
+    the machine, the report and the targets and returns the records (COFFEE first, then OpenCV, learned)."""
+    import cv2
+
+    from coffee.bench.learned import bench_method
+    from coffee.eval.baselines import build_method
+
+    # One thread count for torch and OpenCV: the comparison is per core, whatever the machine has.
+    torch.set_num_threads(args.threads)
+    cv2.setNumThreads(args.threads)
+    frames = load_frames(args.data, args.split, args.pairs, args.size)
+    devices = _devices(args.device)
     h, w = frames[0]["image0"].shape[-2:]
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
     print(
         f"machine: {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} cores, "
-        f"{torch.get_num_threads()} torch threads, {gpu}; {len(frames)} pairs of {w}x{h}, "
-        f"{args.repeats} repeats, {args.max_keypoints} keypoints max, pose on the {args.pose_k} best matches"
+        f"{torch.get_num_threads()} torch / {cv2.getNumThreads()} OpenCV threads, {gpu}; {len(frames)} pairs "
+        f"of {w}x{h}, {args.repeats} rounds, {args.max_keypoints} keypoints max, pose on the {args.pose_k} "
+        "best matches"
     )
-    records = []
-    for name in [m for m in args.methods.split(",") if m]:
-        records.append(
-            bench_opencv(name, frames, args.max_keypoints, pose_k=args.pose_k, repeats=args.repeats)
+    coffee = [
+        lambda dev=dev: bench_coffee(
+            frames, dev, args.checkpoint, args.max_keypoints, args.pose_k, not args.no_adaptive
         )
+        for dev in devices
+    ]
+    classical = [
+        lambda name=name: bench_opencv(name, frames, args.max_keypoints, pose_k=args.pose_k)
+        for name in opencv
+    ]
+    deep = []
     for dev in devices:
-        records.insert(
-            len(records) if dev.type == "cuda" else 0,
-            bench_coffee(
-                frames,
-                dev,
-                args.checkpoint,
-                args.max_keypoints,
-                args.pose_k,
-                not args.no_adaptive,
-                args.repeats,
-            ),
-        )
+        for name in learned:
+            method = build_method(name, max_keypoints=args.max_keypoints, device=str(dev))
+            if method.unavailable:
+                print(f"{method.name}: {method.unavailable}")
+                continue
+            deep.append(lambda method=method: bench_method(method, frames, args.pose_k))
+    records = run_rounds([*coffee, *classical, *deep], args.repeats)
     print(report(records))
-    cpu = (
-        next(r for r in records if r.name == "COFFEE (cpu)")
-        if any(r.name == "COFFEE (cpu)" for r in records)
-        else None
-    )
-    sift = next((r for r in records if r.name == "SIFT"), None)
+    _targets(records, w)
+    return records
+
+
+def _targets(records: list[StageTimes], size: int) -> None:
+    """The paper's speed claims, read off the records."""
+    by_name = {r.name: r for r in records}
+    cpu, sift = by_name.get("COFFEE (cpu)"), by_name.get("SIFT")
     if cpu is not None and sift is not None:
         verdict = "yes" if cpu.frame_ms <= sift.frame_ms else "no"
         ratio = sift.frame_ms / cpu.frame_ms
-        print(f"target (CPU, 512 px; here {w} px): COFFEE at least as fast as SIFT: {verdict} ({ratio:.2f}x)")
-    gpu_rec = next((r for r in records if r.name == "COFFEE (cuda)"), None)
+        print(
+            f"target (CPU, 512 px; here {size} px): COFFEE at least as fast as SIFT: {verdict} ({ratio:.2f}x)"
+        )
+    for dev, rec in ((r.device, r) for r in records if r.name.startswith("COFFEE (")):
+        deep = [r for r in records if r.device == dev and DETECT_DESCRIBE in r.stages]  # one-pass networks
+        if deep:
+            cells = ", ".join(f"{r.name} {_ratio(r, rec):.1f}x" for r in deep)
+            n = sum(_ratio(r, rec) >= 10 for r in deep)
+            print(
+                f"target ({dev}): an order of magnitude faster than deep learning pipelines: "
+                f"{n} of {len(deep)} at least 10x ({cells})"
+            )
+    gpu_rec = by_name.get("COFFEE (cuda)")
     if gpu_rec is not None:
         fps = _fps(gpu_rec.frame_ms)
         print(f"target (GPU): faster than the paper's 70 fps: {'yes' if fps > 70 else 'no'} ({fps:.1f} fps)")
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = bench_parser("python -m coffee.bench pipeline", __doc__.splitlines()[0])
+    p.add_argument("--methods", default="sift,orb,akaze", help="OpenCV pipelines beside COFFEE")
+    p.add_argument(
+        "--learned", default="disk,aliked,xfeat", help="learned pipelines (coffee.eval.baselines names)"
+    )
+    p.add_argument("--no-learned", action="store_true", help="skip the learned pipelines (quick runs)")
+    args = p.parse_args(argv)
+    learned = [] if args.no_learned else [m for m in args.learned.split(",") if m]
+    run_benchmarks(args, [m for m in args.methods.split(",") if m], learned)

@@ -13,7 +13,7 @@ def test_bench_method_times_every_stage():
     # Random DISK weights where the package is missing: timing does not depend on them.
     method = LearnedMethod("disk", "mnn", max_keypoints=128, allow_random=True)
     rec = BL.bench_method(method, [scene_pair(96, seed) for seed in range(2)], pose_k=50, repeats=1)
-    assert set(rec.stages) == {"detector", "matcher", "pose"}
+    assert set(rec.stages) == {"detect+describe", "matcher", "pose"} and rec.name == "DISK+MNN (cpu)"
     assert all(len(v) == 2 and min(v) >= 0 for v in rec.stages.values())
     assert rec.frame_ms == pytest.approx(sum(rec.ms(s) for s in rec.stages)) and rec.frame_ms > 0
     assert len(rec.keypoints) == 2 and 0 < max(rec.keypoints) <= 128

@@ -1,4 +1,5 @@
-"""The pipeline benchmark runs end to end on a tiny rendered split and prints COFFEE beside SIFT."""
+"""The pipeline benchmark runs end to end on a tiny rendered split and prints COFFEE beside SIFT and, with
+their packages installed, beside the learned pipelines."""
 
 from __future__ import annotations
 
@@ -26,10 +27,58 @@ def test_report_ratios():
     assert "2.00x" in text and "1.00x" in text
 
 
+def test_report_ratio_to_coffee_on_the_same_device():
+    coffee, sift = P.StageTimes("COFFEE (cpu)"), P.StageTimes("SIFT")
+    deep, gpu = P.StageTimes("DISK (cpu)"), P.StageTimes("DISK (cuda)", device="cuda")
+    for stage, v in (("resample", 0.001), ("detector", 0.002), ("descriptor", 0.002), ("pose", 0.005)):
+        coffee.add(stage, v)
+    for rec, v in ((sift, 0.02), (deep, 0.1), (gpu, 0.1)):
+        rec.add(P.DETECT_DESCRIBE if rec is not sift else "detector", v)
+    assert coffee.ms(P.DETECT_DESCRIBE) == pytest.approx(5.0)  # the sum of its parts
+    rows = P.report([coffee, sift, deep, gpu]).splitlines()[-4:]  # the pipeline table, no notes
+    lines = {"".join(ln.split()[:2]): ln for ln in rows}
+    # ms/frame 10 (COFFEE), 20 (SIFT), 100 (DISK): COFFEE 2x SIFT's speed and 10x DISK's on the CPU; no
+    # COFFEE on the GPU, so no ratio there.
+    assert lines["COFFEE(cpu)"].split()[-4:-2] == ["2.00x", "1.00x"]
+    assert lines["DISK(cpu)"].split()[-3] == "10.00x" and lines["DISK(cuda)"].split()[-3] == "nanx"
+
+
+def test_run_rounds_takes_turns_and_merges():
+    calls = []
+
+    def bench(name: str):
+        def run() -> P.StageTimes:
+            calls.append(name)
+            rec = P.StageTimes(name, peak_mib=float(len(calls)))
+            rec.add("pose", 0.001 * len(calls))
+            return rec
+
+        return run
+
+    a, _ = P.run_rounds([bench("a"), bench("b")], rounds=2)
+    assert calls == ["a", "b", "a", "b"]
+    assert a.stages["pose"] == pytest.approx([0.001, 0.003]) and a.peak_mib == 3.0
+
+
 @pytest.mark.slow
 def test_bench_pipeline_main(capsys):
     pytest.importorskip("coffee.pipeline")
-    P.main(["--size", "96", "--pairs", "1", "--repeats", "1", "--max-keypoints", "128", "--device", "cpu"])
+    P.main(["--size", "96", "--pairs", "1", "--repeats", "1", "--max-keypoints", "128", "--no-learned"])
     out = capsys.readouterr().out
-    for name in ("COFFEE (cpu)", "SIFT", "ORB", "AKAZE", "fps vs SIFT", "random weights", "target (CPU"):
+    for name in ("COFFEE (cpu)", "SIFT", "ORB", "AKAZE", "fps vs SIFT", "COFFEE faster by", "target (CPU"):
         assert name in out, name
+    assert "random weights" in out and "LightGlue" not in out
+
+
+@pytest.mark.slow
+def test_bench_pipeline_learned_rows(capsys, learned_packages):
+    args = ["--size", "96", "--pairs", "1", "--repeats", "1", "--max-keypoints", "128", "--methods", "sift"]
+    P.main([*args, "--device", "cpu"])
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    table = lines[next(i for i, ln in enumerate(lines) if ln.startswith("pipeline")) + 1 :]
+    rows = {ln.split()[0]: ln.split() for ln in table if ln.endswith(tuple("0123456789")) and "(cpu)" in ln}
+    for name in ("COFFEE", "DISK+LightGlue", "ALIKED+LightGlue", "XFeat+LighterGlue"):
+        assert name in rows, (name, out)
+        assert float(rows[name][-3].rstrip("x")) > 0  # COFFEE faster by, a measured ratio
+    assert "an order of magnitude faster than deep learning pipelines" in out
