@@ -6,6 +6,7 @@ Evaluates COFFEE and the baselines on the same pairs (``conf/evaluate.yaml``; th
 
 from __future__ import annotations
 
+import hashlib
 import platform
 from pathlib import Path
 from typing import Any
@@ -43,7 +44,7 @@ def build_methods(cfg: DictConfig) -> list:
     COFFEE is the model as it ships (its keypoint budget and match rule, unless ``coffee_max_keypoints``
     says otherwise); ``coffee_rules`` adds labelled rows with other match rules beside it.
     """
-    from coffee.eval.baselines import FeatureMethod, build_method
+    from coffee.eval.baselines import LEARNED_METHODS, FeatureMethod, build_method
 
     methods: list[FeatureMethod] = []
     weights = cfg.get("weights") or {}
@@ -66,7 +67,9 @@ def build_methods(cfg: DictConfig) -> list:
                     CoffeeMethod(cfg.checkpoint, match_rule=rule, name=f"COFFEE [{label}]", **common)
                 )
         else:
-            m = build_method(key, weights.get(key), int(cfg.max_keypoints), float(cfg.ratio), str(cfg.device))
+            # weights.<extractor> is the extractor's file: disk-nn reads weights.disk, like disk.
+            local = weights.get(LEARNED_METHODS.get(key, (key,))[0])
+            m = build_method(key, local, int(cfg.max_keypoints), float(cfg.ratio), str(cfg.device))
             methods.append(m)
     return methods
 
@@ -104,6 +107,10 @@ def evaluate_from_config(cfg: DictConfig) -> dict[str, Any]:
     meta = {
         "split": str(cfg.split),
         "num_pairs": len(test),
+        # Which pairs: runs of the same split may only be combined (docs/results/make_results.py) when these
+        # agree, and a regenerated split under the same root changes the manifest.
+        "data_root": str(root.resolve()),
+        "manifest_sha256": hashlib.sha256((root / str(cfg.split) / "manifest.json").read_bytes()).hexdigest(),
         "checkpoint": cfg.checkpoint,
         "machine": f"{platform.machine()}, {torch.get_num_threads()} torch threads, device {cfg.device}",
         "tuning": tuning,

@@ -13,11 +13,16 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-__all__ = ["all_plots", "plot_matches"]
+__all__ = ["all_plots", "plot_matches", "results_plots", "slug"]
 
 
 def _available(results: dict[str, Any]):
     return [(n, m) for n, m in results["methods"].items() if not m.get("unavailable")]
+
+
+def _num(v) -> float:
+    """A metric as a float: results.json stores nan as null."""
+    return math.nan if v is None else float(v)
 
 
 def _save(fig, path: Path) -> Path:
@@ -31,7 +36,7 @@ def plot_pr_curves(results: dict[str, Any], path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(5, 4.5))
     for name, m in _available(results):
         c = m["pr_curve"]
-        ax.plot(c["recall"], c["precision"], label=f"{name} (AUC {100 * m['pr_auc']:.1f}%)")
+        ax.plot(c["recall"], c["precision"], label=f"{name} (AUC {100 * _num(m['pr_auc']):.1f}%)")
     ax.set(xlabel="Recall", ylabel="Precision", xlim=(0, 1), ylim=(0, 1.02), title="Precision-recall")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
@@ -42,7 +47,7 @@ def plot_pixel_error(results: dict[str, Any], path: Path) -> Path:
     counts = results["meta"]["pixel_counts"]
     fig, ax = plt.subplots(figsize=(5, 4.5))
     for name, m in _available(results):
-        ax.plot(counts, [m["median_pixel_error"][str(n)] for n in counts], marker="o", ms=3, label=name)
+        ax.plot(counts, [_num(m["median_pixel_error"][str(n)]) for n in counts], marker="o", ms=3, label=name)
     ax.set(xscale="log", xlabel="Number of matches", ylabel="Median pixel error [px]", title="Pixel error")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
@@ -51,11 +56,16 @@ def plot_pixel_error(results: dict[str, Any], path: Path) -> Path:
 
 def plot_tradeoff(results: dict[str, Any], path: Path) -> Path:
     k = str(max(results["meta"]["pose_ks"]))
-    fig, ax = plt.subplots(figsize=(5, 4.5))
-    for name, m in _available(results):
-        fps, err = m["fps"], m["rotation_error"][k]["mean"]
+    fig, ax = plt.subplots(figsize=(6, 4.8))
+    # A dozen methods outrun one colour cycle: 10 colours by 7 markers tell 70 apart, and each point carries
+    # its name.
+    colours, markers = plt.get_cmap("tab10").colors, "osD^vP*"
+    for i, (name, m) in enumerate(_available(results)):
+        fps, err = _num(m["fps"]), _num(m["rotation_error"][k]["mean"])
         if math.isfinite(fps) and math.isfinite(err):
-            ax.scatter([fps], [err], s=40, label=name, edgecolors="black")
+            style = {"color": colours[i % len(colours)], "marker": markers[i % len(markers)]}
+            ax.scatter([fps], [err], s=40, label=name, edgecolors="black", **style)
+            ax.annotate(name, (fps, err), textcoords="offset points", xytext=(4, 3), fontsize=6)
     ax.set(
         xscale="log",
         xlabel="Framerate (fps)",
@@ -63,7 +73,7 @@ def plot_tradeoff(results: dict[str, Any], path: Path) -> Path:
         title="Runtime-accuracy",
     )
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=6)
     return _save(fig, path)
 
 
@@ -103,17 +113,27 @@ def plot_matches(example: dict[str, Any], name: str, path: Path, max_lines: int 
     return _save(fig, path)
 
 
-def all_plots(results: dict[str, Any], records: dict[str, Any], out_dir: Path) -> list[Path]:
-    """Every figure into ``out_dir``; returns the paths."""
+def results_plots(results: dict[str, Any], out_dir: Path) -> list[Path]:
+    """The figures drawn from ``results`` alone (a results.json will do): PR, pixel error, trade-off, bias."""
     out = Path(out_dir)
-    paths = [
+    return [
         plot_pr_curves(results, out / "pr_curves.png"),
         plot_pixel_error(results, out / "pixel_error.png"),
         plot_tradeoff(results, out / "runtime_accuracy.png"),
         plot_bias(results, out / "rotation_bias.png"),
     ]
+
+
+def all_plots(results: dict[str, Any], records: dict[str, Any], out_dir: Path) -> list[Path]:
+    """Every figure into ``out_dir``; returns the paths."""
+    out = Path(out_dir)
+    paths = results_plots(results, out)
     for name, rec in records.items():
         if rec.example is not None:
-            slug = re.sub(r"[^A-Za-z0-9]+", "_", name).strip("_").lower()
-            paths.append(plot_matches(rec.example, name, out / f"matches_{slug}.png"))
+            paths.append(plot_matches(rec.example, name, out / f"matches_{slug(name)}.png"))
     return paths
+
+
+def slug(name: str) -> str:
+    """A method's name as it appears in its figure's file name (``DISK+LightGlue`` -> ``disk_lightglue``)."""
+    return re.sub(r"[^A-Za-z0-9]+", "_", name).strip("_").lower()

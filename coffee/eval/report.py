@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-__all__ = ["PAPER_RESULTS", "markdown_tables"]
+__all__ = ["PAPER_NAMES", "PAPER_RESULTS", "markdown_tables"]
 
 # The paper's reported figures (its tables 2-5), for the methods evaluated here too: the authors' data at
 # 1024 px and their trained model, so they sit beside this package's numbers as the bar, not as a
@@ -48,6 +48,9 @@ PAPER_RESULTS: dict[str, dict[str, Any]] = {
     },
 }
 PAPER_SUFFIX = " (paper)"
+# Our row -> the paper's row it is read against, where the names differ: the paper matched DISK's
+# descriptors by nearest neighbours with a Lowe ratio, i.e. our DISK+MNN (not DISK+LightGlue).
+PAPER_NAMES: dict[str, str] = {"DISK+MNN": "DISK"}
 
 
 def _pct(v) -> str:
@@ -72,8 +75,9 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
 def _paper_rows(results: dict[str, Any]):
     """The paper's figures for the methods of ``results`` that the paper reports, in the same order."""
     for name in results["methods"]:
-        if name in PAPER_RESULTS:
-            yield name + PAPER_SUFFIX, PAPER_RESULTS[name]
+        paper = PAPER_NAMES.get(name, name)
+        if paper in PAPER_RESULTS:
+            yield paper + PAPER_SUFFIX, PAPER_RESULTS[paper]
 
 
 def markdown_tables(results: dict[str, Any], paper: bool = True) -> str:
@@ -94,6 +98,12 @@ def markdown_tables(results: dict[str, Any], paper: bool = True) -> str:
         parts.append(
             "Rows marked (paper) are the figures the paper reports on the authors' data (1024 px, their "
             "trained model, a Titan RTX GPU for the frame rates): the bar, not a measurement on these frames."
+            + "".join(
+                f" {paper} (paper) is read against {ours}: the paper matched {paper} by nearest "
+                "neighbours with a Lowe ratio."
+                for ours, paper in PAPER_NAMES.items()
+                if ours in results["methods"]
+            )
         )
     for note in ("aggregation", "pr_auc_rule", "pose_failure_rule", "fps_rule", "weights_note"):
         if note in meta:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 
@@ -90,14 +91,50 @@ def test_pose_failures_count_as_identity(pairs):
     assert not math.isnan(r["mean"])
 
 
+def test_paper_disk_row_sits_beside_disk_mnn(pairs):
+    from coffee.eval.report import markdown_tables
+
+    results, _ = run_evaluation(
+        [build_method("sift", max_keypoints=200)], pairs, ks=(100,), pose_ks=(100,), pixel_counts=(5,),
+        progress=False,
+    )  # fmt: skip
+    row = results["methods"]["SIFT"]
+    # The paper matched DISK by nearest neighbours with a Lowe ratio: its row goes with DISK+MNN ...
+    results["methods"] = {"DISK+LightGlue": row, "DISK+MNN": row}
+    md = markdown_tables(results)
+    assert "| DISK (paper) | 67.5% |" in md and "| DISK (paper) | 0.200 | 0.290 |  |" in md
+    assert "DISK (paper) is read against DISK+MNN" in md
+    # ... and not with DISK+LightGlue alone.
+    results["methods"] = {"DISK+LightGlue": row}
+    assert "DISK (paper)" not in markdown_tables(results)
+
+
+def _evaluate_config(overrides: list[str]):
+    from hydra import compose, initialize_config_dir
+
+    from coffee.config import config_dir
+
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        return compose(config_name="evaluate", overrides=overrides)
+
+
+def test_config_methods_and_extractor_weights(tmp_path):
+    from coffee.evaluate import build_methods
+
+    learned = ["disk", "disk-nn", "aliked", "aliked-nn", "xfeat", "xfeat-nn"]
+    assert list(_evaluate_config([]).methods) == ["coffee", "sift", "orb", "akaze", "kornia-sift", *learned]
+    # weights.<extractor> is the extractor's file for both of its matchers.
+    missing = tmp_path / "mine.pth"
+    cfg = _evaluate_config(["methods=[disk,disk-nn]", f"weights.disk={missing}"])
+    for m in build_methods(cfg):
+        assert m.unavailable == f"unavailable: no weights ({missing} not found)", m
+
+
 @pytest.mark.slow
 def test_evaluate_end_to_end_on_a_generated_split(tmp_path):
     data = pytest.importorskip("coffee.data")
     if not hasattr(data, "generate_split") or not hasattr(data, "AsteroidPairs"):
         pytest.skip("coffee.data.generate_split / AsteroidPairs not on main yet")
-    from hydra import compose, initialize_config_dir
-
-    from coffee.config import config_dir
     from coffee.evaluate import evaluate_from_config
 
     out = tmp_path / "out"
@@ -122,9 +159,7 @@ def test_evaluate_end_to_end_on_a_generated_split(tmp_path):
         "progress=false",
         f"out_dir={out}",
     ]
-    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
-        cfg = compose(config_name="evaluate", overrides=overrides)
-    results = evaluate_from_config(cfg)
+    results = evaluate_from_config(_evaluate_config(overrides))
     names = ["results.json", "results.md", "pr_curves.png", "pixel_error.png", "runtime_accuracy.png"]
     for name in [*names, "rotation_bias.png", "matches_sift.png", "matches_orb.png", "matches_akaze.png"]:
         assert (out / name).is_file(), name
@@ -132,6 +167,10 @@ def test_evaluate_end_to_end_on_a_generated_split(tmp_path):
     assert methods["DeDoDe+MNN"]["unavailable"].startswith("unavailable: no weights")
     assert methods["SIFT"]["num_pairs"] == 2 and methods["SIFT"]["lowe_ratio"] in (0.8, 1.0)
     assert set(results["meta"]["tuning"]) == {"SIFT", "ORB", "AKAZE"}
+    # which pairs, so that runs of the same split can be combined (docs/results/make_results.py)
+    manifest = (tmp_path / "data" / "test" / "manifest.json").read_bytes()
+    assert results["meta"]["manifest_sha256"] == hashlib.sha256(manifest).hexdigest()
+    assert results["meta"]["data_root"] == str((tmp_path / "data").resolve())
     if not methods["COFFEE"]["unavailable"]:
         assert (out / "matches_coffee.png").is_file()
         assert "RANDOM" in (out / "results.md").read_text()

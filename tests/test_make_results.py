@@ -1,0 +1,109 @@
+"""docs/results/make_results.py combines evaluate runs of the same pairs into one table, refuses others."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from coffee.eval.baselines import build_method
+from coffee.eval.evaluate import run_evaluation, write_outputs
+from tests.eval.scene import scene_pair
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def make_results():
+    path = ROOT / "docs" / "results" / "make_results.py"
+    spec = importlib.util.spec_from_file_location("make_results", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def evaluated():
+    """SIFT's and ORB's results and records on two analytic pairs, as two runs would hold them."""
+    pairs = [scene_pair(96, seed) for seed in range(2)]
+    out = {}
+    for name in ("sift", "orb"):
+        out[name] = run_evaluation(
+            [build_method(name, max_keypoints=200)], pairs, ks=(10,), pose_ks=(20,), pixel_counts=(5, 20),
+            progress=False,
+        )  # fmt: skip
+    return out
+
+
+def _run(root: Path, evaluated, method: str, split: str = "test", figures: bool = False, **meta) -> Path:
+    """A run directory as python -m coffee.evaluate leaves it (``figures``: with its plots and matches)."""
+    results, records = evaluated[method]
+    results = json.loads(json.dumps(results, default=float))  # a copy to edit
+    pairs = {"split": split, "num_pairs": 2, "data_root": "/data", "manifest_sha256": "abc"}
+    results["meta"].update(pairs, **meta)
+    run = root / f"{method}-{split}-{len(list(root.glob('*')))}"
+    if figures:
+        write_outputs(results, records, run)
+    else:
+        run.mkdir()
+        (run / "results.json").write_text(json.dumps(results))
+    (run / ".hydra").mkdir()
+    (run / ".hydra" / "overrides.yaml").write_text(f"- split={split}\n- methods=[{method}]\n")
+    return run
+
+
+def test_runs_of_the_same_pairs_combine(make_results, evaluated, tmp_path):
+    runs = {
+        (m, s): _run(tmp_path, evaluated, m, s, s == "test")
+        for m in ("sift", "orb")
+        for s in ("test", "benchmark")
+    }
+    out = tmp_path / "out"
+    out.mkdir()
+    make_results.main(
+        ["--test", str(runs["sift", "test"]), str(runs["orb", "test"]), "--benchmark",
+         str(runs["orb", "benchmark"]), str(runs["sift", "benchmark"]), "--out", str(out)]
+    )  # fmt: skip
+    md = (out / "results.md").read_text()
+    test_part, bench_part = md.split("### Benchmark split")
+    for part in (test_part, bench_part):
+        assert "| SIFT |" in part and "| ORB |" in part and "'methods=[orb]'" in part
+    # in the order of the runs
+    assert test_part.index("| SIFT |") < test_part.index("| ORB |")
+    assert bench_part.index("| ORB |") < bench_part.index("| SIFT |")
+    combined = json.loads((out / "test" / "results.json").read_text())
+    assert list(combined["methods"]) == ["SIFT", "ORB"] and combined["meta"]["manifest_sha256"] == "abc"
+    for name in ("pr_curves", "runtime_accuracy", "rotation_bias", "matches_sift", "matches_orb"):
+        assert (out / "test" / f"{name}.png").stat().st_size > 0, name
+    assert "results/test/runtime_accuracy.png" in md and "results/test/matches_sift.png" in md
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"manifest_sha256": "other"}, "disagree on manifest_sha256"),
+        ({"num_pairs": 3}, "disagree on num_pairs"),
+        ({"data_root": "/elsewhere"}, "disagree on data_root"),
+        ({"gt_threshold_px": 2.0}, "disagree on gt_threshold_px"),
+    ],
+)
+def test_runs_of_other_pairs_are_refused(make_results, evaluated, tmp_path, change, message):
+    a, b = _run(tmp_path, evaluated, "sift"), _run(tmp_path, evaluated, "orb", **change)
+    with pytest.raises(SystemExit, match=message):
+        make_results.combine_runs([a, b], "test")
+
+
+def test_a_method_in_two_runs_or_another_split_is_refused(make_results, evaluated, tmp_path):
+    a, b = _run(tmp_path, evaluated, "sift"), _run(tmp_path, evaluated, "sift")
+    with pytest.raises(SystemExit, match="SIFT is in both"):
+        make_results.combine_runs([a, b], "test")
+    with pytest.raises(SystemExit, match="a run of split 'test', given for 'benchmark'"):
+        make_results.combine_runs([a], "benchmark")
+    old = _run(tmp_path, evaluated, "orb")
+    results = json.loads((old / "results.json").read_text())
+    del results["meta"]["manifest_sha256"]
+    (old / "results.json").write_text(json.dumps(results))
+    with pytest.raises(SystemExit, match="no manifest_sha256"):
+        make_results.combine_runs([a, old], "test")
