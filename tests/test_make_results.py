@@ -49,8 +49,9 @@ def _run(root: Path, evaluated, method: str, split: str = "test", figures: bool 
     else:
         run.mkdir()
         (run / "results.json").write_text(json.dumps(results))
+    overrides = {"task": [f"split={split}", f"methods=[{method}]"], "hydra": [f"hydra.run.dir={run}"]}
     (run / ".hydra").mkdir()
-    (run / ".hydra" / "overrides.yaml").write_text(f"- split={split}\n- methods=[{method}]\n")
+    (run / ".hydra" / "hydra.yaml").write_text(json.dumps({"hydra": {"overrides": overrides}}))  # YAML too
     return run
 
 
@@ -69,14 +70,15 @@ def test_runs_of_the_same_pairs_combine(make_results, evaluated, tmp_path):
     md = (out / "results.md").read_text()
     test_part, bench_part = md.split("### Benchmark split")
     for part in (test_part, bench_part):
-        assert "| SIFT |" in part and "| ORB |" in part and "'methods=[orb]'" in part
+        assert "| SIFT |" in part and "| ORB |" in part and "'methods=[orb]' hydra.run.dir=" in part
     # in the order of the runs
     assert test_part.index("| SIFT |") < test_part.index("| ORB |")
     assert bench_part.index("| ORB |") < bench_part.index("| SIFT |")
     combined = json.loads((out / "test" / "results.json").read_text())
     assert list(combined["methods"]) == ["SIFT", "ORB"] and combined["meta"]["manifest_sha256"] == "abc"
-    for name in ("pr_curves", "runtime_accuracy", "rotation_bias", "matches_sift", "matches_orb"):
+    for name in ("pr_curves", "runtime_accuracy", "rotation_bias", "matches_sift"):
         assert (out / "test" / f"{name}.png").stat().st_size > 0, name
+    assert not (out / "test" / "matches_orb.png").exists()  # drawn in its run, not shown in the page
     assert "results/test/runtime_accuracy.png" in md and "results/test/matches_sift.png" in md
 
 
