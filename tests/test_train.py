@@ -190,6 +190,7 @@ def test_quickstart_prints_coffee_beside_sift(tiny_pairs_root_for_cli, tmp_path)
     and SIFT measured by the evaluation on the same validation pairs."""
     out = _run(
         ["+experiment=quickstart", f"data.root={tiny_pairs_root_for_cli}", "data.image_size=128",
+         "data.num_pairs.train=4", "data.num_pairs.val=2", "data.generate_if_missing=false",
          "data.batch_size=2", "model.min_gt_matches=1", f"hydra.run.dir={tmp_path / 'run'}"],
         cwd=tmp_path,
     )  # fmt: skip
