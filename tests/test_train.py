@@ -185,11 +185,16 @@ def test_weights_only_start_from_the_shipped_model(tmp_path):
 
 
 @pytest.mark.slow
-def test_quickstart_prints_coffee_beside_sift(tiny_pairs_root_for_cli, tmp_path):
-    """The quickstart's recipe on the tiny split: fine-tunes the shipped model, then one table of COFFEE
+def test_quickstart_prints_coffee_beside_sift(tmp_path):
+    """The quickstart's recipe on a tiny split: fine-tunes the shipped model, then one table of COFFEE
     and SIFT measured by the evaluation on the same validation pairs."""
+    from coffee.data import make_tiny_split
+
+    root = tmp_path / "pairs"  # its own: other tests' experiments regenerate the shared tiny splits
+    make_tiny_split(root, "train", num_pairs=4, image_size=128, seed=0)
+    make_tiny_split(root, "val", num_pairs=2, image_size=128, seed=1)
     out = _run(
-        ["+experiment=quickstart", f"data.root={tiny_pairs_root_for_cli}", "data.image_size=128",
+        ["+experiment=quickstart", f"data.root={root}", "data.image_size=128",
          "data.num_pairs.train=4", "data.num_pairs.val=2", "data.generate_if_missing=false",
          "data.batch_size=2", "model.min_gt_matches=1", f"hydra.run.dir={tmp_path / 'run'}"],
         cwd=tmp_path,
