@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from coffee.bench import set_threads
 from coffee.bench.cameras import GOOD_DEG, MethodRun, format_cell, no_pose_lines, run_coffee, run_sift
 
 __all__ = [
@@ -350,9 +351,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = _parser().parse_args(argv)
     if args.frames < 2:
         raise SystemExit("--frames must be at least 2 (one pair)")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-        cv2.setNumThreads(args.threads)
+    set_threads(args.threads)
     t0 = time.perf_counter()
     options = {"spp": args.spp, "subdivisions": args.subdivisions, "step_deg": args.step_deg}
     root = render_sequence(

@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from coffee.bench import set_threads
+
 __all__ = [
     "DEFAULT_CAMERAS",
     "TRAINING_CAMERA",
@@ -346,9 +348,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = _parser().parse_args(argv)
     if args.pairs < 1:
         raise SystemExit("--pairs must be at least 1")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-        cv2.setNumThreads(args.threads)
+    set_threads(args.threads)
     cameras = ([TRAINING_CAMERA] if args.reference else []) + list(args.cameras)
     options: dict[str, Any] = {"spp": args.spp, "subdivisions": args.subdivisions}
     if args.fill is not None:

@@ -18,6 +18,7 @@ import time
 import numpy as np
 import torch
 
+from coffee.bench import set_threads
 from coffee.feature.shadow import detect_shadow_keypoints
 from coffee.geometry.light import light_direction_at
 
@@ -133,9 +134,7 @@ def main(argv: list[str] | None = None) -> None:
 
     import cv2
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-        cv2.setNumThreads(args.threads)
+    set_threads(args.threads)
     device = torch.device(args.device)
     sift = cv2.SIFT_create()
     print(

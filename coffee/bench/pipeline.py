@@ -32,6 +32,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from coffee.bench import set_threads
+
 __all__ = [
     "DETECT_DESCRIBE",
     "PeakMemory",
@@ -93,6 +95,8 @@ class PeakMemory:
         else:
             self._stop.set()
             self._thread.join()
+            # A last sample: the watcher may not have run since the latest allocation (it waits for the GIL).
+            self._max = max(self._max, self._rss())
             self.peak_mib = max(self._max - self._base, 0) / 2**20
 
 
@@ -402,8 +406,7 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
     from coffee.eval.baselines import build_method
 
     # One thread count for torch and OpenCV: the comparison is per core, whatever the machine has.
-    torch.set_num_threads(args.threads)
-    cv2.setNumThreads(args.threads)
+    set_threads(args.threads)
     frames = load_frames(args.data, args.split, args.pairs, args.size)
     devices = _devices(args.device)
     h, w = frames[0]["image0"].shape[-2:]

@@ -17,6 +17,8 @@ import platform
 from pathlib import Path
 from typing import Any
 
+from coffee.bench import set_threads
+
 __all__ = ["main", "split_camera"]
 
 
@@ -60,9 +62,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from coffee.pipeline import Coffee
 
     args = _parser().parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-        cv2.setNumThreads(args.threads)
+    set_threads(args.threads)
     ds = AsteroidPairs(args.data, args.split)
     samples = [ds[i] for i in range(len(ds) if args.pairs is None else min(args.pairs, len(ds)))]
     camera = split_camera(args.data, args.split)
