@@ -101,9 +101,8 @@ def export_weights(
         grown = model.descriptor.with_patches(size, spacing)
         config["descriptor"] = {**config["descriptor"], "patch_size": size, "patch_spacing": spacing}
         model = CoffeeModel.from_config(config)
-        model.load_state_dict({**model.state_dict(), **state, **{
-            f"descriptor.{k}": v for k, v in grown.state_dict().items()
-        }})  # fmt: skip
+        state.update({f"descriptor.{k}": v for k, v in grown.state_dict().items()})
+        model.load_state_dict(state)  # strict again: only the stem's shape changed
     out = save_weights(model, dst)
     _write_meta(out, metadata)
     return out
