@@ -311,6 +311,7 @@ class CoffeeModel(nn.Module):
         sun: torch.Tensor,
         working_scale: bool = True,
         timings: dict[str, float] | None = None,
+        detections: ShadowKeypoints | None = None,
     ) -> CoffeeFeatures:
         """Detect and describe a batch of frames (keeps the autograd graph).
 
@@ -321,6 +322,9 @@ class CoffeeModel(nn.Module):
             working_scale: resample to the model's working scale first (when it has one). Training passes
                 False: its frames are the training distribution as they are.
             timings: when given, seconds per stage (``resample``, ``detector``, ``descriptor``) are added.
+            detections: the detector's output for these frames, computed before (training caches a frozen
+                detector's, ``coffee.lit.detection_cache``): the detector is skipped. Only without
+                resampling (``working_scale=False``), since they must be in the frame as given.
 
         Returns:
             :class:`CoffeeFeatures` in the working frame.
@@ -332,12 +336,19 @@ class CoffeeModel(nn.Module):
         if not image.is_floating_point():
             raise ValueError(f"image must be float in [0, 1], got dtype {image.dtype}")
         clock = _Clock(timings, image.device)
+        if detections is not None and self.working is not None and working_scale:
+            raise ValueError("precomputed detections need working_scale=False (they are in the given frame)")
         if self.working is not None and working_scale:
             image, K, frame = self.working(image, K)
         else:
             frame = WorkingFrame.identity(image)
         clock.lap("resample")
-        detections = self.detector(image, K, sun)
+        if detections is None:
+            detections = self.detector(image, K, sun)
+        elif detections.keypoints.shape[0] != image.shape[0]:
+            raise ValueError(
+                f"detections hold {detections.keypoints.shape[0]} frames, image {image.shape[0]}"
+            )
         clock.lap("detector")
         descriptors = self._describe(image, K, sun, detections, frame.size)
         clock.lap("descriptor")

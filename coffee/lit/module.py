@@ -31,7 +31,9 @@ from torchmetrics import CatMetric, MeanMetric, SumMetric
 from coffee.checks import check_shape
 from coffee.eval import metrics
 from coffee.geometry.working_frame import WorkingFrameSampler, WorkingScale, WorkingScaleMeter
-from coffee.model import CoffeeModel, MatchRule, ModelLayers, to_plain
+from coffee.lit.detection_cache import DetectionCache
+from coffee.matching.ground_truth import GroundTruth
+from coffee.model import CoffeeFeatures, CoffeeModel, MatchRule, ModelLayers, to_plain
 
 __all__ = [
     "CoffeeModule",
@@ -60,6 +62,7 @@ TRAINING_KNOBS = (
     "augment_rotation",
     "eval_top_k",
     "train_detector",
+    "cache_detections",
 )
 
 
@@ -218,6 +221,8 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         eval_top_k: the K of the validation's precision at K (the paper reports 100, 200, 500).
         train_detector: let the optimiser move the detector's continuous settings (thresholds,
             smoothing); the paper trains descriptor and matcher only, pose-aware fine-tuning all three.
+        cache_detections: while the detector is frozen, keep each pair's detections and ground truth from
+            the first time it is seen (``coffee.lit.detection_cache``): later epochs skip both.
         match_rule: the model's :class:`~coffee.model.MatchRule` (its dict; None: the defaults), which the
             validation's precision, recall, F1 and pixel error use, as inference does.
         working_scale: the working scale the model ships with, to which inference resamples every frame:
@@ -247,6 +252,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         augment_rotation: float = math.pi,
         eval_top_k: int = 100,
         train_detector: bool = False,
+        cache_detections: bool = True,
         match_rule: Mapping[str, Any] | None = None,
         working_scale: Mapping[str, Any] | WorkingScale | str | None = "auto",
     ) -> None:
@@ -293,6 +299,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
                 "augment_rotation": float(augment_rotation),
                 "eval_top_k": int(eval_top_k),
                 "train_detector": bool(train_detector),
+                "cache_detections": bool(cache_detections),
                 "match_rule": rule.config,
                 "working_scale": "auto" if auto else (None if scale is None else scale.config),
             }
@@ -300,6 +307,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         self.model = CoffeeModel(detector, descriptor, matcher, rule, scale)
         self._working_meter = WorkingScaleMeter() if auto else None
         self.detector.freeze(not train_detector)
+        self._detection_cache = DetectionCache()
         self.matching_loss = build_matching_loss(loss, **loss_kwargs)
         self._pose_loss = None
         if pose_loss_weight > 0:
@@ -348,24 +356,37 @@ class CoffeeModule(ModelLayers, L.LightningModule):
 
     # ---- the forward pass shared by training and validation ------------------------------------------
 
-    def forward_pair(self, batch: Mapping[str, torch.Tensor], augment: bool = False) -> PairOutput:
+    def forward_pair(
+        self, batch: Mapping[str, torch.Tensor], augment: bool = False, split: str | None = None
+    ) -> PairOutput:
         """Detect, describe, match and compute the ground truth on a batch of pairs.
 
         Args:
             batch: a collated pair dict (``image0, image1, depth0, depth1 (B,1,H,W)``, ``K0, K1 (B,3,3)``,
-                ``T_0to1 (B,4,4)``, ``sun0, sun1 (B,3)``).
+                ``T_0to1 (B,4,4)``, ``sun0, sun1 (B,3)``, and ``index (B,)`` for the cache).
             augment: apply the shared random similarity to the keypoints the matcher sees.
+            split: the split the batch comes from (``"train"``, ``"val"``): with ``cache_detections`` and a
+                frozen detector, its detections and ground truth are taken from (or put into) the
+                :class:`~coffee.lit.detection_cache.DetectionCache` under this name. None: no cache.
 
         Returns:
             A ``PairOutput``; the ground truth is computed on the un-augmented keypoints.
         """
-        from coffee.matching import ground_truth_matches
-
         for key in ("image0", "image1", "depth0", "depth1"):
             check_shape(batch[key], ["B", "1", "H", "W"], key)
+        cached = None
+        use_cache = split is not None and self.detection_cache is not None and "index" in batch
+        if use_cache:
+            indices = [int(i) for i in torch.as_tensor(batch["index"]).reshape(-1)]
+            cached = self.detection_cache.lookup(split, indices)
+        det0, det1, gt = cached if cached is not None else (None, None, None)
         # Training frames are the training distribution: no resampling to the working scale.
-        f0 = self.model.extract(batch["image0"], batch["K0"], batch["sun0"], working_scale=False)
-        f1 = self.model.extract(batch["image1"], batch["K1"], batch["sun1"], working_scale=False)
+        f0 = self.model.extract(
+            batch["image0"], batch["K0"], batch["sun0"], working_scale=False, detections=det0
+        )
+        f1 = self.model.extract(
+            batch["image1"], batch["K1"], batch["sun1"], working_scale=False, detections=det1
+        )
         m0, m1 = f0, f1
         if augment:
             size0, size1 = tuple(batch["image0"].shape[-2:]), tuple(batch["image1"].shape[-2:])
@@ -377,8 +398,20 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             )
             m0, m1 = f0.with_keypoints(pts0), f1.with_keypoints(pts1)
         out = self.model.match(m0, m1)
+        if gt is None:
+            gt = self.ground_truth(f0, f1, batch)
+            if use_cache:
+                self.detection_cache.store(split, indices, f0.detections, f1.detections, gt)
+        return PairOutput(f0, f1, f0.descriptors, f1.descriptors, out, gt)
+
+    def ground_truth(
+        self, f0: CoffeeFeatures, f1: CoffeeFeatures, batch: Mapping[str, torch.Tensor]
+    ) -> GroundTruth:
+        """The correspondences between two frames' keypoints (``gt_threshold`` pixels), without gradient."""
+        from coffee.matching import ground_truth_matches
+
         with torch.no_grad():
-            gt = ground_truth_matches(
+            return ground_truth_matches(
                 f0.image_keypoints,
                 f1.image_keypoints,
                 batch["depth0"],
@@ -390,7 +423,13 @@ class CoffeeModule(ModelLayers, L.LightningModule):
                 mask1=f1.mask,
                 threshold=self.hparams.gt_threshold,
             )
-        return PairOutput(f0, f1, f0.descriptors, f1.descriptors, out, gt)
+
+    @property
+    def detection_cache(self) -> DetectionCache | None:
+        """The frozen detector's per-pair cache (None when ``cache_detections`` is off or it is trained)."""
+        if not self.hparams.get("cache_detections", False) or self.hparams.train_detector:
+            return None
+        return self._detection_cache
 
     def compute_loss(
         self, pair: PairOutput, batch: Mapping[str, torch.Tensor]
@@ -436,7 +475,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         if self._working_meter is not None:
             self._working_meter.update(batch["image0"])
             self._working_meter.update(batch["image1"])
-        pair = self.forward_pair(batch, augment=self.hparams.augment)
+        pair = self.forward_pair(batch, augment=self.hparams.augment, split="train")
         loss, parts = self.compute_loss(pair, batch)
         batch_size = batch["image0"].shape[0]
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=batch_size)
@@ -456,7 +495,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
 
     def validation_step(self, batch: Mapping[str, torch.Tensor], batch_idx: int) -> None:
         with self.full_depth_matcher():
-            pair = self.forward_pair(batch, augment=False)
+            pair = self.forward_pair(batch, augment=False, split="val")
         loss, _ = self.compute_loss(pair, batch)
         gt, out = pair.ground_truth, pair.matches
         f0, f1 = pair.keypoints0, pair.keypoints1

@@ -1,0 +1,68 @@
+"""DetectionCache: a cached batch gives what the uncached pass gives, in any batch composition."""
+
+from __future__ import annotations
+
+from dataclasses import fields
+
+import torch
+
+from coffee.feature.shadow import ShadowKeypoints
+from coffee.lit import CoffeeModule
+from coffee.matching.ground_truth import GroundTruth
+from tests.lit.test_module import SMALL, _batch
+
+
+def _rows(x: torch.Tensor, b: int, n: int, m: int | None = None) -> torch.Tensor:
+    return x[b, :n] if m is None else x[b, :n, :m]
+
+
+def test_cached_pass_equals_uncached(tiny_pairs_root):
+    """Fill the cache with batches [0, 1] and [2, 3], read it back as [3, 0]: same rows, same loss."""
+    module = CoffeeModule(**SMALL, working_scale=None).eval()
+    assert module.detection_cache is not None and len(module.detection_cache) == 0
+    with torch.no_grad():
+        module.forward_pair(_batch(tiny_pairs_root, "train", [0, 1]), split="train")
+        module.forward_pair(_batch(tiny_pairs_root, "train", [2, 3]), split="train")
+        assert len(module.detection_cache) == 4
+        batch = _batch(tiny_pairs_root, "train", [3, 0])
+        cached = module.forward_pair(batch, split="train")
+        fresh = module.forward_pair(batch)  # no split: computed, not looked up
+        loss_cached, _ = module.compute_loss(cached, batch)
+        loss_fresh, _ = module.compute_loss(fresh, batch)
+    # Padding widths may differ (the fresh pass pads to its own batch); the real rows must agree.
+    for b in range(2):
+        n0 = int(fresh.keypoints0.mask[b].sum())
+        n1 = int(fresh.keypoints1.mask[b].sum())
+        assert n0 > 0 and n1 > 0
+        assert int(cached.keypoints0.mask[b].sum()) == n0
+        for f in fields(ShadowKeypoints):
+            a, c = getattr(fresh.keypoints0.detections, f.name), getattr(cached.keypoints0.detections, f.name)
+            assert torch.equal(_rows(a, b, n0), _rows(c, b, n0)), f.name
+        for f in fields(GroundTruth):
+            a, c = getattr(fresh.ground_truth, f.name), getattr(cached.ground_truth, f.name)
+            n = n1 if f.name.endswith("1") else n0
+            m = n1 if f.name == "assignment" else None
+            # NaN marks an unknown depth (projected*): equal where both are NaN.
+            torch.testing.assert_close(_rows(c, b, n, m), _rows(a, b, n, m), rtol=0, atol=0, equal_nan=True)
+        assert torch.allclose(_rows(fresh.descriptors0, b, n0), _rows(cached.descriptors0, b, n0), atol=1e-5)
+    assert int(fresh.ground_truth.assignment.sum()) > 0
+    torch.testing.assert_close(loss_cached, loss_fresh, rtol=1e-4, atol=1e-5)
+
+
+def test_cache_gradients_flow_and_splits_are_apart(tiny_pairs_root):
+    """A cached training batch still trains the descriptor; val and train keep separate entries."""
+    module = CoffeeModule(**SMALL, working_scale=None).train()
+    batch = _batch(tiny_pairs_root, "train", [0, 1])
+    module.forward_pair(batch, split="train")
+    pair = module.forward_pair(batch, split="train", augment=True)
+    loss, _ = module.compute_loss(pair, batch)
+    loss.backward()
+    grads = [p.grad for p in module.descriptor.parameters() if p.grad is not None]
+    assert grads and any(float(g.abs().sum()) > 0 for g in grads)
+    assert module.detection_cache.lookup("val", [0, 1]) is None
+    assert module.detection_cache.lookup("train", [0, 1]) is not None
+
+
+def test_no_cache_when_detector_trains_or_turned_off():
+    assert CoffeeModule(**SMALL, train_detector=True, working_scale=None).detection_cache is None
+    assert CoffeeModule(**SMALL, cache_detections=False, working_scale=None).detection_cache is None
