@@ -309,6 +309,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         self.detector.freeze(not train_detector)
         self._detection_cache = DetectionCache()
         self.matching_loss = build_matching_loss(loss, **loss_kwargs)
+        self.matcher.layer_outputs = bool(self.matching_loss.reads_layers)
         self._pose_loss = None
         if pose_loss_weight > 0:
             from coffee.matching.pose_loss import pose_aware_loss

@@ -53,7 +53,8 @@ class MatcherOutput:
         scores0: (B,N) probability of each point's mutual nearest neighbour, as in kornia: set also where
             it is below ``match_threshold`` (so that candidates can be ranked), 0 where there is none.
         scores1: (B,M).
-        layer_log_assignments: training only, the (B,N+1,M+1) log-assignment of every layer, first to last.
+        layer_log_assignments: training only, the (B,N+1,M+1) log-assignment of every layer, first to last
+            (of the last only when the matcher's ``layer_outputs`` is off).
         confidence_logits0: (B,N) token-confidence logits of each layer run but the last (training: all
             layers but the last; evaluation: those computed for early stopping).
         confidence_logits1: (B,M) likewise.
@@ -209,6 +210,10 @@ class CoffeeGlue(nn.Module):
         keypoint_bound: normalised keypoints are clamped to [-bound, bound] (see ``normalize_keypoints``).
         pruning_min_keypoints: prune only images with more points than this; None uses kornia's
             per-device defaults (-1 on CPU: always).
+
+    Attribute ``layer_outputs`` (True; not part of the config, training sets it from its loss): in training,
+    also give every layer's log-assignment and token-confidence logits (deep supervision). False when the
+    loss reads the last layer only (the paper's): the heads of the other layers are not run.
     """
 
     def __init__(
@@ -241,6 +246,7 @@ class CoffeeGlue(nn.Module):
         self.filter_threshold = filter_threshold
         self.keypoint_bound = keypoint_bound
         self.pruning_min_keypoints = pruning_min_keypoints
+        self.layer_outputs = True
 
         self.input_proj: nn.Module = (
             nn.Linear(input_dim, descriptor_dim) if input_dim != descriptor_dim else nn.Identity()
@@ -378,10 +384,12 @@ class CoffeeGlue(nn.Module):
         desc0, desc1, enc0, enc1 = self._encode(k0, k1, desc0, desc1)
         am0, am1 = self._attn_masks(mask0, mask1)
         las, c0s, c1s = [], [], []
+        last = self.n_layers - 1
         for i in range(self.n_layers):
             desc0, desc1 = self.transformers[i](desc0, desc1, enc0, enc1, mask0=am0, mask1=am1)
-            las.append(_assignment(self.log_assignment[i], desc0, desc1, mask0, mask1))
-            if i < self.n_layers - 1:
+            if i == last or self.layer_outputs:
+                las.append(_assignment(self.log_assignment[i], desc0, desc1, mask0, mask1))
+            if i < last and self.layer_outputs:
                 c0s.append(self._token_logits(i, desc0))
                 c1s.append(self._token_logits(i, desc1))
         la = las[-1]

@@ -278,6 +278,8 @@ def lightglue_nll_loss(
 class PaperMatchingLoss(nn.Module):
     """Module twin of :func:`paper_matching_loss`."""
 
+    reads_layers = False  # the last layer's assignment only: the matcher may skip the others' heads
+
     def __init__(self, noise: float = 0.1, noise_mode: str = "uniform", normalize: str = "none") -> None:
         super().__init__()
         self.noise, self.noise_mode, self.normalize = noise, noise_mode, normalize
@@ -289,6 +291,8 @@ class PaperMatchingLoss(nn.Module):
 
 class LightGlueNLLLoss(nn.Module):
     """Module twin of :func:`lightglue_nll_loss`."""
+
+    reads_layers = True  # deep supervision: every layer's assignment and token confidence
 
     def __init__(self, balancing: float = 0.5, gamma: float = 1.0, confidence_weight: float = 1.0) -> None:
         super().__init__()

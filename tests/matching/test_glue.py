@@ -242,3 +242,16 @@ def test_adaptive_depth_and_width_agree_with_kornia(dc: float, wc: float) -> Non
     assert got.stop_layer == (2 if dc > 0 else 4)
     if dc < 0:
         assert bool((want["prune0"] < want["prune0"].max()).any())  # some points were really pruned
+
+
+def test_last_layer_only_gives_the_same_assignment() -> None:
+    """``layer_outputs = False`` (the paper's loss) skips the other layers' heads, not their transformers."""
+    model = CoffeeGlue(DIM, LAYERS, HEADS, DIM).train()
+    k0, k1, d0, d1, s = _inputs(b=2)
+    full = model(k0, k1, d0, d1, s, s)
+    model.layer_outputs = False
+    last = model(k0, k1, d0, d1, s, s)
+    assert len(full.layer_log_assignments) == LAYERS and len(full.confidence_logits0) == LAYERS - 1
+    assert len(last.layer_log_assignments) == 1 and last.confidence_logits0 == []
+    torch.testing.assert_close(last.log_assignment, full.log_assignment)
+    assert torch.equal(last.matches0, full.matches0)
