@@ -28,6 +28,9 @@ class AsteroidPairs(Dataset):
     Args:
         root: dataset root given to ``generate_split``.
         split: ``train``, ``val``, ``test`` or ``benchmark``.
+        in_memory: keep every pair once read (decoded, checked) in memory, so that later epochs skip the
+            file reads: about 4 float32 planes a pair (1 MB at 256 px, 16 MB at 1024 px). Each DataLoader
+            worker and DDP process holds its own copy of what it has read.
 
     Each item is a dict of float32 tensors (docs/data.md): ``image0, image1`` (1,H,W) in [0,1] (8- and
     16-bit frames divided by 255 and 65535);
@@ -39,8 +42,10 @@ class AsteroidPairs(Dataset):
         DatasetError: naming the file, if the manifest or a pair file is missing or corrupt.
     """
 
-    def __init__(self, root: str | Path, split: str = "train"):
+    def __init__(self, root: str | Path, split: str = "train", in_memory: bool = False):
         self.root = Path(root)
+        self.in_memory = bool(in_memory)
+        self._memory: dict[int, dict[str, torch.Tensor]] = {}
         self.split = split
         self.dir = self.root / split
         self.manifest = read_json(self.dir / MANIFEST)
@@ -65,6 +70,8 @@ class AsteroidPairs(Dataset):
         if not -len(self) <= index < len(self):
             raise IndexError(f"pair {index} out of range for {len(self)} pairs in {self.dir}")
         index = index % len(self)
+        if index in self._memory:
+            return dict(self._memory[index])  # a shallow copy: the caller may add or drop keys
         path = self.path(index)
         a = read_sample(path)
         H, W = self.image_size
@@ -93,6 +100,8 @@ class AsteroidPairs(Dataset):
                 raise DatasetError(f"{path}: {key} holds NaN or infinite values")
         out["index"] = index
         out["shape"] = int(self.pairs[index]["shape"])
+        if self.in_memory:
+            self._memory[index] = dict(out)
         return out
 
 

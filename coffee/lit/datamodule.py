@@ -37,6 +37,7 @@ class AsteroidDataModule(L.LightningDataModule):
         generate_workers: render processes used when generating.
         generate_options: extra ``GenerateOptions`` fields (e.g. ``{"subdivisions": 5, "spp": 4}``).
         pin_memory: DataLoader ``pin_memory``.
+        in_memory: keep the training and validation pairs in memory once read (``AsteroidPairs``).
     """
 
     def __init__(
@@ -51,6 +52,7 @@ class AsteroidDataModule(L.LightningDataModule):
         generate_workers: int = 1,
         generate_options: Mapping[str, Any] | None = None,
         pin_memory: bool = False,
+        in_memory: bool = False,
     ):
         super().__init__()
         self.root = Path(root)
@@ -63,6 +65,7 @@ class AsteroidDataModule(L.LightningDataModule):
         self.generate_workers = int(generate_workers)
         self.generate_options = dict(generate_options or {})
         self.pin_memory = bool(pin_memory)
+        self.in_memory = bool(in_memory)
         self.datasets: dict[str, AsteroidPairs] = {}
 
     def _complete(self, split: str) -> bool:
@@ -108,7 +111,8 @@ class AsteroidDataModule(L.LightningDataModule):
             if split in self.datasets:
                 continue
             if (self.root / split / MANIFEST).is_file() or split in self.num_pairs:
-                self.datasets[split] = AsteroidPairs(self.root, split)
+                memory = self.in_memory and split in ("train", "val")
+                self.datasets[split] = AsteroidPairs(self.root, split, in_memory=memory)
 
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
         if split not in self.datasets:

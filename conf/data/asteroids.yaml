@@ -14,3 +14,4 @@ generate_options:
   subdivisions: 6
   spp: 8
 pin_memory: false
+in_memory: false        # true: keep train/val pairs in memory once read (1 MB a pair at 256 px)

@@ -16,3 +16,4 @@ generate_options:
   pairs_per_shape: 2
   progress: false
 pin_memory: false
+in_memory: false

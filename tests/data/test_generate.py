@@ -67,6 +67,30 @@ def test_sample_dict_contract(root):
     assert batch["image0"].shape == (2, 1, 96, 96)
 
 
+def test_in_memory_pairs_are_read_once(root, monkeypatch):
+    """``in_memory=True``: the second read of a pair touches no file and gives the same tensors."""
+    import coffee.data.dataset as dataset
+
+    ds = AsteroidPairs(root, "train", in_memory=True)
+    first = ds[1]
+    first["image0"] = None  # a caller's edit of its dict must not reach the cache
+
+    def no_read(path):
+        raise AssertionError(f"read {path} again")
+
+    monkeypatch.setattr(dataset, "read_sample", no_read)
+    again = ds[1]
+    fresh = AsteroidPairs(root, "train")
+    monkeypatch.undo()
+    want = fresh[1]
+    assert again.keys() == want.keys()
+    for key, value in want.items():
+        assert torch.equal(again[key], value) if isinstance(value, torch.Tensor) else again[key] == value
+    with pytest.raises(AssertionError, match="read"):
+        monkeypatch.setattr(dataset, "read_sample", no_read)
+        ds[2]  # never read before: goes to the file
+
+
 def test_benchmark_frames_tumble_more_than_ten_degrees(root):
     m = json.loads((root / "benchmark" / "manifest.json").read_text())
     assert all(p["angle_deg"] > 10.0 for p in m["pairs"])
