@@ -1,22 +1,73 @@
 """``python -m coffee.bench train``: training throughput of COFFEE in pairs per second.
 
-Times full training steps (detect both frames, describe, augment, match, ground truth, loss, backward,
-optimiser step) of :class:`coffee.lit.CoffeeModule` on generated pairs, per image size, with a per-stage
-breakdown. Beside it, in the same run and on the same keypoints, the reference: kornia's own LightGlue at
-the same size, forward + backward of its last log-assignment (its forward detaches the descriptors, so
-this is the matcher alone; a COFFEE step minus this is what the detector, descriptor and loss add).
+Two measurements in one run. First, the recipes (``--recipes``, default ``before after``): each one is a
+real ``python -m coffee.train +experiment=reference`` run (Lightning, its data loading, its processes) on
+the same generated pairs for ``--epochs`` epochs without validation, and an :class:`EpochClock` callback
+times every epoch on every process. ``before`` is the reference recipe as it was (one process, batch 4,
+every frame read and detected every epoch); ``after`` is ``conf/experiment/reference.yaml`` now (two CPU
+processes of batch 2 under DDP: the same 4 pairs a step; pairs kept in memory; the frozen detector's
+output and ground truth cached). The first epoch fills the caches, so the table gives it apart from the
+later ones, which are what a long run is made of.
 
-    python -m coffee.bench train --sizes 256 512 --batch 2 --steps 4 --model paper
+Second (``--stages``), it times full training steps (detect both frames, describe, augment, match,
+ground truth, loss, backward, optimiser step) of :class:`coffee.lit.CoffeeModule` on generated pairs, per
+image size, with a per-stage breakdown. Beside it, in the same run and on the same keypoints, the
+reference: kornia's own LightGlue at the same size, forward + backward of its last log-assignment (its
+forward detaches the descriptors, so this is the matcher alone; a COFFEE step minus this is what the
+detector, descriptor and loss add).
+
+    python -m coffee.bench train --pairs 32 --epochs 3
+    python -m coffee.bench train --no-recipes --stages --sizes 256 512 --batch 2 --steps 4 --model paper
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
+from lightning.pytorch.callbacks import Callback
+
+# Hydra overrides of ``python -m coffee.train +experiment=reference``, per recipe.
+RECIPES: dict[str, list[str]] = {
+    # The reference recipe before the training speed-ups (the shipped model was trained so).
+    "before": ["trainer=cpu", "data.batch_size=4", "data.in_memory=false", "model.cache_detections=false"],
+    "after": [],  # conf/experiment/reference.yaml as it is
+}
+
+
+class EpochClock(Callback):
+    """Writes ``rank{N}.json`` to ``out_dir``: wall seconds and pairs of every training epoch of rank N.
+
+    Instantiated in every process by ``+callbacks.clock._target_=coffee.bench.train.EpochClock``.
+    """
+
+    def __init__(self, out_dir: str) -> None:
+        self.out_dir = Path(out_dir)
+        self.epochs: list[dict[str, float]] = []
+        self._start = 0.0
+        self._pairs = 0
+
+    def on_train_epoch_start(self, trainer, pl_module) -> None:
+        self._start, self._pairs = time.perf_counter(), 0
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx: int) -> None:
+        self._pairs += int(batch["image0"].shape[0])
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        self.epochs.append({"seconds": time.perf_counter() - self._start, "pairs": self._pairs})
+
+    def on_train_end(self, trainer, pl_module) -> None:
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        record = {"world_size": trainer.world_size, "epochs": self.epochs}
+        (self.out_dir / f"rank{trainer.global_rank}.json").write_text(json.dumps(record))
+
 
 MODELS = {
     # The paper's sizes (17-layer descriptor, LightGlue 256 x 9 x 4) and the shipped reference's
@@ -122,6 +173,61 @@ def bench_size(batch: dict[str, torch.Tensor], model_kwargs: dict, keypoints: in
     }
 
 
+def run_recipe(name: str, data: Path, pairs: int, epochs: int, work: Path) -> dict[str, float]:
+    """Train ``+experiment=reference`` with the recipe's overrides; pairs/s of the first and later epochs.
+
+    Pairs/s of an epoch: the pairs of all processes over the slowest process's wall time.
+    """
+    out = work / name
+    overrides = [
+        "+experiment=reference", *RECIPES[name],
+        f"data.root={data}", f"data.num_pairs.train={pairs}", "data.num_pairs.val=2",
+        f"trainer.max_epochs={epochs}", "trainer.max_time=null", "trainer.limit_val_batches=0",
+        "trainer.num_sanity_val_steps=0", "+trainer.enable_progress_bar=false",
+        "trainer.enable_model_summary=false", "~logger", "callbacks=none", "~callbacks.model_checkpoint",
+        "+callbacks.clock._target_=coffee.bench.train.EpochClock", f"+callbacks.clock.out_dir={out}",
+        f"hydra.run.dir={out / 'run'}", "auto_resume=false",
+    ]  # fmt: skip
+    start = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "coffee.train", *overrides], capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    if proc.returncode != 0:
+        raise RuntimeError(f"recipe {name!r} failed:\n{(proc.stdout + proc.stderr)[-3000:]}")
+    ranks = [json.loads(p.read_text()) for p in sorted(out.glob("rank*.json"))]
+    per_epoch = list(zip(*(r["epochs"] for r in ranks)))
+    rates = [sum(e["pairs"] for e in ep) / max(e["seconds"] for e in ep) for ep in per_epoch]
+    later = rates[1:] or rates
+    return {
+        "processes": ranks[0]["world_size"],
+        "first": rates[0],
+        "later": sum(later) / len(later),
+        "wall": wall,
+    }
+
+
+def compare_recipes(names: list[str], pairs: int, epochs: int, data: Path | None) -> None:
+    """Print pairs/s of each recipe, on the same generated pairs, with the speed-up over the first."""
+    from coffee.data import generate_split
+
+    if epochs < 2:
+        raise SystemExit("--epochs must be >= 2: the first epoch fills the caches")
+    work = Path(tempfile.mkdtemp(prefix="coffee-bench-recipes-"))
+    data = data or work / "data"
+    options = {"subdivisions": 6, "spp": 4, "progress": False}  # the reference experiment's
+    generate_split(data, "train", pairs, 256, seed=0, workers=2, **options)
+    generate_split(data, "val", 2, 256, seed=0, workers=1, **options)
+    print(f"training recipes: +experiment=reference on {pairs} pairs at 256 px, {epochs} epochs, "
+          f"{os.cpu_count()} CPU cores, no GPU used")  # fmt: skip
+    columns = ("procs", 5), ("epoch 1 pairs/s", 16), ("later pairs/s", 14), ("speed-up", 9), ("wall s", 7)
+    print(f"{'recipe':>8} " + " ".join(f"{c:>{w}}" for c, w in columns))
+    base = None
+    for name in names:
+        r = run_recipe(name, data, pairs, epochs, work)
+        base = base or r["later"]
+        print(f"{name:>8} {r['processes']:>5} {r['first']:>16.2f} {r['later']:>14.2f} "
+              f"{r['later'] / base:>8.2f}x {r['wall']:>7.0f}")  # fmt: skip
+
+
 def main(argv: list[str]) -> None:
     parser = argparse.ArgumentParser(prog="python -m coffee.bench train", description=__doc__.split("\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[256, 512])
@@ -132,7 +238,22 @@ def main(argv: list[str]) -> None:
                         help="max keypoints per size (default: 512 at 256 px, 1024 at 512 px)")  # fmt: skip
     parser.add_argument("--data", type=Path, default=None, help="cache for the generated pairs")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument(
+        "--recipes",
+        nargs="+",
+        choices=sorted(RECIPES),
+        default=["before", "after"],
+        help="training recipes to time end to end, the first is the baseline",
+    )
+    parser.add_argument("--no-recipes", action="store_true", help="skip the recipe runs")  # fmt: skip
+    parser.add_argument("--pairs", type=int, default=32, help="training pairs of the recipe runs")
+    parser.add_argument("--epochs", type=int, default=3, help="epochs of the recipe runs (>= 2)")
+    parser.add_argument("--stages", action="store_true", help="also time the stages of one step")
     args = parser.parse_args(argv)
+    if not args.no_recipes:
+        compare_recipes(args.recipes, args.pairs, args.epochs, args.data)
+    if not args.stages:
+        return
     if args.threads:
         torch.set_num_threads(args.threads)
     keypoints = args.keypoints or [512 if s <= 256 else 1024 for s in args.sizes]

@@ -310,6 +310,11 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         self._detection_cache = DetectionCache()
         self.matching_loss = build_matching_loss(loss, **loss_kwargs)
         self.matcher.layer_outputs = bool(self.matching_loss.reads_layers)
+        if not self.matcher.layer_outputs:
+            # Heads the loss never reaches (the other layers' assignments, the token confidences): frozen,
+            # so that DDP finds no parameter without a gradient and the optimiser skips them, as before.
+            for head in [*self.matcher.log_assignment[:-1], *self.matcher.token_confidence]:
+                head.requires_grad_(False)
         self._pose_loss = None
         if pose_loss_weight > 0:
             from coffee.matching.pose_loss import pose_aware_loss

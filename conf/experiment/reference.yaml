@@ -5,15 +5,18 @@
 # half width (128-d) and a 5-layer 128-d LightGlue. Everything else is the paper's recipe but the learning
 # rate (AdamW at 1e-3 with the paper's 0.95 decay per epoch: two hours, not days). The data is generated on
 # first use with the same seeds, so the run is reproducible end to end.
+# The speed-ups (python -m coffee.bench train): two processes of 2 pairs (the same 4 pairs a step as the
+# first reference run, which used one process), pairs in memory, the frozen detector's output cached.
 defaults:
-  - override /trainer: cpu
+  - override /trainer: cpu_ddp
   - override /logger: csv
 
 data:
   root: data/reference
   image_size: 256
-  batch_size: 4
+  batch_size: 2               # per process: 4 pairs a step over trainer.devices=2
   num_workers: 0
+  in_memory: true
   num_pairs:
     train: 1280               # 320 overfitted after 9 epochs; rendering 960 more took 4 min on 2 cores
     val: 32
