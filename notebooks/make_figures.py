@@ -1,15 +1,25 @@
-"""Figures of the documentation that the notebooks explain: ``python notebooks/make_figures.py``.
+"""The documentation's figure and the notebooks' stored outputs.
 
-Writes ``docs/images/light_direction.png``: the image direction in which sunlight travels, for the sun
-behind the camera (``D_z > 0``, the rays' images converge on the vanishing point ``K D``), at 90 degrees
-phase (``D_z = 0``, parallel: the vanishing point at infinity) and in front of it (``D_z < 0``, they spread
-from it). Computed by ``coffee.geometry.light``; nothing is drawn by hand.
+``python notebooks/make_figures.py`` writes ``docs/images/light_direction.png``: the image direction in
+which sunlight travels, for the sun behind the camera (``D_z > 0``, the rays' images converge on the
+vanishing point ``K D``), at 90 degrees phase (``D_z = 0``, parallel: the vanishing point at infinity) and
+in front of it (``D_z < 0``, they spread from it). Computed by ``coffee.geometry.light``; nothing is drawn
+by hand.
+
+``python notebooks/make_figures.py --notebooks [NAME ...]`` runs the notebooks (all, or the named ones)
+top to bottom in a fresh kernel and stores them in place with their outputs, so that their figures show
+without running anything. ``tests/test_notebooks.py`` runs them with the same :func:`execute_notebook`,
+at the small sizes of ``COFFEE_NB_FAST=1``, into a temporary copy.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import tempfile
+import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -21,7 +31,12 @@ import torch
 from coffee.data.render import intrinsics
 from coffee.geometry import light_direction_at, vanishing_point
 
+if TYPE_CHECKING:
+    import nbformat
+
 ROOT = Path(__file__).resolve().parents[1]
+NOTEBOOKS = Path(__file__).resolve().parent
+FIGURE_DPI = 80  # of the notebooks' stored figures
 
 
 def sun_at(phase_deg: float, azimuth_deg: float) -> np.ndarray:
@@ -71,11 +86,70 @@ def light_direction_figure(path: Path, size: int = 256, phases=(35.0, 90.0, 145.
     return path
 
 
+def notebook_names() -> list[str]:
+    """The notebooks of this folder, in reading order."""
+    return sorted(p.name for p in NOTEBOOKS.glob("*.ipynb"))
+
+
+def execute_notebook(
+    src: Path,
+    dst: Path | None = None,
+    *,
+    fast: bool = False,
+    data_dir: Path | None = None,
+    timeout: int = 600,
+) -> nbformat.NotebookNode:
+    """Run the notebook ``src`` top to bottom in a fresh ``python3`` kernel and write it, with its outputs, to
+    ``dst`` (default: ``src`` itself, in place). Raises on the first cell error, before writing anything.
+
+    The kernel runs in ``dst``'s folder with this process's environment, plus ``COFFEE_NB_FAST`` (the
+    notebooks' small sizes when ``fast``) and ``COFFEE_NB_DATA=data_dir`` (default: a temporary folder,
+    removed afterwards), so that nothing rendered lands in the checkout. ``COFFEE_CHECKPOINT`` is passed on
+    if set. Cells are not timed and the kernel's version is not recorded, so that a rerun diffs only where
+    an output changed. Returns the executed notebook.
+    """
+    import nbclient
+    import nbformat
+
+    dst = src if dst is None else dst
+    nb = nbformat.read(src, as_version=4)
+    language_info = nb.metadata.get("language_info", {"name": "python"})
+    with tempfile.TemporaryDirectory(prefix="coffee_nb_") as tmp:
+        env = {**os.environ, "COFFEE_NB_FAST": "1" if fast else "0", "COFFEE_NB_DATA": str(data_dir or tmp)}
+        client = nbclient.NotebookClient(
+            nb,
+            timeout=timeout,
+            kernel_name="python3",
+            record_timing=False,
+            # Figures at a modest resolution, so that the stored notebooks stay small.
+            extra_arguments=[f"--InlineBackend.print_figure_kwargs={{'bbox_inches': 'tight', 'dpi': {FIGURE_DPI}}}"],
+            resources={"metadata": {"path": str(dst.parent)}},
+        )
+        client.execute(env=env)
+    nb.metadata["language_info"] = language_info
+    nbformat.validate(nb)
+    nbformat.write(nb, dst)
+    return nb
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "images")
+    parser.add_argument(
+        "--notebooks",
+        nargs="*",
+        metavar="NAME",
+        help="run these notebooks (none named: all) and store them with their outputs, instead of the figure",
+    )
+    parser.add_argument("--fast", action="store_true", help="with --notebooks: the small sizes of CI")
     args = parser.parse_args(argv)
-    print(light_direction_figure(args.out / "light_direction.png"))
+    if args.notebooks is None:
+        print(light_direction_figure(args.out / "light_direction.png"))
+        return
+    for name in args.notebooks or notebook_names():
+        start = time.perf_counter()
+        execute_notebook(NOTEBOOKS / Path(name).name, fast=args.fast)
+        print(f"{name}: {time.perf_counter() - start:.0f} s")
 
 
 if __name__ == "__main__":
