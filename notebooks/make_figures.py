@@ -114,6 +114,7 @@ def execute_notebook(
     dst = src if dst is None else dst
     nb = nbformat.read(src, as_version=4)
     language_info = nb.metadata.get("language_info", {"name": "python"})
+    figure_kwargs = {"bbox_inches": "tight", "dpi": FIGURE_DPI}
     with tempfile.TemporaryDirectory(prefix="coffee_nb_") as tmp:
         env = {**os.environ, "COFFEE_NB_FAST": "1" if fast else "0", "COFFEE_NB_DATA": str(data_dir or tmp)}
         client = nbclient.NotebookClient(
@@ -122,7 +123,7 @@ def execute_notebook(
             kernel_name="python3",
             record_timing=False,
             # Figures at a modest resolution, so that the stored notebooks stay small.
-            extra_arguments=[f"--InlineBackend.print_figure_kwargs={{'bbox_inches': 'tight', 'dpi': {FIGURE_DPI}}}"],
+            extra_arguments=[f"--InlineBackend.print_figure_kwargs={figure_kwargs!r}"],
             resources={"metadata": {"path": str(dst.parent)}},
         )
         client.execute(env=env)

@@ -55,22 +55,23 @@ def test_notebook_is_stored_with_outputs(name):
     head = nb.cells[0]
     assert head.cell_type == "markdown" and head.source.startswith("# "), f"{name}: no title cell"
     assert re.search(r"[Rr]uns in about \d+ s", head.source), f"{name}: the first cell gives no run time"
-    code = [c for c in nb.cells if c.cell_type == "code"]
+    code = {i: c for i, c in enumerate(nb.cells) if c.cell_type == "code"}  # by index in the notebook
     # The first code cell holds the sizes, which the fast switch shrinks.
-    assert "parameters" in code[0].metadata.get("tags", []) and "COFFEE_NB_FAST" in code[0].source
+    first = next(iter(code.values()))
+    assert "parameters" in first.metadata.get("tags", []) and "COFFEE_NB_FAST" in first.source
     # One run of all cells in order, in one fresh kernel.
-    counts = [c.execution_count for c in code]
+    counts = [c.execution_count for c in code.values()]
     assert counts == list(range(1, len(code) + 1)), f"{name}: not run top to bottom ({counts}); run {REFRESH}"
-    errors = [i for i, c in enumerate(code) if "error" in _kinds(c)]
-    assert not errors, f"{name}: code cells {errors} stored an error"
+    errors = [i for i, c in code.items() if "error" in _kinds(c)]
+    assert not errors, f"{name}: cells {errors} stored an error"
     # Every cell that draws stored its figure, every one that prints its text.
-    for i, c in enumerate(code):
+    for i, c in code.items():
         if re.search(r"\bplt\.(subplots|figure)\(", c.source):
-            assert "figure" in _kinds(c), f"{name}: code cell {i} draws but stored no figure; run {REFRESH}"
+            assert "figure" in _kinds(c), f"{name}: cell {i} draws but stored no figure; run {REFRESH}"
         if re.search(r"^\s*print\(", c.source, re.M):
-            assert "stdout" in _kinds(c), f"{name}: code cell {i} prints but stored nothing; run {REFRESH}"
+            assert "stdout" in _kinds(c), f"{name}: cell {i} prints but stored nothing; run {REFRESH}"
     # Nothing that changes from one run to the next besides the outputs themselves.
-    assert not any("execution" in c.metadata for c in code), f"{name}: cell timings stored"
+    assert not any("execution" in c.metadata for c in code.values()), f"{name}: cell timings stored"
     assert "version" not in nb.metadata.get("language_info", {}), f"{name}: the kernel's version stored"
     assert path.stat().st_size < MAX_BYTES, f"{name}: {path.stat().st_size:,} bytes stored"
 
@@ -85,10 +86,9 @@ def test_notebook_executes(name, tmp_path, monkeypatch):
     nb = _make_figures().execute_notebook(
         NOTEBOOKS / name, tmp_path / name, fast=True, data_dir=tmp_path / "data", timeout=300
     )
-    code = [c for c in nb.cells if c.cell_type == "code"]
-    figures = sum("figure" in _kinds(c) for c in code)
+    figures = sum("figure" in _kinds(c) for c in nb.cells)
     assert figures >= 3, f"{name} drew only {figures} figures"
-    # The stored outputs come from the cells as they are: each shows what it shows now.
-    stored = [c for c in nbformat.read(NOTEBOOKS / name, as_version=4).cells if c.cell_type == "code"]
-    stale = [i for i, (a, b) in enumerate(zip(stored, code)) if _kinds(a) != _kinds(b)]
-    assert not stale, f"{name}: the stored outputs of code cells {stale} are stale; run {REFRESH}"
+    # The stored outputs come from the cells as they are: each stored what it shows now.
+    stored = nbformat.read(NOTEBOOKS / name, as_version=4).cells
+    stale = [i for i, (a, b) in enumerate(zip(stored, nb.cells)) if _kinds(a) != _kinds(b)]
+    assert not stale, f"{name}: the stored outputs of cells {stale} are stale; run {REFRESH}"
