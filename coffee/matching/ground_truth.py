@@ -23,6 +23,8 @@ __all__ = ["GroundTruth", "GroundTruthMatcher", "ground_truth_matches", "reproje
 
 UNMATCHED = -1
 IGNORE = -2
+# Pixel centres are integers: an image of width W spans [-0.5, W - 0.5].
+_HALF_PIXEL = 0.5
 
 
 @dataclass
@@ -58,6 +60,11 @@ class GroundTruth:
         return self.assignment.sum((-1, -2))
 
 
+def _in_image(x: torch.Tensor, y: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """Whether xy pixels lie on an (h, w) image, its border pixels' outer halves included."""
+    return (x >= -_HALF_PIXEL) & (x <= w - _HALF_PIXEL) & (y >= -_HALF_PIXEL) & (y <= h - _HALF_PIXEL)
+
+
 def sample_depth(
     depth: torch.Tensor, points: torch.Tensor, tolerance: float = 0.02, mode: str = "bilinear"
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -86,7 +93,7 @@ def sample_depth(
         return points.new_zeros((b, 0)), torch.zeros((b, 0), dtype=torch.bool, device=points.device)
     x, y = points[..., 0], points[..., 1]
     finite = torch.isfinite(x) & torch.isfinite(y)
-    inside = finite & (x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)
+    inside = finite & _in_image(x, y, h, w)
     # Within half a pixel of the border, use the border pixels (nearest-edge support).
     xc = x.nan_to_num(0.0).clamp(0, w - 1)
     yc = y.nan_to_num(0.0).clamp(0, h - 1)
@@ -151,7 +158,7 @@ def _one_way(
     p01, z01, ok0 = reproject(kpts0, depth0, K0, K1, T, tol, mode)
     in_front = z01 > 0
     x, y = p01[..., 0], p01[..., 1]
-    in_view = in_front & (x >= -0.5) & (x <= w1 - 0.5) & (y >= -0.5) & (y <= h1 - 0.5)
+    in_view = in_front & _in_image(x, y, h1, w1)
     z1, ok1 = sample_depth(depth1, torch.where(in_view[..., None], p01, torch.zeros_like(p01)), tol, mode)
     occluded = in_view & ok1 & (z01 > z1 * (1 + tol))
     visible = in_view & ok1 & ((z01 - z1).abs() <= z1 * tol)
@@ -226,6 +233,35 @@ def ground_truth_matches(
     Returns:
         :class:`GroundTruth`.
     """
+    b = _check_inputs(kpts0, kpts1, depth0, depth1, K0, K1, T_0to1, threshold, ambiguity_margin)
+    n, m = kpts0.shape[1], kpts1.shape[1]
+    mask0 = _mask_or_all(mask0, b, n, kpts0.device, "mask0")
+    mask1 = _mask_or_all(mask1, b, m, kpts0.device, "mask1")
+    dt = kpts0.dtype if kpts0.is_floating_point() else torch.float32
+    kpts0, kpts1 = kpts0.to(dt), kpts1.to(dt)
+    K0, K1, T = K0.to(dt), K1.to(dt), T_0to1.to(dt)
+    T_inv = torch.linalg.inv(T)
+
+    with torch.no_grad():
+        args = (threshold, ignore_threshold, depth_tolerance, sampling, ambiguity_margin)
+        f0, p0, e0, v0 = _one_way(kpts0, kpts1, depth0, depth1, K0, K1, T, mask0, mask1, *args)
+        f1, p1, e1, v1 = _one_way(kpts1, kpts0, depth1, depth0, K1, K0, T_inv, mask1, mask0, *args)
+        m0, m1, assignment = _mutual(f0, f1, mask0, mask1)
+    return GroundTruth(
+        matches0=m0,
+        matches1=m1,
+        assignment=assignment,
+        projected0=p0,
+        projected1=p1,
+        reproj_error0=e0,
+        reproj_error1=e1,
+        visible0=v0,
+        visible1=v1,
+    )
+
+
+def _check_inputs(kpts0, kpts1, depth0, depth1, K0, K1, T_0to1, threshold, ambiguity_margin) -> int:
+    """Shapes, intrinsics, a finite pose, one batch size (returned) and the thresholds' ranges."""
     check_shape(kpts0, ["B", "N", "2"], "kpts0")
     check_shape(kpts1, ["B", "M", "2"], "kpts1")
     check_shape(depth0, ["B", "1", "H", "W"], "depth0")
@@ -242,56 +278,47 @@ def ground_truth_matches(
         raise ValueError(f"threshold must be positive, got {threshold}")
     if ambiguity_margin < 0:
         raise ValueError(f"ambiguity_margin must be non-negative, got {ambiguity_margin}")
-    n, m = kpts0.shape[1], kpts1.shape[1]
-    dev = kpts0.device
-    if mask0 is None:
-        mask0 = torch.ones((b, n), dtype=torch.bool, device=dev)
-    if mask1 is None:
-        mask1 = torch.ones((b, m), dtype=torch.bool, device=dev)
-    check_shape(mask0, [str(b), str(n)], "mask0")
-    check_shape(mask1, [str(b), str(m)], "mask1")
-    mask0, mask1 = mask0.bool(), mask1.bool()
-    dt = kpts0.dtype if kpts0.is_floating_point() else torch.float32
-    kpts0, kpts1 = kpts0.to(dt), kpts1.to(dt)
-    K0, K1, T = K0.to(dt), K1.to(dt), T_0to1.to(dt)
-    T_inv = torch.linalg.inv(T)
+    return b
 
-    with torch.no_grad():
-        args = (threshold, ignore_threshold, depth_tolerance, sampling, ambiguity_margin)
-        f0, p0, e0, v0 = _one_way(kpts0, kpts1, depth0, depth1, K0, K1, T, mask0, mask1, *args)
-        f1, p1, e1, v1 = _one_way(kpts1, kpts0, depth1, depth0, K1, K0, T_inv, mask1, mask0, *args)
 
-        # Mutual: i -> j and j -> i.
-        back0 = f1.gather(1, f0.clamp(min=0)) if m > 0 else torch.full_like(f0, UNMATCHED)
-        mutual0 = (f0 >= 0) & (back0 == torch.arange(n, device=dev)[None])
-        assignment = torch.zeros((b, n, m), dtype=torch.bool, device=dev)
-        if n > 0 and m > 0:
-            assignment.scatter_(2, f0.clamp(min=0)[..., None], mutual0[..., None])
-        matched0, matched1 = assignment.any(2), assignment.any(1)
+def _mask_or_all(mask: torch.Tensor | None, b: int, n: int, device: torch.device, name: str) -> torch.Tensor:
+    """(b,n) bool ``mask`` (checked), or all True when None."""
+    if mask is None:
+        return torch.ones((b, n), dtype=torch.bool, device=device)
+    check_shape(mask, [str(b), str(n)], name)
+    return mask.bool()
 
-        # A candidate that is not confirmed the other way round is inconsistent: ignore both ends.
-        claimed0 = torch.zeros((b, n), dtype=torch.bool, device=dev)  # some j points at i, unconfirmed
-        claimed1 = torch.zeros((b, m), dtype=torch.bool, device=dev)
-        if n > 0 and m > 0:
-            claimed0 = _claimed(f1, matched1, n)
-            claimed1 = _claimed(f0, matched0, m)
-        m0 = f0  # where matched, f0 is the mutual partner
-        m0 = torch.where(~matched0 & ((f0 >= 0) | claimed0), IGNORE, m0)
-        m1 = f1
-        m1 = torch.where(~matched1 & ((f1 >= 0) | claimed1), IGNORE, m1)
-        m0 = torch.where(mask0, m0, IGNORE)
-        m1 = torch.where(mask1, m1, IGNORE)
-    return GroundTruth(
-        matches0=m0,
-        matches1=m1,
-        assignment=assignment,
-        projected0=p0,
-        projected1=p1,
-        reproj_error0=e0,
-        reproj_error1=e1,
-        visible0=v0,
-        visible1=v1,
-    )
+
+def _mutual(
+    f0: torch.Tensor, f1: torch.Tensor, mask0: torch.Tensor, mask1: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Mutual candidates of both ways -> labels (B,N), (B,M) and the (B,N,M) bool assignment.
+
+    ``f0`` (B,N) and ``f1`` (B,M) are the one-way labels of :func:`_one_way`.
+    """
+    (b, n), m = f0.shape, f1.shape[1]
+    dev = f0.device
+    # Mutual: i -> j and j -> i.
+    back0 = f1.gather(1, f0.clamp(min=0)) if m > 0 else torch.full_like(f0, UNMATCHED)
+    mutual0 = (f0 >= 0) & (back0 == torch.arange(n, device=dev)[None])
+    assignment = torch.zeros((b, n, m), dtype=torch.bool, device=dev)
+    if n > 0 and m > 0:
+        assignment.scatter_(2, f0.clamp(min=0)[..., None], mutual0[..., None])
+    matched0, matched1 = assignment.any(2), assignment.any(1)
+
+    # A candidate that is not confirmed the other way round is inconsistent: ignore both ends.
+    claimed0 = torch.zeros((b, n), dtype=torch.bool, device=dev)  # some j points at i, unconfirmed
+    claimed1 = torch.zeros((b, m), dtype=torch.bool, device=dev)
+    if n > 0 and m > 0:
+        claimed0 = _claimed(f1, matched1, n)
+        claimed1 = _claimed(f0, matched0, m)
+    m0 = f0  # where matched, f0 is the mutual partner
+    m0 = torch.where(~matched0 & ((f0 >= 0) | claimed0), IGNORE, m0)
+    m1 = f1
+    m1 = torch.where(~matched1 & ((f1 >= 0) | claimed1), IGNORE, m1)
+    m0 = torch.where(mask0, m0, IGNORE)
+    m1 = torch.where(mask1, m1, IGNORE)
+    return m0, m1, assignment
 
 
 def _claimed(f_other: torch.Tensor, matched_other: torch.Tensor, size: int) -> torch.Tensor:

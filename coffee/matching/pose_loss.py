@@ -20,6 +20,8 @@ is discarded with ``torch.where``, and gradient hooks turn any non-finite gradie
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from kornia.geometry.epipolar import motion_from_essential_choose_solution
 from kornia.geometry.epipolar.essential import _least_squares_candidates
@@ -34,6 +36,21 @@ from coffee.matching.losses import LossOutput
 __all__ = ["PoseAwareLoss", "pose_aware_loss"]
 
 POSE_LOSS_MODES = ("both", "epipolar", "pose")
+# A sample needs at least the five-point solver's minimum of pairs, whatever ``min_matches`` says.
+_FIVE_POINT = 5
+# Rows of the epipolar design: zero rows are appended up to this many (see :func:`_essential_candidates`).
+_DESIGN_ROWS = 9
+# Spread test of each confidence-weighted point cloud, by the eigenvalues ev0 <= ev1 of its 2x2 covariance
+# (normalised image units squared, computed in float64): collinear points leave ev0 / ev1 at rounding level
+# (about 1e-16), so the ratio's bound keeps four orders of magnitude above it; the absolute bound on ev1 is a
+# spread of 1e-7 normalised units (1e-4 px at a focal length of 1000 px), far below any real keypoint cloud.
+_MIN_EIG_RATIO = 1e-12
+_MIN_EIG = 1e-14
+# Guards of divisions by weights that may all be zero (the result is then discarded).
+_TINY_WEIGHT = 1e-30
+# The essential matrix of a unit translation along z without rotation: a well-posed stand-in for samples
+# without a solution, so that the cheirality step sees finite input (its result is discarded).
+_FALLBACK_E = ((0.0, -1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 0.0))
 
 
 def _normalise(points: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
@@ -56,6 +73,153 @@ def _safe_problem(k: int, dtype: torch.dtype, device: torch.device) -> tuple[tor
     X1 = X @ R.T + torch.tensor([0.3, 0.05, 0.1], dtype=torch.float64)
     x0, x1 = X[:, :2] / X[:, 2:], X1[:, :2] / X1[:, 2:]
     return x0.to(device, dtype), x1.to(device, dtype)
+
+
+def _check_inputs(log_assignment, kpts0, kpts1, K0, K1, T_0to1, mode: str) -> None:
+    if mode not in POSE_LOSS_MODES:
+        raise ValueError(f"mode must be one of {POSE_LOSS_MODES}, got {mode!r}")
+    check_shape(log_assignment, ["B", "N1", "M1"], "log_assignment")
+    check_shape(kpts0, ["B", "N", "2"], "kpts0")
+    check_shape(kpts1, ["B", "M", "2"], "kpts1")
+    check_intrinsics(K0, "K0")
+    check_intrinsics(K1, "K1")
+    check_shape(T_0to1, ["B", "4", "4"], "T_0to1")
+    B, N, M = kpts0.shape[0], kpts0.shape[1], kpts1.shape[1]
+    if log_assignment.shape != (B, N + 1, M + 1):
+        raise ValueError(
+            f"log_assignment must be (B,N+1,M+1) = {(B, N + 1, M + 1)}, got {log_assignment.shape}"
+        )
+
+
+@dataclass
+class _Pairs:
+    """The top-k candidate pairs of a batch and their confidences.
+
+    Attributes:
+        p0, p1: (B,k,2) xy pixels (zero where not finite).
+        w: (B,k) confidences, zero on unusable pairs.
+        enough: (B,) the sample has enough usable pairs and weight.
+        wsum: (B,) the sum of ``w``, 1 where not ``enough`` (a safe divisor).
+    """
+
+    p0: torch.Tensor
+    p1: torch.Tensor
+    w: torch.Tensor
+    enough: torch.Tensor
+    wsum: torch.Tensor
+
+
+def _top_k_pairs(
+    log_assignment: torch.Tensor,
+    kpts0: torch.Tensor,
+    kpts1: torch.Tensor,
+    mask0: torch.Tensor,
+    mask1: torch.Tensor,
+    top_k: int,
+    min_matches: int,
+) -> _Pairs:
+    """Each row's best column, for the ``top_k`` most confident rows (ties: :func:`torch.topk`'s order)."""
+    dtype = kpts0.dtype
+    finite0 = torch.isfinite(kpts0).all(-1) & mask0
+    finite1 = torch.isfinite(kpts1).all(-1) & mask1
+    P = torch.nan_to_num(log_assignment[:, :-1, :-1].to(dtype), nan=-torch.inf).exp()
+    P = torch.where(finite0[:, :, None] & finite1[:, None, :], P, torch.zeros_like(P))
+    conf, col = P.max(dim=2)  # (B,N): each row's best column and its probability
+    k = min(top_k, kpts0.shape[1])
+    idx = conf.detach().topk(k, dim=1).indices  # (B,k)
+    w = conf.gather(1, idx)
+    j = col.gather(1, idx)
+    safe0 = torch.nan_to_num(kpts0, nan=0.0, posinf=0.0, neginf=0.0)
+    safe1 = torch.nan_to_num(kpts1, nan=0.0, posinf=0.0, neginf=0.0)
+    p0 = safe0.gather(1, idx[..., None].expand(-1, -1, 2))
+    p1 = safe1.gather(1, j[..., None].expand(-1, -1, 2))
+    pair_ok = finite0.gather(1, idx) & finite1.gather(1, j) & (w > 0)
+    w = torch.where(pair_ok, w, torch.zeros_like(w))
+    wsum = w.sum(1)
+    enough = (pair_ok.sum(1) >= max(min_matches, _FIVE_POINT)) & (wsum > torch.finfo(dtype).eps)
+    return _Pairs(p0, p1, w, enough, torch.where(enough, wsum, torch.ones_like(wsum)))
+
+
+def _epipolar_term(
+    pairs: _Pairs, K0: torch.Tensor, K1: torch.Tensor, T_0to1: torch.Tensor, max_epipolar_px: float
+) -> torch.Tensor:
+    """(B,) confidence-weighted, capped and normalised Sampson error (pixels) under the true geometry."""
+    F_gt = fundamental_from_essential(essential_from_pose(T_0to1), K0, K1)
+    err_px = sampson_error(pairs.p0, pairs.p1, F_gt, squared=False)
+    err = torch.clamp(err_px, max=max_epipolar_px) / max_epipolar_px
+    return torch.where(pairs.enough, (pairs.w * err).sum(1) / pairs.wsum, torch.zeros_like(pairs.wsum))
+
+
+def _spread(x0: torch.Tensor, x1: torch.Tensor, w: torch.Tensor, wsum: torch.Tensor) -> torch.Tensor:
+    """(B,) bool: neither weighted cloud is (nearly) identical points or collinear (a design of rank < 8)."""
+    ok = torch.ones(w.shape[0], dtype=torch.bool, device=w.device)
+    for x in (x0, x1):
+        c = x - (w[..., None] * x).sum(1, keepdim=True) / wsum[:, None, None]
+        cov = (w[..., None, None] * c[..., :, None] * c[..., None, :]).sum(1) / wsum[:, None, None]
+        ev = torch.linalg.eigvalsh(cov.detach().double())
+        ok &= ev[:, 0] > _MIN_EIG_RATIO * ev[:, 1].clamp(min=_TINY_WEIGHT)
+        ok &= ev[:, 1] > _MIN_EIG
+    return ok
+
+
+def _essential_candidates(x0: torch.Tensor, x1: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Nister candidates (B,10,3,3) of the weighted least-squares fit to (B,k,2) normalised points.
+
+    ``w`` (B,k) weights the epipolar design rows; a slot without a real root is NaN.
+    """
+    B, k = w.shape
+    h0 = torch.cat([x0, torch.ones_like(x0[..., :1])], -1)
+    h1 = torch.cat([x1, torch.ones_like(x1[..., :1])], -1)
+    design = (h1[..., :, None] * h0[..., None, :]).reshape(B, k, 9) * w[..., None]
+    if (
+        k < _DESIGN_ROWS
+    ):  # zero rows leave the least-squares null space unchanged and keep kornia on its SVD path
+        design = torch.cat([design, design.new_zeros(B, _DESIGN_ROWS - k, 9)], 1)
+    design = _zero_nonfinite_grad(design)
+    return _zero_nonfinite_grad(_least_squares_candidates(design).to(x0.dtype))
+
+
+def _pose_term(
+    pairs: _Pairs, K0: torch.Tensor, K1: torch.Tensor, T_0to1: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rotation and translation-direction errors (B,) of the weighted five-point fit, and (B,) bool: solved.
+
+    Unsolvable samples are swapped for :func:`_safe_problem` before the solver, so that nothing non-finite is
+    created; their errors are zero.
+    """
+    w, enough = pairs.w, pairs.enough
+    B, k = w.shape
+    dtype, device = w.dtype, w.device
+    zero = torch.zeros(B, dtype=dtype, device=device)
+    x0, x1 = _normalise(pairs.p0, K0), _normalise(pairs.p1, K1)
+    solvable = enough & _spread(x0, x1, w, pairs.wsum)
+    sx0, sx1 = _safe_problem(k, dtype, device)
+    use = solvable[:, None, None]
+    x0s = torch.where(use, x0, sx0.expand(B, -1, -1))
+    x1s = torch.where(use, x1, sx1.expand(B, -1, -1))
+    ws = torch.where(
+        solvable[:, None], w / torch.amax(w, 1, keepdim=True).clamp(min=_TINY_WEIGHT), torch.ones_like(w)
+    )
+    cands = _essential_candidates(x0s, x1s, ws)
+    # Choose the candidate with the lowest weighted Sampson error (a discrete, detached choice).
+    real = torch.isfinite(cands).flatten(2).all(-1)  # (B,10)
+    c_safe = torch.where(real[..., None, None], cands, torch.eye(3, dtype=dtype, device=device))
+    cost = torch.stack(
+        [(ws * sampson_error(x0s, x1s, c_safe[:, s])).sum(1) for s in range(cands.shape[1])], 1
+    ).detach()
+    cost = torch.where(real, cost, torch.full_like(cost, torch.inf))
+    best = cost.argmin(1)
+    pose_ok = solvable & real.any(1)
+    E = c_safe[torch.arange(B, device=device), best]
+    E = torch.where(pose_ok[:, None, None], E, torch.tensor(_FALLBACK_E, dtype=dtype, device=device))
+    eye = torch.eye(3, dtype=dtype, device=device).expand(B, 3, 3)
+    R, t, _, _ = motion_from_essential_choose_solution(E, eye, eye, x0s, x1s, mask=ws > 0)
+    R, t = _zero_nonfinite_grad(R), _zero_nonfinite_grad(t)
+    rot = rotation_error(R, T_0to1[:, :3, :3])
+    tra = translation_angle_error(t.reshape(B, 3), T_0to1[:, :3, 3])
+    rot_err = torch.where(pose_ok & torch.isfinite(rot), rot, zero)
+    trans_err = torch.where(pose_ok & torch.isfinite(tra), tra, zero)
+    return rot_err, trans_err, pose_ok
 
 
 def pose_aware_loss(
@@ -96,19 +260,8 @@ def pose_aware_loss(
         ``LossOutput(per_sample (B,), total ())`` with ``terms``: ``epipolar``, ``rotation``, ``translation``
         (radians) and ``valid`` (1.0 where the sample had a usable problem), each (B,).
     """
-    if mode not in POSE_LOSS_MODES:
-        raise ValueError(f"mode must be one of {POSE_LOSS_MODES}, got {mode!r}")
-    check_shape(log_assignment, ["B", "N1", "M1"], "log_assignment")
-    check_shape(kpts0, ["B", "N", "2"], "kpts0")
-    check_shape(kpts1, ["B", "M", "2"], "kpts1")
-    check_intrinsics(K0, "K0")
-    check_intrinsics(K1, "K1")
-    check_shape(T_0to1, ["B", "4", "4"], "T_0to1")
+    _check_inputs(log_assignment, kpts0, kpts1, K0, K1, T_0to1, mode)
     B, N, M = kpts0.shape[0], kpts0.shape[1], kpts1.shape[1]
-    if log_assignment.shape != (B, N + 1, M + 1):
-        raise ValueError(
-            f"log_assignment must be (B,N+1,M+1) = {(B, N + 1, M + 1)}, got {log_assignment.shape}"
-        )
     dtype, device = kpts0.dtype, kpts0.device
     mask0 = torch.ones(B, N, dtype=torch.bool, device=device) if mask0 is None else mask0.bool()
     mask1 = torch.ones(B, M, dtype=torch.bool, device=device) if mask1 is None else mask1.bool()
@@ -120,82 +273,11 @@ def pose_aware_loss(
         terms = {"epipolar": zero, "rotation": zero, "translation": zero, "valid": zero}
         return LossOutput(per_sample=zero + total, total=total, terms=terms)
 
-    # ---- confidences of the top-k candidate pairs
-    finite0 = torch.isfinite(kpts0).all(-1) & mask0
-    finite1 = torch.isfinite(kpts1).all(-1) & mask1
-    P = torch.nan_to_num(log_assignment[:, :-1, :-1].to(dtype), nan=-torch.inf).exp()
-    P = torch.where(finite0[:, :, None] & finite1[:, None, :], P, torch.zeros_like(P))
-    conf, col = P.max(dim=2)  # (B,N): each row's best column and its probability
-    k = min(top_k, N)
-    idx = conf.detach().topk(k, dim=1).indices  # (B,k)
-    w = conf.gather(1, idx)
-    j = col.gather(1, idx)
-    safe0 = torch.nan_to_num(kpts0, nan=0.0, posinf=0.0, neginf=0.0)
-    safe1 = torch.nan_to_num(kpts1, nan=0.0, posinf=0.0, neginf=0.0)
-    p0 = safe0.gather(1, idx[..., None].expand(-1, -1, 2))
-    p1 = safe1.gather(1, j[..., None].expand(-1, -1, 2))
-    pair_ok = finite0.gather(1, idx) & finite1.gather(1, j) & (w > 0)
-    w = torch.where(pair_ok, w, torch.zeros_like(w))
-    wsum = w.sum(1)
-    enough = (pair_ok.sum(1) >= max(min_matches, 5)) & (wsum > torch.finfo(dtype).eps)
-    wsum_safe = torch.where(enough, wsum, torch.ones_like(wsum))
-
-    # ---- epipolar term: confidence-weighted Sampson error (pixels) under the true geometry
-    F_gt = fundamental_from_essential(essential_from_pose(T_0to1), K0, K1)
-    err_px = sampson_error(p0, p1, F_gt, squared=False)
-    err = torch.clamp(err_px, max=max_epipolar_px) / max_epipolar_px
-    epipolar = torch.where(enough, (w * err).sum(1) / wsum_safe, zero)
-
-    rot_err = zero
-    trans_err = zero
-    pose_ok = enough
+    pairs = _top_k_pairs(log_assignment, kpts0, kpts1, mask0, mask1, top_k, min_matches)
+    epipolar = _epipolar_term(pairs, K0, K1, T_0to1, max_epipolar_px)
+    rot_err, trans_err, pose_ok = zero, zero, pairs.enough
     if mode in ("both", "pose"):
-        x0, x1 = _normalise(p0, K0), _normalise(p1, K1)
-        # Identical or collinear points give a design of rank < 8: no unique essential matrix.
-        spread_ok = torch.ones_like(enough)
-        for x in (x0, x1):
-            c = x - (w[..., None] * x).sum(1, keepdim=True) / wsum_safe[:, None, None]
-            cov = (w[..., None, None] * c[..., :, None] * c[..., None, :]).sum(1) / wsum_safe[:, None, None]
-            ev = torch.linalg.eigvalsh(cov.detach().double())
-            spread_ok &= ev[:, 0] > 1e-12 * ev[:, 1].clamp(min=1e-30)
-            spread_ok &= ev[:, 1] > 1e-14
-        solvable = enough & spread_ok
-        # Swap unusable samples for a fixed problem before the solver, so that nothing non-finite is created.
-        sx0, sx1 = _safe_problem(k, dtype, device)
-        use = solvable[:, None, None]
-        x0s = torch.where(use, x0, sx0.expand(B, -1, -1))
-        x1s = torch.where(use, x1, sx1.expand(B, -1, -1))
-        ws = torch.where(
-            solvable[:, None], w / torch.amax(w, 1, keepdim=True).clamp(min=1e-30), torch.ones_like(w)
-        )
-        h0 = torch.cat([x0s, torch.ones_like(x0s[..., :1])], -1)
-        h1 = torch.cat([x1s, torch.ones_like(x1s[..., :1])], -1)
-        design = (h1[..., :, None] * h0[..., None, :]).reshape(B, k, 9) * ws[..., None]
-        if k < 9:  # zero rows leave the least-squares null space unchanged and keep kornia on its SVD path
-            design = torch.cat([design, design.new_zeros(B, 9 - k, 9)], 1)
-        design = _zero_nonfinite_grad(design)
-        cands = _zero_nonfinite_grad(_least_squares_candidates(design).to(dtype))  # (B,10,3,3), NaN = no root
-        # Choose the candidate with the lowest weighted Sampson error (a discrete, detached choice).
-        real = torch.isfinite(cands).flatten(2).all(-1)  # (B,10)
-        c_safe = torch.where(real[..., None, None], cands, torch.eye(3, dtype=dtype, device=device))
-        cost = torch.stack(
-            [(ws * sampson_error(x0s, x1s, c_safe[:, s])).sum(1) for s in range(cands.shape[1])], 1
-        ).detach()
-        cost = torch.where(real, cost, torch.full_like(cost, torch.inf))
-        best = cost.argmin(1)
-        pose_ok = solvable & real.any(1)
-        E = c_safe[torch.arange(B, device=device), best]
-        fallback_E = torch.tensor(
-            [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]], dtype=dtype, device=device
-        )
-        E = torch.where(pose_ok[:, None, None], E, fallback_E)
-        eye = torch.eye(3, dtype=dtype, device=device).expand(B, 3, 3)
-        R, t, _, _ = motion_from_essential_choose_solution(E, eye, eye, x0s, x1s, mask=ws > 0)
-        R, t = _zero_nonfinite_grad(R), _zero_nonfinite_grad(t)
-        rot = rotation_error(R, T_0to1[:, :3, :3])
-        tra = translation_angle_error(t.reshape(B, 3), T_0to1[:, :3, 3])
-        rot_err = torch.where(pose_ok & torch.isfinite(rot), rot, zero)
-        trans_err = torch.where(pose_ok & torch.isfinite(tra), tra, zero)
+        rot_err, trans_err, pose_ok = _pose_term(pairs, K0, K1, T_0to1)
 
     pose_term = rot_err + trans_err
     if mode == "epipolar":
@@ -207,7 +289,7 @@ def pose_aware_loss(
     per_sample = torch.where(torch.isfinite(per_sample), per_sample, zero)
     # Keep the graph connected (zero gradient) when every sample is degenerate.
     per_sample = per_sample + 0.0 * log_assignment.sum(dim=(1, 2)).nan_to_num(0.0, 0.0, 0.0).to(dtype)
-    valid = (pose_ok if mode != "epipolar" else enough).to(dtype)
+    valid = (pose_ok if mode != "epipolar" else pairs.enough).to(dtype)
     terms = {"epipolar": epipolar.detach(), "rotation": rot_err.detach(), "translation": trans_err.detach()}
     terms["valid"] = valid
     return LossOutput(per_sample=per_sample, total=per_sample.mean(), terms=terms)
