@@ -32,7 +32,16 @@ __all__ = [
 ]
 
 POSE_METHODS = ("magsac", "ransac", "kornia", "poselib")
-_MIN_MATCHES = 5
+_MIN_MATCHES = 5  # the five-point solver's minimal sample
+# |det K| below this is a singular camera: a real one has focal lengths of a pixel or more (det >= 1).
+_MIN_DET_K = 1e-12
+# A median inlier parallax under this fraction of the inlier threshold is no parallax at all.
+_MIN_PARALLAX = 0.5
+# Collinear points (:func:`_degeneracy`): the centred cloud's second singular value over sqrt(N) is the rms
+# distance from the best line; under this fraction of the inlier threshold the points are on the line as far
+# as any solver can tell. Or the spread across the line is under this ratio of the spread along it.
+_COLLINEAR_FRACTION = 1e-2
+_COLLINEAR_RATIO = 1e-6
 
 
 @dataclass
@@ -105,7 +114,7 @@ def _degeneracy(xn: np.ndarray, tol: float) -> str:
     s = np.linalg.svd(centred, compute_uv=False)
     if s[0] <= tol:
         return "all points are (nearly) identical"
-    if s[1] <= tol * 1e-2 * max(1.0, math.sqrt(len(xn))) or s[1] / s[0] < 1e-6:
+    if s[1] <= tol * _COLLINEAR_FRACTION * max(1.0, math.sqrt(len(xn))) or s[1] / s[0] < _COLLINEAR_RATIO:
         return "all points are (nearly) collinear"
     return ""
 
@@ -242,33 +251,9 @@ def estimate_relative_pose(
     except (TypeError, ValueError) as err:
         return _failure(0, f"inputs are not numeric arrays: {err}", method, start)
     n = len(p0) if p0.ndim >= 1 else 0
-
-    # ---- data checks: every failure is a result, not an exception
-    for name, a in (("kpts0", p0), ("kpts1", p1)):
-        if a.ndim != 2 or a.shape[1] != 2:
-            return _failure(n, f"{name} must have shape (N,2), got {a.shape}", method, start)
-    if len(p0) != len(p1):
-        return _failure(n, f"kpts0 and kpts1 have different lengths ({len(p0)} and {len(p1)})", method, start)
-    for name, k in (("K0", K0n), ("K1", K1n)):
-        if k.shape != (3, 3):
-            return _failure(n, f"{name} must have shape (3,3), got {k.shape}", method, start)
-        if not np.isfinite(k).all():
-            return _failure(n, f"{name} contains NaN or infinite values", method, start)
-        if abs(np.linalg.det(k)) < 1e-12:
-            return _failure(n, f"{name} is singular: focal lengths must be non-zero", method, start)
-    if w is not None and w.shape != (n,):
-        return _failure(n, f"weights must have shape ({n},), got {w.shape}", method, start)
-    if range_m is not None and not (np.isfinite(range_m) and range_m > 0):
-        return _failure(n, f"range_m must be a positive finite number, got {range_m}", method, start)
-    finite = np.isfinite(p0).all(axis=1) & np.isfinite(p1).all(axis=1)
-    if not finite.all():
-        return _failure(
-            n, f"{int((~finite).sum())} of {n} matches contain NaN or infinite values", method, start
-        )
-    if n < _MIN_MATCHES:
-        return _failure(
-            n, f"too few matches: {n} < {_MIN_MATCHES} needed by the five-point solver", method, start
-        )
+    why = _data_problem(p0, p1, K0n, K1n, w, range_m)
+    if why:
+        return _failure(n, why, method, start)
 
     use = np.ones(n, dtype=bool) if w is None else (np.isfinite(w) & (w > 0))
     if use.sum() < _MIN_MATCHES:
@@ -284,22 +269,12 @@ def estimate_relative_pose(
         if why:
             return _failure(n, f"degenerate geometry: {why} in {name}", method, start)
 
-    # ---- robust estimation
     import cv2
 
     try:
-        if method in ("magsac", "ransac"):
-            flag = cv2.USAC_MAGSAC if method == "magsac" else cv2.RANSAC
-            if np.allclose(K0n, K1n):
-                args = (p0[idx], p1[idx], K0n, threshold_px)
-            else:
-                args = (x0, x1, np.eye(3), thr)
-            E, inl, R, t = _opencv(*args, confidence, max_iterations, flag)
-        elif method == "kornia":
-            wk = None if w is None else w[idx]
-            E, inl, R, t = _kornia(x0, x1, thr, confidence, max_iterations, wk, seed)
-        else:
-            E, inl, R, t = _poselib(x0, x1, thr, confidence, max_iterations)
+        wk = None if w is None else w[idx]
+        pixels = (p0[idx], p1[idx], K0n, threshold_px) if np.allclose(K0n, K1n) else None
+        E, inl, R, t = _run_backend(method, x0, x1, thr, pixels, wk, confidence, max_iterations, seed)
     except (cv2.error, RuntimeError, ValueError, np.linalg.LinAlgError) as err:
         return _failure(n, f"{method} solver failed: {err}", method, start)
     if E is None or R is None or t is None or not (np.isfinite(R).all() and np.isfinite(t).all()):
@@ -311,14 +286,7 @@ def estimate_relative_pose(
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64).reshape(3)
     t = t / np.linalg.norm(t)
-
-    # ---- no parallax: a pure rotation explains the inliers to well within the noise, so t is unobservable.
-    # Only a clear case is refused: a target a few radii away seen at low resolution has a parallax of a
-    # pixel or two, and its rotation (what tracking needs) is still well determined.
-    b0 = np.concatenate([x0[inl], np.ones((inl.sum(), 1))], axis=1) @ R.T
-    pred = b0[:, :2] / b0[:, 2:]
-    parallax = np.linalg.norm(pred - x1[inl], axis=1)
-    if np.median(parallax) < 0.5 * thr:
+    if _no_parallax(x0[inl], x1[inl], R, thr):
         return _failure(
             n,
             "degenerate geometry: no parallax (pure rotation or a distant scene), translation unobservable",
@@ -348,6 +316,69 @@ def estimate_relative_pose(
         method=method,
         time_s=time.perf_counter() - start,
     )
+
+
+def _run_backend(method, x0, x1, thr, pixels, weights, confidence, max_iterations, seed):
+    """One backend's (E, inliers, R, t) on (N,2) normalised points (see the backends above).
+
+    ``pixels`` is ``(kpts0, kpts1, K, threshold_px)`` when both cameras share ``K`` (OpenCV then works on
+    pixels), else None; ``weights`` (N,) or None guide the kornia backend's sampling.
+    """
+    import cv2
+
+    if method in ("magsac", "ransac"):
+        flag = cv2.USAC_MAGSAC if method == "magsac" else cv2.RANSAC
+        args = pixels if pixels is not None else (x0, x1, np.eye(3), thr)
+        return _opencv(*args, confidence, max_iterations, flag)
+    if method == "kornia":
+        return _kornia(x0, x1, thr, confidence, max_iterations, weights, seed)
+    return _poselib(x0, x1, thr, confidence, max_iterations)
+
+
+def _data_problem(
+    p0: np.ndarray,
+    p1: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    w: np.ndarray | None,
+    range_m: float | None,
+) -> str:
+    """What makes the inputs of :func:`estimate_relative_pose` unusable (shapes, values), or '' if nothing."""
+    n = len(p0) if p0.ndim >= 1 else 0
+    for name, a in (("kpts0", p0), ("kpts1", p1)):
+        if a.ndim != 2 or a.shape[1] != 2:
+            return f"{name} must have shape (N,2), got {a.shape}"
+    if len(p0) != len(p1):
+        return f"kpts0 and kpts1 have different lengths ({len(p0)} and {len(p1)})"
+    for name, k in (("K0", K0), ("K1", K1)):
+        if k.shape != (3, 3):
+            return f"{name} must have shape (3,3), got {k.shape}"
+        if not np.isfinite(k).all():
+            return f"{name} contains NaN or infinite values"
+        if abs(np.linalg.det(k)) < _MIN_DET_K:
+            return f"{name} is singular: focal lengths must be non-zero"
+    if w is not None and w.shape != (n,):
+        return f"weights must have shape ({n},), got {w.shape}"
+    if range_m is not None and not (np.isfinite(range_m) and range_m > 0):
+        return f"range_m must be a positive finite number, got {range_m}"
+    finite = np.isfinite(p0).all(axis=1) & np.isfinite(p1).all(axis=1)
+    if not finite.all():
+        return f"{int((~finite).sum())} of {n} matches contain NaN or infinite values"
+    if n < _MIN_MATCHES:
+        return f"too few matches: {n} < {_MIN_MATCHES} needed by the five-point solver"
+    return ""
+
+
+def _no_parallax(x0: np.ndarray, x1: np.ndarray, R: np.ndarray, thr: float) -> bool:
+    """Whether a pure rotation ``R`` explains the (M,2) normalised inliers to well within the noise ``thr``.
+
+    Then ``t`` is unobservable. Only a clear case counts: a target a few radii away seen at low resolution has
+    a parallax of a pixel or two, and its rotation (what tracking needs) is still well determined.
+    """
+    b0 = np.concatenate([x0, np.ones((len(x0), 1))], axis=1) @ R.T
+    pred = b0[:, :2] / b0[:, 2:]
+    parallax = np.linalg.norm(pred - x1, axis=1)
+    return bool(np.median(parallax) < _MIN_PARALLAX * thr)
 
 
 class RelativePoseEstimator(nn.Module):
