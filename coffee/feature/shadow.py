@@ -41,6 +41,27 @@ __all__ = ["ShadowKeypointDetector", "ShadowKeypoints", "detect_shadow_keypoints
 
 Scalar = float | torch.Tensor
 
+# Image values may leave [0, 1] by rounding (a converted or resampled image): tolerated up to this much.
+_RANGE_TOLERANCE = 1e-6
+# A learnable ``sigma`` must stay positive (the kernel divides by it); at 0.25 px the 3-tap kernel's side
+# weights are 3e-4 of its centre, no smoothing at all, so nothing smaller is of use.
+_MIN_SIGMA = 0.25
+# The Gaussian kernel is cut at this many sigmas: the tails beyond hold 0.27 % of its weight.
+_KERNEL_SIGMAS = 3.0
+# The parabola through the response at -1, 0, +1 px must open downwards (a peak); a flat or convex triple
+# gets this curvature instead of a division by zero (its offset then clamps to +-0.5 px).
+_MAX_CURVATURE = -1e-9
+# Rounds of the parallel greedy NMS between two (synchronising) checks for undecided candidates.
+_NMS_ROUNDS_PER_CHECK = 4
+# March samples read bilinearly, in the gather that reads the lit side and the shadow (the first pass of
+# :func:`_march`, where most shadows end); the rest of the march reads the nearest pixel.
+_NEAR_SAMPLES = 16
+# Learnable temperatures must stay positive: the score divides by them.
+_MIN_TEMPERATURE = 1e-6
+# Division guard of the interpolation between the two march samples around the far end (their difference
+# is positive at a rise; a flat pair clamps the fraction instead).
+_MIN_RISE = 1e-12
+
 
 @dataclass
 class ShadowKeypoints:
@@ -84,7 +105,7 @@ def _check_image(image: torch.Tensor) -> None:
     lo, hi = (float(v) for v in torch.aminmax(image.detach()))
     if not (math.isfinite(lo) and math.isfinite(hi)):
         raise ValueError("image contains NaN or infinite values")
-    if lo < -1e-6 or hi > 1 + 1e-6:
+    if lo < -_RANGE_TOLERANCE or hi > 1 + _RANGE_TOLERANCE:
         raise ValueError(f"image values must lie in [0, 1], got range [{lo:.4g}, {hi:.4g}]")
 
 
@@ -100,8 +121,8 @@ def _gaussian_blur(image: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
     Written as a weighted sum of shifted slices: for one channel that is several times faster on CPU than
     ``conv2d`` (which gains nothing from its channel-blocked kernels here).
     """
-    sigma = sigma.clamp(min=0.25)
-    radius = max(1, math.ceil(3.0 * float(sigma.detach())))
+    sigma = sigma.clamp(min=_MIN_SIGMA)
+    radius = max(1, math.ceil(_KERNEL_SIGMAS * float(sigma.detach())))
     x = torch.arange(-radius, radius + 1, device=image.device, dtype=image.dtype)
     w = torch.exp(-0.5 * (x / sigma) ** 2)
     w = w / w.sum()
@@ -175,7 +196,7 @@ def _sample_nearest(flat: torch.Tensor, b: torch.Tensor, pts: torch.Tensor, H: i
 
 def _parabola_offset(minus: torch.Tensor, centre: torch.Tensor, plus: torch.Tensor) -> torch.Tensor:
     """Sub-sample offset of a peak through three equally spaced samples, in [-0.5, 0.5]."""
-    den = (minus - 2 * centre + plus).clamp(max=-1e-9)
+    den = (minus - 2 * centre + plus).clamp(max=_MAX_CURVATURE)
     return (0.5 * (minus - plus) / den).clamp(-0.5, 0.5)
 
 
@@ -216,7 +237,7 @@ def _greedy_nms(
     state[M] = -1  # padding counts as a dropped neighbour
     decided = state[:M]
     while True:
-        for _ in range(4):  # a few rounds per (synchronising) check; extra rounds change nothing
+        for _ in range(_NMS_ROUNDS_PER_CHECK):  # extra rounds change nothing
             torch.amax(state.take(nb), 0, out=decided).neg_()
         if not bool((decided == 0).any()):
             return decided == 1
@@ -408,16 +429,7 @@ def detect_shadow_keypoints(
     Raises:
         ValueError: bad image (shape, dtype, NaN, range, smaller than 4x4), K or sun, or batch mismatch.
     """
-    _check_image(image)
-    check_intrinsics(K)
-    sun = check_sun(sun)
-    check_same_batch(("image", image), ("K", K), ("sun", sun))
-    if int(max_keypoints) < 0:
-        raise ValueError(f"max_keypoints must be >= 0, got {max_keypoints}")
-    if not (max_shadow_length > 0 and march_step > 0):
-        raise ValueError("max_shadow_length and march_step must be positive")
-    if int(nms_radius) != nms_radius or nms_radius < 0:
-        raise ValueError(f"nms_radius must be a non-negative integer, got {nms_radius}")
+    sun = _check_arguments(image, K, sun, max_keypoints, max_shadow_length, march_step, nms_radius)
     B, _, H, W = image.shape
     dtype, device = image.dtype, image.device
     sigma_t, thr_t, temp_t = (_as_tensor(v, image) for v in (sigma, edge_threshold, temperature))
@@ -430,100 +442,175 @@ def detect_shadow_keypoints(
     diff = _differences(smooth)
 
     if sites is not None:
-        check_shape(sites, ["B", "N", "2"], "sites")
-        if sites.shape[0] != B:
-            raise ValueError(f"sites must have batch size {B}, got {sites.shape[0]}")
-        sx, sy = sites[..., 0].long(), sites[..., 1].long()
-        if bool(((sx < 0) | (sx >= W) | (sy < 0) | (sy >= H)).any()):
-            raise ValueError("sites must lie inside the image")
-        site, N = sy * W + sx, sites.shape[1]
-        mask = torch.ones(B, N, dtype=torch.bool, device=device)
-        direction = light_direction_at(v_h, torch.stack([sx, sy], -1).to(dtype))
+        site, mask, direction = _given_sites(sites, v_h, H, W)
     else:
         site, mask, direction = _select_sites(
             diff, smooth_flat, v_h, thr, lit_thr, lit_distance, int(max_keypoints), int(nms_radius), (B, H, W)
         )
-        N = site.shape[1]
-
+    N = site.shape[1]
     if N == 0:
         empty = image.new_zeros(B, 0)
         return ShadowKeypoints(image.new_zeros(B, 0, 2), empty, empty.clone(), mask, image.new_zeros(B, 0, 2))
 
     # ---- differentiable values at the kept sites ---------------------------------------------------
     bb = torch.arange(B, device=device).repeat_interleave(N)  # (B*N,)
-    flat_site = site.reshape(-1)
-    p = torch.stack([flat_site % W, flat_site // W], -1).to(dtype)
     d = direction.reshape(-1, 2)
-    # The gradient at the site and, bilinearly, one pixel before and after it along the ray: one gather
-    # per difference map for all nine pixels.
-    site_lin = bb * (H * W) + flat_site
-    idx, wx, wy = _corners(bb.unsqueeze(1), p.unsqueeze(1) + torch.stack([d, -d], 1), H, W)  # (4,BN,2)
-    idx = torch.cat([site_lin, idx.reshape(-1)])
-    (g0x, gx), (g0y, gy) = ((0.5 * m.index_select(0, idx)).split([B * N, 8 * B * N]) for m in diff)
-    g_pm = torch.stack([_lerp(g.view(4, -1, 2), wx, wy) for g in (gx, gy)], -1)  # (BN,2,2): +d, -d
-    r0 = -(torch.stack([g0x, g0y], -1) * d).sum(-1)
-    r_pm = -(g_pm * d.unsqueeze(1)).sum(-1)
-    kp = p + _parabola_offset(r_pm[:, 1], r0, r_pm[:, 0]).unsqueeze(-1) * d
+    kp, r0 = _refine_along_ray(diff, bb, site.reshape(-1), d, H, W)
     # The lit side and the shadow, as far before and after the edge: the score and the march's level.
-    # One gather serves both and the march's first, bilinear samples (k = 0 is the keypoint, see below).
+    # One gather serves both and the march's first, bilinear samples (k = 0 is the keypoint, see
+    # :func:`_shadow_size`).
     steps = math.ceil(max_shadow_length / march_step)
-    near = min(16, steps + 1)
+    near = min(_NEAR_SAMPLES, steps + 1)
     ks = (torch.arange(near, device=device) * march_step).to(dtype)
     offsets = torch.cat([torch.tensor([-lit_distance, lit_distance], device=device, dtype=dtype), ks])
     q = kp.unsqueeze(1) + offsets.view(1, -1, 1) * d.unsqueeze(1)  # (BN,2+near,2)
     bright = _sample(smooth_flat, bb.unsqueeze(1).expand(-1, q.shape[1]), q, H, W)
     lit, dark = bright[:, 0], bright[:, 1]
-    score = torch.sigmoid((r0 - thr_t) / temp_t.clamp(min=1e-6)) * torch.sigmoid(
-        (lit - lit_t) / lit_temp_t.clamp(min=1e-6)
+    score = torch.sigmoid((r0 - thr_t) / temp_t.clamp(min=_MIN_TEMPERATURE)) * torch.sigmoid(
+        (lit - lit_t) / lit_temp_t.clamp(min=_MIN_TEMPERATURE)
     )
-
-    # March from the refined keypoint along its ray (k = 0 is the keypoint) to the shadow's far end: the
-    # first rise of the smoothed brightness back through the level halfway between the lit side and the
-    # shadow (read as far past the edge as the lit side is before it). A level crossing, not the peak of
-    # the derivative: where the ray meets the far edge at a grazing angle (near a shadow's corner) the
-    # derivative is a broad plateau whose peak wanders, while the half level stays put.
     level = 0.5 * (lit + dark)
-    i1, found = _march(
-        smooth_flat,
-        bb,
-        kp.detach(),
-        d.detach(),
-        level.detach(),
-        q[:, 2:].detach(),
-        bright[:, 2:].detach(),
-        steps,
-        march_step,
-        H,
-        W,
+    size = _shadow_size(
+        smooth_flat, bb, kp, d, level, q[:, 2:], bright[:, 2:], steps, march_step, max_shadow_length, H, W
     )
+    return _best_first(kp, size, score, d, mask, ordered=sites is None)
+
+
+def _check_arguments(
+    image: torch.Tensor,
+    K: torch.Tensor,
+    sun: torch.Tensor,
+    max_keypoints: int,
+    max_shadow_length: float,
+    march_step: float,
+    nms_radius: int,
+) -> torch.Tensor:
+    """The checks of :func:`detect_shadow_keypoints`; returns the normalised ``sun``."""
+    _check_image(image)
+    check_intrinsics(K)
+    sun = check_sun(sun)
+    check_same_batch(("image", image), ("K", K), ("sun", sun))
+    if int(max_keypoints) < 0:
+        raise ValueError(f"max_keypoints must be >= 0, got {max_keypoints}")
+    if not (max_shadow_length > 0 and march_step > 0):
+        raise ValueError("max_shadow_length and march_step must be positive")
+    if int(nms_radius) != nms_radius or nms_radius < 0:
+        raise ValueError(f"nms_radius must be a non-negative integer, got {nms_radius}")
+    return sun
+
+
+def _given_sites(
+    sites: torch.Tensor, v_h: torch.Tensor, H: int, W: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(B,N,2) integer xy pixels -> (B,N) linear pixel indices, (B,N) all-True mask, (B,N,2) light direction.
+
+    Raises:
+        ValueError: bad shape, batch size, or a site outside the image.
+    """
+    B = v_h.shape[0]
+    check_shape(sites, ["B", "N", "2"], "sites")
+    if sites.shape[0] != B:
+        raise ValueError(f"sites must have batch size {B}, got {sites.shape[0]}")
+    sx, sy = sites[..., 0].long(), sites[..., 1].long()
+    if bool(((sx < 0) | (sx >= W) | (sy < 0) | (sy >= H)).any()):
+        raise ValueError("sites must lie inside the image")
+    mask = torch.ones(B, sites.shape[1], dtype=torch.bool, device=v_h.device)
+    return sy * W + sx, mask, light_direction_at(v_h, torch.stack([sx, sy], -1).to(v_h.dtype))
+
+
+def _refine_along_ray(
+    diff: tuple[torch.Tensor, torch.Tensor],
+    bb: torch.Tensor,
+    site: torch.Tensor,
+    d: torch.Tensor,
+    H: int,
+    W: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sub-pixel keypoints (M,2) and their responses (M,) at the (M,) linear pixel ``site`` of batch ``bb``.
+
+    The response ``-(grad . d)`` at the site and, bilinearly, one pixel before and after it along the
+    (M,2) ray ``d``, with one gather per difference map for all nine pixels; a parabola through the
+    three places the peak.
+    """
+    M = site.numel()
+    p = torch.stack([site % W, site // W], -1).to(d.dtype)
+    site_lin = bb * (H * W) + site
+    idx, wx, wy = _corners(bb.unsqueeze(1), p.unsqueeze(1) + torch.stack([d, -d], 1), H, W)  # (4,M,2)
+    idx = torch.cat([site_lin, idx.reshape(-1)])
+    (g0x, gx), (g0y, gy) = ((0.5 * m.index_select(0, idx)).split([M, 8 * M]) for m in diff)
+    g_pm = torch.stack([_lerp(g.view(4, -1, 2), wx, wy) for g in (gx, gy)], -1)  # (M,2,2): +d, -d
+    r0 = -(torch.stack([g0x, g0y], -1) * d).sum(-1)
+    r_pm = -(g_pm * d.unsqueeze(1)).sum(-1)
+    return p + _parabola_offset(r_pm[:, 1], r0, r_pm[:, 0]).unsqueeze(-1) * d, r0
+
+
+def _shadow_size(
+    smooth_flat: torch.Tensor,
+    bb: torch.Tensor,
+    kp: torch.Tensor,
+    d: torch.Tensor,
+    level: torch.Tensor,
+    q_near: torch.Tensor,
+    bright_near: torch.Tensor,
+    steps: int,
+    march_step: float,
+    max_shadow_length: float,
+    H: int,
+    W: int,
+) -> torch.Tensor:
+    """Shadow sizes (M,) in pixels: march from the (M,2) keypoints along their rays to the shadow's far end.
+
+    The far end is the first rise of the smoothed brightness back through ``level`` (M,), halfway between
+    the lit side and the shadow (read as far past the edge as the lit side is before it). A level crossing,
+    not the peak of the derivative: where the ray meets the far edge at a grazing angle (near a shadow's
+    corner) the derivative is a broad plateau whose peak wanders, while the half level stays put.
+    ``q_near`` (M,k1,2) and ``bright_near`` (M,k1) are the march's first, bilinear samples (see
+    :func:`_march`). Capped at ``max_shadow_length``, which is also the size where no far end is found.
+    """
+    dtype, device = kp.dtype, kp.device
+    i1, found = _march(
+        smooth_flat, bb, kp.detach(), d.detach(), level.detach(), q_near.detach(), bright_near.detach(),
+        steps, march_step, H, W,
+    )  # fmt: skip
     # Bilinear samples at march indices i1-3 .. i1+1 settle the crossings that the march found on
     # nearest-pixel reads (the first rise in that window). The two around the crossing carry the gradient:
     # the one at the crossing from that window, the one before it a step back from there (read along, one
     # gather for all).
-    ks = (i1.unsqueeze(1) + torch.arange(-3, 2, device=device)).clamp(min=0)  # (BN,5)
+    ks = (i1.unsqueeze(1) + torch.arange(-3, 2, device=device)).clamp(min=0)  # (M,5)
     q = kp.unsqueeze(1) + (ks * march_step).to(dtype).unsqueeze(-1) * d.unsqueeze(1)
-    q = torch.cat([q, q[:, 1:] - march_step * d.unsqueeze(1)], 1)  # (BN,9,2)
+    q = torch.cat([q, q[:, 1:] - march_step * d.unsqueeze(1)], 1)  # (M,9,2)
     bright = _sample(smooth_flat, bb.unsqueeze(1).expand(-1, 9), q, H, W)
     with torch.no_grad():
         below = bright[:, :5] < level.unsqueeze(1)
         rise = below[:, :-1] & ~below[:, 1:] & (ks[:, 1:] >= 1)
-        settle = rise.any(1) & found & (i1 >= near)
+        settle = rise.any(1) & found & (i1 >= q_near.shape[1])
         first = torch.where(settle, rise.int().argmax(1), 2).unsqueeze(1)  # 2: keep i1 = ks[:, 3]
         i1 = ks.gather(1, first + 1).squeeze(1)
     b1 = bright.gather(1, first + 1).squeeze(1)
     b0 = bright.gather(1, first + 5).squeeze(1)
-    frac = ((level - b0) / (b1 - b0).clamp(min=1e-12)).clamp(0, 1)
+    frac = ((level - b0) / (b1 - b0).clamp(min=_MIN_RISE)).clamp(0, 1)
     size = march_step * ((i1 - 1).to(dtype) + frac)
-    size = torch.where(found, size.clamp(max=max_shadow_length), torch.full_like(size, max_shadow_length))
+    return torch.where(found, size.clamp(max=max_shadow_length), torch.full_like(size, max_shadow_length))
 
-    # Best first by the final score; padding rows are zeroed and go last.
+
+def _best_first(
+    kp: torch.Tensor,
+    size: torch.Tensor,
+    score: torch.Tensor,
+    d: torch.Tensor,
+    mask: torch.Tensor,
+    ordered: bool,
+) -> ShadowKeypoints:
+    """(B*N,…) values -> :class:`ShadowKeypoints` with padding rows zeroed and, if ``ordered``, best first by
+    the final score (padding last)."""
+    B, N = mask.shape
     m = mask.reshape(-1)
-    zero = torch.zeros((), dtype=dtype, device=device)
+    zero = torch.zeros((), dtype=kp.dtype, device=kp.device)
     score = torch.where(m, score, zero).view(B, N)
     size = torch.where(m, size, zero).view(B, N)
     kp = torch.where(m.unsqueeze(-1), kp, zero).view(B, N, 2)
     d = torch.where(m.unsqueeze(-1), d.detach(), zero).view(B, N, 2)
-    if sites is not None:
+    if not ordered:
         return ShadowKeypoints(kp, size, score, mask, d)
     order = torch.argsort(torch.where(mask, score.detach(), -1.0), dim=1, descending=True, stable=True)
     order2 = order.unsqueeze(-1).expand(-1, -1, 2)
