@@ -5,11 +5,17 @@ Frames are procedural asteroids rendered by ``coffee.data.render`` (mitsuba); if
 lit, textured disc strewn with boulders, each casting a dark shadow along the image light direction.
 Both detectors time the same frames in the same run, with the same number of threads (``--threads``,
 default 1); the ratio is what to read on a shared machine.
+
+``--filters own kornia`` also times the detector with its Gaussian blur and central differences taken from
+``kornia.filters`` (``gaussian_blur2d``, ``spatial_gradient(mode="diff")``) instead of the hand-written ones,
+on the same frames, and says whether the keypoints are the same.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import math
 import os
 import platform
 import statistics
@@ -18,8 +24,9 @@ import time
 import numpy as np
 import torch
 
+import coffee.feature.shadow as shadow
 from coffee.bench import set_threads
-from coffee.feature.shadow import detect_shadow_keypoints
+from coffee.feature.shadow import ShadowKeypoints, detect_shadow_keypoints
 from coffee.geometry.light import light_direction_at
 
 
@@ -105,6 +112,54 @@ def rendered_frame(size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np
         return None
 
 
+# The detector's blur and central differences: its own, or kornia.filters' for both or for one of them.
+FILTERS = ("own", "kornia", "kornia-blur", "kornia-diff")
+
+
+def kornia_blur(image: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """``kornia.filters.gaussian_blur2d`` with the detector's kernel (radius, clamp, replicate border)."""
+    from kornia.filters import gaussian_blur2d
+
+    sigma, radius = shadow._kernel_radius(sigma)
+    return gaussian_blur2d(image, 2 * radius + 1, sigma.reshape(1, 1).expand(image.shape[0], 2), "replicate")
+
+
+def kornia_differences(smooth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``kornia.filters.spatial_gradient(mode="diff", normalized=False)`` in the detector's layout: twice the
+    central differences along x and y, one-sided at the borders, each flattened."""
+    from kornia.filters import spatial_gradient
+
+    g = spatial_gradient(smooth, mode="diff", normalized=False)  # (B,1,2,H,W)
+    return g[:, :, 0].reshape(-1), g[:, :, 1].reshape(-1)
+
+
+@contextlib.contextmanager
+def filters(name: str):
+    """Run the detector with its own blur and differences (``"own"``), or with ``kornia.filters``' for both
+    (``"kornia"``) or only the blur or only the differences (``"kornia-blur"``, ``"kornia-diff"``)."""
+    if name not in FILTERS:
+        raise ValueError(f"filters must be one of {FILTERS}, got {name!r}")
+    saved = shadow._gaussian_blur, shadow._differences
+    if name in ("kornia", "kornia-blur"):
+        shadow._gaussian_blur = kornia_blur
+    if name in ("kornia", "kornia-diff"):
+        shadow._differences = kornia_differences
+    try:
+        yield
+    finally:
+        shadow._gaussian_blur, shadow._differences = saved
+
+
+def keypoint_difference(a: ShadowKeypoints, b: ShadowKeypoints) -> float:
+    """0.0 for the same keypoints (bit for bit, same order); else the largest coordinate difference (px), or
+    inf when the counts differ."""
+    if a.mask.shape != b.mask.shape or not torch.equal(a.mask, b.mask):
+        return math.inf
+    if torch.equal(a.keypoints, b.keypoints):
+        return 0.0
+    return float((a.keypoints - b.keypoints).abs().max())
+
+
 def _time(fn, repeats: int) -> float:
     fn()  # warm-up
     runs = []
@@ -113,6 +168,24 @@ def _time(fn, repeats: int) -> float:
         fn()
         runs.append(time.perf_counter() - t)
     return statistics.median(runs)
+
+
+def _time_filters(run, names: list[str], repeats: int) -> tuple[dict[str, float], dict[str, ShadowKeypoints]]:
+    """Median time and output of ``run`` under each of :func:`filters`' ``names``.
+
+    Interleaved (one run of each per round), so that a change of load on a shared machine weighs on all alike.
+    """
+    outs, runs = {}, {name: [] for name in names}
+    for name in names:  # warm-up, and the output to compare
+        with filters(name):
+            outs[name] = run()
+    for _ in range(repeats):
+        for name in names:
+            with filters(name):
+                t = time.perf_counter()
+                run()
+                runs[name].append(time.perf_counter() - t)
+    return {name: statistics.median(r) for name, r in runs.items()}, outs
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -130,6 +203,15 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--synthetic", action="store_true", help="draw the synthetic scene, do not render")
+    parser.add_argument(
+        "--filters",
+        nargs="+",
+        choices=FILTERS,
+        default=["own"],
+        help="blur and differences of the detector: its own and/or kornia.filters' (both, or the blur or the "
+        "differences only); the first is timed against SIFT, and with several a second table compares them "
+        "on the same frames",
+    )
     args = parser.parse_args(argv)
 
     import cv2
@@ -144,6 +226,7 @@ def main(argv: list[str] | None = None) -> None:
     if torch.get_num_threads() != cv2.getNumThreads():
         print("note: torch and OpenCV run with different thread counts: the ratio is not like for like")
     print(f"{'size':>6} {'frames':>10} {'coffee ms':>10} {'kpts':>6} {'sift ms':>9} {'kpts':>6} {'ratio':>7}")
+    rows = []
     for size in args.sizes:
         frame = None if args.synthetic else rendered_frame(size)
         source = "rendered"
@@ -165,12 +248,34 @@ def main(argv: list[str] | None = None) -> None:
         def sift_run(img_u8=img_u8):
             return sift.detect(img_u8, None)
 
-        t_coffee = _time(coffee_run, args.repeats)
+        times, outs = _time_filters(coffee_run, args.filters, args.repeats)
+        first = args.filters[0]
+        t_coffee = times[first]
         t_sift = _time(sift_run, args.repeats)
-        n_coffee = int(coffee_run().mask.sum())
+        n_coffee = int(outs[first].mask.sum())
         n_sift = len(sift_run())
         print(
             f"{size:>6} {source:>10} {1e3 * t_coffee:>10.1f} {n_coffee:>6} {1e3 * t_sift:>9.1f} {n_sift:>6} "
             f"{t_coffee / t_sift:>7.3f}"
         )
+        rows.append((size, times, outs))
     print("ratio = coffee time / SIFT detect time (target <= 0.25), medians over repeats")
+    if len(set(args.filters)) > 1:
+        _print_filters(rows)
+
+
+def _print_filters(rows: list[tuple[int, dict[str, float], dict[str, ShadowKeypoints]]]) -> None:
+    """Each filter variant's detection time against the first one's and whether the keypoints are the same."""
+    base = next(iter(rows[0][1]))
+    print(f"\n{'size':>6} {'filters':>12} {'ms':>9} {'/ ' + base:>12} {'kpts':>6} {'max |dxy| px':>13}")
+    for size, times, outs in rows:
+        for name, t in times.items():
+            diff = keypoint_difference(outs[base], outs[name])
+            print(
+                f"{size:>6} {name:>12} {1e3 * t:>9.1f} {t / times[base]:>12.3f} "
+                f"{int(outs[name].mask.sum()):>6} {diff:>13.3g}"
+            )
+    print(
+        f"detection time with each implementation of the blur and differences against {base!r}, same frames;"
+    )
+    print("max |dxy| = 0: the same keypoints bit for bit; inf: a different number of keypoints")

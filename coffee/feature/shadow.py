@@ -115,14 +115,22 @@ def _as_tensor(x: Scalar, like: torch.Tensor) -> torch.Tensor:
     return torch.tensor(float(x), device=like.device, dtype=like.dtype)
 
 
+def _kernel_radius(sigma: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """The clamped smoothing scale (0-dim) and the radius in pixels at which its kernel is cut."""
+    sigma = sigma.clamp(min=_MIN_SIGMA)
+    return sigma, max(1, math.ceil(_KERNEL_SIGMAS * float(sigma.detach())))
+
+
 def _gaussian_blur(image: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
     """Separable Gaussian blur of (B,1,H,W), differentiable w.r.t. ``sigma`` (a 0-dim tensor).
 
-    Written as a weighted sum of shifted slices: for one channel that is several times faster on CPU than
-    ``conv2d`` (which gains nothing from its channel-blocked kernels here).
+    Written as a weighted sum of shifted slices, not ``kornia.filters.gaussian_blur2d`` (same kernel,
+    replicate border; the same values on rendered frames): a single channel gains nothing from
+    ``conv2d``'s channel-blocked kernels. Whole detections with kornia's blur took 1.18x as long at 512 px
+    (two runs) and 1.06x to 1.21x at 1024 px, one thread on a shared 2-core x86_64 CPU, from
+    ``python -m coffee.bench detector --sizes 512 1024 --filters own kornia-blur`` (it prints both).
     """
-    sigma = sigma.clamp(min=_MIN_SIGMA)
-    radius = max(1, math.ceil(_KERNEL_SIGMAS * float(sigma.detach())))
+    sigma, radius = _kernel_radius(sigma)
     x = torch.arange(-radius, radius + 1, device=image.device, dtype=image.dtype)
     w = torch.exp(-0.5 * (x / sigma) ** 2)
     w = w / w.sum()
@@ -146,6 +154,10 @@ def _differences(smooth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
     The factor 1/2 of the gradient is applied to the few values read back (exact in floating point), not
     to the whole image, and the two maps stay apart: a stacked (B*H*W, 2) map would cost two more passes.
+    Hand-written rather than ``kornia.filters.spatial_gradient(mode="diff", normalized=False)``, which gives
+    the same values bit for bit but made whole detections 1.23x as long at 512 px and 3.0x to 3.5x at
+    1024 px (one thread on a shared 2-core x86_64 CPU; ``python -m coffee.bench detector --sizes 512 1024
+    --filters own kornia-diff``).
     """
     p = F.pad(smooth, (1, 1, 1, 1), mode="replicate")
     dx = p[..., 1:-1, 2:] - p[..., 1:-1, :-2]

@@ -25,3 +25,35 @@ def test_synthetic_frame_has_shadows() -> None:
     image, K, sun = detector.synthetic_frame(128)
     assert image.shape == (128, 128) and image.min() >= 0 and image.max() <= 1
     assert (image < 0.1).mean() > 0.01 and abs((sun**2).sum() - 1) < 1e-9 and K.shape == (3, 3)
+
+
+def test_bench_detector_compares_filters(capsys: pytest.CaptureFixture[str]) -> None:
+    """``--filters own kornia kornia-blur kornia-diff``: one row per variant, timed against the first, and
+    the same keypoints as the detector's own filters (kornia's give the same values)."""
+    threads = torch.get_num_threads()
+    names = ["own", "kornia", "kornia-blur", "kornia-diff"]
+    try:
+        detector.main(
+            ["--sizes", "96", "--repeats", "1", "--synthetic", "--threads", "1", "--filters", *names]
+        )
+    finally:
+        torch.set_num_threads(threads)
+    rows = {f[1]: f for f in (line.split() for line in capsys.readouterr().out.splitlines()) if len(f) == 6}
+    assert set(names) <= set(rows)
+    assert float(rows["own"][3]) == 1.0
+    for name in names:
+        assert float(rows[name][2]) > 0 and int(rows[name][4]) > 0
+        assert float(rows[name][5]) == 0.0, rows[name]  # the same keypoints, bit for bit
+
+
+def test_filters_patch_and_restore() -> None:
+    import coffee.feature.shadow as shadow
+
+    own = shadow._gaussian_blur, shadow._differences
+    with detector.filters("kornia-blur"):
+        assert shadow._gaussian_blur is detector.kornia_blur and shadow._differences is own[1]
+    with detector.filters("kornia"):
+        assert shadow._differences is detector.kornia_differences
+    assert (shadow._gaussian_blur, shadow._differences) == own
+    with pytest.raises(ValueError, match="filters"), detector.filters("sobel"):
+        pass

@@ -599,3 +599,27 @@ def test_directions_are_the_light_direction_at_each_site():
     assert (out.directions[m] * expected[m]).sum(-1).min() > 0.99
     torch.testing.assert_close(out.directions[m].norm(dim=-1), torch.ones(int(m.sum())))
     assert torch.equal(out.directions[~m], torch.zeros_like(out.directions[~m]))
+
+
+@pytest.mark.parametrize("sigma", [0.6, 1.0, 2.3])
+def test_blur_and_differences_match_kornia_filters(dtype: torch.dtype, sigma: float) -> None:
+    """The hand-written blur and differences (kept for speed, see their docstrings) are kornia's
+    ``gaussian_blur2d`` (replicate border, the detector's kernel size) and ``spatial_gradient(mode="diff")``
+    times two."""
+    from kornia.filters import gaussian_blur2d, spatial_gradient
+
+    from coffee.feature.shadow import _differences, _gaussian_blur, _kernel_radius
+
+    scene = render_scene(60, 20, _cylinders_for(60))
+    g = torch.Generator().manual_seed(0)
+    image = torch.cat([scene.image, torch.rand(1, 1, 128, 128, generator=g, dtype=torch.float64)]).to(dtype)
+    s = torch.tensor(sigma, dtype=dtype)
+    _, radius = _kernel_radius(s)
+    expected = gaussian_blur2d(image, 2 * radius + 1, s.expand(2, 2), border_type="replicate")
+    smooth = _gaussian_blur(image, s)
+    tol = {"atol": 1e-6 if dtype == torch.float32 else 1e-14, "rtol": 0}
+    torch.testing.assert_close(smooth, expected, **tol)
+    grad = spatial_gradient(smooth, mode="diff", normalized=True)  # (B,1,2,H,W): d/dx, d/dy
+    dx, dy = _differences(smooth)
+    torch.testing.assert_close(0.5 * dx.view(2, 1, 128, 128), grad[:, :, 0], **tol)
+    torch.testing.assert_close(0.5 * dy.view(2, 1, 128, 128), grad[:, :, 1], **tol)
