@@ -6,8 +6,9 @@ Two terms, both weighted by the matcher's confidences of its top-k candidate pai
 - ``epipolar``: the confidence-weighted mean of the pixel Sampson error of each candidate pair under the
   ground-truth essential matrix of ``T_0to1``, capped at ``max_epipolar_px`` and divided by it (so in [0, 1]).
   Its gradient moves confidence from pairs that break the true epipolar geometry to pairs that keep it.
-- ``pose``: a weighted least-squares Nister five-point fit (kornia's solver on the confidence-weighted
-  epipolar design rows; kornia's ``find_essential`` ignores weights, so the rows are weighted here), the
+- ``pose``: a weighted least-squares Nister five-point fit (:func:`_nister_candidates` on the
+  confidence-weighted epipolar design rows, built on kornia's public polynomial helpers: kornia's
+  ``find_essential`` ignores weights and its weighted solver is private), the
   candidate with the lowest weighted Sampson error, the cheirality check of
   ``kornia.geometry.epipolar.motion_from_essential_choose_solution``, and its rotation plus
   translation-direction error (radians) against ``T_0to1``.
@@ -24,7 +25,11 @@ from dataclasses import dataclass
 
 import torch
 from kornia.geometry.epipolar import motion_from_essential_choose_solution
-from kornia.geometry.epipolar.essential import _least_squares_candidates
+from kornia.geometry.solvers import (
+    determinant_to_polynomial,
+    multiply_deg_one_poly,
+    multiply_deg_two_one_poly,
+)
 from torch import nn
 
 from coffee.checks import check_shape
@@ -46,6 +51,9 @@ _DESIGN_ROWS = 9
 # spread of 1e-7 normalised units (1e-4 px at a focal length of 1000 px), far below any real keypoint cloud.
 _MIN_EIG_RATIO = 1e-12
 _MIN_EIG = 1e-14
+# A root of Nister's degree-ten polynomial counts as real when its imaginary part is below this fraction of
+# its modulus (at least 1): the companion matrix's eigenvalues carry float64 rounding, about 1e-15 relative.
+_REAL_ROOT_TOL = 1e-10
 # Guards of divisions by weights that may all be zero (the result is then discarded).
 _TINY_WEIGHT = 1e-30
 # The essential matrix of a unit translation along z without rotation: a well-posed stand-in for samples
@@ -173,10 +181,99 @@ def _essential_candidates(x0: torch.Tensor, x1: torch.Tensor, w: torch.Tensor) -
     design = (h1[..., :, None] * h0[..., None, :]).reshape(B, k, 9) * w[..., None]
     if (
         k < _DESIGN_ROWS
-    ):  # zero rows leave the least-squares null space unchanged and keep kornia on its SVD path
+    ):  # zero rows leave the least-squares null space unchanged; the SVD then has all 9 vectors
         design = torch.cat([design, design.new_zeros(B, _DESIGN_ROWS - k, 9)], 1)
     design = _zero_nonfinite_grad(design)
-    return _zero_nonfinite_grad(_least_squares_candidates(design).to(x0.dtype))
+    return _zero_nonfinite_grad(_nister_candidates(design).to(x0.dtype))
+
+
+def _nister_candidates(design: torch.Tensor) -> torch.Tensor:
+    """Nister's essential matrices (B,10,3,3) in the least-squares null space of (B,R,9) design rows, R >= 9.
+
+    Rows are ``vec(x1 x0^T)`` of correspondences (row-major ``E``, ``x1^T E x0 = 0``), weighted by the caller.
+    The four right singular vectors of least singular value span ``E = x X + y Y + z Z + W``; the cubic
+    constraints ``det E = 0`` and ``2 E E^T E - tr(E E^T) E = 0`` (kornia's polynomial helpers), Gauss-Jordan
+    on their first ten monomials, Nister's 3x13 hidden-variable matrix and its determinant give a degree-ten
+    polynomial in ``z``. Its roots are the eigenvalues of the companion matrix (no gradient); one Newton step
+    on the differentiable polynomial polishes each and gives its derivative (implicit function theorem).
+    ``x`` and ``y`` span the null vector of the hidden-variable matrix at ``z``. Solved in float64; candidates
+    have unit Frobenius norm, and a slot without a real root (or a sample whose elimination is singular) is
+    NaN.
+    """
+    B = design.shape[0]
+    basis = torch.linalg.svd(design.double(), full_matrices=False)[2].mT[..., -4:]  # (B,9,4): X, Y, Z, W
+    E = basis.reshape(B, 3, 3, 4)  # entries of E as linear forms in (x, y, z, 1)
+    m1, m2 = multiply_deg_one_poly, multiply_deg_two_one_poly
+
+    def e(i: int, j: int) -> torch.Tensor:
+        return E[:, i, j]
+
+    det = (
+        m2(m1(e(0, 1), e(1, 2)) - m1(e(0, 2), e(1, 1)), e(2, 0))
+        + m2(m1(e(0, 2), e(1, 0)) - m1(e(0, 0), e(1, 2)), e(2, 1))
+        + m2(m1(e(0, 0), e(1, 1)) - m1(e(0, 1), e(1, 0)), e(2, 2))
+    )
+    EEt = [[sum(m1(e(i, k), e(j, k)) for k in range(3)) for j in range(3)] for i in range(3)]
+    half_trace = 0.5 * (EEt[0][0] + EEt[1][1] + EEt[2][2])
+    for i in range(3):
+        EEt[i][i] = EEt[i][i] - half_trace
+    trace = [sum(m2(EEt[i][k], e(k, j)) for k in range(3)) for i in range(3) for j in range(3)]
+    coeffs = torch.stack([*trace, det], 1)  # (B,10,20), monomials in multiply_deg_two_one_poly's order
+    # Gauss-Jordan: each row becomes its leading monomial plus G @ (the ten trailing monomials). A singular
+    # elimination (no solution) is swapped for the identity, so that nothing overflows; its slots are NaN.
+    lead = coeffs[..., :10]
+    singular = torch.linalg.lu_factor_ex(lead.detach())[2] > 0
+    lead = torch.where(singular[:, None, None], torch.eye(10, dtype=lead.dtype, device=lead.device), lead)
+    G = torch.linalg.solve(lead, coeffs[..., 10:])
+    # Rows (x^2 z, x^2), (y^2 z, y^2), (x y z, x y): row - z * next row has no monomial of degree 2 in x, y
+    # left; its coefficients of x, y (cubics in z) and 1 (a quartic), highest degree first.
+    a, b = G[:, 4::2], G[:, 5::2]  # (B,3,10): trailing xz^2, xz, x, yz^2, yz, y, z^3, z^2, z, 1
+    hidden = torch.cat(
+        [
+            -b[..., 0:1], a[..., 0:1] - b[..., 1:2], a[..., 1:2] - b[..., 2:3], a[..., 2:3],
+            -b[..., 3:4], a[..., 3:4] - b[..., 4:5], a[..., 4:5] - b[..., 5:6], a[..., 5:6],
+            -b[..., 6:7], a[..., 6:9] - b[..., 7:10], a[..., 9:10],
+        ],
+        -1,
+    )  # fmt: skip
+    cs = determinant_to_polynomial(hidden)  # (B,11), z^0 first
+    # Roots: eigenvalues of the companion matrix, on the host-side float64 LAPACK path; a vanishing or
+    # non-finite leading coefficient has none (a zero companion matrix keeps eigvals finite).
+    lead_c = cs[:, 10:].detach()
+    has_poly = (lead_c.abs() > 0).squeeze(1) & torch.isfinite(cs.detach()).all(1) & ~singular
+    comp = torch.zeros(B, 10, 10, dtype=cs.dtype, device=cs.device)
+    comp[:, 1:, :-1] = torch.eye(9, dtype=cs.dtype, device=cs.device)
+    comp[:, :, -1] = torch.where(
+        has_poly[:, None], -cs[:, :10].detach() / lead_c.where(has_poly[:, None], 1), 0
+    )
+    lam = torch.linalg.eigvals(comp)  # (B,10)
+    real = (lam.imag.abs() <= _REAL_ROOT_TOL * lam.abs().clamp(min=1)) & has_poly[:, None]
+    z = lam.real
+    powers = z.unsqueeze(-1) ** torch.arange(11, dtype=z.dtype, device=z.device)  # (B,10,11)
+    p = (cs.unsqueeze(1) * powers).sum(-1)
+    slope = (cs[:, None, 1:] * torch.arange(1, 11, dtype=z.dtype, device=z.device) * powers[..., :10]).sum(-1)
+    simple = slope.detach() != 0  # no derivative at a multiple root: no step there
+    z = z - torch.where(simple, p, 0) / torch.where(simple, slope, 1)
+    # The hidden-variable matrix at z (B,10,3,3) times (x, y, 1) is zero: (x, y, 1) is the cross product of
+    # two of its rows.
+    zp = z.unsqueeze(-1) ** torch.arange(4, -1, -1, dtype=z.dtype, device=z.device)  # z^4 .. 1
+    h = hidden.unsqueeze(1)
+    M = torch.stack(
+        [
+            (h[..., 0:4] * zp[:, :, None, 1:]).sum(-1),
+            (h[..., 4:8] * zp[:, :, None, 1:]).sum(-1),
+            (h[..., 8:13] * zp[:, :, None, :]).sum(-1),
+        ],
+        -1,
+    )
+    v = torch.linalg.cross(M[..., 0, :], M[..., 1, :], dim=-1)
+    real = real & (v[..., 2].detach() != 0)
+    v2 = torch.where(real, v[..., 2], 1)
+    xyz1 = torch.stack([v[..., 0] / v2, v[..., 1] / v2, z, torch.ones_like(z)], -1)  # (B,10,4)
+    cand = (xyz1.unsqueeze(-2) * basis.unsqueeze(1)).sum(-1)  # (B,10,9)
+    cand = cand / cand.norm(dim=-1, keepdim=True).where(real.unsqueeze(-1), 1)
+    cand = torch.where(real.unsqueeze(-1), cand, torch.full_like(cand, float("nan")))
+    return cand.reshape(B, 10, 3, 3).to(design.dtype)
 
 
 def _pose_term(

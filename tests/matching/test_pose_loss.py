@@ -137,3 +137,39 @@ def test_bad_shapes_raise() -> None:
         pose_aware_loss(torch.zeros(2, 40, 40), k0, k1, K0, K1, T)
     with pytest.raises(ValueError, match="mode"):
         pose_aware_loss(torch.zeros(2, 41, 41), k0, k1, K0, K1, T, mode="nope")
+
+
+@pytest.mark.parametrize("n", [5, 9, 40])
+def test_own_nister_candidates_match_kornia(n: int) -> None:
+    """The weighted least-squares five-point solver against kornia's (private, so the reference only): the
+    same real candidates up to sign, in any slot order; zero design rows pad n < 9 as in the loss."""
+    essential = pytest.importorskip("kornia.geometry.epipolar.essential")
+    if not hasattr(essential, "_least_squares_candidates"):
+        pytest.skip("this kornia has no _least_squares_candidates to compare with")
+    from coffee.matching.pose_loss import _essential_candidates
+
+    x0, x1 = [], []
+    for seed in range(3):
+        p = synthetic_matches(n, outlier_ratio=0.0, noise_px=0.5 * seed, seed=seed, **CLOSE)
+        Ki = torch.linalg.inv(torch.tensor(p["K"]))
+        for pts, out in ((p["kpts0"], x0), (p["kpts1"], x1)):
+            h = torch.cat([torch.tensor(pts), torch.ones(n, 1, dtype=torch.float64)], -1) @ Ki.T
+            out.append(h[:, :2] / h[:, 2:])
+    x0, x1 = torch.stack(x0), torch.stack(x1)
+    w = torch.rand(3, n, dtype=torch.float64, generator=torch.Generator().manual_seed(n)) + 0.1
+    ours = _essential_candidates(x0, x1, w)
+    h0 = torch.cat([x0, torch.ones_like(x0[..., :1])], -1)
+    h1 = torch.cat([x1, torch.ones_like(x1[..., :1])], -1)
+    design = (h1[..., :, None] * h0[..., None, :]).reshape(3, n, 9) * w[..., None]
+    design = torch.cat([design, design.new_zeros(3, max(0, 9 - n), 9)], 1)
+    ref = essential._least_squares_candidates(design)
+    for b in range(3):
+        real_ours = ours[b][torch.isfinite(ours[b]).flatten(1).all(1)].flatten(1)
+        real_ref = ref[b][torch.isfinite(ref[b]).flatten(1).all(1)].flatten(1)
+        assert len(real_ours) == len(real_ref) > 0
+        cos = (real_ref @ real_ours.T).abs().max(1).values  # unit Frobenius norm: |cos| = 1 for the same E
+        assert float((1 - cos).max()) < 1e-10
+        if b == 0:  # noise-free: five pairs fix the null space, and every candidate fits them; more pairs
+            # leave one exact candidate (the others come from the three least-squares directions)
+            res = torch.einsum("ni,kij,nj->kn", h1[b], real_ours.view(-1, 3, 3), h0[b]).abs().amax(1)
+            assert float(res.max() if n == 5 else res.min()) < 1e-8
