@@ -187,21 +187,13 @@ def _essential_candidates(x0: torch.Tensor, x1: torch.Tensor, w: torch.Tensor) -
     return _zero_nonfinite_grad(_nister_candidates(design).to(x0.dtype))
 
 
-def _nister_candidates(design: torch.Tensor) -> torch.Tensor:
-    """Nister's essential matrices (B,10,3,3) in the least-squares null space of (B,R,9) design rows, R >= 9.
+def _hidden_variable_matrix(basis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Nister's (B,3,13) hidden-variable matrix of the essential matrices in the span of ``basis`` (B,9,4).
 
-    Rows are ``vec(x1 x0^T)`` of correspondences (row-major ``E``, ``x1^T E x0 = 0``), weighted by the caller.
-    The four right singular vectors of least singular value span ``E = x X + y Y + z Z + W``; the cubic
-    constraints ``det E = 0`` and ``2 E E^T E - tr(E E^T) E = 0`` (kornia's polynomial helpers), Gauss-Jordan
-    on their first ten monomials, Nister's 3x13 hidden-variable matrix and its determinant give a degree-ten
-    polynomial in ``z``. Its roots are the eigenvalues of the companion matrix (no gradient); one Newton step
-    on the differentiable polynomial polishes each and gives its derivative (implicit function theorem).
-    ``x`` and ``y`` span the null vector of the hidden-variable matrix at ``z``. Solved in float64; candidates
-    have unit Frobenius norm, and a slot without a real root (or a sample whose elimination is singular) is
-    NaN.
+    Rows hold the coefficients of x, y (cubics in z) and 1 (a quartic), highest degree first, the layout of
+    ``kornia.geometry.solvers.determinant_to_polynomial``. Also (B,) bool: the elimination is singular.
     """
-    B = design.shape[0]
-    basis = torch.linalg.svd(design.double(), full_matrices=False)[2].mT[..., -4:]  # (B,9,4): X, Y, Z, W
+    B = basis.shape[0]
     E = basis.reshape(B, 3, 3, 4)  # entries of E as linear forms in (x, y, z, 1)
     m1, m2 = multiply_deg_one_poly, multiply_deg_two_one_poly
 
@@ -236,6 +228,25 @@ def _nister_candidates(design: torch.Tensor) -> torch.Tensor:
         ],
         -1,
     )  # fmt: skip
+    return hidden, singular
+
+
+def _nister_candidates(design: torch.Tensor) -> torch.Tensor:
+    """Nister's essential matrices (B,10,3,3) in the least-squares null space of (B,R,9) design rows, R >= 9.
+
+    Rows are ``vec(x1 x0^T)`` of correspondences (row-major ``E``, ``x1^T E x0 = 0``), weighted by the caller.
+    The four right singular vectors of least singular value span ``E = x X + y Y + z Z + W``; the cubic
+    constraints ``det E = 0`` and ``2 E E^T E - tr(E E^T) E = 0`` (kornia's polynomial helpers), Gauss-Jordan
+    on their first ten monomials, Nister's 3x13 hidden-variable matrix and its determinant give a degree-ten
+    polynomial in ``z``. Its roots are the eigenvalues of the companion matrix (no gradient); one Newton step
+    on the differentiable polynomial polishes each and gives its derivative (implicit function theorem).
+    ``x`` and ``y`` span the null vector of the hidden-variable matrix at ``z``. Solved in float64; candidates
+    have unit Frobenius norm, and a slot without a real root (or a sample whose elimination is singular) is
+    NaN.
+    """
+    B = design.shape[0]
+    basis = torch.linalg.svd(design.double(), full_matrices=False)[2].mT[..., -4:]  # (B,9,4): X, Y, Z, W
+    hidden, singular = _hidden_variable_matrix(basis)
     cs = determinant_to_polynomial(hidden)  # (B,11), z^0 first
     # Roots: eigenvalues of the companion matrix, on the host-side float64 LAPACK path; a vanishing or
     # non-finite leading coefficient has none (a zero companion matrix keeps eigvals finite).
