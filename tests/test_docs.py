@@ -14,12 +14,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-needs_mkdocs = pytest.mark.skipif(
-    any(importlib.util.find_spec(m) is None for m in ("mkdocs", "mkdocstrings", "material", "pymdownx")),
-    reason="mkdocs, mkdocstrings, mkdocs-material or pymdown-extensions is not installed "
-    "(pip install '.[dev]')",
-)
-
 
 def _nav_pages() -> list[str]:
     return re.findall(r"^\s*-\s*[^:]+:\s*(\S+\.md)\s*$", (ROOT / "mkdocs.yml").read_text(), flags=re.M)
@@ -40,7 +34,6 @@ def test_api_page_names_importable_modules():
 
 
 @pytest.mark.slow
-@needs_mkdocs
 def test_site_builds_strict(tmp_path):
     env = dict(os.environ, NO_MKDOCS_2_WARNING="1")
     proc = subprocess.run(

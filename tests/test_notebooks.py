@@ -5,10 +5,9 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import nbclient
+import nbformat
 import pytest
-
-nbformat = pytest.importorskip("nbformat", reason="nbformat is not installed (pip install '.[dev]')")
-nbclient = pytest.importorskip("nbclient", reason="nbclient is not installed (pip install '.[dev]')")
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 NAMES = ["01_detector.ipynb", "02_dataset.ipynb", "03_matching_pose.ipynb"]

@@ -154,7 +154,9 @@ def test_shipped_reference_model_loads_and_runs(pairs):
     assert model.matcher.n_layers == 5 and not model.training
     img0, img1, K, sun0, sun1 = _numpy_pair(pairs[0])
     result = model.relative_pose(img0, img1, K, sun0, sun1)
-    assert result.ok or result.reason  # a pose, or an explicit reason why not
+    # These frames are of the kind it was trained on: a pose, not a reason (it finds ~100 matches here).
+    assert result.ok, result.reason
+    assert len(result.matches) >= 5 and result.inliers.sum() >= 5
     assert len(result.keypoints0) > 0 and {"extract0", "extract1"} <= set(result.timings)
 
 

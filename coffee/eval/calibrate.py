@@ -35,7 +35,7 @@ __all__ = ["RuleScore", "main", "sweep_match_rules"]
 MIN_SCORES = (0.0, 0.02, 0.05, 0.1, 0.2, 0.3)
 MAX_MATCHES = (32, 64, 100, 200, 400, 1000)
 MIN_MATCHES = (0, 16, 32, 64, 128, 256)
-MIN_OK = 0.9  # fraction of pairs a rule must give a pose on (issue 12's bar for the shipped path)
+MIN_OK = 0.9  # fraction of pairs a rule must give a pose on (the bar the shipped rule must clear)
 
 
 @dataclass

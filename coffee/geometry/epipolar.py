@@ -1,6 +1,6 @@
 """Epipolar geometry in torch: essential/fundamental matrices from poses and differentiable point errors.
 
-Conventions (DESIGN.md): a relative pose maps camera-0 coordinates into camera-1 coordinates,
+Conventions (docs/concepts.md): a relative pose maps camera-0 coordinates into camera-1 coordinates,
 ``X1 = R @ X0 + t``, so corresponding homogeneous points satisfy ``x1^T E x0 = 0`` with ``E = [t]_x R`` in
 normalised coordinates and ``p1^T F p0 = 0`` with ``F = K1^-T E K0^-1`` in pixels.
 

@@ -3,7 +3,8 @@
 The paper's last stage ("Pose Estimation"): correspondences -> essential matrix by Nister's five-point solver
 inside a robust scheme -> ``(R, t)`` by the cheirality check -> metric ``t`` from the ranging sensor.
 
-Conventions (DESIGN.md): ``X1 = R @ X0 + t`` maps camera-0 coordinates into camera 1; pixels are (x, y).
+Conventions (docs/concepts.md): ``X1 = R @ X0 + t`` maps camera-0 coordinates into camera 1; pixels are
+(x, y).
 Every backend gets the points normalised by their own camera (``K^-1 [u, v, 1]``), so the two frames may have
 different intrinsics, and a pixel threshold is converted with the mean focal length of both cameras.
 

@@ -15,7 +15,7 @@ a 10-60 degree field of view, the body small or large in the frame) breaks all t
 The crop is a whole number ``c`` of input pixels starting at the integer pixel ``o``; the resampling
 ``F.interpolate(crop, (size, size), align_corners=False)`` then maps input pixel centres ``x`` to working
 pixel centres ``u`` exactly as ``u = s (x - o + 1/2) - 1/2`` with ``s = size / c`` (pixel origin at the
-top-left pixel's centre, the convention of DESIGN.md). The intrinsics follow the same map, ``K' = A K``
+top-left pixel's centre, docs/concepts.md). The intrinsics follow the same map, ``K' = A K``
 with ``A = [[s, 0, s (1/2 - o_x) - 1/2], [0, s, s (1/2 - o_y) - 1/2], [0, 0, 1]]``, so that the sun's
 vanishing point, and with it every shadow direction, is where it belongs in the working frame. Keypoints
 found there go back to input pixels with the inverse map before the pose solver, which uses the caller's

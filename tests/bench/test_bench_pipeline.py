@@ -62,7 +62,6 @@ def test_run_rounds_takes_turns_and_merges():
 
 @pytest.mark.slow
 def test_bench_pipeline_main(capsys):
-    pytest.importorskip("coffee.pipeline")
     P.main(["--size", "96", "--pairs", "1", "--repeats", "1", "--max-keypoints", "128", "--no-learned"])
     out = capsys.readouterr().out
     for name in ("COFFEE (cpu)", "SIFT", "ORB", "AKAZE", "fps vs SIFT", "COFFEE faster by", "target (CPU"):

@@ -132,9 +132,6 @@ def test_config_methods_and_extractor_weights(tmp_path):
 
 @pytest.mark.slow
 def test_evaluate_end_to_end_on_a_generated_split(tmp_path):
-    data = pytest.importorskip("coffee.data")
-    if not hasattr(data, "generate_split") or not hasattr(data, "AsteroidPairs"):
-        pytest.skip("coffee.data.generate_split / AsteroidPairs not on main yet")
     from coffee.evaluate import evaluate_from_config
 
     out = tmp_path / "out"
