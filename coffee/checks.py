@@ -1,16 +1,25 @@
-"""Boundary checks shared by every layer: clear messages instead of a crash deep inside torch.
+"""Boundary checks and conversions shared by every layer: clear messages instead of a crash deep inside.
 
 Kornia's ``KORNIA_CHECK_SHAPE`` idea: a layer states the shape it expects with letters for free dimensions
-and numbers for fixed ones, and the check names the argument and what it got.
+and numbers for fixed ones, and the check names the argument and what it got. :func:`as_numpy` and
+:func:`as_tensor` are the one place where tensors, arrays and lists cross between numpy and torch, with
+the same optional shape and finiteness checks.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
+import numpy as np
 import torch
 
-__all__ = ["check_finite", "check_same_batch", "check_shape"]
+__all__ = ["as_numpy", "as_tensor", "check_finite", "check_same_batch", "check_shape"]
+
+
+def _check_dims(got: tuple[int, ...], shape: Sequence[str], name: str) -> None:
+    if len(got) != len(shape) or any(w.isdigit() and g != int(w) for g, w in zip(got, shape)):
+        raise ValueError(f"{name} must have shape ({', '.join(shape)}), got {got}")
 
 
 def check_shape(x: torch.Tensor, shape: Sequence[str], name: str = "input") -> None:
@@ -23,11 +32,70 @@ def check_shape(x: torch.Tensor, shape: Sequence[str], name: str = "input") -> N
     """
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-    if x.dim() != len(shape):
-        raise ValueError(f"{name} must have shape ({', '.join(shape)}), got {tuple(x.shape)}")
-    for size, want in zip(x.shape, shape):
-        if want.isdigit() and size != int(want):
-            raise ValueError(f"{name} must have shape ({', '.join(shape)}), got {tuple(x.shape)}")
+    _check_dims(tuple(x.shape), shape, name)
+
+
+def as_numpy(
+    x: Any,
+    dtype: np.dtype | type | None = None,
+    *,
+    shape: Sequence[str] | None = None,
+    finite: bool = False,
+    name: str = "input",
+) -> np.ndarray:
+    """A numpy array of a tensor (detached, copied to the CPU), an array, a list or a scalar.
+
+    Args:
+        x: the value; a tensor of a dtype numpy lacks (bfloat16) is widened to float32 first (exactly).
+        dtype: the array's dtype; None keeps the input's.
+        shape: optional spec as in :func:`check_shape` (e.g. ``["N", "2"]``).
+        finite: raise on NaN or infinity.
+        name: the argument's name, used in the messages.
+
+    Returns:
+        The array (no copy where ``np.asarray`` needs none).
+
+    Raises:
+        ValueError: a shape other than ``shape``, or a non-finite value with ``finite``.
+    """
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu()
+        x = (x.float() if x.dtype == torch.bfloat16 else x).numpy()
+    a = np.asarray(x, dtype=dtype)
+    if shape is not None:
+        _check_dims(a.shape, shape, name)
+    if finite and not np.isfinite(a).all():
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return a
+
+
+def as_tensor(
+    x: Any,
+    dtype: torch.dtype | None = None,
+    device: torch.device | str | None = None,
+    *,
+    shape: Sequence[str] | None = None,
+    finite: bool = False,
+    name: str = "input",
+) -> torch.Tensor:
+    """A tensor of an array, a list, a scalar or a tensor, on ``device`` in ``dtype`` (no copy if it is).
+
+    Args:
+        x: the value (a list of arrays goes through one ``np.asarray``, not element by element).
+        dtype, device: the tensor's; None keeps the input's (a new tensor: torch's default device).
+        shape: optional spec as in :func:`check_shape` (e.g. ``["3", "3"]``).
+        finite: raise on NaN or infinity.
+        name: the argument's name, used in the messages.
+
+    Raises:
+        ValueError: a shape other than ``shape``, or a non-finite value with ``finite``.
+    """
+    t = torch.as_tensor(x if isinstance(x, torch.Tensor) else np.asarray(x)).to(device=device, dtype=dtype)
+    if shape is not None:
+        _check_dims(tuple(t.shape), shape, name)
+    if finite:
+        check_finite(t, name)
+    return t
 
 
 def check_finite(x: torch.Tensor, name: str = "input") -> None:

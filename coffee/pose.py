@@ -277,9 +277,9 @@ def _is_number(s: str) -> bool:
 
 def axis_angle_deg(R: np.ndarray) -> tuple[np.ndarray, float]:
     """The unit rotation axis and the angle in degrees of a rotation matrix (axis zeros at angle 0)."""
-    from scipy.spatial.transform import Rotation
+    from coffee.geometry.pose import rotation_vector  # lazy, as every heavy import here (a quick --help)
 
-    rotvec = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec(degrees=True)
+    rotvec = np.degrees(rotation_vector(R))
     angle = float(np.linalg.norm(rotvec))
     return (rotvec / angle if angle > 1e-12 else np.zeros(3)), angle
 

@@ -48,6 +48,7 @@ import numpy as np
 
 from coffee.bench import set_threads
 from coffee.bench.cameras import GOOD_DEG, MethodRun, format_cell, no_pose_lines, run_coffee, run_sift
+from coffee.geometry.pose import rotation_vector
 
 __all__ = [
     "DEFAULT_FRAMES",
@@ -82,8 +83,6 @@ def signed_rotation_error(R_est: np.ndarray, R_gt: np.ndarray) -> float:
     Raises:
         ValueError: for a wrong shape, or a true rotation too close to the identity to have an axis.
     """
-    from coffee.data.motion import rotation_vector
-
     R_est, R_gt = np.asarray(R_est, np.float64), np.asarray(R_gt, np.float64)
     if R_est.shape != (3, 3) or R_gt.shape != (3, 3):
         raise ValueError(f"need (3,3) rotations, got {R_est.shape} and {R_gt.shape}")

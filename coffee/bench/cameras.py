@@ -154,14 +154,14 @@ class MethodRun:
     def add(
         self, ok: bool, R: np.ndarray, R_gt: np.ndarray, seconds: float, matches: int, reason: str
     ) -> None:
-        from coffee.geometry import rotation_error
+        from coffee.geometry import rotation_angle, rotation_error
 
         self.ok.append(bool(ok))
         # No pose: the identity, as coffee.evaluate scores it (the last attitude is kept).
         R_gt = np.asarray(R_gt, np.float64)
         err = rotation_error(np.asarray(R, np.float64) if ok else np.eye(3), R_gt)
         self.rotation_error_deg.append(float(np.degrees(err)))
-        self.true_angle_deg.append(float(np.degrees(rotation_error(np.eye(3), R_gt))))
+        self.true_angle_deg.append(float(np.degrees(rotation_angle(R_gt))))
         self.seconds.append(float(seconds))
         self.matches.append(int(matches))
         self.R_est.append(np.asarray(R, np.float64) if ok else None)

@@ -12,6 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from coffee.geometry.pose import rotation_angle as _rotation_angle
+from coffee.geometry.pose import rotation_vector
+
 __all__ = [
     "TumblingSequence",
     "angular_momentum",
@@ -52,20 +55,12 @@ def random_rotation_between(rng: np.random.Generator, min_deg: float, max_deg: f
 
 
 def rotation_angle(R: np.ndarray) -> float:
-    """The angle (radians) of a rotation matrix, robust near 0 and pi."""
-    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    return float(np.arccos(c))
+    """The angle (radians) of one (3,3) rotation matrix, as a float (:func:`coffee.geometry.rotation_angle`).
 
-
-def rotation_vector(R: np.ndarray) -> np.ndarray:
-    """The log map: (..., 3, 3) rotations to (..., 3) rotation vectors ``angle * axis`` (radians, <= pi).
-
-    ``axis_angle_matrix(v, |v|)`` gives ``R`` back; accurate near the identity (via scipy's quaternions).
+    It plans the manifests (``angle_deg``, and which tumbling frames are ``min_deg`` apart); the manifests
+    written when this was ``arccos((tr R - 1) / 2)`` agree with it to 1e-9 (tests/data/test_motion.py).
     """
-    from scipy.spatial.transform import Rotation
-
-    R = np.asarray(R, dtype=np.float64)
-    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(*R.shape[:-2], 3)
+    return float(_rotation_angle(R))
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:

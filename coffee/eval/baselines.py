@@ -162,6 +162,10 @@ class FeatureMethod(ABC):
             feats0.descriptors, feats1.descriptors, self.ratio if ratio is None else ratio, self.binary
         )
 
+    def pose_threshold(self, feats0: Features, feats1: Features, threshold_px: float) -> float:
+        """The pose solver's inlier threshold for this pair: ``threshold_px``, the keypoints' own pixels."""
+        return threshold_px
+
     def __repr__(self) -> str:
         state = self.unavailable or f"ratio={self.ratio}"
         return f"{type(self).__name__}({self.name!r}, {state})"

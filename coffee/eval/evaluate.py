@@ -96,9 +96,7 @@ def _evaluate_pair(
     rec.t_match.append(t3 - t2)
     order = metrics.rank_matches(scores)
     # COFFEE localises keypoints in its working frame: the threshold its pipeline uses, in this pair's pixels.
-    threshold = pose_threshold
-    if hasattr(method, "pose_threshold"):
-        threshold = method.pose_threshold(f0, f1, pose_threshold)
+    threshold = method.pose_threshold(f0, f1, pose_threshold)
     for k in pose_ks:
         top = matches[order[:k]]
         s = time.perf_counter()

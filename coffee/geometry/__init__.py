@@ -20,7 +20,9 @@ from coffee.geometry.pose import (
     RelativePose,
     RelativePoseEstimator,
     estimate_relative_pose,
+    rotation_angle,
     rotation_error,
+    rotation_vector,
     translation_angle_error,
 )
 
@@ -39,7 +41,9 @@ __all__ = [
     "light_direction_at",
     "pixel_grid",
     "project",
+    "rotation_angle",
     "rotation_error",
+    "rotation_vector",
     "sampson_error",
     "symmetric_epipolar_error",
     "transform_points",

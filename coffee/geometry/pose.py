@@ -23,12 +23,16 @@ import numpy as np
 import torch
 from torch import nn
 
+from coffee.checks import as_numpy
+
 __all__ = [
     "POSE_METHODS",
     "RelativePose",
     "RelativePoseEstimator",
     "estimate_relative_pose",
+    "rotation_angle",
     "rotation_error",
+    "rotation_vector",
     "translation_angle_error",
 ]
 
@@ -83,12 +87,6 @@ def _failure(n: int, reason: str, method: str, start: float) -> RelativePose:
         method=method,
         time_s=time.perf_counter() - start,
     )
-
-
-def _as_numpy(x, name: str) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu().to(torch.float64).numpy()
-    return np.asarray(x, dtype=np.float64)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -237,9 +235,9 @@ def estimate_relative_pose(
     if method not in POSE_METHODS:
         raise ValueError(f"unknown pose method {method!r}; choose one of {POSE_METHODS}")
     try:
-        p0, p1 = _as_numpy(kpts0, "kpts0"), _as_numpy(kpts1, "kpts1")
-        K0n, K1n = _as_numpy(K0, "K0"), _as_numpy(K1, "K1")
-        w = None if weights is None else _as_numpy(weights, "weights").reshape(-1)
+        p0, p1 = as_numpy(kpts0, np.float64), as_numpy(kpts1, np.float64)
+        K0n, K1n = as_numpy(K0, np.float64), as_numpy(K1, np.float64)
+        w = None if weights is None else as_numpy(weights, np.float64).reshape(-1)
     except (TypeError, ValueError) as err:
         return _failure(0, f"inputs are not numeric arrays: {err}", method, start)
     n = len(p0) if p0.ndim >= 1 else 0
@@ -398,35 +396,62 @@ def _safe_norm(x: torch.Tensor) -> torch.Tensor:
     return torch.where(ok, torch.sqrt(torch.where(ok, sq, torch.ones_like(sq))), torch.zeros_like(sq))
 
 
-def rotation_error(R_est, R_gt):
-    """Geodesic angle between rotations, in radians, in [0, pi].
+def _vee_skew(R):
+    """(...,3) ``vee(R - R^T)``: twice ``sin(angle) * axis`` of a rotation (numpy or torch)."""
+    return [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]]
 
-    Computed as ``atan2(|vee(R - R^T)| / 2, (tr(R) - 1) / 2)`` of ``R = R_est R_gt^T``: accurate near 0 and pi
-    (where ``arccos`` of a clamped cosine loses precision and has an infinite derivative) and with a finite
-    gradient everywhere in torch.
+
+def rotation_angle(R):
+    """The angle of a rotation matrix, in radians, in [0, pi]: the one home of this formula in coffee.
+
+    Computed as ``atan2(|vee(R - R^T)| / 2, (tr(R) - 1) / 2)``: accurate near 0 and pi (where ``arccos`` of
+    a clamped cosine loses precision and has an infinite derivative) and with a finite gradient everywhere
+    in torch.
+
+    Args:
+        R: (...,3,3) rotation, numpy array (or anything ``np.asarray`` takes) or tensor.
+
+    Returns:
+        (...) angles: numpy float64 for numpy inputs, a tensor (differentiable) for torch inputs.
+    """
+    if isinstance(R, torch.Tensor):
+        cos = 0.5 * (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)
+        return torch.atan2(0.5 * _safe_norm(torch.stack(_vee_skew(R), -1)), cos)
+    R = np.asarray(R, np.float64)
+    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    return np.arctan2(0.5 * np.linalg.norm(np.stack(_vee_skew(R), -1), axis=-1), cos)
+
+
+def rotation_error(R_est, R_gt):
+    """Geodesic angle between rotations, in radians, in [0, pi]: :func:`rotation_angle` of ``R_est R_gt^T``.
 
     Args:
         R_est: (...,3,3) numpy array or tensor.
         R_gt: (...,3,3), broadcastable with ``R_est``.
 
     Returns:
-        (...) angles: numpy float64 for numpy inputs, a tensor (differentiable) for torch inputs.
+        (...) angles: numpy float64 for numpy inputs, a tensor (differentiable) for torch inputs (either
+        argument a tensor: the other is converted to its dtype and device).
     """
     if isinstance(R_est, torch.Tensor) or isinstance(R_gt, torch.Tensor):
         ref = R_est if isinstance(R_est, torch.Tensor) else R_gt
         R_est = torch.as_tensor(R_est, dtype=ref.dtype, device=ref.device)
         R_gt = torch.as_tensor(R_gt, dtype=ref.dtype, device=ref.device)
-        R = R_est @ R_gt.transpose(-1, -2)
-        cos = 0.5 * (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)
-        w = torch.stack(
-            [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1
-        )
-        return torch.atan2(0.5 * _safe_norm(w), cos)
+        return rotation_angle(R_est @ R_gt.transpose(-1, -2))
     R_est, R_gt = np.asarray(R_est, np.float64), np.asarray(R_gt, np.float64)
-    R = R_est @ np.swapaxes(R_gt, -1, -2)
-    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
-    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
-    return np.arctan2(0.5 * np.linalg.norm(w, axis=-1), cos)
+    return rotation_angle(R_est @ np.swapaxes(R_gt, -1, -2))
+
+
+def rotation_vector(R) -> np.ndarray:
+    """The log map: (...,3,3) rotations to (...,3) rotation vectors ``angle * axis`` (radians, <= pi).
+
+    ``Rot(v / |v|, |v|)`` gives ``R`` back; accurate near the identity (via scipy's quaternions). numpy
+    only (float64); a tensor is converted.
+    """
+    from scipy.spatial.transform import Rotation
+
+    R = as_numpy(R, np.float64)
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(*R.shape[:-2], 3)
 
 
 def translation_angle_error(t_est, t_gt):

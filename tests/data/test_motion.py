@@ -97,3 +97,32 @@ def test_steady_spin_turns_by_the_step_about_the_axis():
         steady_spin(np.zeros(3), 12.0, 3)
     with pytest.raises(ValueError, match="at least one frame"):
         steady_spin(axis, 12.0, 0)
+
+
+def _arccos_angle(R: np.ndarray) -> float:
+    """``rotation_angle`` as it was before it called coffee.geometry (the manifests' ``angle_deg``)."""
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def test_rotation_angle_agrees_with_the_arccos_it_replaced():
+    rng = np.random.default_rng(0)
+    Rs = [random_rotation(rng) for _ in range(500)]
+    Rs += [random_rotation_between(rng, 0.5, 179.5) for _ in range(500)]
+    np.testing.assert_allclose([rotation_angle(R) for R in Rs], [_arccos_angle(R) for R in Rs], atol=1e-9)
+
+
+@pytest.mark.parametrize("split", ["train", "benchmark", "bias"])
+def test_planned_manifests_do_not_move(split, monkeypatch):
+    """A split planned with the one home of the angle is the one the arccos formula planned: the same
+    frames (the tumbling frames picked ``min_deg`` apart included), ``angle_deg`` within 1e-9."""
+    from coffee.data import generate, motion
+
+    def plan():
+        return generate.plan_split(split, 6, 64, 0, generate.GenerateOptions())
+
+    new = plan()
+    monkeypatch.setattr(motion, "rotation_angle", _arccos_angle)
+    old = plan()
+    angles = [[p.pop("angle_deg") for p in m["pairs"]] for m in (new, old)]
+    np.testing.assert_allclose(angles[0], angles[1], atol=1e-9)
+    assert new == old
