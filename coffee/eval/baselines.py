@@ -348,10 +348,7 @@ def tune_ratio(
         if objective == "f1":
             values[float(r)] = metrics.pr_curve(correct, scores, n_pos).best_f1
         else:
-            k = int(objective[2:])
-            hits = sum(int(c[metrics.rank_matches(s)[:k]].sum()) for c, s in zip(correct, scores))
-            chosen = sum(min(k, len(s)) for s in scores)
-            values[float(r)] = hits / chosen if chosen else 0.0
+            values[float(r)] = metrics.pooled_precision_at_k(correct, scores, int(objective[2:]))
     best = max(values.items(), key=lambda kv: (kv[1], kv[0]))[0]
     if set_ratio:
         method.ratio = best

@@ -140,19 +140,14 @@ def summarise(
     out["mean_keypoints"] = float(np.mean([a + b for a, b in rec.num_keypoints]) / 2) if n_pairs else math.nan
     out["mean_matches"] = float(np.mean([len(c) for c in rec.correct])) if n_pairs else math.nan
     out["mean_gt_matches"] = float(np.mean(rec.num_positives)) if n_pairs else math.nan
-    tp = sum(int(c.sum()) for c in rec.correct)
-    n_m = sum(len(c) for c in rec.correct)
-    n_g = sum(rec.num_positives)
-    p = tp / n_m if n_m else 0.0
-    r = tp / n_g if n_g else 0.0
-    out["precision"], out["recall"], out["f1"] = p, r, metrics.f1_score(p, r)
+    out["precision"], out["recall"], out["f1"] = metrics.precision_recall_f1_from_counts(
+        sum(int(c.sum()) for c in rec.correct), sum(len(c) for c in rec.correct), sum(rec.num_positives)
+    )
     pk, pk_mean = {}, {}
     for k in ks:
-        per = [metrics.precision_at_k(c, s, k) for c, s in zip(rec.correct, rec.scores)]
-        hits = sum(pp * n for pp, n in per)
-        sel = sum(n for _, n in per)
-        pk[str(k)] = hits / sel if sel else 0.0
-        pk_mean[str(k)] = float(np.mean([pp for pp, _ in per])) if per else math.nan
+        pk[str(k)] = metrics.pooled_precision_at_k(rec.correct, rec.scores, k)
+        per_pair = [metrics.precision_at_k(c, s, k)[0] for c, s in zip(rec.correct, rec.scores)]
+        pk_mean[str(k)] = float(np.mean(per_pair)) if per_pair else math.nan
     out["precision_at_k"], out["precision_at_k_mean_of_pairs"] = pk, pk_mean
     curve = metrics.pr_curve(rec.correct, rec.scores, rec.num_positives)
     out["pr_auc"], out["best_f1"], out["best_threshold"] = curve.auc, curve.best_f1, curve.best_threshold

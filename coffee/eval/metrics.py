@@ -42,13 +42,17 @@ __all__ = [
     "match_correctness",
     "median_pixel_error_curve",
     "pixel_errors",
+    "pooled_precision_at_k",
     "pr_curve",
     "precision_at_k",
+    "precision_at_k_from_counts",
     "precision_recall_f1",
+    "precision_recall_f1_from_counts",
     "rank_matches",
     "reproject_keypoints",
     "rotation_error",
     "rotation_error_stats",
+    "top_k_hits",
 ]
 
 
@@ -115,9 +119,36 @@ def match_correctness(G, matches) -> np.ndarray:
     return G[m[:, 0], m[:, 1]] if len(m) else np.zeros(0, bool)
 
 
-def f1_score(precision: float, recall: float) -> float:
-    """Harmonic mean ``2PR/(P+R)``; 0 when both are 0."""
-    return 0.0 if precision + recall <= 0 else 2.0 * precision * recall / (precision + recall)
+def f1_score(precision, recall):
+    """Harmonic mean ``2PR/(P+R)``, 0 where both are 0: a float for floats, elementwise for arrays."""
+    p, r = np.asarray(precision, np.float64), np.asarray(recall, np.float64)
+    total = p + r
+    f1 = np.where(total > 0, 2.0 * p * r / np.where(total > 0, total, 1.0), 0.0)
+    return float(f1) if f1.ndim == 0 else f1
+
+
+def _fraction(num, den) -> float:
+    """``num / den`` as a float, 0 when ``den`` is 0 (counts: ints, floats or 0-d tensors)."""
+    num, den = float(num), float(den)
+    return num / den if den else 0.0
+
+
+def precision_recall_f1_from_counts(num_correct, num_matches, num_positives) -> tuple[float, float, float]:
+    """The paper's P, R and F1 from counts: ``sum(G*M)``, ``sum(M)`` and ``sum(G)``.
+
+    The one place these ratios are formed: for one pair, or pooled (counts summed over pairs before
+    dividing, see the module docstring). No matches gives P = 0; no ground truth, R = 0.
+
+    Args:
+        num_correct: correct matches ``sum(G*M)``.
+        num_matches: predicted matches ``sum(M)``.
+        num_positives: ground-truth correspondences ``sum(G)``.
+
+    Returns:
+        (precision, recall, f1) as floats.
+    """
+    p, r = _fraction(num_correct, num_matches), _fraction(num_correct, num_positives)
+    return p, r, f1_score(p, r)
 
 
 def precision_recall_f1(G, matches) -> tuple[float, float, float]:
@@ -135,11 +166,7 @@ def precision_recall_f1(G, matches) -> tuple[float, float, float]:
     G = _np(G).astype(bool)
     m, _ = _check_matches(matches)
     m = np.unique(m, axis=0) if len(m) else m
-    tp = int(match_correctness(G, m).sum())
-    p = tp / len(m) if len(m) else 0.0
-    n_pos = int(G.sum())
-    r = tp / n_pos if n_pos else 0.0
-    return p, r, f1_score(p, r)
+    return precision_recall_f1_from_counts(int(match_correctness(G, m).sum()), len(m), int(G.sum()))
 
 
 def rank_matches(scores) -> np.ndarray:
@@ -150,11 +177,11 @@ def rank_matches(scores) -> np.ndarray:
     return np.argsort(-s, kind="stable")
 
 
-def precision_at_k(correct, scores, k: int) -> tuple[float, int]:
-    """Precision among the ``k`` best-scored matches of one pair.
+def top_k_hits(correct, scores, k: int) -> tuple[int, int]:
+    """The correct matches among the ``k`` best-scored of one pair, and how many were selected.
 
-    When fewer than ``k`` matches survive the method's filter (Lowe ratio, mutual check), the precision is
-    over the ones there are; the returned count says how many that was.
+    When fewer than ``k`` matches survive the method's filter (Lowe ratio, mutual check), all of them are
+    selected.
 
     Args:
         correct: (L,) bool, from :func:`match_correctness`.
@@ -162,7 +189,7 @@ def precision_at_k(correct, scores, k: int) -> tuple[float, int]:
         k: how many best matches to keep, > 0.
 
     Returns:
-        (precision, number of matches selected). Precision is 0 when there are none.
+        (correct among the selected, number selected = min(k, L)).
     """
     if k <= 0:
         raise ValueError(f"k must be positive, got {k}")
@@ -171,9 +198,35 @@ def precision_at_k(correct, scores, k: int) -> tuple[float, int]:
     if len(order) != len(c):
         raise ValueError(f"correct and scores differ in length: {len(c)} vs {len(order)}")
     order = order[:k]
-    if len(order) == 0:
-        return 0.0, 0
-    return float(c[order].mean()), len(order)
+    return int(c[order].sum()), len(order)
+
+
+def precision_at_k_from_counts(hits, selected) -> float:
+    """Precision at K from :func:`top_k_hits` counts, of one pair or summed over pairs (pooled); 0 if none."""
+    return _fraction(hits, selected)
+
+
+def pooled_precision_at_k(correct: Sequence, scores: Sequence, k: int) -> float:
+    """Precision at K pooled over pairs: the correct among each pair's ``k`` best, summed, over the number
+    selected, summed (:func:`top_k_hits` per pair); 0 when nothing is selected.
+
+    Args:
+        correct: per pair, (L_p,) bool correctness of its matches.
+        scores: per pair, (L_p,) scores, higher is better.
+        k: how many best matches each pair contributes, > 0.
+    """
+    counts = [top_k_hits(c, s, k) for c, s in zip(correct, scores, strict=True)]
+    return precision_at_k_from_counts(sum(h for h, _ in counts), sum(n for _, n in counts))
+
+
+def precision_at_k(correct, scores, k: int) -> tuple[float, int]:
+    """Precision among the ``k`` best-scored matches of one pair (see :func:`top_k_hits`).
+
+    Returns:
+        (precision, number of matches selected). Precision is 0 when there are none.
+    """
+    hits, selected = top_k_hits(correct, scores, k)
+    return precision_at_k_from_counts(hits, selected), selected
 
 
 @dataclass
@@ -260,9 +313,7 @@ def pr_curve(correct: Sequence, scores: Sequence, num_positives: Sequence[int] |
     tp, n = tp[last].astype(np.float64), (last + 1).astype(np.float64)
     precision = tp / n
     recall = tp / n_pos if n_pos else np.zeros_like(tp)
-    f1 = np.where(
-        precision + recall > 0, 2 * precision * recall / np.maximum(precision + recall, 1e-300), 0.0
-    )
+    f1 = f1_score(precision, recall)
     best = int(np.argmax(f1))
     return PRCurve(
         thresholds=s[last],

@@ -475,8 +475,8 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             tp += int(metrics.match_correctness(G, pairs).sum())
             pred, pos = pred + len(pairs), pos + int(G.sum())
             cand, cand_scores = _pairs(best0[b], best_scores0[b])
-            p, n = metrics.precision_at_k(metrics.match_correctness(G, cand), cand_scores, k)
-            k_hit, k_sel = k_hit + round(p * n), k_sel + n
+            hits, n = metrics.top_k_hits(metrics.match_correctness(G, cand), cand_scores, k)
+            k_hit, k_sel = k_hit + hits, k_sel + n
             e = metrics.pixel_errors(
                 f0.image_keypoints[b].detach(),
                 f1.image_keypoints[b].detach(),
@@ -496,24 +496,24 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         self.val_pixel_error.update(e if e.numel() else torch.full((1,), float("nan")))
 
     def on_validation_epoch_end(self) -> None:
-        tp, pred, pos = self.val_tp.compute(), self.val_pred.compute(), self.val_gt.compute()
-        precision = tp / pred.clamp(min=1)
-        recall = tp / pos.clamp(min=1)
-        f1 = 2 * precision * recall / (precision + recall).clamp(min=1e-12)
+        # The epoch's counts (summed over processes) -> the ratios, formed where coffee.evaluate forms them.
+        precision, recall, f1 = metrics.precision_recall_f1_from_counts(
+            self.val_tp.compute(), self.val_pred.compute(), self.val_gt.compute()
+        )
+        p_at_k = metrics.precision_at_k_from_counts(self.val_k_hit.compute(), self.val_k_sel.compute())
         errors = concatenated(self.val_pixel_error)
-        p_at_k = self.val_k_hit.compute() / self.val_k_sel.compute().clamp(min=1)
         k = self.hparams.eval_top_k
         self.log_dict(
             {
                 "val/loss": self.val_loss.compute(),
-                "val/precision": precision.float(),
-                "val/recall": recall.float(),
-                f"val/precision@{k}": p_at_k.float(),
+                "val/precision": precision,
+                "val/recall": recall,
+                f"val/precision@{k}": p_at_k,
                 "val/pixel_error": errors.median() if errors.numel() else torch.tensor(float("nan")),
             },
             prog_bar=False,
         )
-        self.log("val/f1", f1.float(), prog_bar=True)
+        self.log("val/f1", f1, prog_bar=True)
         for metric in (
             self.val_loss,
             self.val_tp,

@@ -62,6 +62,32 @@ def test_precision_at_k_hand_case():
     assert M.precision_at_k([], [], 3) == (0.0, 0)
 
 
+def test_counts_to_precision_recall_f1_pool_before_dividing():
+    # Pair A: 1 correct of 1 match, 4 positives; pair B: 0 of 3, 1 positive. Pooled: 1/4, 1/5, not the
+    # mean of the pairs' (1 + 0)/2 and (1/4 + 0)/2.
+    p, r, f1 = M.precision_recall_f1_from_counts(1 + 0, 1 + 3, 4 + 1)
+    assert (p, r) == (0.25, 0.2) and f1 == pytest.approx(2 * 0.25 * 0.2 / 0.45)
+    assert M.precision_recall_f1_from_counts(0, 0, 0) == (0.0, 0.0, 0.0)  # no matches, no ground truth
+    assert M.precision_recall_f1_from_counts(torch.tensor(3.0), torch.tensor(4.0), 6) == (0.75, 0.5, 0.6)
+
+
+def test_f1_score_scalars_and_arrays_agree():
+    assert M.f1_score(0.0, 0.0) == 0.0 and isinstance(M.f1_score(0.5, 0.5), float)
+    p, r = np.array([0.0, 0.5, 1.0, 0.2]), np.array([0.0, 0.25, 1.0, 0.9])
+    np.testing.assert_array_equal(M.f1_score(p, r), [M.f1_score(a, b) for a, b in zip(p, r)])
+
+
+def test_pooled_precision_at_k_sums_hits_and_selections():
+    correct = [np.array([True, False, True]), np.array([False]), np.zeros(0, bool)]
+    scores = [np.array([0.9, 0.8, 0.1]), np.array([0.5]), np.zeros(0)]
+    assert [M.top_k_hits(c, s, 2) for c, s in zip(correct, scores)] == [(1, 2), (0, 1), (0, 0)]
+    assert M.pooled_precision_at_k(correct, scores, 2) == 1 / 3  # (1 + 0) / (2 + 1), not mean(1/2, 0)
+    assert M.pooled_precision_at_k(correct, scores, 3) == 2 / 4
+    assert M.pooled_precision_at_k([], [], 3) == 0.0
+    with pytest.raises(ValueError):
+        M.pooled_precision_at_k(correct, scores[:2], 3)  # one score array short
+
+
 def test_pr_curve_hand_case():
     # sweep: t=.9 P=1 R=.2 | t=.8 P=.5 R=.2 | t=.7 P=2/3 R=.4 | t=.6 P=.75 R=.6
     curve = M.pr_curve(np.array([1, 0, 1, 1], bool), np.array([0.9, 0.8, 0.7, 0.6]), 5)
