@@ -28,7 +28,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from coffee.geometry.pose import estimate_relative_pose
+from coffee.geometry.pose import RelativePose, estimate_relative_pose
+from coffee.geometry.rotation import pose_matrix
 from coffee.matching.glue import MatcherOutput
 from coffee.model import CoffeeFeatures, CoffeeModel, ModelLayers, load_weights, save_weights
 
@@ -64,9 +65,8 @@ class PoseEstimate:
 
     @property
     def T_0to1(self) -> np.ndarray:
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = self.R, self.t
-        return T
+        """(4,4) homogeneous form of ``(R, t)``."""
+        return pose_matrix(self.R, self.t)
 
 
 def _total(timings: dict[str, float]) -> dict[str, float]:
@@ -74,20 +74,30 @@ def _total(timings: dict[str, float]) -> dict[str, float]:
     return timings
 
 
-def _no_pose(reason: str, timings: dict[str, float], kpts0=None, kpts1=None) -> PoseEstimate:
-    empty = np.zeros((0, 2))
+def _estimate(
+    pose: RelativePose, timings: dict[str, float], kpts0=None, kpts1=None, matches=None, scores=None
+) -> PoseEstimate:
+    """A :class:`PoseEstimate` of the solver's result (``timings`` get their ``total``)."""
     return PoseEstimate(
-        R=np.eye(3),
-        t=np.zeros(3),
-        ok=False,
-        reason=reason,
-        keypoints0=empty if kpts0 is None else kpts0,
-        keypoints1=empty if kpts1 is None else kpts1,
-        matches=np.zeros((0, 2), dtype=np.int64),
-        match_scores=np.zeros(0),
-        inliers=np.zeros(0, dtype=bool),
+        R=pose.R,
+        t=pose.t,
+        ok=pose.ok,
+        reason=pose.reason,
+        keypoints0=np.zeros((0, 2)) if kpts0 is None else kpts0,
+        keypoints1=np.zeros((0, 2)) if kpts1 is None else kpts1,
+        matches=np.zeros((0, 2), dtype=np.int64) if matches is None else matches,
+        match_scores=np.zeros(0) if scores is None else scores,
+        inliers=np.asarray(pose.inliers, dtype=bool),
         timings=_total(timings),
     )
+
+
+def _no_pose(
+    reason: str, timings: dict[str, float], kpts0=None, kpts1=None, matches=None, scores=None
+) -> PoseEstimate:
+    """No pose, and why (:meth:`RelativePose.failure`: R = I, t = 0, no inliers)."""
+    num_matches = 0 if matches is None else len(matches)
+    return _estimate(RelativePose.failure(reason, num_matches), timings, kpts0, kpts1, matches, scores)
 
 
 class Coffee(ModelLayers, nn.Module):
@@ -260,9 +270,7 @@ class Coffee(ModelLayers, nn.Module):
         timings = {} if timings is None else timings
         kpts0, kpts1 = self.keypoints(f0), self.keypoints(f1)
         if len(pairs) < 5:
-            result = _no_pose(f"too few matches ({len(pairs)}, need 5)", timings, kpts0, kpts1)
-            result.matches, result.match_scores = pairs, scores
-            return result
+            return _no_pose(f"too few matches ({len(pairs)}, need 5)", timings, kpts0, kpts1, pairs, scores)
         t0 = time.perf_counter()
         pose = estimate_relative_pose(
             kpts0[pairs[:, 0]],
@@ -274,19 +282,7 @@ class Coffee(ModelLayers, nn.Module):
             range_m=range_m,
         )
         timings["pose"] = time.perf_counter() - t0
-        _total(timings)
-        return PoseEstimate(
-            R=pose.R,
-            t=pose.t,
-            ok=pose.ok,
-            reason=pose.reason,
-            keypoints0=kpts0,
-            keypoints1=kpts1,
-            matches=pairs,
-            match_scores=scores,
-            inliers=np.asarray(pose.inliers, dtype=bool),
-            timings=timings,
-        )
+        return _estimate(pose, timings, kpts0, kpts1, pairs, scores)
 
     def _timed_extract(self, image, K, sun, timings: dict[str, float], key: str) -> CoffeeFeatures | str:
         t0 = time.perf_counter()

@@ -277,7 +277,7 @@ def _is_number(s: str) -> bool:
 
 def axis_angle_deg(R: np.ndarray) -> tuple[np.ndarray, float]:
     """The unit rotation axis and the angle in degrees of a rotation matrix (axis zeros at angle 0)."""
-    from coffee.geometry.pose import rotation_vector  # lazy, as every heavy import here (a quick --help)
+    from coffee.geometry.rotation import rotation_vector  # lazy, as every heavy import here (a quick --help)
 
     rotvec = np.degrees(rotation_vector(R))
     angle = float(np.linalg.norm(rotvec))

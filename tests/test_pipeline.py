@@ -105,6 +105,19 @@ def test_torch_inputs_and_range_scaling(model, pairs):
     assert 0.6 < np.linalg.norm(ranged.t) / true_norm < 1.6, (np.linalg.norm(ranged.t), true_norm)
 
 
+def test_too_few_matches_is_no_pose_that_keeps_the_matches(pairs):
+    model = Coffee.from_pretrained()
+    img0, img1, K, sun0, sun1 = _numpy_pair(pairs[0])
+    f0, f1 = model.extract(img0, K, sun0), model.extract(img1, K, sun1)
+    pairs_, scores = model.match(f0, f1)
+    result = model.pose_from_matches(f0, f1, pairs_[:3], scores[:3], K, K)
+    assert not result.ok and result.reason == "too few matches (3, need 5)"
+    assert np.array_equal(result.R, np.eye(3)) and np.array_equal(result.T_0to1, np.eye(4))
+    # The matches it had stay, none an inlier (RelativePose.failure's convention).
+    assert np.array_equal(result.matches, pairs_[:3]) and result.inliers.shape == (3,)
+    assert not result.inliers.any() and "total" in result.timings
+
+
 @pytest.mark.slow
 def test_track_describes_each_frame_once(model, pairs, monkeypatch):
     s = pairs[0]

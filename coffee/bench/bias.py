@@ -48,7 +48,7 @@ import numpy as np
 
 from coffee.bench import set_threads
 from coffee.bench.cameras import GOOD_DEG, MethodRun, format_cell, no_pose_lines, run_coffee, run_sift
-from coffee.geometry.pose import rotation_vector
+from coffee.geometry.rotation import rotation_vector
 
 __all__ = [
     "DEFAULT_FRAMES",

@@ -19,7 +19,13 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from coffee.geometry.pose import POSE_METHODS, estimate_relative_pose, rotation_error, translation_angle_error
+from coffee.geometry.pose import (
+    POSE_METHODS,
+    estimate_relative_pose,
+    rotation_error,
+    translation_angle_error,
+)
+from coffee.geometry.rotation import pose_matrix
 
 __all__ = ["BackendStats", "compare_backends", "main", "synthetic_matches"]
 
@@ -92,8 +98,7 @@ def synthetic_matches(
     kpts1 = np.concatenate([k1, o1])
     is_inlier = np.concatenate([np.ones(n_in, bool), np.zeros(n_out, bool)])
     perm = rng.permutation(num_matches)
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
+    T = pose_matrix(R, t)
     depth0 = np.concatenate([X0[:, 2], np.full(n_out, np.nan)])
     return {
         "kpts0": kpts0[perm],

@@ -31,6 +31,7 @@ from coffee.data import motion
 from coffee.data.io import MANIFEST, DatasetError, check_sample_file, write_json_atomic, write_sample
 from coffee.data.render import Renderer, RenderSettings, intrinsics, quantised_dtype, select_variant
 from coffee.data.shapes import FEW_LARGE_FEATURES, build_shape, sample_shape_params
+from coffee.geometry.rotation import pose_matrix
 
 _RENDER = RenderSettings()
 
@@ -364,10 +365,7 @@ def _shape_mesh(spec: dict):
 def _relative_pose(f0: dict, f1: dict) -> np.ndarray:
     R0, t0 = np.asarray(f0["R"]), np.asarray(f0["t"])
     R1, t1 = np.asarray(f1["R"]), np.asarray(f1["t"])
-    T = np.eye(4)
-    T[:3, :3] = R1 @ R0.T
-    T[:3, 3] = t1 - R1 @ R0.T @ t0
-    return T
+    return pose_matrix(R1 @ R0.T, t1 - R1 @ R0.T @ t0)
 
 
 def _storage(settings: RenderSettings):

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from coffee.geometry.pose import rotation_angle as _rotation_angle
-from coffee.geometry.pose import rotation_vector
+from coffee.geometry.rotation import rotation_angle as _rotation_angle
+from coffee.geometry.rotation import rotation_vector
 
 __all__ = [
     "TumblingSequence",

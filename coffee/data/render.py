@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from coffee.geometry.rotation import pose_matrix
+
 __all__ = [
     "BIT_DEPTHS",
     "RenderSettings",
@@ -316,10 +318,7 @@ class Renderer:
         off_x = -(K[0, 2] - (W - 1) / 2.0) / W
         off_y = -(K[1, 2] - (H - 1) / 2.0) / H
         # Camera-to-body pose; mitsuba's camera frame is (x left, y up, z forward) = OpenCV diag(-1,-1,1).
-        cam_to_body = np.eye(4)
-        cam_to_body[:3, :3] = R.T
-        cam_to_body[:3, 3] = -R.T @ t
-        sensor_to_world = cam_to_body @ np.diag([-1.0, -1.0, 1.0, 1.0])
+        sensor_to_world = pose_matrix(R.T, -R.T @ t) @ np.diag([-1.0, -1.0, 1.0, 1.0])
         light = R.T @ -sun  # the way light travels, in the body frame
         helper = [1.0, 0.0, 0.0] if abs(light[0]) < 0.9 else [0.0, 1.0, 0.0]
         T = mi.ScalarTransform4f if self.variant.startswith("scalar") else mi.Transform4f

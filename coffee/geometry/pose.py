@@ -24,15 +24,15 @@ import torch
 from torch import nn
 
 from coffee.checks import as_numpy
+from coffee.geometry.rotation import _safe_norm, pose_matrix
+from coffee.geometry.rotation import rotation_error as rotation_error  # the pose errors, beside the solver
 
 __all__ = [
     "POSE_METHODS",
     "RelativePose",
     "RelativePoseEstimator",
     "estimate_relative_pose",
-    "rotation_angle",
     "rotation_error",
-    "rotation_vector",
     "translation_angle_error",
 ]
 
@@ -71,22 +71,29 @@ class RelativePose:
     @property
     def T_0to1(self) -> np.ndarray:
         """(4,4) homogeneous form of ``(R, t)``."""
-        T = np.eye(4)
-        T[:3, :3] = self.R
-        T[:3, 3] = self.t
-        return T
+        return pose_matrix(self.R, self.t)
+
+    @classmethod
+    def failure(
+        cls, reason: str, num_matches: int = 0, method: str = "", time_s: float = 0.0
+    ) -> RelativePose:
+        """No pose, and why: ``ok=False``, ``R = I``, ``t = 0``, none of the ``num_matches`` an inlier.
+
+        The one form of "no pose" in coffee (``coffee.Coffee``'s results are built from it too).
+        """
+        return cls(
+            R=np.eye(3),
+            t=np.zeros(3),
+            inliers=np.zeros(max(num_matches, 0), dtype=bool),
+            ok=False,
+            reason=reason,
+            method=method,
+            time_s=time_s,
+        )
 
 
 def _failure(n: int, reason: str, method: str, start: float) -> RelativePose:
-    return RelativePose(
-        R=np.eye(3),
-        t=np.zeros(3),
-        inliers=np.zeros(max(n, 0), dtype=bool),
-        ok=False,
-        reason=reason,
-        method=method,
-        time_s=time.perf_counter() - start,
-    )
+    return RelativePose.failure(reason, n, method, time.perf_counter() - start)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -388,70 +395,6 @@ class RelativePoseEstimator(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------- errors
-
-
-def _safe_norm(x: torch.Tensor) -> torch.Tensor:
-    sq = (x * x).sum(-1)
-    ok = sq > 0
-    return torch.where(ok, torch.sqrt(torch.where(ok, sq, torch.ones_like(sq))), torch.zeros_like(sq))
-
-
-def _vee_skew(R):
-    """(...,3) ``vee(R - R^T)``: twice ``sin(angle) * axis`` of a rotation (numpy or torch)."""
-    return [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]]
-
-
-def rotation_angle(R):
-    """The angle of a rotation matrix, in radians, in [0, pi]: the one home of this formula in coffee.
-
-    Computed as ``atan2(|vee(R - R^T)| / 2, (tr(R) - 1) / 2)``: accurate near 0 and pi (where ``arccos`` of
-    a clamped cosine loses precision and has an infinite derivative) and with a finite gradient everywhere
-    in torch.
-
-    Args:
-        R: (...,3,3) rotation, numpy array (or anything ``np.asarray`` takes) or tensor.
-
-    Returns:
-        (...) angles: numpy float64 for numpy inputs, a tensor (differentiable) for torch inputs.
-    """
-    if isinstance(R, torch.Tensor):
-        cos = 0.5 * (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)
-        return torch.atan2(0.5 * _safe_norm(torch.stack(_vee_skew(R), -1)), cos)
-    R = np.asarray(R, np.float64)
-    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
-    return np.arctan2(0.5 * np.linalg.norm(np.stack(_vee_skew(R), -1), axis=-1), cos)
-
-
-def rotation_error(R_est, R_gt):
-    """Geodesic angle between rotations, in radians, in [0, pi]: :func:`rotation_angle` of ``R_est R_gt^T``.
-
-    Args:
-        R_est: (...,3,3) numpy array or tensor.
-        R_gt: (...,3,3), broadcastable with ``R_est``.
-
-    Returns:
-        (...) angles: numpy float64 for numpy inputs, a tensor (differentiable) for torch inputs (either
-        argument a tensor: the other is converted to its dtype and device).
-    """
-    if isinstance(R_est, torch.Tensor) or isinstance(R_gt, torch.Tensor):
-        ref = R_est if isinstance(R_est, torch.Tensor) else R_gt
-        R_est = torch.as_tensor(R_est, dtype=ref.dtype, device=ref.device)
-        R_gt = torch.as_tensor(R_gt, dtype=ref.dtype, device=ref.device)
-        return rotation_angle(R_est @ R_gt.transpose(-1, -2))
-    R_est, R_gt = np.asarray(R_est, np.float64), np.asarray(R_gt, np.float64)
-    return rotation_angle(R_est @ np.swapaxes(R_gt, -1, -2))
-
-
-def rotation_vector(R) -> np.ndarray:
-    """The log map: (...,3,3) rotations to (...,3) rotation vectors ``angle * axis`` (radians, <= pi).
-
-    ``Rot(v / |v|, |v|)`` gives ``R`` back; accurate near the identity (via scipy's quaternions). numpy
-    only (float64); a tensor is converted.
-    """
-    from scipy.spatial.transform import Rotation
-
-    R = as_numpy(R, np.float64)
-    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(*R.shape[:-2], 3)
 
 
 def translation_angle_error(t_est, t_gt):

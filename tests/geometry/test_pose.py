@@ -15,7 +15,6 @@ from coffee.geometry import (
     POSE_METHODS,
     RelativePoseEstimator,
     estimate_relative_pose,
-    rotation_angle,
     rotation_error,
     translation_angle_error,
 )
@@ -195,30 +194,6 @@ def test_rotation_error_hand_cases() -> None:
     # batched
     batch = np.stack([Rz, np.eye(3)])
     np.testing.assert_allclose(rotation_error(batch, np.eye(3)), [0.3, 0.0], atol=1e-12)
-
-
-def _rodrigues(axis, angle: float) -> np.ndarray:
-    """Rot(axis, angle) written out by hand: an oracle apart from the code under test."""
-    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
-    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * K @ K
-
-
-@pytest.mark.parametrize("angle", [0.0, 1e-9, 1e-6, 0.3, 2.0, math.pi - 1e-6, math.pi])
-def test_rotation_angle_against_analytic_rotations(angle: float) -> None:
-    # Near 0 and pi is where arccos of the trace loses digits (1e-9 rad would come out as ~1e-8).
-    R = _rodrigues([1.0, -2.0, 0.5], angle)
-    assert rotation_angle(R) == pytest.approx(angle, abs=1e-12)
-    t = rotation_angle(torch.from_numpy(R))
-    assert t.dtype == torch.float64 and float(t) == pytest.approx(angle, abs=1e-12)
-    assert rotation_error(R, np.eye(3)) == rotation_angle(R)  # the error is the angle of R_est R_gt^T
-
-
-def test_rotation_angle_batched_and_differentiable() -> None:
-    batch = np.stack([_rodrigues([0, 0, 1], 0.3), np.eye(3), _rodrigues([1, 1, 0], 3.0)])
-    np.testing.assert_allclose(rotation_angle(batch), [0.3, 0.0, 3.0], atol=1e-12)
-    R = torch.from_numpy(_rodrigues([0.2, 1.0, -0.4], 0.7)).requires_grad_()
-    assert torch.autograd.gradcheck(rotation_angle, (R,))
 
 
 def test_translation_error_hand_cases() -> None:
