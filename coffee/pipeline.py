@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from coffee.checks import as_tensor
 from coffee.geometry.pose import RelativePose, estimate_relative_pose
 from coffee.geometry.rotation import pose_matrix
 from coffee.matching.glue import MatcherOutput
@@ -154,15 +155,13 @@ class Coffee(ModelLayers, nn.Module):
 
     @staticmethod
     def _as_image(image: ArrayLike, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
-        img = torch.as_tensor(image)
+        img = as_tensor(image)
         if img.dim() == 2:
             img = img[None, None]
         elif img.dim() == 3:
             img = img[None]
         if img.dim() != 4 or img.shape[:2] != (1, 1):
-            raise ValueError(
-                f"image must be (H,W), (1,H,W) or (1,1,H,W), got {tuple(torch.as_tensor(image).shape)}"
-            )
+            raise ValueError(f"image must be (H,W), (1,H,W) or (1,1,H,W), got {tuple(np.shape(image))}")
         if not img.is_floating_point():
             raise ValueError(
                 f"image must be float in [0, 1], got dtype {img.dtype} (divide 8-bit frames by 255, "
@@ -172,9 +171,7 @@ class Coffee(ModelLayers, nn.Module):
 
     @staticmethod
     def _as_batch(x: ArrayLike, shape: tuple[int, ...], name: str, device, dtype) -> torch.Tensor:
-        t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x).to(
-            device=device, dtype=dtype
-        )
+        t = as_tensor(x, dtype, device)
         if tuple(t.shape) == shape:
             t = t[None]
         if tuple(t.shape[1:]) != shape or t.shape[0] != 1:

@@ -194,19 +194,18 @@ def reason_kind(reason: str) -> str:
     return " ".join(text.split()).rstrip(" :,<=") or "unknown"
 
 
-def _np(x) -> np.ndarray:
-    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+def _frames(sample: dict) -> tuple[np.ndarray, ...]:
+    """A sample in numpy: image0, image1 (H,W) float32; K0, K1, the true rotation (3,3), sun0, sun1 (3,)."""
+    from coffee.checks import as_numpy  # lazy: importing this module stays free of torch
 
-
-def _frames(sample: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(image0, image1) (H,W) float32, K0, K1 (3,3) float64, and the ground-truth rotation, of a sample."""
     return (
-        _np(sample["image0"]).squeeze().astype(np.float32),
-        _np(sample["image1"]).squeeze().astype(np.float32),
-        _np(sample["K0"]).astype(np.float64),
-        _np(sample["K1"]).astype(np.float64),
-        _np(sample["T_0to1"]).astype(np.float64)[:3, :3],
-        _np(sample["sun0"]).astype(np.float64),
+        as_numpy(sample["image0"], np.float32).squeeze(),
+        as_numpy(sample["image1"], np.float32).squeeze(),
+        as_numpy(sample["K0"], np.float64),
+        as_numpy(sample["K1"], np.float64),
+        as_numpy(sample["T_0to1"], np.float64)[:3, :3],
+        as_numpy(sample["sun0"], np.float64),
+        as_numpy(sample["sun1"], np.float64),
     )
 
 
@@ -226,8 +225,8 @@ def run_coffee(model, samples: Sequence[dict]) -> MethodRun:
     """COFFEE through the user's path, ``model.relative_pose(image0, image1, K, sun0, sun1)``."""
 
     def one(s: dict) -> tuple:
-        im0, im1, K0, _, _, sun0 = _frames(s)
-        est = model.relative_pose(im0, im1, K0, sun0, _np(s["sun1"]).astype(np.float64))
+        im0, im1, K0, _, _, sun0, sun1 = _frames(s)
+        est = model.relative_pose(im0, im1, K0, sun0, sun1)
         return est.ok, est.R, len(est.matches), est.reason
 
     return _timed_runs(samples, "COFFEE", one)
@@ -244,7 +243,7 @@ def run_sift(
     sift = build_method("sift", max_keypoints=max_keypoints, ratio=ratio)
 
     def one(s: dict) -> tuple:
-        im0, im1, K0, K1, _, _ = _frames(s)
+        im0, im1, K0, K1, *_ = _frames(s)
         f0, f1 = sift.detect_and_describe(im0), sift.detect_and_describe(im1)
         matches, scores = sift.match(f0, f1)
         top = matches[metrics.rank_matches(scores)[:pose_k]]

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from coffee.bench import set_threads
+from coffee.checks import as_tensor
 
 __all__ = [
     "DETECT_DESCRIBE",
@@ -237,7 +238,7 @@ def bench_coffee(
     )
 
     def prep(x, shape):
-        return torch.as_tensor(x).float().reshape(shape).to(device)
+        return as_tensor(x, torch.float32, device).reshape(shape)
 
     def one(sample: dict, record: bool) -> None:
         img0 = prep(sample["image0"], (1, 1, *sample["image0"].shape[-2:]))

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 import torch
 
+from coffee.checks import as_numpy
 from coffee.eval import metrics
 
 __all__ = [
@@ -63,9 +64,7 @@ class Features:
 
 def _as_image(image) -> np.ndarray:
     """(H,W) float [0,1] numpy from numpy/torch (H,W), (1,H,W) or (1,1,H,W)."""
-    if isinstance(image, torch.Tensor):
-        image = image.detach().cpu().numpy()
-    img = np.asarray(image, dtype=np.float32)
+    img = as_numpy(image, np.float32)
     while img.ndim > 2 and img.shape[0] == 1:
         img = img[0]
     if img.ndim != 2:

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from coffee.checks import as_numpy
 from coffee.eval.baselines import FeatureMethod, Features
 
 if TYPE_CHECKING:
@@ -82,7 +83,7 @@ class CoffeeMethod(FeatureMethod):
             raise RuntimeError(f"COFFEE is {self.unavailable}")
         if K is None or sun is None:
             raise ValueError("COFFEE needs the intrinsics K (3,3) and the sun vector (3,) of each image")
-        f = self.coffee.extract(np.asarray(image, np.float32).squeeze(), K, sun)
+        f = self.coffee.extract(as_numpy(image, np.float32).squeeze(), K, sun)
         keep = f.mask[0]
         return Features(
             self.coffee.keypoints(f),

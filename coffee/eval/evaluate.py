@@ -27,8 +27,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
+from coffee.checks import as_numpy
 from coffee.eval import metrics
 
 # G lives in the metrics (re-exported here for callers that import it from the evaluation).
@@ -60,10 +60,6 @@ class MethodRecord:
     example: dict[str, Any] | None = None
 
 
-def _to_np(x) -> np.ndarray:
-    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
-
-
 def _evaluate_pair(
     method: FeatureMethod,
     sample: dict,
@@ -84,7 +80,7 @@ def _evaluate_pair(
     matches, scores = method.match(f0, f1)
     t3 = time.perf_counter()
     G = ground_truth_matrix(sample, f0.keypoints, f1.keypoints, gt_threshold)
-    K0, K1, T = _to_np(sample["K0"]), _to_np(sample["K1"]), _to_np(sample["T_0to1"]).astype(np.float64)
+    K0, K1, T = as_numpy(sample["K0"]), as_numpy(sample["K1"]), as_numpy(sample["T_0to1"]).astype(np.float64)
     rec.correct.append(metrics.match_correctness(G, matches))
     rec.scores.append(scores)
     rec.num_positives.append(int(G.sum()))
@@ -115,8 +111,8 @@ def _evaluate_pair(
         rec.pose_ok.setdefault(k, []).append(bool(pose.ok))
     if keep_example:
         rec.example = {
-            "image0": np.asarray(_to_np(sample["image0"]), np.float32).squeeze(),
-            "image1": np.asarray(_to_np(sample["image1"]), np.float32).squeeze(),
+            "image0": np.asarray(as_numpy(sample["image0"]), np.float32).squeeze(),
+            "image1": np.asarray(as_numpy(sample["image1"]), np.float32).squeeze(),
             "kpts0": f0.keypoints,
             "kpts1": f1.keypoints,
             "matches": matches,

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from coffee.checks import as_tensor
 from coffee.eval.baselines import FeatureMethod, Features, _as_image
 
 __all__ = [
@@ -447,11 +448,13 @@ class LearnedMethod(FeatureMethod):
             return np.zeros((0, 2), np.int64), np.zeros(0)
 
         def view(f: Features) -> dict[str, torch.Tensor]:
-            as_t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=self.device)[None]
             return {
-                "keypoints": as_t(f.keypoints),
-                "descriptors": as_t(f.descriptors),
-                "image_size": as_t(f.extra["image_size"]),
+                key: as_tensor(value, torch.float32, self.device)[None]
+                for key, value in (
+                    ("keypoints", f.keypoints),
+                    ("descriptors", f.descriptors),
+                    ("image_size", f.extra["image_size"]),
+                )
             }
 
         out = self._glue({"image0": view(feats0), "image1": view(feats1)})

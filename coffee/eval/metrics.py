@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from coffee.checks import as_numpy
 from coffee.geometry.pose import rotation_error
 from coffee.matching.ground_truth import ground_truth_matches, reproject
 
@@ -56,17 +57,11 @@ __all__ = [
 ]
 
 
-def _np(x, dtype=None) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x, dtype=dtype)
-
-
 def _check_matches(matches, scores=None) -> tuple[np.ndarray, np.ndarray | None]:
-    m = _np(matches).astype(np.int64).reshape(-1, 2) if np.size(matches) else np.zeros((0, 2), np.int64)
+    m = as_numpy(matches).astype(np.int64).reshape(-1, 2) if np.size(matches) else np.zeros((0, 2), np.int64)
     s = None
     if scores is not None:
-        s = _np(scores, np.float64).reshape(-1)
+        s = as_numpy(scores, np.float64).reshape(-1)
         if s.shape[0] != m.shape[0]:
             raise ValueError(
                 f"scores must have one entry per match: {s.shape[0]} scores, {m.shape[0]} matches"
@@ -88,11 +83,11 @@ def ground_truth_matrix(sample: dict, kpts0, kpts1, threshold: float = 1.0) -> n
         (N,M) bool.
     """
     f32 = torch.float32  # as training computes G
-    k0, k1 = (_batch_of_one(_np(k, np.float64).reshape(-1, 2), f32) for k in (kpts0, kpts1))
+    k0, k1 = (_batch_of_one(as_numpy(k, np.float64).reshape(-1, 2), f32) for k in (kpts0, kpts1))
     if k0.shape[1] == 0 or k1.shape[1] == 0:
         return np.zeros((k0.shape[1], k1.shape[1]), bool)
     d0, d1 = (
-        _batch_of_one(_np(sample[k]).reshape(1, *_np(sample[k]).shape[-2:]), f32)
+        _batch_of_one(as_numpy(sample[k]).reshape(1, *as_numpy(sample[k]).shape[-2:]), f32)
         for k in ("depth0", "depth1")
     )
     K0, K1, T = (_batch_of_one(sample[k], f32) for k in ("K0", "K1", "T_0to1"))
@@ -110,7 +105,7 @@ def match_correctness(G, matches) -> np.ndarray:
     Returns:
         (L,) bool.
     """
-    G = _np(G).astype(bool)
+    G = as_numpy(G, bool)
     if G.ndim != 2:
         raise ValueError(f"G must have shape (N, M), got {G.shape}")
     m, _ = _check_matches(matches)
@@ -163,7 +158,7 @@ def precision_recall_f1(G, matches) -> tuple[float, float, float]:
     Returns:
         (precision, recall, f1) as floats.
     """
-    G = _np(G).astype(bool)
+    G = as_numpy(G, bool)
     m, _ = _check_matches(matches)
     m = np.unique(m, axis=0) if len(m) else m
     return precision_recall_f1_from_counts(int(match_correctness(G, m).sum()), len(m), int(G.sum()))
@@ -171,7 +166,7 @@ def precision_recall_f1(G, matches) -> tuple[float, float, float]:
 
 def rank_matches(scores) -> np.ndarray:
     """Indices that sort ``scores`` best (highest) first; ties keep their input order."""
-    s = _np(scores, np.float64).reshape(-1)
+    s = as_numpy(scores, np.float64).reshape(-1)
     if not np.isfinite(s).all():
         raise ValueError("scores contain NaN or infinite values")
     return np.argsort(-s, kind="stable")
@@ -193,7 +188,7 @@ def top_k_hits(correct, scores, k: int) -> tuple[int, int]:
     """
     if k <= 0:
         raise ValueError(f"k must be positive, got {k}")
-    c = _np(correct).astype(bool).reshape(-1)
+    c = as_numpy(correct, bool).reshape(-1)
     order = rank_matches(scores)
     if len(order) != len(c):
         raise ValueError(f"correct and scores differ in length: {len(c)} vs {len(order)}")
@@ -267,8 +262,8 @@ def average_precision(precision, recall) -> float:
     Returns:
         The area in [0, 1].
     """
-    p = _np(precision, np.float64).reshape(-1)
-    r = _np(recall, np.float64).reshape(-1)
+    p = as_numpy(precision, np.float64).reshape(-1)
+    r = as_numpy(recall, np.float64).reshape(-1)
     if p.shape != r.shape:
         raise ValueError(f"precision and recall differ in length: {p.shape} vs {r.shape}")
     if len(r) == 0:
@@ -297,8 +292,8 @@ def pr_curve(correct: Sequence, scores: Sequence, num_positives: Sequence[int] |
         correct, scores = [correct], [scores]
     if len(correct) != len(scores):
         raise ValueError(f"{len(correct)} correctness arrays but {len(scores)} score arrays")
-    c = np.concatenate([_np(x).astype(bool).reshape(-1) for x in correct]) if correct else np.zeros(0, bool)
-    s = np.concatenate([_np(x, np.float64).reshape(-1) for x in scores]) if scores else np.zeros(0)
+    c = np.concatenate([as_numpy(x, bool).reshape(-1) for x in correct]) if correct else np.zeros(0, bool)
+    s = np.concatenate([as_numpy(x, np.float64).reshape(-1) for x in scores]) if scores else np.zeros(0)
     if c.shape != s.shape:
         raise ValueError(f"correctness and scores differ in length: {c.shape} vs {s.shape}")
     n_pos = int(np.sum(num_positives))
@@ -328,7 +323,7 @@ def pr_curve(correct: Sequence, scores: Sequence, num_positives: Sequence[int] |
 
 def _batch_of_one(x, dtype=torch.float64) -> torch.Tensor:
     """A (1, ...) tensor of an array; (N,2) points stay (1,N,2) even when N = 0."""
-    a = _np(x, np.float64)
+    a = as_numpy(x, np.float64)
     return torch.from_numpy(a).to(dtype)[None]
 
 
@@ -348,12 +343,12 @@ def reproject_keypoints(kpts0, depth0, K0, K1, T_0to1) -> tuple[np.ndarray, np.n
     Returns:
         (N,2) xy pixels in B (nan where invalid) and (N,) bool validity.
     """
-    K0, K1, T = (_np(a, np.float64) for a in (K0, K1, T_0to1))
+    K0, K1, T = (as_numpy(a, np.float64) for a in (K0, K1, T_0to1))
     if K0.shape != (3, 3) or K1.shape != (3, 3) or T.shape != (4, 4):
         raise ValueError(f"K0, K1 must be (3,3) and T_0to1 (4,4), got {K0.shape}, {K1.shape}, {T.shape}")
-    depth = _np(depth0, np.float64)
+    depth = as_numpy(depth0, np.float64)
     xy, z1, valid = reproject(
-        _batch_of_one(_np(kpts0, np.float64).reshape(-1, 2)),
+        _batch_of_one(as_numpy(kpts0, np.float64).reshape(-1, 2)),
         _batch_of_one(depth.reshape(1, *depth.shape[-2:])),
         *(_batch_of_one(a) for a in (K0, K1, T)),
     )
@@ -376,7 +371,7 @@ def pixel_errors(kpts0, kpts1, matches, depth0, K0, K1, T_0to1) -> np.ndarray:
     """
     m, _ = _check_matches(matches)
     xy, _ = reproject_keypoints(kpts0, depth0, K0, K1, T_0to1)
-    k1 = _np(kpts1, np.float64).reshape(-1, 2)
+    k1 = as_numpy(kpts1, np.float64).reshape(-1, 2)
     if len(m) == 0:
         return np.zeros(0)
     return np.linalg.norm(k1[m[:, 1]] - xy[m[:, 0]], axis=1)
@@ -403,7 +398,7 @@ def median_pixel_error_curve(errors: Sequence, scores: Sequence, counts: Sequenc
     for n in counts:
         if n <= 0:
             raise ValueError(f"counts must be positive, got {n}")
-        chosen = [_np(e, np.float64)[rank_matches(s)[:n]] for e, s in zip(errors, scores)]
+        chosen = [as_numpy(e, np.float64)[rank_matches(s)[:n]] for e, s in zip(errors, scores)]
         pooled = np.concatenate(chosen) if chosen else np.zeros(0)
         pooled = pooled[np.isfinite(pooled)]
         out.append(float(np.median(pooled)) if len(pooled) else math.nan)
@@ -412,7 +407,7 @@ def median_pixel_error_curve(errors: Sequence, scores: Sequence, counts: Sequenc
 
 def rotation_error_stats(errors) -> tuple[float, float]:
     """Mean and (population) standard deviation of per-pair rotation errors in radians; nan if empty."""
-    e = _np(errors, np.float64).reshape(-1)
+    e = as_numpy(errors, np.float64).reshape(-1)
     if len(e) == 0:
         return math.nan, math.nan
     return float(e.mean()), float(e.std())
@@ -420,7 +415,7 @@ def rotation_error_stats(errors) -> tuple[float, float]:
 
 def fps(seconds_per_frame) -> float:
     """Frames per second from per-frame wall times: ``1 / mean(seconds)``."""
-    t = _np(seconds_per_frame, np.float64).reshape(-1)
+    t = as_numpy(seconds_per_frame, np.float64).reshape(-1)
     if len(t) == 0 or t.mean() <= 0:
         return math.nan
     return float(1.0 / t.mean())

@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coffee.checks import check_finite, check_shape
+from coffee.checks import as_tensor, check_finite, check_shape
 
 __all__ = [
     "BodyMeasure",
@@ -364,6 +364,6 @@ def calibrate_working_scale(
     """
     meter = WorkingScaleMeter(fraction, max_frames=2**62)
     for img in images:
-        img = torch.as_tensor(img, dtype=torch.float64)
+        img = as_tensor(img, torch.float64)
         meter.update(img.reshape(1, 1, *img.shape[-2:]))
     return meter.compute(size)
