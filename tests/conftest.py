@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -28,6 +29,18 @@ def dtype(request) -> torch.dtype:
 @pytest.fixture(autouse=True)
 def _seed() -> None:
     torch.manual_seed(0)
+
+
+@pytest.fixture(scope="session")
+def tiny_pairs_root(tmp_path_factory) -> Path:
+    """4 training and 2 validation pairs at 128 px, rendered by the data engine (seconds on 2 cores): the
+    training tests' data, the smoke experiment's included."""
+    from coffee.data import make_tiny_split
+
+    root = tmp_path_factory.mktemp("pairs")
+    make_tiny_split(root, "train", num_pairs=4, image_size=128, seed=0)
+    make_tiny_split(root, "val", num_pairs=2, image_size=128, seed=1)
+    return root
 
 
 @pytest.fixture(scope="session")

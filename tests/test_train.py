@@ -13,17 +13,6 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def tiny_pairs_root_for_cli(tmp_path_factory) -> Path:
-    """The smoke experiment's dataset (4 train / 2 val pairs at 128 px), generated once."""
-    from coffee.data import make_tiny_split
-
-    root = tmp_path_factory.mktemp("cli_pairs")
-    make_tiny_split(root, "train", num_pairs=4, image_size=128, seed=0)
-    make_tiny_split(root, "val", num_pairs=2, image_size=128, seed=1)
-    return root
-
-
 def _run(args: list[str], cwd: Path, env: dict | None = None, timeout: int = 600):
     env = {**os.environ, "PYTHONWARNINGS": "ignore", **(env or {})}
     return subprocess.run(
@@ -46,11 +35,11 @@ def test_config_typo_exits_with_hydra_error(tmp_path):
 
 
 @pytest.mark.slow
-def test_fast_dev_run_cli(tiny_pairs_root_for_cli, tmp_path):
+def test_fast_dev_run_cli(tiny_pairs_root, tmp_path):
     """One training and one validation batch of the smoke experiment, through the real command line."""
     run_dir = tmp_path / "run"
     out = _run(
-        ["+experiment=smoke", "trainer.fast_dev_run=true", f"data.root={tiny_pairs_root_for_cli}",
+        ["+experiment=smoke", "trainer.fast_dev_run=true", f"data.root={tiny_pairs_root}",
          f"hydra.run.dir={run_dir}"],
         cwd=tmp_path,
     )  # fmt: skip
@@ -59,11 +48,11 @@ def test_fast_dev_run_cli(tiny_pairs_root_for_cli, tmp_path):
 
 
 @pytest.mark.slow
-def test_train_checkpoint_resume_and_finetune(tiny_pairs_root_for_cli, tmp_path):
+def test_train_checkpoint_resume_and_finetune(tiny_pairs_root, tmp_path):
     """Train one epoch, resume it to two from last.ckpt, then fine-tune its weights with the pose loss."""
     from coffee.lit import CoffeeModule
 
-    root = tiny_pairs_root_for_cli
+    root = tiny_pairs_root
     run_dir = tmp_path / "run"
     common = ["+experiment=smoke", f"data.root={root}", f"hydra.run.dir={run_dir}"]
     out = _run(common, cwd=tmp_path)
