@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 import torch
 
+from coffee.checks import as_numpy
 from coffee.eval import metrics
 
 __all__ = [
@@ -63,9 +64,7 @@ class Features:
 
 def _as_image(image) -> np.ndarray:
     """(H,W) float [0,1] numpy from numpy/torch (H,W), (1,H,W) or (1,1,H,W)."""
-    if isinstance(image, torch.Tensor):
-        image = image.detach().cpu().numpy()
-    img = np.asarray(image, dtype=np.float32)
+    img = as_numpy(image, np.float32)
     while img.ndim > 2 and img.shape[0] == 1:
         img = img[0]
     if img.ndim != 2:
@@ -161,6 +160,10 @@ class FeatureMethod(ABC):
         return match_descriptors(
             feats0.descriptors, feats1.descriptors, self.ratio if ratio is None else ratio, self.binary
         )
+
+    def pose_threshold(self, feats0: Features, feats1: Features, threshold_px: float) -> float:
+        """The pose solver's inlier threshold for this pair: ``threshold_px``, the keypoints' own pixels."""
+        return threshold_px
 
     def __repr__(self) -> str:
         state = self.unavailable or f"ratio={self.ratio}"
@@ -344,10 +347,7 @@ def tune_ratio(
         if objective == "f1":
             values[float(r)] = metrics.pr_curve(correct, scores, n_pos).best_f1
         else:
-            k = int(objective[2:])
-            hits = sum(int(c[metrics.rank_matches(s)[:k]].sum()) for c, s in zip(correct, scores))
-            chosen = sum(min(k, len(s)) for s in scores)
-            values[float(r)] = hits / chosen if chosen else 0.0
+            values[float(r)] = metrics.pooled_precision_at_k(correct, scores, int(objective[2:]))
     best = max(values.items(), key=lambda kv: (kv[1], kv[0]))[0]
     if set_ratio:
         method.ratio = best

@@ -27,8 +27,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
+from coffee.checks import as_numpy
 from coffee.eval import metrics
 
 # G lives in the metrics (re-exported here for callers that import it from the evaluation).
@@ -60,10 +60,6 @@ class MethodRecord:
     example: dict[str, Any] | None = None
 
 
-def _to_np(x) -> np.ndarray:
-    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
-
-
 def _evaluate_pair(
     method: FeatureMethod,
     sample: dict,
@@ -84,7 +80,7 @@ def _evaluate_pair(
     matches, scores = method.match(f0, f1)
     t3 = time.perf_counter()
     G = ground_truth_matrix(sample, f0.keypoints, f1.keypoints, gt_threshold)
-    K0, K1, T = _to_np(sample["K0"]), _to_np(sample["K1"]), _to_np(sample["T_0to1"]).astype(np.float64)
+    K0, K1, T = as_numpy(sample["K0"]), as_numpy(sample["K1"]), as_numpy(sample["T_0to1"]).astype(np.float64)
     rec.correct.append(metrics.match_correctness(G, matches))
     rec.scores.append(scores)
     rec.num_positives.append(int(G.sum()))
@@ -96,9 +92,7 @@ def _evaluate_pair(
     rec.t_match.append(t3 - t2)
     order = metrics.rank_matches(scores)
     # COFFEE localises keypoints in its working frame: the threshold its pipeline uses, in this pair's pixels.
-    threshold = pose_threshold
-    if hasattr(method, "pose_threshold"):
-        threshold = method.pose_threshold(f0, f1, pose_threshold)
+    threshold = method.pose_threshold(f0, f1, pose_threshold)
     for k in pose_ks:
         top = matches[order[:k]]
         s = time.perf_counter()
@@ -117,8 +111,8 @@ def _evaluate_pair(
         rec.pose_ok.setdefault(k, []).append(bool(pose.ok))
     if keep_example:
         rec.example = {
-            "image0": np.asarray(_to_np(sample["image0"]), np.float32).squeeze(),
-            "image1": np.asarray(_to_np(sample["image1"]), np.float32).squeeze(),
+            "image0": np.asarray(as_numpy(sample["image0"]), np.float32).squeeze(),
+            "image1": np.asarray(as_numpy(sample["image1"]), np.float32).squeeze(),
             "kpts0": f0.keypoints,
             "kpts1": f1.keypoints,
             "matches": matches,
@@ -142,19 +136,14 @@ def summarise(
     out["mean_keypoints"] = float(np.mean([a + b for a, b in rec.num_keypoints]) / 2) if n_pairs else math.nan
     out["mean_matches"] = float(np.mean([len(c) for c in rec.correct])) if n_pairs else math.nan
     out["mean_gt_matches"] = float(np.mean(rec.num_positives)) if n_pairs else math.nan
-    tp = sum(int(c.sum()) for c in rec.correct)
-    n_m = sum(len(c) for c in rec.correct)
-    n_g = sum(rec.num_positives)
-    p = tp / n_m if n_m else 0.0
-    r = tp / n_g if n_g else 0.0
-    out["precision"], out["recall"], out["f1"] = p, r, metrics.f1_score(p, r)
+    out["precision"], out["recall"], out["f1"] = metrics.precision_recall_f1_from_counts(
+        sum(int(c.sum()) for c in rec.correct), sum(len(c) for c in rec.correct), sum(rec.num_positives)
+    )
     pk, pk_mean = {}, {}
     for k in ks:
-        per = [metrics.precision_at_k(c, s, k) for c, s in zip(rec.correct, rec.scores)]
-        hits = sum(pp * n for pp, n in per)
-        sel = sum(n for _, n in per)
-        pk[str(k)] = hits / sel if sel else 0.0
-        pk_mean[str(k)] = float(np.mean([pp for pp, _ in per])) if per else math.nan
+        pk[str(k)] = metrics.pooled_precision_at_k(rec.correct, rec.scores, k)
+        per_pair = [metrics.precision_at_k(c, s, k)[0] for c, s in zip(rec.correct, rec.scores)]
+        pk_mean[str(k)] = float(np.mean(per_pair)) if per_pair else math.nan
     out["precision_at_k"], out["precision_at_k_mean_of_pairs"] = pk, pk_mean
     curve = metrics.pr_curve(rec.correct, rec.scores, rec.num_positives)
     out["pr_auc"], out["best_f1"], out["best_threshold"] = curve.auc, curve.best_f1, curve.best_threshold

@@ -3,7 +3,8 @@
 The paper's last stage ("Pose Estimation"): correspondences -> essential matrix by Nister's five-point solver
 inside a robust scheme -> ``(R, t)`` by the cheirality check -> metric ``t`` from the ranging sensor.
 
-Conventions (DESIGN.md): ``X1 = R @ X0 + t`` maps camera-0 coordinates into camera 1; pixels are (x, y).
+Conventions (docs/concepts.md): ``X1 = R @ X0 + t`` maps camera-0 coordinates into camera 1; pixels are
+(x, y).
 Every backend gets the points normalised by their own camera (``K^-1 [u, v, 1]``), so the two frames may have
 different intrinsics, and a pixel threshold is converted with the mean focal length of both cameras.
 
@@ -21,6 +22,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 from torch import nn
+
+from coffee.checks import as_numpy
+from coffee.geometry.rotation import _safe_norm, pose_matrix
+from coffee.geometry.rotation import rotation_error as rotation_error  # the pose errors, beside the solver
 
 __all__ = [
     "POSE_METHODS",
@@ -75,28 +80,29 @@ class RelativePose:
     @property
     def T_0to1(self) -> np.ndarray:
         """(4,4) homogeneous form of ``(R, t)``."""
-        T = np.eye(4)
-        T[:3, :3] = self.R
-        T[:3, 3] = self.t
-        return T
+        return pose_matrix(self.R, self.t)
+
+    @classmethod
+    def failure(
+        cls, reason: str, num_matches: int = 0, method: str = "", time_s: float = 0.0
+    ) -> RelativePose:
+        """No pose, and why: ``ok=False``, ``R = I``, ``t = 0``, none of the ``num_matches`` an inlier.
+
+        The one form of "no pose" in coffee (``coffee.Coffee``'s results are built from it too).
+        """
+        return cls(
+            R=np.eye(3),
+            t=np.zeros(3),
+            inliers=np.zeros(max(num_matches, 0), dtype=bool),
+            ok=False,
+            reason=reason,
+            method=method,
+            time_s=time_s,
+        )
 
 
 def _failure(n: int, reason: str, method: str, start: float) -> RelativePose:
-    return RelativePose(
-        R=np.eye(3),
-        t=np.zeros(3),
-        inliers=np.zeros(max(n, 0), dtype=bool),
-        ok=False,
-        reason=reason,
-        method=method,
-        time_s=time.perf_counter() - start,
-    )
-
-
-def _as_numpy(x, name: str) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu().to(torch.float64).numpy()
-    return np.asarray(x, dtype=np.float64)
+    return RelativePose.failure(reason, n, method, time.perf_counter() - start)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -245,9 +251,9 @@ def estimate_relative_pose(
     if method not in POSE_METHODS:
         raise ValueError(f"unknown pose method {method!r}; choose one of {POSE_METHODS}")
     try:
-        p0, p1 = _as_numpy(kpts0, "kpts0"), _as_numpy(kpts1, "kpts1")
-        K0n, K1n = _as_numpy(K0, "K0"), _as_numpy(K1, "K1")
-        w = None if weights is None else _as_numpy(weights, "weights").reshape(-1)
+        p0, p1 = as_numpy(kpts0, np.float64), as_numpy(kpts1, np.float64)
+        K0n, K1n = as_numpy(K0, np.float64), as_numpy(K1, np.float64)
+        w = None if weights is None else as_numpy(weights, np.float64).reshape(-1)
     except (TypeError, ValueError) as err:
         return _failure(0, f"inputs are not numeric arrays: {err}", method, start)
     n = len(p0) if p0.ndim >= 1 else 0
@@ -420,43 +426,6 @@ class RelativePoseEstimator(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------- errors
-
-
-def _safe_norm(x: torch.Tensor) -> torch.Tensor:
-    sq = (x * x).sum(-1)
-    ok = sq > 0
-    return torch.where(ok, torch.sqrt(torch.where(ok, sq, torch.ones_like(sq))), torch.zeros_like(sq))
-
-
-def rotation_error(R_est, R_gt):
-    """Geodesic angle between rotations, in radians, in [0, pi].
-
-    Computed as ``atan2(|vee(R - R^T)| / 2, (tr(R) - 1) / 2)`` of ``R = R_est R_gt^T``: accurate near 0 and pi
-    (where ``arccos`` of a clamped cosine loses precision and has an infinite derivative) and with a finite
-    gradient everywhere in torch.
-
-    Args:
-        R_est: (...,3,3) numpy array or tensor.
-        R_gt: (...,3,3), broadcastable with ``R_est``.
-
-    Returns:
-        (...) angles: numpy float64 for numpy inputs, a tensor (differentiable) for torch inputs.
-    """
-    if isinstance(R_est, torch.Tensor) or isinstance(R_gt, torch.Tensor):
-        ref = R_est if isinstance(R_est, torch.Tensor) else R_gt
-        R_est = torch.as_tensor(R_est, dtype=ref.dtype, device=ref.device)
-        R_gt = torch.as_tensor(R_gt, dtype=ref.dtype, device=ref.device)
-        R = R_est @ R_gt.transpose(-1, -2)
-        cos = 0.5 * (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)
-        w = torch.stack(
-            [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1
-        )
-        return torch.atan2(0.5 * _safe_norm(w), cos)
-    R_est, R_gt = np.asarray(R_est, np.float64), np.asarray(R_gt, np.float64)
-    R = R_est @ np.swapaxes(R_gt, -1, -2)
-    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
-    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
-    return np.arctan2(0.5 * np.linalg.norm(w, axis=-1), cos)
 
 
 def translation_angle_error(t_est, t_gt):
