@@ -1,13 +1,15 @@
-"""``python -m coffee.train [+experiment=NAME] [key=value ...]``: train COFFEE with Lightning and Hydra.
+"""``python -m coffee.train [experiment=NAME] [key=value ...]``: train COFFEE with Lightning and Hydra.
 
 The configuration is ``conf/train.yaml`` (shipped in the wheel as ``coffee.conf``) with the groups data,
-model, trainer, logger and callbacks; ``conf/experiment/*.yaml`` bundles recipes (quickstart, paper,
-finetune_pose, smoke). ``ckpt=PATH`` resumes a run from a checkpoint; with ``ckpt_weights_only=true`` only
-the network is taken from it and a new run starts (what ``finetune_pose`` and ``quickstart`` do): then
-``ckpt`` may also be a weights file of ``Coffee.save_pretrained`` or ``reference``, the model shipped in
-the package. Without ``ckpt``, a run
-whose output directory already holds ``checkpoints/last.ckpt`` resumes from it (fix the directory with
-``hydra.run.dir=DIR``).
+model, trainer, logger and callbacks; ``conf/experiment/*.yaml`` bundles recipes (quickstart, reference,
+paper, finetune_pose, patches, smoke), chosen with ``experiment=NAME`` or ``+experiment=NAME``.
+``main`` returns the final value of ``optimized_metric`` for Hydra's sweepers.
+
+``ckpt=PATH`` resumes a run from a checkpoint; with ``ckpt_weights_only=true`` only the network is taken
+from it and a new run starts (what ``finetune_pose`` and ``quickstart`` do): then ``ckpt`` may also be a
+weights file of ``Coffee.save_pretrained`` or ``reference``, the model shipped in the package. Without
+``ckpt``, a run whose output directory already holds ``checkpoints/last.ckpt`` resumes from it (fix the
+directory with ``hydra.run.dir=DIR``).
 
 ``train(cfg)`` is the same job without the command line, for tests and notebooks that compose a config.
 """
@@ -15,13 +17,15 @@ whose output directory already holds ``checkpoints/last.ckpt`` resumes from it (
 from __future__ import annotations
 
 import math
+import sys
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import hydra
 from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from coffee.config import config_dir
 
@@ -30,7 +34,7 @@ if TYPE_CHECKING:  # Lightning and the model load when a job runs, not for --hel
 
     from coffee.lit.module import CoffeeModule
 
-__all__ = ["build", "main", "resolve_resume", "train"]
+__all__ = ["build", "cli", "main", "metric_value", "plain_experiment_overrides", "resolve_resume", "train"]
 
 
 def resolve_resume(cfg: DictConfig) -> str | None:
@@ -48,11 +52,9 @@ def resolve_resume(cfg: DictConfig) -> str | None:
 
 
 def _build_model(cfg: DictConfig) -> CoffeeModule:
-    from coffee.lit.module import TRAINING_KNOBS, CoffeeModule
-
     if cfg.get("ckpt_weights_only", False) and not cfg.get("ckpt"):
         raise ValueError(
-            "ckpt_weights_only=true (e.g. +experiment=finetune_pose) fine-tunes a trained network: "
+            "ckpt_weights_only=true (e.g. experiment=finetune_pose) fine-tunes a trained network: "
             "give it with ckpt=PATH/TO/checkpoint.ckpt"
         )
     if cfg.get("ckpt") and cfg.get("ckpt_weights_only", False):
@@ -62,12 +64,11 @@ def _build_model(cfg: DictConfig) -> CoffeeModule:
         path = default_checkpoint() if str(cfg.ckpt) == "reference" else Path(str(cfg.ckpt)).expanduser()
         if not path.is_file():
             raise FileNotFoundError(f"ckpt={cfg.ckpt} does not exist ({path})")
-        # The weights' architecture, match rule and working scale; this config's way of training them
-        # (loss, pose term, optimiser, ...). Lightning checkpoints and weights files load the same way.
+        # The weights' architecture, match rule and working scale (CoffeeModel.config); this config's way
+        # of training them (loss, pose term, optimiser, ...): every other argument of the module.
+        # Lightning checkpoints and weights files load the same way.
         network = load_weights(path)
-        knobs = OmegaConf.to_container(cfg.model, resolve=True)
-        overrides = {k: v for k, v in knobs.items() if k in TRAINING_KNOBS}
-        module = CoffeeModule(**network.config, **overrides)
+        module = instantiate(cfg.model, _partial_=True)(**network.config)
         module.model.load_state_dict(network.state_dict())
         return module
     return instantiate(cfg.model)
@@ -99,8 +100,9 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     """Run one training job from a composed config.
 
     Returns:
-        A dict with ``metrics`` (the final ``val/*`` values as floats), ``best_checkpoint``,
-        ``last_checkpoint`` and ``wall_time_s``.
+        A dict with ``metrics`` (the final ``val/*`` values as floats), ``callback_metrics`` (every final
+        value the trainer holds, as floats), ``best_checkpoint``, ``last_checkpoint``, ``wall_time_s`` and
+        ``comparison``.
     """
     import lightning as L
 
@@ -111,7 +113,8 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     if ckpt_path and trainer.is_global_zero:
         print(f"resuming from {ckpt_path}")
     trainer.fit(model, datamodule=datamodule, ckpt_path=ckpt_path)
-    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
+    logged = {k: float(v) for k, v in trainer.callback_metrics.items()}
+    metrics = {k: v for k, v in logged.items() if k.startswith("val/")}
     best, last = _best_checkpoint(trainer)
     wall = time.perf_counter() - start
     comparison = None
@@ -121,6 +124,7 @@ def train(cfg: DictConfig) -> dict[str, Any]:
             comparison = compare_on_validation(model, datamodule, list(cfg.compare_with))
     return {
         "metrics": metrics,
+        "callback_metrics": logged,
         "best_checkpoint": best,
         "last_checkpoint": last,
         "wall_time_s": wall,
@@ -179,12 +183,43 @@ def _report(metrics: dict[str, float], best: str | None, last: str | None, wall:
         print(f"last checkpoint: {last}")
 
 
+def metric_value(metrics: Mapping[str, Any], name: str | None) -> float | None:
+    """The final value of a logged metric (``trainer.callback_metrics``) as a float; None without a name.
+
+    Raises:
+        KeyError: the metric was never logged (a typo in ``optimized_metric``, or no validation ran).
+    """
+    if not name:
+        return None
+    if name not in metrics:
+        raise KeyError(
+            f"optimized_metric={name} was not logged; the run logged {sorted(metrics)} (set optimized_metric "
+            "to one of them, or null)"
+        )
+    return float(metrics[name])
+
+
 @hydra.main(config_path=config_dir(), config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> float | None:
-    """Hydra entry point; returns the final val/f1 (for Hydra's sweepers)."""
-    result = train(cfg)
-    return result["metrics"].get("val/f1")
+    """Hydra entry point; returns the final ``optimized_metric`` (what Hydra's sweepers maximise)."""
+    return metric_value(train(cfg)["callback_metrics"], cfg.get("optimized_metric"))
+
+
+def plain_experiment_overrides(args: Sequence[str]) -> list[str]:
+    """``+experiment=NAME`` as ``experiment=NAME``: both spellings select an experiment.
+
+    ``train.yaml`` lists ``experiment: null`` in its defaults (lightning-hydra-template's layout, where an
+    experiment is chosen with ``experiment=NAME``), and Hydra refuses to append (``+``) a group that is
+    already in the defaults list; the ``+`` spelling of earlier versions of this command keeps working.
+    """
+    return [a[1:] if a.startswith("+experiment=") else a for a in args]
+
+
+def cli() -> float | None:
+    """``python -m coffee.train``: :func:`main` on the command line, either experiment spelling taken."""
+    sys.argv[1:] = plain_experiment_overrides(sys.argv[1:])
+    return main()
 
 
 if __name__ == "__main__":
-    main()
+    cli()

@@ -45,6 +45,26 @@ def test_config_typo_exits_with_hydra_error(tmp_path):
     assert out.returncode != 0 and "experiment/smokee" in out.stderr, out.stderr[-2000:]
 
 
+@pytest.mark.slow  # two interpreter starts
+@pytest.mark.parametrize("spelling", ["experiment=smoke", "+experiment=smoke"])
+def test_both_experiment_spellings_on_the_command_line(spelling, tmp_path):
+    """lightning-hydra-template's ``experiment=NAME`` and the ``+experiment=NAME`` of earlier versions."""
+    out = _run(["--cfg", "job", spelling], cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "root: data/smoke" in out.stdout and "n_layers: 1" in out.stdout
+
+
+def test_metric_value_reads_the_logged_metric():
+    import torch
+
+    from coffee.train import metric_value
+
+    logged = {"val/f1": torch.tensor(0.25), "val/precision@100": torch.tensor(0.5)}
+    assert metric_value(logged, "val/precision@100") == 0.5 and metric_value(logged, None) is None
+    with pytest.raises(KeyError, match=r"val/f2.*val/f1"):
+        metric_value(logged, "val/f2")
+
+
 @pytest.mark.slow
 def test_fast_dev_run_cli(tiny_pairs_root_for_cli, tmp_path):
     """One training and one validation batch of the smoke experiment, through the real command line."""
@@ -56,6 +76,25 @@ def test_fast_dev_run_cli(tiny_pairs_root_for_cli, tmp_path):
     )  # fmt: skip
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     assert "training done" in out.stdout and "val/f1" in out.stdout, out.stdout[-3000:]
+
+
+@pytest.mark.slow
+def test_main_returns_the_optimized_metric(tiny_pairs_root_for_cli, tmp_path):
+    """``main`` (what Hydra's sweepers call) returns the final value of ``optimized_metric``."""
+    from hydra import compose, initialize_config_dir
+
+    from coffee.config import config_dir
+    from coffee.train import main
+
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose(
+            config_name="train",
+            overrides=["experiment=smoke", "trainer.fast_dev_run=true", "optimized_metric=val/precision@100",
+                       f"data.root={tiny_pairs_root_for_cli}", f"paths.output_dir={tmp_path}",
+                       "~callbacks.progress_bar"],
+        )  # fmt: skip
+    value = main(cfg)  # a composed config runs the task function directly
+    assert isinstance(value, float) and 0.0 <= value <= 1.0
 
 
 @pytest.mark.slow
@@ -130,6 +169,7 @@ def test_conf_ships_in_the_wheel_and_works_from_a_plain_install(tmp_path):
     for needed in ["coffee/conf/train.yaml", "coffee/conf/model/coffee.yaml", "coffee/conf/trainer/ddp.yaml",
                    "coffee/conf/experiment/quickstart.yaml", "coffee/conf/experiment/paper.yaml",
                    "coffee/conf/experiment/finetune_pose.yaml", "coffee/conf/experiment/smoke.yaml",
+                   "coffee/conf/model/reference.yaml", "coffee/conf/methods/coffee.yaml",
                    "coffee/train.py", "coffee/data/models/apophis.obj",
                    "coffee/weights/coffee-reference.pt",
                    "coffee/weights/coffee-reference.json"]:  # fmt: skip
@@ -166,11 +206,14 @@ def test_weights_only_start_from_the_shipped_model(tmp_path):
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
         cfg = compose(
             config_name="train",
-            overrides=["+experiment=quickstart", f"paths.output_dir={tmp_path}", "model.lr=3e-5"],
+            overrides=["experiment=quickstart", f"paths.output_dir={tmp_path}", "model.optimizer.lr=3e-5"],
         )
     module = _build_model(cfg)
     shipped = load_weights(default_checkpoint())
-    assert module.hparams.lr == 3e-5
+    assert module.hparams.optimizer == {
+        "_target_": "torch.optim.AdamW", "_partial_": True, "lr": 3e-5, "weight_decay": 0.0,
+    }  # fmt: skip
+    assert module.hparams.scheduler is None and module.hparams.min_gt_matches == 16
     assert module.model.config == shipped.config
     theirs = shipped.state_dict()
     for key, value in module.model.state_dict().items():
@@ -178,7 +221,7 @@ def test_weights_only_start_from_the_shipped_model(tmp_path):
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
         cfg = compose(
             config_name="train",
-            overrides=["+experiment=quickstart", f"paths.output_dir={tmp_path}", f"ckpt={tmp_path}/no.pt"],
+            overrides=["experiment=quickstart", f"paths.output_dir={tmp_path}", f"ckpt={tmp_path}/no.pt"],
         )
     with pytest.raises(FileNotFoundError, match=r"no\.pt"):
         _build_model(cfg)

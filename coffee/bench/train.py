@@ -32,8 +32,7 @@ MODELS = {
             "patch_size": 5,
         },
         "matcher": {"descriptor_dim": 128, "input_dim": 128, "n_layers": 5, "num_heads": 4},
-        "optimizer": "adamw",
-        "lr": 1e-3,
+        "optimizer": {"_target_": "torch.optim.AdamW", "lr": 1e-3, "weight_decay": 0.0},
     },
 }
 

@@ -16,8 +16,9 @@ the top level: ``detector.*``, ...) load through :meth:`CoffeeModule.on_load_che
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
@@ -30,7 +31,17 @@ from torchmetrics import CatMetric, MeanMetric, SumMetric
 
 from coffee.checks import check_shape
 from coffee.eval import metrics
+from coffee.feature import ShadowKeypointDetector, SparseResNetDescriptor
 from coffee.geometry.working_frame import WorkingFrameSampler, WorkingScale, WorkingScaleMeter
+from coffee.lit.targets import (
+    LEGACY_OPTIMIZER_KEYS,
+    TargetSpec,
+    call_target,
+    layer_kwargs,
+    legacy_optimizer,
+    target_spec,
+)
+from coffee.matching.glue import CoffeeGlue
 from coffee.model import CoffeeModel, MatchRule, ModelLayers, to_plain
 
 __all__ = [
@@ -41,26 +52,18 @@ __all__ = [
     "concatenated",
 ]
 
-# Hyper-parameters that describe how to train, not what the network is: a weights-only fine-tune
-# (``finetune_pose``) keeps the checkpoint's architecture and takes these from the new config.
-TRAINING_KNOBS = (
-    "loss",
-    "loss_kwargs",
-    "pose_loss_weight",
-    "pose_loss_kwargs",
-    "optimizer",
-    "lr",
-    "weight_decay",
-    "lr_gamma",
-    "gt_threshold",
-    "min_gt_matches",
-    "augment",
-    "augment_scale",
-    "augment_shift",
-    "augment_rotation",
-    "eval_top_k",
-    "train_detector",
-)
+# The paper's optimiser and schedule ("Training"): Adam at 1e-5, the learning rate decayed by 0.95 per epoch.
+PAPER_OPTIMIZER: TargetSpec = {
+    "_target_": "torch.optim.Adam",
+    "_partial_": True,
+    "lr": 1e-5,
+    "weight_decay": 0.0,
+}
+PAPER_SCHEDULER: TargetSpec = {
+    "_target_": "torch.optim.lr_scheduler.ExponentialLR",
+    "_partial_": True,
+    "gamma": 0.95,
+}
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -195,19 +198,23 @@ class CoffeeModule(ModelLayers, L.LightningModule):
     ``matcher`` are its layers.
 
     Args:
-        detector: keyword arguments of ``coffee.feature.ShadowKeypointDetector`` (e.g. ``max_keypoints``).
-        descriptor: keyword arguments of ``coffee.feature.SparseResNetDescriptor``.
-        matcher: keyword arguments of ``coffee.matching.CoffeeGlue``; its ``descriptor_dim`` must equal
-            the descriptor's output size.
+        detector: keyword arguments of ``coffee.feature.ShadowKeypointDetector`` (e.g. ``max_keypoints``),
+            or a ``functools.partial`` of that class (a Hydra ``_partial_: true`` target): see
+            :func:`coffee.lit.targets.layer_kwargs`. The hyper-parameters keep the keyword arguments.
+        descriptor: the same for ``coffee.feature.SparseResNetDescriptor``.
+        matcher: the same for ``coffee.matching.CoffeeGlue``; its ``input_dim`` must equal the descriptor's
+            ``descriptor_dim``.
         loss: ``"paper"`` (cross-entropy ``-sum(S * G)`` with uniform noise on ``G``) or ``"lightglue"``
             (NLL with dustbins and deep supervision), built by ``coffee.matching.build_matching_loss``.
         loss_kwargs: extra keyword arguments of that loss.
         pose_loss_weight: weight of ``coffee.matching.pose_loss.pose_aware_loss``; 0 turns it off.
         pose_loss_kwargs: extra keyword arguments of the pose-aware loss (e.g. ``top_k``).
-        optimizer: ``"adam"`` (the paper) or ``"adamw"`` (the authors' code).
-        lr: learning rate (the paper: 1e-5).
-        weight_decay: weight decay of the optimizer.
-        lr_gamma: exponential decay of the learning rate per epoch (the paper: 0.95); 1 keeps it constant.
+        optimizer: called with the trainable parameters in ``configure_optimizers``: a ``functools.partial``
+            (``partial(torch.optim.AdamW, lr=1e-3)``, what Hydra makes of a ``_partial_: true`` node) or its
+            dict ``{"_target_": "torch.optim.AdamW", "lr": 1e-3}``; stored as that dict. The default is the
+            paper's Adam at 1e-5.
+        scheduler: called with the optimiser, stepped once per epoch, given like ``optimizer``; None keeps
+            the learning rate constant. The default is the paper's ``ExponentialLR`` with gamma 0.95.
         gt_threshold: pixel distance under which a reprojected keypoint matches (the paper: 1 px).
         min_gt_matches: pairs with fewer ground-truth matches get zero weight in the loss (the authors
             skip pairs with 64 or fewer, i.e. 65 here at 1024 px; scale it down with the image size).
@@ -224,21 +231,23 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             ``"auto"`` measures it on the training frames over the first epoch (``WorkingScaleMeter``, the
             estimator inference applies) and stores it in the hyper-parameters; a dict sets it; None: none.
             Training and validation use their frames as they are.
+        **legacy: ``lr``, ``weight_decay`` and ``lr_gamma`` of checkpoints written before ``optimizer`` and
+            ``scheduler`` were targets (``optimizer="adam" | "adamw"``), converted by
+            :func:`coffee.lit.targets.legacy_optimizer` so that those checkpoints still load; any other
+            keyword is an error.
     """
 
     def __init__(
         self,
-        detector: Mapping[str, Any] | None = None,
-        descriptor: Mapping[str, Any] | None = None,
-        matcher: Mapping[str, Any] | None = None,
+        detector: Mapping[str, Any] | functools.partial | None = None,
+        descriptor: Mapping[str, Any] | functools.partial | None = None,
+        matcher: Mapping[str, Any] | functools.partial | None = None,
         loss: str = "paper",
         loss_kwargs: Mapping[str, Any] | None = None,
         pose_loss_weight: float = 0.0,
         pose_loss_kwargs: Mapping[str, Any] | None = None,
-        optimizer: str = "adam",
-        lr: float = 1e-5,
-        weight_decay: float = 0.0,
-        lr_gamma: float = 0.95,
+        optimizer: Mapping[str, Any] | Callable[..., torch.optim.Optimizer] | str = PAPER_OPTIMIZER,
+        scheduler: Mapping[str, Any] | Callable[..., Any] | None = PAPER_SCHEDULER,
         gt_threshold: float = 1.0,
         min_gt_matches: int = 65,
         augment: bool = True,
@@ -249,54 +258,41 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         train_detector: bool = False,
         match_rule: Mapping[str, Any] | None = None,
         working_scale: Mapping[str, Any] | WorkingScale | str | None = "auto",
+        **legacy: Any,
     ) -> None:
         super().__init__()
         from coffee.matching import build_matching_loss
 
-        if optimizer.lower() not in {"adam", "adamw"}:
-            raise ValueError(f"optimizer must be 'adam' or 'adamw', got {optimizer!r}")
+        unknown = sorted(set(legacy) - set(LEGACY_OPTIMIZER_KEYS))
+        if unknown:
+            raise TypeError(f"CoffeeModule got unexpected keyword arguments {unknown}")
+        if isinstance(optimizer, str) or legacy:
+            if not isinstance(optimizer, str):
+                raise ValueError(
+                    f"{sorted(legacy)} go with optimizer='adam' | 'adamw' (old checkpoints): put them in the "
+                    "optimizer and scheduler targets"
+                )
+            optimizer, scheduler = legacy_optimizer(optimizer, **legacy)
         if pose_loss_weight < 0:
             raise ValueError(f"pose_loss_weight must be >= 0, got {pose_loss_weight}")
-        if not 0 < lr_gamma <= 1:
-            raise ValueError(f"lr_gamma must be in (0, 1], got {lr_gamma}")
         # Plain containers only: hparams must pickle into a checkpoint and reload without Hydra.
-        detector, descriptor, matcher = (
-            to_plain(detector or {}),
-            to_plain(descriptor or {}),
-            to_plain(matcher or {}),
-        )
+        detector = layer_kwargs(detector, ShadowKeypointDetector, "detector")
+        descriptor = layer_kwargs(descriptor, SparseResNetDescriptor, "descriptor")
+        matcher = layer_kwargs(matcher, CoffeeGlue, "matcher")
+        optimizer, scheduler = target_spec(optimizer, "optimizer"), target_spec(scheduler, "scheduler")
+        if optimizer is None:
+            raise ValueError("optimizer must be given (a `_partial_: true` target such as torch.optim.AdamW)")
         loss_kwargs, pose_loss_kwargs = to_plain(loss_kwargs or {}), to_plain(pose_loss_kwargs or {})
         augment_scale = tuple(float(s) for s in augment_scale)
         rule = MatchRule.from_config(to_plain(match_rule))
+        match_rule = rule.config
         if isinstance(working_scale, str) and working_scale != "auto":
             raise ValueError(f"working_scale must be 'auto', a dict or None, got {working_scale!r}")
         auto = working_scale == "auto"
         scale = None if auto else WorkingScale.from_config(working_scale)
-        self.save_hyperparameters(
-            {
-                "detector": detector,
-                "descriptor": descriptor,
-                "matcher": matcher,
-                "loss": loss,
-                "loss_kwargs": loss_kwargs,
-                "pose_loss_weight": float(pose_loss_weight),
-                "pose_loss_kwargs": pose_loss_kwargs,
-                "optimizer": optimizer.lower(),
-                "lr": float(lr),
-                "weight_decay": float(weight_decay),
-                "lr_gamma": float(lr_gamma),
-                "gt_threshold": float(gt_threshold),
-                "min_gt_matches": int(min_gt_matches),
-                "augment": bool(augment),
-                "augment_scale": augment_scale,
-                "augment_shift": float(augment_shift),
-                "augment_rotation": float(augment_rotation),
-                "eval_top_k": int(eval_top_k),
-                "train_detector": bool(train_detector),
-                "match_rule": rule.config,
-                "working_scale": "auto" if auto else (None if scale is None else scale.config),
-            }
-        )
+        working_scale = "auto" if auto else (None if scale is None else scale.config)
+        # Every argument, as normalised above (the legacy keys are in optimizer and scheduler now).
+        self.save_hyperparameters(ignore=list(legacy))
         self.model = CoffeeModel(detector, descriptor, matcher, rule, scale)
         self._working_meter = WorkingScaleMeter() if auto else None
         self.detector.freeze(not train_detector)
@@ -527,10 +523,11 @@ class CoffeeModule(ModelLayers, L.LightningModule):
 
     def configure_optimizers(self) -> dict[str, Any]:
         h = self.hparams
-        optimizer_cls = torch.optim.Adam if h.optimizer == "adam" else torch.optim.AdamW
         params = [p for p in self.parameters() if p.requires_grad]
-        optimizer = optimizer_cls(params, lr=h.lr, weight_decay=h.weight_decay)
-        scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=h.lr_gamma)
+        optimizer = call_target(h.optimizer, params)
+        if h.scheduler is None:
+            return {"optimizer": optimizer}
+        scheduler = call_target(h.scheduler, optimizer)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
 
     def trainable_modules(self) -> dict[str, nn.Module]:

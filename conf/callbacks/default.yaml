@@ -4,7 +4,7 @@ model_checkpoint:
   dirpath: ${paths.checkpoint_dir}
   filename: "epoch{epoch:03d}-f1{val/f1:.4f}"
   auto_insert_metric_name: false
-  monitor: val/f1
+  monitor: ${optimized_metric}   # the metric that ranks checkpoints (and sweeps: train.yaml)
   mode: max
   save_top_k: 1
   save_last: false      # Lightning 2.6 refreshes last.ckpt only when the best one changes: see below

@@ -7,23 +7,19 @@
 defaults:
   - override /trainer: gpu
   - override /logger: tensorboard
+  - override /model: paper
 
 data:
   image_size: 1024
   batch_size: 4
 
-model:
-  detector:
-    max_keypoints: 4096
-  descriptor: {}
-  matcher:
-    descriptor_dim: 256
-    n_layers: 9
-    num_heads: 4
+model:                         # the paper's recipe, stated here whatever model/coffee.yaml defaults to
   loss: paper
-  optimizer: adam
-  lr: 1.0e-5
-  lr_gamma: 0.95
+  optimizer:
+    _target_: torch.optim.Adam
+    lr: 1.0e-5
+  scheduler:
+    gamma: 0.95
   gt_threshold: 1.0
   min_gt_matches: 65           # the authors skip pairs with 64 ground-truth matches or fewer
 

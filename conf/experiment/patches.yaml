@@ -10,6 +10,7 @@ defaults:
 
 ckpt_weights_only: true        # the grown weights' architecture; the optimiser starts afresh
 model:
-  lr: 3.0e-4                   # the reference's schedule had decayed to 3.6e-4 when it stopped
+  optimizer:
+    lr: 3.0e-4                 # the reference's schedule had decayed to 3.6e-4 when it stopped
 trainer:
   max_time: "00:01:15:00"

@@ -29,14 +29,15 @@ data:
   seed: 1
 
 model:                         # how to fine-tune; the architecture comes from the weights
-  optimizer: adamw
-  lr: 1.0e-4
-  lr_gamma: 1.0
+  optimizer:
+    _target_: torch.optim.AdamW
+    lr: 1.0e-4
+  scheduler: null              # a constant learning rate
   min_gt_matches: 16
 
+optimized_metric: val/precision@100
 callbacks:
   model_checkpoint:
-    monitor: val/precision@100
     filename: "epoch{epoch:03d}-p100{val/precision@100:.4f}"
 
 trainer:

@@ -8,6 +8,7 @@
 defaults:
   - override /trainer: cpu
   - override /logger: csv
+  - override /model: reference
 
 data:
   root: data/reference
@@ -25,26 +26,17 @@ data:
     progress: true
 
 model:
-  detector:
-    max_keypoints: 512
-  descriptor:
-    descriptor_dim: 128
-    stem_width: 8
-    block_widths: [16, 32, 64, 128]
-    decoder_widths: [64, 64, 64]
-  matcher:
-    descriptor_dim: 128
-    input_dim: 128
-    n_layers: 5
-    num_heads: 4
-  optimizer: adamw
-  lr: 1.0e-3
-  lr_gamma: 0.95
+  optimizer:
+    _target_: torch.optim.AdamW
+    lr: 1.0e-3
+  scheduler:
+    gamma: 0.95
   min_gt_matches: 16           # 65 at 1024 px; a 256 px frame with 512 keypoints holds fewer
 
+# F1 at the matcher's 0.1 threshold stays 0 for the first epochs: rank checkpoints (and sweeps) by P@100.
+optimized_metric: val/precision@100
 callbacks:
-  model_checkpoint:            # F1 at the matcher's 0.1 threshold stays 0 for the first epochs: rank by P@100
-    monitor: val/precision@100
+  model_checkpoint:
     filename: "epoch{epoch:03d}-p100{val/precision@100:.4f}"
 
 trainer:

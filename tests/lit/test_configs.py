@@ -34,7 +34,7 @@ def test_experiment_composes_and_instantiates(name, tmp_path):
 
     # Instantiating the paper's full model is cheap; a GPU trainer is not available here. (finetune_pose
     # builds its model from a checkpoint in train.build; here the config's own model is instantiated.)
-    cfg = _compose(tmp_path, [f"+experiment={name}", "trainer.accelerator=cpu"])
+    cfg = _compose(tmp_path, [f"experiment={name}", "trainer.accelerator=cpu"])
     OmegaConf.resolve(cfg)
     assert cfg.model._target_ == "coffee.lit.CoffeeModule"
     datamodule = instantiate(cfg.data)
@@ -51,15 +51,53 @@ def test_experiment_composes_and_instantiates(name, tmp_path):
 
 
 def test_paper_recipe_is_the_papers(tmp_path):
-    cfg = _compose(tmp_path, ["+experiment=paper"])
-    assert cfg.model.optimizer == "adam" and cfg.model.lr == pytest.approx(1e-5)
-    assert cfg.model.lr_gamma == pytest.approx(0.95) and cfg.trainer.max_epochs == 50
+    cfg = _compose(tmp_path, ["experiment=paper"])
+    assert cfg.model.optimizer._target_ == "torch.optim.Adam" and cfg.model.optimizer.lr == pytest.approx(
+        1e-5
+    )
+    assert cfg.model.scheduler.gamma == pytest.approx(0.95) and cfg.trainer.max_epochs == 50
     assert (cfg.model.matcher.descriptor_dim, cfg.model.matcher.n_layers, cfg.model.matcher.num_heads) == (
         256,
         9,
         4,
     )
-    assert cfg.model.gt_threshold == 1.0
+    assert cfg.model.gt_threshold == 1.0 and cfg.model.detector.max_keypoints == 4096
+
+
+@pytest.mark.parametrize("spelling", ["experiment=reference", "+experiment=reference"])
+def test_both_experiment_spellings_select_it(spelling, tmp_path):
+    """lightning-hydra-template's `experiment=NAME` and this project's `+experiment=NAME` (coffee.train)."""
+    from coffee.train import plain_experiment_overrides
+
+    cfg = _compose(tmp_path, plain_experiment_overrides([spelling]))
+    assert cfg.model.descriptor.descriptor_dim == 128 and cfg.data.root == str(tmp_path / "data")
+    assert cfg.optimized_metric == "val/precision@100" == cfg.callbacks.model_checkpoint.monitor
+    assert _compose(tmp_path, []).optimized_metric == "val/f1"
+
+
+@pytest.mark.parametrize("name", ["coffee", "paper", "reference", "tiny"])
+def test_model_options_build_their_architecture(name, tmp_path):
+    """Each model option is the base file plus an architecture; the matcher reads the descriptor's width."""
+    cfg = _compose(tmp_path, [f"model={name}"])
+    model = instantiate(cfg.model)
+    assert model.descriptor.descriptor_dim == cfg.model.descriptor.descriptor_dim == model.matcher.input_dim
+    assert model.detector.max_keypoints == cfg.model.detector.max_keypoints
+    assert model.hparams.detector == {"max_keypoints": cfg.model.detector.max_keypoints, "nms_radius": 1}
+    # A narrower descriptor on the command line carries the matcher's input with it.
+    cfg = _compose(tmp_path, [f"model={name}", "model.descriptor.descriptor_dim=32"])
+    assert cfg.model.matcher.input_dim == 32
+
+
+def test_reference_option_is_the_shipped_architecture(tmp_path):
+    """model=reference builds the network of coffee/weights/coffee-reference.ckpt (its weights load)."""
+    from coffee.model import load_weights
+    from coffee.pipeline import default_checkpoint
+
+    shipped = load_weights(default_checkpoint().with_suffix(".ckpt"))
+    model = instantiate(_compose(tmp_path, ["model=reference"]).model)
+    for name in ("detector", "descriptor", "matcher"):
+        assert model.model.config[name] == shipped.config[name], name
+    model.model.load_state_dict(shipped.state_dict())
 
 
 def test_ddp_trainer_group(tmp_path):
@@ -70,17 +108,21 @@ def test_ddp_trainer_group(tmp_path):
 def test_finetune_pose_needs_a_checkpoint(tmp_path):
     from coffee.train import build
 
-    cfg = _compose(tmp_path, ["+experiment=finetune_pose"])
+    cfg = _compose(tmp_path, ["experiment=finetune_pose"])
     assert cfg.ckpt_weights_only and cfg.model.pose_loss_weight > 0 and cfg.model.train_detector
     with pytest.raises(ValueError, match="ckpt=PATH"):
         build(cfg)
-    cfg = _compose(tmp_path, ["+experiment=finetune_pose", f"ckpt={tmp_path / 'absent.ckpt'}"])
+    cfg = _compose(tmp_path, ["experiment=finetune_pose", f"ckpt={tmp_path / 'absent.ckpt'}"])
     with pytest.raises(FileNotFoundError, match=r"absent\.ckpt"):
         build(cfg)
 
 
 def test_typo_gives_hydra_error(tmp_path):
     with pytest.raises(ConfigCompositionException, match="lrr"):
-        _compose(tmp_path, ["+experiment=smoke", "model.lrr=0.1"])
+        _compose(tmp_path, ["experiment=smoke", "model.lrr=0.1"])
+    with pytest.raises(ConfigCompositionException, match="lrr"):
+        _compose(tmp_path, ["model.optimizer.lrr=0.1"])
     with pytest.raises(ConfigCompositionException, match="nope"):
-        _compose(tmp_path, ["+experiment=nope"])
+        _compose(tmp_path, ["experiment=nope"])
+    with pytest.raises(ConfigCompositionException, match="nope"):
+        _compose(tmp_path, ["model=nope"])

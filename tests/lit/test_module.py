@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import pytest
@@ -86,10 +87,74 @@ def test_concatenated_pixel_errors(values):
 
 
 def test_bad_configuration_is_refused():
+    from coffee.feature import SparseResNetDescriptor
+
     with pytest.raises(ValueError, match="optimizer"):
         CoffeeModule(**SMALL, optimizer="sgd")
     with pytest.raises(ValueError, match="lr_gamma"):
         CoffeeModule(**SMALL, lr_gamma=0.0)
+    with pytest.raises(TypeError, match="lrr"):
+        CoffeeModule(**SMALL, lrr=0.1)
+    with pytest.raises(ValueError, match="lr"):  # the old keys do not mix with a target
+        CoffeeModule(**SMALL, optimizer=functools.partial(torch.optim.SGD, lr=0.1), lr=0.1)
+    # A layer is its class's keyword arguments: another class, or a built layer, cannot be stored.
+    with pytest.raises(ValueError, match="ShadowKeypointDetector"):
+        CoffeeModule(**{**SMALL, "detector": functools.partial(SparseResNetDescriptor)})
+    with pytest.raises(ValueError, match="keyword arguments"):
+        CoffeeModule(**{**SMALL, "descriptor": SparseResNetDescriptor(**DESCRIPTOR)})
+    # An optimiser that a checkpoint could not name again.
+    with pytest.raises(ValueError, match="cannot be imported"):
+        CoffeeModule(**SMALL, optimizer=lambda params: torch.optim.SGD(params, lr=0.1))
+    with pytest.raises(ValueError, match="cannot import"):
+        CoffeeModule(**SMALL, optimizer={"_target_": "torch.optim.NoSuchOptimizer"})
+
+
+def test_targets_become_plain_hyper_parameters():
+    """Hydra's `_partial_: true` targets (functools.partial) are stored as plain dicts and called back."""
+    from coffee.feature import ShadowKeypointDetector
+
+    model = CoffeeModule(
+        **{**SMALL, "detector": functools.partial(ShadowKeypointDetector, max_keypoints=96)},
+        optimizer=functools.partial(torch.optim.AdamW, lr=3e-3, weight_decay=0.0),
+        scheduler={"_target_": "torch.optim.lr_scheduler.StepLR", "_partial_": True, "step_size": 2},
+    )
+    h = model.hparams
+    assert h.detector == {"max_keypoints": 96} and model.detector.max_keypoints == 96
+    assert h.optimizer == {
+        "_target_": "torch.optim.AdamW",
+        "_partial_": True,
+        "lr": 3e-3,
+        "weight_decay": 0.0,
+    }
+    assert h.scheduler == {"_target_": "torch.optim.lr_scheduler.StepLR", "_partial_": True, "step_size": 2}
+    out = model.configure_optimizers()
+    opt, sched = out["optimizer"], out["lr_scheduler"]["scheduler"]
+    assert type(opt) is torch.optim.AdamW and opt.defaults["lr"] == 3e-3 and opt.defaults["weight_decay"] == 0
+    assert type(sched) is torch.optim.lr_scheduler.StepLR and sched.step_size == 2
+    assert out["lr_scheduler"]["interval"] == "epoch"
+    assert "lr_scheduler" not in CoffeeModule(**SMALL, scheduler=None).configure_optimizers()
+
+
+def test_old_optimizer_keys_convert():
+    """Checkpoints before the targets hold optimizer="adam"|"adamw", lr, weight_decay, lr_gamma."""
+    model = CoffeeModule(**SMALL, optimizer="AdamW", lr=1e-3, weight_decay=0.01, lr_gamma=0.9)
+    h = model.hparams
+    assert h.optimizer == {
+        "_target_": "torch.optim.AdamW",
+        "_partial_": True,
+        "lr": 1e-3,
+        "weight_decay": 0.01,
+    }
+    assert h.scheduler == {
+        "_target_": "torch.optim.lr_scheduler.ExponentialLR",
+        "_partial_": True,
+        "gamma": 0.9,
+    }
+    assert not {"lr", "weight_decay", "lr_gamma"} & set(h)
+    # The defaults are the paper's: Adam at 1e-5, x0.95 per epoch.
+    out = CoffeeModule(**SMALL).configure_optimizers()
+    assert type(out["optimizer"]) is torch.optim.Adam and out["optimizer"].defaults["lr"] == 1e-5
+    assert out["lr_scheduler"]["scheduler"].gamma == 0.95
 
 
 # ---- the training step -------------------------------------------------------------------------------------
@@ -149,9 +214,8 @@ def test_overfit_precision_climbs_far_above_chance(tiny_pairs_root):
         detector={"max_keypoints": 128},
         descriptor=DESCRIPTOR,
         matcher={"descriptor_dim": 64, "input_dim": 64, "n_layers": 1, "num_heads": 4},
-        optimizer="adamw",
-        lr=3e-3,
-        lr_gamma=1.0,
+        optimizer=functools.partial(torch.optim.AdamW, lr=3e-3, weight_decay=0.0),
+        scheduler=None,
         min_gt_matches=1,
         augment=False,
     )
@@ -198,6 +262,11 @@ def test_the_old_checkpoint_layout_loads():
 
     module = CoffeeModule.load_from_checkpoint(default_checkpoint().with_suffix(".ckpt"), map_location="cpu")
     assert module.matcher is module.model.matcher and module.hparams.match_rule is not None
+    # Its optimiser keys (optimizer: adamw, lr, lr_gamma) became the targets it was trained with.
+    assert (
+        module.hparams.optimizer["_target_"] == "torch.optim.AdamW" and module.hparams.optimizer["lr"] == 1e-3
+    )
+    assert module.hparams.scheduler["gamma"] == 0.95
     shipped = Coffee.from_pretrained()
     for (name, a), (_, b) in zip(shipped.model.state_dict().items(), module.model.state_dict().items()):
         assert torch.equal(a, b), name
