@@ -1,7 +1,8 @@
-"""``python -m coffee.evaluate [checkpoint=PATH] [split=test|benchmark] [key=value ...]``.
+"""``python -m coffee.evaluate [checkpoint=PATH] [split=test|benchmark] [methods=[coffee,sift]] [key=value]``.
 
-Evaluates COFFEE and the baselines on the same pairs (``conf/evaluate.yaml``; the logic lives in
-:mod:`coffee.eval.evaluate`). ``evaluate_from_config(cfg)`` is the same job without the command line.
+Evaluates COFFEE and the baselines on the same pairs (``conf/evaluate.yaml``, one ``conf/methods/*.yaml``
+target per method; the logic lives in :mod:`coffee.eval.evaluate`). ``evaluate_from_config(cfg)`` is the
+same job without the command line.
 """
 
 from __future__ import annotations
@@ -9,13 +10,17 @@ from __future__ import annotations
 import hashlib
 import platform
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import hydra
 import torch
+from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from coffee.config import config_dir
+
+if TYPE_CHECKING:
+    from coffee.eval.baselines import FeatureMethod
 
 __all__ = ["build_methods", "evaluate_from_config", "main"]
 
@@ -38,40 +43,13 @@ def _split(root: Path, split: str, cfg: DictConfig, num_pairs: int):
     return AsteroidPairs(root, split)
 
 
-def build_methods(cfg: DictConfig) -> list:
-    """The configured methods, unavailable ones included (with their reason).
+def build_methods(cfg: DictConfig) -> list[FeatureMethod]:
+    """The configured methods (``cfg.methods``: one ``_target_`` node per method), in their order.
 
-    COFFEE is the model as it ships (its keypoint budget and match rule, unless ``coffee_max_keypoints``
-    says otherwise); ``coffee_rules`` adds labelled rows with other match rules beside it.
+    A learned baseline whose package or weights are missing is built ``unavailable`` (with the install
+    command); COFFEE, or a method that is misconfigured, raises.
     """
-    from coffee.eval.baselines import LEARNED_METHODS, FeatureMethod, build_method
-
-    methods: list[FeatureMethod] = []
-    weights = cfg.get("weights") or {}
-    for name in cfg.methods:
-        key = str(name).lower()
-        if key == "coffee":
-            from coffee.eval.coffee_method import CoffeeMethod
-
-            budget = cfg.get("coffee_max_keypoints")
-            common = {
-                "device": cfg.device,
-                "model_config": OmegaConf.to_container(cfg.coffee_model, resolve=True),
-                "allow_random": bool(cfg.allow_random_coffee),
-                "max_keypoints": None if budget is None else int(budget),
-            }
-            methods.append(CoffeeMethod(cfg.checkpoint, **common))
-            rules = OmegaConf.to_container(cfg.coffee_rules, resolve=True) if cfg.get("coffee_rules") else {}
-            for label, rule in rules.items():
-                methods.append(
-                    CoffeeMethod(cfg.checkpoint, match_rule=rule, name=f"COFFEE [{label}]", **common)
-                )
-        else:
-            # weights.<extractor> is the extractor's file: disk-nn reads weights.disk, like disk.
-            local = weights.get(LEARNED_METHODS.get(key, (key,))[0])
-            m = build_method(key, local, int(cfg.max_keypoints), float(cfg.ratio), str(cfg.device))
-            methods.append(m)
-    return methods
+    return [instantiate(node, _convert_="all") for node in cfg.methods.values()]
 
 
 class _Subset:
@@ -116,9 +94,9 @@ def evaluate_from_config(cfg: DictConfig) -> dict[str, Any]:
         "tuning": tuning,
     }
     coffee = next((m for m in methods if m.name == "COFFEE"), None)
-    if coffee is not None and not coffee.unavailable:
+    if coffee is not None:
         model = coffee.coffee.model
-        meta["checkpoint"] = f"{cfg.checkpoint or 'the shipped reference'} ({model.match_rule})"
+        meta["checkpoint"] = f"{coffee.checkpoint or 'the shipped reference'} ({model.match_rule})"
         meta["coffee_config"] = model.config
         if coffee.random_weights:
             meta["weights_note"] = (

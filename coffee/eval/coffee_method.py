@@ -58,19 +58,13 @@ class CoffeeMethod(FeatureMethod):
         self.name = name
         self.ratio = float("nan")
         self.random_weights = coffee is None and checkpoint is None and allow_random
-        self.coffee = None
+        self.checkpoint = None if checkpoint is None else str(checkpoint)
         if coffee is None:
-            if checkpoint is not None and not Path(checkpoint).is_file():
-                self.unavailable = f"unavailable: checkpoint {checkpoint} not found"
-                return
+            # No "unavailable" here, unlike an optional baseline: a COFFEE that cannot be built is an error.
             if self.random_weights:
                 coffee = Coffee(CoffeeModel.from_config(dict(model_config or {})))
             else:
-                try:
-                    coffee = Coffee.from_pretrained(checkpoint)
-                except (FileNotFoundError, ValueError) as err:
-                    self.unavailable = f"unavailable: {err}"
-                    return
+                coffee = Coffee.from_pretrained(checkpoint)
         self.coffee = coffee.to(torch.device(device)).eval()
         if max_keypoints is not None:
             self.coffee.detector.max_keypoints = int(max_keypoints)
@@ -78,8 +72,6 @@ class CoffeeMethod(FeatureMethod):
             self.coffee.model.match_rule = MatchRule.from_config(match_rule)
 
     def detect_and_describe(self, image, K=None, sun=None) -> Features:
-        if self.coffee is None:
-            raise RuntimeError(f"COFFEE is {self.unavailable}")
         if K is None or sun is None:
             raise ValueError("COFFEE needs the intrinsics K (3,3) and the sun vector (3,) of each image")
         f = self.coffee.extract(np.asarray(image, np.float32).squeeze(), K, sun)

@@ -66,9 +66,15 @@ def test_evaluation_pose_is_the_pipelines_pose(samples):
         assert err == pytest.approx(float(rotation_error(R, s["T_0to1"][:3, :3].double().numpy())), abs=1e-9)
 
 
-def test_other_rules_are_labelled_rows_and_missing_weights_unavailable(tmp_path):
+def test_other_rules_are_labelled_rows_and_broken_weights_fail(tmp_path):
     other = CoffeeMethod(match_rule={"max_matches": 7}, name="COFFEE [7]")
     assert other.coffee.model.match_rule.max_matches == 7 and other.name == "COFFEE [7]"
     assert CoffeeMethod().coffee.model.match_rule.max_matches != 7  # its own model, not the shipped one
-    missing = CoffeeMethod(tmp_path / "none.pt")
-    assert missing.unavailable.startswith("unavailable") and "not found" in missing.unavailable
+    # COFFEE is what is evaluated: missing or broken weights are an error, never an "unavailable" row.
+    with pytest.raises(FileNotFoundError, match=r"none\.pt"):
+        CoffeeMethod(tmp_path / "none.pt")
+    import torch
+
+    torch.save({"something": "else"}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="neither a coffee-model weights file"):
+        CoffeeMethod(tmp_path / "other.pt")

@@ -119,6 +119,9 @@ def _evaluate_config(overrides: list[str]):
 
 
 def test_config_methods_and_extractor_weights(tmp_path):
+    from coffee.eval.baselines import KorniaSIFT, OpenCVMethod
+    from coffee.eval.coffee_method import CoffeeMethod
+    from coffee.eval.learned import LearnedMethod
     from coffee.evaluate import build_methods
 
     learned = ["disk", "disk-nn", "aliked", "aliked-nn", "xfeat", "xfeat-nn"]
@@ -127,7 +130,43 @@ def test_config_methods_and_extractor_weights(tmp_path):
     missing = tmp_path / "mine.pth"
     cfg = _evaluate_config(["methods=[disk,disk-nn]", f"weights.disk={missing}"])
     for m in build_methods(cfg):
+        assert isinstance(m, LearnedMethod) and m.kind == "disk"
         assert m.unavailable == f"unavailable: no weights ({missing} not found)", m
+    # One target per method, in the order given; the top-level keys reach every baseline.
+    cfg = _evaluate_config(["methods=[orb,kornia-sift,sift]", "max_keypoints=300", "ratio=0.7"])
+    orb, ksift, sift = build_methods(cfg)
+    assert type(orb) is OpenCVMethod and orb.kind == "orb" and type(ksift) is KorniaSIFT
+    assert sift.name == "SIFT" and sift.max_keypoints == orb.max_keypoints == 300 and sift.ratio == 0.7
+    # A second COFFEE row with another match rule: a second copy of methods/coffee.yaml.
+    cfg = _evaluate_config([
+        "methods=[coffee]", "+methods@methods.all=coffee", 'methods.all.name="COFFEE [all]"',
+        "methods.all.match_rule={max_matches: 7}",
+    ])  # fmt: skip
+    coffee, other = build_methods(cfg)
+    assert isinstance(other, CoffeeMethod) and other.name == "COFFEE [all]"
+    assert other.coffee.model.match_rule.max_matches == 7 != coffee.coffee.model.match_rule.max_matches
+
+
+def test_a_broken_coffee_fails_loudly(tmp_path):
+    """Only optional baselines may be "unavailable": COFFEE with weights that are not there raises."""
+    from hydra.errors import InstantiationException
+
+    from coffee.evaluate import build_methods
+
+    # Hydra names the method's node and carries the FileNotFoundError.
+    with pytest.raises(InstantiationException, match=r"(?s)FileNotFoundError.*nope\.ckpt.*methods\.coffee"):
+        build_methods(_evaluate_config(["methods=[coffee,sift]", f"checkpoint={tmp_path / 'nope.ckpt'}"]))
+
+
+def test_evaluate_config_typos_are_refused():
+    from hydra.errors import ConfigCompositionException, MissingConfigException
+
+    with pytest.raises(ConfigCompositionException, match="ratioo"):
+        _evaluate_config(["methods.sift.ratioo=0.7"])
+    with pytest.raises(ConfigCompositionException, match="checkpont"):
+        _evaluate_config(["checkpont=x.ckpt"])
+    with pytest.raises(MissingConfigException, match="siftt"):
+        _evaluate_config(["methods=[coffee,siftt]"])
 
 
 @pytest.mark.slow
@@ -148,8 +187,8 @@ def test_evaluate_end_to_end_on_a_generated_split(tmp_path):
         "data.generate.options.spp=2",
         "+data.generate.options.pairs_per_shape=2",
         "methods=[coffee,sift,orb,akaze,dedode]",
-        "allow_random_coffee=true",
-        "+coffee_model.matcher.n_layers=2",
+        "methods.coffee.allow_random=true",
+        "+methods.coffee.model_config.matcher.n_layers=2",
         "max_keypoints=256",
         "tune.val_pairs=2",
         "tune.ratios=[0.8,1.0]",
@@ -171,6 +210,5 @@ def test_evaluate_end_to_end_on_a_generated_split(tmp_path):
     manifest = (tmp_path / "data" / "test" / "manifest.json").read_bytes()
     assert results["meta"]["manifest_sha256"] == hashlib.sha256(manifest).hexdigest()
     assert results["meta"]["data_root"] == str((tmp_path / "data").resolve())
-    if not methods["COFFEE"]["unavailable"]:
-        assert (out / "matches_coffee.png").is_file()
-        assert "RANDOM" in (out / "results.md").read_text()
+    assert not methods["COFFEE"]["unavailable"] and (out / "matches_coffee.png").is_file()
+    assert "RANDOM" in (out / "results.md").read_text()
