@@ -13,6 +13,7 @@
 #   'methods.all-mutual.match_rule={min_score: 0.0, max_matches: 100000, min_matches: 0}'
 defaults:
   - methods: [coffee, sift, orb, akaze, kornia-sift, disk, disk-nn, aliked, aliked-nn, xfeat, xfeat-nn]
+  - generate_options@data.generate.options
   - _self_
 
 checkpoint: null            # COFFEE's weights (.pt of Coffee.save_pretrained, or a Lightning .ckpt); null: the shipped reference
@@ -27,7 +28,7 @@ data:
     val_pairs: 8
     image_size: 256
     seed: 0
-    options:                # fields of coffee.data.generate.GenerateOptions
+    options:                # coffee.data.options.GenerateOptions (its defaults, but these)
       subdivisions: 6
       spp: 8
 

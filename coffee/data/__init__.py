@@ -12,7 +12,7 @@ _EXPORTS = {
     "AsteroidPairs": "coffee.data.dataset",
     "make_tiny_split": "coffee.data.dataset",
     "DatasetError": "coffee.data.io",
-    "GenerateOptions": "coffee.data.generate",
+    "GenerateOptions": "coffee.data.options",
     "generate_split": "coffee.data.generate",
     "reprojection_agreement": "coffee.data.verify",
 }

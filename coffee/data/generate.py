@@ -21,7 +21,6 @@ import multiprocessing as mp
 import os
 import platform
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,10 +28,9 @@ import numpy as np
 
 from coffee.data import motion
 from coffee.data.io import MANIFEST, DatasetError, check_sample_file, write_json_atomic, write_sample
+from coffee.data.options import GenerateOptions
 from coffee.data.render import Renderer, RenderSettings, intrinsics, quantised_dtype, select_variant
 from coffee.data.shapes import FEW_LARGE_FEATURES, build_shape, sample_shape_params
-
-_RENDER = RenderSettings()
 
 __all__ = ["SPLITS", "GenerateOptions", "default_model_path", "generate_split", "main", "plan_split"]
 
@@ -47,71 +45,6 @@ SEQUENCES = ("benchmark", "bias")  # splits whose pair k is frames k and k+1 of 
 BIAS_PHASE_DEG = 75.0
 BIAS_SPIN_TILT_DEG = 20.0
 FORMAT_VERSION = 1
-
-
-@dataclass
-class GenerateOptions:
-    """Everything besides (split, num_pairs, image_size, seed) that shapes a split.
-
-    Attributes:
-        pairs_per_shape: pairs rendered from each procedural shape (amortises building the mesh).
-        subdivisions: icosphere level of procedural shapes (4: 5k faces for tests, 6: 82k for 256-512 px).
-        model_path: shape model of the benchmark split (default: the bundled Apophis radar model).
-        model_min_faces: Loop-subdivide the benchmark model up to this many faces before enhancing it.
-        fov_deg: vertical field of view of the pinhole camera.
-        fill: range of the fraction of the image height the body's bounding sphere spans.
-        rotation_deg: range of the random rotation angle between the two frames of a training pair.
-        phase_deg: range of the sun phase angle (sun-body-camera angle); 90 is the paper's hardest case.
-        step_deg: benchmark: smallest attitude change between successive frames (> 10 deg); bias: the
-            spin between successive frames.
-        spin_period_s: benchmark: initial spin period of the tumble.
-        perturbation: benchmark: off-intermediate-axis rate fraction at t = 0 (smaller: later flips).
-        chunk: benchmark and bias: consecutive pairs per worker task (shared frames are rendered once).
-        spp, albedo, peak, noise, full_well, read_noise, bit_depth, variant: see ``RenderSettings``; with
-            noise on, images are stored as ``bit_depth`` unsigned integers (uint8 or uint16).
-        shard, num_shards: generate only tasks ``j`` with ``j % num_shards == shard`` (fan-out).
-        threads: render threads per worker (default: cores / workers).
-        progress: show a progress bar.
-    """
-
-    pairs_per_shape: int = 4
-    subdivisions: int = 6
-    model_path: str | None = None
-    model_min_faces: int = 60_000
-    # f = image size, as the authors rendered (1024 px at f = 1024 px): the wide field of view keeps the
-    # five-point problem well conditioned (narrow, a small rotation and a sideways shift look alike).
-    fov_deg: float = 53.13
-    fill: tuple[float, float] = (0.55, 0.85)
-    rotation_deg: tuple[float, float] = (5.0, 30.0)
-    phase_deg: tuple[float, float] = (10.0, 100.0)
-    step_deg: float = 12.0
-    spin_period_s: float = 30.0
-    perturbation: float = 0.05
-    chunk: int = 8
-    # The renderer's settings, with RenderSettings' own defaults (one home for them).
-    spp: int = _RENDER.spp
-    albedo: float = _RENDER.albedo
-    peak: float = _RENDER.peak
-    noise: bool = _RENDER.noise
-    full_well: float = _RENDER.full_well
-    read_noise: float = _RENDER.read_noise
-    bit_depth: int = _RENDER.bit_depth
-    variant: str | None = _RENDER.variant
-    shard: int = 0
-    num_shards: int = 1
-    threads: int | None = None
-    progress: bool = True
-
-    def __post_init__(self) -> None:
-        self.render_settings()  # RenderSettings checks its fields: a bad option fails here, not mid-render
-
-    def render_settings(self) -> RenderSettings:
-        return RenderSettings(**{f.name: getattr(self, f.name) for f in dataclasses.fields(RenderSettings)})
-
-    def plan_dict(self) -> dict:
-        """The options that change the data (not how or where it is computed)."""
-        skip = {"shard", "num_shards", "threads", "progress", "variant"}
-        return {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}
 
 
 def default_model_path() -> str:
@@ -573,16 +506,9 @@ def main() -> None:
     @hydra.main(config_path=config_dir(), config_name="generate", version_base="1.3")
     def _main(cfg: DictConfig) -> None:
         options = OmegaConf.to_container(cfg.options, resolve=True)
+        # options.shard / options.num_shards are the top-level shard / num_shards (conf/generate.yaml).
         generate_split(
-            cfg.root,
-            cfg.split,
-            cfg.num_pairs,
-            cfg.image_size,
-            seed=cfg.seed,
-            workers=cfg.workers,
-            shard=cfg.shard,
-            num_shards=cfg.num_shards,
-            **options,
+            cfg.root, cfg.split, cfg.num_pairs, cfg.image_size, seed=cfg.seed, workers=cfg.workers, **options
         )
         if not options.get("progress", True):  # the command line always ends with its summary
             print(generate_split.last_summary)

@@ -1,4 +1,8 @@
 # The synthetic asteroid pairs (coffee.data); missing splits are generated in prepare_data.
+defaults:
+  - /generate_options@generate_options   # GenerateOptions' defaults and types; set below what differs
+  - _self_
+
 _target_: coffee.lit.datamodule.AsteroidDataModule
 root: data/asteroids
 image_size: 256

@@ -1,4 +1,8 @@
 # A split made in seconds on a CPU (tests, quickstart): 128 px, coarse meshes, 2 spp.
+defaults:
+  - /generate_options@generate_options   # GenerateOptions' defaults and types; set below what differs
+  - _self_
+
 _target_: coffee.lit.datamodule.AsteroidDataModule
 root: data/tiny
 image_size: 128

@@ -185,7 +185,7 @@ def test_evaluate_end_to_end_on_a_generated_split(tmp_path):
         "data.generate.image_size=128",
         "data.generate.options.subdivisions=4",
         "data.generate.options.spp=2",
-        "+data.generate.options.pairs_per_shape=2",
+        "data.generate.options.pairs_per_shape=2",
         "methods=[coffee,sift,orb,akaze,dedode]",
         "methods.coffee.allow_random=true",
         "+methods.coffee.model_config.matcher.n_layers=2",

@@ -126,3 +126,33 @@ def test_typo_gives_hydra_error(tmp_path):
         _compose(tmp_path, ["experiment=nope"])
     with pytest.raises(ConfigCompositionException, match="nope"):
         _compose(tmp_path, ["model=nope"])
+
+
+def test_generator_options_are_one_dataclass(tmp_path):
+    """conf/generate.yaml, conf/data/*.yaml and conf/evaluate.yaml take every generator option (defaults,
+    types) from GenerateOptions; a misspelt or mistyped option is refused when composing."""
+    import dataclasses
+
+    from coffee.data.options import GenerateOptions
+
+    defaults = dataclasses.asdict(GenerateOptions())
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        gen = compose(config_name="generate", overrides=["shard=1", "num_shards=3", "options.spp=4"])
+        evaluate = compose(config_name="evaluate")
+        for overrides, config in (
+            (["options.sppp=1"], "generate"),
+            (["data.generate.options.spp=four"], "evaluate"),
+        ):
+            with pytest.raises(ConfigCompositionException):
+                compose(config_name=config, overrides=overrides)
+    options = OmegaConf.to_container(gen.options, resolve=True)
+    assert options.keys() == defaults.keys() and options["spp"] == 4
+    assert (options["shard"], options["num_shards"]) == (1, 3)  # the top-level keys, once
+    assert (
+        OmegaConf.to_container(evaluate.data.generate.options)["model_min_faces"]
+        == defaults["model_min_faces"]
+    )
+    tiny = _compose(tmp_path, ["data=tiny"]).data.generate_options
+    assert (tiny.subdivisions, tiny.spp, tiny.fov_deg) == (4, 2, defaults["fov_deg"])
+    with pytest.raises(ConfigCompositionException, match="sppp"):
+        _compose(tmp_path, ["data.generate_options.sppp=1"])
