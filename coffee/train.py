@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -184,18 +185,21 @@ def _report(metrics: dict[str, float], best: str | None, last: str | None, wall:
 
 
 def metric_value(metrics: Mapping[str, Any], name: str | None) -> float | None:
-    """The final value of a logged metric (``trainer.callback_metrics``) as a float; None without a name.
+    """The final value of a logged metric (``trainer.callback_metrics``) as a float.
 
-    Raises:
-        KeyError: the metric was never logged (a typo in ``optimized_metric``, or no validation ran).
+    None without a name, and None with a warning (that lists what was logged) when the metric was never
+    logged: a typo in ``optimized_metric``, or a run without validation (``trainer.limit_val_batches=0``),
+    whose training itself succeeded. A sweeper refuses the None, so a sweep still stops there.
     """
     if not name:
         return None
     if name not in metrics:
-        raise KeyError(
+        warnings.warn(
             f"optimized_metric={name} was not logged; the run logged {sorted(metrics)} (set optimized_metric "
-            "to one of them, or null)"
+            "to one of them, or null)",
+            stacklevel=2,
         )
+        return None
     return float(metrics[name])
 
 

@@ -61,8 +61,8 @@ def test_metric_value_reads_the_logged_metric():
 
     logged = {"val/f1": torch.tensor(0.25), "val/precision@100": torch.tensor(0.5)}
     assert metric_value(logged, "val/precision@100") == 0.5 and metric_value(logged, None) is None
-    with pytest.raises(KeyError, match=r"val/f2.*val/f1"):
-        metric_value(logged, "val/f2")
+    with pytest.warns(UserWarning, match=r"val/f2.*val/f1"):  # a typo, or no validation ran
+        assert metric_value(logged, "val/f2") is None
 
 
 @pytest.mark.slow
