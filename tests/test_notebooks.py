@@ -10,7 +10,6 @@ import importlib.util
 import re
 from pathlib import Path
 
-import nbclient
 import nbformat
 import pytest
 
