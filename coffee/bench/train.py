@@ -69,22 +69,20 @@ class EpochClock(Callback):
         (self.out_dir / f"rank{trainer.global_rank}.json").write_text(json.dumps(record))
 
 
+def _shipped_architecture() -> dict:
+    """CoffeeModule keyword arguments of the shipped reference model's layers, from its weights file."""
+    from coffee.pipeline import default_checkpoint
+
+    config = torch.load(default_checkpoint(), map_location="cpu", weights_only=True)["config"]
+    layers = {k: config[k] for k in ("detector", "descriptor", "matcher")}
+    return {**layers, "optimizer": {"_target_": "torch.optim.AdamW", "lr": 1e-3, "weight_decay": 0.0}}
+
+
 MODELS = {
-    # The paper's sizes (17-layer descriptor, LightGlue 256 x 9 x 4) and the shipped reference's
-    # (conf/experiment/reference.yaml: half-width descriptor reading oriented patches, LightGlue 128 x 5 x 4).
-    "paper": {"matcher": {"descriptor_dim": 256, "n_layers": 9, "num_heads": 4}},
-    "reference": {
-        "descriptor": {
-            "descriptor_dim": 128,
-            "stem_width": 8,
-            "block_widths": [16, 32, 64, 128],
-            "decoder_widths": [64, 64, 64],
-            "feature_scale": 16.0,
-            "patch_size": 5,
-        },
-        "matcher": {"descriptor_dim": 128, "input_dim": 128, "n_layers": 5, "num_heads": 4},
-        "optimizer": {"_target_": "torch.optim.AdamW", "lr": 1e-3, "weight_decay": 0.0},
-    },
+    # The paper's sizes (17-layer descriptor, LightGlue 256 x 9 x 4) and the shipped reference's (the
+    # 17-layer descriptor at 128-d, LightGlue 128 x 5 x 4: conf/model/reference.yaml).
+    "paper": lambda: {"matcher": {"descriptor_dim": 256, "n_layers": 9, "num_heads": 4}},
+    "reference": _shipped_architecture,
 }
 
 
@@ -269,7 +267,7 @@ def main(argv: list[str]) -> None:
     print(header)
     for size, k in zip(args.sizes, keypoints):
         batch = _pairs(root, size, args.batch, seed=size)
-        r = bench_size(batch, MODELS[args.model], k, args.steps)
+        r = bench_size(batch, MODELS[args.model](), k, args.steps)
         stages = ", ".join(f"{n} {1e3 * v:.0f} ms" for n, v in r["stages_s_per_pair"].items())
         print(f"{size:>6} {r['keypoints']:>6.0f} {1 / r['coffee_s_per_pair']:>15.2f} "
               f"{1 / r['ref_s_per_pair']:>18.2f} {r['coffee_s_per_pair'] / r['ref_s_per_pair']:>6.2f}  "

@@ -1,0 +1,32 @@
+"""``python -m coffee.bench train``: the recipes compose, and a recipe run reports every process's epochs."""
+
+from __future__ import annotations
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from coffee.bench import train as B
+from coffee.config import config_dir
+
+
+@pytest.mark.parametrize("name", sorted(B.RECIPES))
+def test_recipe_overrides_compose(name):
+    """A renamed key in the reference experiment or model config fails here, not in the bench."""
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=["experiment=reference", *B.RECIPES[name]])
+    if name == "before":
+        assert cfg.trainer.devices == 1 and cfg.data.batch_size == 4 and not cfg.model.cache_detections
+    else:
+        assert cfg.trainer.devices * cfg.data.batch_size == 4 and cfg.trainer.strategy == "ddp"
+        assert cfg.model.cache_detections and cfg.data.in_memory
+
+
+@pytest.mark.slow  # two short trainings, one of them over 2 DDP processes
+def test_run_recipe_times_every_process(tiny_pairs_root, tmp_path):
+    before = B.run_recipe("before", tiny_pairs_root, pairs=4, epochs=2, work=tmp_path)
+    after = B.run_recipe("after", tiny_pairs_root, pairs=4, epochs=2, work=tmp_path)
+    assert before["processes"] == 1 and after["processes"] == 2
+    for r in (before, after):
+        assert r["first"] > 0 and r["later"] > 0 and r["wall"] > 0
+    # Each rank of the DDP run wrote its epochs: 2 pairs a rank an epoch.
+    assert sorted(p.name for p in (tmp_path / "after").glob("rank*.json")) == ["rank0.json", "rank1.json"]
