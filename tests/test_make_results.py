@@ -109,3 +109,21 @@ def test_a_method_in_two_runs_or_another_split_is_refused(make_results, evaluate
     (old / "results.json").write_text(json.dumps(results))
     with pytest.raises(SystemExit, match="no manifest_sha256"):
         make_results.combine_runs([a, old], "test")
+
+
+def test_plot_curves_reads_every_log_version(tmp_path, capsys):
+    """A resumed run's two CSV logs join into one curve; the table and the figure come out."""
+    spec = importlib.util.spec_from_file_location("plot_curves", ROOT / "docs" / "results" / "plot_curves.py")
+    plot_curves = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(plot_curves)
+    for version, rows in (("0", [(0, 0.1), (1, 0.2)]), ("1", [(2, 0.25)])):
+        log = tmp_path / "run" / "logs" / f"version_{version}" / "metrics.csv"
+        log.parent.mkdir(parents=True)
+        lines = ["epoch,step,train/loss,val/precision@100"]
+        lines += [f"{e},{10 * e},1.0," for e, _ in rows] + [f"{e},{10 * e + 9},,{p}" for e, p in rows]
+        log.write_text("\n".join(lines) + "\n")
+    assert plot_curves.read_curve(tmp_path / "run", "val/precision@100") == {0: 0.1, 1: 0.2, 2: 0.25}
+    plot_curves.main(["--run", f"a={tmp_path / 'run'}", "--out", str(tmp_path / "c.png")])
+    assert "| 2 | 0.2500 |" in capsys.readouterr().out and (tmp_path / "c.png").stat().st_size > 1000
+    with pytest.raises(SystemExit, match="NAME=RUN_DIR"):
+        plot_curves.main(["--run", str(tmp_path / "run")])
