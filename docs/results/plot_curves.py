@@ -59,6 +59,7 @@ def main(argv: list[str] | None = None) -> None:
             ax.plot(sorted(c), [c[e] for e in sorted(c)], marker="o", label=name)
         if args.baseline is not None:
             ax.axhline(args.baseline, color="grey", ls="--", lw=1, label="start")
+        ax.xaxis.get_major_locator().set_params(integer=True)
         ax.set_xlabel("epoch")
         ax.set_ylabel(args.metric)
         ax.legend()
