@@ -336,6 +336,10 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             self._working_meter = None
         return None if self.model.working is None else self.model.working.scale
 
+    def on_fit_start(self) -> None:
+        # The cache is keyed by split and pair index: a fit with other data must not read another's pairs.
+        self._detection_cache.clear()
+
     def on_train_epoch_end(self) -> None:
         self.calibrate_working_scale()
 
