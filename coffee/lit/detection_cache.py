@@ -8,8 +8,9 @@ Pairs are stored without their padding and padded again for whichever batch they
 rows are the same whatever batch it is in, because the detector and the ground truth treat the samples
 of a batch independently (tests/lit/test_detection_cache.py checks it against the uncached pass).
 
-The cache lives in the process's memory (about 20 kB a pair at 512 keypoints) and dies with it; it is
-never written into a checkpoint, so a resumed run starts with an empty cache and refills it.
+The cache lives in the process's memory (mostly the dense (n, m) assignment: about 70 kB a pair at
+220 keypoints a frame, some 90 MB for the 1280 reference pairs) and dies with it; it is never written
+into a checkpoint, so a resumed run starts with an empty cache and refills it.
 """
 
 from __future__ import annotations
