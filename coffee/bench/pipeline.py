@@ -20,6 +20,8 @@ upper bound; ``--no-adaptive`` turns both off). Every pose stage solves on the s
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
 import os
 import platform
 import tempfile
@@ -58,7 +60,9 @@ class PeakMemory:
     """Peak memory above the level at entry: CUDA allocator peak on a GPU, sampled resident set on CPU.
 
     The CPU figure samples ``/proc/self/statm`` every millisecond in a thread (the process's resident set,
-    so it includes every library's allocations and is coarse: +-1 MiB).
+    so it includes every library's allocations and is coarse: +-1 MiB). Memory the allocator freed earlier
+    but kept resident would be reused without raising the resident set, so glibc is asked to hand it back
+    (``malloc_trim``) before the baseline is read.
     """
 
     def __init__(self, device: torch.device) -> None:
@@ -73,6 +77,11 @@ class PeakMemory:
         except (OSError, ValueError):
             return 0
 
+    @staticmethod
+    def _trim() -> None:
+        with contextlib.suppress(OSError, AttributeError):  # not glibc: the baseline stays as it is
+            ctypes.CDLL("libc.so.6").malloc_trim(0)
+
     def _watch(self) -> None:
         while not self._stop.is_set():
             self._max = max(self._max, self._rss())
@@ -84,6 +93,7 @@ class PeakMemory:
             torch.cuda.reset_peak_memory_stats(self.device)
             self._base = torch.cuda.memory_allocated(self.device)
         else:
+            self._trim()
             self._base = self._max = self._rss()
             self._thread = threading.Thread(target=self._watch, daemon=True)
             self._thread.start()

@@ -3,7 +3,8 @@ their packages installed, beside the learned pipelines."""
 
 from __future__ import annotations
 
-import numpy as np
+import mmap
+
 import pytest
 import torch
 
@@ -11,10 +12,13 @@ from coffee.bench import pipeline as P
 
 
 def test_peak_memory_sees_an_allocation():
+    # Fresh pages from the kernel, every one written: resident whatever the allocator held before.
+    size = 64 * 2**20
     with P.PeakMemory(torch.device("cpu")) as mem:
-        block = np.ones(64 * 2**20 // 8)  # 64 MiB, touched
-        block += 1
-    assert mem.peak_mib > 30, mem.peak_mib
+        block = mmap.mmap(-1, size)
+        block.write(b"\x01" * size)
+    block.close()
+    assert 60 < mem.peak_mib < 200, mem.peak_mib
 
 
 def test_report_ratios():
