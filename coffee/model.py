@@ -370,6 +370,9 @@ class CoffeeModel(nn.Module):
             image_size: (B,2) (W,H) of the working frame.
         """
         # The descriptor reads an oriented image patch when built with patch_size > 0 (else ignores both).
+        support = None
+        if self.descriptor.support == "edges":
+            support = self.detector.edge_sites(image, K, sun, self.descriptor.max_support_sites)
         return self.descriptor(
             detections.keypoints,
             detections.shadow_size,
@@ -377,6 +380,7 @@ class CoffeeModel(nn.Module):
             image.shape[-2:],
             image=image,
             directions=detections.directions,
+            support=support,
         )
 
     def match(self, f0: CoffeeFeatures, f1: CoffeeFeatures) -> MatcherOutput:

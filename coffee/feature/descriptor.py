@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from coffee.checks import check_finite, check_shape
+from coffee.feature.shadow import ShadowKeypoints
 from coffee.sparse import (
     SparseBatchNorm,
     SparseConv2d,
@@ -31,6 +32,7 @@ from coffee.sparse import (
 
 __all__ = ["SparseBottleneck", "SparseResNetDescriptor", "keypoints_to_sparse", "oriented_patches"]
 
+SUPPORTS = ("keypoints", "edges")
 _CONVS = (SubmanifoldConv2d, SparseConv2d, SparseConvTranspose2d)
 _PATCH_MIN_SPREAD = 0.02  # brightness: about 5 grey levels of an 8-bit frame, above its sensor noise
 
@@ -239,6 +241,12 @@ class SparseResNetDescriptor(nn.Module):
             at each keypoint and fed beside its shadow size, contrast-normalised, with its mean brightness
             as one more channel (beyond the paper). ``forward`` then needs ``image`` and ``directions``.
         patch_spacing: pixels between the patch's samples.
+        support: the sites the net convolves over: ``"keypoints"`` (the selected keypoints only) or
+            ``"edges"`` (the paper's sparse representation: every lit-to-dark edge site with its shadow
+            size, the continuous curves that the 2D non-max suppression of the keypoints breaks up;
+            descriptors are still read at the keypoints). With ``"edges"`` the caller passes the sites as
+            ``support`` (``ShadowKeypointDetector.edge_sites``; ``CoffeeModel`` does).
+        max_support_sites: at most this many edge sites per frame, strongest first.
 
     Shape:
         ``forward(keypoints (B, N, 2), features (B, N) or (B, N, C), mask (B, N) | None, image_size (H, W),
@@ -261,8 +269,14 @@ class SparseResNetDescriptor(nn.Module):
         feature_scale: float = 1.0,
         patch_size: int = 0,
         patch_spacing: float = 2.0,
+        support: str = "keypoints",
+        max_support_sites: int = 4096,
     ) -> None:
         super().__init__()
+        if support not in SUPPORTS:
+            raise ValueError(f"support must be one of {SUPPORTS}, got {support!r}")
+        if max_support_sites < 1:
+            raise ValueError(f"max_support_sites must be positive, got {max_support_sites}")
         if len(block_widths) != len(block_strides):
             raise ValueError(
                 f"block_widths {block_widths} and block_strides {block_strides} differ in length"
@@ -294,12 +308,16 @@ class SparseResNetDescriptor(nn.Module):
             "feature_scale": float(feature_scale),
             "patch_size": int(patch_size),
             "patch_spacing": float(patch_spacing),
+            "support": support,
+            "max_support_sites": int(max_support_sites),
         }
         self.in_channels = int(in_channels)
         self.descriptor_dim = int(descriptor_dim)
         self.feature_scale = float(feature_scale)
         self.patch_size = int(patch_size)
         self.patch_spacing = float(patch_spacing)
+        self.support = support
+        self.max_support_sites = int(max_support_sites)
         net_in = in_channels + (patch_size * patch_size + 1 if patch_size else 0)
         self.stem = SubmanifoldConv2d(net_in, stem_width, 3, bias=False)
         self.stem_norm = _norm(norm, stem_width)
@@ -394,6 +412,7 @@ class SparseResNetDescriptor(nn.Module):
         image_size: Sequence[int] | torch.Tensor,
         image: torch.Tensor | None = None,
         directions: torch.Tensor | None = None,
+        support: ShadowKeypoints | None = None,
     ) -> torch.Tensor:
         """Describe every keypoint.
 
@@ -406,6 +425,8 @@ class SparseResNetDescriptor(nn.Module):
             image: (B,1,H,W) the frame, when ``patch_size > 0``.
             directions: (B,N,2) unit light directions at the keypoints (the detector's), when
                 ``patch_size > 0``.
+            support: the edge sites (B,M) of the same frames, when built with ``support="edges"``: convolved
+                over with the keypoints (a keypoint on an edge site shares its row), never described.
 
         Returns:
             (B, N, D) L2-normalised descriptors in the keypoints' order.
@@ -420,6 +441,15 @@ class SparseResNetDescriptor(nn.Module):
         check_shape(mask, [str(bsz), str(n)], "mask")
         if mask.dtype != torch.bool:
             raise TypeError(f"mask must be bool, got {mask.dtype}")
+        if (support is None) != (self.support == "keypoints"):
+            raise ValueError(
+                f"this descriptor's support is {self.support!r}: pass support (the frames' edge sites) "
+                "exactly when it is 'edges'"
+            )
+        if support is not None:
+            keypoints, features, mask, directions = _with_support(
+                keypoints, features, mask, directions, support
+            )
         size = (
             torch.as_tensor(image_size).flatten().tolist()
             if isinstance(image_size, torch.Tensor)
@@ -443,6 +473,32 @@ class SparseResNetDescriptor(nn.Module):
             encoded = torch.cat([encoded, centred / spread, mean], -1)
         sites, flat, inverse = keypoints_to_sparse(keypoints, encoded, mask, (height, width))
         desc = F.normalize(self.forward_sparse(sites).feats, dim=1)
-        out = desc.new_zeros(bsz * n, self.descriptor_dim)
+        rows = keypoints.shape[1]  # n, plus the support's sites
+        out = desc.new_zeros(bsz * rows, self.descriptor_dim)
         out.index_copy_(0, flat, desc.index_select(0, inverse))  # in place on fresh zeros: no clone
-        return out.view(bsz, n, self.descriptor_dim)
+        return out.view(bsz, rows, self.descriptor_dim)[:, :n]
+
+
+def _with_support(
+    keypoints: torch.Tensor,
+    features: torch.Tensor,
+    mask: torch.Tensor,
+    directions: torch.Tensor | None,
+    support: ShadowKeypoints,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """The keypoints' rows followed by the support's: (B, N + M, ...) inputs of one sparse pass."""
+    bsz = keypoints.shape[0]
+    check_shape(support.keypoints, [str(bsz), "M", "2"], "support.keypoints")
+    m = str(support.keypoints.shape[1])
+    check_shape(support.shadow_size, [str(bsz), m], "support.shadow_size")
+    check_shape(support.mask, [str(bsz), m], "support.mask")
+    if features.shape[-1] != 1:
+        raise ValueError(
+            f"edge support carries shadow sizes only: features must have 1 channel, got {features.shape[-1]}"
+        )
+    keypoints = torch.cat([keypoints, support.keypoints.to(keypoints.dtype)], 1)
+    features = torch.cat([features, support.shadow_size.to(features.dtype).unsqueeze(-1)], 1)
+    mask = torch.cat([mask, support.mask], 1)
+    if directions is not None:
+        directions = torch.cat([directions, support.directions.to(directions.dtype)], 1)
+    return keypoints, features, mask, directions

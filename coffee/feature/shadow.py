@@ -703,6 +703,32 @@ class ShadowKeypointDetector(nn.Module):
             nms_radius=self.nms_radius,
         )
 
+    @torch.no_grad()
+    def edge_sites(
+        self, image: torch.Tensor, K: torch.Tensor, sun: torch.Tensor, max_sites: int
+    ) -> ShadowKeypoints:
+        """Every lit-to-dark edge site (no 2D non-max suppression), strongest first, with its shadow size.
+
+        The paper's sparse representation, the continuous curves the keypoints are picked from: a
+        descriptor built with ``support="edges"`` convolves over them. Same settings as :meth:`forward`
+        but ``nms_radius=0`` and ``max_sites``; no gradient (the sites are the descriptor's context).
+        """
+        return detect_shadow_keypoints(
+            image,
+            K,
+            sun,
+            max_keypoints=max_sites,
+            sigma=self.sigma,
+            edge_threshold=self.edge_threshold,
+            temperature=self.temperature,
+            lit_threshold=self.lit_threshold,
+            lit_temperature=self.lit_temperature,
+            lit_distance=self.lit_distance,
+            max_shadow_length=self.max_shadow_length,
+            march_step=self.march_step,
+            nms_radius=0,
+        )
+
     def extra_repr(self) -> str:
         return (
             f"max_keypoints={self.max_keypoints}, lit_distance={self.lit_distance}, "

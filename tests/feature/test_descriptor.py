@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from coffee.bench.descriptor import random_curve_keypoints
 from coffee.feature import SparseResNetDescriptor
 from coffee.feature.descriptor import oriented_patches
+from coffee.feature.shadow import ShadowKeypoints
 from coffee.sparse import SparseTensor
 
 
@@ -241,3 +242,47 @@ def test_with_patches_starts_as_the_same_function_and_learns_from_the_patch():
     assert grown.stem.weight.grad[:, 1:].abs().sum() > 0  # the zero patch weights get a gradient
     with pytest.raises(ValueError, match="already reads"):
         grown.with_patches()
+
+
+def _support(kp: torch.Tensor, sizes: torch.Tensor) -> ShadowKeypoints:
+    n = kp.shape[:2]
+    return ShadowKeypoints(kp, sizes, torch.ones(n), torch.ones(n, dtype=torch.bool), torch.zeros(*n, 2))
+
+
+def test_edge_support_is_context_that_is_not_described():
+    torch.manual_seed(0)
+    plain = _small(feature_scale=16.0).eval()
+    edges = _small(feature_scale=16.0, support="edges").eval()
+    edges.load_state_dict(plain.state_dict())
+    kp, sizes = _curves(2, 120, 64)
+    kp = kp.round()  # whole pixels, so that a support copy lands on exactly the same sites
+    with torch.no_grad():
+        ref = plain(kp, sizes, None, (64, 64))
+        # Support on the keypoints' own sites adds nothing: those rows average identical features.
+        same = edges(kp, sizes, None, (64, 64), support=_support(kp.clone(), sizes.clone()))
+        # The rest of the curve (sites the NMS dropped, here every other keypoint) is context.
+        sub = edges(kp[:, ::2], sizes[:, ::2], None, (64, 64), support=_support(kp[:, 1::2], sizes[:, 1::2]))
+        alone = plain(kp[:, ::2], sizes[:, ::2], None, (64, 64))
+    torch.testing.assert_close(same, ref, rtol=1e-5, atol=1e-6)
+    assert sub.shape == (2, 60, 32)
+    # Eval-mode batch norm: every site is described from the same inputs, so with the support the kept
+    # keypoints' descriptors are those of the full curve, not of the sparse set alone.
+    torch.testing.assert_close(sub, ref[:, ::2], rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(alone, ref[:, ::2], atol=1e-3)
+
+
+def test_edge_support_gets_a_gradient_and_is_checked():
+    net = _small(support="edges").train()
+    kp, sizes = _curves(2, 100, 64)
+    support_sizes = sizes[:, 50:].clone().requires_grad_(True)
+    d = net(kp[:, :50], sizes[:, :50], None, (64, 64), support=_support(kp[:, 50:], support_sizes))
+    (d * torch.randn_like(d)).sum().backward()
+    assert support_sizes.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="support"):
+        net(kp, sizes, None, (64, 64))
+    with pytest.raises(ValueError, match="support"):
+        _small()(kp, sizes, None, (64, 64), support=_support(kp, sizes))
+    with pytest.raises(ValueError, match=r"support\.shadow_size"):
+        net(kp, sizes, None, (64, 64), support=_support(kp, sizes[:, :10]))
+    with pytest.raises(ValueError, match="support must be one of"):
+        _small(support="all")

@@ -623,3 +623,23 @@ def test_blur_and_differences_match_kornia_filters(dtype: torch.dtype, sigma: fl
     dx, dy = _differences(smooth)
     torch.testing.assert_close(0.5 * dx.view(2, 1, 128, 128), grad[:, :, 0], **tol)
     torch.testing.assert_close(0.5 * dy.view(2, 1, 128, 128), grad[:, :, 1], **tol)
+
+
+def test_edge_sites_are_every_candidate_and_hold_the_keypoints() -> None:
+    """The descriptor's edge support: the same detection without 2D NMS, a superset of the keypoints."""
+    scene = render_scene(60, 200, _boxes_for(60))
+    det = ShadowKeypointDetector(max_keypoints=4096, nms_radius=1)
+    kps = det(scene.image, scene.K, scene.sun)
+    edges = det.edge_sites(scene.image, scene.K, scene.sun, max_sites=4096)
+    dense = detect_shadow_keypoints(scene.image, scene.K, scene.sun, max_keypoints=4096, nms_radius=0)
+    assert torch.equal(edges.keypoints, dense.keypoints) and torch.equal(edges.shadow_size, dense.shadow_size)
+    assert int(edges.mask.sum()) > 1.4 * int(kps.mask.sum())
+
+    def sites(d: ShadowKeypoints) -> set[tuple[int, int]]:
+        return {tuple(p) for p in d.keypoints[0][d.mask[0]].round().long().tolist()}
+
+    assert sites(kps) <= sites(edges)
+    assert (
+        not edges.keypoints.requires_grad
+        and int(det.edge_sites(scene.image, scene.K, scene.sun, 7).mask.sum()) == 7
+    )
