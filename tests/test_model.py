@@ -183,6 +183,21 @@ def test_extract_and_match_keep_the_graph(model, frames):
     model.zero_grad()
 
 
+def test_edge_support_describes_the_same_keypoints_from_more_sites(model, frames, tmp_path):
+    img, K, sun = frames[0]
+    cfg = {**SMALL, "descriptor": {**SMALL["descriptor"], "support": "edges"}}
+    edges = CoffeeModel(**cfg, working_scale=REFERENCE_WORKING_SCALE).eval()
+    edges.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        f, g = model.extract(img, K, sun), edges.extract(img, K, sun)
+    assert torch.equal(f.keypoints, g.keypoints)
+    assert g.descriptors.shape == f.descriptors.shape and not torch.allclose(g.descriptors, f.descriptors)
+    again = load_weights(save_weights(edges, tmp_path / "edges.pt")).eval()
+    assert again.descriptor.support == "edges"
+    with torch.no_grad():
+        torch.testing.assert_close(again.extract(img, K, sun).descriptors, g.descriptors)
+
+
 def test_training_frames_are_resampled_by_about_one(model, frames):
     """The reference working scale comes from this distribution: its frames keep (about) their scale."""
     with torch.no_grad():
