@@ -103,6 +103,18 @@ def test_bad_image_raises():
         B.build_method("surf")
 
 
+def test_build_method_composes_the_method_files():
+    """One registry: every conf/methods file builds by name, as the evaluation's config builds it."""
+    names = B.method_names()
+    assert {"sift", "orb", "akaze", "kornia-sift", "disk", "aliked-nn", "xfeat", "dedode", "coffee"} <= set(
+        names
+    )
+    sift = B.build_method("SIFT", max_keypoints=123, ratio=0.7)
+    assert isinstance(sift, B.OpenCVMethod) and (sift.max_keypoints, sift.ratio) == (123, 0.7)
+    dedode = B.build_method("dedode", weights="/nonexistent/dedode.pth")
+    assert "dedode" in dedode.name.lower() and dedode.unavailable
+
+
 @pytest.mark.slow  # kornia's SIFT takes 1-10 s per image on 2 shared cores
 def test_kornia_sift_on_the_pair(pair):
     method = B.build_method("kornia-sift", max_keypoints=300)

@@ -19,10 +19,10 @@ import torch
 
 from coffee.eval import learned as L
 from coffee.eval import metrics as M
-from coffee.eval.baselines import LEARNED_METHODS, build_method
+from coffee.eval.baselines import build_method
 from coffee.eval.evaluate import ground_truth_matrix
 
-PACKAGED = [name for name in LEARNED_METHODS if name != "dedode"]
+PACKAGED = ["aliked", "aliked-nn", "disk", "disk-nn", "xfeat", "xfeat-nn"]  # dedode: no package ships it
 
 
 @pytest.fixture(scope="module")
