@@ -68,6 +68,7 @@ def export_weights(
     metadata: dict | None = None,
     working_scale: str = "checkpoint",
     add_patches: tuple[int, float] | None = None,
+    support: str | None = None,
 ) -> Path:
     """Convert the Lightning checkpoint ``src`` into the weights file ``dst`` of ``Coffee.save_pretrained``.
 
@@ -81,6 +82,9 @@ def export_weights(
         add_patches: ``(size, spacing)`` grows a shadow-size descriptor to read oriented image patches
             too (``SparseResNetDescriptor.with_patches``: the same descriptors until fine-tuning moves them),
             the start of the reference model's patch fine-tuning.
+        support: the descriptor's support (``"keypoints"`` or ``"edges"``, see ``SparseResNetDescriptor``);
+            None keeps the checkpoint's. The weights are the same either way: edge support gives the same
+            net more sites to convolve over, the start of a fine-tune on the paper's sparse representation.
 
     Raises:
         ValueError: naming ``src`` if it is not a CoffeeModule checkpoint, or a bad ``working_scale``.
@@ -94,6 +98,8 @@ def export_weights(
     config, state = convert_lightning_checkpoint(_load(src))
     if working_scale != "checkpoint":
         config["working_scale"] = choices[working_scale]
+    if support is not None:
+        config["descriptor"] = {**config["descriptor"], "support": support}
     model = CoffeeModel.from_config(config)
     model.load_state_dict(state)  # strict: every layer's weights are there, and nothing else
     if add_patches is not None:
@@ -126,15 +132,21 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         help=".pt only: grow the descriptor to read SIZE x SIZE oriented patches, SPACING px apart",
     )
+    parser.add_argument(
+        "--support",
+        choices=("keypoints", "edges"),
+        default=None,
+        help=".pt only: the descriptor's support (default: the checkpoint's)",
+    )
     args = parser.parse_args(argv)
     meta = json.loads(args.meta.read_text()) if args.meta else None
     if args.dst.suffix == ".ckpt":
-        if args.add_patches:
-            parser.error("--add-patches writes a .pt weights file")
+        if args.add_patches or args.support:
+            parser.error("--add-patches and --support write a .pt weights file")
         out = export_checkpoint(args.src, args.dst, meta)
     else:
         patches = None if args.add_patches is None else (int(args.add_patches[0]), float(args.add_patches[1]))
-        out = export_weights(args.src, args.dst, meta, args.working_scale, patches)
+        out = export_weights(args.src, args.dst, meta, args.working_scale, patches, args.support)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
 
 

@@ -98,3 +98,18 @@ def test_add_patches_grows_the_descriptor_without_changing_its_output(tmp_path):
     torch.testing.assert_close(b.descriptors, a.descriptors)
     with pytest.raises(SystemExit):
         main([str(src), str(tmp_path / "grown.ckpt"), "--add-patches", "5", "2.0"])
+
+
+def test_support_edges_keeps_the_weights_and_changes_the_sites(tmp_path):
+    """``--support edges``: the same weights, convolving over every edge site from then on."""
+    from coffee.model import load_weights
+
+    module = CoffeeModule(**SMALL, working_scale=None).eval()
+    src = tmp_path / "run.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, src)
+    main([str(src), str(tmp_path / "edges.pt"), "--support", "edges"])
+    edges = load_weights(tmp_path / "edges.pt")
+    assert edges.descriptor.support == "edges"
+    assert all(torch.equal(v, module.model.state_dict()[k]) for k, v in edges.state_dict().items())
+    with pytest.raises(SystemExit):
+        main([str(src), str(tmp_path / "edges.ckpt"), "--support", "edges"])
