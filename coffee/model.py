@@ -184,12 +184,14 @@ class CoffeeFeatures:
         descriptors: (B,N,D) unit descriptors, zero rows on padding.
         image_size: (B,2) (width, height) of the working frame: what the matcher normalises by.
         frame: the map between the working frame and the caller's image (identity without resampling).
+        support: the edge sites the descriptor convolved over (``descriptor.support == "edges"``), else None.
     """
 
     detections: ShadowKeypoints
     descriptors: torch.Tensor
     image_size: torch.Tensor
     frame: WorkingFrame
+    support: ShadowKeypoints | None = None
 
     @property
     def keypoints(self) -> torch.Tensor:
@@ -312,6 +314,7 @@ class CoffeeModel(nn.Module):
         working_scale: bool = True,
         timings: dict[str, float] | None = None,
         detections: ShadowKeypoints | None = None,
+        support: ShadowKeypoints | None = None,
     ) -> CoffeeFeatures:
         """Detect and describe a batch of frames (keeps the autograd graph).
 
@@ -325,6 +328,8 @@ class CoffeeModel(nn.Module):
             detections: the detector's output for these frames, computed before (training caches a frozen
                 detector's, ``coffee.lit.detection_cache``): the detector is skipped. Only without
                 resampling (``working_scale=False``), since they must be in the frame as given.
+            support: likewise the frames' edge sites, for a descriptor with ``support="edges"`` (computed
+                here when not given).
 
         Returns:
             :class:`CoffeeFeatures` in the working frame.
@@ -349,30 +354,26 @@ class CoffeeModel(nn.Module):
             raise ValueError(
                 f"detections hold {detections.keypoints.shape[0]} frames, image {image.shape[0]}"
             )
+        if self.descriptor.support == "edges" and support is None:
+            support = self.detector.edge_sites(image, K, sun, self.descriptor.max_support_sites)
+        elif self.descriptor.support != "edges":
+            support = None
         clock.lap("detector")
-        descriptors = self._describe(image, K, sun, detections, frame.size)
+        descriptors = self._describe(image, detections, support)
         clock.lap("descriptor")
-        return CoffeeFeatures(detections, descriptors, frame.size, frame)
+        return CoffeeFeatures(detections, descriptors, frame.size, frame, support)
 
     def _describe(
-        self,
-        image: torch.Tensor,
-        K: torch.Tensor,
-        sun: torch.Tensor,
-        detections: ShadowKeypoints,
-        image_size: torch.Tensor,
+        self, image: torch.Tensor, detections: ShadowKeypoints, support: ShadowKeypoints | None
     ) -> torch.Tensor:
         """(B,N,D) descriptors of the detections: the one place the descriptor is called.
 
         Args:
-            image: (B,1,H,W) working frame; K (B,3,3) and sun (B,3) as the detector saw them.
+            image: (B,1,H,W) working frame.
             detections: the detector's output.
-            image_size: (B,2) (W,H) of the working frame.
+            support: the edge sites (``descriptor.support == "edges"``) or None.
         """
         # The descriptor reads an oriented image patch when built with patch_size > 0 (else ignores both).
-        support = None
-        if self.descriptor.support == "edges":
-            support = self.detector.edge_sites(image, K, sun, self.descriptor.max_support_sites)
         return self.descriptor(
             detections.keypoints,
             detections.shadow_size,

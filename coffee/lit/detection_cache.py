@@ -1,12 +1,13 @@
 """``DetectionCache``: what a frozen detector gives each training pair, computed once per run.
 
 While the detector is frozen (the paper trains descriptor and matcher only), its keypoints, shadow sizes,
-scores and light directions for a pair never change, and neither do the ground-truth correspondences
-between them: both are pure functions of the pair's frames. Caching them per pair (keyed by the split
-and the sample's ``index``) takes the detector and the ground truth out of every epoch but the first.
-Pairs are stored without their padding and padded again for whichever batch they land in; a pair's
-rows are the same whatever batch it is in, because the detector and the ground truth treat the samples
-of a batch independently (tests/lit/test_detection_cache.py checks it against the uncached pass).
+scores and light directions for a pair never change, nor the edge sites of a descriptor with edge
+support, and neither do the ground-truth correspondences between them: all are pure functions of the
+pair's frames. Caching them per pair (keyed by the split and the sample's ``index``) takes the detector
+and the ground truth out of every epoch but the first. Pairs are stored without their padding and padded
+again for whichever batch they land in; a pair's rows are the same whatever batch it is in, because the
+detector and the ground truth treat the samples of a batch independently (tests/lit/test_detection_cache.py
+checks it against the uncached pass).
 
 The cache lives in the process's memory (mostly the dense (n, m) assignment: about 70 kB a pair at
 220 keypoints a frame, some 90 MB for the 1280 reference pairs) and dies with it; it is never written
@@ -17,13 +18,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import torch
 
 from coffee.feature.shadow import ShadowKeypoints
 from coffee.matching.ground_truth import IGNORE, GroundTruth
 
-__all__ = ["CachedPair", "DetectionCache", "pad_detections", "pad_ground_truth"]
+__all__ = ["CachedBatch", "CachedPair", "DetectionCache", "pad_detections", "pad_ground_truth"]
 
 # What a padding row holds in each GroundTruth field (as ground_truth_matches leaves it).
 _GT_FILL: dict[str, float | int | bool] = {
@@ -40,11 +42,24 @@ _GT_FILL: dict[str, float | int | bool] = {
 
 @dataclass
 class CachedPair:
-    """One pair's detections (unpadded, batch of one) and their ground truth, (1,n) / (1,n,m) rows."""
+    """One pair's detections (unpadded, batch of one) and their ground truth, (1,n) / (1,n,m) rows, and
+    the frames' edge sites when the descriptor convolves over them (else None)."""
 
     detections0: ShadowKeypoints
     detections1: ShadowKeypoints
     ground_truth: GroundTruth
+    support0: ShadowKeypoints | None = None
+    support1: ShadowKeypoints | None = None
+
+
+class CachedBatch(NamedTuple):
+    """A batch's padded detections, ground truth and (or None) edge sites, as ``lookup`` returns them."""
+
+    detections0: ShadowKeypoints
+    detections1: ShadowKeypoints
+    ground_truth: GroundTruth
+    support0: ShadowKeypoints | None
+    support1: ShadowKeypoints | None
 
 
 def _unpad_detections(d: ShadowKeypoints, b: int) -> ShadowKeypoints:
@@ -115,17 +130,22 @@ class DetectionCache:
     def clear(self) -> None:
         self._pairs.clear()
 
-    def lookup(
-        self, split: str, indices: Sequence[int]
-    ) -> tuple[ShadowKeypoints, ShadowKeypoints, GroundTruth] | None:
+    def lookup(self, split: str, indices: Sequence[int]) -> CachedBatch | None:
         """The padded detections of both frames and the ground truth of a batch, or None if any is missing."""
         pairs = [self._pairs.get((split, int(i))) for i in indices]
         if not pairs or any(p is None for p in pairs):
             return None
-        return (
+
+        def support(name: str) -> ShadowKeypoints | None:
+            items = [getattr(p, name) for p in pairs]
+            return None if any(s is None for s in items) else pad_detections(items)
+
+        return CachedBatch(
             pad_detections([p.detections0 for p in pairs]),
             pad_detections([p.detections1 for p in pairs]),
             pad_ground_truth([p.ground_truth for p in pairs]),
+            support("support0"),
+            support("support1"),
         )
 
     def store(
@@ -135,9 +155,12 @@ class DetectionCache:
         detections0: ShadowKeypoints,
         detections1: ShadowKeypoints,
         ground_truth: GroundTruth,
+        support0: ShadowKeypoints | None = None,
+        support1: ShadowKeypoints | None = None,
     ) -> None:
         """Keep each pair of a computed batch, without its padding (tensors detached)."""
         for b, index in enumerate(indices):
             d0, d1 = _unpad_detections(detections0, b), _unpad_detections(detections1, b)
             gt = _unpad_ground_truth(ground_truth, b, d0.mask.shape[1], d1.mask.shape[1])
-            self._pairs[(split, int(index))] = CachedPair(d0, d1, gt)
+            s0, s1 = (None if s is None else _unpad_detections(s, b) for s in (support0, support1))
+            self._pairs[(split, int(index))] = CachedPair(d0, d1, gt, s0, s1)

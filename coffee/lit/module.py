@@ -383,13 +383,13 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         if use_cache:
             indices = [int(i) for i in torch.as_tensor(batch["index"]).reshape(-1)]
             cached = self.detection_cache.lookup(split, indices)
-        det0, det1, gt = cached if cached is not None else (None, None, None)
+        det0, det1, gt, sup0, sup1 = cached if cached is not None else (None,) * 5
         # Training frames are the training distribution: no resampling to the working scale.
         f0 = self.model.extract(
-            batch["image0"], batch["K0"], batch["sun0"], working_scale=False, detections=det0
+            batch["image0"], batch["K0"], batch["sun0"], working_scale=False, detections=det0, support=sup0
         )
         f1 = self.model.extract(
-            batch["image1"], batch["K1"], batch["sun1"], working_scale=False, detections=det1
+            batch["image1"], batch["K1"], batch["sun1"], working_scale=False, detections=det1, support=sup1
         )
         m0, m1 = f0, f1
         if augment:
@@ -405,7 +405,9 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         if gt is None:
             gt = self.ground_truth(f0, f1, batch)
             if use_cache:
-                self.detection_cache.store(split, indices, f0.detections, f1.detections, gt)
+                self.detection_cache.store(
+                    split, indices, f0.detections, f1.detections, gt, f0.support, f1.support
+                )
         return PairOutput(f0, f1, f0.descriptors, f1.descriptors, out, gt)
 
     def ground_truth(

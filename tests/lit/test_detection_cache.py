@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import fields
 
+import pytest
 import torch
 
 from coffee.feature.shadow import ShadowKeypoints
@@ -16,9 +17,11 @@ def _rows(x: torch.Tensor, b: int, n: int, m: int | None = None) -> torch.Tensor
     return x[b, :n] if m is None else x[b, :n, :m]
 
 
-def test_cached_pass_equals_uncached(tiny_pairs_root):
+@pytest.mark.parametrize("support", ["keypoints", "edges"])
+def test_cached_pass_equals_uncached(tiny_pairs_root, support):
     """Fill the cache with batches [0, 1] and [2, 3], read it back as [3, 0]: same rows, same loss."""
-    module = CoffeeModule(**SMALL, working_scale=None).eval()
+    config = {**SMALL, "descriptor": {**SMALL["descriptor"], "support": support}}
+    module = CoffeeModule(**config, working_scale=None).eval()
     assert module.detection_cache is not None and len(module.detection_cache) == 0
     with torch.no_grad():
         module.forward_pair(_batch(tiny_pairs_root, "train", [0, 1]), split="train")
@@ -44,6 +47,14 @@ def test_cached_pass_equals_uncached(tiny_pairs_root):
             m = n1 if f.name == "assignment" else None
             # NaN marks an unknown depth (projected*): equal where both are NaN.
             torch.testing.assert_close(_rows(c, b, n, m), _rows(a, b, n, m), rtol=0, atol=0, equal_nan=True)
+        if support == "edges":  # the edge sites are cached too
+            m0 = int(fresh.keypoints0.support.mask[b].sum())
+            assert m0 > n0 and int(cached.keypoints0.support.mask[b].sum()) == m0
+            for f in fields(ShadowKeypoints):
+                a, c = getattr(fresh.keypoints0.support, f.name), getattr(cached.keypoints0.support, f.name)
+                assert torch.equal(_rows(a, b, m0), _rows(c, b, m0)), f.name
+        else:
+            assert cached.keypoints0.support is None
         assert torch.allclose(_rows(fresh.descriptors0, b, n0), _rows(cached.descriptors0, b, n0), atol=1e-5)
     assert int(fresh.ground_truth.assignment.sum()) > 0
     torch.testing.assert_close(loss_cached, loss_fresh, rtol=1e-4, atol=1e-5)
