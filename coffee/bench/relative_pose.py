@@ -5,7 +5,10 @@ of a generated split (e.g. the reference test split, ``data/reference test``), b
 on the same pairs: the same per-method runs, table and rules as ``python -m coffee.bench cameras``
 (``coffee.bench.cameras.run_coffee`` / ``run_sift``; no pose counts as the identity in the mean and median,
 "ok med" over the pairs with a pose). ``--compare-working-scale`` adds COFFEE with its working scale off
-(frames as they come), to show what the resampling does on this split.
+(frames as they come), to show what the resampling does on this split. ``--oracle 1 3`` adds the pose
+from only those of COFFEE's selected matches that the ground truth (depth and pose) puts within 1 px, or
+3 px, of their partner: what a perfect rejection of its wrong matches would give, the bound on what a
+better match rule alone could reach with these keypoints.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from typing import Any
 
 from coffee.bench import set_threads
 
-__all__ = ["main", "split_camera"]
+__all__ = ["main", "run_coffee_oracle", "split_camera"]
 
 
 def split_camera(root: str | Path, split: str):
@@ -31,6 +34,38 @@ def split_camera(root: str | Path, split: str):
     return Camera(
         int(max(manifest["image_size"])), float(options["fov_deg"]), int(options.get("bit_depth", 8))
     )
+
+
+def run_coffee_oracle(model, samples, threshold_px: float):
+    """COFFEE's selected matches, only those within ``threshold_px`` of the truth, into its pose solver.
+
+    The same extraction, match rule and solver as ``Coffee.relative_pose``; the reprojection of each
+    match's frame-0 keypoint into frame 1 (``ground_truth_matches``: depth, K and the true pose) decides
+    which of the matches are kept. Returns a ``coffee.bench.cameras.MethodRun`` whose match count is the
+    number kept.
+    """
+    import numpy as np
+    import torch
+
+    from coffee.bench.cameras import _frames, _timed_runs
+    from coffee.matching import ground_truth_matches
+
+    def one(s: dict) -> tuple:
+        im0, im1, K0, K1, _, sun0, sun1 = _frames(s)
+        f0, f1 = model.extract(im0, K0, sun0), model.extract(im1, K1, sun1)
+        pairs, scores = model.match(f0, f1)
+        k0, k1 = model.keypoints(f0)[pairs[:, 0]], model.keypoints(f1)[pairs[:, 1]]
+        with torch.no_grad():
+            gt = ground_truth_matches(
+                *(torch.from_numpy(k)[None] for k in (k0, k1)),
+                *(s[k][None].double() for k in ("depth0", "depth1", "K0", "K1", "T_0to1")),
+            )
+        error = np.linalg.norm(gt.projected0[0].numpy() - k1, axis=1)
+        keep = np.nan_to_num(error, nan=np.inf) <= threshold_px
+        est = model.pose_from_matches(f0, f1, pairs[keep], scores[keep], K0, K1)
+        return est.ok, est.R, int(keep.sum()), est.reason
+
+    return _timed_runs(samples, f"COFFEE, matches within {threshold_px:g} px", one)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -46,6 +81,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-k", type=int, default=2000, help="SIFT: best matches given to MAGSAC")
     p.add_argument(
         "--compare-working-scale", action="store_true", help="also COFFEE without its working scale"
+    )
+    p.add_argument(
+        "--oracle",
+        type=float,
+        nargs="*",
+        default=[],
+        metavar="PX",
+        help="also COFFEE's pose from only its matches within PX of the truth (e.g. --oracle 1 3)",
     )
     p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (0: leave as they are)")
     p.add_argument("--json", default=None, help="also write every per-pair number here")
@@ -84,6 +127,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(
             f"COFFEE without its working scale: ok {100 * s['ok_rate']:.0f} %, mean {s['mean_deg']:.2f}, "
             f"median {s['median_deg']:.2f}, ok median {s['median_ok_deg']:.2f} deg"
+        )
+    for px in args.oracle:
+        name = f"COFFEE, matches within {px:g} px"
+        runs[name] = run_coffee_oracle(coffee, samples, px)
+        s = runs[name].summary()
+        print(
+            f"{name} only (oracle): {s['mean_matches']:.1f} a pair kept of "
+            f"{runs['COFFEE'].summary()['mean_matches']:.1f}; ok {100 * s['ok_rate']:.0f} %, <5deg "
+            f"{100 * s['good_rate']:.0f} %, mean {s['mean_deg']:.2f}, median {s['median_deg']:.2f} deg"
         )
     result = {
         "args": vars(args),

@@ -20,3 +20,20 @@ def test_relative_pose_bench_on_a_tiny_split(tmp_path, capsys):
         assert needle in text, needle
     assert out["COFFEE"]["pairs"] == 2 and len(out["SIFT"]["rotation_error_deg"]) == 2
     assert json.loads((tmp_path / "r.json").read_text())["COFFEE"]["pairs"] == 2
+
+
+def test_oracle_keeps_only_the_matches_the_truth_allows(tmp_path):
+    from coffee.data import AsteroidPairs, make_tiny_split
+    from coffee.pipeline import Coffee
+
+    make_tiny_split(tmp_path / "data", "test", num_pairs=2, image_size=128, seed=4)
+    samples = [AsteroidPairs(tmp_path / "data", "test")[i] for i in range(2)]
+    coffee = Coffee.from_pretrained()
+    none = R.run_coffee_oracle(coffee, samples, 0.0)
+    assert none.matches == [0, 0] and not any(none.ok)
+    assert all("too few matches" in reason for reason in none.reasons.elements())
+    wide = R.run_coffee_oracle(coffee, samples, 1e6)  # every match whose partner the depth can see
+    for s, kept in zip(samples, wide.matches):
+        f0 = coffee.extract(s["image0"], s["K0"], s["sun0"])
+        f1 = coffee.extract(s["image1"], s["K1"], s["sun1"])
+        assert 0 < kept <= len(coffee.match(f0, f1)[0])
