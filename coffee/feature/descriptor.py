@@ -3,7 +3,9 @@
 Keypoints are quantised to pixel sites; the shadow size of each site is its one input channel. An encoder of
 ResNet bottleneck blocks pools the sparse curve structure to stride 16, a decoder of transposed sparse convs
 brings it back to exactly the input sites, and each keypoint reads the L2-normalised 256-d vector of its
-site. Only the active sites are ever touched (about one pixel in 500), never the full image.
+site. Only the active sites are ever touched (about one pixel in 500), never the full image. With
+``support="edges"`` the sites are every lit-to-dark edge site, not only the keypoints (the paper's "coordinate
+locations of the negative edges"), and the keypoints read the vectors of theirs.
 """
 
 from __future__ import annotations
