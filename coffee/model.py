@@ -354,10 +354,8 @@ class CoffeeModel(nn.Module):
             raise ValueError(
                 f"detections hold {detections.keypoints.shape[0]} frames, image {image.shape[0]}"
             )
-        if self.descriptor.support == "edges" and support is None:
+        if support is None and self.descriptor.support == "edges":
             support = self.detector.edge_sites(image, K, sun, self.descriptor.max_support_sites)
-        elif self.descriptor.support != "edges":
-            support = None
         clock.lap("detector")
         descriptors = self._describe(image, detections, support)
         clock.lap("descriptor")

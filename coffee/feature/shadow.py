@@ -687,21 +687,7 @@ class ShadowKeypointDetector(nn.Module):
 
     def forward(self, image: torch.Tensor, K: torch.Tensor, sun: torch.Tensor) -> ShadowKeypoints:
         """(B,1,H,W) image, (B,3,3) K, (B,3) sun -> :class:`ShadowKeypoints`."""
-        return detect_shadow_keypoints(
-            image,
-            K,
-            sun,
-            max_keypoints=self.max_keypoints,
-            sigma=self.sigma,
-            edge_threshold=self.edge_threshold,
-            temperature=self.temperature,
-            lit_threshold=self.lit_threshold,
-            lit_temperature=self.lit_temperature,
-            lit_distance=self.lit_distance,
-            max_shadow_length=self.max_shadow_length,
-            march_step=self.march_step,
-            nms_radius=self.nms_radius,
-        )
+        return self._detect(image, K, sun, self.max_keypoints, self.nms_radius)
 
     @torch.no_grad()
     def edge_sites(
@@ -713,11 +699,16 @@ class ShadowKeypointDetector(nn.Module):
         descriptor built with ``support="edges"`` convolves over them. Same settings as :meth:`forward`
         but ``nms_radius=0`` and ``max_sites``; no gradient (the sites are the descriptor's context).
         """
+        return self._detect(image, K, sun, max_sites, 0)
+
+    def _detect(
+        self, image: torch.Tensor, K: torch.Tensor, sun: torch.Tensor, max_keypoints: int, nms_radius: int
+    ) -> ShadowKeypoints:
         return detect_shadow_keypoints(
             image,
             K,
             sun,
-            max_keypoints=max_sites,
+            max_keypoints=max_keypoints,
             sigma=self.sigma,
             edge_threshold=self.edge_threshold,
             temperature=self.temperature,
@@ -726,7 +717,7 @@ class ShadowKeypointDetector(nn.Module):
             lit_distance=self.lit_distance,
             max_shadow_length=self.max_shadow_length,
             march_step=self.march_step,
-            nms_radius=0,
+            nms_radius=nms_radius,
         )
 
     def extra_repr(self) -> str:

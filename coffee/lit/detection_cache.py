@@ -18,14 +18,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import NamedTuple
 
 import torch
 
 from coffee.feature.shadow import ShadowKeypoints
 from coffee.matching.ground_truth import IGNORE, GroundTruth
 
-__all__ = ["CachedBatch", "CachedPair", "DetectionCache", "pad_detections", "pad_ground_truth"]
+__all__ = ["CachedPair", "DetectionCache", "pad_detections", "pad_ground_truth"]
 
 # What a padding row holds in each GroundTruth field (as ground_truth_matches leaves it).
 _GT_FILL: dict[str, float | int | bool] = {
@@ -43,23 +42,14 @@ _GT_FILL: dict[str, float | int | bool] = {
 @dataclass
 class CachedPair:
     """One pair's detections (unpadded, batch of one) and their ground truth, (1,n) / (1,n,m) rows, and
-    the frames' edge sites when the descriptor convolves over them (else None)."""
+    the frames' edge sites when the descriptor convolves over them (else None); ``lookup`` returns a
+    batch's, padded, in the same form."""
 
     detections0: ShadowKeypoints
     detections1: ShadowKeypoints
     ground_truth: GroundTruth
     support0: ShadowKeypoints | None = None
     support1: ShadowKeypoints | None = None
-
-
-class CachedBatch(NamedTuple):
-    """A batch's padded detections, ground truth and (or None) edge sites, as ``lookup`` returns them."""
-
-    detections0: ShadowKeypoints
-    detections1: ShadowKeypoints
-    ground_truth: GroundTruth
-    support0: ShadowKeypoints | None
-    support1: ShadowKeypoints | None
 
 
 def _unpad_detections(d: ShadowKeypoints, b: int) -> ShadowKeypoints:
@@ -130,7 +120,7 @@ class DetectionCache:
     def clear(self) -> None:
         self._pairs.clear()
 
-    def lookup(self, split: str, indices: Sequence[int]) -> CachedBatch | None:
+    def lookup(self, split: str, indices: Sequence[int]) -> CachedPair | None:
         """The padded detections of both frames and the ground truth of a batch, or None if any is missing."""
         pairs = [self._pairs.get((split, int(i))) for i in indices]
         if not pairs or any(p is None for p in pairs):
@@ -140,7 +130,7 @@ class DetectionCache:
             items = [getattr(p, name) for p in pairs]
             return None if any(s is None for s in items) else pad_detections(items)
 
-        return CachedBatch(
+        return CachedPair(
             pad_detections([p.detections0 for p in pairs]),
             pad_detections([p.detections1 for p in pairs]),
             pad_ground_truth([p.ground_truth for p in pairs]),

@@ -383,7 +383,10 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         if use_cache:
             indices = [int(i) for i in torch.as_tensor(batch["index"]).reshape(-1)]
             cached = self.detection_cache.lookup(split, indices)
-        det0, det1, gt, sup0, sup1 = cached if cached is not None else (None,) * 5
+        det0 = det1 = sup0 = sup1 = gt = None
+        if cached is not None:
+            det0, det1, gt = cached.detections0, cached.detections1, cached.ground_truth
+            sup0, sup1 = cached.support0, cached.support1
         # Training frames are the training distribution: no resampling to the working scale.
         f0 = self.model.extract(
             batch["image0"], batch["K0"], batch["sun0"], working_scale=False, detections=det0, support=sup0
