@@ -8,7 +8,10 @@ on the same pairs: the same per-method runs, table and rules as ``python -m coff
 (frames as they come), to show what the resampling does on this split. ``--oracle 1 3`` adds the pose
 from only those of COFFEE's selected matches that the ground truth (depth and pose) puts within 1 px, or
 3 px, of their partner: what a perfect rejection of its wrong matches would give, the bound on what a
-better match rule alone could reach with these keypoints.
+better match rule alone could reach with these keypoints. ``--ceiling`` adds the pose from every pair of
+COFFEE's keypoints that the ground truth matches (``ground_truth_matches``, 1 px, as in training): what a
+perfect matcher would give with this detector, the bound on what training the descriptor and matcher can
+reach.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from typing import Any
 
 from coffee.bench import set_threads
 
-__all__ = ["main", "run_coffee_oracle", "split_camera"]
+__all__ = ["main", "run_coffee_ceiling", "run_coffee_oracle", "split_camera"]
 
 
 def split_camera(root: str | Path, split: str):
@@ -68,6 +71,46 @@ def run_coffee_oracle(model, samples, threshold_px: float):
     return _timed_runs(samples, f"COFFEE, matches within {threshold_px:g} px", one)
 
 
+def run_coffee_ceiling(model, samples):
+    """Every pair of COFFEE's keypoints that the ground truth matches, into its pose solver.
+
+    The same extraction and solver as ``Coffee.relative_pose``, but the matches are the ground truth's
+    (``ground_truth_matches`` at its defaults: mutual, within 1 px, occlusion-checked) between all the
+    valid keypoints of the two frames, in place of the matcher's. Returns a ``coffee.bench.cameras.MethodRun``
+    whose match count is the number of ground-truth matches.
+    """
+    import numpy as np
+    import torch
+
+    from coffee.bench.cameras import _frames, _timed_runs
+    from coffee.matching import ground_truth_matches
+
+    def one(s: dict) -> tuple:
+        im0, im1, K0, K1, _, sun0, sun1 = _frames(s)
+        f0, f1 = model.extract(im0, K0, sun0), model.extract(im1, K1, sun1)
+        k0, k1 = model.keypoints(f0), model.keypoints(f1)
+        with torch.no_grad():
+            gt = ground_truth_matches(
+                *(torch.from_numpy(k)[None] for k in (k0, k1)),
+                *(s[k][None].double() for k in ("depth0", "depth1", "K0", "K1", "T_0to1")),
+            )
+        m0 = gt.matches0[0].numpy()
+        i0 = np.flatnonzero(m0 >= 0)
+        pairs = np.stack([i0, m0[i0]], 1)
+        est = model.pose_from_matches(f0, f1, pairs, np.ones(len(pairs)), K0, K1)
+        return est.ok, est.R, len(pairs), est.reason
+
+    return _timed_runs(samples, "COFFEE's keypoints, ground-truth matches", one)
+
+
+def _bound_line(run, what: str) -> str:
+    s = run.summary()
+    return (
+        f"{run.method} {what}; ok {100 * s['ok_rate']:.0f} %, <5deg {100 * s['good_rate']:.0f} %, "
+        f"mean {s['mean_deg']:.2f}, median {s['median_deg']:.2f} deg"
+    )
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m coffee.bench relative_pose", description=__doc__.splitlines()[0]
@@ -89,6 +132,11 @@ def _parser() -> argparse.ArgumentParser:
         default=[],
         metavar="PX",
         help="also COFFEE's pose from only its matches within PX of the truth (e.g. --oracle 1 3)",
+    )
+    p.add_argument(
+        "--ceiling",
+        action="store_true",
+        help="also the pose from the ground truth's matches between COFFEE's keypoints (a perfect matcher)",
     )
     p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (0: leave as they are)")
     p.add_argument("--json", default=None, help="also write every per-pair number here")
@@ -128,15 +176,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             f"COFFEE without its working scale: ok {100 * s['ok_rate']:.0f} %, mean {s['mean_deg']:.2f}, "
             f"median {s['median_deg']:.2f}, ok median {s['median_ok_deg']:.2f} deg"
         )
+    selected = runs["COFFEE"].summary()["mean_matches"]
     for px in args.oracle:
-        name = f"COFFEE, matches within {px:g} px"
-        runs[name] = run_coffee_oracle(coffee, samples, px)
-        s = runs[name].summary()
+        run = runs[f"COFFEE, matches within {px:g} px"] = run_coffee_oracle(coffee, samples, px)
         print(
-            f"{name} only (oracle): {s['mean_matches']:.1f} a pair kept of "
-            f"{runs['COFFEE'].summary()['mean_matches']:.1f}; ok {100 * s['ok_rate']:.0f} %, <5deg "
-            f"{100 * s['good_rate']:.0f} %, mean {s['mean_deg']:.2f}, median {s['median_deg']:.2f} deg"
+            _bound_line(
+                run, f"only (oracle): {run.summary()['mean_matches']:.1f} a pair kept of {selected:.1f}"
+            )
         )
+    if args.ceiling:
+        run = runs["COFFEE's keypoints, ground-truth matches"] = run_coffee_ceiling(coffee, samples)
+        print(_bound_line(run, f"(a perfect matcher): {run.summary()['mean_matches']:.1f} a pair"))
     result = {
         "args": vars(args),
         "camera": {"name": camera.name, "focal_px": camera.focal_px},

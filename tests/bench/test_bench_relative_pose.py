@@ -37,3 +37,24 @@ def test_oracle_keeps_only_the_matches_the_truth_allows(tmp_path):
         f0 = coffee.extract(s["image0"], s["K0"], s["sun0"])
         f1 = coffee.extract(s["image1"], s["K1"], s["sun1"])
         assert 0 < kept <= len(coffee.match(f0, f1)[0])
+
+
+def test_ceiling_hands_the_solver_every_ground_truth_match(tmp_path):
+    import torch
+
+    from coffee.data import AsteroidPairs, make_tiny_split
+    from coffee.matching import ground_truth_matches
+    from coffee.pipeline import Coffee
+
+    make_tiny_split(tmp_path / "data", "test", num_pairs=2, image_size=128, seed=4)
+    samples = [AsteroidPairs(tmp_path / "data", "test")[i] for i in range(2)]
+    coffee = Coffee.from_pretrained()
+    run = R.run_coffee_ceiling(coffee, samples)
+    for s, count in zip(samples, run.matches):
+        k0, k1 = (coffee.keypoints(coffee.extract(s[f"image{i}"], s[f"K{i}"], s[f"sun{i}"])) for i in (0, 1))
+        gt = ground_truth_matches(
+            *(torch.from_numpy(k)[None] for k in (k0, k1)),
+            *(s[k][None].double() for k in ("depth0", "depth1", "K0", "K1", "T_0to1")),
+        )
+        assert count == int((gt.matches0 >= 0).sum()) > 5
+    assert all(run.ok)  # the truth's own matches always give the solver a pose
