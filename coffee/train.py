@@ -44,12 +44,28 @@ def resolve_resume(cfg: DictConfig) -> str | None:
         path = Path(str(cfg.ckpt)).expanduser()
         if not path.is_file():
             raise FileNotFoundError(f"ckpt={cfg.ckpt} does not exist")
+        _check_resumable(path)
         return str(path)
     if cfg.get("auto_resume", True):
         last = Path(str(cfg.paths.checkpoint_dir)) / "last.ckpt"
         if last.is_file():
             return str(last)
     return None
+
+
+def _check_resumable(path: Path) -> None:
+    """Resuming needs the training state; a weights file or the shipped checkpoint holds only weights."""
+    import torch
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # whatever makes it unreadable, the same clear message
+        raise ValueError(f"ckpt={path} is not a readable checkpoint: {err}") from err
+    if not isinstance(state, dict) or "optimizer_states" not in state:
+        raise ValueError(
+            f"ckpt={path} holds weights only (no optimiser state to resume from): to start a new run "
+            "from these weights add ckpt_weights_only=true"
+        )
 
 
 def _build_model(cfg: DictConfig) -> CoffeeModule:

@@ -216,6 +216,22 @@ def test_weights_only_start_from_the_shipped_model(tmp_path):
         _build_model(cfg)
 
 
+def test_resuming_from_weights_only_says_how_to_start_from_them(tmp_path):
+    """``ckpt=`` without ``ckpt_weights_only`` resumes a run: a file without training state gets a clear
+    error at the start (Lightning's own is a KeyError after the model is built)."""
+    from omegaconf import OmegaConf
+
+    from coffee.pipeline import default_checkpoint
+    from coffee.train import resolve_resume
+
+    with pytest.raises(ValueError, match="ckpt_weights_only=true"):
+        resolve_resume(OmegaConf.create({"ckpt": str(default_checkpoint())}))
+    corrupt = tmp_path / "corrupt.ckpt"
+    corrupt.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        resolve_resume(OmegaConf.create({"ckpt": str(corrupt)}))
+
+
 @pytest.mark.slow
 def test_quickstart_prints_coffee_beside_sift(tmp_path):
     """The quickstart's recipe on a tiny split: fine-tunes the shipped model, then one table of COFFEE
