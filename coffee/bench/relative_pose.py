@@ -5,11 +5,13 @@ of a generated split (e.g. the reference test split, ``data/reference test``), b
 on the same pairs: the same per-method runs, table and rules as ``python -m coffee.bench cameras``
 (``coffee.bench.cameras.run_coffee`` / ``run_sift``; no pose counts as the identity in the mean and median,
 "ok med" over the pairs with a pose). ``--compare-working-scale`` adds COFFEE with its working scale off
-(frames as they come), to show what the resampling does on this split. ``--oracle 1 3`` adds the pose
+(frames as they come), to show what the resampling does on this split (with ``--ceiling``, also the
+ceiling below at the frames' own resolution). ``--oracle 1 3`` adds the pose
 from only those of COFFEE's selected matches that the ground truth (depth and pose) puts within 1 px, or
 3 px, of their partner: what a perfect rejection of its wrong matches would give, the bound on what a
 better match rule alone could reach with these keypoints. ``--ceiling`` adds the pose from every pair of
-COFFEE's keypoints that the ground truth matches (``ground_truth_matches``, 1 px, as in training): what a
+COFFEE's keypoints that the ground truth matches (``ground_truth_matches`` within 1 px of the working
+frame, as in training): what a
 perfect matcher would give with this detector, the bound on what training the descriptor and matcher can
 reach.
 """
@@ -75,7 +77,7 @@ def run_coffee_ceiling(model, samples):
     """Every pair of COFFEE's keypoints that the ground truth matches, into its pose solver.
 
     The same extraction and solver as ``Coffee.relative_pose``, but the matches are the ground truth's
-    (``ground_truth_matches`` at its defaults: mutual, within 1 px, occlusion-checked) between all the
+    (``ground_truth_matches``: mutual, within 1 px of the working frame, occlusion-checked) between all the
     valid keypoints of the two frames, in place of the matcher's. Returns a ``coffee.bench.cameras.MethodRun``
     whose match count is the number of ground-truth matches.
     """
@@ -93,6 +95,7 @@ def run_coffee_ceiling(model, samples):
             gt = ground_truth_matches(
                 *(torch.from_numpy(k)[None] for k in (k0, k1)),
                 *(s[k][None].double() for k in ("depth0", "depth1", "K0", "K1", "T_0to1")),
+                threshold=model.pose_threshold(f0, f1, 1.0),  # 1 px of the working frame, as in training
             )
         m0 = gt.matches0[0].numpy()
         i0 = np.flatnonzero(m0 >= 0)
@@ -160,9 +163,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     coffee = Coffee.from_pretrained(args.checkpoint)
     rule = coffee.model.match_rule
     runs = {"COFFEE": run_coffee(coffee, samples), "SIFT": run_sift(samples, args.pose_k)}
-    if args.compare_working_scale:
-        coffee.model.working = None
-        runs["COFFEE, no working scale"] = run_coffee(coffee, samples)
     print(
         f"relative_pose benchmark: {len(samples)} pairs of {args.data}/{args.split}, COFFEE weights: "
         f"{args.checkpoint or 'the shipped reference'} ({rule}); "
@@ -170,23 +170,25 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         f"cv2 threads {cv2.getNumThreads()}"
     )
     print(format_table([(camera, runs["COFFEE"], runs["SIFT"])]))
-    if "COFFEE, no working scale" in runs:
-        s = runs["COFFEE, no working scale"].summary()
-        print(
-            f"COFFEE without its working scale: ok {100 * s['ok_rate']:.0f} %, mean {s['mean_deg']:.2f}, "
-            f"median {s['median_deg']:.2f}, ok median {s['median_ok_deg']:.2f} deg"
-        )
     selected = runs["COFFEE"].summary()["mean_matches"]
     for px in args.oracle:
         run = runs[f"COFFEE, matches within {px:g} px"] = run_coffee_oracle(coffee, samples, px)
-        print(
-            _bound_line(
-                run, f"only (oracle): {run.summary()['mean_matches']:.1f} a pair kept of {selected:.1f}"
-            )
-        )
+        kept = run.summary()["mean_matches"]
+        print(_bound_line(run, f"only (oracle): {kept:.1f} a pair kept of {selected:.1f}"))
     if args.ceiling:
         run = runs["COFFEE's keypoints, ground-truth matches"] = run_coffee_ceiling(coffee, samples)
         print(_bound_line(run, f"(a perfect matcher): {run.summary()['mean_matches']:.1f} a pair"))
+    if args.compare_working_scale:
+        working, coffee.model.working = coffee.model.working, None
+        run = runs["COFFEE, no working scale"] = run_coffee(coffee, samples)
+        print(_bound_line(run, "without its working scale (frames as they come)"))
+        if args.ceiling:
+            run = runs["COFFEE's keypoints, ground-truth matches, no working scale"] = run_coffee_ceiling(
+                coffee, samples
+            )
+            n = run.summary()["mean_matches"]
+            print(_bound_line(run, f"(a perfect matcher), frames as they come: {n:.1f} a pair"))
+        coffee.model.working = working
     result = {
         "args": vars(args),
         "camera": {"name": camera.name, "focal_px": camera.focal_px},

@@ -51,10 +51,13 @@ def test_ceiling_hands_the_solver_every_ground_truth_match(tmp_path):
     coffee = Coffee.from_pretrained()
     run = R.run_coffee_ceiling(coffee, samples)
     for s, count in zip(samples, run.matches):
-        k0, k1 = (coffee.keypoints(coffee.extract(s[f"image{i}"], s[f"K{i}"], s[f"sun{i}"])) for i in (0, 1))
+        f0, f1 = (coffee.extract(s[f"image{i}"], s[f"K{i}"], s[f"sun{i}"]) for i in (0, 1))
+        scale = 0.5 * float(f0.frame.scale[0] + f1.frame.scale[0])  # 128 px frames work at 256 px
+        assert scale > 1.2
         gt = ground_truth_matches(
-            *(torch.from_numpy(k)[None] for k in (k0, k1)),
+            *(torch.from_numpy(coffee.keypoints(f))[None] for f in (f0, f1)),
             *(s[k][None].double() for k in ("depth0", "depth1", "K0", "K1", "T_0to1")),
+            threshold=1.0 / scale,  # 1 px of the working frame
         )
         assert count == int((gt.matches0 >= 0).sum()) > 5
     assert all(run.ok)  # the truth's own matches always give the solver a pose
