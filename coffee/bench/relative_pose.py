@@ -78,14 +78,20 @@ def run_coffee_ceiling(model, samples):
 
     The same extraction and solver as ``Coffee.relative_pose``, but the matches are the ground truth's
     (``ground_truth_matches``: mutual, within 1 px of the working frame, occlusion-checked) between all the
-    valid keypoints of the two frames, in place of the matcher's. Returns a ``coffee.bench.cameras.MethodRun``
-    whose match count is the number of ground-truth matches.
+    valid keypoints of the two frames, in place of the matcher's.
+
+    Returns:
+        A ``coffee.bench.cameras.MethodRun`` whose match count is the number of ground-truth matches, and
+        the rank of each such match's true partner among its row of the matcher's assignment (0: the
+        matcher's first choice), over all pairs.
     """
     import numpy as np
     import torch
 
     from coffee.bench.cameras import _frames, _timed_runs
     from coffee.matching import ground_truth_matches
+
+    ranks: dict[int, np.ndarray] = {}  # by sample: _timed_runs runs the first one twice (warm-up)
 
     def one(s: dict) -> tuple:
         im0, im1, K0, K1, _, sun0, sun1 = _frames(s)
@@ -97,13 +103,27 @@ def run_coffee_ceiling(model, samples):
                 *(s[k][None].double() for k in ("depth0", "depth1", "K0", "K1", "T_0to1")),
                 threshold=model.pose_threshold(f0, f1, 1.0),  # 1 px of the working frame, as in training
             )
+            scores = model.model.match(f0, f1).log_assignment[0, :-1, :-1][f0.mask[0]][:, f1.mask[0]]
         m0 = gt.matches0[0].numpy()
         i0 = np.flatnonzero(m0 >= 0)
         pairs = np.stack([i0, m0[i0]], 1)
+        row = scores[torch.from_numpy(i0)]
+        ranks[id(s)] = (row > row.gather(1, torch.from_numpy(m0[i0])[:, None])).sum(1).numpy()
         est = model.pose_from_matches(f0, f1, pairs, np.ones(len(pairs)), K0, K1)
         return est.ok, est.R, len(pairs), est.reason
 
-    return _timed_runs(samples, "COFFEE's keypoints, ground-truth matches", one)
+    run = _timed_runs(samples, "COFFEE's keypoints, ground-truth matches", one)
+    return run, np.concatenate(list(ranks.values())) if ranks else np.zeros(0, np.int64)
+
+
+def _ceiling_line(run, ranks, where: str = "") -> str:
+    n = run.summary()["mean_matches"]
+    top = (
+        ", ".join(f"{100 * (ranks < k).mean():.0f} % in its top {k}" for k in (1, 3, 10))
+        if len(ranks)
+        else ""
+    )
+    return _bound_line(run, f"(a perfect matcher){where}: {n:.1f} a pair (true partner {top})")
 
 
 def _bound_line(run, what: str) -> str:
@@ -176,18 +196,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         kept = run.summary()["mean_matches"]
         print(_bound_line(run, f"only (oracle): {kept:.1f} a pair kept of {selected:.1f}"))
     if args.ceiling:
-        run = runs["COFFEE's keypoints, ground-truth matches"] = run_coffee_ceiling(coffee, samples)
-        print(_bound_line(run, f"(a perfect matcher): {run.summary()['mean_matches']:.1f} a pair"))
+        run, ranks = run_coffee_ceiling(coffee, samples)
+        runs["COFFEE's keypoints, ground-truth matches"] = run
+        print(_ceiling_line(run, ranks))
     if args.compare_working_scale:
         working, coffee.model.working = coffee.model.working, None
         run = runs["COFFEE, no working scale"] = run_coffee(coffee, samples)
         print(_bound_line(run, "without its working scale (frames as they come)"))
         if args.ceiling:
-            run = runs["COFFEE's keypoints, ground-truth matches, no working scale"] = run_coffee_ceiling(
-                coffee, samples
-            )
-            n = run.summary()["mean_matches"]
-            print(_bound_line(run, f"(a perfect matcher), frames as they come: {n:.1f} a pair"))
+            run, ranks = run_coffee_ceiling(coffee, samples)
+            runs["COFFEE's keypoints, ground-truth matches, no working scale"] = run
+            print(_ceiling_line(run, ranks, ", frames as they come"))
         coffee.model.working = working
     result = {
         "args": vars(args),

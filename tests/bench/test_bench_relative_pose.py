@@ -49,7 +49,8 @@ def test_ceiling_hands_the_solver_every_ground_truth_match(tmp_path):
     make_tiny_split(tmp_path / "data", "test", num_pairs=2, image_size=128, seed=4)
     samples = [AsteroidPairs(tmp_path / "data", "test")[i] for i in range(2)]
     coffee = Coffee.from_pretrained()
-    run = R.run_coffee_ceiling(coffee, samples)
+    run, ranks = R.run_coffee_ceiling(coffee, samples)
+    assert len(ranks) == sum(run.matches) and (ranks >= 0).all()
     for s, count in zip(samples, run.matches):
         f0, f1 = (coffee.extract(s[f"image{i}"], s[f"K{i}"], s[f"sun{i}"]) for i in (0, 1))
         scale = 0.5 * float(f0.frame.scale[0] + f1.frame.scale[0])  # 128 px frames work at 256 px
