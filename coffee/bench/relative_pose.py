@@ -6,14 +6,13 @@ on the same pairs: the same per-method runs, table and rules as ``python -m coff
 (``coffee.bench.cameras.run_coffee`` / ``run_sift``; no pose counts as the identity in the mean and median,
 "ok med" over the pairs with a pose). ``--compare-working-scale`` adds COFFEE with its working scale off
 (frames as they come), to show what the resampling does on this split (with ``--ceiling``, also the
-ceiling below at the frames' own resolution). ``--oracle 1 3`` adds the pose
-from only those of COFFEE's selected matches that the ground truth (depth and pose) puts within 1 px, or
-3 px, of their partner: what a perfect rejection of its wrong matches would give, the bound on what a
-better match rule alone could reach with these keypoints. ``--ceiling`` adds the pose from every pair of
-COFFEE's keypoints that the ground truth matches (``ground_truth_matches`` within 1 px of the working
-frame, as in training): what a
-perfect matcher would give with this detector, the bound on what training the descriptor and matcher can
-reach.
+ceiling below at the frames' own resolution). ``--oracle 1 3`` adds the pose from only those of COFFEE's
+selected matches that the ground truth (depth and pose) puts within 1 px, or 3 px, of the working frame
+from their partner: what a perfect rejection of its wrong matches would give, the bound on what a better
+match rule alone could reach with these keypoints. ``--ceiling`` adds the pose from every pair of COFFEE's
+keypoints that the ground truth matches (``ground_truth_matches`` within 1 px of the working frame, as in
+training): what a perfect matcher would give with this detector, the bound on what training the
+descriptor and matcher can reach, and where the matcher ranks the true partners.
 """
 
 from __future__ import annotations
@@ -44,6 +43,8 @@ def split_camera(root: str | Path, split: str):
 def run_coffee_oracle(model, samples, threshold_px: float):
     """COFFEE's selected matches, only those within ``threshold_px`` of the truth, into its pose solver.
 
+    ``threshold_px`` is in pixels of the model's working frame (the caller's when it has none).
+
     The same extraction, match rule and solver as ``Coffee.relative_pose``; the reprojection of each
     match's frame-0 keypoint into frame 1 (``ground_truth_matches``: depth, K and the true pose) decides
     which of the matches are kept. Returns a ``coffee.bench.cameras.MethodRun`` whose match count is the
@@ -66,7 +67,8 @@ def run_coffee_oracle(model, samples, threshold_px: float):
                 *(s[k][None].double() for k in ("depth0", "depth1", "K0", "K1", "T_0to1")),
             )
         error = np.linalg.norm(gt.projected0[0].numpy() - k1, axis=1)
-        keep = np.nan_to_num(error, nan=np.inf) <= threshold_px
+        # In pixels of the working frame, where the keypoints were found (and the ceiling's 1 px is).
+        keep = np.nan_to_num(error, nan=np.inf) <= model.pose_threshold(f0, f1, threshold_px)
         est = model.pose_from_matches(f0, f1, pairs[keep], scores[keep], K0, K1)
         return est.ok, est.R, int(keep.sum()), est.reason
 
