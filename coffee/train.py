@@ -85,7 +85,12 @@ def _build_model(cfg: DictConfig) -> CoffeeModule:
         # of training them (loss, pose term, optimiser, ...): every other argument of the module.
         # Lightning checkpoints and weights files load the same way.
         network = load_weights(path)
-        module = instantiate(cfg.model, _partial_=True)(**network.config)
+        config = dict(network.config)
+        if config.get("working_scale") is None:
+            # Weights that never measured a scale (an old checkpoint, e.g. the shipped .ckpt): this
+            # config's, by default measured on the training frames, not silently none at all.
+            del config["working_scale"]
+        module = instantiate(cfg.model, _partial_=True)(**config)
         module.model.load_state_dict(network.state_dict())
         return module
     return instantiate(cfg.model)

@@ -214,6 +214,16 @@ def test_weights_only_start_from_the_shipped_model(tmp_path):
         )
     with pytest.raises(FileNotFoundError, match=r"no\.pt"):
         _build_model(cfg)
+    # Weights without a working scale (the shipped .ckpt predates it) take the config's ("auto": measured
+    # over the first epoch), so the fine-tuned model does not ship without one.
+    old = default_checkpoint().with_suffix(".ckpt")
+    assert load_weights(old).config["working_scale"] is None
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose(
+            config_name="train",
+            overrides=["experiment=quickstart", f"paths.output_dir={tmp_path}", f"ckpt={old}"],
+        )
+    assert _build_model(cfg).hparams.working_scale == "auto"
 
 
 def test_resuming_from_weights_only_says_how_to_start_from_them(tmp_path):
