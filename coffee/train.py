@@ -58,7 +58,8 @@ def _check_resumable(path: Path) -> None:
     import torch
 
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        # Memory-mapped: only the keys are read here; Lightning loads the tensors once, later.
+        state = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
     except Exception as err:  # whatever makes it unreadable, the same clear message
         raise ValueError(f"ckpt={path} is not a readable checkpoint: {err}") from err
     if not isinstance(state, dict) or "optimizer_states" not in state:

@@ -40,6 +40,29 @@ def split_camera(root: str | Path, split: str):
     )
 
 
+def _features(model, s: dict) -> tuple:
+    """Both frames of a sample through ``Coffee.extract``, and their intrinsics (numpy)."""
+    from coffee.bench.cameras import _frames
+
+    im0, im1, K0, K1, _, sun0, sun1 = _frames(s)
+    return model.extract(im0, K0, sun0), model.extract(im1, K1, sun1), K0, K1
+
+
+def _truth(model, s: dict, f0, f1, k0, k1):
+    """``ground_truth_matches`` of keypoints ``k0`` / ``k1`` (caller's pixels, numpy) of a sample's frames,
+    within 1 px of the working frame (as in training)."""
+    import torch
+
+    from coffee.matching import ground_truth_matches
+
+    with torch.no_grad():
+        return ground_truth_matches(
+            *(torch.from_numpy(k)[None] for k in (k0, k1)),
+            *(s[k][None].double() for k in ("depth0", "depth1", "K0", "K1", "T_0to1")),
+            threshold=model.pose_threshold(f0, f1, 1.0),
+        )
+
+
 def run_coffee_oracle(model, samples, threshold_px: float):
     """COFFEE's selected matches, only those within ``threshold_px`` of the truth, into its pose solver.
 
@@ -51,22 +74,14 @@ def run_coffee_oracle(model, samples, threshold_px: float):
     number kept.
     """
     import numpy as np
-    import torch
 
-    from coffee.bench.cameras import _frames, _timed_runs
-    from coffee.matching import ground_truth_matches
+    from coffee.bench.cameras import _timed_runs
 
     def one(s: dict) -> tuple:
-        im0, im1, K0, K1, _, sun0, sun1 = _frames(s)
-        f0, f1 = model.extract(im0, K0, sun0), model.extract(im1, K1, sun1)
+        f0, f1, K0, K1 = _features(model, s)
         pairs, scores = model.match(f0, f1)
         k0, k1 = model.keypoints(f0)[pairs[:, 0]], model.keypoints(f1)[pairs[:, 1]]
-        with torch.no_grad():
-            gt = ground_truth_matches(
-                *(torch.from_numpy(k)[None] for k in (k0, k1)),
-                *(s[k][None].double() for k in ("depth0", "depth1", "K0", "K1", "T_0to1")),
-            )
-        error = np.linalg.norm(gt.projected0[0].numpy() - k1, axis=1)
+        error = np.linalg.norm(_truth(model, s, f0, f1, k0, k1).projected0[0].numpy() - k1, axis=1)
         # In pixels of the working frame, where the keypoints were found (and the ceiling's 1 px is).
         keep = np.nan_to_num(error, nan=np.inf) <= model.pose_threshold(f0, f1, threshold_px)
         est = model.pose_from_matches(f0, f1, pairs[keep], scores[keep], K0, K1)
@@ -90,23 +105,15 @@ def run_coffee_ceiling(model, samples):
     import numpy as np
     import torch
 
-    from coffee.bench.cameras import _frames, _timed_runs
-    from coffee.matching import ground_truth_matches
+    from coffee.bench.cameras import _timed_runs
 
     ranks: dict[int, np.ndarray] = {}  # by sample: _timed_runs runs the first one twice (warm-up)
 
     def one(s: dict) -> tuple:
-        im0, im1, K0, K1, _, sun0, sun1 = _frames(s)
-        f0, f1 = model.extract(im0, K0, sun0), model.extract(im1, K1, sun1)
-        k0, k1 = model.keypoints(f0), model.keypoints(f1)
+        f0, f1, K0, K1 = _features(model, s)
+        m0 = _truth(model, s, f0, f1, model.keypoints(f0), model.keypoints(f1)).matches0[0].numpy()
         with torch.no_grad():
-            gt = ground_truth_matches(
-                *(torch.from_numpy(k)[None] for k in (k0, k1)),
-                *(s[k][None].double() for k in ("depth0", "depth1", "K0", "K1", "T_0to1")),
-                threshold=model.pose_threshold(f0, f1, 1.0),  # 1 px of the working frame, as in training
-            )
             scores = model.model.match(f0, f1).log_assignment[0, :-1, :-1][f0.mask[0]][:, f1.mask[0]]
-        m0 = gt.matches0[0].numpy()
         i0 = np.flatnonzero(m0 >= 0)
         pairs = np.stack([i0, m0[i0]], 1)
         row = scores[torch.from_numpy(i0)]
