@@ -69,6 +69,7 @@ def export_weights(
     working_scale: str = "checkpoint",
     add_patches: tuple[int, float] | None = None,
     support: str | None = None,
+    matcher: tuple[str, int | None] | None = None,
 ) -> Path:
     """Convert the Lightning checkpoint ``src`` into the weights file ``dst`` of ``Coffee.save_pretrained``.
 
@@ -85,6 +86,10 @@ def export_weights(
         support: the descriptor's support (``"keypoints"`` or ``"edges"``, see ``SparseResNetDescriptor``);
             None keeps the checkpoint's. The weights are the same either way: edge support gives the same
             net more sites to convolve over, the start of a fine-tune on the paper's sparse representation.
+        matcher: ``(features, n_layers)`` replaces the matcher by the first ``n_layers`` (None: all) of a
+            packaged, pretrained LightGlue (``coffee.eval.learned.pretrained_matcher``: ``"aliked"`` or
+            ``"disk"``, 256 wide); the descriptor must give its 128-d input. The start of a fine-tune that
+            keeps what LightGlue learned about matching from a large corpus of real image pairs.
 
     Raises:
         ValueError: naming ``src`` if it is not a CoffeeModule checkpoint, or a bad ``working_scale``.
@@ -109,6 +114,22 @@ def export_weights(
         model = CoffeeModel.from_config(config)
         state.update({f"descriptor.{k}": v for k, v in grown.state_dict().items()})
         model.load_state_dict(state)  # strict again: only the stem's shape changed
+    if matcher is not None:
+        from coffee.eval.learned import pretrained_matcher
+
+        glue, glue_state = pretrained_matcher(*matcher)
+        if glue["input_dim"] != config["descriptor"].get("descriptor_dim"):
+            raise ValueError(
+                f"the {matcher[0]} LightGlue takes {glue['input_dim']}-d descriptors, this model's "
+                f"descriptor gives {config['descriptor'].get('descriptor_dim')}"
+            )
+        config["matcher"] = glue
+        state = {k: v for k, v in model.state_dict().items() if not k.startswith("matcher.")}
+        state.update({f"matcher.{k}": v for k, v in glue_state.items()})
+        model = CoffeeModel.from_config(config)
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        if unexpected or set(missing) != {"matcher.confidence_thresholds"}:  # a derived buffer
+            raise ValueError(f"pretrained matcher: missing {missing[:3]}, unexpected {unexpected[:3]}")
     out = save_weights(model, dst)
     _write_meta(out, metadata)
     return out
@@ -138,15 +159,28 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         help=".pt only: the descriptor's support (default: the checkpoint's)",
     )
+    parser.add_argument(
+        "--matcher-from",
+        nargs="+",
+        metavar=("FEATURES", "N_LAYERS"),
+        default=None,
+        help=".pt only: the matcher from a packaged LightGlue (aliked or disk), its first N_LAYERS layers",
+    )
     args = parser.parse_args(argv)
+    matcher = None
+    if args.matcher_from is not None:
+        if len(args.matcher_from) > 2:
+            parser.error("--matcher-from takes FEATURES [N_LAYERS]")
+        layers = int(args.matcher_from[1]) if len(args.matcher_from) == 2 else None
+        matcher = (args.matcher_from[0], layers)
     meta = json.loads(args.meta.read_text()) if args.meta else None
     if args.dst.suffix == ".ckpt":
-        if args.add_patches or args.support:
-            parser.error("--add-patches and --support write a .pt weights file")
+        if args.add_patches or args.support or matcher:
+            parser.error("--add-patches, --support and --matcher-from write a .pt weights file")
         out = export_checkpoint(args.src, args.dst, meta)
     else:
         patches = None if args.add_patches is None else (int(args.add_patches[0]), float(args.add_patches[1]))
-        out = export_weights(args.src, args.dst, meta, args.working_scale, patches, args.support)
+        out = export_weights(args.src, args.dst, meta, args.working_scale, patches, args.support, matcher)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
 
 

@@ -215,3 +215,39 @@ def test_install_command_dry_run(capsys):
     assert install_baselines.main(["--dry-run"]) == 0
     out = capsys.readouterr().out
     assert "--no-deps" in out and all(f"{p}=={v}" in out for p, v in L.PACKAGES.items())
+
+
+def test_pretrained_matcher_is_kornias_lightglue_and_truncates_to_its_first_layers(learned_packages):
+    """``pretrained_matcher``: CoffeeGlue with the packaged ALIKED LightGlue gives kornia's log-assignment at
+    full depth; its first 5 layers are the same tensors, with every head of those layers and none past."""
+    from coffee.matching import CoffeeGlue
+
+    config, state = L.pretrained_matcher("aliked")
+    glue = CoffeeGlue(**config, depth_confidence=-1, width_confidence=-1).eval()
+    missing, unexpected = glue.load_state_dict(state, strict=False)
+    assert missing == ["confidence_thresholds"] and unexpected == []
+    ref = L.load_lightglue("aliked", L.weight_file("aliked-lightglue"))
+    ref.conf.depth_confidence = ref.conf.width_confidence = -1
+    g = torch.Generator().manual_seed(0)
+    size = torch.tensor([[256.0, 256.0]])
+    kp0, kp1 = torch.rand(1, 60, 2, generator=g) * 256, torch.rand(1, 50, 2, generator=g) * 256
+    d0 = torch.nn.functional.normalize(torch.randn(1, 60, 128, generator=g), dim=-1)
+    d1 = torch.nn.functional.normalize(torch.randn(1, 50, 128, generator=g), dim=-1)
+    with torch.no_grad():
+        ours = glue(kp0, kp1, d0, d1, size, size).log_assignment
+        theirs = ref(
+            {"image0": {"keypoints": kp0, "descriptors": d0, "image_size": size},
+             "image1": {"keypoints": kp1, "descriptors": d1, "image_size": size}}
+        )["log_assignment"]  # fmt: skip
+    torch.testing.assert_close(ours, theirs, atol=1e-4, rtol=1e-4)
+    config5, state5 = L.pretrained_matcher("aliked", 5)
+    assert config5["n_layers"] == 5 and set(state5) < set(state)
+    assert all(torch.equal(v, state[k]) for k, v in state5.items())
+    CoffeeGlue(**config5).load_state_dict(state5, strict=False)  # shapes fit
+    past = ("transformers.5.", "log_assignment.5.", "token_confidence.4.")
+    assert not any(k.startswith(past) for k in state5)
+    assert "token_confidence.3.token.0.weight" in state5 and "log_assignment.4.final_proj.weight" in state5
+    with pytest.raises(ValueError, match="n_layers"):
+        L.pretrained_matcher("aliked", 10)
+    with pytest.raises(ValueError, match="'aliked' or 'disk'"):
+        L.pretrained_matcher("xfeat")

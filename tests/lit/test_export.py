@@ -113,3 +113,31 @@ def test_support_edges_keeps_the_weights_and_changes_the_sites(tmp_path):
     assert all(torch.equal(v, module.model.state_dict()[k]) for k, v in edges.state_dict().items())
     with pytest.raises(SystemExit):
         main([str(src), str(tmp_path / "edges.ckpt"), "--support", "edges"])
+
+
+def test_matcher_from_a_packaged_lightglue_keeps_the_descriptor(tmp_path, learned_packages):
+    """``--matcher-from aliked 3``: the descriptor's weights as they were, LightGlue's first 3 layers as the
+    matcher; a descriptor of another width is refused with the widths named."""
+    from coffee.eval.learned import pretrained_matcher
+    from coffee.model import load_weights
+
+    small = {**SMALL, "descriptor": {**SMALL["descriptor"], "descriptor_dim": 128}}
+    small["matcher"] = {**SMALL["matcher"], "input_dim": 128}
+    module = CoffeeModule(**small, working_scale=None).eval()
+    src = tmp_path / "run.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, src)
+    main([str(src), str(tmp_path / "lg.pt"), "--matcher-from", "aliked", "3"])
+    grown = load_weights(tmp_path / "lg.pt")
+    assert grown.config["matcher"]["n_layers"] == 3 and grown.config["matcher"]["descriptor_dim"] == 256
+    before = module.model.state_dict()
+    after = grown.state_dict()
+    kept = [k for k in before if k.startswith(("descriptor.", "detector."))]
+    assert kept and all(torch.equal(after[k], before[k]) for k in kept)
+    _, state = pretrained_matcher("aliked", 3)
+    assert all(torch.equal(after[f"matcher.{k}"], v) for k, v in state.items())
+    narrow = CoffeeModule(**SMALL, working_scale=None)
+    torch.save({"state_dict": narrow.state_dict(), "hyper_parameters": dict(narrow.hparams)}, src)
+    with pytest.raises(ValueError, match="takes 128-d descriptors, this model's descriptor gives 32"):
+        export_weights(src, tmp_path / "bad.pt", matcher=("aliked", 3))
+    with pytest.raises(SystemExit):
+        main([str(src), str(tmp_path / "lg.ckpt"), "--matcher-from", "aliked"])
