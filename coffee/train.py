@@ -2,7 +2,7 @@
 
 The configuration is ``conf/train.yaml`` (shipped in the wheel as ``coffee.conf``) with the groups data,
 model, trainer, logger and callbacks; ``conf/experiment/*.yaml`` bundles recipes (quickstart, reference,
-paper, finetune_pose, patches, smoke), chosen with ``experiment=NAME`` or ``+experiment=NAME``.
+lightglue, paper, finetune_pose, patches, smoke), chosen with ``experiment=NAME`` or ``+experiment=NAME``.
 ``main`` returns the final value of ``optimized_metric`` for Hydra's sweepers.
 
 ``ckpt=PATH`` resumes a run from a checkpoint; with ``ckpt_weights_only=true`` only the network is taken

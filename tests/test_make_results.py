@@ -123,6 +123,11 @@ def test_plot_curves_reads_every_log_version(tmp_path, capsys):
         lines += [f"{e},{10 * e},1.0," for e, _ in rows] + [f"{e},{10 * e + 9},,{p}" for e, p in rows]
         log.write_text("\n".join(lines) + "\n")
     assert plot_curves.read_curve(tmp_path / "run", "val/precision@100") == {0: 0.1, 1: 0.2, 2: 0.25}
+    assert plot_curves.read_curve(tmp_path / "run", "val/precision@100", "step") == {
+        9: 0.1,
+        19: 0.2,
+        29: 0.25,
+    }
     plot_curves.main(["--run", f"a={tmp_path / 'run'}", "--out", str(tmp_path / "c.png")])
     assert "| 2 | 0.2500 |" in capsys.readouterr().out and (tmp_path / "c.png").stat().st_size > 1000
     with pytest.raises(SystemExit, match="NAME=RUN_DIR"):

@@ -101,8 +101,20 @@ def test_torch_inputs_and_range_scaling(model, pairs):
     assert unit.ok and ranged.ok, (unit.reason, ranged.reason)
     assert np.isclose(np.linalg.norm(unit.t), 1.0)
     assert np.allclose(ranged.t / np.linalg.norm(ranged.t), unit.t, atol=1e-6)
-    true_norm = float(s["T_0to1"][:3, 3].norm())
-    assert 0.6 < np.linalg.norm(ranged.t) / true_norm < 1.6, (np.linalg.norm(ranged.t), true_norm)
+    # Metric: with the scaled t, the inliers triangulate at the given range (their median camera-0 depth),
+    # whatever the accuracy of this briefly trained model's pose (on a 4-pair render its t can be far off).
+    import cv2
+
+    K = s["K0"].double().numpy()
+    m = ranged.matches[ranged.inliers]
+    x0, x1 = (cv2.undistortPoints(k[i][:, None].astype(np.float64), K, None)[:, 0].T
+              for k, i in ((ranged.keypoints0, m[:, 0]), (ranged.keypoints1, m[:, 1])))  # fmt: skip
+    P1 = np.hstack([ranged.R, ranged.t.reshape(3, 1)])
+    X = cv2.triangulatePoints(np.hstack([np.eye(3), np.zeros((3, 1))]), P1, x0, x1)
+    z = X[2] / X[3]
+    # (rel 5 %: the solver takes the median over its inliers before the cheirality check; with the unit t
+    # this median would be 1 / |t_metric|, seventy times the range here.)
+    assert np.median(z[z > 0]) == pytest.approx(float(depth.median()), rel=0.05)
 
 
 def test_too_few_matches_is_no_pose_that_keeps_the_matches(pairs):
@@ -164,7 +176,7 @@ def test_shipped_reference_model_loads_and_runs(pairs):
     meta = json.loads(default_checkpoint().with_suffix(".json").read_text())
     assert meta["data"]["seed"] == 0 and "val/precision@100" in meta["validation"]
     model = Coffee.from_pretrained()
-    assert model.matcher.n_layers == 5 and not model.training
+    assert model.matcher.n_layers == 9 and not model.training
     img0, img1, K, sun0, sun1 = _numpy_pair(pairs[0])
     result = model.relative_pose(img0, img1, K, sun0, sun1)
     # These frames are of the kind it was trained on: a pose, not a reason (it finds ~100 matches here).
@@ -178,9 +190,10 @@ def test_from_pretrained_without_a_model_says_how_to_train(tmp_path):
         Coffee.from_pretrained(tmp_path / "missing.ckpt")
 
 
-def test_weights_file_round_trip_and_the_lightning_checkpoint_converts(tmp_path):
-    """save_pretrained -> from_pretrained rebuilds the model; the shipped .ckpt converts to the same model."""
-    from coffee.pipeline import default_checkpoint
+def test_weights_file_round_trip_and_the_lightning_checkpoint_converts(tmp_path, reference_v1):
+    """save_pretrained -> from_pretrained rebuilds the model; a Lightning .ckpt (the first reference) and
+    its exported weights file load as the same model."""
+    from coffee.lit.export import export_weights
 
     shipped = Coffee.from_pretrained()
     path = shipped.save_pretrained(tmp_path / "copy.pt")
@@ -188,12 +201,12 @@ def test_weights_file_round_trip_and_the_lightning_checkpoint_converts(tmp_path)
     assert (
         blob["format"] == "coffee-model" and blob["version"] == 1 and blob["config"] == shipped.model.config
     )
-    for other in (
-        Coffee.from_pretrained(path),
-        Coffee.from_pretrained(default_checkpoint().with_suffix(".ckpt")),
-    ):
-        assert other.model.config["detector"] == shipped.model.config["detector"]
-        for (name, a), (_, b) in zip(shipped.state_dict().items(), other.state_dict().items()):
+    first = export_weights(reference_v1, tmp_path / "first.pt", working_scale="reference")
+    pairs = [(shipped, Coffee.from_pretrained(path))]
+    pairs.append((Coffee.from_pretrained(first), Coffee.from_pretrained(reference_v1)))
+    for a_model, b_model in pairs:
+        assert a_model.model.config["matcher"] == b_model.model.config["matcher"]
+        for (name, a), (_, b) in zip(a_model.state_dict().items(), b_model.state_dict().items()):
             assert torch.equal(a, b), name
 
 

@@ -181,7 +181,7 @@ def test_conf_ships_in_the_wheel_and_works_from_a_plain_install(tmp_path):
     assert "coffee.lit.CoffeeModule" in out.stdout and "ckpt: reference" in out.stdout
 
 
-def test_weights_only_start_from_the_shipped_model(tmp_path):
+def test_weights_only_start_from_the_shipped_model(tmp_path, reference_v1):
     """``ckpt=reference ckpt_weights_only=true`` (the quickstart) starts from the shipped weights exactly,
     with the weights' architecture and this config's training knobs."""
     import torch
@@ -214,9 +214,9 @@ def test_weights_only_start_from_the_shipped_model(tmp_path):
         )
     with pytest.raises(FileNotFoundError, match=r"no\.pt"):
         _build_model(cfg)
-    # Weights without a working scale (the shipped .ckpt predates it) take the config's ("auto": measured
-    # over the first epoch), so the fine-tuned model does not ship without one.
-    old = default_checkpoint().with_suffix(".ckpt")
+    # Weights without a working scale (the first reference predates it) take the config's ("auto":
+    # measured over the first epoch), so the fine-tuned model does not ship without one.
+    old = reference_v1
     assert load_weights(old).config["working_scale"] is None
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
         cfg = compose(

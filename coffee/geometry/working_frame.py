@@ -93,6 +93,17 @@ class WorkingScale:
     def config(self) -> dict[str, Any]:
         return asdict(self)
 
+    def scaled(self, factor: float) -> WorkingScale:
+        """The same frame ``factor`` times finer: extent and size times ``factor`` (size rounded).
+
+        A model trained at one scale often matches better on a finer working frame of the same view (the
+        keypoints of an edge sit closer to their reprojections); ``factor`` 2 doubles the resolution.
+        """
+        if not factor > 0:
+            raise ValueError(f"factor must be positive, got {factor}")
+        size = max(8, round(self.size * factor))
+        return WorkingScale(self.extent * size / self.size, self.peak, size, self.fraction, self.min_extent)
+
 
 @dataclass
 class BodyMeasure:

@@ -1,7 +1,8 @@
 """Ship a trained model: ``python -m coffee.lit.export CKPT OUT.pt`` (or ``OUT.ckpt``) ``[--meta JSON]``.
 
-The shipped reference was converted with ``python -m coffee.lit.export coffee/weights/coffee-reference.ckpt
-coffee/weights/coffee-reference.pt --working-scale reference`` (it predates the measured working scale).
+The first reference model converts with ``python -m coffee.lit.export coffee/weights/coffee-reference-v1.ckpt
+v1.pt --working-scale reference`` (it predates the measured working scale); the shipped model started
+from it with ``--matcher-from aliked`` (conf/experiment/lightglue.yaml).
 
 A Lightning checkpoint carries the optimiser's moments, the schedulers and the callbacks' states, three
 times the size of the network. Inference needs the model's config and weights only:
@@ -70,6 +71,7 @@ def export_weights(
     add_patches: tuple[int, float] | None = None,
     support: str | None = None,
     matcher: tuple[str, int | None] | None = None,
+    working_scale_factor: float = 1.0,
 ) -> Path:
     """Convert the Lightning checkpoint ``src`` into the weights file ``dst`` of ``Coffee.save_pretrained``.
 
@@ -90,10 +92,13 @@ def export_weights(
             packaged, pretrained LightGlue (``coffee.eval.learned.pretrained_matcher``: ``"aliked"`` or
             ``"disk"``, 256 wide); the descriptor must give its 128-d input. The start of a fine-tune that
             keeps what LightGlue learned about matching from a large corpus of real image pairs.
+        working_scale_factor: the chosen working scale made this many times finer
+            (``WorkingScale.scaled``); the shipped model runs at 2, chosen on the validation split.
 
     Raises:
         ValueError: naming ``src`` if it is not a CoffeeModule checkpoint, or a bad ``working_scale``.
     """
+    from coffee.geometry.working_frame import WorkingScale
     from coffee.model import REFERENCE_WORKING_SCALE, CoffeeModel, convert_lightning_checkpoint, save_weights
 
     choices = {"reference": REFERENCE_WORKING_SCALE.config, "none": None}
@@ -103,6 +108,10 @@ def export_weights(
     config, state = convert_lightning_checkpoint(_load(src))
     if working_scale != "checkpoint":
         config["working_scale"] = choices[working_scale]
+    if working_scale_factor != 1.0:
+        if config.get("working_scale") is None:
+            raise ValueError("working_scale_factor needs a working scale (this checkpoint has none)")
+        config["working_scale"] = WorkingScale(**config["working_scale"]).scaled(working_scale_factor).config
     if support is not None:
         config["descriptor"] = {**config["descriptor"], "support": support}
     model = CoffeeModel.from_config(config)
@@ -147,6 +156,12 @@ def main(argv: list[str] | None = None) -> None:
         help=".pt only: the run's measured working scale, the reference data's, or none",
     )
     parser.add_argument(
+        "--working-scale-factor",
+        type=float,
+        default=1.0,
+        help=".pt only: make that working scale this many times finer (the shipped model: 2)",
+    )
+    parser.add_argument(
         "--add-patches",
         nargs=2,
         metavar=("SIZE", "SPACING"),
@@ -175,12 +190,16 @@ def main(argv: list[str] | None = None) -> None:
         matcher = (args.matcher_from[0], layers)
     meta = json.loads(args.meta.read_text()) if args.meta else None
     if args.dst.suffix == ".ckpt":
-        if args.add_patches or args.support or matcher:
-            parser.error("--add-patches, --support and --matcher-from write a .pt weights file")
+        if args.add_patches or args.support or matcher or args.working_scale_factor != 1.0:
+            parser.error(
+                "--add-patches, --support, --matcher-from and --working-scale-factor write a .pt weights file"
+            )
         out = export_checkpoint(args.src, args.dst, meta)
     else:
         patches = None if args.add_patches is None else (int(args.add_patches[0]), float(args.add_patches[1]))
-        out = export_weights(args.src, args.dst, meta, args.working_scale, patches, args.support, matcher)
+        grow = {"add_patches": patches, "support": args.support, "matcher": matcher}
+        scale = {"working_scale": args.working_scale, "working_scale_factor": args.working_scale_factor}
+        out = export_weights(args.src, args.dst, meta, **scale, **grow)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
 
 

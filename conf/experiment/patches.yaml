@@ -4,7 +4,7 @@
 # patch inputs start at zero (the same descriptors until training moves them), then fine-tune:
 #   python -m coffee.lit.export REFERENCE.ckpt grown.pt --working-scale reference --add-patches 5 2.0
 #   python -m coffee.train +experiment=patches ckpt=grown.pt
-# (REFERENCE.ckpt: coffee/weights/coffee-reference.ckpt). docs/training.md gives what four epochs of it did.
+# (REFERENCE.ckpt: coffee/weights/coffee-reference-v1.ckpt). docs/training.md gives what four epochs of it did.
 defaults:
   - /experiment/reference
 

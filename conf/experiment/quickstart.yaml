@@ -29,6 +29,7 @@ data:
   seed: 1
 
 model:                         # how to fine-tune; the architecture comes from the weights
+  loss: lightglue              # the shipped model's own (conf/experiment/lightglue.yaml)
   optimizer:
     _target_: torch.optim.AdamW
     lr: 1.0e-4

@@ -1,9 +1,10 @@
 # @package _global_
 # python -m coffee.train +experiment=reference
-# The reference model shipped as coffee/weights/coffee-reference.ckpt, trained on one CPU core in under two
-# hours: 1280 training and 32 validation pairs at 256 px, 512 keypoints, the paper's 17-layer descriptor at
-# half width (128-d) and a 5-layer 128-d LightGlue. Everything else is the paper's recipe but the learning
-# rate (AdamW at 1e-3 with the paper's 0.95 decay per epoch: two hours, not days). The data is generated on
+# The first reference model, coffee/weights/coffee-reference-v1.ckpt (the start of the shipped one:
+# +experiment=lightglue), trained on one CPU core in under two hours: 1280 training and 32 validation
+# pairs at 256 px, 512 keypoints, the paper's 17-layer descriptor at half width (128-d) and a 5-layer
+# 128-d LightGlue. Everything else is the paper's recipe but the learning rate (AdamW at 1e-3 with the
+# paper's 0.95 decay per epoch: two hours, not days). The data is generated on
 # first use with the same seeds, so the run is reproducible end to end.
 # The speed-ups (python -m coffee.bench train): two processes of 2 pairs (the same 4 pairs a step as the
 # first reference run, which used one process), pairs in memory, the frozen detector's output cached.

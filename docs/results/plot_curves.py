@@ -1,11 +1,12 @@
 """Validation curves of training runs, from their Lightning CSV logs: a figure and a markdown table.
 
     python docs/results/plot_curves.py --run paper=RUN_A --run lightglue=RUN_B \
-        --out docs/images/finetune_loss.png [--metric val/precision@100]
+        --out docs/images/finetune_loss.png [--metric val/precision@100] [--x step]
 
 ``RUN`` is a run directory of ``python -m coffee.train`` (``hydra.run.dir``); every ``logs/version_*/
 metrics.csv`` under it is read, so a resumed run's logs join up. The table gives the metric per epoch
-(its last logged value in that epoch).
+(its last logged value in that epoch), or with ``--x step`` per optimiser step, which keeps every
+validation of a run that validates more than once an epoch (``trainer.val_check_interval``).
 """
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ import csv
 from pathlib import Path
 
 
-def read_curve(run: Path, metric: str) -> dict[int, float]:
-    """Epoch -> the last logged value of ``metric`` in that epoch, over every log version of a run."""
+def read_curve(run: Path, metric: str, x: str = "epoch") -> dict[int, float]:
+    """Epoch (or step) -> the last logged value of ``metric`` there, over every log version of a run."""
     files = sorted(run.glob("logs/version_*/metrics.csv"))
     if not files:
         raise SystemExit(f"no logs/version_*/metrics.csv under {run}")
@@ -24,8 +25,8 @@ def read_curve(run: Path, metric: str) -> dict[int, float]:
     for path in files:
         with path.open() as f:
             for row in csv.DictReader(f):
-                if row.get(metric) and row.get("epoch"):
-                    curve[int(row["epoch"])] = float(row[metric])
+                if row.get(metric) and row.get(x):
+                    curve[int(row[x])] = float(row[metric])
     return curve
 
 
@@ -34,6 +35,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--run", action="append", required=True, help="NAME=RUN_DIR, once per run")
     parser.add_argument("--metric", default="val/precision@100")
     parser.add_argument("--out", type=Path, default=None, help="PNG of the curves")
+    parser.add_argument("--x", choices=("epoch", "step"), default="epoch", help="the curves' abscissa")
     parser.add_argument("--baseline", type=float, default=None, help="a horizontal line (e.g. the start)")
     args = parser.parse_args(argv)
     curves = {}
@@ -41,9 +43,9 @@ def main(argv: list[str] | None = None) -> None:
         name, _, path = spec.partition("=")
         if not path:
             raise SystemExit(f"--run takes NAME=RUN_DIR, got {spec!r}")
-        curves[name] = read_curve(Path(path), args.metric)
+        curves[name] = read_curve(Path(path), args.metric, args.x)
     epochs = sorted({e for c in curves.values() for e in c})
-    print(f"| epoch | {' | '.join(curves)} |")
+    print(f"| {args.x} | {' | '.join(curves)} |")
     print("|---|" + "---|" * len(curves))
     for e in epochs:
         cells = [f"{c[e]:.4f}" if e in c else "" for c in curves.values()]
@@ -60,7 +62,7 @@ def main(argv: list[str] | None = None) -> None:
         if args.baseline is not None:
             ax.axhline(args.baseline, color="grey", ls="--", lw=1, label="start")
         ax.xaxis.get_major_locator().set_params(integer=True)
-        ax.set_xlabel("epoch")
+        ax.set_xlabel(args.x)
         ax.set_ylabel(args.metric)
         ax.legend()
         ax.grid(alpha=0.3)

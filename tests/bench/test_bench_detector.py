@@ -29,7 +29,7 @@ def test_synthetic_frame_has_shadows() -> None:
 
 def test_bench_detector_compares_filters(capsys: pytest.CaptureFixture[str]) -> None:
     """``--filters own kornia kornia-blur kornia-diff``: one row per variant, timed against the first, and
-    the same keypoints as the detector's own filters (kornia's give the same values)."""
+    the same keypoints as the detector's own filters (kornia's give the same values, up to rounding)."""
     threads = torch.get_num_threads()
     names = ["own", "kornia", "kornia-blur", "kornia-diff"]
     try:
@@ -43,7 +43,8 @@ def test_bench_detector_compares_filters(capsys: pytest.CaptureFixture[str]) -> 
     assert float(rows["own"][3]) == 1.0
     for name in names:
         assert float(rows[name][2]) > 0 and int(rows[name][4]) > 0
-        assert float(rows[name][5]) == 0.0, rows[name]  # the same keypoints, bit for bit
+        # The same keypoints, up to float32 rounding: kornia 0.9.2's blur moves them by 4e-6 px here.
+        assert float(rows[name][5]) < 1e-4, rows[name]
 
 
 def test_filters_patch_and_restore() -> None:

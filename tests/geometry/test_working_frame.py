@@ -96,6 +96,19 @@ def test_a_training_sized_body_is_resampled_by_about_one():
     assert float(frame.scale) == pytest.approx(1.0) and float(frame.gain) == pytest.approx(0.867 / 0.85)
 
 
+def test_a_finer_working_scale_resamples_the_same_body_twice_as_fine():
+    img = torch.zeros(1, 1, 256, 256)
+    img[0, 0, 60:193, 70:170] = 0.85
+    base = WorkingScale(extent=133.0, peak=0.867)
+    fine = base.scaled(2.0)
+    assert (fine.size, fine.extent, fine.peak, fine.fraction) == (512, 266.0, base.peak, base.fraction)
+    out, _, frame = to_working_frame(img, torch.eye(3)[None], fine)
+    assert out.shape[-2:] == (512, 512) and float(frame.scale) == pytest.approx(2.0)
+    assert base.scaled(1.5).size == 384 and base.scaled(1.0) == base
+    with pytest.raises(ValueError, match="positive"):
+        base.scaled(0.0)
+
+
 @pytest.mark.parametrize("case", ["black", "speck"])
 def test_no_body_raises_a_value_error_saying_so(case):
     img = torch.zeros(1, 1, 64, 64)

@@ -88,16 +88,25 @@ def test_model_options_build_their_architecture(name, tmp_path):
     assert cfg.model.matcher.input_dim == 32
 
 
-def test_reference_option_is_the_shipped_architecture(tmp_path):
-    """model=reference builds the network of coffee/weights/coffee-reference.ckpt (its weights load)."""
+def test_reference_option_is_the_first_reference_architecture(tmp_path, reference_v1):
+    """model=reference builds the network of coffee/weights/coffee-reference-v1.ckpt (its weights load)."""
     from coffee.model import load_weights
-    from coffee.pipeline import default_checkpoint
 
-    shipped = load_weights(default_checkpoint().with_suffix(".ckpt"))
+    first = load_weights(reference_v1)
     model = instantiate(_compose(tmp_path, ["model=reference"]).model)
     for name in ("detector", "descriptor", "matcher"):
-        assert model.model.config[name] == shipped.config[name], name
-    model.model.load_state_dict(shipped.state_dict())
+        assert model.model.config[name] == first.config[name], name
+    model.model.load_state_dict(first.state_dict())
+
+
+def test_lightglue_experiment_needs_its_grown_start(tmp_path):
+    """+experiment=lightglue (the shipped model's recipe) fine-tunes a grown start, given with ckpt=."""
+    from coffee.train import build
+
+    cfg = _compose(tmp_path, ["experiment=lightglue"])
+    assert cfg.model.loss == "lightglue" and cfg.ckpt_weights_only and cfg.data.num_pairs.train == 1280
+    with pytest.raises(ValueError, match="ckpt=PATH"):
+        build(cfg)
 
 
 def test_ddp_trainer_group(tmp_path):

@@ -54,28 +54,50 @@ def test_export_refuses_what_is_not_a_checkpoint(tmp_path):
         export_checkpoint(bad, tmp_path / "out.ckpt")
 
 
-def test_the_shipped_weights_are_the_converted_reference_checkpoint(tmp_path, capsys):
-    """coffee-reference.pt is `python -m coffee.lit.export ...ckpt OUT.pt --working-scale reference`."""
+def test_the_shipped_weights_are_the_first_reference_grown_and_fine_tuned(
+    tmp_path, capsys, reference_v1, learned_packages
+):
+    """coffee-reference.pt started as `python -m coffee.lit.export coffee-reference-v1.ckpt start.pt
+    --working-scale reference --matcher-from aliked` (conf/experiment/lightglue.yaml): the same network, the
+    frozen detector's settings unchanged, the descriptor and the matcher trained."""
     from coffee.model import REFERENCE_WORKING_SCALE
     from coffee.pipeline import default_checkpoint
 
     shipped = torch.load(default_checkpoint(), weights_only=True)
+    main([str(reference_v1), str(tmp_path / "start.pt"), "--working-scale", "reference",
+          "--matcher-from", "aliked"])  # fmt: skip
+    assert "wrote" in capsys.readouterr().out
+    start = torch.load(tmp_path / "start.pt", weights_only=True)
+    for key in ("detector", "descriptor", "matcher"):
+        assert start["config"][key] == shipped["config"][key], key
+    # Exported with --working-scale-factor 2: the reference data's scale, twice as fine.
+    assert start["config"]["working_scale"] == REFERENCE_WORKING_SCALE.config
+    assert shipped["config"]["working_scale"] == REFERENCE_WORKING_SCALE.scaled(2.0).config
+    assert start["state_dict"].keys() == shipped["state_dict"].keys()
+    moved = {
+        k.partition(".")[0]
+        for k, v in shipped["state_dict"].items()
+        if not torch.equal(start["state_dict"][k], v)
+    }
+    assert moved == {"descriptor", "matcher"}
+    # Without the flag an old checkpoint carries no working scale (it never measured one), so it cannot be
+    # made finer; with one, --working-scale-factor 2 doubles it.
+    assert export_weights(reference_v1, tmp_path / "plain.pt").is_file()
+    assert torch.load(tmp_path / "plain.pt", weights_only=True)["config"]["working_scale"] is None
+    with pytest.raises(ValueError, match="needs a working scale"):
+        export_weights(reference_v1, tmp_path / "no.pt", working_scale_factor=2.0)
     main(
         [
-            str(default_checkpoint().with_suffix(".ckpt")),
-            str(tmp_path / "ref.pt"),
+            str(reference_v1),
+            str(tmp_path / "fine.pt"),
             "--working-scale",
             "reference",
+            "--working-scale-factor",
+            "2",
         ]
     )
-    assert "wrote" in capsys.readouterr().out
-    again = torch.load(tmp_path / "ref.pt", weights_only=True)
-    assert again["config"] == shipped["config"]
-    assert shipped["config"]["working_scale"] == REFERENCE_WORKING_SCALE.config
-    assert all(torch.equal(again["state_dict"][k], v) for k, v in shipped["state_dict"].items())
-    # Without the flag an old checkpoint carries no working scale (it never measured one).
-    assert export_weights(default_checkpoint().with_suffix(".ckpt"), tmp_path / "plain.pt").is_file()
-    assert torch.load(tmp_path / "plain.pt", weights_only=True)["config"]["working_scale"] is None
+    fine = torch.load(tmp_path / "fine.pt", weights_only=True)["config"]["working_scale"]
+    assert fine == REFERENCE_WORKING_SCALE.scaled(2.0).config
 
 
 def test_add_patches_grows_the_descriptor_without_changing_its_output(tmp_path):

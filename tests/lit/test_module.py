@@ -256,19 +256,21 @@ def test_overfit_precision_climbs_far_above_chance(tiny_pairs_root):
 # ---- one model: the old checkpoint layout, the working scale, validation through the rule ------------------
 
 
-def test_the_old_checkpoint_layout_loads():
-    """The shipped .ckpt holds detector.*, descriptor.*, matcher.*: it loads into the model's layers."""
-    from coffee.pipeline import Coffee, default_checkpoint
+def test_the_old_checkpoint_layout_loads(reference_v1):
+    """The first reference's .ckpt holds detector.*, descriptor.*, matcher.*: it loads into the model's
+    layers, the same through Lightning as through the weights-file loader."""
+    from coffee.pipeline import Coffee
 
-    module = CoffeeModule.load_from_checkpoint(default_checkpoint().with_suffix(".ckpt"), map_location="cpu")
+    module = CoffeeModule.load_from_checkpoint(reference_v1, map_location="cpu")
     assert module.matcher is module.model.matcher and module.hparams.match_rule is not None
     # Its optimiser keys (optimizer: adamw, lr, lr_gamma) became the targets it was trained with.
     assert (
         module.hparams.optimizer["_target_"] == "torch.optim.AdamW" and module.hparams.optimizer["lr"] == 1e-3
     )
     assert module.hparams.scheduler["gamma"] == 0.95
-    shipped = Coffee.from_pretrained()
-    for (name, a), (_, b) in zip(shipped.model.state_dict().items(), module.model.state_dict().items()):
+    loaded = Coffee.from_pretrained(reference_v1)
+    assert loaded.model.config["matcher"] == module.model.config["matcher"]
+    for (name, a), (_, b) in zip(loaded.model.state_dict().items(), module.model.state_dict().items()):
         assert torch.equal(a, b), name
 
 
