@@ -96,8 +96,9 @@ class WorkingScale:
     def scaled(self, factor: float) -> WorkingScale:
         """The same frame ``factor`` times finer: extent and size times ``factor`` (size rounded).
 
-        A model trained at one scale often matches better on a finer working frame of the same view (the
-        keypoints of an edge sit closer to their reprojections); ``factor`` 2 doubles the resolution.
+        A finer working frame puts more keypoints on each shadow edge, closer to their reprojections, than
+        the training frames' scale; ``factor`` 2 doubles the resolution (the shipped model's choice, made on
+        the validation split: docs/training.md).
         """
         if not factor > 0:
             raise ValueError(f"factor must be positive, got {factor}")
