@@ -243,20 +243,24 @@ MATCHERS: dict[str, str] = {"lightglue": "LightGlue", "mnn": "MNN"}
 
 
 def lightglue_state_dict(state: dict[str, torch.Tensor], n_layers: int) -> dict[str, torch.Tensor]:
-    """Rename an authors'-layout LightGlue checkpoint to kornia's ``LightGlue`` keys.
+    """Rename an authors'-layout LightGlue checkpoint to kornia's ``LightGlue`` keys, for ``n_layers`` layers.
 
     ``self_attn.{i}.*`` / ``cross_attn.{i}.*`` become ``transformers.{i}.self_attn.*`` / ``.cross_attn.*``;
     LighterGlue's ``matcher.*`` lose the prefix and its ``extractor.*`` copy of XFeat is dropped; the
-    ``log_assignment.{i}.r`` buffers of old checkpoints, which kornia does not have, are dropped.
+    ``log_assignment.{i}.r`` buffers of old checkpoints, which kornia does not have, are dropped. Layers
+    from ``n_layers`` on (their transformer, assignment head and, from ``n_layers - 1``, the confidence
+    head) are dropped too: LightGlue is trained with a loss at every layer, so its first layers with their
+    heads are a complete, shallower matcher.
 
     Args:
         state: the checkpoint's state dict.
-        n_layers: transformer layers of the model.
+        n_layers: transformer layers of the model (the checkpoint's own depth keeps every layer).
 
     Returns:
         A new dict that ``kornia.feature.LightGlue.load_state_dict`` takes (``confidence_thresholds`` is
         derived by kornia and absent from checkpoints).
     """
+    kept_layers = {"transformers": n_layers, "log_assignment": n_layers, "token_confidence": n_layers - 1}
     out = {}
     for key, value in state.items():
         if key.startswith("extractor."):
@@ -264,9 +268,11 @@ def lightglue_state_dict(state: dict[str, torch.Tensor], n_layers: int) -> dict[
         key = key.removeprefix("matcher.")
         head, _, rest = key.partition(".")
         index, _, tail = rest.partition(".")
-        if head in ("self_attn", "cross_attn") and index.isdigit() and int(index) < n_layers:
-            key = f"transformers.{index}.{head}.{tail}"
+        if head in ("self_attn", "cross_attn") and index.isdigit():
+            head, key = "transformers", f"transformers.{index}.{head}.{tail}"
         elif head == "log_assignment" and tail == "r":
+            continue
+        if head in kept_layers and index.isdigit() and int(index) >= kept_layers[head]:
             continue
         out[key] = value
     return out
@@ -310,8 +316,7 @@ def load_lightglue(
 def pretrained_matcher(features: str, n_layers: int | None = None) -> tuple[dict[str, Any], dict]:
     """A packaged LightGlue as the start of COFFEE's matcher: ``CoffeeGlue`` arguments and its state dict.
 
-    LightGlue is trained with a loss at every layer (its adaptive depth reads each layer's assignment), so
-    its first ``n_layers`` layers with their heads are a complete, shallower matcher: the layers past
+    Its first ``n_layers`` layers with their heads (:func:`lightglue_state_dict`): the layers past
     ``n_layers`` are dropped, nothing is re-initialised.
 
     Args:
@@ -333,17 +338,9 @@ def pretrained_matcher(features: str, n_layers: int | None = None) -> tuple[dict
     if not 1 <= n_layers <= full:
         raise ValueError(f"n_layers must be in 1 ... {full}, got {n_layers}")
     path = weight_file(f"{features}-lightglue")
-    state = lightglue_state_dict(torch.load(str(path), map_location="cpu", weights_only=True), full)
-    heads = {"transformers": n_layers, "log_assignment": n_layers, "token_confidence": n_layers - 1}
-    kept = {}
-    for key, value in state.items():
-        head, _, rest = key.partition(".")
-        index = rest.partition(".")[0]
-        if head in heads and index.isdigit() and int(index) >= heads[head]:
-            continue
-        kept[key] = value
+    state = lightglue_state_dict(torch.load(str(path), map_location="cpu", weights_only=True), n_layers)
     config = {"descriptor_dim": 256, "n_layers": n_layers, "num_heads": 4, **_LIGHTGLUE_CONF[features]}
-    return config, kept
+    return config, state
 
 
 def mutual_nearest_neighbours(desc0, desc1, ratio: float = 1.0) -> tuple[np.ndarray, np.ndarray]:

@@ -127,10 +127,10 @@ def export_weights(
         from coffee.eval.learned import pretrained_matcher
 
         glue, glue_state = pretrained_matcher(*matcher)
-        if glue["input_dim"] != config["descriptor"].get("descriptor_dim"):
+        if glue["input_dim"] != model.matcher.input_dim:  # the width the descriptor gives
             raise ValueError(
                 f"the {matcher[0]} LightGlue takes {glue['input_dim']}-d descriptors, this model's "
-                f"descriptor gives {config['descriptor'].get('descriptor_dim')}"
+                f"descriptor gives {model.matcher.input_dim}"
             )
         config["matcher"] = glue
         state = {k: v for k, v in model.state_dict().items() if not k.startswith("matcher.")}

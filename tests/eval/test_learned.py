@@ -139,12 +139,20 @@ def test_lightglue_state_dict_renames_the_authors_layout():
         "transformers.1.self_attn.ffn.0.weight": w,
         "matcher.posenc.Wr.weight": w,
         "extractor.model.net.skip1.1.weight": w,
+        "token_confidence.1.token.0.weight": w,
     }
     out = L.lightglue_state_dict(state, n_layers=11)
     assert set(out) == {
         "transformers.0.self_attn.Wqkv.weight",
         "transformers.10.cross_attn.to_out.bias",
         "log_assignment.3.matchability.weight",
+        "transformers.1.self_attn.ffn.0.weight",
+        "posenc.Wr.weight",
+        "token_confidence.1.token.0.weight",
+    }
+    # Fewer layers: the first two with their heads (the confidence heads sit between layers: one fewer).
+    assert set(L.lightglue_state_dict(state, n_layers=2)) == {
+        "transformers.0.self_attn.Wqkv.weight",
         "transformers.1.self_attn.ffn.0.weight",
         "posenc.Wr.weight",
     }
