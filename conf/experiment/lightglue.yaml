@@ -20,4 +20,4 @@ model:
   optimizer:
     lr: 1.0e-4                 # fine-tuning a pretrained matcher (the reference from scratch: 1e-3)
 trainer:
-  val_check_interval: 0.5      # an epoch is about 25 minutes on one core: validate twice in it
+  val_check_interval: 0.5      # an epoch is about 30 minutes on one core: validate twice in it
