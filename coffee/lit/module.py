@@ -215,8 +215,11 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             (``partial(torch.optim.AdamW, lr=1e-3)``, what Hydra makes of a ``_partial_: true`` node) or its
             dict ``{"_target_": "torch.optim.AdamW", "lr": 1e-3}``; stored as that dict. The default is the
             paper's Adam at 1e-5.
-        scheduler: called with the optimiser, stepped once per epoch, given like ``optimizer``; None keeps
-            the learning rate constant. The default is the paper's ``ExponentialLR`` with gamma 0.95.
+        scheduler: called with the optimiser, given like ``optimizer``; None keeps the learning rate
+            constant. The default is the paper's ``ExponentialLR`` with gamma 0.95 per epoch.
+        scheduler_interval: ``"epoch"`` (the paper's) or ``"step"``: how often the scheduler steps. A
+            fine-tune of a fraction of an epoch's worth of hours decays per step (e.g. ``CosineAnnealingLR``
+            with ``T_max`` in optimiser steps).
         gt_threshold: pixel distance under which a reprojected keypoint matches (the paper: 1 px).
         min_gt_matches: pairs with fewer ground-truth matches get zero weight in the loss (the authors
             skip pairs with 64 or fewer, i.e. 65 here at 1024 px; scale it down with the image size).
@@ -252,6 +255,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         pose_loss_kwargs: Mapping[str, Any] | None = None,
         optimizer: Mapping[str, Any] | Callable[..., torch.optim.Optimizer] | str = PAPER_OPTIMIZER,
         scheduler: Mapping[str, Any] | Callable[..., Any] | None = PAPER_SCHEDULER,
+        scheduler_interval: str = "epoch",
         gt_threshold: float = 1.0,
         min_gt_matches: int = 65,
         augment: bool = True,
@@ -278,6 +282,8 @@ class CoffeeModule(ModelLayers, L.LightningModule):
                     "optimizer and scheduler targets"
                 )
             optimizer, scheduler = legacy_optimizer(optimizer, **legacy)
+        if scheduler_interval not in ("epoch", "step"):
+            raise ValueError(f"scheduler_interval must be 'epoch' or 'step', got {scheduler_interval!r}")
         if pose_loss_weight < 0:
             raise ValueError(f"pose_loss_weight must be >= 0, got {pose_loss_weight}")
         # Plain containers only: hparams must pickle into a checkpoint and reload without Hydra.
@@ -580,7 +586,10 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         if h.scheduler is None:
             return {"optimizer": optimizer}
         scheduler = call_target(h.scheduler, optimizer)
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+        return {
+            "optimizer": optimizer,
+            "lr_scheduler": {"scheduler": scheduler, "interval": h.scheduler_interval},
+        }
 
     def trainable_modules(self) -> dict[str, nn.Module]:
         """The three stages by name (for counting parameters or freezing one)."""

@@ -32,10 +32,11 @@ optimizer:              # the paper: Adam; the authors' code: AdamW at 1e-4
   _partial_: true
   lr: 1.0e-5
   weight_decay: 0.0     # explicit: AdamW's own default is 0.01
-scheduler:              # stepped once per epoch; null keeps the learning rate constant
+scheduler:              # null keeps the learning rate constant
   _target_: torch.optim.lr_scheduler.ExponentialLR
   _partial_: true
   gamma: 0.95
+scheduler_interval: epoch  # or step: how often the scheduler steps
 gt_threshold: 1.0       # px: reprojection distance under which two keypoints correspond
 min_gt_matches: 65      # the authors skip pairs with 64 ground-truth matches or fewer (1024 px)
 augment: true           # one random scale/shift/rotation of the matcher's keypoints, shared by both frames

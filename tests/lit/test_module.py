@@ -133,6 +133,11 @@ def test_targets_become_plain_hyper_parameters():
     assert type(sched) is torch.optim.lr_scheduler.StepLR and sched.step_size == 2
     assert out["lr_scheduler"]["interval"] == "epoch"
     assert "lr_scheduler" not in CoffeeModule(**SMALL, scheduler=None).configure_optimizers()
+    cosine = {"_target_": "torch.optim.lr_scheduler.CosineAnnealingLR", "_partial_": True, "T_max": 10}
+    out = CoffeeModule(**SMALL, scheduler=cosine, scheduler_interval="step").configure_optimizers()
+    assert out["lr_scheduler"]["interval"] == "step"
+    with pytest.raises(ValueError, match="scheduler_interval"):
+        CoffeeModule(**SMALL, scheduler_interval="batch")
 
 
 def test_old_optimizer_keys_convert():
