@@ -566,8 +566,11 @@ class CoffeeModule(ModelLayers, L.LightningModule):
                 "val/pixel_error": errors.median() if errors.numel() else torch.tensor(float("nan")),
             },
             prog_bar=False,
+            sync_dist=True,
         )
-        self.log("val/f1", f1, prog_bar=True)
+        # torchmetrics already summed over processes, so every rank holds the same values: sync_dist
+        # averages equal numbers (no change), and stops Lightning warning that they were not synchronised.
+        self.log("val/f1", f1, prog_bar=True, sync_dist=True)
         for metric in (
             self.val_loss,
             self.val_tp,

@@ -349,6 +349,11 @@ class CoffeeGlue(nn.Module):
         b, n, m = desc0.shape[0], desc0.shape[1], desc1.shape[1]
         # All mass in the dustbins (log 1 = 0), still attached to the inputs so that backward() works.
         la = desc0.new_zeros((b, n + 1, m + 1)) + 0.0 * (desc0.sum() + desc1.sum())
+        layers = [la] * self.n_layers if self.training else []
+        return self._output(la, mask0, mask1, layer_log_assignments=layers, stop_layer=0)
+
+    def _output(self, la: torch.Tensor, mask0, mask1, **fields) -> MatcherOutput:
+        """A :class:`MatcherOutput` from the final log-assignment: its matches at the filter threshold."""
         m0, m1, s0, s1 = _filter(la, self.filter_threshold, mask0, mask1)
         return MatcherOutput(
             log_assignment=la,
@@ -358,9 +363,8 @@ class CoffeeGlue(nn.Module):
             scores1=s1,
             mask0=mask0,
             mask1=mask1,
-            layer_log_assignments=[la] * self.n_layers if self.training else [],
-            stop_layer=0,
             match_threshold=self.filter_threshold,
+            **fields,
         )
 
     def _encode(self, k0, k1, desc0, desc1):
@@ -392,21 +396,14 @@ class CoffeeGlue(nn.Module):
             if i < last and self.layer_outputs:
                 c0s.append(self._token_logits(i, desc0))
                 c1s.append(self._token_logits(i, desc1))
-        la = las[-1]
-        m0, m1, s0, s1 = _filter(la, self.filter_threshold, mask0, mask1)
-        return MatcherOutput(
-            log_assignment=la,
-            matches0=m0,
-            matches1=m1,
-            scores0=s0,
-            scores1=s1,
-            mask0=mask0,
-            mask1=mask1,
+        return self._output(
+            las[-1],
+            mask0,
+            mask1,
             layer_log_assignments=las,
             confidence_logits0=c0s,
             confidence_logits1=c1s,
             stop_layer=self.n_layers,
-            match_threshold=self.filter_threshold,
         )
 
     def _min_prune(self, device: torch.device) -> int:
@@ -469,20 +466,14 @@ class CoffeeGlue(nn.Module):
         la = _assignment(self.log_assignment[i], desc0, desc1, vm0, vm1)
         if prune:
             la = self._scatter_assignment(la, ind0, ind1, n, m)
-        m0, m1, s0, s1 = _filter(la, self.filter_threshold, mask0, mask1)
-        return MatcherOutput(
-            log_assignment=la,
-            matches0=m0,
-            matches1=m1,
-            scores0=s0,
-            scores1=s1,
-            mask0=mask0,
-            mask1=mask1,
+        return self._output(
+            la,
+            mask0,
+            mask1,
             # With pruning, each layer's confidences cover a different subset of points: not reported.
             confidence_logits0=[] if prune else c0s,
             confidence_logits1=[] if prune else c1s,
             stop_layer=stop,
-            match_threshold=self.filter_threshold,
         )
 
     def _should_stop(self, t0, t1, vm0, vm1, i: int) -> bool:
