@@ -218,8 +218,8 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         scheduler: called with the optimiser, given like ``optimizer``; None keeps the learning rate
             constant. The default is the paper's ``ExponentialLR`` with gamma 0.95 per epoch.
         scheduler_interval: ``"epoch"`` (the paper's) or ``"step"``: how often the scheduler steps. A
-            fine-tune of a fraction of an epoch's worth of hours decays per step (e.g. ``CosineAnnealingLR``
-            with ``T_max`` in optimiser steps).
+            fine-tune of a few epochs decays per step (e.g. ``CosineAnnealingLR`` with ``T_max`` in
+            optimiser steps, as the shipped model's last run: docs/training.md).
         gt_threshold: pixel distance under which a reprojected keypoint matches (the paper: 1 px).
         min_gt_matches: pairs with fewer ground-truth matches get zero weight in the loss (the authors
             skip pairs with 64 or fewer, i.e. 65 here at 1024 px; scale it down with the image size).
