@@ -165,3 +165,19 @@ def test_generator_options_are_one_dataclass(tmp_path):
     assert (tiny.subdivisions, tiny.spp, tiny.fov_deg) == (4, 2, defaults["fov_deg"])
     with pytest.raises(ConfigCompositionException, match="sppp"):
         _compose(tmp_path, ["data.generate_options.sppp=1"])
+
+
+def test_lightglue_continue_decays_by_cosine_per_step(tmp_path):
+    """The shipped model's last run: the model's ExponentialLR replaced (no gamma left), stepped per step."""
+    import torch
+
+    cfg = _compose(tmp_path, ["experiment=lightglue_continue", "trainer.accelerator=cpu"])
+    assert "gamma" not in cfg.model.scheduler
+    assert cfg.model.scheduler.T_max == cfg.trainer.max_steps == 1600
+    out = instantiate(cfg.model).configure_optimizers()
+    sched = out["lr_scheduler"]["scheduler"]
+    assert (
+        type(sched) is torch.optim.lr_scheduler.CosineAnnealingLR
+        and out["lr_scheduler"]["interval"] == "step"
+    )
+    assert sched.eta_min == pytest.approx(2e-6) and out["optimizer"].defaults["lr"] == pytest.approx(1e-4)
