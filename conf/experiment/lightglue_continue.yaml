@@ -13,9 +13,7 @@ defaults:
 data:
   num_pairs:
     train: 2560                # the first 1280 are the reference's: the generator plans each pair on its own
-model:
-  optimizer:
-    lr: 1.0e-4
+model:                         # AdamW at 1e-4 and LightGlue's loss come from lightglue
   scheduler:
     T_max: 1600                # optimiser steps: 2.5 epochs of 640
 callbacks:
