@@ -325,9 +325,9 @@ class CoffeeModel(nn.Module):
             working_scale: resample to the model's working scale first (when it has one). Training passes
                 False: its frames are the training distribution as they are.
             timings: when given, seconds per stage (``resample``, ``detector``, ``descriptor``) are added.
-            detections: the detector's output for these frames, computed before (training caches a frozen
-                detector's, ``coffee.lit.detection_cache``): the detector is skipped. Only without
-                resampling (``working_scale=False``), since they must be in the frame as given.
+            detections: the detector's output on the frames it sees (the working frames when resampling),
+                computed before by this model (training caches a frozen detector's,
+                ``coffee.lit.detection_cache``): the detector is skipped.
             support: likewise the frames' edge sites, for a descriptor with ``support="edges"`` (computed
                 here when not given).
 
@@ -341,8 +341,6 @@ class CoffeeModel(nn.Module):
         if not image.is_floating_point():
             raise ValueError(f"image must be float in [0, 1], got dtype {image.dtype}")
         clock = _Clock(timings, image.device)
-        if detections is not None and self.working is not None and working_scale:
-            raise ValueError("precomputed detections need working_scale=False (they are in the given frame)")
         if self.working is not None and working_scale:
             image, K, frame = self.working(image, K)
         else:

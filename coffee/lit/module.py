@@ -237,7 +237,12 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         working_scale: the working scale the model ships with, to which inference resamples every frame:
             ``"auto"`` measures it on the training frames over the first epoch (``WorkingScaleMeter``, the
             estimator inference applies) and stores it in the hyper-parameters; a dict sets it; None: none.
-            Training and validation use their frames as they are.
+            Training and validation use their frames as they are, unless ``train_at_working_scale``.
+        train_at_working_scale: resample training and validation frames to the working scale too, as
+            inference does, so that the layers learn the frames they will see (the shipped model runs 2x
+            finer than the training renders). Needs a fixed ``working_scale`` (a dict; with "auto" the first
+            forward pass raises, since there is nothing to resample to yet). The
+            ground truth and the validation's pixel errors stay in the frames' own pixels.
         **legacy: ``lr``, ``weight_decay`` and ``lr_gamma`` of checkpoints written before ``optimizer`` and
             ``scheduler`` were targets (``optimizer="adam" | "adamw"``), converted by
             :func:`coffee.lit.targets.legacy_optimizer` so that those checkpoints still load; any other
@@ -267,6 +272,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         cache_detections: bool = True,
         match_rule: Mapping[str, Any] | None = None,
         working_scale: Mapping[str, Any] | WorkingScale | str | None = "auto",
+        train_at_working_scale: bool = False,
         **legacy: Any,
     ) -> None:
         super().__init__()
@@ -302,6 +308,8 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         auto = working_scale == "auto"
         scale = None if auto else WorkingScale.from_config(working_scale)
         working_scale = "auto" if auto else (None if scale is None else scale.config)
+        if train_at_working_scale and working_scale is None:
+            raise ValueError("train_at_working_scale needs a working_scale to resample to, got None")
         # Every argument, as normalised above (the legacy keys are in optimizer and scheduler now).
         self.save_hyperparameters(ignore=list(legacy))
         self.model = CoffeeModel(detector, descriptor, matcher, rule, scale)
@@ -393,16 +401,24 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         if cached is not None:
             det0, det1, gt = cached.detections0, cached.detections1, cached.ground_truth
             sup0, sup1 = cached.support0, cached.support1
-        # Training frames are the training distribution: no resampling to the working scale.
+        # Training frames are the training distribution as they are, or resampled as inference does.
+        resample = bool(self.hparams.get("train_at_working_scale", False))
+        if resample and self.model.working is None:
+            # "auto" is measured on the frames as they come; it cannot also be what they are resampled to.
+            raise ValueError(
+                "train_at_working_scale needs a fixed working_scale (a dict, or weights that carry one, "
+                "given by ckpt=...): this model's is still to be measured ('auto')"
+            )
         f0 = self.model.extract(
-            batch["image0"], batch["K0"], batch["sun0"], working_scale=False, detections=det0, support=sup0
+            batch["image0"], batch["K0"], batch["sun0"], working_scale=resample, detections=det0, support=sup0
         )
         f1 = self.model.extract(
-            batch["image1"], batch["K1"], batch["sun1"], working_scale=False, detections=det1, support=sup1
+            batch["image1"], batch["K1"], batch["sun1"], working_scale=resample, detections=det1, support=sup1
         )
         m0, m1 = f0, f1
         if augment:
-            size0, size1 = tuple(batch["image0"].shape[-2:]), tuple(batch["image1"].shape[-2:])
+            # (H, W) of the frames the matcher sees (the working frames when resampled).
+            size0, size1 = (tuple(int(v) for v in f.image_size[0].flip(0)) for f in (f0, f1))
             if size0 != size1:
                 raise ValueError(f"augmentation needs equal image sizes, got {size0} and {size1}")
             h = self.hparams
@@ -466,11 +482,11 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         for name, term in getattr(matching, "terms", {}).items():
             parts[f"matching_{name}"] = (term.detach() * weight).sum() / weight.sum().clamp(min=1)
         if self._pose_loss is not None:
-            # Training frames are not resampled, so the features' keypoints are the image's (K0, K1).
+            # Keypoints in the frames' own pixels, where K0 and K1 hold (resampled for training or not).
             pose = self._pose_loss(
                 pair.matches.log_assignment,
-                pair.keypoints0.keypoints,
-                pair.keypoints1.keypoints,
+                pair.keypoints0.image_keypoints,
+                pair.keypoints1.image_keypoints,
                 batch["K0"],
                 batch["K1"],
                 batch["T_0to1"],

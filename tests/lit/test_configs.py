@@ -10,6 +10,7 @@ from hydra.errors import ConfigCompositionException
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
+from coffee import Coffee
 from coffee.config import config_dir
 from coffee.lit import CoffeeModule
 
@@ -181,3 +182,16 @@ def test_lightglue_continue_decays_by_cosine_per_step(tmp_path):
         and out["lr_scheduler"]["interval"] == "step"
     )
     assert sched.eta_min == pytest.approx(2e-6) and out["optimizer"].defaults["lr"] == pytest.approx(1e-4)
+
+
+def test_lightglue_working_scale_resamples_from_the_weights_scale(tmp_path):
+    """The working-scale fine-tune resamples its frames to the scale the start's weights carry."""
+    from coffee.train import _build_model
+
+    cfg = _compose(
+        tmp_path, ["experiment=lightglue_working_scale", "trainer.accelerator=cpu", "ckpt=reference"]
+    )
+    assert cfg.model.train_at_working_scale and cfg.model.scheduler.T_max == cfg.trainer.max_steps
+    module = _build_model(cfg)
+    shipped = Coffee.from_pretrained().model.working.scale
+    assert module.hparams.train_at_working_scale and module.model.working.scale == shipped

@@ -10,18 +10,20 @@ import torch
 from coffee.feature.shadow import ShadowKeypoints
 from coffee.lit import CoffeeModule
 from coffee.matching.ground_truth import GroundTruth
-from tests.lit.test_module import SMALL, _batch
+from tests.lit.test_module import SMALL, _batch, _twice_finer
 
 
 def _rows(x: torch.Tensor, b: int, n: int, m: int | None = None) -> torch.Tensor:
     return x[b, :n] if m is None else x[b, :n, :m]
 
 
-@pytest.mark.parametrize("support", ["keypoints", "edges"])
-def test_cached_pass_equals_uncached(tiny_pairs_root, support):
-    """Fill the cache with batches [0, 1] and [2, 3], read it back as [3, 0]: same rows, same loss."""
+@pytest.mark.parametrize(("support", "resample"), [("keypoints", False), ("edges", False), ("edges", True)])
+def test_cached_pass_equals_uncached(tiny_pairs_root, support, resample):
+    """Fill the cache with batches [0, 1] and [2, 3], read it back as [3, 0]: same rows, same loss (also
+    when training resamples to the working scale: the cache then holds the working frames' detections)."""
     config = {**SMALL, "descriptor": {**SMALL["descriptor"], "support": support}}
-    module = CoffeeModule(**config, working_scale=None).eval()
+    scale = _twice_finer(tiny_pairs_root) if resample else None
+    module = CoffeeModule(**config, working_scale=scale, train_at_working_scale=resample).eval()
     assert module.detection_cache is not None and len(module.detection_cache) == 0
     with torch.no_grad():
         module.forward_pair(_batch(tiny_pairs_root, "train", [0, 1]), split="train")
@@ -52,7 +54,8 @@ def test_cached_pass_equals_uncached(tiny_pairs_root, support):
             assert m0 > n0 and int(cached.keypoints0.support.mask[b].sum()) == m0
             for f in fields(ShadowKeypoints):
                 a, c = getattr(fresh.keypoints0.support, f.name), getattr(cached.keypoints0.support, f.name)
-                assert torch.equal(_rows(a, b, m0), _rows(c, b, m0)), f.name
+                # Scores may differ in the last bits: convolutions of other batch compositions.
+                torch.testing.assert_close(_rows(c, b, m0), _rows(a, b, m0), rtol=1e-5, atol=1e-6, msg=f.name)
         else:
             assert cached.keypoints0.support is None
         assert torch.allclose(_rows(fresh.descriptors0, b, n0), _rows(cached.descriptors0, b, n0), atol=1e-5)

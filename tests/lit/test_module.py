@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from coffee.data import AsteroidPairs
 from coffee.lit import CoffeeModule, augment_keypoints, candidate_matches
 
 DESCRIPTOR = {"descriptor_dim": 64, "block_widths": [8, 16, 32, 64], "decoder_widths": [32, 32, 32]}
@@ -292,6 +293,51 @@ def test_working_scale_is_measured_on_the_training_frames(tiny_pairs_root):
     assert fixed.calibrate_working_scale() is None and fixed.hparams.working_scale is None
     with pytest.raises(ValueError, match="working_scale"):
         CoffeeModule(**SMALL, working_scale="reference")
+
+
+def _twice_finer(root) -> dict:
+    """The working scale of the tiny training frames, made 2 times finer (as the shipped model's)."""
+    from coffee.geometry.working_frame import WorkingScale, calibrate_working_scale
+
+    frames = [p[f"image{i}"] for p in AsteroidPairs(root, split="train") for i in (0, 1)]
+    fields = {k: v for k, v in calibrate_working_scale(frames).items() if k in ("extent", "peak", "size")}
+    return WorkingScale(**fields).scaled(2.0).config
+
+
+def test_train_at_working_scale_sees_what_inference_sees(tiny_pairs_root):
+    """Resampled training: the matcher gets inference's working-frame features, the loss trains the
+    descriptor, and the ground truth still holds in the frames' own pixels."""
+    from coffee.matching import ground_truth_matches
+
+    scale = _twice_finer(tiny_pairs_root)
+    model = CoffeeModule(**SMALL, working_scale=scale, train_at_working_scale=True).train()
+    batch = _batch(tiny_pairs_root, "train", [0, 1])
+    pair = model.forward_pair(batch, augment=False)
+    assert pair.keypoints0.image_size[0].tolist() == [scale["size"]] * 2 == [256, 256]
+    with torch.no_grad():
+        inference = model.model.extract(batch["image0"], batch["K0"], batch["sun0"])
+        other = model.model.extract(batch["image1"], batch["K1"], batch["sun1"])
+    n = int(inference.mask[0].sum())
+    assert n > 0 and int(pair.keypoints0.mask[0].sum()) == n
+    torch.testing.assert_close(pair.keypoints0.keypoints[0, :n], inference.keypoints[0, :n])
+    gt = ground_truth_matches(
+        inference.image_keypoints, other.image_keypoints,
+        batch["depth0"], batch["depth1"], batch["K0"], batch["K1"], batch["T_0to1"],
+        mask0=inference.mask, mask1=other.mask, threshold=model.hparams.gt_threshold,
+    )  # fmt: skip
+    assert int((gt.matches0[0] >= 0).sum()) > 0
+    torch.testing.assert_close(gt.matches0[0, :n], pair.ground_truth.matches0[0, :n])
+    # Not the unresampled frames' keypoints: those number differently and lie in 128 px.
+    plain = CoffeeModule(**SMALL, working_scale=scale).forward_pair(batch, augment=False)
+    assert plain.keypoints0.image_size[0].tolist() == [128, 128]
+    loss = model.training_step(batch, 0)
+    loss.backward()
+    first = next(p for p in model.descriptor.parameters() if p.requires_grad)
+    assert torch.isfinite(loss) and float(first.grad.abs().sum()) > 0
+    with pytest.raises(ValueError, match="train_at_working_scale needs a fixed working_scale"):
+        CoffeeModule(**SMALL, train_at_working_scale=True).training_step(batch, 0)  # "auto": not measured
+    with pytest.raises(ValueError, match="needs a working_scale"):
+        CoffeeModule(**SMALL, working_scale=None, train_at_working_scale=True)
 
 
 def test_validation_scores_the_shipped_rule(tiny_pairs_root):
