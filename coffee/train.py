@@ -13,6 +13,9 @@ weights file of ``Coffee.save_pretrained`` or ``reference``, the model shipped i
 ``ckpt``, a run whose output directory already holds ``checkpoints/last.ckpt`` resumes from it (fix the
 directory with ``hydra.run.dir=DIR``).
 
+``validate_first=true`` validates the start before a new run trains (logged at step 0: the first point of
+a fine-tune's learning curve).
+
 ``train(cfg)`` is the same job without the command line, for tests and notebooks that compose a config.
 """
 
@@ -137,6 +140,9 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     ckpt_path = resolve_resume(cfg)
     if ckpt_path and trainer.is_global_zero:
         print(f"resuming from {ckpt_path}")
+    if cfg.get("validate_first", False) and not ckpt_path:
+        # The start's validation, logged at step 0: where a fine-tune's learning curve begins.
+        trainer.validate(model, datamodule=datamodule, verbose=False)
     trainer.fit(model, datamodule=datamodule, ckpt_path=ckpt_path)
     logged = {k: float(v) for k, v in trainer.callback_metrics.items()}
     metrics = {k: v for k, v in logged.items() if k.startswith("val/")}

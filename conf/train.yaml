@@ -15,6 +15,7 @@ seed: 0             # seeds python, numpy and torch (and dataloader workers)
 ckpt: null          # a checkpoint: resumes training from it (weights, optimiser, epoch)
 ckpt_weights_only: false  # true: take only the network from `ckpt` (also a weights file, or `reference`:
                           # the shipped model) and start a new run (fine-tuning)
+validate_first: false  # true: validate the start before a new (not resumed) run trains, logged at step 0
 auto_resume: true   # resume from <output_dir>/checkpoints/last.ckpt when it exists and ckpt is null
 compare_with: []    # after training, evaluate the model beside these methods (e.g. [sift]) on the val pairs
 optimized_metric: val/f1  # what `main` returns to a sweeper (e.g. Optuna) and what ranks the checkpoints

@@ -121,10 +121,15 @@ def test_train_checkpoint_resume_and_finetune(tiny_pairs_root, tmp_path):
     ft_dir = tmp_path / "ft"
     out = _run(
         ["+experiment=finetune_pose", f"ckpt={best}", f"data.root={root}", "data.image_size=128",
-         "data.batch_size=2", "trainer.max_epochs=1", f"hydra.run.dir={ft_dir}", "model.min_gt_matches=1"],
+         "data.batch_size=2", "trainer.max_epochs=1", f"hydra.run.dir={ft_dir}", "model.min_gt_matches=1",
+         "validate_first=true"],
         cwd=tmp_path,
     )  # fmt: skip
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    # validate_first: the start's validation at step 0, then the epoch's at its last step.
+    with (ft_dir / "logs" / "version_0" / "metrics.csv").open() as f:
+        val_steps = [int(r["step"]) for r in csv.DictReader(f) if r.get("val/f1")]
+    assert len(val_steps) == 2 and val_steps[0] == 0 < val_steps[1], val_steps
     tuned = CoffeeModule.load_from_checkpoint(ft_dir / "checkpoints" / "last.ckpt", map_location="cpu")
     assert tuned.hparams.pose_loss_weight > 0
     assert (

@@ -353,6 +353,9 @@ class CoffeeModule(ModelLayers, L.LightningModule):
     def on_fit_start(self) -> None:
         # The cache is keyed by split and pair index: a fit with other data must not read another's pairs.
         self._detection_cache.clear()
+        # A validation before the fit (validate_first) reset these in inference mode, whose tensors the
+        # fit's validation could not update in place: fresh ones, made here, outside it.
+        self._reset_validation_metrics()
 
     def on_train_epoch_end(self) -> None:
         self.calibrate_working_scale()
@@ -587,16 +590,12 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         # torchmetrics already summed over processes, so every rank holds the same values: sync_dist
         # averages equal numbers (no change), and stops Lightning warning that they were not synchronised.
         self.log("val/f1", f1, prog_bar=True, sync_dist=True)
-        for metric in (
-            self.val_loss,
-            self.val_tp,
-            self.val_pred,
-            self.val_gt,
-            self.val_k_hit,
-            self.val_k_sel,
-        ):
+        self._reset_validation_metrics()
+
+    def _reset_validation_metrics(self) -> None:
+        sums = (self.val_tp, self.val_pred, self.val_gt, self.val_k_hit, self.val_k_sel)
+        for metric in (self.val_loss, *sums, self.val_pixel_error):
             metric.reset()
-        self.val_pixel_error.reset()
 
     def configure_optimizers(self) -> dict[str, Any]:
         h = self.hparams
