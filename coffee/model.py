@@ -323,7 +323,8 @@ class CoffeeModel(nn.Module):
             K: (B,3,3) intrinsics.
             sun: (B,3) vectors towards the sun, camera coordinates.
             working_scale: resample to the model's working scale first (when it has one). Training passes
-                False: its frames are the training distribution as they are.
+                False (its frames are the training distribution as they are) unless it trains at the
+                working scale (``CoffeeModule(train_at_working_scale=True)``).
             timings: when given, seconds per stage (``resample``, ``detector``, ``descriptor``) are added.
             detections: the detector's output on the frames it sees (the working frames when resampling),
                 computed before by this model (training caches a frozen detector's,

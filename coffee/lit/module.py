@@ -241,8 +241,8 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         train_at_working_scale: resample training and validation frames to the working scale too, as
             inference does, so that the layers learn the frames they will see (the shipped model runs 2x
             finer than the training renders). Needs a fixed ``working_scale`` (a dict; with "auto" the first
-            forward pass raises, since there is nothing to resample to yet). The
-            ground truth and the validation's pixel errors stay in the frames' own pixels.
+            forward pass raises, since there is nothing to resample to yet). The ground truth and the
+            validation's pixel errors stay in the frames' own pixels.
         **legacy: ``lr``, ``weight_decay`` and ``lr_gamma`` of checkpoints written before ``optimizer`` and
             ``scheduler`` were targets (``optimizer="adam" | "adamw"``), converted by
             :func:`coffee.lit.targets.legacy_optimizer` so that those checkpoints still load; any other
