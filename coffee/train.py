@@ -142,7 +142,9 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         print(f"resuming from {ckpt_path}")
     if cfg.get("validate_first", False) and not ckpt_path:
         # The start's validation, logged at step 0: where a fine-tune's learning curve begins.
-        trainer.validate(model, datamodule=datamodule, verbose=False)
+        (first,) = trainer.validate(model, datamodule=datamodule, verbose=False)
+        if trainer.is_global_zero:
+            print("start validation: " + ", ".join(f"{k} {float(v):.4f}" for k, v in sorted(first.items())))
     trainer.fit(model, datamodule=datamodule, ckpt_path=ckpt_path)
     logged = {k: float(v) for k, v in trainer.callback_metrics.items()}
     metrics = {k: v for k, v in logged.items() if k.startswith("val/")}

@@ -130,6 +130,7 @@ def test_train_checkpoint_resume_and_finetune(tiny_pairs_root, tmp_path):
     with (ft_dir / "logs" / "version_0" / "metrics.csv").open() as f:
         val_steps = [int(r["step"]) for r in csv.DictReader(f) if r.get("val/f1")]
     assert len(val_steps) == 2 and val_steps[0] == 0 < val_steps[1], val_steps
+    assert "start validation: val/f1 " in out.stdout, out.stdout[-3000:]
     tuned = CoffeeModule.load_from_checkpoint(ft_dir / "checkpoints" / "last.ckpt", map_location="cpu")
     assert tuned.hparams.pose_loss_weight > 0
     assert (
