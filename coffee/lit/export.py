@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -72,6 +74,7 @@ def export_weights(
     support: str | None = None,
     matcher: tuple[str, int | None] | None = None,
     working_scale_factor: float = 1.0,
+    match_rule: Mapping[str, Any] | None = None,
 ) -> Path:
     """Convert the Lightning checkpoint ``src`` into the weights file ``dst`` of ``Coffee.save_pretrained``.
 
@@ -94,12 +97,20 @@ def export_weights(
             keeps what LightGlue learned about matching from a large corpus of real image pairs.
         working_scale_factor: the chosen working scale made this many times finer
             (``WorkingScale.scaled``); the shipped model runs at 2, chosen on the validation split.
+        match_rule: the :class:`~coffee.model.MatchRule` (its fields) the weights ship with instead of the
+            checkpoint's, e.g. the one ``python -m coffee.eval.calibrate match-rule`` ranks first.
 
     Raises:
         ValueError: naming ``src`` if it is not a CoffeeModule checkpoint, or a bad ``working_scale``.
     """
     from coffee.geometry.working_frame import WorkingScale
-    from coffee.model import REFERENCE_WORKING_SCALE, CoffeeModel, convert_lightning_checkpoint, save_weights
+    from coffee.model import (
+        REFERENCE_WORKING_SCALE,
+        CoffeeModel,
+        MatchRule,
+        convert_lightning_checkpoint,
+        save_weights,
+    )
 
     choices = {"reference": REFERENCE_WORKING_SCALE.config, "none": None}
     if working_scale != "checkpoint" and working_scale not in choices:
@@ -114,6 +125,8 @@ def export_weights(
         config["working_scale"] = WorkingScale(**config["working_scale"]).scaled(working_scale_factor).config
     if support is not None:
         config["descriptor"] = {**config["descriptor"], "support": support}
+    if match_rule is not None:
+        config["match_rule"] = MatchRule.from_config(dict(match_rule)).config
     model = CoffeeModel.from_config(config)
     model.load_state_dict(state)  # strict: every layer's weights are there, and nothing else
     if add_patches is not None:
@@ -181,6 +194,14 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         help=".pt only: the matcher from a packaged LightGlue (aliked or disk), its first N_LAYERS layers",
     )
+    parser.add_argument(
+        "--match-rule",
+        nargs=3,
+        type=float,
+        metavar=("MIN_SCORE", "MAX_MATCHES", "MIN_MATCHES"),
+        default=None,
+        help=".pt only: the match rule to ship (python -m coffee.eval.calibrate match-rule ranks them)",
+    )
     args = parser.parse_args(argv)
     matcher = None
     if args.matcher_from is not None:
@@ -190,16 +211,23 @@ def main(argv: list[str] | None = None) -> None:
         matcher = (args.matcher_from[0], layers)
     meta = json.loads(args.meta.read_text()) if args.meta else None
     if args.dst.suffix == ".ckpt":
-        if args.add_patches or args.support or matcher or args.working_scale_factor != 1.0:
+        if args.add_patches or args.support or matcher or args.working_scale_factor != 1.0 or args.match_rule:
             parser.error(
-                "--add-patches, --support, --matcher-from and --working-scale-factor write a .pt weights file"
+                "--add-patches, --support, --matcher-from, --working-scale-factor and --match-rule write a "
+                ".pt weights file"
             )
         out = export_checkpoint(args.src, args.dst, meta)
     else:
         patches = None if args.add_patches is None else (int(args.add_patches[0]), float(args.add_patches[1]))
         grow = {"add_patches": patches, "support": args.support, "matcher": matcher}
         scale = {"working_scale": args.working_scale, "working_scale_factor": args.working_scale_factor}
-        out = export_weights(args.src, args.dst, meta, **scale, **grow)
+        rule = None
+        if args.match_rule is not None:
+            min_score, max_matches, min_matches = args.match_rule
+            if max_matches != int(max_matches) or min_matches != int(min_matches):
+                parser.error("--match-rule: MAX_MATCHES and MIN_MATCHES are whole numbers")
+            rule = {"min_score": min_score, "max_matches": int(max_matches), "min_matches": int(min_matches)}
+        out = export_weights(args.src, args.dst, meta, **scale, **grow, match_rule=rule)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
 
 

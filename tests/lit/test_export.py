@@ -163,3 +163,22 @@ def test_matcher_from_a_packaged_lightglue_keeps_the_descriptor(tmp_path, learne
         export_weights(src, tmp_path / "bad.pt", matcher=("aliked", 3))
     with pytest.raises(SystemExit):
         main([str(src), str(tmp_path / "lg.ckpt"), "--matcher-from", "aliked"])
+
+
+def test_match_rule_ships_with_the_weights(tmp_path):
+    """``--match-rule``: the weights carry the chosen rule and the same layers; bad rules are refused."""
+    from coffee.model import MatchRule, load_weights
+
+    module = CoffeeModule(**SMALL, working_scale=None).eval()
+    src = tmp_path / "run.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, src)
+    main([str(src), str(tmp_path / "rule.pt"), "--match-rule", "0.05", "400", "128"])
+    ruled = load_weights(tmp_path / "rule.pt")
+    chosen = MatchRule(min_score=0.05, max_matches=400, min_matches=128)
+    assert ruled.match_rule == chosen != module.model.match_rule
+    assert all(torch.equal(v, module.model.state_dict()[k]) for k, v in ruled.state_dict().items())
+    for bad in (["0.05", "40.5", "128"], ["2", "400", "128"]):  # not whole; a probability above 1
+        with pytest.raises((SystemExit, ValueError)):
+            main([str(src), str(tmp_path / "bad.pt"), "--match-rule", *bad])
+    with pytest.raises(SystemExit):
+        main([str(src), str(tmp_path / "rule.ckpt"), "--match-rule", "0.05", "400", "128"])
