@@ -126,6 +126,10 @@ class MatchRule:
     def __post_init__(self) -> None:
         if not 0 <= self.min_score <= 1:
             raise ValueError(f"min_score must be in [0, 1], got {self.min_score}")
+        for name in ("max_matches", "min_matches"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"{name} must be a whole number of matches, got {value!r}")
         if not 0 <= self.min_matches <= self.max_matches:
             raise ValueError(
                 f"need 0 <= min_matches <= max_matches, got {self.min_matches} and {self.max_matches}"

@@ -88,6 +88,8 @@ def test_match_rule_config_and_bad_values():
         MatchRule(0.1, 10, 20)
     with pytest.raises(ValueError, match="min_score"):
         MatchRule(1.5, 10, 0)
+    with pytest.raises(ValueError, match="max_matches must be a whole number"):
+        MatchRule(0.1, 40.5, 0)
 
 
 # ---- model, features and weights ---------------------------------------------------------------------------

@@ -197,7 +197,6 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--match-rule",
         nargs=3,
-        type=float,
         metavar=("MIN_SCORE", "MAX_MATCHES", "MIN_MATCHES"),
         default=None,
         help=".pt only: the match rule to ship (python -m coffee.eval.calibrate match-rule ranks them)",
@@ -224,9 +223,14 @@ def main(argv: list[str] | None = None) -> None:
         rule = None
         if args.match_rule is not None:
             min_score, max_matches, min_matches = args.match_rule
-            if max_matches != int(max_matches) or min_matches != int(min_matches):
-                parser.error("--match-rule: MAX_MATCHES and MIN_MATCHES are whole numbers")
-            rule = {"min_score": min_score, "max_matches": int(max_matches), "min_matches": int(min_matches)}
+            try:
+                rule = {
+                    "min_score": float(min_score),
+                    "max_matches": int(max_matches),
+                    "min_matches": int(min_matches),
+                }
+            except ValueError:
+                parser.error(f"--match-rule takes a probability and two whole numbers, got {args.match_rule}")
         out = export_weights(args.src, args.dst, meta, **scale, **grow, match_rule=rule)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
 

@@ -54,8 +54,10 @@ def test_cached_pass_equals_uncached(tiny_pairs_root, support, resample):
             assert m0 > n0 and int(cached.keypoints0.support.mask[b].sum()) == m0
             for f in fields(ShadowKeypoints):
                 a, c = getattr(fresh.keypoints0.support, f.name), getattr(cached.keypoints0.support, f.name)
-                # Scores may differ in the last bits: convolutions of other batch compositions.
-                torch.testing.assert_close(_rows(c, b, m0), _rows(a, b, m0), rtol=1e-5, atol=1e-6, msg=f.name)
+                # Exact on the frames as they are; at the working scale the scores may differ in the last
+                # bits (the detector's convolutions on another batch composition of the larger frames).
+                tol = {"rtol": 1e-5, "atol": 1e-6} if resample else {"rtol": 0, "atol": 0}
+                torch.testing.assert_close(_rows(c, b, m0), _rows(a, b, m0), **tol, msg=f.name)
         else:
             assert cached.keypoints0.support is None
         assert torch.allclose(_rows(fresh.descriptors0, b, n0), _rows(cached.descriptors0, b, n0), atol=1e-5)
