@@ -3,8 +3,8 @@
 The configuration is ``conf/train.yaml`` (shipped in the wheel as ``coffee.conf``) with the groups data,
 model, trainer, logger and callbacks (and ``schedule``, which replaces the model's learning-rate schedule when
 an experiment or ``+schedule=NAME`` asks); ``conf/experiment/*.yaml`` bundles recipes (quickstart, reference,
-lightglue, lightglue_continue, lightglue_working_scale, paper, finetune_pose, patches, smoke), chosen
-with ``experiment=NAME`` or ``+experiment=NAME``.
+lightglue, lightglue_continue, lightglue_working_scale, lightglue_working_scale_continue, paper,
+finetune_pose, patches, smoke), chosen with ``experiment=NAME`` or ``+experiment=NAME``.
 ``main`` returns the final value of ``optimized_metric`` for Hydra's sweepers.
 
 ``ckpt=PATH`` resumes a run from a checkpoint; with ``ckpt_weights_only=true`` only the network is taken

@@ -195,3 +195,17 @@ def test_lightglue_working_scale_resamples_from_the_weights_scale(tmp_path):
     module = _build_model(cfg)
     shipped = Coffee.from_pretrained().model.working.scale
     assert module.hparams.train_at_working_scale and module.model.working.scale == shipped
+
+
+def test_lightglue_working_scale_continue_warms_up_then_decays(tmp_path):
+    """The fifth stage: the warm-up + cosine replaces the cosine (no CosineAnnealingLR key left)."""
+    import torch
+
+    cfg = _compose(tmp_path, ["experiment=lightglue_working_scale_continue", "trainer.accelerator=cpu"])
+    assert cfg.validate_first and cfg.model.train_at_working_scale
+    assert cfg.model.scheduler.T_max == cfg.trainer.max_steps and cfg.model.scheduler.warmup_steps > 0
+    out = instantiate(cfg.model).configure_optimizers()
+    opt, sched = out["optimizer"], out["lr_scheduler"]["scheduler"]
+    assert out["lr_scheduler"]["interval"] == "step" and isinstance(sched, torch.optim.lr_scheduler.LambdaLR)
+    peak = cfg.model.optimizer.lr
+    assert opt.param_groups[0]["lr"] == pytest.approx(peak / cfg.model.scheduler.warmup_steps)
