@@ -24,6 +24,7 @@ The weights file (:func:`save_weights` / :func:`load_weights`) is a plain ``torc
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -230,6 +231,22 @@ class CoffeeFeatures:
 # ---------------------------------------------------------------------------------------------- the model
 
 
+def _live_settings(layer: nn.Module, given: Mapping[str, Any]) -> dict[str, Any]:
+    """A layer's constructor kwargs as it runs now: ``given`` updated with the plain settings changed since.
+
+    Run-time settings are plain attributes named as their argument (``detector.max_keypoints``,
+    ``matcher.depth_confidence``); one set after construction must reach a saved file, not be lost on
+    reload. Tensors (learned values, which the state dict carries) and architecture that has no such
+    attribute keep what was given; an unchanged default is not written.
+    """
+    out = dict(given)
+    for name, param in inspect.signature(type(layer).__init__).parameters.items():
+        value = getattr(layer, name, None)
+        if isinstance(value, (bool, int, float, str)) and (name in out or value != param.default):
+            out[name] = value
+    return out
+
+
 def to_plain(value: Any) -> Any:
     """Deep-convert mappings and sequences (e.g. an OmegaConf container) to plain dicts and lists."""
     if isinstance(value, Mapping):
@@ -303,7 +320,7 @@ class CoffeeModel(nn.Module):
     def config(self) -> dict[str, Any]:
         """Plain dict that rebuilds this model: layer kwargs, match rule and working scale."""
         return {
-            **{name: to_plain(kw) for name, kw in self._layers.items()},
+            **{name: to_plain(_live_settings(getattr(self, name), kw)) for name, kw in self._layers.items()},
             "match_rule": self.match_rule.config,
             "working_scale": None if self.working is None else self.working.scale.config,
         }

@@ -210,6 +210,23 @@ def test_weights_file_round_trip_and_the_lightning_checkpoint_converts(tmp_path,
             assert torch.equal(a, b), name
 
 
+def test_settings_changed_after_loading_are_saved(tmp_path):
+    """A run-time setting set on a layer (as coffee.bench does) reaches the saved file; nothing else moves."""
+    shipped = Coffee.from_pretrained()
+    given = shipped.model.config
+    coffee = Coffee.from_pretrained()
+    coffee.detector.max_keypoints = 1024
+    coffee.detector.nms_radius = 2
+    coffee.matcher.depth_confidence = -1.0
+    again = Coffee.from_pretrained(coffee.save_pretrained(tmp_path / "changed.pt"))
+    assert (again.detector.max_keypoints, again.detector.nms_radius) == (1024, 2)
+    assert again.matcher.depth_confidence == -1.0
+    changed = again.model.config
+    assert changed["detector"] == {**given["detector"], "max_keypoints": 1024, "nms_radius": 2}
+    assert changed["matcher"] == {**given["matcher"], "depth_confidence": -1.0}
+    assert changed["descriptor"] == given["descriptor"]  # learned values ride in the state dict, not here
+
+
 def test_the_inference_path_imports_no_lightning():
     """Flight software imports coffee.pipeline and loads weights without Lightning or the training code."""
     import subprocess
