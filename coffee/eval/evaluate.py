@@ -126,8 +126,15 @@ def summarise(
     ks: Sequence[int],
     pose_ks: Sequence[int],
     pixel_counts: Sequence[int],
+    gt_threshold: float = 1.0,
 ) -> dict[str, Any]:
-    """Every number of one method, JSON-able (nan for undefined values, ``unavailable`` when not run)."""
+    """Every number of one method, JSON-able (nan for undefined values, ``unavailable`` when not run).
+
+    ``precision_at_k`` counts the paper's G (one partner per keypoint, the nearest reprojection within
+    ``gt_threshold``); ``precision_at_k_reprojection`` counts a match correct when its frame-1 keypoint lies
+    within ``gt_threshold`` of the frame-0 keypoint's reprojection, whoever G paired them with. The two part
+    where keypoints crowd closer than the threshold: G then calls a neighbour's partner wrong.
+    """
     if rec.unavailable:
         return {"name": rec.name, "unavailable": rec.unavailable}
     out: dict[str, Any] = {"name": rec.name, "unavailable": None, "lowe_ratio": rec.ratio}
@@ -145,6 +152,11 @@ def summarise(
         per_pair = [metrics.precision_at_k(c, s, k)[0] for c, s in zip(rec.correct, rec.scores)]
         pk_mean[str(k)] = float(np.mean(per_pair)) if per_pair else math.nan
     out["precision_at_k"], out["precision_at_k_mean_of_pairs"] = pk, pk_mean
+    # NaN errors (no surface behind a keypoint) compare False: wrong, as G calls them.
+    near = [np.asarray(e) < gt_threshold for e in rec.pixel_errors]
+    out["precision_at_k_reprojection"] = {
+        str(k): metrics.pooled_precision_at_k(near, rec.scores, k) for k in ks
+    }
     curve = metrics.pr_curve(rec.correct, rec.scores, rec.num_positives)
     out["pr_auc"], out["best_f1"], out["best_threshold"] = curve.auc, curve.best_f1, curve.best_threshold
     # Thin the curve for the JSON (every point would be one per match).
@@ -256,7 +268,9 @@ def run_evaluation(
             "fps_rule": "1 / (mean detect+describe per image + match + pose at the largest K)",
             **(meta or {}),
         },
-        "methods": {name: summarise(r, ks, pose_ks, pixel_counts) for name, r in records.items()},
+        "methods": {
+            name: summarise(r, ks, pose_ks, pixel_counts, gt_threshold) for name, r in records.items()
+        },
     }
     return results, records
 

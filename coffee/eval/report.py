@@ -117,6 +117,18 @@ def markdown_tables(results: dict[str, Any], paper: bool = True) -> str:
         rows.append([name] + [_pct(m["precision_at_k"].get(int(k))) for k in ks])
     parts.append(_table(["Algorithm"] + [f"{k} features" for k in ks], rows))
 
+    parts.append(
+        "## Precision by reprojection for a given number of features\n\n"
+        "A match is correct when its frame-1 keypoint lies within the ground-truth threshold of the "
+        "reprojection of its frame-0 keypoint, without G's one partner per keypoint (which calls a "
+        "neighbour's partner wrong where keypoints crowd closer than the threshold). Not in the paper."
+    )
+    rows = []
+    for name, m, na in _rows(results):
+        pr = m.get("precision_at_k_reprojection", {}) if not na else {}
+        rows.append([name] + ([na] * len(ks) if na else [_pct(pr.get(str(k))) for k in ks]))
+    parts.append(_table(["Algorithm"] + [f"{k} features" for k in ks], rows))
+
     parts.append("## Best F1-score and PR AUC")
     rows = []
     for name, m, na in _rows(results):

@@ -75,11 +75,13 @@ def export_weights(
     matcher: tuple[str, int | None] | None = None,
     working_scale_factor: float = 1.0,
     match_rule: Mapping[str, Any] | None = None,
+    nms_radius: int | None = None,
 ) -> Path:
     """Convert the Lightning checkpoint ``src`` into the weights file ``dst`` of ``Coffee.save_pretrained``.
 
     Args:
-        src: a ``CoffeeModule`` checkpoint, of the current or the earlier key layout.
+        src: a ``CoffeeModule`` checkpoint, of the current or the earlier key layout, or a weights file
+            (to ship it changed: another rule, scale or keypoint spacing).
         dst: the weights file (``Coffee.from_pretrained(dst)`` loads it).
         metadata: written as ``dst`` with the suffix ``.json`` when given.
         working_scale: ``"checkpoint"`` (the one the run measured; none for a checkpoint of the earlier
@@ -99,6 +101,9 @@ def export_weights(
             (``WorkingScale.scaled``); the shipped model runs at 2, chosen on the validation split.
         match_rule: the :class:`~coffee.model.MatchRule` (its fields) the weights ship with instead of the
             checkpoint's, e.g. the one ``python -m coffee.eval.calibrate match-rule`` ranks first.
+        nms_radius: the detector's non-max suppression radius in working-frame pixels instead of the
+            checkpoint's; at a working frame ``f`` times finer than the ground truth's pixels, ``f`` keeps
+            keypoints as far apart as the 1 px ground truth tells apart.
 
     Raises:
         ValueError: naming ``src`` if it is not a CoffeeModule checkpoint, or a bad ``working_scale``.
@@ -106,9 +111,11 @@ def export_weights(
     from coffee.geometry.working_frame import WorkingScale
     from coffee.model import (
         REFERENCE_WORKING_SCALE,
+        WEIGHTS_FORMAT,
         CoffeeModel,
         MatchRule,
         convert_lightning_checkpoint,
+        load_weights,
         save_weights,
     )
 
@@ -116,7 +123,12 @@ def export_weights(
     if working_scale != "checkpoint" and working_scale not in choices:
         raise ValueError(f"working_scale must be 'checkpoint', 'reference' or 'none', got {working_scale!r}")
     src = Path(src)
-    config, state = convert_lightning_checkpoint(_load(src))
+    blob = torch.load(src, map_location="cpu", weights_only=True)
+    if isinstance(blob, Mapping) and blob.get("format") == WEIGHTS_FORMAT:
+        network = load_weights(src)
+        config, state = network.config, network.state_dict()
+    else:
+        config, state = convert_lightning_checkpoint(_load(src))
     if working_scale != "checkpoint":
         config["working_scale"] = choices[working_scale]
     if working_scale_factor != 1.0:
@@ -127,6 +139,8 @@ def export_weights(
         config["descriptor"] = {**config["descriptor"], "support": support}
     if match_rule is not None:
         config["match_rule"] = MatchRule.from_config(dict(match_rule)).config
+    if nms_radius is not None:
+        config["detector"] = {**config["detector"], "nms_radius": nms_radius}
     model = CoffeeModel.from_config(config)
     model.load_state_dict(state)  # strict: every layer's weights are there, and nothing else
     if add_patches is not None:
@@ -201,6 +215,12 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         help=".pt only: the match rule to ship (python -m coffee.eval.calibrate match-rule ranks them)",
     )
+    parser.add_argument(
+        "--nms-radius",
+        type=int,
+        default=None,
+        help=".pt only: the detector's non-max suppression radius in working-frame px (2 at a 2x frame)",
+    )
     args = parser.parse_args(argv)
     matcher = None
     if args.matcher_from is not None:
@@ -210,10 +230,11 @@ def main(argv: list[str] | None = None) -> None:
         matcher = (args.matcher_from[0], layers)
     meta = json.loads(args.meta.read_text()) if args.meta else None
     if args.dst.suffix == ".ckpt":
-        if args.add_patches or args.support or matcher or args.working_scale_factor != 1.0 or args.match_rule:
+        grows = (args.add_patches, args.support, matcher, args.match_rule, args.nms_radius is not None)
+        if any(grows) or args.working_scale_factor != 1.0:
             parser.error(
-                "--add-patches, --support, --matcher-from, --working-scale-factor and --match-rule write a "
-                ".pt weights file"
+                "--add-patches, --support, --matcher-from, --working-scale-factor, --match-rule and "
+                "--nms-radius write a .pt weights file"
             )
         out = export_checkpoint(args.src, args.dst, meta)
     else:
@@ -231,7 +252,9 @@ def main(argv: list[str] | None = None) -> None:
                 }
             except ValueError:
                 parser.error(f"--match-rule takes a probability and two whole numbers, got {args.match_rule}")
-        out = export_weights(args.src, args.dst, meta, **scale, **grow, match_rule=rule)
+        out = export_weights(
+            args.src, args.dst, meta, **scale, **grow, match_rule=rule, nms_radius=args.nms_radius
+        )
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
 
 

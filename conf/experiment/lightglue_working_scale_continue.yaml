@@ -3,7 +3,7 @@
 # The fifth stage: lightglue_working_scale again, from its own result (the shipped weights, whose curve was
 # still rising at its last validation), with a gentler start: every continued run before fell 4-6 points
 # while a fresh AdamW took full-rate steps, so here a linear warm-up over 80 steps to half the rate
-# (5e-5), then a cosine to 2e-6 over 1120 steps. Validates the start first (its step-0 point).
+# (5e-5), then a cosine to 2e-6 over 960 steps. Validates the start first (its step-0 point).
 defaults:
   - /experiment/lightglue_working_scale
   - /schedule/warmup_cosine_steps
@@ -15,7 +15,7 @@ model:
     lr: 5.0e-5
   scheduler:
     warmup_steps: 80
-    T_max: 1120                # optimiser steps: 1.75 epochs of 640, the last validation at step 1119
+    T_max: 960                 # optimiser steps: 1.5 epochs of 640, the last validation at step 959
 trainer:
-  max_steps: 1120              # = T_max
+  max_steps: 960               # = T_max
   max_time: "00:01:50:00"

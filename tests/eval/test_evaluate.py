@@ -52,6 +52,13 @@ def test_run_evaluation_numbers_and_outputs(pairs, tmp_path):
     assert sift["recall"] == pytest.approx(tp / sum(rec.num_positives))
     curve = M.pr_curve(rec.correct, rec.scores, rec.num_positives)
     assert sift["pr_auc"] == pytest.approx(curve.auc) and sift["best_f1"] == pytest.approx(curve.best_f1)
+    # Precision by reprojection: the K best matches within 1 px of their reprojection, pooled by hand.
+    hits = sel = 0
+    for c, sc, err in zip(rec.correct, rec.scores, rec.pixel_errors, strict=True):
+        top = np.argsort(-sc, kind="stable")[:10]
+        hits, sel = hits + int((err[top] < 1.0).sum()), sel + len(top)
+        assert (err[c] < 1.0).all()  # G's partners lie within the threshold of their reprojection
+    assert sift["precision_at_k_reprojection"]["10"] == pytest.approx(hits / sel)
     # SIFT on a textured, gently curved surface: precise matches and a good pose; ORB is worse
     assert sift["precision_at_k"]["10"] >= 0.9 and sift["median_pixel_error"]["20"] < 0.5
     assert sift["rotation_error"]["100"]["mean"] < 0.02 and sift["rotation_error"]["100"]["failures"] == 0
@@ -65,7 +72,13 @@ def test_run_evaluation_numbers_and_outputs(pairs, tmp_path):
     loaded = json.loads((tmp_path / "results.json").read_text())
     assert loaded["methods"]["SIFT"]["precision_at_k"]["50"] == pytest.approx(sift["precision_at_k"]["50"])
     md = (tmp_path / "results.md").read_text()
-    for title in ("Precision for a given number of features", "Best F1-score and PR AUC", "K=100", "Runtime"):
+    titles = (
+        "Precision for a given number of features",
+        "Precision by reprojection",
+        "Best F1-score",
+        "Runtime",
+    )
+    for title in titles:
         assert title in md
     assert "| DeDoDe+MNN | unavailable: no weights" in md
     # The paper's figures sit beside the measured rows: its K=100 rotation error and its precision at

@@ -182,3 +182,18 @@ def test_match_rule_ships_with_the_weights(tmp_path):
             main([str(src), str(tmp_path / "bad.pt"), "--match-rule", *bad])
     with pytest.raises(SystemExit):
         main([str(src), str(tmp_path / "rule.ckpt"), "--match-rule", "0.05", "400", "128"])
+
+
+def test_a_weights_file_reexports_with_another_keypoint_spacing(tmp_path):
+    """A weights file is a source too: ``--nms-radius`` changes the detector's spacing and nothing else."""
+    from coffee.model import load_weights, save_weights
+
+    model = CoffeeModule(**SMALL, working_scale=None).eval().model
+    src = save_weights(model, tmp_path / "shipped.pt")
+    main([str(src), str(tmp_path / "nms2.pt"), "--nms-radius", "2"])
+    spaced = load_weights(tmp_path / "nms2.pt")
+    assert spaced.detector.nms_radius == 2 != model.detector.nms_radius
+    assert spaced.config == {**model.config, "detector": {**model.config["detector"], "nms_radius": 2}}
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in spaced.state_dict().items())
+    with pytest.raises(SystemExit):
+        main([str(src), str(tmp_path / "nms2.ckpt"), "--nms-radius", "2"])
