@@ -216,13 +216,13 @@ def test_settings_changed_after_loading_are_saved(tmp_path):
     given = shipped.model.config
     coffee = Coffee.from_pretrained()
     coffee.detector.max_keypoints = 1024
-    coffee.detector.nms_radius = 2
+    coffee.detector.nms_radius = 3
     coffee.matcher.depth_confidence = -1.0
     again = Coffee.from_pretrained(coffee.save_pretrained(tmp_path / "changed.pt"))
-    assert (again.detector.max_keypoints, again.detector.nms_radius) == (1024, 2)
+    assert (again.detector.max_keypoints, again.detector.nms_radius) == (1024, 3)
     assert again.matcher.depth_confidence == -1.0
     changed = again.model.config
-    assert changed["detector"] == {**given["detector"], "max_keypoints": 1024, "nms_radius": 2}
+    assert changed["detector"] == {**given["detector"], "max_keypoints": 1024, "nms_radius": 3}
     assert changed["matcher"] == {**given["matcher"], "depth_confidence": -1.0}
     assert changed["descriptor"] == given["descriptor"]  # learned values ride in the state dict, not here
 
