@@ -209,6 +209,7 @@ def test_weights_only_start_from_the_shipped_model(tmp_path, reference_v1):
         "_target_": "torch.optim.AdamW", "_partial_": True, "lr": 3e-5, "weight_decay": 0.0,
     }  # fmt: skip
     assert module.hparams.scheduler is None and module.hparams.min_gt_matches == 16
+    assert module.hparams.train_at_working_scale  # the shipped model trains on the frames it runs on
     assert module.model.config == shipped.config
     theirs = shipped.state_dict()
     for key, value in module.model.state_dict().items():

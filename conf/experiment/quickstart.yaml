@@ -30,6 +30,7 @@ data:
 
 model:                         # how to fine-tune; the architecture comes from the weights
   loss: lightglue              # the shipped model's own (conf/experiment/lightglue.yaml)
+  train_at_working_scale: true # on the frames inference sees, resampled to the weights' working scale
   optimizer:
     _target_: torch.optim.AdamW
     lr: 1.0e-4
