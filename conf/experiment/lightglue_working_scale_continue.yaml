@@ -4,7 +4,7 @@
 # The fifth stage: lightglue_working_scale again, from its own result (START.pt, whose curve was still
 # rising at its last validation: git show 65ae47c:coffee/weights/coffee-reference.pt), its keypoints
 # spaced 2 px apart in the 2x working frame (1 px of the renders, the ground truth's threshold: at 1 px
-# spacing a third of them had a neighbour within it, which the ground truth ignores), with a gentler
+# spacing a keypoint's neighbour also lies within it, and the ground truth calls it unmatched), a gentler
 # start: every continued run before fell 4-6 points while a fresh AdamW took full-rate steps, so here a
 # linear warm-up over 80 steps to half the rate (5e-5), then a cosine to 2e-6 over 960 steps. Validates
 # the start first (its step-0 point).

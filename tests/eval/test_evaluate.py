@@ -76,6 +76,7 @@ def test_run_evaluation_numbers_and_outputs(pairs, tmp_path):
         "Precision for a given number of features",
         "Precision by reprojection",
         "Best F1-score",
+        "K=100",
         "Runtime",
     )
     for title in titles:

@@ -198,10 +198,11 @@ def test_lightglue_working_scale_resamples_from_the_weights_scale(tmp_path):
 
 
 def test_lightglue_working_scale_continue_warms_up_then_decays(tmp_path):
-    """The fifth stage: the warm-up + cosine replaces the cosine (no CosineAnnealingLR key left)."""
+    """The fifth stage: the warm-up + cosine replaces the cosine, per step, from a fraction of the rate."""
     import torch
 
     cfg = _compose(tmp_path, ["experiment=lightglue_working_scale_continue", "trainer.accelerator=cpu"])
+    assert cfg.model.scheduler._target_ == "coffee.lit.schedules.warmup_cosine"
     assert cfg.validate_first and cfg.model.train_at_working_scale
     assert cfg.model.scheduler.T_max == cfg.trainer.max_steps and cfg.model.scheduler.warmup_steps > 0
     out = instantiate(cfg.model).configure_optimizers()
