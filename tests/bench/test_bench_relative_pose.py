@@ -51,8 +51,10 @@ def test_ceiling_hands_the_solver_every_ground_truth_match(tmp_path):
     make_tiny_split(tmp_path / "data", "test", num_pairs=2, image_size=128, seed=4)
     samples = [AsteroidPairs(tmp_path / "data", "test")[i] for i in range(2)]
     coffee = Coffee.from_pretrained()
-    # At the reference data's scale (the shipped one is twice as fine): enough 1 px matches on 128 px frames.
+    # At the reference data's scale and its 1 px spacing (the shipped frame is twice as fine, its keypoints
+    # 2 px apart): enough 1 px matches on 128 px frames.
     coffee.model.working = WorkingFrameSampler(REFERENCE_WORKING_SCALE)
+    coffee.detector.nms_radius = 1
     run, ranks = R.run_coffee_ceiling(coffee, samples)
     assert len(ranks) == sum(run.matches) and (ranks >= 0).all()
     for s, count in zip(samples, run.matches):

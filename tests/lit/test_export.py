@@ -59,7 +59,8 @@ def test_the_shipped_weights_are_the_first_reference_grown_and_fine_tuned(
 ):
     """coffee-reference.pt started as `python -m coffee.lit.export coffee-reference-v1.ckpt start.pt
     --working-scale reference --matcher-from aliked` (conf/experiment/lightglue.yaml): the same network, the
-    frozen detector's settings unchanged, the descriptor and the matcher trained."""
+    frozen detector's settings unchanged but its spacing (re-exported with --nms-radius 2 for the fifth
+    stage), the descriptor and the matcher trained."""
     from coffee.model import REFERENCE_WORKING_SCALE
     from coffee.pipeline import default_checkpoint
 
@@ -68,8 +69,10 @@ def test_the_shipped_weights_are_the_first_reference_grown_and_fine_tuned(
           "--matcher-from", "aliked"])  # fmt: skip
     assert "wrote" in capsys.readouterr().out
     start = torch.load(tmp_path / "start.pt", weights_only=True)
-    for key in ("detector", "descriptor", "matcher"):
+    for key in ("descriptor", "matcher"):
         assert start["config"][key] == shipped["config"][key], key
+    assert start["config"]["detector"] == {**shipped["config"]["detector"], "nms_radius": 1}
+    assert shipped["config"]["detector"]["nms_radius"] == 2
     # Exported with --working-scale-factor 2: the reference data's scale, twice as fine.
     assert start["config"]["working_scale"] == REFERENCE_WORKING_SCALE.config
     assert shipped["config"]["working_scale"] == REFERENCE_WORKING_SCALE.scaled(2.0).config
