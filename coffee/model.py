@@ -48,6 +48,7 @@ __all__ = [
     "ModelLayers",
     "load_weights",
     "mutual_nearest_neighbours",
+    "read_weights",
     "save_weights",
     "to_plain",
 ]
@@ -479,8 +480,10 @@ def convert_lightning_checkpoint(ckpt: Mapping[str, Any]) -> tuple[dict[str, Any
     return config, state
 
 
-def load_weights(path: str | Path, map_location: str | torch.device = "cpu") -> CoffeeModel:
-    """A :class:`CoffeeModel` from a weights file of :func:`save_weights` or a Lightning checkpoint.
+def read_weights(
+    path: str | Path, map_location: str | torch.device = "cpu"
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """(config, state_dict) of a weights file of :func:`save_weights` or a Lightning checkpoint, read once.
 
     Raises:
         FileNotFoundError: no file at ``path``.
@@ -495,14 +498,23 @@ def load_weights(path: str | Path, map_location: str | torch.device = "cpu") -> 
             raise ValueError(
                 f"{path} is format version {blob['version']}; this coffee reads up to {WEIGHTS_VERSION}"
             )
-        config, state = blob["config"], blob["state_dict"]
-    else:
-        try:
-            config, state = convert_lightning_checkpoint(blob)
-        except ValueError as err:
-            raise ValueError(
-                f"{path} is neither a coffee-model weights file nor a CoffeeModule checkpoint"
-            ) from err
+        return dict(blob["config"]), dict(blob["state_dict"])
+    try:
+        return convert_lightning_checkpoint(blob)
+    except ValueError as err:
+        raise ValueError(
+            f"{path} is neither a coffee-model weights file nor a CoffeeModule checkpoint"
+        ) from err
+
+
+def load_weights(path: str | Path, map_location: str | torch.device = "cpu") -> CoffeeModel:
+    """A :class:`CoffeeModel` from a weights file of :func:`save_weights` or a Lightning checkpoint.
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        ValueError: the file is neither (or of a newer format version).
+    """
+    config, state = read_weights(path, map_location)
     model = CoffeeModel.from_config(config)
     model.load_state_dict(state)
     return model.to(map_location)

@@ -125,7 +125,7 @@ def markdown_tables(results: dict[str, Any], paper: bool = True) -> str:
     )
     rows = []
     for name, m, na in _rows(results):
-        pr = m.get("precision_at_k_reprojection", {}) if not na else {}
+        pr = m.get("precision_at_k_reprojection", {})  # absent from runs written before it existed
         rows.append([name] + ([na] * len(ks) if na else [_pct(pr.get(str(k))) for k in ks]))
     parts.append(_table(["Algorithm"] + [f"{k} features" for k in ks], rows))
 

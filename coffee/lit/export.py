@@ -106,16 +106,14 @@ def export_weights(
             keypoints as far apart as the 1 px ground truth tells apart.
 
     Raises:
-        ValueError: naming ``src`` if it is not a CoffeeModule checkpoint, or a bad ``working_scale``.
+        ValueError: ``src`` neither a checkpoint nor a weights file (naming it), or a bad ``working_scale``.
     """
     from coffee.geometry.working_frame import WorkingScale
     from coffee.model import (
         REFERENCE_WORKING_SCALE,
-        WEIGHTS_FORMAT,
         CoffeeModel,
         MatchRule,
-        convert_lightning_checkpoint,
-        load_weights,
+        read_weights,
         save_weights,
     )
 
@@ -123,12 +121,7 @@ def export_weights(
     if working_scale != "checkpoint" and working_scale not in choices:
         raise ValueError(f"working_scale must be 'checkpoint', 'reference' or 'none', got {working_scale!r}")
     src = Path(src)
-    blob = torch.load(src, map_location="cpu", weights_only=True)
-    if isinstance(blob, Mapping) and blob.get("format") == WEIGHTS_FORMAT:
-        network = load_weights(src)
-        config, state = network.config, network.state_dict()
-    else:
-        config, state = convert_lightning_checkpoint(_load(src))
+    config, state = read_weights(src)
     if working_scale != "checkpoint":
         config["working_scale"] = choices[working_scale]
     if working_scale_factor != 1.0:
