@@ -212,9 +212,8 @@ def test_weights_file_round_trip_and_the_lightning_checkpoint_converts(tmp_path,
 
 def test_settings_changed_after_loading_are_saved(tmp_path):
     """A run-time setting set on a layer (as coffee.bench does) reaches the saved file; nothing else moves."""
-    shipped = Coffee.from_pretrained()
-    given = shipped.model.config
     coffee = Coffee.from_pretrained()
+    given = coffee.model.config
     coffee.detector.max_keypoints = 1024
     coffee.detector.nms_radius = 3
     coffee.matcher.depth_confidence = -1.0
