@@ -5,16 +5,19 @@
     the pipeline applies to every frame: the median body extent and robust maximum, and their spread.
     ``coffee.model.REFERENCE_WORKING_SCALE`` holds its result on the reference validation split.
 
-``match-rule ROOT [--split val] [--checkpoint PATH]``
+``match-rule ROOT [--split val] [--checkpoint PATH] [--also ROOT:SPLIT ...]``
     A sweep of :class:`~coffee.model.MatchRule` (probability floor x at most x at least) through the real
     pose solver, the pipeline's own: each pair is described and matched once, every rule selects from the
-    same matcher output, and ``Coffee.pose_from_matches`` solves. Rules that give a pose on at least 90 %
-    of the pairs come first (a rule that refuses most pairs scores well on error alone, and helps no one);
-    among them the lowest mean rotation error wins, a pair without a pose counted as the identity (the rule
-    of ``python -m coffee.evaluate``), then the most poses. The winner is ``MatchRule``'s default;
-    docs/pose.md records the sweep.
+    same matcher output, and ``Coffee.pose_from_matches`` solves. Rules that give a pose on at least 95 %
+    of the pairs come first (the pose target's bar, failures under 5 %: a rule that refuses hard pairs
+    scores well on error alone, and helps no one); among them the lowest mean rotation error wins, a pair
+    without a pose counted as the identity (the rule of ``python -m coffee.evaluate``), then the most
+    poses. ``--also ROOT:SPLIT`` (repeatable) pools other validation sets with the first, e.g. frames of
+    other cameras or bodies rendered with seeds the test sets do not use, so that the rule is chosen for
+    more than one camera; the table gives each set's mean error beside the pooled one. The shipped model's
+    config carries the chosen rule; docs/pose.md records the sweep.
 
-Run on the validation split only: the test split stays for the final numbers.
+Run on validation sets only: the test splits stay for the final numbers.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import itertools
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +38,7 @@ __all__ = ["RuleScore", "main", "sweep_match_rules"]
 MIN_SCORES = (0.0, 0.02, 0.05, 0.1, 0.2, 0.3)
 MAX_MATCHES = (32, 64, 100, 200, 400, 1000)
 MIN_MATCHES = (0, 16, 32, 64, 128, 256)
-MIN_OK = 0.9  # fraction of pairs a rule must give a pose on (the bar the shipped rule must clear)
+MIN_OK = 0.95  # fraction of pairs a rule must give a pose on: failures under 5 %, the pose target
 
 
 @dataclass
@@ -49,10 +52,11 @@ class RuleScore:
     median_deg: float  # same rule
     median_ok_deg: float  # over the pairs with a pose
     mean_matches: float
+    by_set: dict[str, float] = field(default_factory=dict)  # mean error per validation set (same rule)
 
     @property
     def objective(self) -> tuple[bool, float, int]:
-        """Sort key, smaller is better: poses on >= 90 % of the pairs, mean error, number of poses."""
+        """Sort key, smaller is better: poses on >= 95 % of the pairs, mean error, number of poses."""
         return (self.ok < MIN_OK * self.pairs, self.mean_deg, -self.ok)
 
 
@@ -62,6 +66,7 @@ def sweep_match_rules(
     min_scores: Sequence[float] = MIN_SCORES,
     max_matches: Sequence[int] = MAX_MATCHES,
     min_matches: Sequence[int] = MIN_MATCHES,
+    sets: Sequence[str] | None = None,
 ) -> list[RuleScore]:
     """Every rule of the grid (``min_matches <= max_matches``) on the same pairs, best first.
 
@@ -69,7 +74,11 @@ def sweep_match_rules(
         coffee: a ``coffee.pipeline.Coffee``; its model's rule is swapped per rule and restored.
         samples: pair dicts (``coffee.data.AsteroidPairs`` items).
         min_scores, max_matches, min_matches: the grid.
+        sets: per sample, the name of the validation set it comes from (``RuleScore.by_set``); None: one.
     """
+    sets = list(sets) if sets is not None else ["all"] * len(samples)
+    if len(sets) != len(samples):
+        raise ValueError(f"{len(sets)} set names for {len(samples)} samples")
     from coffee.geometry import rotation_error
     from coffee.model import MatchRule
 
@@ -97,6 +106,7 @@ def sweep_match_rules(
                     ok_errors.append(errors[-1])
                 counts.append(len(pairs))
             e = np.asarray(errors)
+            names = np.asarray(sets)
             results.append(
                 RuleScore(
                     rule=coffee.model.match_rule.config,
@@ -106,6 +116,7 @@ def sweep_match_rules(
                     median_deg=float(np.median(e)),
                     median_ok_deg=float(np.median(ok_errors)) if ok_errors else math.nan,
                     mean_matches=float(np.mean(counts)),
+                    by_set={name: float(e[names == name].mean()) for name in dict.fromkeys(sets)},
                 )
             )
     finally:
@@ -130,6 +141,13 @@ def main(argv: list[str] | None = None) -> None:
         q.add_argument("--split", default="val")
         q.add_argument("--pairs", type=int, default=None, help="first N pairs (default: all)")
     mr.add_argument("--checkpoint", default=None, help="weights (.pt or .ckpt); default: the shipped model")
+    mr.add_argument(
+        "--also",
+        action="append",
+        default=[],
+        metavar="ROOT:SPLIT",
+        help="another validation set pooled with the first (repeatable; e.g. another camera's frames)",
+    )
     mr.add_argument("--top", type=int, default=15, help="rules to print")
     mr.add_argument("--json", type=Path, default=None, help="write every rule's result here")
     args = p.parse_args(argv)
@@ -142,16 +160,32 @@ def main(argv: list[str] | None = None) -> None:
         return
     from coffee.pipeline import Coffee
 
+    names = [f"{args.root}/{args.split}"] * len(samples)
+    for spec in args.also:
+        root, sep, split = spec.rpartition(":")
+        if not sep or not root or not split:
+            p.error(f"--also takes ROOT:SPLIT, got {spec!r}")
+        more = _samples(Path(root), split, args.pairs)
+        samples += more
+        names += [spec.replace(":", "/")] * len(more)
     coffee = Coffee.from_pretrained(args.checkpoint)
-    results = sweep_match_rules(coffee, samples)
-    print(f"{len(results)} rules on {len(samples)} pairs of {args.root}/{args.split}; errors in degrees")
+    model_rule = coffee.model.match_rule.config
+    results = sweep_match_rules(coffee, samples, sets=names)
+    legend = list(dict.fromkeys(names))
+    print(f"{len(results)} rules on {len(samples)} pairs; errors in degrees; mean by set:")
+    for i, name in enumerate(legend):
+        print(f"  [{i}] {name}: {names.count(name)} pairs")
     head = ("min_score", "max", "min", "ok", "mean", "median", "med ok", "matches")
-    print("{:>9} {:>5} {:>5} {:>6} {:>7} {:>7} {:>7} {:>8}".format(*head))
-    for r in results[: args.top]:
+    sets = " ".join(f"{f'[{i}]':>6}" for i in range(len(legend)))
+    print("{:>9} {:>5} {:>5} {:>7} {:>7} {:>7} {:>7} {:>8}".format(*head) + f"  {sets}")
+    shown = list(results[: args.top])
+    shown += [r for r in results[args.top :] if r.rule == model_rule]
+    for r in shown:
+        mark = "  <- the model's rule" if r.rule == model_rule else ""
         print(
             f"{r.rule['min_score']:>9.2f} {r.rule['max_matches']:>5d} {r.rule['min_matches']:>5d} "
-            f"{r.ok:>3d}/{r.pairs:<2d} {r.mean_deg:>7.2f} {r.median_deg:>7.2f} {r.median_ok_deg:>7.2f} "
-            f"{r.mean_matches:>8.1f}"
+            f"{r.ok:>3d}/{r.pairs:<3d} {r.mean_deg:>7.2f} {r.median_deg:>7.2f} {r.median_ok_deg:>7.2f} "
+            f"{r.mean_matches:>8.1f}  " + " ".join(f"{r.by_set[n]:>6.2f}" for n in legend) + mark
         )
     if args.json is not None:
         args.json.write_text(json.dumps([r.__dict__ for r in results], indent=2))
