@@ -105,15 +105,10 @@ class MatchRule:
     ``max_matches``, and, when fewer than ``min_matches`` pass the floor, the best ones below it too, so
     that the pose solver gets enough whenever the model has them (its robust estimator sorts them out).
 
-    The defaults were chosen on the reference validation split (32 pairs, the shipped model, working scale
-    on) through the real pose solver: ``python -m coffee.eval.calibrate match-rule data/reference``, a grid
-    of min_score {0, .02, .05, .1, .2, .3} x max_matches {32, 64, 100, 200, 400, 1000} x min_matches
-    {0, 16, 32, 64, 128, 256}, ranked by the mean rotation error (identity where no pose) among the rules
-    with a pose on >= 90 % of the pairs. Winner: the best 100 mutual matches (poses 32/32, mean 17.6 deg,
-    median 15.6; 200 matches: 18.7 / 15.4; 64: 19.4 / 15.7). The reference model's probabilities are low
-    (a floor of 0.1 leaves 6 matches a pair: poses on 12/32, median error 7.3 deg where there is one) and
-    its poses barely beat the identity (17.1 deg, the mean true rotation), so the leading rules are within
-    noise of each other: re-run the sweep for a new model.
+    The dataclass defaults (the 100 best, no floor) are the first reference model's choice; a model's own
+    rule lives in its config, chosen for it on validation sets only (``python -m coffee.eval.calibrate
+    match-rule``, through the real pose solver, pooled over the training camera's validation split and
+    frames of other cameras and bodies: docs/pose.md has the sweep and the shipped rule).
 
     Attributes:
         min_score: probability floor of a confident match.

@@ -165,14 +165,19 @@ def _timer(device: torch.device) -> Callable[[], float]:
 
 
 def load_frames(data: str | None, split: str, num_pairs: int, size: int, seed: int = 0) -> list[dict]:
-    """Pairs from ``data/split`` (an existing generated split), or a tiny split rendered now."""
-    from coffee.data import AsteroidPairs, make_tiny_split
+    """Pairs from ``data/split`` (an existing generated split), or a split rendered now.
+
+    Rendered frames follow the reference data's recipe (icosphere level 6, 4 spp), the surfaces the model
+    was trained on: the coarse meshes of the tests' tiny splits show so few shadows at 512 px that every
+    method finds a few dozen keypoints, and the matcher's share of the time, which grows with them, shrinks.
+    """
+    from coffee.data import AsteroidPairs, generate_split
 
     if data is not None:
         ds = AsteroidPairs(data, split)
     else:
         root = Path(tempfile.mkdtemp(prefix="coffee-bench-"))
-        make_tiny_split(root, split, num_pairs=num_pairs, image_size=size, seed=seed, progress=False)
+        generate_split(root, split, num_pairs, size, seed=seed, subdivisions=6, spp=4, progress=False)
         ds = AsteroidPairs(root, split)
     return [ds[i] for i in range(min(num_pairs, len(ds)))]
 
