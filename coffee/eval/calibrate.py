@@ -91,6 +91,7 @@ def sweep_match_rules(
         R_gt = np.asarray(s["T_0to1"], np.float64)[:3, :3]
         cached.append((f0, f1, out, np.asarray(s["K0"], np.float64), np.asarray(s["K1"], np.float64), R_gt))
     shipped = coffee.model.match_rule
+    names = np.asarray(sets)
     results = []
     try:
         for floor, most, least in itertools.product(min_scores, max_matches, min_matches):
@@ -106,7 +107,6 @@ def sweep_match_rules(
                     ok_errors.append(errors[-1])
                 counts.append(len(pairs))
             e = np.asarray(errors)
-            names = np.asarray(sets)
             results.append(
                 RuleScore(
                     rule=coffee.model.match_rule.config,
