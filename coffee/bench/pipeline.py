@@ -172,12 +172,13 @@ def load_frames(data: str | None, split: str, num_pairs: int, size: int, seed: i
     method finds a few dozen keypoints, and the matcher's share of the time, which grows with them, shrinks.
     """
     from coffee.data import AsteroidPairs, generate_split
+    from coffee.data.options import REFERENCE_DATA_OPTIONS
 
     if data is not None:
         ds = AsteroidPairs(data, split)
     else:
         root = Path(tempfile.mkdtemp(prefix="coffee-bench-"))
-        generate_split(root, split, num_pairs, size, seed=seed, subdivisions=6, spp=4, progress=False)
+        generate_split(root, split, num_pairs, size, seed=seed, progress=False, **REFERENCE_DATA_OPTIONS)
         ds = AsteroidPairs(root, split)
     return [ds[i] for i in range(min(num_pairs, len(ds)))]
 

@@ -205,12 +205,13 @@ def run_recipe(name: str, data: Path, pairs: int, epochs: int, work: Path) -> di
 def compare_recipes(names: list[str], pairs: int, epochs: int, data: Path | None) -> None:
     """Print pairs/s of each recipe, on the same generated pairs, with the speed-up over the first."""
     from coffee.data import generate_split
+    from coffee.data.options import REFERENCE_DATA_OPTIONS
 
     if epochs < 2:
         raise SystemExit("--epochs must be >= 2: the first epoch fills the caches")
     work = Path(tempfile.mkdtemp(prefix="coffee-bench-recipes-"))
     data = data or work / "data"
-    options = {"subdivisions": 6, "spp": 4, "progress": False}  # the reference experiment's
+    options = {**REFERENCE_DATA_OPTIONS, "progress": False}
     generate_split(data, "train", pairs, 256, seed=0, workers=2, **options)
     generate_split(data, "val", 2, 256, seed=0, workers=1, **options)
     print(f"training recipes: +experiment=reference on {pairs} pairs at 256 px, {epochs} epochs, "

@@ -14,9 +14,13 @@ from dataclasses import dataclass
 
 from coffee.data.render import RenderSettings
 
-__all__ = ["GenerateOptions"]
+__all__ = ["REFERENCE_DATA_OPTIONS", "GenerateOptions"]
 
 _RENDER = RenderSettings()
+
+# The render recipe of the reference data the shipped model trained on (its provenance's "data"): the
+# benches that render frames of their own use it, so that they time and score the surfaces it knows.
+REFERENCE_DATA_OPTIONS = {"subdivisions": 6, "spp": 4}
 
 
 @dataclass
