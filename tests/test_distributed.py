@@ -72,6 +72,7 @@ class RankProbe(Callback):
     def __init__(self, out_dir: str) -> None:
         self.out_dir = Path(out_dir)
         self.seen: list[int] = []
+        self.sizes: list[list[int]] = []  # each batch's frame widths
         self.initial: dict[str, torch.Tensor] = {}
 
     def on_train_start(self, trainer, pl_module) -> None:
@@ -79,13 +80,14 @@ class RankProbe(Callback):
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx: int) -> None:
         self.seen.extend(int(i) for i in batch["index"])
+        self.sizes.append([int(batch["image0"].shape[-1])] * len(batch["index"]))
 
     def on_train_end(self, trainer, pl_module) -> None:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         final = {n: p.detach().clone() for n, p in pl_module.named_parameters()}
         torch.save(
             {"world_size": trainer.world_size, "steps": trainer.global_step, "seen": self.seen,
-             "initial": self.initial, "final": final},
+             "sizes": self.sizes, "initial": self.initial, "final": final},
             self.out_dir / f"rank{trainer.global_rank}.pt",
         )  # fmt: skip
 
@@ -124,6 +126,39 @@ def test_ddp_two_cpu_processes_split_the_data_and_agree_on_the_weights(tmp_path)
     assert not differ, f"parameters differ between the ranks: {differ[:5]}"
     moved = [n for n in final0 if not torch.equal(final0[n], ranks[0]["initial"][n])]
     assert moved, "no parameter changed: no optimiser step ran"
+
+
+@pytest.mark.slow
+def test_ddp_with_two_frame_sizes_keeps_the_ranks_in_step(tmp_path):
+    """An extra training set of another frame size (``data.extra_train``) under DDP: Lightning rebuilds the
+    FrameSizeBatchSampler around each rank's DistributedSampler; both ranks take the same number of steps
+    (else DDP hangs at the epoch's end), every batch holds one frame size, and the ranks cover every pair."""
+    from coffee.data import make_tiny_split
+
+    data, wide, probe = tmp_path / "data", tmp_path / "wide", tmp_path / "probe"
+    make_tiny_split(data, "train", num_pairs=4, image_size=64, seed=0)
+    make_tiny_split(data, "val", num_pairs=2, image_size=64, seed=1)
+    make_tiny_split(wide, "train", num_pairs=2, image_size=48, seed=2, fov_deg=30.0, bit_depth=16)
+    out = _python_m(
+        "coffee.train",
+        ["+experiment=smoke", "trainer=ddp", "trainer.devices=2", "trainer.accelerator=cpu",
+         f"data.root={data}", "data.image_size=64", "data.batch_size=2", f"data.extra_train=[{wide}]",
+         "trainer.max_epochs=1", "trainer.max_steps=-1",
+         "trainer.limit_val_batches=0", "trainer.num_sanity_val_steps=0", "callbacks=none",
+         "+callbacks.probe._target_=tests.test_distributed.RankProbe", f"+callbacks.probe.out_dir={probe}",
+         f"hydra.run.dir={tmp_path / 'run'}"],
+        cwd=tmp_path,
+    )  # fmt: skip
+    log = out.stdout + out.stderr
+    assert out.returncode == 0, log[-4000:]
+    ranks = [torch.load(probe / f"rank{r}.pt", weights_only=True) for r in (0, 1)]
+    # 3 pairs a rank in batches of 2 and two sizes: ceil(3 / 2) + 1 = 3 batches each
+    assert [r["steps"] for r in ranks] == [3, 3], [r["steps"] for r in ranks]
+    for r in ranks:
+        assert all(len(set(b)) == 1 for b in r["sizes"]), r["sizes"]
+    assert set(ranks[0]["seen"]) | set(ranks[1]["seen"]) == set(range(6))
+    final0, final1 = ranks[0]["final"], ranks[1]["final"]
+    assert all(torch.equal(final0[n], final1[n]) for n in final0)
 
 
 def test_ddp_trainer_keeps_batch_norms_per_process():

@@ -10,6 +10,8 @@ import importlib
 
 _EXPORTS = {
     "AsteroidPairs": "coffee.data.dataset",
+    "ConcatPairs": "coffee.data.dataset",
+    "FrameSizeBatchSampler": "coffee.data.sampler",
     "make_tiny_split": "coffee.data.dataset",
     "DatasetError": "coffee.data.io",
     "GenerateOptions": "coffee.data.options",

@@ -1,7 +1,10 @@
-"""``AsteroidPairs``: a torch Dataset over a generated split, and a tiny split made on the fly."""
+"""``AsteroidPairs``: a torch Dataset over a generated split; ``ConcatPairs``: several read as one; and a
+tiny split made on the fly."""
 
 from __future__ import annotations
 
+import bisect
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +13,7 @@ from torch.utils.data import Dataset
 
 from coffee.data.io import MANIFEST, DatasetError, read_json, read_sample
 
-__all__ = ["AsteroidPairs", "DatasetError", "make_tiny_split"]
+__all__ = ["AsteroidPairs", "ConcatPairs", "DatasetError", "make_tiny_split"]
 
 
 def _image(a: np.ndarray, path: Path, key: str) -> torch.Tensor:
@@ -103,6 +106,54 @@ class AsteroidPairs(Dataset):
         if self.in_memory:
             self._memory[index] = dict(out)
         return out
+
+    @property
+    def frame_size(self) -> tuple[int, int]:
+        """(H, W) of every frame of the split."""
+        return (int(self.image_size[0]), int(self.image_size[1]))
+
+
+class ConcatPairs(Dataset):
+    """Several splits read as one, e.g. the reference renders and renders through other cameras.
+
+    Items are the parts' own, with ``index`` renumbered to the item's position in the concatenation, so
+    that what is keyed by it (the training loop's detection cache) keeps one entry a pair, and ``source``
+    the part it came from. The parts may differ in frame size; such pairs cannot share a batch (torch's
+    default collate stacks them), which :class:`~coffee.data.sampler.FrameSizeBatchSampler` sees to, by
+    :attr:`frame_sizes`.
+
+    Args:
+        parts: the splits, in order.
+
+    Raises:
+        ValueError: if ``parts`` is empty.
+    """
+
+    def __init__(self, parts: Sequence[AsteroidPairs]):
+        if not parts:
+            raise ValueError("ConcatPairs needs at least one split")
+        self.parts = list(parts)
+        self.ends: list[int] = []
+        for part in self.parts:
+            self.ends.append((self.ends[-1] if self.ends else 0) + len(part))
+
+    def __len__(self) -> int:
+        return self.ends[-1]
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"pair {index} out of range for {len(self)} pairs in {len(self.parts)} splits")
+        index = index % len(self)
+        k = bisect.bisect_right(self.ends, index)
+        item = self.parts[k][index - (self.ends[k - 1] if k else 0)]
+        item["index"] = index
+        item["source"] = k
+        return item
+
+    @property
+    def frame_sizes(self) -> list[tuple[int, int]]:
+        """(H, W) of each item, in order."""
+        return [part.frame_size for part in self.parts for _ in range(len(part))]
 
 
 def make_tiny_split(

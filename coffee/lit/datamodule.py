@@ -6,15 +6,16 @@ generation is resumable, so an interrupted preparation picks up where it stopped
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import lightning as L
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, RandomSampler, SequentialSampler
 
-from coffee.data.dataset import AsteroidPairs
+from coffee.data.dataset import AsteroidPairs, ConcatPairs
 from coffee.data.io import MANIFEST, DatasetError, check_sample_file, read_json
+from coffee.data.sampler import FrameSizeBatchSampler
 
 __all__ = ["AsteroidDataModule"]
 
@@ -38,6 +39,11 @@ class AsteroidDataModule(L.LightningDataModule):
         generate_options: extra ``GenerateOptions`` fields (e.g. ``{"subdivisions": 5, "spp": 4}``).
         pin_memory: DataLoader ``pin_memory``.
         in_memory: keep the training and validation pairs in memory once read (``AsteroidPairs``).
+        extra_train: more training sets, each ``"ROOT"`` (its ``train`` split) or ``"ROOT:SPLIT"``, read
+            after ``root``'s own as one (``ConcatPairs``), e.g. renders through other cameras made with
+            ``python -m coffee.data.generate ... options.fov_deg=30 options.bit_depth=16``. They are never
+            generated here (they have their own recipe). Pairs of different frame sizes go into different
+            batches (``FrameSizeBatchSampler``).
     """
 
     def __init__(
@@ -53,6 +59,7 @@ class AsteroidDataModule(L.LightningDataModule):
         generate_options: Mapping[str, Any] | None = None,
         pin_memory: bool = False,
         in_memory: bool = False,
+        extra_train: Sequence[str] = (),
     ):
         super().__init__()
         self.root = Path(root)
@@ -66,24 +73,38 @@ class AsteroidDataModule(L.LightningDataModule):
         self.generate_options = dict(generate_options or {})
         self.pin_memory = bool(pin_memory)
         self.in_memory = bool(in_memory)
-        self.datasets: dict[str, AsteroidPairs] = {}
+        if isinstance(extra_train, str):
+            extra_train = [extra_train]
+        self.extra_train = [_parse_set(spec) for spec in extra_train]
+        self.datasets: dict[str, AsteroidPairs | ConcatPairs] = {}
 
-    def _complete(self, split: str) -> bool:
-        manifest = self.root / split / MANIFEST
+    def _complete(self, split: str, root: Path | None = None, num_pairs: int | None = None) -> bool:
+        root = self.root if root is None else root
+        manifest = root / split / MANIFEST
         if not manifest.is_file():
             return False
         m = read_json(manifest)
-        if m.get("num_pairs") != self.num_pairs.get(split, m.get("num_pairs")):
+        if num_pairs is None:
+            num_pairs = self.num_pairs.get(split, m.get("num_pairs")) if root == self.root else None
+        if num_pairs is not None and m.get("num_pairs") != num_pairs:
             return False
         try:
             for p in m["pairs"]:
-                check_sample_file(self.root / split / p["file"])
+                check_sample_file(root / split / p["file"])
         except DatasetError:
             return False
         return True
 
     def prepare_data(self) -> None:
-        """Generate every split listed in ``num_pairs`` that is missing or unfinished."""
+        """Generate every split listed in ``num_pairs`` that is missing or unfinished; check the extra
+        training sets are complete."""
+        for root, split in self.extra_train:
+            if not self._complete(split, root):
+                raise DatasetError(
+                    f"extra training set {root}:{split} is missing or incomplete (no manifest, a pair "
+                    f"file missing or corrupt): render it with `python -m coffee.data.generate "
+                    f"root={root} split={split} ...` (it resumes where it stopped)"
+                )
         for split, n in self.num_pairs.items():
             if self._complete(split):
                 continue
@@ -112,7 +133,12 @@ class AsteroidDataModule(L.LightningDataModule):
                 continue
             if (self.root / split / MANIFEST).is_file() or split in self.num_pairs:
                 memory = self.in_memory and split in ("train", "val")
-                self.datasets[split] = AsteroidPairs(self.root, split, in_memory=memory)
+                own = AsteroidPairs(self.root, split, in_memory=memory)
+                if split == "train" and self.extra_train:
+                    extra = [AsteroidPairs(r, s, in_memory=memory) for r, s in self.extra_train]
+                    self.datasets[split] = ConcatPairs([own, *extra])
+                else:
+                    self.datasets[split] = own
 
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
         if split not in self.datasets:
@@ -121,8 +147,21 @@ class AsteroidDataModule(L.LightningDataModule):
             raise DatasetError(
                 f"no {split!r} split under {self.root} (expected {self.root / split / MANIFEST})"
             )
+        dataset = self.datasets[split]
+        sizes = dataset.frame_sizes if isinstance(dataset, ConcatPairs) else []
+        if len(set(sizes)) > 1:
+            # Built here, in the hook, so that Lightning can rebuild it around a DistributedSampler.
+            order = RandomSampler(dataset) if shuffle else SequentialSampler(dataset)
+            batches = FrameSizeBatchSampler(order, self.batch_size, drop_last=False, groups=sizes)
+            return DataLoader(
+                dataset,
+                batch_sampler=batches,
+                num_workers=self.num_workers,
+                pin_memory=self.pin_memory,
+                persistent_workers=self.num_workers > 0,
+            )
         return DataLoader(
-            self.datasets[split],
+            dataset,
             batch_size=self.batch_size,
             shuffle=shuffle,
             num_workers=self.num_workers,
@@ -142,3 +181,14 @@ class AsteroidDataModule(L.LightningDataModule):
 
     def predict_dataloader(self) -> DataLoader:
         return self._loader("benchmark", shuffle=False)
+
+
+def _parse_set(spec: str | Path) -> tuple[Path, str]:
+    """``"ROOT"`` -> (ROOT, "train"); ``"ROOT:SPLIT"`` -> (ROOT, SPLIT)."""
+    text = str(spec)
+    root, sep, split = text.rpartition(":")
+    if not sep or not split or "/" in split or "\\" in split:
+        root, split = text, "train"
+    if not root:
+        raise ValueError(f"a training set is ROOT or ROOT:SPLIT, got {spec!r}")
+    return Path(root), split

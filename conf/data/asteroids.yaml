@@ -19,3 +19,4 @@ generate_options:
   spp: 8
 pin_memory: false
 in_memory: false        # true: keep train/val pairs in memory once read (1 MB a pair at 256 px)
+extra_train: []         # more training sets, "ROOT" or "ROOT:SPLIT" (other cameras); never generated here

@@ -21,3 +21,4 @@ generate_options:
   progress: false
 pin_memory: false
 in_memory: false
+extra_train: []

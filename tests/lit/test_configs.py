@@ -210,3 +210,15 @@ def test_lightglue_working_scale_continue_warms_up_then_decays(tmp_path):
     assert out["lr_scheduler"]["interval"] == "step" and isinstance(sched, torch.optim.lr_scheduler.LambdaLR)
     peak = cfg.model.optimizer.lr
     assert opt.param_groups[0]["lr"] == pytest.approx(peak / cfg.model.scheduler.warmup_steps)
+
+
+def test_lightglue_cameras_reads_a_second_camera_and_keeps_every_checkpoint(tmp_path):
+    """The seventh stage: the sixth's recipe with the 512 px / 30 degree renders beside the reference's."""
+    from pathlib import Path
+
+    cfg = _compose(tmp_path, ["experiment=lightglue_cameras", "trainer.accelerator=cpu"])
+    assert list(cfg.data.extra_train) == ["data/cam512"] and cfg.model.train_at_working_scale
+    assert cfg.model.scheduler.T_max == cfg.trainer.max_steps
+    assert cfg.model.optimizer.lr == pytest.approx(3e-5)
+    assert cfg.callbacks.model_checkpoint.save_top_k == -1
+    assert instantiate(cfg.data).extra_train == [(Path("data/cam512"), "train")]

@@ -1,0 +1,58 @@
+"""AsteroidDataModule with extra training sets: renders of two frame sizes read as one training set."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from coffee.data import ConcatPairs, DatasetError, make_tiny_split
+from coffee.lit.datamodule import AsteroidDataModule, _parse_set
+
+
+@pytest.fixture(scope="module")
+def two_cameras(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("two_cameras")
+    make_tiny_split(root / "ref", "train", num_pairs=4, image_size=32, seed=0)
+    make_tiny_split(root / "ref", "val", num_pairs=2, image_size=32, seed=1)
+    make_tiny_split(root / "wide", "train", num_pairs=3, image_size=48, seed=2, fov_deg=30.0, bit_depth=16)
+    return root / "ref", root / "wide"
+
+
+def test_extra_training_set_is_read_after_the_own_one(two_cameras):
+    ref, wide = two_cameras
+    dm = AsteroidDataModule(ref, image_size=32, batch_size=2, num_pairs={"train": 4, "val": 2},
+                            generate_if_missing=False, extra_train=[str(wide)])  # fmt: skip
+    dm.prepare_data()
+    dm.setup("fit")
+    train = dm.datasets["train"]
+    assert isinstance(train, ConcatPairs) and len(train) == 7
+    assert train.frame_sizes == [(32, 32)] * 4 + [(48, 48)] * 3
+    item = train[5]
+    assert item["index"] == 5 and item["source"] == 1 and item["image0"].shape == (1, 48, 48)
+    assert train[-1]["index"] == 6
+    with pytest.raises(IndexError):
+        train[7]
+    seen: list[int] = []
+    for batch in dm.train_dataloader():
+        assert batch["image0"].shape[-1] in (32, 48)  # a batch stacks one frame size
+        assert {int(s) for s in batch["source"]} == ({0} if batch["image0"].shape[-1] == 32 else {1})
+        seen += [int(i) for i in batch["index"]]
+    assert set(seen) == set(range(7))
+    assert len(dm.val_dataloader().dataset) == 2  # validation stays the own split
+
+
+def test_missing_extra_set_names_the_command(two_cameras, tmp_path):
+    ref, _ = two_cameras
+    dm = AsteroidDataModule(ref, num_pairs={"train": 4, "val": 2}, generate_if_missing=False,
+                            extra_train=[f"{tmp_path / 'none'}:train"])  # fmt: skip
+    with pytest.raises(DatasetError, match=r"coffee\.data\.generate"):
+        dm.prepare_data()
+
+
+def test_set_spec():
+    assert _parse_set("data/cam512") == (Path("data/cam512"), "train")
+    assert _parse_set("data/cam512:val") == (Path("data/cam512"), "val")
+    assert _parse_set("C:/data/cam") == (Path("C:/data/cam"), "train")
+    with pytest.raises(ValueError, match="ROOT"):
+        _parse_set(":train")
