@@ -78,15 +78,16 @@ class AsteroidDataModule(L.LightningDataModule):
         self.extra_train = [_parse_set(spec) for spec in extra_train]
         self.datasets: dict[str, AsteroidPairs | ConcatPairs] = {}
 
-    def _complete(self, split: str, root: Path | None = None, num_pairs: int | None = None) -> bool:
-        root = self.root if root is None else root
+    def _complete(self, split: str, root: Path | None = None) -> bool:
+        """Whether ``root/split`` (default: this root's) is complete; this root's splits also need the
+        number of pairs ``num_pairs`` asks for."""
+        own = root is None
+        root = self.root if own else root
         manifest = root / split / MANIFEST
         if not manifest.is_file():
             return False
         m = read_json(manifest)
-        if num_pairs is None:
-            num_pairs = self.num_pairs.get(split, m.get("num_pairs")) if root == self.root else None
-        if num_pairs is not None and m.get("num_pairs") != num_pairs:
+        if own and m.get("num_pairs") != self.num_pairs.get(split, m.get("num_pairs")):
             return False
         try:
             for p in m["pairs"]:
