@@ -5,17 +5,18 @@
     the pipeline applies to every frame: the median body extent and robust maximum, and their spread.
     ``coffee.model.REFERENCE_WORKING_SCALE`` holds its result on the reference validation split.
 
-``match-rule ROOT [--split val] [--checkpoint PATH] [--also ROOT:SPLIT ...]``
-    A sweep of :class:`~coffee.model.MatchRule` (probability floor x at most x at least) through the real
-    pose solver, the pipeline's own: each pair is described and matched once, every rule selects from the
-    same matcher output, and ``Coffee.pose_from_matches`` solves. Rules that give a pose on at least 95 %
-    of the pairs come first (the pose target's bar, failures under 5 %: a rule that refuses hard pairs
-    scores well on error alone, and helps no one); among them the lowest mean rotation error wins, a pair
-    without a pose counted as the identity (the rule of ``python -m coffee.evaluate``), then the most
-    poses. ``--also ROOT:SPLIT`` (repeatable) pools other validation sets with the first, e.g. frames of
-    other cameras or bodies rendered with seeds the test sets do not use, so that the rule is chosen for
-    more than one camera; the table gives each set's mean error beside the pooled one. The shipped model's
-    config carries the chosen rule; docs/pose.md records the sweep.
+``match-rule ROOT [--split val] [--checkpoint PATH] [--also ROOT:SPLIT ...] [--thresholds PX ...]``
+    A sweep of :class:`~coffee.model.MatchRule` (probability floor x at most x at least), and with
+    ``--thresholds`` of the pose solver's inlier threshold (``Coffee.pose_threshold_px``, working-frame
+    pixels), through the real pose solver, the pipeline's own: each pair is described and matched once, every
+    rule selects from the same matcher output, and ``Coffee.pose_from_matches`` solves. Rules that give a
+    pose on at least 95 % of the pairs come first (the pose target's bar, failures under 5 %: a rule that
+    refuses hard pairs scores well on error alone, and helps no one); among them the lowest mean rotation
+    error wins, a pair without a pose counted as the identity (the rule of ``python -m coffee.evaluate``),
+    then the most poses. ``--also ROOT:SPLIT`` (repeatable) pools other validation sets with the first, e.g.
+    frames of other cameras or bodies rendered with seeds the test sets do not use, so that the rule is
+    chosen for more than one camera; the table gives each set's mean error beside the pooled one. The shipped
+    model's config carries the chosen rule; docs/pose.md records the sweep.
 
 Run on validation sets only: the test splits stay for the final numbers.
 """
@@ -53,6 +54,7 @@ class RuleScore:
     median_ok_deg: float  # over the pairs with a pose
     mean_matches: float
     by_set: dict[str, float] = field(default_factory=dict)  # mean error per validation set (same rule)
+    threshold_px: float = 1.0  # the pose solver's inlier threshold, working-frame pixels
 
     @property
     def objective(self) -> tuple[bool, float, int]:
@@ -67,14 +69,18 @@ def sweep_match_rules(
     max_matches: Sequence[int] = MAX_MATCHES,
     min_matches: Sequence[int] = MIN_MATCHES,
     sets: Sequence[str] | None = None,
+    thresholds: Sequence[float] | None = None,
 ) -> list[RuleScore]:
     """Every rule of the grid (``min_matches <= max_matches``) on the same pairs, best first.
 
     Args:
-        coffee: a ``coffee.pipeline.Coffee``; its model's rule is swapped per rule and restored.
+        coffee: a ``coffee.pipeline.Coffee``; its model's rule and its pose threshold are swapped per rule
+            and restored.
         samples: pair dicts (``coffee.data.AsteroidPairs`` items).
         min_scores, max_matches, min_matches: the grid.
         sets: per sample, the name of the validation set it comes from (``RuleScore.by_set``); None: one.
+        thresholds: pose solver inlier thresholds in working-frame pixels, a grid axis; None: the
+            pipeline's own ``pose_threshold_px`` only.
     """
     sets = list(sets) if sets is not None else ["all"] * len(samples)
     if len(sets) != len(samples):
@@ -90,14 +96,19 @@ def sweep_match_rules(
             out = coffee.model.match(f0, f1)
         R_gt = np.asarray(s["T_0to1"], np.float64)[:3, :3]
         cached.append((f0, f1, out, np.asarray(s["K0"], np.float64), np.asarray(s["K1"], np.float64), R_gt))
-    shipped = coffee.model.match_rule
+    shipped, shipped_px = coffee.model.match_rule, coffee.pose_threshold_px
+    thresholds = [shipped_px] if thresholds is None else [float(t) for t in thresholds]
+    if not thresholds or min(thresholds) <= 0:
+        raise ValueError(f"pose thresholds must be positive pixels, got {thresholds}")
     names = np.asarray(sets)
     results = []
     try:
-        for floor, most, least in itertools.product(min_scores, max_matches, min_matches):
+        grid = itertools.product(min_scores, max_matches, min_matches, thresholds)
+        for floor, most, least, px in grid:
             if least > most:
                 continue
             coffee.model.match_rule = MatchRule(floor, most, least)
+            coffee.pose_threshold_px = px
             errors, ok_errors, counts = [], [], []
             for f0, f1, out, K0, K1, R_gt in cached:
                 pairs, scores = coffee.select(out, f0, f1)
@@ -117,10 +128,11 @@ def sweep_match_rules(
                     median_ok_deg=float(np.median(ok_errors)) if ok_errors else math.nan,
                     mean_matches=float(np.mean(counts)),
                     by_set={name: float(e[names == name].mean()) for name in dict.fromkeys(sets)},
+                    threshold_px=px,
                 )
             )
     finally:
-        coffee.model.match_rule = shipped
+        coffee.model.match_rule, coffee.pose_threshold_px = shipped, shipped_px
     return sorted(results, key=lambda r: r.objective)
 
 
@@ -148,6 +160,17 @@ def main(argv: list[str] | None = None) -> None:
         metavar="ROOT:SPLIT",
         help="another validation set pooled with the first (repeatable; e.g. another camera's frames)",
     )
+    mr.add_argument("--min-scores", type=float, nargs="+", default=list(MIN_SCORES), metavar="P")
+    mr.add_argument("--max-matches", type=int, nargs="+", default=list(MAX_MATCHES), metavar="N")
+    mr.add_argument("--min-matches", type=int, nargs="+", default=list(MIN_MATCHES), metavar="N")
+    mr.add_argument(
+        "--thresholds",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="PX",
+        help="pose inlier thresholds to sweep, working-frame pixels (default: the pipeline's, 1 px)",
+    )
     mr.add_argument("--top", type=int, default=15, help="rules to print")
     mr.add_argument("--json", type=Path, default=None, help="write every rule's result here")
     args = p.parse_args(argv)
@@ -169,21 +192,28 @@ def main(argv: list[str] | None = None) -> None:
         samples += more
         names += [spec.replace(":", "/")] * len(more)
     coffee = Coffee.from_pretrained(args.checkpoint)
-    model_rule = coffee.model.match_rule.config
-    results = sweep_match_rules(coffee, samples, sets=names)
+    model_rule, model_px = coffee.model.match_rule.config, coffee.pose_threshold_px
+    results = sweep_match_rules(
+        coffee, samples, args.min_scores, args.max_matches, args.min_matches, names, args.thresholds
+    )
     legend = list(dict.fromkeys(names))
     print(f"{len(results)} rules on {len(samples)} pairs; errors in degrees; mean by set:")
     for i, name in enumerate(legend):
         print(f"  [{i}] {name}: {names.count(name)} pairs")
-    head = ("min_score", "max", "min", "ok", "mean", "median", "med ok", "matches")
+    head = ("min_score", "max", "min", "px", "ok", "mean", "median", "med ok", "matches")
     sets = " ".join(f"{f'[{i}]':>6}" for i in range(len(legend)))
-    print("{:>9} {:>5} {:>5} {:>7} {:>7} {:>7} {:>7} {:>8}".format(*head) + f"  {sets}")
+    print("{:>9} {:>5} {:>5} {:>5} {:>7} {:>7} {:>7} {:>7} {:>8}".format(*head) + f"  {sets}")
+
+    def own(r: RuleScore) -> bool:
+        return r.rule == model_rule and r.threshold_px == model_px
+
     shown = list(results[: args.top])
-    shown += [r for r in results[args.top :] if r.rule == model_rule]
+    shown += [r for r in results[args.top :] if own(r)]
     for r in shown:
-        mark = "  <- the model's rule" if r.rule == model_rule else ""
+        mark = "  <- the model's rule" if own(r) else ""
         print(
             f"{r.rule['min_score']:>9.2f} {r.rule['max_matches']:>5d} {r.rule['min_matches']:>5d} "
+            f"{r.threshold_px:>5.2f} "
             f"{r.ok:>3d}/{r.pairs:<3d} {r.mean_deg:>7.2f} {r.median_deg:>7.2f} {r.median_ok_deg:>7.2f} "
             f"{r.mean_matches:>8.1f}  " + " ".join(f"{r.by_set[n]:>6.2f}" for n in legend) + mark
         )

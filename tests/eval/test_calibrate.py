@@ -56,3 +56,31 @@ def test_cli_pools_also_and_marks_the_models_rule(tiny_pairs_root, capsys) -> No
     assert out.count("<- the model's rule") == 1
     with pytest.raises(SystemExit):
         calibrate.main(["match-rule", str(tiny_pairs_root), "--also", "no-split-given"])
+
+
+def test_threshold_axis_reaches_the_solver_and_is_restored(coffee: Coffee, tiny_pairs_root) -> None:
+    val = AsteroidPairs(tiny_pairs_root, "val")
+    samples = [val[0], val[1]]
+    shipped_px = coffee.pose_threshold_px
+    results = calibrate.sweep_match_rules(
+        coffee, samples, min_scores=(0.0,), max_matches=(100,), min_matches=(0,), thresholds=(1e-4, 4.0)
+    )
+    assert coffee.pose_threshold_px == shipped_px
+    by_px = {r.threshold_px: r for r in results}
+    assert sorted(by_px) == [1e-4, 4.0]
+    # The threshold reaches the solver: at 1e-4 px only the minimal sample is an inlier, and the pose is
+    # another (here 78 against 8 degrees off).
+    assert by_px[1e-4].mean_deg != pytest.approx(by_px[4.0].mean_deg, abs=1.0)
+    with pytest.raises(ValueError, match="positive"):
+        calibrate.sweep_match_rules(coffee, samples, thresholds=(0.0,))
+
+
+def test_cli_grid_and_thresholds(tiny_pairs_root, capsys) -> None:
+    rule = Coffee.from_pretrained().model.match_rule
+    calibrate.main(
+        ["match-rule", str(tiny_pairs_root), "--min-scores", str(rule.min_score), "--max-matches",
+         str(rule.max_matches), "--min-matches", str(rule.min_matches), "--thresholds", "1", "2"]
+    )  # fmt: skip
+    out = capsys.readouterr().out
+    assert out.startswith("2 rules on 2 pairs")
+    assert out.count("<- the model's rule") == 1  # its rule at its own 1 px, not at 2 px
