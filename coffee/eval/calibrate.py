@@ -18,6 +18,12 @@
     chosen for more than one camera; the table gives each set's mean error beside the pooled one. The shipped
     model's config carries the chosen rule; docs/pose.md records the sweep.
 
+``compare ROOT:SPLIT [ROOT:SPLIT ...] --checkpoint A --checkpoint B [...]``
+    Weights files through ``Coffee.relative_pose`` on the same validation pairs, pair by pair: per set and
+    pooled, each model's mean and median rotation error, and for each model after the first the pairs it
+    gets closer than the first and the two-sided Wilcoxon signed-rank p-value of the paired differences,
+    so that a gap between means made by one pair far off reads as what it is.
+
 Run on validation sets only: the test splits stay for the final numbers.
 """
 
@@ -34,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["RuleScore", "main", "sweep_match_rules"]
+__all__ = ["RuleScore", "main", "paired_rotation_errors", "paired_test", "sweep_match_rules"]
 
 MIN_SCORES = (0.0, 0.02, 0.05, 0.1, 0.2, 0.3)
 MAX_MATCHES = (32, 64, 100, 200, 400, 1000)
@@ -136,6 +142,75 @@ def sweep_match_rules(
     return sorted(results, key=lambda r: r.objective)
 
 
+def paired_rotation_errors(coffees: Sequence, samples: Sequence[dict]) -> np.ndarray:
+    """(M, N) rotation errors in degrees of M ``Coffee`` pipelines on the same N pairs, each through
+    ``relative_pose`` (the user's path); a pair without a pose counts as the identity, as in
+    ``python -m coffee.evaluate``."""
+    from coffee.geometry import rotation_error
+
+    out = np.empty((len(coffees), len(samples)))
+    for j, s in enumerate(samples):
+        R_gt = np.asarray(s["T_0to1"], np.float64)[:3, :3]
+        for i, coffee in enumerate(coffees):
+            pose = coffee.relative_pose(s["image0"], s["image1"], s["K0"], s["sun0"], s["sun1"], K1=s["K1"])
+            out[i, j] = math.degrees(float(rotation_error(pose.R, R_gt)))  # R = I without a pose
+    return out
+
+
+def paired_test(first: np.ndarray, other: np.ndarray) -> tuple[int, int, float]:
+    """Pairs where ``other`` is closer than ``first``, pairs where it is farther, and the two-sided
+    Wilcoxon signed-rank p-value of ``other - first`` (1.0 when they never differ)."""
+    d = np.asarray(other, np.float64) - np.asarray(first, np.float64)
+    better, worse = int((d < 0).sum()), int((d > 0).sum())
+    if better + worse == 0:
+        return 0, 0, 1.0
+    from scipy.stats import wilcoxon
+
+    return better, worse, float(wilcoxon(d[d != 0]).pvalue)
+
+
+def _parse_set(spec: str, p: argparse.ArgumentParser) -> tuple[Path, str]:
+    root, sep, split = spec.rpartition(":")
+    if not sep or not root or not split:
+        p.error(f"a validation set is ROOT:SPLIT, got {spec!r}")
+    return Path(root), split
+
+
+def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
+    from coffee.pipeline import Coffee
+
+    if len(args.checkpoint) < 2:
+        p.error("compare needs at least two --checkpoint")
+    samples: list[dict] = []
+    names: list[str] = []
+    for spec in args.sets:
+        more = _samples(*_parse_set(spec, p), args.pairs)
+        samples += more
+        names += [spec] * len(more)
+    coffees = [Coffee.from_pretrained(c) for c in args.checkpoint]
+    e = paired_rotation_errors(coffees, samples)
+    labels = [f"[{chr(65 + i)}]" for i in range(len(coffees))]
+    print(f"{len(coffees)} models on {len(samples)} pairs, through Coffee.relative_pose; degrees")
+    for label, c in zip(labels, args.checkpoint, strict=True):
+        print(f"  {label} {c}")
+    groups = {name: np.asarray(names) == name for name in dict.fromkeys(names)}
+    groups["pooled"] = np.ones(len(names), bool)
+    head = "  ".join(f"{lab + ' mean':>9} {'median':>7}" for lab in labels)
+    tests = "  ".join(f"{lab + ' closer/farther':>17} {'p':>6}" for lab in labels[1:])
+    print(f"{'set':<48} {'pairs':>5}  {head}  {tests}")
+    for name, m in groups.items():
+        cells = "  ".join(f"{e[i, m].mean():>9.2f} {np.median(e[i, m]):>7.2f}" for i in range(len(coffees)))
+        paired = []
+        for i in range(1, len(coffees)):
+            better, worse, pvalue = paired_test(e[0, m], e[i, m])
+            paired.append(f"{f'{better}/{worse}':>17} {pvalue:>6.3f}")
+        print(f"{name[-48:]:<48} {int(m.sum()):>5}  {cells}  " + "  ".join(paired))
+    if args.json is not None:
+        args.json.write_text(
+            json.dumps({"checkpoints": args.checkpoint, "sets": names, "errors_deg": e.tolist()}, indent=1)
+        )
+
+
 def _samples(root: Path, split: str, num_pairs: int | None) -> list[dict]:
     from coffee.data import AsteroidPairs
 
@@ -148,10 +223,17 @@ def main(argv: list[str] | None = None) -> None:
     sub = p.add_subparsers(dest="what", required=True)
     ws = sub.add_parser("working-scale", help="measure the working scale on a split's frames")
     mr = sub.add_parser("match-rule", help="sweep the match rule through the pose solver")
+    cp = sub.add_parser("compare", help="weights files pair by pair through Coffee.relative_pose")
     for q in (ws, mr):
         q.add_argument("root", type=Path, help="root of generated splits (python -m coffee.data.generate)")
         q.add_argument("--split", default="val")
-        q.add_argument("--pairs", type=int, default=None, help="first N pairs (default: all)")
+    for q in (ws, mr, cp):
+        q.add_argument("--pairs", type=int, default=None, help="first N pairs of each set (default: all)")
+    cp.add_argument("sets", nargs="+", metavar="ROOT:SPLIT", help="validation sets, pooled")
+    cp.add_argument(
+        "--checkpoint", action="append", default=[], help="weights (.pt or .ckpt); the first is the baseline"
+    )
+    cp.add_argument("--json", type=Path, default=None, help="write every pair's error here")
     mr.add_argument("--checkpoint", default=None, help="weights (.pt or .ckpt); default: the shipped model")
     mr.add_argument(
         "--also",
@@ -174,6 +256,9 @@ def main(argv: list[str] | None = None) -> None:
     mr.add_argument("--top", type=int, default=15, help="rules to print")
     mr.add_argument("--json", type=Path, default=None, help="write every rule's result here")
     args = p.parse_args(argv)
+    if args.what == "compare":
+        _compare(args, p)
+        return
     samples = _samples(args.root, args.split, args.pairs)
     if args.what == "working-scale":
         from coffee.geometry.working_frame import calibrate_working_scale
@@ -185,10 +270,7 @@ def main(argv: list[str] | None = None) -> None:
 
     names = [f"{args.root}/{args.split}"] * len(samples)
     for spec in args.also:
-        root, sep, split = spec.rpartition(":")
-        if not sep or not root or not split:
-            p.error(f"--also takes ROOT:SPLIT, got {spec!r}")
-        more = _samples(Path(root), split, args.pairs)
+        more = _samples(*_parse_set(spec, p), args.pairs)
         samples += more
         names += [spec.replace(":", "/")] * len(more)
     coffee = Coffee.from_pretrained(args.checkpoint)

@@ -84,3 +84,37 @@ def test_cli_grid_and_thresholds(tiny_pairs_root, capsys) -> None:
     out = capsys.readouterr().out
     assert out.startswith("2 rules on 2 pairs")
     assert out.count("<- the model's rule") == 1  # its rule at its own 1 px, not at 2 px
+
+
+def test_paired_test_counts_and_ranks() -> None:
+    first = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    better, worse, p = calibrate.paired_test(first, [0.5, 1.5, 2.5, 3.5, 4.5, 5.5])
+    assert (better, worse) == (6, 0) and p == pytest.approx(2 / 64)  # exact: all six signs one way
+    assert calibrate.paired_test(first, first) == (0, 0, 1.0)
+    better, worse, p = calibrate.paired_test(first, [2.0, 1.0, 4.0, 3.0, 6.0, 5.0])
+    assert (better, worse) == (3, 3) and p > 0.5
+
+
+def test_paired_errors_follow_the_pipeline(coffee: Coffee, tiny_pairs_root) -> None:
+    val = AsteroidPairs(tiny_pairs_root, "val")
+    samples = [val[0], val[1]]
+    loose = Coffee(coffee.model, pose_threshold_px=1e-4)  # the same matches, another pose
+    e = calibrate.paired_rotation_errors([coffee, coffee, loose], samples)
+    assert e.shape == (3, 2) and (e >= 0).all() and (e <= 180).all()
+    assert (e[0] == e[1]).all()  # deterministic: the same model gives the same pose
+    assert not (e[0] == e[2]).all()
+
+
+def test_cli_compare(tiny_pairs_root, capsys) -> None:
+    from pathlib import Path
+
+    import coffee
+
+    shipped = str(Path(coffee.__file__).parent / "weights" / "coffee-reference.pt")
+    calibrate.main(["compare", f"{tiny_pairs_root}:val", "--checkpoint", shipped, "--checkpoint", shipped])
+    out = capsys.readouterr().out
+    assert out.startswith("2 models on 2 pairs")
+    pooled = next(line for line in out.splitlines() if line.startswith("pooled"))
+    assert pooled.split()[-2:] == ["0/0", "1.000"]  # a model against itself never differs
+    with pytest.raises(SystemExit):
+        calibrate.main(["compare", f"{tiny_pairs_root}:val", "--checkpoint", shipped])
