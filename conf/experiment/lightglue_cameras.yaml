@@ -11,6 +11,8 @@
 # The two sets are read as one (data.extra_train; each batch holds one frame size). The rest is the sixth
 # stage's: LightGlue's loss, AdamW warmed up over 80 steps to 3e-5, a cosine to 2e-6, two DDP processes of
 # 2 pairs, every checkpoint kept for the choice across cameras (coffee.eval.calibrate match-rule --also).
+# Measured, not shipped (docs/training.md, "Two cameras at once"): the training signal rose, and pair by
+# pair the added camera's poses got closer and an unseen camera's farther.
 defaults:
   - /experiment/lightglue_working_scale_continue
   - _self_
