@@ -118,9 +118,9 @@ class ConcatPairs(Dataset):
 
     Items are the parts' own, with ``index`` renumbered to the item's position in the concatenation, so
     that what is keyed by it (the training loop's detection cache) keeps one entry a pair, and ``source``
-    the part it came from. The parts may differ in frame size; such pairs cannot share a batch (torch's
-    default collate stacks them), which :class:`~coffee.data.sampler.FrameSizeBatchSampler` sees to, by
-    :attr:`frame_sizes`.
+    the part it came from (``shape`` stays the part's own index). The parts may differ in frame size;
+    such pairs cannot share a batch (torch's default collate stacks them), which
+    :class:`~coffee.data.sampler.FrameSizeBatchSampler` sees to, by :attr:`frame_sizes`.
 
     Args:
         parts: the splits, in order.
