@@ -92,29 +92,35 @@ class RankProbe(Callback):
         )  # fmt: skip
 
 
+def _ddp_smoke_run(tmp_path: Path, data: Path, overrides: list[str]) -> tuple[list[dict], str]:
+    """``+experiment=smoke`` on two gloo DDP processes over ``data``, every rank probed (RankProbe):
+    the ranks' records and the run's log."""
+    probe = tmp_path / "probe"
+    out = _python_m(
+        "coffee.train",
+        ["+experiment=smoke", "trainer=ddp", "trainer.devices=2", "trainer.accelerator=cpu",
+         f"data.root={data}", "data.image_size=64", "trainer.limit_val_batches=0",
+         "trainer.num_sanity_val_steps=0", "callbacks=none",
+         "+callbacks.probe._target_=tests.test_distributed.RankProbe", f"+callbacks.probe.out_dir={probe}",
+         f"hydra.run.dir={tmp_path / 'run'}", *overrides],
+        cwd=tmp_path,
+    )  # fmt: skip
+    log = out.stdout + out.stderr
+    assert out.returncode == 0, log[-4000:]
+    return [torch.load(probe / f"rank{r}.pt", weights_only=True) for r in (0, 1)], log
+
+
 @pytest.mark.slow
 def test_ddp_two_cpu_processes_split_the_data_and_agree_on_the_weights(tmp_path):
     """``trainer=ddp trainer.devices=2`` on CPU (gloo): 2 steps per rank on disjoint halves of the split,
     identical parameters at the end (gradients are averaged), and training moved them."""
     from coffee.data import make_tiny_split
 
-    data, probe = tmp_path / "data", tmp_path / "probe"
+    data = tmp_path / "data"
     make_tiny_split(data, "train", num_pairs=4, image_size=64, seed=0)
     make_tiny_split(data, "val", num_pairs=2, image_size=64, seed=1)
-    out = _python_m(
-        "coffee.train",
-        ["+experiment=smoke", "trainer=ddp", "trainer.devices=2", "trainer.accelerator=cpu",
-         f"data.root={data}", "data.image_size=64", "data.batch_size=1",
-         "trainer.limit_val_batches=0", "trainer.num_sanity_val_steps=0", "callbacks=none",
-         "+callbacks.probe._target_=tests.test_distributed.RankProbe", f"+callbacks.probe.out_dir={probe}",
-         f"hydra.run.dir={tmp_path / 'run'}"],
-        cwd=tmp_path,
-    )  # fmt: skip
-    log = out.stdout + out.stderr
-    assert out.returncode == 0, log[-4000:]
+    ranks, log = _ddp_smoke_run(tmp_path, data, ["data.batch_size=1"])
     assert "distributed_backend=gloo" in log and "Starting with 2 processes" in log, log[-4000:]
-
-    ranks = [torch.load(probe / f"rank{r}.pt", weights_only=True) for r in (0, 1)]
     assert [r["world_size"] for r in ranks] == [2, 2] and [r["steps"] for r in ranks] == [2, 2]
     seen0, seen1 = (set(r["seen"]) for r in ranks)
     assert len(ranks[0]["seen"]) == len(ranks[1]["seen"]) == 2
@@ -135,23 +141,13 @@ def test_ddp_with_two_frame_sizes_keeps_the_ranks_in_step(tmp_path):
     (else DDP hangs at the epoch's end), every batch holds one frame size, and the ranks cover every pair."""
     from coffee.data import make_tiny_split
 
-    data, wide, probe = tmp_path / "data", tmp_path / "wide", tmp_path / "probe"
+    data, wide = tmp_path / "data", tmp_path / "wide"
     make_tiny_split(data, "train", num_pairs=4, image_size=64, seed=0)
     make_tiny_split(data, "val", num_pairs=2, image_size=64, seed=1)
     make_tiny_split(wide, "train", num_pairs=2, image_size=48, seed=2, fov_deg=30.0, bit_depth=16)
-    out = _python_m(
-        "coffee.train",
-        ["+experiment=smoke", "trainer=ddp", "trainer.devices=2", "trainer.accelerator=cpu",
-         f"data.root={data}", "data.image_size=64", "data.batch_size=2", f"data.extra_train=[{wide}]",
-         "trainer.max_epochs=1", "trainer.max_steps=-1",
-         "trainer.limit_val_batches=0", "trainer.num_sanity_val_steps=0", "callbacks=none",
-         "+callbacks.probe._target_=tests.test_distributed.RankProbe", f"+callbacks.probe.out_dir={probe}",
-         f"hydra.run.dir={tmp_path / 'run'}"],
-        cwd=tmp_path,
-    )  # fmt: skip
-    log = out.stdout + out.stderr
-    assert out.returncode == 0, log[-4000:]
-    ranks = [torch.load(probe / f"rank{r}.pt", weights_only=True) for r in (0, 1)]
+    ranks, _ = _ddp_smoke_run(
+        tmp_path, data, ["data.batch_size=2", f"data.extra_train=[{wide}]", "trainer.max_steps=-1"]
+    )
     # 3 pairs a rank in batches of 2 and two sizes: ceil(3 / 2) + 1 = 3 batches each
     assert [r["steps"] for r in ranks] == [3, 3], [r["steps"] for r in ranks]
     for r in ranks:
