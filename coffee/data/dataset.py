@@ -13,7 +13,7 @@ from torch.utils.data import Dataset
 
 from coffee.data.io import MANIFEST, DatasetError, read_json, read_sample
 
-__all__ = ["AsteroidPairs", "ConcatPairs", "DatasetError", "make_tiny_split"]
+__all__ = ["AsteroidPairs", "ConcatPairs", "DatasetError", "make_tiny_split", "parse_split"]
 
 
 def _image(a: np.ndarray, path: Path, key: str) -> torch.Tensor:
@@ -154,6 +154,22 @@ class ConcatPairs(Dataset):
     def frame_sizes(self) -> list[tuple[int, int]]:
         """(H, W) of each item, in order."""
         return [part.frame_size for part in self.parts for _ in range(len(part))]
+
+
+def parse_split(spec: str | Path, default: str | None = None) -> tuple[Path, str]:
+    """``"ROOT:SPLIT"`` -> (ROOT, SPLIT); ``"ROOT"`` -> (ROOT, ``default``). A colon followed by a path
+    (``C:/data``) is part of the root.
+
+    Raises:
+        ValueError: on an empty root, or on a spec without a split when there is no ``default``.
+    """
+    text = str(spec)
+    root, sep, split = text.rpartition(":")
+    if not sep or not split or "/" in split or "\\" in split:
+        root, split = text, default
+    if not root or split is None:
+        raise ValueError(f"a split is ROOT:SPLIT{'' if default is None else ' or ROOT'}, got {spec!r}")
+    return Path(root), split
 
 
 def make_tiny_split(

@@ -170,10 +170,12 @@ def paired_test(first: np.ndarray, other: np.ndarray) -> tuple[int, int, float]:
 
 
 def _parse_set(spec: str, p: argparse.ArgumentParser) -> tuple[Path, str]:
-    root, sep, split = spec.rpartition(":")
-    if not sep or not root or not split:
-        p.error(f"a validation set is ROOT:SPLIT, got {spec!r}")
-    return Path(root), split
+    from coffee.data.dataset import parse_split
+
+    try:
+        return parse_split(spec)
+    except ValueError as e:
+        p.error(str(e))
 
 
 def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
@@ -193,7 +195,8 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     print(f"{len(coffees)} models on {len(samples)} pairs, through Coffee.relative_pose; degrees")
     for label, c in zip(labels, args.checkpoint, strict=True):
         print(f"  {label} {c}")
-    groups = {name: np.asarray(names) == name for name in dict.fromkeys(names)}
+    of = np.asarray(names)
+    groups = {name: of == name for name in dict.fromkeys(names)}
     groups["pooled"] = np.ones(len(names), bool)
     head = "  ".join(f"{lab + ' mean':>9} {'median':>7}" for lab in labels)
     tests = "  ".join(f"{lab + ' closer/farther':>17} {'p':>6}" for lab in labels[1:])

@@ -13,7 +13,7 @@ from typing import Any
 import lightning as L
 from torch.utils.data import DataLoader, RandomSampler, SequentialSampler
 
-from coffee.data.dataset import AsteroidPairs, ConcatPairs
+from coffee.data.dataset import AsteroidPairs, ConcatPairs, parse_split
 from coffee.data.io import MANIFEST, DatasetError, check_sample_file, read_json
 from coffee.data.sampler import FrameSizeBatchSampler
 
@@ -75,7 +75,7 @@ class AsteroidDataModule(L.LightningDataModule):
         self.in_memory = bool(in_memory)
         if isinstance(extra_train, str):
             extra_train = [extra_train]
-        self.extra_train = [_parse_set(spec) for spec in extra_train]
+        self.extra_train = [parse_split(spec, default="train") for spec in extra_train]
         self.datasets: dict[str, AsteroidPairs | ConcatPairs] = {}
 
     def _complete(self, split: str, root: Path | None = None) -> bool:
@@ -182,14 +182,3 @@ class AsteroidDataModule(L.LightningDataModule):
 
     def predict_dataloader(self) -> DataLoader:
         return self._loader("benchmark", shuffle=False)
-
-
-def _parse_set(spec: str | Path) -> tuple[Path, str]:
-    """``"ROOT"`` -> (ROOT, "train"); ``"ROOT:SPLIT"`` -> (ROOT, SPLIT)."""
-    text = str(spec)
-    root, sep, split = text.rpartition(":")
-    if not sep or not split or "/" in split or "\\" in split:
-        root, split = text, "train"
-    if not root:
-        raise ValueError(f"a training set is ROOT or ROOT:SPLIT, got {spec!r}")
-    return Path(root), split

@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 
 from coffee.data import ConcatPairs, DatasetError, make_tiny_split
-from coffee.lit.datamodule import AsteroidDataModule, _parse_set
+from coffee.data.dataset import parse_split
+from coffee.lit.datamodule import AsteroidDataModule
 
 
 @pytest.fixture(scope="module")
@@ -50,9 +51,12 @@ def test_missing_extra_set_names_the_command(two_cameras, tmp_path):
         dm.prepare_data()
 
 
-def test_set_spec():
-    assert _parse_set("data/cam512") == (Path("data/cam512"), "train")
-    assert _parse_set("data/cam512:val") == (Path("data/cam512"), "val")
-    assert _parse_set("C:/data/cam") == (Path("C:/data/cam"), "train")
+def test_split_spec():
+    assert parse_split("data/cam512", default="train") == (Path("data/cam512"), "train")
+    assert parse_split("data/cam512:val", default="train") == (Path("data/cam512"), "val")
+    assert parse_split("C:/data/cam", default="train") == (Path("C:/data/cam"), "train")
+    assert parse_split("C:/data/cam:test") == (Path("C:/data/cam"), "test")
     with pytest.raises(ValueError, match="ROOT"):
-        _parse_set(":train")
+        parse_split(":train")
+    with pytest.raises(ValueError, match="ROOT:SPLIT"):
+        parse_split("data/cam512")  # no default: the split is required
