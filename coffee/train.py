@@ -7,11 +7,12 @@ lightglue, lightglue_continue, lightglue_working_scale, lightglue_working_scale_
 finetune_pose, patches, smoke), chosen with ``experiment=NAME`` or ``+experiment=NAME``.
 ``main`` returns the final value of ``optimized_metric`` for Hydra's sweepers.
 
-``ckpt=PATH`` resumes a run from a checkpoint; with ``ckpt_weights_only=true`` only the network is taken
-from it and a new run starts (what ``finetune_pose`` and ``quickstart`` do): then ``ckpt`` may also be a
-weights file of ``Coffee.save_pretrained`` or ``reference``, the model shipped in the package. Without
-``ckpt``, a run whose output directory already holds ``checkpoints/last.ckpt`` resumes from it (fix the
-directory with ``hydra.run.dir=DIR``).
+``ckpt=PATH`` resumes a run from a checkpoint, with the network it saved whatever the model group says;
+with ``ckpt_weights_only=true`` only the network is taken from it and a new run starts (what
+``finetune_pose`` and ``quickstart`` do): then ``ckpt`` may also be a weights file of
+``Coffee.save_pretrained`` or ``reference``, the model shipped in the package. Without ``ckpt``, a run
+whose output directory already holds ``checkpoints/last.ckpt`` resumes from it (fix the directory with
+``hydra.run.dir=DIR``).
 
 ``validate_first=true`` validates the start before a new run trains (logged at step 0: the first point of
 a fine-tune's learning curve).
@@ -49,7 +50,7 @@ def resolve_resume(cfg: DictConfig) -> str | None:
         path = Path(str(cfg.ckpt)).expanduser()
         if not path.is_file():
             raise FileNotFoundError(f"ckpt={cfg.ckpt} does not exist")
-        _check_resumable(path)
+        _read_resumable(path)  # a clear error now, not Lightning's KeyError after the build
         return str(path)
     if cfg.get("auto_resume", True):
         last = Path(str(cfg.paths.checkpoint_dir)) / "last.ckpt"
@@ -58,12 +59,12 @@ def resolve_resume(cfg: DictConfig) -> str | None:
     return None
 
 
-def _check_resumable(path: Path) -> None:
-    """Resuming needs the training state; a weights file or the shipped checkpoint holds only weights."""
+def _read_resumable(path: Path) -> dict[str, Any]:
+    """The training checkpoint at ``path``, memory-mapped (only its keys are read; Lightning loads the
+    tensors once, later). Resuming needs the training state; a weights file holds only weights."""
     import torch
 
     try:
-        # Memory-mapped: only the keys are read here; Lightning loads the tensors once, later.
         state = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
     except Exception as err:  # whatever makes it unreadable, the same clear message
         raise ValueError(f"ckpt={path} is not a readable checkpoint: {err}") from err
@@ -72,6 +73,11 @@ def _check_resumable(path: Path) -> None:
             f"ckpt={path} holds weights only (no optimiser state to resume from): to start a new run "
             "from these weights add ckpt_weights_only=true"
         )
+    return state
+
+
+# What a resumed run takes from its checkpoint rather than from the command's model group.
+_SAVED_NETWORK = ("detector", "descriptor", "matcher", "match_rule", "working_scale")
 
 
 def _build_model(cfg: DictConfig) -> CoffeeModule:
@@ -80,6 +86,13 @@ def _build_model(cfg: DictConfig) -> CoffeeModule:
             "ckpt_weights_only=true (e.g. experiment=finetune_pose) fine-tunes a trained network: "
             "give it with ckpt=PATH/TO/checkpoint.ckpt"
         )
+    resume = resolve_resume(cfg)
+    if resume is not None:
+        # A resumed run continues the network it saved (a fine-tune of a wider shipped model included,
+        # whose architecture the command's model group does not say); how it trains is the config's.
+        saved = _read_resumable(Path(resume)).get("hyper_parameters") or {}
+        network = {name: saved[name] for name in _SAVED_NETWORK if name in saved}
+        return instantiate(cfg.model, _partial_=True)(**network)
     if cfg.get("ckpt") and cfg.get("ckpt_weights_only", False):
         from coffee.model import load_weights
         from coffee.pipeline import default_checkpoint

@@ -117,6 +117,25 @@ def test_train_checkpoint_resume_and_finetune(tiny_pairs_root, tmp_path):
         with (run_dir / "logs" / version / "metrics.csv").open() as f:
             logged[version] = {int(r["epoch"]) for r in csv.DictReader(f) if r.get("val/f1")}
     assert logged == {"version_0": {0}, "version_1": {1}}, logged
+    # An explicit ckpt= resumes the network it saved even when the command's model group says another
+    # (a fine-tune of the shipped 256-d model resumed with its recipe's 128-d group crashed in Lightning).
+    from hydra import compose, initialize_config_dir
+
+    from coffee.config import config_dir
+    from coffee.train import _build_model
+
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose(
+            config_name="train",
+            overrides=["experiment=smoke", f"data.root={root}", f"paths.output_dir={tmp_path / 'other'}",
+                       f"ckpt={last}", "model.matcher.descriptor_dim=32", "model.optimizer.lr=1e-4"],
+        )  # fmt: skip
+    resumed = _build_model(cfg)
+    saved = torch.load(last, map_location="cpu", weights_only=False)
+    assert resumed.hparams.matcher == saved["hyper_parameters"]["matcher"]
+    assert resumed.hparams.matcher["descriptor_dim"] == 64 != cfg.model.matcher.descriptor_dim
+    assert resumed.hparams.optimizer["lr"] == 1e-4  # how it trains on is the command's
+    resumed.load_state_dict(saved["state_dict"])  # what Lightning does next: every shape fits
 
     ft_dir = tmp_path / "ft"
     out = _run(
