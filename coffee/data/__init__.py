@@ -12,6 +12,7 @@ _EXPORTS = {
     "AsteroidPairs": "coffee.data.dataset",
     "ConcatPairs": "coffee.data.dataset",
     "FrameSizeBatchSampler": "coffee.data.sampler",
+    "ResumableDataLoader": "coffee.data.loader",
     "make_tiny_split": "coffee.data.dataset",
     "DatasetError": "coffee.data.io",
     "GenerateOptions": "coffee.data.options",

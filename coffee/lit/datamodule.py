@@ -11,10 +11,12 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import torch
 from torch.utils.data import DataLoader, RandomSampler, SequentialSampler
 
 from coffee.data.dataset import AsteroidPairs, ConcatPairs, parse_split
 from coffee.data.io import MANIFEST, DatasetError, check_sample_file, read_json
+from coffee.data.loader import ResumableDataLoader
 from coffee.data.sampler import FrameSizeBatchSampler
 
 __all__ = ["AsteroidDataModule"]
@@ -150,26 +152,24 @@ class AsteroidDataModule(L.LightningDataModule):
             )
         dataset = self.datasets[split]
         sizes = dataset.frame_sizes if isinstance(dataset, ConcatPairs) else []
-        if len(set(sizes)) > 1:
-            # Built here, in the hook, so that Lightning can rebuild it around a DistributedSampler.
-            order = RandomSampler(dataset) if shuffle else SequentialSampler(dataset)
-            batches = FrameSizeBatchSampler(order, self.batch_size, drop_last=False, groups=sizes)
-            return DataLoader(
-                dataset,
-                batch_sampler=batches,
-                num_workers=self.num_workers,
-                pin_memory=self.pin_memory,
-                persistent_workers=self.num_workers > 0,
-            )
-        return DataLoader(
-            dataset,
-            batch_size=self.batch_size,
-            shuffle=shuffle,
-            num_workers=self.num_workers,
-            pin_memory=self.pin_memory,
-            drop_last=False,
-            persistent_workers=self.num_workers > 0,
+        # Built here, in the hook, so that Lightning can rebuild them around a DistributedSampler. The
+        # shuffle has its own generator (seeded by the run's seed) so that a run resumed within an epoch
+        # skips exactly the batches it trained on (ResumableDataLoader).
+        order = (
+            RandomSampler(dataset, generator=torch.Generator().manual_seed(torch.initial_seed()))
+            if shuffle
+            else SequentialSampler(dataset)
         )
+        common = {
+            "num_workers": self.num_workers,
+            "pin_memory": self.pin_memory,
+            "persistent_workers": self.num_workers > 0,
+        }
+        loader = ResumableDataLoader if shuffle else DataLoader
+        if len(set(sizes)) > 1:
+            batches = FrameSizeBatchSampler(order, self.batch_size, drop_last=False, groups=sizes)
+            return loader(dataset, batch_sampler=batches, **common)
+        return loader(dataset, sampler=order, batch_size=self.batch_size, drop_last=False, **common)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", shuffle=True)

@@ -1,4 +1,4 @@
-"""AsteroidDataModule with extra training sets: renders of two frame sizes read as one training set."""
+"""AsteroidDataModule: renders of two frame sizes read as one training set; a training loader that resumes."""
 
 from __future__ import annotations
 
@@ -60,3 +60,36 @@ def test_split_spec():
         parse_split(":train")
     with pytest.raises(ValueError, match="ROOT:SPLIT"):
         parse_split("data/cam512")  # no default: the split is required
+
+
+@pytest.mark.parametrize("extra", [False, True])
+def test_training_loader_resumes_within_an_epoch(two_cameras, extra):
+    """The training loader is one Lightning resumes mid-epoch: a new data module of the same run (same
+    seed) given the state after one batch hands out the epoch's other batches, as they came before."""
+    import torch
+
+    from coffee.data import ResumableDataLoader
+
+    ref, wide = two_cameras
+
+    def loader() -> ResumableDataLoader:
+        torch.manual_seed(3)  # what seed_everything does at a run's start
+        dm = AsteroidDataModule(ref, image_size=32, batch_size=2, num_pairs={"train": 4, "val": 2},
+                                generate_if_missing=False,
+                                extra_train=[str(wide)] if extra else [])  # fmt: skip
+        dm.prepare_data()
+        dm.setup("fit")
+        return dm.train_dataloader()
+
+    def indices(batches) -> list[list[int]]:
+        return [batch["index"].tolist() for batch in batches]
+
+    whole = loader()
+    expected = [indices(whole), indices(whole)]  # two epochs, uninterrupted
+    first = loader()
+    assert isinstance(first, ResumableDataLoader)
+    assert indices(first) == expected[0]
+    head = indices([next(iter(first))])  # interrupted after the second epoch's first batch
+    resumed = loader()
+    resumed.load_state_dict(first.state_dict())
+    assert head + indices(resumed) == expected[1]
