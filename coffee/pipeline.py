@@ -11,10 +11,11 @@ else:
     print("no pose:", result.reason)
 ```
 
-Frames of any size and bit depth (as floats in [0, 1]) work: each is resampled to the model's working scale
-first (``coffee.geometry.working_frame``), and keypoints, matches and pose come back in the caller's pixels
-and camera. ``Coffee.model`` is the :class:`~coffee.model.CoffeeModel` that training, validation and the
-evaluation run too; ``Coffee.save_pretrained`` / ``from_pretrained`` read and write its weights file.
+Frames of any size and bit depth (floats in [0, 1], or uint8 / uint16 as read from a file) work: each is
+resampled to the model's working scale first (``coffee.geometry.working_frame``), and keypoints, matches
+and pose come back in the caller's pixels and camera. ``Coffee.model`` is the
+:class:`~coffee.model.CoffeeModel` that training, validation and the evaluation run too;
+``Coffee.save_pretrained`` / ``from_pretrained`` read and write its weights file.
 """
 
 from __future__ import annotations
@@ -162,10 +163,13 @@ class Coffee(ModelLayers, nn.Module):
             img = img[None]
         if img.dim() != 4 or img.shape[:2] != (1, 1):
             raise ValueError(f"image must be (H,W), (1,H,W) or (1,1,H,W), got {tuple(np.shape(image))}")
+        if img.dtype in (torch.uint8, torch.uint16, torch.uint32):
+            # A frame as read from an 8- or 16-bit file: its full scale is 1 (as skimage's img_as_float).
+            return (img.to(torch.float64) / float(torch.iinfo(img.dtype).max)).to(device=device, dtype=dtype)
         if not img.is_floating_point():
             raise ValueError(
-                f"image must be float in [0, 1], got dtype {img.dtype} (divide 8-bit frames by 255, "
-                "16-bit ones by 65535)"
+                f"image must be float in [0, 1] or unsigned 8/16-bit, got dtype {img.dtype} (scale it to "
+                "[0, 1] by its full range)"
             )
         return img.to(device=device, dtype=dtype)
 
@@ -185,7 +189,8 @@ class Coffee(ModelLayers, nn.Module):
     def extract(
         self, image: ArrayLike, K: ArrayLike, sun: ArrayLike, timings: dict[str, float] | None = None
     ) -> CoffeeFeatures:
-        """Detect and describe one frame: image (H,W) | (1,H,W) | (1,1,H,W) in [0,1], K (3,3), sun (3,).
+        """Detect and describe one frame: image (H,W) | (1,H,W) | (1,1,H,W) (floats in [0,1], or uint8 /
+        uint16), K (3,3), sun (3,).
 
         Raises:
             ValueError: bad input, or no body in the frame (``NoBodyError``).
@@ -303,8 +308,9 @@ class Coffee(ModelLayers, nn.Module):
         """The pose of camera 1 relative to camera 0 (``X1 = R @ X0 + t``) from two frames.
 
         Args:
-            image0, image1: numpy (H,W) or torch (1,H,W) / (1,1,H,W) floats in [0, 1], any size (each is
-                resampled to the model's working scale; the results are in these frames' pixels).
+            image0, image1: numpy (H,W) or torch (1,H,W) / (1,1,H,W), floats in [0, 1] or unsigned 8/16-bit
+                integers (divided by their full scale), any size (each is resampled to the model's working
+                scale; the results are in these frames' pixels).
             K: (3,3) intrinsics of frame 0 (and of frame 1 unless ``K1`` is given).
             sun0, sun1: (3,) unit vectors towards the sun, in each frame's camera coordinates.
             K1: (3,3) intrinsics of frame 1 when they differ.

@@ -158,13 +158,26 @@ def test_bad_input_is_no_pose_with_reason(model, pairs, case):
         img0 = np.zeros((2, 3, 64, 64), np.float32)
     elif case == "blank_image":  # no shadow, no keypoints
         img0 = np.zeros_like(img0)
-    elif case == "int_image":
-        img0 = (img0 * 255).astype(np.uint8)
+    elif case == "int_image":  # signed: no full scale to divide by
+        img0 = (img0 * 255).astype(np.int32)
     elif case == "singular_K":
         K = np.zeros((3, 3))
     result = model.relative_pose(img0, img1, K, sun0, sun1)
     assert not result.ok and result.reason
     assert np.array_equal(result.R, np.eye(3)) and "total" in result.timings
+
+
+@pytest.mark.slow
+def test_8_and_16_bit_frames_are_scaled_by_their_full_range(model, pairs):
+    """uint8 / uint16 frames (as cv2.imread gives them) run as the same frames divided by 255 / 65535."""
+    img0, img1, K, sun0, sun1 = _numpy_pair(pairs[0])
+    for dtype, scale in ((np.uint8, 255.0), (np.uint16, 65535.0)):
+        q0, q1 = (np.round(np.clip(i, 0, 1) * scale).astype(dtype) for i in (img0, img1))
+        ints = model.relative_pose(q0, q1, K, sun0, sun1)
+        floats = model.relative_pose(q0 / scale, q1 / scale, K, sun0, sun1)
+        assert ints.ok == floats.ok and ints.reason == floats.reason
+        np.testing.assert_array_equal(ints.keypoints0, floats.keypoints0)
+        np.testing.assert_allclose(ints.R, floats.R, atol=1e-6)
 
 
 def test_shipped_reference_model_loads_and_runs(pairs):
