@@ -73,8 +73,19 @@ def evaluate_from_config(cfg: DictConfig) -> dict[str, Any]:
     test = _Subset(_split(root, str(cfg.split), cfg, int(g.num_pairs)), cfg.data.num_pairs)
     methods = build_methods(cfg)
     tuning: dict[str, Any] = {}
-    if cfg.tune.enabled and any(m.tunable and not m.unavailable for m in methods):
-        val = _Subset(_split(root, str(cfg.data.val_split), cfg, int(g.val_pairs)), cfg.tune.val_pairs)
+    tuning_note = None
+    val_split = str(cfg.data.val_split)
+    tune = cfg.tune.enabled and any(m.tunable and not m.unavailable for m in methods)
+    if tune and not (root / val_split / "manifest.json").is_file() and not cfg.data.generate_if_missing:
+        # A test split from elsewhere (another renderer, real frames) need not come with a validation
+        # split: the baselines then run at the configured ratio, and the report says so.
+        tuning_note = (
+            f"no {val_split!r} split under {root} to tune the Lowe ratios on: each is ratio={cfg.ratio}"
+        )
+        print(f"note: {tuning_note}")
+        tune = False
+    if tune:
+        val = _Subset(_split(root, val_split, cfg, int(g.val_pairs)), cfg.tune.val_pairs)
         val_pairs = list(val)
         for m in methods:
             if m.tunable and not m.unavailable:
@@ -93,6 +104,8 @@ def evaluate_from_config(cfg: DictConfig) -> dict[str, Any]:
         "machine": f"{platform.machine()}, {torch.get_num_threads()} torch threads, device {cfg.device}",
         "tuning": tuning,
     }
+    if tuning_note is not None:
+        meta["tuning_note"] = tuning_note
     coffee = next((m for m in methods if m.name == "COFFEE"), None)
     if coffee is not None:
         model = coffee.coffee.model

@@ -39,7 +39,7 @@ class AsteroidPairs(Dataset):
     16-bit frames divided by 255 and 65535);
     ``depth0, depth1`` (1,H,W) camera z, 0.0 where there is no surface; ``K0, K1`` (3,3); ``T_0to1`` (4,4)
     with ``X1 = R @ X0 + t``; ``sun0, sun1`` (3,) unit vectors towards the sun in each camera frame. Also
-    ``index`` (int) and ``shape`` (int, the shape's index in the split).
+    ``index`` (int) and ``shape`` (int, the shape's index in the split; -1 where the manifest has none).
 
     Raises:
         DatasetError: naming the file, if the manifest or a pair file is missing or corrupt.
@@ -102,7 +102,9 @@ class AsteroidPairs(Dataset):
             if not bool(torch.isfinite(value).all()):
                 raise DatasetError(f"{path}: {key} holds NaN or infinite values")
         out["index"] = index
-        out["shape"] = int(self.pairs[index]["shape"])
+        # The body's index in the manifest's shapes; -1 where the manifest does not say (renders from
+        # elsewhere, whose manifest need only name the files).
+        out["shape"] = int(self.pairs[index].get("shape", -1))
         if self.in_memory:
             self._memory[index] = dict(out)
         return out

@@ -105,7 +105,8 @@ def markdown_tables(results: dict[str, Any], paper: bool = True) -> str:
                 if ours in results["methods"]
             )
         )
-    for note in ("aggregation", "pr_auc_rule", "pose_failure_rule", "fps_rule", "weights_note"):
+    notes = ("aggregation", "pr_auc_rule", "pose_failure_rule", "fps_rule", "weights_note", "tuning_note")
+    for note in notes:
         if note in meta:
             parts.append(f"- {note.replace('_', ' ')}: {meta[note]}")
 

@@ -67,6 +67,33 @@ def test_sample_dict_contract(root):
     assert batch["image0"].shape == (2, 1, 96, 96)
 
 
+def test_a_split_from_elsewhere_needs_only_the_documented_files(root, tmp_path):
+    """docs/training.md's layout for renders from another engine: a manifest naming the files and the
+    frame size, frames not square, one float and one 16-bit frame; nothing of the generator's own."""
+    import json
+
+    src = AsteroidPairs(root, "train")[0]
+    crop = slice(10, 90)  # 96 x 80 frames: the principal point moves with the crop
+    K = src["K0"].numpy().astype(np.float64)
+    K[0, 2] -= crop.start
+    arrays = {
+        "image0": src["image0"][0, :, crop].numpy(),  # float in [0, 1]
+        "image1": np.round(src["image1"][0, :, crop].numpy() * 65535).astype(np.uint16),
+        "depth0": src["depth0"][0, :, crop].numpy(), "depth1": src["depth1"][0, :, crop].numpy(),
+        "K0": K, "K1": K, "T_0to1": src["T_0to1"].numpy(), "sun0": src["sun0"].numpy(),
+        "sun1": src["sun1"].numpy(),
+    }  # fmt: skip
+    (tmp_path / "test").mkdir()
+    np.savez(tmp_path / "test" / "pair_000000.npz", **arrays)
+    manifest = {"split": "test", "image_size": [96, 80], "pairs": [{"file": "pair_000000.npz"}]}
+    (tmp_path / "test" / "manifest.json").write_text(json.dumps(manifest))
+    s = AsteroidPairs(tmp_path, "test")[0]
+    assert s["image0"].shape == s["depth1"].shape == (1, 96, 80) and s["shape"] == -1
+    torch.testing.assert_close(s["image0"], src["image0"][..., crop])
+    torch.testing.assert_close(s["image1"], src["image1"][..., crop], atol=1 / 65535, rtol=0)
+    assert float(s["K0"][0, 2]) == pytest.approx(float(src["K0"][0, 2]) - crop.start)
+
+
 def test_in_memory_pairs_are_read_once(root, monkeypatch):
     """``in_memory=True``: the second read of a pair touches no file and gives the same tensors."""
     import coffee.data.dataset as dataset

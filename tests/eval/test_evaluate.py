@@ -223,3 +223,15 @@ def test_evaluate_end_to_end_on_a_generated_split(tmp_path):
     assert results["meta"]["data_root"] == str((tmp_path / "data").resolve())
     assert not methods["COFFEE"]["unavailable"] and (out / "matches_coffee.png").is_file()
     assert "RANDOM" in (out / "results.md").read_text()
+    # A root with a test split only (renders from elsewhere): the baselines run at the configured ratio,
+    # and the report says why, instead of the job stopping for want of a validation split.
+    import shutil
+
+    shutil.rmtree(tmp_path / "data" / "val")
+    dropped = ("data.generate_if_missing", "methods", "+methods", "out_dir")
+    only_test = [o for o in overrides if not o.startswith(dropped)]
+    only_test += ["methods=[sift]", "ratio=0.75", f"out_dir={tmp_path / 'out2'}"]
+    results = evaluate_from_config(_evaluate_config(only_test))
+    assert results["methods"]["SIFT"]["lowe_ratio"] == 0.75 and results["meta"]["tuning"] == {}
+    assert "no 'val' split" in results["meta"]["tuning_note"]
+    assert "ratio=0.75" in (tmp_path / "out2" / "results.md").read_text()
