@@ -47,7 +47,10 @@ class ResumableDataLoader(DataLoader):
         if not isinstance(state, dict) or not isinstance(state.get("batches"), int) or state["batches"] < 0:
             raise ValueError(f"not a ResumableDataLoader state: {state!r}")
         order = _ReplayableIndices.of(self)
-        order.skip, order.replay_state = state["batches"], state.get("order")
+        if state["batches"] >= len(self):  # the data changed under the run: start the epoch afresh
+            order.skip, order.replay_state = 0, None
+        else:
+            order.skip, order.replay_state = state["batches"], state.get("order")
 
     def __iter__(self) -> Iterator[Any]:
         # Counted as handed out (not as the workers fetch ahead): what the trainer has trained on.

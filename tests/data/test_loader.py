@@ -98,6 +98,8 @@ def test_bad_state_raises():
     for bad in (None, {}, {"batches": -1}, {"batches": "2"}):
         with pytest.raises(ValueError, match="not a ResumableDataLoader state"):
             loader.load_state_dict(bad)
+    loader.load_state_dict({"batches": 7, "order": None})  # more than the epoch holds: a fresh epoch
+    assert len(_epoch(loader)) == len(loader) == 2
 
 
 def test_lightning_resumes_mid_epoch_on_the_batches_it_had_not_trained(tmp_path):
