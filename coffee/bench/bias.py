@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from coffee.bench import set_threads
-from coffee.bench.cameras import GOOD_DEG, MethodRun, format_cell, no_pose_lines, run_coffee, run_sift
+from coffee.bench.cameras import GOOD_DEG, MethodRun, format_cell, no_pose_lines, run_baseline, run_coffee
 from coffee.geometry.rotation import rotation_vector
 
 __all__ = [
@@ -361,7 +361,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ds = AsteroidPairs(root, "bias")
     samples = [ds[i] for i in range(args.frames - 1)]
     model = Coffee.from_pretrained(args.checkpoint)
-    runs = [run_coffee(model, samples), run_sift(samples, args.pose_k)]
+    runs = [run_coffee(model, samples), run_baseline(samples, "sift", args.pose_k)]
     threads = f"torch threads {torch.get_num_threads()}, cv2 threads {cv2.getNumThreads()}"
     header = _describe(ds.manifest, args, threads)
     table = format_table(runs)

@@ -3,9 +3,9 @@
 What ``Coffee.from_pretrained(--checkpoint).relative_pose(image0, image1, K, sun0, sun1)`` gives on every pair
 of a generated split (e.g. the reference test split, ``data/reference test``), beside OpenCV SIFT + MAGSAC
 on the same pairs: the same per-method runs, table and rules as ``python -m coffee.bench cameras``
-(``coffee.bench.cameras.run_coffee`` / ``run_sift``; no pose counts as the identity in the mean and median,
-"ok med" over the pairs with a pose). ``--compare-working-scale`` adds COFFEE with its working scale off
-(frames as they come), to show what the resampling does on this split (with ``--ceiling``, also the
+(``coffee.bench.cameras.run_coffee`` / ``run_baseline``; no pose counts as the identity in the mean and
+median, "ok med" over the pairs with a pose). ``--compare-working-scale`` adds COFFEE with its working
+scale off (frames as they come), to show what the resampling does on this split (with ``--ceiling``, also the
 ceiling below at the frames' own resolution). ``--oracle 1 3`` adds the pose from only those of COFFEE's
 selected matches that the ground truth (depth and pose) puts within 1 px, or 3 px, of the working frame
 from their partner: what a perfect rejection of its wrong matches would give, the bound on what a better
@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     import cv2
     import torch
 
-    from coffee.bench.cameras import format_table, run_coffee, run_sift
+    from coffee.bench.cameras import format_table, run_baseline, run_coffee
     from coffee.data import AsteroidPairs
     from coffee.pipeline import Coffee
 
@@ -191,7 +191,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     camera = split_camera(args.data, args.split)
     coffee = Coffee.from_pretrained(args.checkpoint)
     rule = coffee.model.match_rule
-    runs = {"COFFEE": run_coffee(coffee, samples), "SIFT": run_sift(samples, args.pose_k)}
+    runs = {"COFFEE": run_coffee(coffee, samples), "SIFT": run_baseline(samples, "sift", args.pose_k)}
     print(
         f"relative_pose benchmark: {len(samples)} pairs of {args.data}/{args.split}, COFFEE weights: "
         f"{args.checkpoint or 'the shipped reference'} ({rule}); "

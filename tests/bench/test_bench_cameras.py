@@ -73,3 +73,29 @@ def test_bench_cameras_end_to_end(tmp_path, capsys):
             assert r["pairs"] == 2 and 0.0 <= r["ok_rate"] <= 1.0 and len(r["rotation_error_deg"]) == 2
             assert sum(r["reasons"].values()) == 2 - sum(r["ok"])  # every failure has its reason counted
     assert json.loads((tmp_path / "r.json").read_text())["cameras"][0]["camera"]["focal_px"] > 0
+
+
+def test_bench_cameras_with_other_baselines(tmp_path, capsys, monkeypatch):
+    """--methods adds baselines after SIFT, each its own column block and JSON entry, through the same
+    solver; an unavailable one is said and left out instead of stopping the run."""
+    from coffee.eval import baselines
+
+    build = baselines.build_method
+
+    def fake_build(name, **kw):
+        method = build("orb" if name == "missing" else name, **kw)
+        if name == "missing":
+            method.unavailable = "unavailable: pip install something"
+        return method
+
+    monkeypatch.setattr(baselines, "build_method", fake_build)
+    res = C.main(["--root", str(tmp_path), "--cameras", "64:30", "--pairs", "2", "--spp", "1",
+                  "--subdivisions", "3", "--quiet", "--methods", "orb", "missing"])  # fmt: skip
+    out = capsys.readouterr().out
+    assert "missing: unavailable: pip install something" in out
+    header = next(line for line in out.splitlines() if line.startswith("camera "))
+    assert [h.strip() for h in header.split(" | ")[1:]] == ["COFFEE", "SIFT + MAGSAC", "ORB + MAGSAC"]
+    (cam,) = res["cameras"]
+    assert set(cam) == {"camera", "COFFEE", "SIFT", "ORB"} and len(cam["ORB"]["rotation_error_deg"]) == 2
+    with pytest.raises(ValueError, match="pip install something"):
+        C.run_baseline([], "missing")
