@@ -97,7 +97,7 @@ def _plan_pairs(split: str, num_pairs: int, seed: int, o: GenerateOptions) -> tu
                 "kind": "procedural",
                 "seed": _seed_int(rng),
                 "subdivisions": o.subdivisions,
-                "params": sample_shape_params(rng).to_dict(),
+                "params": sample_shape_params(rng, o.shape_ranges).to_dict(),
             }
         )
     for i in range(num_pairs):
@@ -134,7 +134,7 @@ def _plan_benchmark(num_pairs: int, seed: int, o: GenerateOptions) -> tuple[list
         "seed": _seed_int(rng),
         "min_faces": o.model_min_faces,
         "principal_axes": True,
-        "params": sample_shape_params(rng).to_dict(),
+        "params": sample_shape_params(rng, o.shape_ranges).to_dict(),
     }
     rng = _stream(seed, "benchmark", 1, 0)
     R_cw = motion.random_rotation(rng)  # world (inertial) to camera

@@ -38,6 +38,11 @@ class GenerateOptions:
         phase_deg: range of the sun phase angle (sun-body-camera angle); 90 is the paper's hardest case.
         step_deg: benchmark: smallest attitude change between successive frames (> 10 deg); bias: the
             spin between successive frames.
+        shape_ranges: ``{parameter: [low, high]}`` in place of the paper's ranges for the procedural shapes
+            (and the benchmark model's surface enhancement), e.g. ``{"roughness": [0.5, 10],
+            "small_rock_count": [0, 1000]}`` for smoother and barer bodies than the paper drew
+            (``coffee.data.shapes.shape_distributions`` lists the parameters; on the command line
+            ``'+options.shape_ranges.roughness=[0.5,10]'``); empty: the paper's.
         spin_period_s: benchmark: initial spin period of the tumble.
         perturbation: benchmark: off-intermediate-axis rate fraction at t = 0 (smaller: later flips).
         chunk: benchmark and bias: consecutive pairs per worker task (shared frames are rendered once).
@@ -59,6 +64,7 @@ class GenerateOptions:
     rotation_deg: tuple[float, float] = (5.0, 30.0)
     phase_deg: tuple[float, float] = (10.0, 100.0)
     step_deg: float = 12.0
+    shape_ranges: dict[str, list[float]] = dataclasses.field(default_factory=dict)
     spin_period_s: float = 30.0
     perturbation: float = 0.05
     chunk: int = 8
@@ -78,6 +84,8 @@ class GenerateOptions:
 
     def __post_init__(self) -> None:
         self.render_settings()  # RenderSettings checks its fields: a bad option fails here, not mid-render
+        # (shape_ranges is checked when the split is planned, before any render: checking it here would
+        # import the mesh code into every config composition.)
 
     def render_settings(self) -> RenderSettings:
         return RenderSettings(**{f.name: getattr(self, f.name) for f in dataclasses.fields(RenderSettings)})
@@ -85,4 +93,6 @@ class GenerateOptions:
     def plan_dict(self) -> dict:
         """The options that change the data (not how or where it is computed)."""
         skip = {"shard", "num_shards", "threads", "progress", "variant"}
+        if not self.shape_ranges:  # the paper's ranges: manifests as they were before the option
+            skip.add("shape_ranges")
         return {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}

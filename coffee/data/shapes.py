@@ -19,6 +19,7 @@ normalisation). Everything is seeded: the same seed gives the same vertices, bit
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +36,7 @@ __all__ = [
     "normalise_mesh",
     "procedural_asteroid",
     "sample_shape_params",
+    "shape_distributions",
     "to_principal_axes",
 ]
 
@@ -136,29 +138,65 @@ FEW_LARGE_FEATURES = ShapeParams(
 )
 
 
-def sample_shape_params(rng: np.random.Generator) -> ShapeParams:
-    """Draw one ``ShapeParams`` from the paper's distributions (counts are uniform integers, inclusive)."""
-    D = PAPER_DISTRIBUTIONS
+# The parameters whose range can be set (GenerateOptions.shape_ranges); counts are drawn as integers.
+_COUNTS = ("crater_count", "large_rock_count", "medium_rock_count", "small_rock_count")
+
+
+def shape_distributions(
+    overrides: Mapping[str, Sequence[float]] | None = None,
+) -> dict[str, tuple[float, float]]:
+    """The (low, high) ranges :func:`sample_shape_params` draws from: the paper's table, ``crater_count``
+    and ``crater_radius`` (ours), with ``overrides`` in place of any of them.
+
+    Raises:
+        ValueError: an unknown parameter, or a range that is not two numbers ``0 <= low <= high`` (a
+            ``crater_radius`` low above 0, counts whole).
+    """
+    ranges = {**PAPER_DISTRIBUTIONS, "crater_count": CRATER_COUNT, "crater_radius": CRATER_RADIUS}
+    for key, value in (overrides or {}).items():
+        if key not in ranges:
+            raise ValueError(f"unknown shape parameter {key!r} in shape_ranges; known: {', '.join(ranges)}")
+        try:
+            lo, hi = (float(v) for v in value)
+        except (TypeError, ValueError):
+            raise ValueError(f"shape_ranges.{key} must be [low, high], got {value!r}") from None
+        whole = key not in _COUNTS or (lo.is_integer() and hi.is_integer())
+        if not (0.0 <= lo <= hi and whole and (key != "crater_radius" or lo > 0.0)):
+            raise ValueError(
+                f"shape_ranges.{key} needs 0 <= low <= high{' (whole numbers)' if key in _COUNTS else ''}"
+                f"{' and low > 0' if key == 'crater_radius' else ''}, got {value!r}"
+            )
+        ranges[key] = (lo, hi)
+    return ranges
+
+
+def sample_shape_params(
+    rng: np.random.Generator, ranges: Mapping[str, Sequence[float]] | None = None
+) -> ShapeParams:
+    """Draw one ``ShapeParams``: uniform within :func:`shape_distributions` (the paper's unless ``ranges``
+    overrides some; counts are uniform integers, inclusive), the same draws whatever the ranges."""
+    D = shape_distributions(ranges)
 
     def u(key: str) -> float:
         return float(rng.uniform(*D[key]))
 
     def n(key: str) -> int:
         lo, hi = D[key]
-        return int(rng.integers(lo, hi + 1))
+        return int(rng.integers(int(lo), int(hi) + 1))
 
     return ShapeParams(
         roughness=u("roughness"),
         scale_factor=tuple(float(x) for x in rng.uniform(*D["scale_factor"], size=3)),
         deform=u("deform"),
         crater_depth=u("crater_depth"),
-        crater_count=int(rng.integers(CRATER_COUNT[0], CRATER_COUNT[1] + 1)),
+        crater_count=n("crater_count"),
         large_rock_count=n("large_rock_count"),
         medium_rock_count=n("medium_rock_count"),
         small_rock_count=n("small_rock_count"),
         large_rock_size=u("large_rock_size"),
         medium_rock_size=u("medium_rock_size"),
         small_rock_size=u("small_rock_size"),
+        crater_radius=D["crater_radius"],
     )
 
 

@@ -16,6 +16,7 @@ from coffee.data.shapes import (
     load_shape_model,
     procedural_asteroid,
     sample_shape_params,
+    shape_distributions,
     to_principal_axes,
 )
 
@@ -32,6 +33,39 @@ def test_parameters_follow_the_paper_table():
         assert abs(values.mean() - (lo + hi) / 2) < 0.08 * span, key
     assert all(len(p.scale_factor) == 3 for p in draws)
     assert all(isinstance(p.small_rock_count, int) for p in draws)
+
+
+def test_shape_ranges_replace_the_papers_and_keep_the_draws():
+    """Other ranges (GenerateOptions.shape_ranges): smoother, barer bodies than the paper's; the other
+    parameters drawn exactly as without them; bad ranges refused by name."""
+    wide = {"roughness": [0.5, 1.0], "small_rock_count": [0, 0], "crater_radius": [0.1, 0.2]}
+    a = [sample_shape_params(np.random.default_rng(s)) for s in range(50)]
+    b = [sample_shape_params(np.random.default_rng(s), wide) for s in range(50)]
+    assert all(0.5 <= p.roughness <= 1.0 and p.small_rock_count == 0 for p in b)
+    assert all(p.crater_radius == (0.1, 0.2) for p in b) and a[0].crater_radius == (0.03, 0.3)
+    assert [p.deform for p in a] == [p.deform for p in b]  # the same draws, other bounds
+    assert [p.medium_rock_count for p in a] == [p.medium_rock_count for p in b]
+    assert shape_distributions()["roughness"] == PAPER_DISTRIBUTIONS["roughness"]
+    bad = [({"roughnes": [1, 2]}, "unknown shape parameter 'roughnes'"), ({"deform": [3, 1]}, "low <= high"),
+           ({"crater_count": [1.5, 4]}, "whole numbers"), ({"crater_radius": [0, 0.2]}, "low > 0"),
+           ({"deform": 2.0}, r"\[low, high\]")]  # fmt: skip
+    for ranges, match in bad:
+        with pytest.raises(ValueError, match=match):
+            sample_shape_params(np.random.default_rng(0), ranges)
+
+
+def test_shape_ranges_reach_the_split_and_its_manifest():
+    from coffee.data.generate import plan_split
+    from coffee.data.options import GenerateOptions
+
+    o = GenerateOptions(shape_ranges={"roughness": [0.5, 0.5], "large_rock_count": [0, 0]})
+    m = plan_split("train", 8, 64, 3, o)
+    assert all(s["params"]["roughness"] == 0.5 and s["params"]["large_rock_count"] == 0 for s in m["shapes"])
+    assert m["options"]["shape_ranges"] == {"roughness": [0.5, 0.5], "large_rock_count": [0, 0]}
+    plain = plan_split("train", 8, 64, 3, GenerateOptions())
+    assert [s["seed"] for s in plain["shapes"]] == [s["seed"] for s in m["shapes"]]
+    with pytest.raises(ValueError, match="unknown shape parameter"):
+        plan_split("train", 8, 64, 3, GenerateOptions(shape_ranges={"rocks": [0, 1]}))
 
 
 def test_procedural_asteroid_is_seeded_and_normalised():

@@ -155,8 +155,12 @@ def test_generator_options_are_one_dataclass(tmp_path):
         ):
             with pytest.raises(ConfigCompositionException):
                 compose(config_name=config, overrides=overrides)
+        ranged = compose(config_name="generate", overrides=["+options.shape_ranges.roughness=[0.5,10]"])
     options = OmegaConf.to_container(gen.options, resolve=True)
     assert options.keys() == defaults.keys() and options["spp"] == 4
+    from coffee.data.generate import _make_options
+
+    assert _make_options(OmegaConf.to_container(ranged.options)).shape_ranges == {"roughness": [0.5, 10.0]}
     assert (options["shard"], options["num_shards"]) == (1, 3)  # the top-level keys, once
     assert (
         OmegaConf.to_container(evaluate.data.generate.options)["model_min_faces"]
