@@ -21,9 +21,10 @@ class ResumableDataLoader(DataLoader):
 
     That needs the same order as before the interruption. A ``DistributedSampler`` (what Lightning puts in
     under DDP) derives it from its seed and the epoch; a ``RandomSampler`` from its generator, so give the
-    loader a ``generator`` (with ``shuffle=True``) or the sampler one: its state at the epoch's start is
-    saved too. A shuffling sampler on torch's global generator gets a new order after a resume, and the
-    skipped batches are then not the ones trained on.
+    sampler one of its own (``RandomSampler(data, generator=...)``; not the loader's ``generator``, which
+    also draws the workers' seeds between epochs): its state is saved too. A shuffling sampler on torch's
+    global generator gets a new order after a resume, and the skipped batches are then not the ones
+    trained on.
 
     Takes ``DataLoader``'s arguments unchanged (so that Lightning can rebuild it around its own samplers).
     """
