@@ -125,6 +125,23 @@ def build(cfg: DictConfig) -> tuple[L.LightningDataModule, CoffeeModule, L.Train
     return datamodule, model, trainer
 
 
+def _save_last(trainer: L.Trainer) -> None:
+    """Write ``last.ckpt`` once more at the end of a run that has one: the ``last`` callback saves after a
+    validation, so a run that reaches ``max_steps`` (or ``max_time``) between two would lose the steps since
+    (every rank calls this: saving is collective under DDP, rank 0 writes)."""
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    if trainer.interrupted or trainer.global_step == 0:
+        return
+    for callback in trainer.callbacks:
+        if isinstance(callback, ModelCheckpoint) and callback.filename == "last" and callback.dirpath:
+            # The step it last saved at, which every rank's copy of the callback agrees on (a file read
+            # would not, across nodes); an epoch's end is saved already, with the loops as resuming needs.
+            if getattr(callback, "_last_global_step_saved", -1) != trainer.global_step:
+                trainer.save_checkpoint(Path(callback.dirpath) / f"last{callback.FILE_EXTENSION}")
+            return
+
+
 def _best_checkpoint(trainer: L.Trainer) -> tuple[str | None, str | None]:
     from lightning.pytorch.callbacks import ModelCheckpoint
 
@@ -159,6 +176,7 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         if trainer.is_global_zero:
             print("start validation: " + ", ".join(f"{k} {float(v):.4f}" for k, v in sorted(first.items())))
     trainer.fit(model, datamodule=datamodule, ckpt_path=ckpt_path)
+    _save_last(trainer)
     logged = {k: float(v) for k, v in trainer.callback_metrics.items()}
     metrics = {k: v for k, v in logged.items() if k.startswith("val/")}
     best, last = _best_checkpoint(trainer)

@@ -117,6 +117,25 @@ def test_train_checkpoint_resume_and_finetune(tiny_pairs_root, tmp_path):
         with (run_dir / "logs" / version / "metrics.csv").open() as f:
             logged[version] = {int(r["epoch"]) for r in csv.DictReader(f) if r.get("val/f1")}
     assert logged == {"version_0": {0}, "version_1": {1}}, logged
+    # A run that stops at max_steps within an epoch (2 steps an epoch here) keeps its last step in
+    # last.ckpt (the callback saves after validations only) with its place in the epoch, and the next
+    # start resumes there: step 4 ends epoch 1, step 5 is epoch 2's first.
+    steps_dir = tmp_path / "steps"
+    by_steps = [
+        "+experiment=smoke",
+        f"data.root={root}",
+        f"hydra.run.dir={steps_dir}",
+        "trainer.max_epochs=5",
+    ]
+    steps_last = steps_dir / "checkpoints" / "last.ckpt"
+    for steps, epoch, place in ((3, 1, 1), (4, 1, 0), (5, 2, 1)):
+        out = _run([*by_steps, f"trainer.max_steps={steps}"], cwd=tmp_path)
+        assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+        assert steps == 3 or f"resuming from {steps_last}" in out.stdout
+        state = torch.load(steps_last, map_location="cpu", weights_only=False)
+        (loader,) = state["loops"]["fit_loop"]["state_dict"].get("combined_loader", [None])
+        assert loader is not None, (steps, list(state["loops"]["fit_loop"]["state_dict"]))
+        assert (state["global_step"], state["epoch"], loader["batches"]) == (steps, epoch, place)
     # An explicit ckpt= resumes the network it saved even when the command's model group says another
     # (a fine-tune of the shipped 256-d model resumed with its recipe's 128-d group crashed in Lightning).
     from hydra import compose, initialize_config_dir
