@@ -80,13 +80,14 @@ def _read_resumable(path: Path) -> dict[str, Any]:
 _SAVED_NETWORK = ("detector", "descriptor", "matcher", "match_rule", "working_scale")
 
 
-def _build_model(cfg: DictConfig) -> CoffeeModule:
+def _build_model(cfg: DictConfig, resume: str | None = "auto") -> CoffeeModule:
     if cfg.get("ckpt_weights_only", False) and not cfg.get("ckpt"):
         raise ValueError(
             "ckpt_weights_only=true (e.g. experiment=finetune_pose) fine-tunes a trained network: "
             "give it with ckpt=PATH/TO/checkpoint.ckpt"
         )
-    resume = resolve_resume(cfg)
+    if resume == "auto":
+        resume = resolve_resume(cfg)
     if resume is not None:
         # A resumed run continues the network it saved (a fine-tune of a wider shipped model included,
         # whose architecture the command's model group does not say); how it trains is the config's.
@@ -115,10 +116,16 @@ def _build_model(cfg: DictConfig) -> CoffeeModule:
     return instantiate(cfg.model)
 
 
-def build(cfg: DictConfig) -> tuple[L.LightningDataModule, CoffeeModule, L.Trainer]:
-    """Instantiate the data module, the model and the trainer (with its callbacks and logger)."""
+def build(
+    cfg: DictConfig, resume: str | None = "auto"
+) -> tuple[L.LightningDataModule, CoffeeModule, L.Trainer]:
+    """Instantiate the data module, the model and the trainer (with its callbacks and logger).
+
+    ``resume``: the checkpoint the run will resume from (its network is built), None for none, or
+    ``"auto"`` to find it as :func:`resolve_resume` does.
+    """
     datamodule = instantiate(cfg.data)
-    model = _build_model(cfg)
+    model = _build_model(cfg, resume)
     callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None]
     logger = instantiate(cfg.logger) if cfg.get("logger") else False
     trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=logger)
@@ -166,8 +173,8 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 
     start = time.perf_counter()
     L.seed_everything(int(cfg.seed), workers=True)
-    datamodule, model, trainer = build(cfg)
     ckpt_path = resolve_resume(cfg)
+    datamodule, model, trainer = build(cfg, ckpt_path)
     if ckpt_path and trainer.is_global_zero:
         print(f"resuming from {ckpt_path}")
     if cfg.get("validate_first", False) and not ckpt_path:

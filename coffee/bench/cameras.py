@@ -237,13 +237,17 @@ def run_coffee(model, samples: Sequence[dict]) -> MethodRun:
 
 def run_baseline(
     samples: Sequence[dict],
-    name: str = "sift",
+    method: Any = "sift",
     pose_k: int = 2000,
     max_keypoints: int = 2048,
     ratio: float = 0.8,
 ) -> MethodRun:
-    """A baseline of ``coffee.eval.baselines.build_method`` (OpenCV SIFT by default; the learned ``disk``,
-    ``aliked``, ``xfeat``, ...): its matches, the ``pose_k`` best into MAGSAC five-point, as coffee.evaluate.
+    """A baseline's matches, the ``pose_k`` best into MAGSAC five-point, as coffee.evaluate.
+
+    Args:
+        method: a ``FeatureMethod``, or a ``coffee.eval.baselines.build_method`` name built here with
+            ``max_keypoints`` and ``ratio`` (OpenCV SIFT by default; the learned ``disk``, ``aliked``,
+            ``xfeat``, ...).
 
     Raises:
         ValueError: the method is unavailable here (its reason, e.g. the package to install).
@@ -252,7 +256,8 @@ def run_baseline(
     from coffee.eval.baselines import build_method
     from coffee.geometry import estimate_relative_pose
 
-    method = build_method(name, max_keypoints=max_keypoints, ratio=ratio)
+    if isinstance(method, str):
+        method = build_method(method, max_keypoints=max_keypoints, ratio=ratio)
     if method.unavailable:
         raise ValueError(f"{method.name}: {method.unavailable}")
 
@@ -385,19 +390,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     model = Coffee.from_pretrained(args.checkpoint)
     from coffee.eval.baselines import build_method
 
-    names = ["sift"]
-    for name in args.methods:  # an unavailable baseline is said once and left out, not a stop mid-run
-        unavailable = build_method(name).unavailable
-        if unavailable:
-            print(f"{name}: {unavailable}")
+    baselines = []
+    for name in ["sift", *args.methods]:  # built once; an unavailable one is said and left out
+        method = build_method(name)
+        if method.unavailable:
+            print(f"{name}: {method.unavailable}")
         else:
-            names.append(name)
+            baselines.append(method)
     rows = []
     for cam in cameras:
         ds = AsteroidPairs(roots[cam], "test")
         samples = [ds[i] for i in range(args.pairs)]
-        baselines = [run_baseline(samples, name, args.pose_k) for name in names]
-        rows.append((cam, run_coffee(model, samples), *baselines))
+        runs = [run_baseline(samples, method, args.pose_k) for method in baselines]
+        rows.append((cam, run_coffee(model, samples), *runs))
     print(
         f"cameras benchmark: {args.pairs} test pairs per camera (seed {args.seed}, spp {args.spp}, "
         f"subdivisions {args.subdivisions}), COFFEE weights: {args.checkpoint or 'the shipped reference'}; "
