@@ -12,6 +12,7 @@ from coffee.geometry.working_frame import (
     WorkingFrame,
     WorkingFrameSampler,
     WorkingScale,
+    _erode,
     calibrate_working_scale,
     measure_body,
     to_working_frame,
@@ -77,6 +78,14 @@ def test_resampling_lands_where_the_map_says(size, centre, sigma):
     # The robust maximum (of the eroded image, a little under a sharp spot's top) becomes the peak.
     assert float(frame.gain) == pytest.approx(0.9 / float(measure_body(img).robust_max[0]))
     assert 0.9 <= float(work.amax()) <= 1.0
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1, 1), (2, 1, 2, 7), (1, 1, 37, 20)])
+def test_erosion_equals_the_min_pool_with_its_border(shape, dtype):
+    torch.manual_seed(0)
+    img = torch.rand(shape, dtype=dtype)
+    img[..., 0, :] = 0.0  # a dark first row: the border's minimum must come from in-frame neighbours only
+    torch.testing.assert_close(_erode(img), -torch.nn.functional.max_pool2d(-img, 3, 1, 1), rtol=0, atol=0)
 
 
 def test_measure_body_box_ignores_hot_pixels(dtype):
