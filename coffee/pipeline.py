@@ -38,6 +38,8 @@ from coffee.model import CoffeeFeatures, CoffeeModel, ModelLayers, load_weights,
 __all__ = ["Coffee", "CoffeeFeatures", "PoseEstimate", "default_checkpoint"]
 
 ArrayLike = np.ndarray | torch.Tensor
+# ITU-R BT.601 luma, kornia's rgb_to_grayscale: an RGB render from another engine becomes the grey frame.
+_RGB_TO_GREY = (0.299, 0.587, 0.114)
 
 
 def default_checkpoint() -> Path:
@@ -157,20 +159,27 @@ class Coffee(ModelLayers, nn.Module):
     @staticmethod
     def _as_image(image: ArrayLike, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
         img = as_tensor(image)
+        if img.dim() == 3 and img.shape[0] not in (1, 3) and img.shape[-1] in (1, 3):
+            img = img.permute(2, 0, 1)  # (H,W,C) as image files read (cv2, PIL, imageio) -> (C,H,W)
         if img.dim() == 2:
             img = img[None, None]
         elif img.dim() == 3:
             img = img[None]
-        if img.dim() != 4 or img.shape[:2] != (1, 1):
-            raise ValueError(f"image must be (H,W), (1,H,W) or (1,1,H,W), got {tuple(np.shape(image))}")
+        if img.dim() != 4 or img.shape[0] != 1 or img.shape[1] not in (1, 3):
+            raise ValueError(
+                "image must be grey (H,W), (1,H,W), (1,1,H,W) or RGB (H,W,3), (3,H,W), (1,3,H,W), "
+                f"got {tuple(np.shape(image))}"
+            )
         if img.dtype in (torch.uint8, torch.uint16, torch.uint32):
             # A frame as read from an 8- or 16-bit file: its full scale is 1 (as skimage's img_as_float).
-            return (img.to(torch.float64) / float(torch.iinfo(img.dtype).max)).to(device=device, dtype=dtype)
-        if not img.is_floating_point():
+            img = img.to(torch.float64) / float(torch.iinfo(img.dtype).max)
+        elif not img.is_floating_point():
             raise ValueError(
                 f"image must be float in [0, 1] or unsigned 8/16-bit, got dtype {img.dtype} (scale it to "
                 "[0, 1] by its full range)"
             )
+        if img.shape[1] == 3:
+            img = (img * img.new_tensor(_RGB_TO_GREY)[:, None, None]).sum(1, keepdim=True)
         return img.to(device=device, dtype=dtype)
 
     @staticmethod
@@ -190,7 +199,7 @@ class Coffee(ModelLayers, nn.Module):
         self, image: ArrayLike, K: ArrayLike, sun: ArrayLike, timings: dict[str, float] | None = None
     ) -> CoffeeFeatures:
         """Detect and describe one frame: image (H,W) | (1,H,W) | (1,1,H,W) (floats in [0,1], or uint8 /
-        uint16), K (3,3), sun (3,).
+        uint16; RGB (H,W,3) | (3,H,W) | (1,3,H,W) is turned grey), K (3,3), sun (3,).
 
         Raises:
             ValueError: bad input, or no body in the frame (``NoBodyError``).
@@ -308,9 +317,10 @@ class Coffee(ModelLayers, nn.Module):
         """The pose of camera 1 relative to camera 0 (``X1 = R @ X0 + t``) from two frames.
 
         Args:
-            image0, image1: numpy (H,W) or torch (1,H,W) / (1,1,H,W), floats in [0, 1] or unsigned 8/16-bit
-                integers (divided by their full scale), any size (each is resampled to the model's working
-                scale; the results are in these frames' pixels).
+            image0, image1: (H,W), (1,H,W) or (1,1,H,W), numpy or torch, floats in [0, 1] or unsigned
+                8/16-bit integers (divided by their full scale), any size (each is resampled to the model's
+                working scale; the results are in these frames' pixels). RGB frames, (H,W,3) as image
+                files read or (3,H,W) / (1,3,H,W), are turned grey by BT.601 luma first.
             K: (3,3) intrinsics of frame 0 (and of frame 1 unless ``K1`` is given).
             sun0, sun1: (3,) unit vectors towards the sun, in each frame's camera coordinates.
             K1: (3,3) intrinsics of frame 1 when they differ.

@@ -180,6 +180,25 @@ def test_8_and_16_bit_frames_are_scaled_by_their_full_range(model, pairs):
         np.testing.assert_allclose(ints.R, floats.R, atol=1e-6)
 
 
+def test_rgb_frames_are_turned_grey_by_luma(model, pairs):
+    """RGB frames (H,W,3) as image files read, or (3,H,W) / (1,3,H,W), describe as their BT.601 grey."""
+    img0, _, K, sun0, _ = _numpy_pair(pairs[0])
+    rng = np.random.default_rng(0)
+    tint = np.clip(img0[None] * rng.uniform(0.8, 1.2, (3, 1, 1)), 0, 1).astype(np.float32)  # (3,H,W)
+    grey = (0.299 * tint[0] + 0.587 * tint[1] + 0.114 * tint[2]).astype(np.float32)
+    want = model.extract(grey, K, sun0)
+    hwc = np.ascontiguousarray(tint.transpose(1, 2, 0))
+    for rgb in (hwc, torch.from_numpy(tint), torch.from_numpy(tint)[None]):
+        got = model.extract(rgb, K, sun0)
+        torch.testing.assert_close(got.keypoints, want.keypoints)
+        torch.testing.assert_close(got.descriptors, want.descriptors)
+    q = np.round(tint.transpose(1, 2, 0) * 255).astype(np.uint8)  # an 8-bit RGB file
+    qgrey = (q.astype(np.float64) / 255 * (0.299, 0.587, 0.114)).sum(-1).astype(np.float32)
+    torch.testing.assert_close(model.extract(q, K, sun0).keypoints, model.extract(qgrey, K, sun0).keypoints)
+    with pytest.raises(ValueError, match="RGB"):
+        model.extract(np.zeros((2, 64, 64), np.float32), K, sun0)
+
+
 def test_shipped_reference_model_loads_and_runs(pairs):
     """Coffee.from_pretrained() with no path loads the reference model inside the package."""
     import json
