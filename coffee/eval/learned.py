@@ -260,7 +260,8 @@ def lightglue_state_dict(state: dict[str, torch.Tensor], n_layers: int) -> dict[
         A new dict that ``kornia.feature.LightGlue.load_state_dict`` takes (``confidence_thresholds`` is
         derived by kornia and absent from checkpoints).
     """
-    kept_layers = {"transformers": n_layers, "log_assignment": n_layers, "token_confidence": n_layers - 1}
+    from coffee.matching.glue import first_layers_state_dict
+
     out = {}
     for key, value in state.items():
         if key.startswith("extractor."):
@@ -269,13 +270,11 @@ def lightglue_state_dict(state: dict[str, torch.Tensor], n_layers: int) -> dict[
         head, _, rest = key.partition(".")
         index, _, tail = rest.partition(".")
         if head in ("self_attn", "cross_attn") and index.isdigit():
-            head, key = "transformers", f"transformers.{index}.{head}.{tail}"
+            key = f"transformers.{index}.{head}.{tail}"
         elif head == "log_assignment" and tail == "r":
             continue
-        if head in kept_layers and index.isdigit() and int(index) >= kept_layers[head]:
-            continue
         out[key] = value
-    return out
+    return first_layers_state_dict(out, n_layers)
 
 
 def load_lightglue(

@@ -76,6 +76,7 @@ def export_weights(
     working_scale_factor: float = 1.0,
     match_rule: Mapping[str, Any] | None = None,
     nms_radius: int | None = None,
+    matcher_layers: int | None = None,
 ) -> Path:
     """Convert the Lightning checkpoint ``src`` into the weights file ``dst`` of ``Coffee.save_pretrained``.
 
@@ -104,6 +105,9 @@ def export_weights(
         nms_radius: the detector's non-max suppression radius in working-frame pixels instead of the
             checkpoint's; at a working frame ``f`` times finer than the ground truth's pixels, ``f`` keeps
             keypoints as far apart as the 1 px ground truth tells apart.
+        matcher_layers: keep the first this many layers of the checkpoint's own matcher, with their heads
+            (:func:`~coffee.matching.glue.first_layers_state_dict`): a shallower, faster matcher as it
+            stands, or the start of a fine-tune of one. Not with ``matcher``.
 
     Raises:
         ValueError: ``src`` neither a checkpoint nor a weights file (naming it), or a bad ``working_scale``.
@@ -134,8 +138,22 @@ def export_weights(
         config["match_rule"] = MatchRule.from_config(dict(match_rule)).config
     if nms_radius is not None:
         config["detector"] = {**config["detector"], "nms_radius": nms_radius}
+    if matcher_layers is not None:
+        from coffee.matching.glue import first_layers_state_dict
+
+        if matcher is not None:
+            raise ValueError("matcher_layers cuts the checkpoint's own matcher; matcher= replaces it")
+        if not 1 <= matcher_layers <= int(config["matcher"].get("n_layers", 9)):
+            raise ValueError(f"matcher_layers must be in 1 ... the matcher's depth, got {matcher_layers}")
+        config["matcher"] = {**config["matcher"], "n_layers": int(matcher_layers)}
+        state = first_layers_state_dict(state, int(matcher_layers), prefix="matcher.")
     model = CoffeeModel.from_config(config)
-    model.load_state_dict(state)  # strict: every layer's weights are there, and nothing else
+    if matcher_layers is None:
+        model.load_state_dict(state)  # strict: every layer's weights are there, and nothing else
+    else:
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        if unexpected or set(missing) != {"matcher.confidence_thresholds"}:  # a derived buffer
+            raise ValueError(f"matcher_layers: missing {missing[:3]}, unexpected {unexpected[:3]}")
     if add_patches is not None:
         size, spacing = int(add_patches[0]), float(add_patches[1])
         grown = model.descriptor.with_patches(size, spacing)
@@ -209,6 +227,12 @@ def main(argv: list[str] | None = None) -> None:
         help=".pt only: the match rule to ship (python -m coffee.eval.calibrate match-rule ranks them)",
     )
     parser.add_argument(
+        "--matcher-layers",
+        type=int,
+        default=None,
+        help=".pt only: keep the first N layers of the checkpoint's matcher (with their heads)",
+    )
+    parser.add_argument(
         "--nms-radius",
         type=int,
         default=None,
@@ -223,11 +247,12 @@ def main(argv: list[str] | None = None) -> None:
         matcher = (args.matcher_from[0], layers)
     meta = json.loads(args.meta.read_text()) if args.meta else None
     if args.dst.suffix == ".ckpt":
-        grows = (args.add_patches, args.support, matcher, args.match_rule, args.nms_radius is not None)
-        if any(grows) or args.working_scale_factor != 1.0:
+        grows = (args.add_patches, args.support, matcher, args.match_rule)
+        cuts = (args.nms_radius, args.matcher_layers)
+        if any(grows) or args.working_scale_factor != 1.0 or any(c is not None for c in cuts):
             parser.error(
-                "--add-patches, --support, --matcher-from, --working-scale-factor, --match-rule and "
-                "--nms-radius write a .pt weights file"
+                "--add-patches, --support, --matcher-from, --working-scale-factor, --match-rule, "
+                "--nms-radius and --matcher-layers write a .pt weights file"
             )
         out = export_checkpoint(args.src, args.dst, meta)
     else:
@@ -245,9 +270,13 @@ def main(argv: list[str] | None = None) -> None:
                 }
             except ValueError:
                 parser.error(f"--match-rule takes a probability and two whole numbers, got {args.match_rule}")
-        out = export_weights(
-            args.src, args.dst, meta, **scale, **grow, match_rule=rule, nms_radius=args.nms_radius
-        )
+        try:
+            out = export_weights(
+                args.src, args.dst, meta, **scale, **grow, match_rule=rule, nms_radius=args.nms_radius,
+                matcher_layers=args.matcher_layers,
+            )  # fmt: skip
+        except ValueError as err:
+            parser.error(str(err))
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
 
 

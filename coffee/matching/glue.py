@@ -19,6 +19,7 @@ clamped.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import torch
@@ -34,7 +35,13 @@ from torch import nn
 
 from coffee.checks import check_same_batch, check_shape
 
-__all__ = ["CoffeeGlue", "MatcherOutput", "masked_log_double_softmax", "normalize_keypoints"]
+__all__ = [
+    "CoffeeGlue",
+    "MatcherOutput",
+    "first_layers_state_dict",
+    "masked_log_double_softmax",
+    "normalize_keypoints",
+]
 
 # Pruning costs gathers; like kornia, only prune above this many points (-1: always).
 _PRUNING_MIN_KEYPOINTS = {"cpu": -1, "mps": -1, "cuda": 1024, "flash": 1536}
@@ -107,6 +114,39 @@ def normalize_keypoints(kpts: torch.Tensor, image_size: torch.Tensor, bound: flo
     scale = size.max(-1).values / 2
     out = (kpts - shift[:, None]) / scale[:, None, None]
     return out.nan_to_num(0.0).clamp(-bound, bound)
+
+
+def first_layers_state_dict(state: Mapping[str, torch.Tensor], n_layers: int, prefix: str = "") -> dict:
+    """A ``CoffeeGlue`` (or kornia ``LightGlue``) state dict cut to its first ``n_layers`` layers.
+
+    The transformer and assignment head of every layer from ``n_layers`` on, and the confidence heads from
+    ``n_layers - 1`` on, are dropped, and so is the derived ``confidence_thresholds`` (its schedule depends
+    on the depth). LightGlue is trained with a loss at every layer, so its first layers with their heads
+    are a complete, shallower matcher; nothing is re-initialised.
+
+    Args:
+        state: the state dict; keys of other modules pass through.
+        n_layers: layers to keep (>= 1).
+        prefix: the matcher's key prefix in ``state`` (e.g. ``"matcher."`` in a ``CoffeeModel``'s).
+
+    Returns:
+        A new dict that ``CoffeeGlue(n_layers=n_layers, ...)`` loads with only ``confidence_thresholds``
+        missing.
+    """
+    if n_layers < 1:
+        raise ValueError(f"n_layers must be >= 1, got {n_layers}")
+    kept = {"transformers": n_layers, "log_assignment": n_layers, "token_confidence": n_layers - 1}
+    out = {}
+    for key, value in state.items():
+        if key.startswith(prefix):
+            head, _, rest = key.removeprefix(prefix).partition(".")
+            index = rest.partition(".")[0]
+            if head == "confidence_thresholds":
+                continue
+            if head in kept and index.isdigit() and int(index) >= kept[head]:
+                continue
+        out[key] = value
+    return out
 
 
 def masked_log_double_softmax(

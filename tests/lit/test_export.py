@@ -200,3 +200,34 @@ def test_a_weights_file_reexports_with_another_keypoint_spacing(tmp_path):
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in spaced.state_dict().items())
     with pytest.raises(SystemExit):
         main([str(src), str(tmp_path / "nms2.ckpt"), "--nms-radius", "2"])
+
+
+def test_matcher_layers_keeps_the_first_layers_and_their_heads(tmp_path):
+    """``--matcher-layers K``: the cut matcher gives what the full one gives after its K-th layer."""
+    from coffee.model import load_weights, save_weights
+
+    deeper = {**SMALL, "matcher": {**SMALL["matcher"], "n_layers": 3}}
+    model = CoffeeModule(**deeper, working_scale=None).model
+    src = save_weights(model.eval(), tmp_path / "full.pt")
+    main([str(src), str(tmp_path / "cut.pt"), "--matcher-layers", "2"])
+    cut = load_weights(tmp_path / "cut.pt")
+    assert cut.matcher.n_layers == 2 and len(cut.matcher.transformers) == 2
+    assert len(cut.matcher.log_assignment) == 2 and len(cut.matcher.token_confidence) == 1
+    torch.manual_seed(0)
+    d = model.matcher.input_dim
+    kpts = (torch.rand(1, 20, 2) * 64, torch.rand(1, 15, 2) * 64)
+    args = (*kpts, torch.randn(1, 20, d), torch.randn(1, 15, d))
+    size = torch.tensor([64.0, 64.0])
+    full, short = model.matcher.train(), cut.matcher.train()
+    full.layer_outputs = True  # training mode with deep supervision: every layer's assignment
+    want = full(*args, size, size).layer_log_assignments[1]
+    got = short(*args, size, size)
+    torch.testing.assert_close(got.log_assignment, want)
+    kept = model.state_dict()
+    same = (torch.equal(v, kept[k]) for k, v in cut.state_dict().items() if "confidence_thresholds" not in k)
+    assert all(same)
+    for bad in ("0", "4"):
+        with pytest.raises(SystemExit):
+            main([str(src), str(tmp_path / "bad.pt"), "--matcher-layers", bad])
+    with pytest.raises(SystemExit):
+        main([str(src), str(tmp_path / "cut.ckpt"), "--matcher-layers", "2"])
