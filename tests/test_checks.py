@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from coffee.checks import as_numpy, as_tensor, check_shape
+from coffee.checks import as_numpy, as_tensor, check_finite, check_shape
 
 
 def test_as_numpy_of_tensors_arrays_and_lists():
@@ -50,3 +50,16 @@ def test_check_shape_message_and_type():
         check_shape(torch.zeros(2, 3, 8, 8), ["B", "1", "H", "W"], "image")
     with pytest.raises(TypeError, match=r"must be a torch\.Tensor"):
         check_shape(np.zeros((1, 1, 8, 8)), ["B", "1", "H", "W"])
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_check_finite_finds_one_bad_entry_and_passes_sums_that_overflow(bad):
+    big = torch.full((64, 64), 3e38)  # every entry finite, their sum not: must pass
+    check_finite(big, "big")
+    check_finite(torch.zeros(0), "empty")
+    x = torch.rand(3, 50, 50, requires_grad=True)
+    check_finite(x, "x")
+    for t in (x.detach().clone(), big.clone()):
+        t.view(-1)[137] = bad
+        with pytest.raises(ValueError, match="frame contains NaN or infinite"):
+            check_finite(t, "frame")

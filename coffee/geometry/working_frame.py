@@ -54,20 +54,18 @@ __all__ = [
 _EROSION = 3
 
 
-def _erode(image: torch.Tensor, k: int = _EROSION) -> torch.Tensor:
-    """(B,1,H,W) k x k minimum filter; the border takes the minimum of its in-frame neighbours.
+def _erode(image: torch.Tensor) -> torch.Tensor:
+    """(B,1,H,W) 3x3 minimum filter; the border takes the minimum of its in-frame neighbours.
 
-    Equal to ``-F.max_pool2d(-image, k, 1, k // 2)``, as two separable passes of ``torch.minimum`` over
-    shifted views: the pool runs 15-20x slower on a CPU (20 ms at 512 px, 300 ms at 2048 px on one core).
+    Equal to ``-F.max_pool2d(-image, 3, 1, 1)``, as two separable passes of in-place ``torch.minimum`` with
+    each neighbour: the pool runs 15-25x slower on a CPU (20 ms at 512 px, 300 ms at 2048 px on one core).
     """
-    r, (h, w) = k // 2, image.shape[-2:]
-    x = F.pad(image, (r, r, r, r), value=float("inf"))
-    rows = x[..., :, :w]
-    for i in range(1, k):
-        rows = torch.minimum(rows, x[..., :, i : i + w])
-    out = rows[..., :h, :]
-    for i in range(1, k):
-        out = torch.minimum(out, rows[..., i : i + h, :])
+    rows = image.clone()
+    torch.minimum(rows[..., :, 1:], image[..., :, :-1], out=rows[..., :, 1:])
+    torch.minimum(rows[..., :, :-1], image[..., :, 1:], out=rows[..., :, :-1])
+    out = rows.clone()
+    torch.minimum(out[..., 1:, :], rows[..., :-1, :], out=out[..., 1:, :])
+    torch.minimum(out[..., :-1, :], rows[..., 1:, :], out=out[..., :-1, :])
     return out
 
 
