@@ -7,6 +7,7 @@ from coffee.matching.losses import (
     LossOutput,
     PaperMatchingLoss,
     build_matching_loss,
+    distillation_loss,
     lightglue_nll_loss,
     paper_matching_loss,
 )
@@ -22,6 +23,7 @@ __all__ = [
     "PaperMatchingLoss",
     "PoseAwareLoss",
     "build_matching_loss",
+    "distillation_loss",
     "ground_truth_matches",
     "lightglue_nll_loss",
     "masked_log_double_softmax",

@@ -189,6 +189,47 @@ def test_pairs_without_enough_ground_truth_get_zero_weight(tiny_pairs_root):
     assert float(loss.detach()) == 0.0 and loss.requires_grad
 
 
+def test_a_teacher_matcher_teaches_the_student_only(tiny_pairs_root, tmp_path):
+    """distill_weight with a teacher: its loss trains the student's matcher; the teacher stays as it was."""
+    from coffee.matching.losses import distillation_loss
+    from coffee.model import convert_lightning_checkpoint, save_weights
+
+    deeper = {**SMALL, "matcher": {**SMALL["matcher"], "n_layers": 3}}
+    path = save_weights(CoffeeModule(**deeper).model, tmp_path / "teacher.pt")
+    # No pair has enough ground truth: the teacher's term is the whole loss.
+    model = CoffeeModule(
+        **{**SMALL, "min_gt_matches": 10**6}, augment=False, teacher=str(path), distill_weight=1.0
+    )
+    model.train()
+    batch = _batch(tiny_pairs_root, "train", [0, 1])
+    loss = model.training_step(batch, 0)
+    pair = model.forward_pair(batch)
+    assert not model.teacher.training and pair.teacher is not None
+    torch.testing.assert_close(loss, distillation_loss(pair.matches, pair.teacher).total)
+    before = {k: v.clone() for k, v in model.teacher.state_dict().items()}
+    optimizer = model.configure_optimizers()["optimizer"]
+    loss.backward()
+    assert model.matcher.log_assignment[-1].final_proj.weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in model.teacher.parameters())
+    optimizer.step()
+    assert all(torch.equal(v, model.teacher.state_dict()[k]) for k, v in before.items())
+    # A checkpoint keeps the teacher for resuming; the exported weights are the student's alone.
+    _, state = convert_lightning_checkpoint(
+        {"state_dict": model.state_dict(), "hyper_parameters": model.hparams}
+    )
+    assert not any(k.startswith("teacher") for k in state) and any(k.startswith("matcher.") for k in state)
+    with pytest.raises(ValueError, match="teacher"):
+        CoffeeModule(**SMALL, distill_weight=1.0)
+    narrow = {
+        **deeper,
+        "descriptor": {**DESCRIPTOR, "descriptor_dim": 32},
+        "matcher": {**deeper["matcher"], "input_dim": 32},
+    }
+    other = save_weights(CoffeeModule(**narrow).model, tmp_path / "narrow.pt")
+    with pytest.raises(ValueError, match="32-d"):
+        CoffeeModule(**SMALL, teacher=str(other), distill_weight=1.0)
+
+
 @pytest.mark.slow
 def test_checkpoint_round_trip(tiny_pairs_root, tmp_path, quiet_trainer):
     """load_from_checkpoint rebuilds the same network from the saved plain hyper-parameters."""
