@@ -458,7 +458,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             m0, m1 = f0.with_keypoints(pts0), f1.with_keypoints(pts1)
         out = self.model.match(m0, m1)
         teacher = None
-        if self.teacher is not None and self.training:
+        if self.teacher is not None and self.training and self.hparams.distill_weight > 0:
             with torch.no_grad():
                 self.teacher.eval()  # Lightning's train() reaches it too; it always runs as at inference
                 d0, d1 = m0.descriptors.detach(), m1.descriptors.detach()
@@ -519,7 +519,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         parts = {"matching": loss.detach(), "pairs_used": weight.mean(), "gt_matches": num_gt.float().mean()}
         for name, term in getattr(matching, "terms", {}).items():
             parts[f"matching_{name}"] = (term.detach() * weight).sum() / weight.sum().clamp(min=1)
-        if pair.teacher is not None and self.hparams.distill_weight > 0:
+        if pair.teacher is not None:
             from coffee.matching.losses import distillation_loss
 
             # Every pair: the teacher needs no ground truth, so pairs with too little of it teach too.
