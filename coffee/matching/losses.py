@@ -62,6 +62,24 @@ def _unpack(output: MatcherOutput | torch.Tensor, mask0, mask1):
     return la, mask0, mask1
 
 
+def _layers(
+    output: MatcherOutput | list[torch.Tensor] | torch.Tensor, mask0, mask1
+) -> tuple[list[torch.Tensor], torch.Tensor | None, torch.Tensor | None]:
+    """The per-layer log-assignments to supervise (every layer of a training-mode output, else the one
+    given) and the masks (a MatcherOutput's unless given)."""
+    if isinstance(output, MatcherOutput):
+        layers = output.layer_log_assignments or [output.log_assignment]
+        mask0 = output.mask0 if mask0 is None else mask0
+        mask1 = output.mask1 if mask1 is None else mask1
+    elif isinstance(output, torch.Tensor):
+        layers = [output]
+    else:
+        layers = list(output)
+    if not layers:
+        raise ValueError("no log-assignment to supervise")
+    return layers, mask0, mask1
+
+
 def _valid(gt: GroundTruth, la: torch.Tensor, mask0, mask1) -> tuple[torch.Tensor, torch.Tensor]:
     b, n1, m1 = la.shape
     if la.dim() != 3 or gt.matches0.shape != (b, n1 - 1) or gt.matches1.shape != (b, m1 - 1):
@@ -248,17 +266,9 @@ def lightglue_nll_loss(
     """
     conf0: list[torch.Tensor] = []
     conf1: list[torch.Tensor] = []
+    layers, mask0, mask1 = _layers(output, mask0, mask1)
     if isinstance(output, MatcherOutput):
-        layers = output.layer_log_assignments or [output.log_assignment]
-        mask0 = output.mask0 if mask0 is None else mask0
-        mask1 = output.mask1 if mask1 is None else mask1
         conf0, conf1 = output.confidence_logits0, output.confidence_logits1
-    elif isinstance(output, torch.Tensor):
-        layers = [output]
-    else:
-        layers = list(output)
-    if not layers:
-        raise ValueError("no log-assignment to supervise")
     v0, v1 = _valid(gt, layers[-1], mask0, mask1)
     n = len(layers)
     weights = torch.tensor([gamma ** (n - 1 - i) for i in range(n)], dtype=layers[-1].dtype)
@@ -302,16 +312,7 @@ def distillation_loss(
     Returns:
         :class:`LossOutput` with terms "distill_pos" and "distill_neg" (last layer).
     """
-    if isinstance(student, MatcherOutput):
-        layers = student.layer_log_assignments or [student.log_assignment]
-        mask0 = student.mask0 if mask0 is None else mask0
-        mask1 = student.mask1 if mask1 is None else mask1
-    elif isinstance(student, torch.Tensor):
-        layers = [student]
-    else:
-        layers = list(student)
-    if not layers:
-        raise ValueError("no log-assignment to distil into")
+    layers, mask0, mask1 = _layers(student, mask0, mask1)
     if teacher.shape != layers[-1].shape:
         raise ValueError(f"teacher {tuple(teacher.shape)} and student {tuple(layers[-1].shape)} differ")
     b, n1, m1 = teacher.shape
