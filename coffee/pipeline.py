@@ -173,7 +173,7 @@ class Coffee(ModelLayers, nn.Module):
         if img.dtype in (torch.uint8, torch.uint16, torch.uint32):
             # A frame as read from an 8- or 16-bit file: its full scale is 1 (as skimage's img_as_float).
             # Up to 16 bits, float32 holds every level and the quotient exactly as float64 rounds it (checked
-            # for all 65536): the division runs in the model's float32 then, at a third of the time.
+            # for all 65536): the division runs in the model's float32 then, not in float64.
             exact = img.dtype != torch.uint32 and dtype in (torch.float32, torch.float64)
             img = img.to(dtype if exact else torch.float64) / float(torch.iinfo(img.dtype).max)
         elif not img.is_floating_point():
