@@ -1,6 +1,12 @@
 """Matching: the CoffeeGlue matcher, ground-truth correspondences from depth, and the matching losses."""
 
-from coffee.matching.glue import CoffeeGlue, MatcherOutput, masked_log_double_softmax, normalize_keypoints
+from coffee.matching.glue import (
+    CoffeeGlue,
+    FusedTransformerLayer,
+    MatcherOutput,
+    masked_log_double_softmax,
+    normalize_keypoints,
+)
 from coffee.matching.ground_truth import GroundTruth, GroundTruthMatcher, ground_truth_matches, sample_depth
 from coffee.matching.losses import (
     LightGlueNLLLoss,
@@ -15,6 +21,7 @@ from coffee.matching.pose_loss import PoseAwareLoss, pose_aware_loss
 
 __all__ = [
     "CoffeeGlue",
+    "FusedTransformerLayer",
     "GroundTruth",
     "GroundTruthMatcher",
     "LightGlueNLLLoss",

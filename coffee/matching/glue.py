@@ -9,7 +9,8 @@ its own forward:
   log-assignment for deep supervision; the token-confidence logits of every layer but the last are kept
   for the confidence loss;
 - evaluation: LightGlue's adaptive depth (stop when enough tokens are confident) and width (drop points
-  that are confidently unmatchable), both optional.
+  that are confidently unmatchable), both optional; without gradients, each layer runs as
+  ``FusedTransformerLayer``, the same function in fewer matrix products.
 
 Keypoints are normalised here, with kornia's formula, and never range-checked: the rotary encoding is
 defined for any position, so augmented keypoints that leave the image are fine; only absurd values are
@@ -29,6 +30,7 @@ from kornia.feature.lightglue import (
     MatchAssignment,
     TokenConfidence,
     TransformerLayer,
+    apply_cached_rotary_emb,
     filter_matches,
 )
 from torch import nn
@@ -37,6 +39,7 @@ from coffee.checks import check_same_batch, check_shape
 
 __all__ = [
     "CoffeeGlue",
+    "FusedTransformerLayer",
     "MatcherOutput",
     "first_layers_state_dict",
     "masked_log_double_softmax",
@@ -230,6 +233,101 @@ def _filter(log_assignment: torch.Tensor, threshold: float, mask0, mask1):
     return m0, m1, s0, s1
 
 
+class FusedTransformerLayer:
+    """Inference form of one kornia ``TransformerLayer``: the same function in fewer matrix products.
+
+    Every linear map the layer applies token by token runs once over both images' tokens together
+    instead of once per image, and each block's output projection is folded into the first linear map of
+    its feed-forward net (the net's first map is linear, so
+    ``W_1 [x; W_o m + b_o] + b_1 = [W_1a, W_1b W_o] [x; m] + (b_1 + W_1b b_o)``). That removes two of the
+    nineteen ``d x d`` blocks of multiply-adds a token costs, and the products that are left are fewer
+    and larger. Equal to the layer up to float rounding (tested).
+
+    The folded weights are derived from the layer's parameters without gradients and rebuilt whenever a
+    parameter changes (a new tensor or an in-place update: an optimiser step, ``load_state_dict``), so
+    use it only where no gradient is wanted: :class:`CoffeeGlue` calls it under ``torch.no_grad`` or
+    ``torch.inference_mode`` with no padding masks, and kornia's layer otherwise.
+
+    Args:
+        layer: the kornia ``TransformerLayer`` to run.
+    """
+
+    def __init__(self, layer: TransformerLayer) -> None:
+        self.layer = layer
+        self._key: tuple | None = None
+        self._w: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def _weights(self) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+        key = tuple((p.data_ptr(), p._version, p.dtype) for p in self.layer.parameters())
+        if key == self._key:
+            return self._w
+        sa, ca = self.layer.self_attn, self.layer.cross_attn
+        d, h = sa.embed_dim, sa.num_heads
+        with torch.no_grad():
+            # kornia lays Wqkv's rows out as (head, head_dim, 3); (3, head, head_dim) gives q | k | v.
+            wqkv = sa.Wqkv.weight.view(h, d // h, 3, d).permute(2, 0, 1, 3).reshape(3 * d, d)
+            bqkv = sa.Wqkv.bias.view(h, d // h, 3).permute(2, 0, 1).reshape(3 * d)
+
+            def fold(ffn: nn.Sequential, out: nn.Linear) -> tuple[torch.Tensor, torch.Tensor]:
+                w1b = ffn[0].weight[:, d:]
+                weight = torch.cat([ffn[0].weight[:, :d], w1b @ out.weight], 1)
+                return weight.contiguous(), ffn[0].bias + w1b @ out.bias
+
+            self._w = {
+                "qkv": (wqkv.contiguous(), bqkv.contiguous()),
+                "self_ffn1": fold(sa.ffn, sa.out_proj),
+                "self_ffn2": (sa.ffn[3].weight, sa.ffn[3].bias),
+                "qk_v": (
+                    torch.cat([ca.to_qk.weight, ca.to_v.weight]),
+                    torch.cat([ca.to_qk.bias, ca.to_v.bias]),
+                ),
+                "cross_ffn1": fold(ca.ffn, ca.to_out),
+                "cross_ffn2": (ca.ffn[3].weight, ca.ffn[3].bias),
+            }
+        self._key = key
+        return self._w
+
+    def __call__(
+        self, desc0: torch.Tensor, desc1: torch.Tensor, encoding0: torch.Tensor, encoding1: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Run the layer.
+
+        Args:
+            desc0: (B,N,D) descriptors of image 0 (no padding).
+            desc1: (B,M,D).
+            encoding0: (2,B,1,N,D/H) rotary encoding of image 0, as ``LearnableFourierPositionalEncoding``.
+            encoding1: (2,B,1,M,D/H).
+
+        Returns:
+            The updated ``(desc0, desc1)``, as ``layer(desc0, desc1, encoding0, encoding1)``.
+        """
+        w = self._weights()
+        sa = self.layer.self_attn
+        h, n = sa.num_heads, desc0.shape[1]
+        split = lambda t: t.unflatten(-1, (h, -1)).transpose(1, 2)  # (B,T,D) -> (B,H,T,D/H)
+        merge = lambda t: t.transpose(1, 2).flatten(start_dim=-2)
+        attn = F.scaled_dot_product_attention
+        x = torch.cat([desc0, desc1], 1)
+        enc = torch.cat([encoding0, encoding1], -2)
+        q, k, v = (split(t) for t in F.linear(x, *w["qkv"]).chunk(3, -1))
+        q, k = apply_cached_rotary_emb(enc, q), apply_cached_rotary_emb(enc, k)
+        ctx = torch.cat(
+            [attn(q[:, :, :n], k[:, :, :n], v[:, :, :n]), attn(q[:, :, n:], k[:, :, n:], v[:, :, n:])], 2
+        )
+        x = x + self._ffn(x, merge(ctx), w["self_ffn1"], sa.ffn[1], w["self_ffn2"])
+        qk, v = (split(t) for t in F.linear(x, *w["qk_v"]).chunk(2, -1))
+        qk0, qk1 = qk[:, :, :n], qk[:, :, n:]
+        msg = torch.cat([attn(qk0, qk1, v[:, :, n:]), attn(qk1, qk0, v[:, :, :n])], 2)
+        x = x + self._ffn(x, merge(msg), w["cross_ffn1"], self.layer.cross_attn.ffn[1], w["cross_ffn2"])
+        return x[:, :n], x[:, n:]
+
+    @staticmethod
+    def _ffn(x, message, first, norm: nn.LayerNorm, second) -> torch.Tensor:
+        y = F.linear(torch.cat([x, message], -1), *first)
+        y = F.layer_norm(y, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+        return F.linear(F.gelu(y), *second)
+
+
 class CoffeeGlue(nn.Module):
     """LightGlue matcher whose forward keeps the graph back to the input descriptors.
 
@@ -297,6 +395,7 @@ class CoffeeGlue(nn.Module):
         self.transformers = nn.ModuleList(
             [TransformerLayer(descriptor_dim, num_heads, flash) for _ in range(n_layers)]
         )
+        self._fused: list[FusedTransformerLayer] = []  # built on first use, see _fused_layers
         self.log_assignment = nn.ModuleList([MatchAssignment(descriptor_dim) for _ in range(n_layers)])
         self.token_confidence = nn.ModuleList([TokenConfidence(descriptor_dim) for _ in range(n_layers - 1)])
         # LightGlue's schedule: stricter confidence early, 0.8 at the end.
@@ -446,6 +545,13 @@ class CoffeeGlue(nn.Module):
             stop_layer=self.n_layers,
         )
 
+    def _fused_layers(self) -> list[FusedTransformerLayer]:
+        if len(self._fused) != len(self.transformers) or any(
+            f.layer is not t for f, t in zip(self._fused, self.transformers)
+        ):
+            self._fused = [FusedTransformerLayer(t) for t in self.transformers]
+        return self._fused
+
     def _min_prune(self, device: torch.device) -> int:
         if self.pruning_min_keypoints is not None:
             return self.pruning_min_keypoints
@@ -472,11 +578,17 @@ class CoffeeGlue(nn.Module):
             vm0, vm1 = mask0, mask1
         desc0, desc1, enc0, enc1 = self._encode(k0, k1, desc0, desc1)
         am0, am1 = self._attn_masks(vm0, vm1)
+        # Without gradients or padding, the same layers in fewer matrix products.
+        fused = am0 is None and not torch.is_grad_enabled() and not (self.flash and device.type == "cuda")
+        layers = self._fused_layers() if fused else None
         c0s, c1s = [], []
         min_prune = self._min_prune(device)
         i = 0
         for i in range(self.n_layers):
-            desc0, desc1 = self.transformers[i](desc0, desc1, enc0, enc1, mask0=am0, mask1=am1)
+            if layers is not None:
+                desc0, desc1 = layers[i](desc0, desc1, enc0, enc1)
+            else:
+                desc0, desc1 = self.transformers[i](desc0, desc1, enc0, enc1, mask0=am0, mask1=am1)
             if i == self.n_layers - 1:
                 break
             t0 = t1 = None

@@ -7,7 +7,13 @@ import torch
 from kornia.feature import LightGlue
 from kornia.feature.lightglue import normalize_keypoints as kornia_normalize
 
-from coffee.matching import CoffeeGlue, MatcherOutput, masked_log_double_softmax, normalize_keypoints
+from coffee.matching import (
+    CoffeeGlue,
+    FusedTransformerLayer,
+    MatcherOutput,
+    masked_log_double_softmax,
+    normalize_keypoints,
+)
 
 DIM, LAYERS, HEADS = 64, 2, 4
 SIZE = torch.tensor([[80.0, 60.0]])
@@ -255,3 +261,56 @@ def test_last_layer_only_gives_the_same_assignment() -> None:
     assert len(last.layer_log_assignments) == 1 and last.confidence_logits0 == []
     torch.testing.assert_close(last.log_assignment, full.log_assignment)
     assert torch.equal(last.matches0, full.matches0)
+
+
+@pytest.mark.parametrize("b", [1, 2])
+def test_fused_layer_equals_kornia_layer(dtype, b: int) -> None:
+    model = CoffeeGlue(DIM, 1, HEADS, DIM).to(dtype).eval()
+    k0, k1, d0, d1, s = _inputs(b=b, n=23, m=17, dtype=dtype)
+    with torch.no_grad():
+        for p in model.parameters():  # not the initial biases of zero: the folding must carry them
+            p.add_(0.05 * torch.randn_like(p))
+        enc0 = model.posenc(normalize_keypoints(k0, s))
+        enc1 = model.posenc(normalize_keypoints(k1, s))
+        layer = model.transformers[0]
+        want = layer(d0, d1, enc0, enc1)
+        got = FusedTransformerLayer(layer)(d0, d1, enc0, enc1)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    for g, w in zip(got, want):
+        assert g.shape == w.shape
+        torch.testing.assert_close(g, w, atol=tol, rtol=tol)
+
+
+def test_fused_layer_follows_parameter_updates() -> None:
+    """The folded weights are a cache: an in-place update or a loaded state dict must reach them."""
+    model = CoffeeGlue(DIM, 1, HEADS, DIM).eval()
+    k0, k1, d0, d1, s = _inputs(b=1)
+    enc0, enc1 = model.posenc(normalize_keypoints(k0, s)), model.posenc(normalize_keypoints(k1, s))
+    layer = model.transformers[0]
+    fused = FusedTransformerLayer(layer)
+    with torch.inference_mode():
+        before = fused(d0, d1, enc0, enc1)[0]
+    with torch.no_grad():
+        layer.self_attn.out_proj.weight.mul_(3.0)  # as an optimiser step: in place
+        want = layer(d0, d1, enc0, enc1)[0]
+        got = fused(d0, d1, enc0, enc1)[0]
+    assert not torch.allclose(before, want, atol=1e-3)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    other = CoffeeGlue(DIM, 1, HEADS, DIM)
+    model.load_state_dict(other.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(fused(d0, d1, enc0, enc1)[0], layer(d0, d1, enc0, enc1)[0])
+
+
+def test_eval_with_gradients_runs_the_kornia_layers() -> None:
+    """The fused layers hold no graph: an evaluation forward that wants gradients must not use them."""
+    model = CoffeeGlue(DIM, LAYERS, HEADS, DIM, depth_confidence=-1, width_confidence=-1).eval()
+    k0, k1, d0, d1, s = _inputs(b=1)
+    d0.requires_grad_(True)
+    out = model(k0, k1, d0, d1, s, s)
+    out.log_assignment[:, :-1, -1].sum().backward()
+    assert d0.grad is not None and float(d0.grad.abs().sum()) > 0
+    assert float(model.transformers[0].self_attn.out_proj.weight.grad.abs().sum()) > 0
+    with torch.no_grad():
+        fast = model(k0, k1, d0, d1, s, s)
+    torch.testing.assert_close(fast.log_assignment, out.log_assignment.detach(), atol=1e-5, rtol=1e-5)
