@@ -244,8 +244,10 @@ class FusedTransformerLayer:
     and larger. Equal to the layer up to float rounding (tested).
 
     The folded weights are derived from the layer's parameters without gradients and rebuilt whenever a
-    parameter changes (a new tensor or an in-place update: an optimiser step, ``load_state_dict``), so
-    use it only where no gradient is wanted: :class:`CoffeeGlue` calls it under ``torch.no_grad`` or
+    parameter changes (a new tensor or an in-place update: an optimiser step, ``load_state_dict``); they
+    hold about 13 ``d x d`` floats a layer beside the layer's own (31 MB for the 9-layer 256-d matcher).
+    Gradients would not reach the parameters, so a call that could record them for a parameter that
+    wants them is refused: :class:`CoffeeGlue` calls it under ``torch.no_grad`` or
     ``torch.inference_mode`` with no padding masks, and kornia's layer otherwise.
 
     Args:
@@ -258,7 +260,15 @@ class FusedTransformerLayer:
         self._w: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def _weights(self) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
-        key = tuple((p.data_ptr(), p._version, p.dtype) for p in self.layer.parameters())
+        params = list(self.layer.parameters())
+        if torch.is_grad_enabled() and any(p.requires_grad for p in params):
+            raise RuntimeError(
+                "FusedTransformerLayer is for inference: its folded weights carry no gradient to the "
+                "layer's parameters; run it under torch.no_grad() or torch.inference_mode(), or call the "
+                "kornia layer itself to train"
+            )
+        # The version counter moves with every in-place update, so the key sees optimiser steps too.
+        key = tuple((p.data_ptr(), p._version, p.dtype) for p in params)
         if key == self._key:
             return self._w
         sa, ca = self.layer.self_attn, self.layer.cross_attn

@@ -300,6 +300,8 @@ def test_fused_layer_follows_parameter_updates() -> None:
     model.load_state_dict(other.state_dict())
     with torch.no_grad():
         torch.testing.assert_close(fused(d0, d1, enc0, enc1)[0], layer(d0, d1, enc0, enc1)[0])
+    with pytest.raises(RuntimeError, match="inference"):
+        fused(d0, d1, enc0, enc1)  # gradients on: the folded weights would cut them off
 
 
 def test_eval_with_gradients_runs_the_kornia_layers() -> None:
