@@ -237,6 +237,9 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         eval_top_k: the K of the validation's precision at K (the paper reports 100, 200, 500).
         train_detector: let the optimiser move the detector's continuous settings (thresholds,
             smoothing); the paper trains descriptor and matcher only, pose-aware fine-tuning all three.
+        train_descriptor: let the optimiser move the descriptor (the paper's); False freezes it, batch
+            norm statistics included (it runs as at inference), so that only the matcher learns, e.g. a new
+            matcher on a trained descriptor.
         cache_detections: while the detector is frozen, keep each pair's detections and ground truth from
             the first time it is seen (``coffee.lit.detection_cache``): later epochs skip both.
         match_rule: the model's :class:`~coffee.model.MatchRule` (its dict; None: the defaults), which the
@@ -278,6 +281,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         augment_rotation: float = math.pi,
         eval_top_k: int = 100,
         train_detector: bool = False,
+        train_descriptor: bool = True,
         cache_detections: bool = True,
         match_rule: Mapping[str, Any] | None = None,
         working_scale: Mapping[str, Any] | WorkingScale | str | None = "auto",
@@ -326,6 +330,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         self.model = CoffeeModel(detector, descriptor, matcher, rule, scale)
         self._working_meter = WorkingScaleMeter() if auto else None
         self.detector.freeze(not train_detector)
+        self.descriptor.requires_grad_(train_descriptor)
         self._detection_cache = DetectionCache()
         self.matching_loss = build_matching_loss(loss, **loss_kwargs)
         self.matcher.layer_outputs = bool(self.matching_loss.reads_layers)
@@ -640,6 +645,12 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         sums = (self.val_tp, self.val_pred, self.val_gt, self.val_k_hit, self.val_k_sel)
         for metric in (self.val_loss, *sums, self.val_pixel_error):
             metric.reset()
+
+    def train(self, mode: bool = True) -> CoffeeModule:
+        super().train(mode)
+        if not getattr(self, "hparams", {}).get("train_descriptor", True):
+            self.descriptor.eval()  # frozen: its batch norms keep their running statistics
+        return self
 
     def configure_optimizers(self) -> dict[str, Any]:
         h = self.hparams

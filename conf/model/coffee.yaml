@@ -47,5 +47,6 @@ augment_shift: 0.1
 augment_rotation: 3.141592653589793
 eval_top_k: 100         # validation precision at K (the paper's table: K = 100, 200, 500)
 train_detector: false   # the paper trains descriptor + matcher; finetune_pose also the detector
+train_descriptor: true  # false: the descriptor frozen (batch norm statistics too), only the matcher learns
 cache_detections: true  # frozen detector: keep each pair's keypoints and ground truth after its first epoch
 train_at_working_scale: false  # train on frames resampled to working_scale, as inference runs (needs a fixed one)

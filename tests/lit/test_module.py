@@ -395,3 +395,28 @@ def test_validation_scores_the_shipped_rule(tiny_pairs_root):
     selected = model.model.select_matches(pair.matches, pair.keypoints0, pair.keypoints1)
     assert model.model.match_rule == MatchRule(max_matches=5)
     assert float(model.val_pred.compute()) == sum(len(p) for p, _ in selected) <= 10
+
+
+def test_frozen_descriptor_stays_as_it_was(tiny_pairs_root):
+    """train_descriptor=False: an optimiser step moves the matcher only, and batch norm statistics stay."""
+    model = CoffeeModule(**SMALL, train_descriptor=False)
+    model.train()
+    assert not model.descriptor.training and model.matcher.training
+    before = {k: v.clone() for k, v in model.descriptor.state_dict().items()}
+    matcher_before = model.matcher.log_assignment[-1].final_proj.weight.clone()
+    optimizer = model.configure_optimizers()["optimizer"]
+    assert not any(p is q for group in optimizer.param_groups for p in group["params"]
+                   for q in model.descriptor.parameters())  # fmt: skip
+    loss = model.training_step(_batch(tiny_pairs_root, "train", [0, 1]), 0)
+    loss.backward()
+    optimizer.step()
+    assert all(torch.equal(v, model.descriptor.state_dict()[k]) for k, v in before.items())
+    assert not torch.equal(matcher_before, model.matcher.log_assignment[-1].final_proj.weight)
+    # The default trains it, batch norm statistics included.
+    trained = CoffeeModule(**SMALL)
+    trained.train()
+    assert trained.descriptor.training
+    stats = {k: v.clone() for k, v in trained.descriptor.state_dict().items() if "running" in k}
+    assert stats
+    trained.training_step(_batch(tiny_pairs_root, "train", [0, 1]), 0)
+    assert any(not torch.equal(v, trained.descriptor.state_dict()[k]) for k, v in stats.items())
