@@ -248,7 +248,7 @@ class FusedTransformerLayer:
     hold about 13 ``d x d`` floats a layer beside the layer's own (31 MB for the 9-layer 256-d matcher).
     Gradients would not reach the parameters, so a call that could record them for a parameter that
     wants them is refused: :class:`CoffeeGlue` calls it under ``torch.no_grad`` or
-    ``torch.inference_mode`` with no padding masks, and kornia's layer otherwise.
+    ``torch.inference_mode``, and kornia's layer otherwise.
 
     Args:
         layer: the kornia ``TransformerLayer`` to run.
@@ -298,36 +298,57 @@ class FusedTransformerLayer:
         return self._w
 
     def __call__(
-        self, desc0: torch.Tensor, desc1: torch.Tensor, encoding0: torch.Tensor, encoding1: torch.Tensor
+        self,
+        desc0: torch.Tensor,
+        desc1: torch.Tensor,
+        encoding0: torch.Tensor,
+        encoding1: torch.Tensor,
+        mask0: torch.Tensor | None = None,
+        mask1: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Run the layer.
 
         Args:
-            desc0: (B,N,D) descriptors of image 0 (no padding).
+            desc0: (B,N,D) descriptors of image 0.
             desc1: (B,M,D).
             encoding0: (2,B,1,N,D/H) rotary encoding of image 0, as ``LearnableFourierPositionalEncoding``.
             encoding1: (2,B,1,M,D/H).
+            mask0: (B,N) bool, False for padding, or None (no padding); with it, ``mask1`` too.
+            mask1: (B,M) bool or None.
 
         Returns:
-            The updated ``(desc0, desc1)``, as ``layer(desc0, desc1, encoding0, encoding1)``.
+            The updated ``(desc0, desc1)``, as ``layer(desc0, desc1, encoding0, encoding1)``; with masks,
+            as kornia's masked layer at the real points (padded points attend to the real ones here
+            instead of to none: their outputs are not defined).
         """
         w = self._weights()
         sa = self.layer.self_attn
         h, n = sa.num_heads, desc0.shape[1]
         split = lambda t: t.unflatten(-1, (h, -1)).transpose(1, 2)  # (B,T,D) -> (B,H,T,D/H)
         merge = lambda t: t.transpose(1, 2).flatten(start_dim=-2)
-        attn = F.scaled_dot_product_attention
+        # Padding masks the keys only, (B,1,1,T); a side with no real point gives NaN, zeroed as kornia does.
+        keys0 = None if mask0 is None else mask0[:, None, None, :]
+        keys1 = None if mask1 is None else mask1[:, None, None, :]
+
+        def attn(q, k, v, keys):
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=keys)
+            return out if keys is None else out.nan_to_num()
+
         x = torch.cat([desc0, desc1], 1)
         enc = torch.cat([encoding0, encoding1], -2)
         q, k, v = (split(t) for t in F.linear(x, *w["qkv"]).chunk(3, -1))
         q, k = apply_cached_rotary_emb(enc, q), apply_cached_rotary_emb(enc, k)
         ctx = torch.cat(
-            [attn(q[:, :, :n], k[:, :, :n], v[:, :, :n]), attn(q[:, :, n:], k[:, :, n:], v[:, :, n:])], 2
+            [
+                attn(q[:, :, :n], k[:, :, :n], v[:, :, :n], keys0),
+                attn(q[:, :, n:], k[:, :, n:], v[:, :, n:], keys1),
+            ],
+            2,
         )
         x = x + self._ffn(x, merge(ctx), w["self_ffn1"], sa.ffn[1], w["self_ffn2"])
         qk, v = (split(t) for t in F.linear(x, *w["qk_v"]).chunk(2, -1))
         qk0, qk1 = qk[:, :, :n], qk[:, :, n:]
-        msg = torch.cat([attn(qk0, qk1, v[:, :, n:]), attn(qk1, qk0, v[:, :, :n])], 2)
+        msg = torch.cat([attn(qk0, qk1, v[:, :, n:], keys1), attn(qk1, qk0, v[:, :, :n], keys0)], 2)
         x = x + self._ffn(x, merge(msg), w["cross_ffn1"], self.layer.cross_attn.ffn[1], w["cross_ffn2"])
         return x[:, :n], x[:, n:]
 
@@ -588,15 +609,16 @@ class CoffeeGlue(nn.Module):
             vm0, vm1 = mask0, mask1
         desc0, desc1, enc0, enc1 = self._encode(k0, k1, desc0, desc1)
         am0, am1 = self._attn_masks(vm0, vm1)
-        # Without gradients or padding, the same layers in fewer matrix products.
-        fused = am0 is None and not torch.is_grad_enabled() and not (self.flash and device.type == "cuda")
+        # Without gradients, the same layers in fewer matrix products.
+        fused = not torch.is_grad_enabled() and not (self.flash and device.type == "cuda")
         layers = self._fused_layers() if fused else None
+        fm0, fm1 = (None, None) if am0 is None else (vm0, vm1)
         c0s, c1s = [], []
         min_prune = self._min_prune(device)
         i = 0
         for i in range(self.n_layers):
             if layers is not None:
-                desc0, desc1 = layers[i](desc0, desc1, enc0, enc1)
+                desc0, desc1 = layers[i](desc0, desc1, enc0, enc1, fm0, fm1)
             else:
                 desc0, desc1 = self.transformers[i](desc0, desc1, enc0, enc1, mask0=am0, mask1=am1)
             if i == self.n_layers - 1:

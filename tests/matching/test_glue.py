@@ -281,6 +281,27 @@ def test_fused_layer_equals_kornia_layer(dtype, b: int) -> None:
         torch.testing.assert_close(g, w, atol=tol, rtol=tol)
 
 
+def test_fused_layer_with_padding_equals_kornia_at_the_real_points() -> None:
+    model = CoffeeGlue(DIM, 1, HEADS, DIM).double().eval()
+    k0, k1, d0, d1, s = _inputs(b=3, n=19, m=14, dtype=torch.float64)
+    mask0 = torch.ones(3, 19, dtype=torch.bool)
+    mask1 = torch.ones(3, 14, dtype=torch.bool)
+    mask0[0, 12:] = False
+    mask1[1, ::2] = False
+    mask1[2] = False  # a side with no real point: image 0 of that pair gets no message
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        enc0 = model.posenc(normalize_keypoints(k0, s))
+        enc1 = model.posenc(normalize_keypoints(k1, s))
+        layer = model.transformers[0]
+        want = layer(d0, d1, enc0, enc1, mask0=mask0[:, None, :, None], mask1=mask1[:, None, :, None])
+        got = FusedTransformerLayer(layer)(d0, d1, enc0, enc1, mask0, mask1)
+    assert all(torch.isfinite(g).all() for g in got)
+    torch.testing.assert_close(got[0][mask0], want[0][mask0], atol=1e-12, rtol=1e-12)
+    torch.testing.assert_close(got[1][mask1], want[1][mask1], atol=1e-12, rtol=1e-12)
+
+
 def test_fused_layer_follows_parameter_updates() -> None:
     """The folded weights are a cache: an in-place update or a loaded state dict must reach them."""
     model = CoffeeGlue(DIM, 1, HEADS, DIM).eval()
