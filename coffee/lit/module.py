@@ -648,7 +648,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
 
     def train(self, mode: bool = True) -> CoffeeModule:
         super().train(mode)
-        if not getattr(self, "hparams", {}).get("train_descriptor", True):
+        if not self.hparams.get("train_descriptor", True):  # absent from older checkpoints
             self.descriptor.eval()  # frozen: its batch norms keep their running statistics
         return self
 
