@@ -123,6 +123,7 @@ def evaluate_from_config(cfg: DictConfig) -> dict[str, Any]:
         pixel_counts=list(cfg.pixel_counts),
         pose_method=str(cfg.pose.method),
         pose_threshold=float(cfg.pose.threshold_px),
+        pose_refine=bool(cfg.pose.refine),
         gt_threshold=float(cfg.gt_threshold),
         example_pair=int(cfg.example_pair),
         progress=bool(cfg.progress),

@@ -117,10 +117,16 @@ class Coffee(ModelLayers, nn.Module):
         pose_method: backend of `coffee.geometry.estimate_relative_pose` ("magsac", "poselib", ...).
         pose_threshold_px: RANSAC inlier threshold in pixels of the model's working frame (the frames it
             was trained at); converted to each pair's own pixels by :meth:`pose_threshold`.
+        pose_refine: polish the solver's pose on its inliers (`coffee.geometry.estimate_relative_pose`'s
+            ``refine``, its default). False gives the backend's pose alone.
     """
 
     def __init__(
-        self, model: CoffeeModel, pose_method: str = "magsac", pose_threshold_px: float = 1.0
+        self,
+        model: CoffeeModel,
+        pose_method: str = "magsac",
+        pose_threshold_px: float = 1.0,
+        pose_refine: bool = True,
     ) -> None:
         super().__init__()
         if not isinstance(model, CoffeeModel):
@@ -128,6 +134,7 @@ class Coffee(ModelLayers, nn.Module):
         self.model = model
         self.pose_method = pose_method
         self.pose_threshold_px = float(pose_threshold_px)
+        self.pose_refine = bool(pose_refine)
 
     @classmethod
     def from_pretrained(
@@ -139,7 +146,7 @@ class Coffee(ModelLayers, nn.Module):
             path: a ``.pt`` weights file or a Lightning ``.ckpt`` (converted on the fly; no Lightning
                 needed); None loads the reference model shipped with the package.
             map_location: device to load onto.
-            kwargs: passed to `Coffee` (pose_method, pose_threshold_px).
+            kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine).
         """
         weights = Path(path) if path is not None else default_checkpoint()
         if path is None and not weights.is_file():
@@ -294,6 +301,7 @@ class Coffee(ModelLayers, nn.Module):
             method=self.pose_method,
             threshold_px=self.pose_threshold(f0, f1),
             range_m=range_m,
+            refine=self.pose_refine,
         )
         timings["pose"] = time.perf_counter() - t0
         return _estimate(pose, timings, kpts0, kpts1, pairs, scores)

@@ -67,6 +67,7 @@ def _evaluate_pair(
     pose_ks: Sequence[int],
     pose_method: str,
     pose_threshold: float,
+    pose_refine: bool,
     gt_threshold: float,
     keep_example: bool,
 ) -> None:
@@ -103,6 +104,7 @@ def _evaluate_pair(
             K1,
             method=pose_method,
             threshold_px=threshold,
+            refine=pose_refine,
         )
         rec.t_pose.setdefault(k, []).append(time.perf_counter() - s)
         # No pose: the identity (RelativePose.R is the identity when ok is False).
@@ -198,6 +200,7 @@ def run_evaluation(
     pixel_counts: Sequence[int] = (10, 20, 50, 100, 200, 500, 1000, 2000),
     pose_method: str = "magsac",
     pose_threshold: float = 1.0,
+    pose_refine: bool = True,
     gt_threshold: float = 1.0,
     example_pair: int = 0,
     progress: bool = True,
@@ -214,6 +217,7 @@ def run_evaluation(
         pixel_counts: numbers of matches of the pixel-error curve.
         pose_method: backend of ``coffee.geometry.estimate_relative_pose``.
         pose_threshold: its inlier threshold in pixels.
+        pose_refine: polish each pose on its inliers (``estimate_relative_pose``'s ``refine``).
         gt_threshold: ground-truth reprojection threshold in pixels.
         example_pair: index of the pair whose matches are drawn for every method.
         progress: show a rich progress bar.
@@ -248,6 +252,7 @@ def run_evaluation(
                     pose_ks,
                     pose_method,
                     pose_threshold,
+                    pose_refine,
                     gt_threshold,
                     index == example_pair,
                 )
@@ -261,6 +266,7 @@ def run_evaluation(
             "pixel_counts": list(pixel_counts),
             "pose_method": pose_method,
             "pose_threshold_px": pose_threshold,
+            "pose_refine": pose_refine,
             "gt_threshold_px": gt_threshold,
             "aggregation": "pooled over pairs (P/R/F1, PR curve, P@K); per-pair mean/std (rotation)",
             "pr_auc_rule": "average precision: sum over thresholds of (R_t - R_{t-1}) * P_t",

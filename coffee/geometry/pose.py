@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from coffee.checks import as_numpy
+from coffee.geometry.epipolar import sampson_error
 from coffee.geometry.rotation import _safe_norm, pose_matrix
 from coffee.geometry.rotation import rotation_error as rotation_error  # the pose errors, beside the solver
 
@@ -191,6 +192,18 @@ def _poselib(x0, x1, thr, confidence, max_iterations):
     return _skew(t / max(np.linalg.norm(t), 1e-300)) @ R, inl, R, t
 
 
+def _triangulate(x0: np.ndarray, x1: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(N,3) camera-0 points of the (N,2) normalised matches under ``(R, t)`` (linear, OpenCV's DLT); rows
+    at infinity are NaN."""
+    import cv2
+
+    P0 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P1 = np.hstack([R, t.reshape(3, 1)])
+    Xh = cv2.triangulatePoints(P0, P1, x0.T.copy(), x1.T.copy())
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (Xh[:3] / Xh[3]).T
+
+
 def _range_scale(x0: np.ndarray, x1: np.ndarray, R: np.ndarray, t: np.ndarray, range_m: float) -> float:
     """Scale that makes the unit ``t`` metric: the range over the median triangulated inlier depth (camera 0).
 
@@ -198,16 +211,54 @@ def _range_scale(x0: np.ndarray, x1: np.ndarray, R: np.ndarray, t: np.ndarray, r
     the observed target surface at frame 0, as a boresighted laser range finder gives it; the median depth
     of the triangulated inliers stands in for that surface depth.
     """
-    import cv2
-
-    P0 = np.hstack([np.eye(3), np.zeros((3, 1))])
-    P1 = np.hstack([R, t.reshape(3, 1)])
-    Xh = cv2.triangulatePoints(P0, P1, x0.T.copy(), x1.T.copy())
-    z = Xh[2] / Xh[3]
+    z = _triangulate(x0, x1, R, t)[:, 2]
     z = z[np.isfinite(z) & (z > 0)]
     if len(z) == 0:
         return float("nan")
     return float(range_m / np.median(z))
+
+
+def _pinhole(K: np.ndarray) -> dict:
+    return {"model": "PINHOLE", "width": 2, "height": 2, "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+
+
+def _refine(p0, p1, x0, x1, K0, K1, R, t, inliers, threshold_px: float, thr: float):
+    """Polish ``(R, t)`` on the solver's ``inliers``; returns the refined ``(R, t, inliers)``, or None if it
+    keeps fewer than five inliers (the solver's pose then stands).
+
+    Levenberg-Marquardt (PoseLib's ``refine_relative_pose``) on the Sampson error of the inlying (N,2)
+    matches, in pixels (``p0``, ``p1`` with ``K0``, ``K1``), under a Cauchy loss of scale ``threshold_px``:
+    a continuous fit of every inlier rather than the solver's last sample or consensus step. Only the
+    inliers: over all matches the loss lets consistent wrong matches pull (a weak model's matches on the
+    limb, which stays put, drew its poses towards no motion). The inliers are then those of the refined
+    pose among all matches: Sampson error under ``thr`` (the normalised points ``x0``, ``x1``) and in front
+    of both cameras, for the sign of ``t`` that puts more of them there.
+    """
+    import poselib
+
+    pose = poselib.CameraPose()
+    pose.R, pose.t = R, t
+    options = {"loss_type": "CAUCHY", "loss_scale": threshold_px, "max_iterations": 100}
+    refined, _ = poselib.refine_relative_pose(
+        p0[inliers], p1[inliers], pose, _pinhole(K0), _pinhole(K1), options
+    )
+    R, t = np.asarray(refined.R, np.float64), np.asarray(refined.t, np.float64).reshape(3)
+    if not (np.isfinite(R).all() and np.isfinite(t).all()) or np.linalg.norm(t) == 0:
+        return None
+    t = t / np.linalg.norm(t)
+    E = torch.from_numpy(_skew(t) @ R)[None]
+    err = sampson_error(torch.from_numpy(x0)[None], torch.from_numpy(x1)[None], E, squared=False)[0].numpy()
+    # The Sampson error cannot tell t from -t, and the refinement may cross over: keep the sign under
+    # which more of the epipolar inliers lie in front of both cameras (the cheirality check).
+    best = None
+    for sign in (1.0, -1.0):
+        X0 = _triangulate(x0, x1, R, sign * t)
+        with np.errstate(invalid="ignore"):
+            front = (X0[:, 2] > 0) & ((X0 @ R.T + sign * t)[:, 2] > 0)
+        keep = (err < thr) & front
+        if best is None or keep.sum() > best[2].sum():
+            best = (R, sign * t, keep)
+    return best if best[2].sum() >= _MIN_MATCHES else None
 
 
 def estimate_relative_pose(
@@ -222,6 +273,7 @@ def estimate_relative_pose(
     range_m: float | None = None,
     weights: np.ndarray | torch.Tensor | None = None,
     seed: int | None = 0,
+    refine: bool = True,
 ) -> RelativePose:
     """Robust relative pose of camera 1 w.r.t. camera 0 from pixel correspondences.
 
@@ -241,6 +293,10 @@ def estimate_relative_pose(
         weights: optional (N,) match confidences; matches with weight <= 0 (or non-finite) are left out, and
             the kornia backend uses them to guide its sampling.
         seed: random seed of the kornia backend (OpenCV and PoseLib are deterministic).
+        refine: polish the backend's pose on its inliers (Levenberg-Marquardt on the Sampson error under a
+            Cauchy loss of scale ``threshold_px``, see :func:`_refine`) and take the inliers again. On by
+            default: on 215 validation pairs of five cameras it lowered the rotation error of COFFEE's
+            and SIFT's matches alike (docs/pose.md); False gives the backend's pose alone.
 
     Returns:
         :class:`RelativePose`; ``ok=False`` with a ``reason`` (never an exception) on too few matches, NaN or
@@ -285,6 +341,11 @@ def estimate_relative_pose(
         return _failure(n, f"{method} solver failed: {err}", method, start)
     if E is None or R is None or t is None or not (np.isfinite(R).all() and np.isfinite(t).all()):
         return _failure(n, f"{method} found no essential matrix with enough support", method, start)
+    if refine and inl.sum() >= _MIN_MATCHES:
+        R, t = np.asarray(R, np.float64), np.ravel(t)
+        polished = _refine(p0[idx], p1[idx], x0, x1, K0n, K1n, R, t, inl, threshold_px, thr)
+        if polished is not None:
+            R, t, inl = polished
     if inl.sum() < _MIN_MATCHES:
         return _failure(
             n, f"too few inliers after the cheirality check: {int(inl.sum())} < {_MIN_MATCHES}", method, start
@@ -395,6 +456,7 @@ class RelativePoseEstimator(nn.Module):
         threshold_px: inlier threshold in pixels.
         confidence: RANSAC confidence.
         max_iterations: RANSAC iteration cap.
+        refine: polish the pose on every match (see :func:`estimate_relative_pose`).
     """
 
     def __init__(
@@ -403,12 +465,13 @@ class RelativePoseEstimator(nn.Module):
         threshold_px: float = 1.0,
         confidence: float = 0.9999,
         max_iterations: int = 10000,
+        refine: bool = True,
     ) -> None:
         super().__init__()
         if method not in POSE_METHODS:
             raise ValueError(f"unknown pose method {method!r}; choose one of {POSE_METHODS}")
         self.method, self.threshold_px = method, threshold_px
-        self.confidence, self.max_iterations = confidence, max_iterations
+        self.confidence, self.max_iterations, self.refine = confidence, max_iterations, refine
 
     def forward(self, kpts0, kpts1, K0, K1, range_m: float | None = None, weights=None) -> RelativePose:
         return estimate_relative_pose(
@@ -422,6 +485,7 @@ class RelativePoseEstimator(nn.Module):
             max_iterations=self.max_iterations,
             range_m=range_m,
             weights=weights,
+            refine=self.refine,
         )
 
 

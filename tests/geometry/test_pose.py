@@ -70,7 +70,8 @@ def test_agrees_with_opencv(method: str) -> None:
     assert translation_angle_error(est.t, t_cv) < 0.1
 
 
-def test_torch_inputs_and_different_intrinsics() -> None:
+@pytest.mark.parametrize("refine", [False, True])
+def test_torch_inputs_and_different_intrinsics(refine: bool) -> None:
     p = synthetic_matches(200, outlier_ratio=0.3, noise_px=0.0, seed=3, **CLOSE)
     # camera 1 with another focal length and principal point: re-project its points
     K1 = np.array([[800.0, 0, 400], [0, 820.0, 300], [0, 0, 1]])
@@ -84,11 +85,43 @@ def test_torch_inputs_and_different_intrinsics() -> None:
             K1,
             method=method,
             threshold_px=0.5,
+            refine=refine,
         )
         assert est.ok, est.reason
         assert est.R.dtype == np.float64 and est.t.shape == (3,) and est.inliers.shape == (200,)
-        assert rotation_error(est.R, p["R"]) < 2e-3
+        assert rotation_error(est.R, p["R"]) < (1e-5 if refine else 2e-3)  # float32 kpts0
         np.testing.assert_allclose(est.T_0to1[:3, :3], est.R)
+
+
+def test_refine_keeps_exact_poses_exact_and_outliers_out() -> None:
+    for seed in range(2):
+        p = synthetic_matches(200, outlier_ratio=0.5, noise_px=0.0, seed=seed, **CLOSE)
+        est = estimate_relative_pose(p["kpts0"], p["kpts1"], p["K"], p["K"], threshold_px=0.2, refine=True)
+        assert est.ok, est.reason
+        assert rotation_error(est.R, p["R"]) < 1e-6
+        assert translation_angle_error(est.t, p["t"]) < 1e-5
+        assert abs(np.linalg.norm(est.t) - 1) < 1e-12
+        assert (est.inliers & ~p["is_inlier"]).sum() <= 3
+        assert est.num_inliers >= 0.95 * p["is_inlier"].sum()
+
+
+def test_refinement_converges_and_picks_the_sign_of_t_in_front() -> None:
+    from coffee.geometry.pose import _normalise, _refine
+
+    p = synthetic_matches(150, outlier_ratio=0.2, noise_px=0.0, seed=5, **CLOSE)
+    K, thr_px = p["K"], 0.5
+    x0, x1 = _normalise(p["kpts0"], K), _normalise(p["kpts1"], K)
+    thr = thr_px / K[0, 0]
+    t = p["t"] / np.linalg.norm(p["t"])
+    R_off = Rotation.from_rotvec(np.radians(2.0) * np.array([0.6, -0.8, 0.0])).as_matrix() @ p["R"]
+    # From 2 degrees off, and from -t (the same epipolar geometry, every point behind the cameras).
+    for R0, t0 in ((R_off, t), (p["R"], -t), (R_off, -t)):
+        solver_inliers = p["is_inlier"].copy()
+        solver_inliers[np.flatnonzero(solver_inliers)[:10]] = False  # the refined pose finds them again
+        R, t_ref, inliers = _refine(p["kpts0"], p["kpts1"], x0, x1, K, K, R0, t0, solver_inliers, thr_px, thr)
+        assert rotation_error(R, p["R"]) < 1e-6  # from 3.5e-2 rad
+        assert translation_angle_error(t_ref, t) < 1e-5  # +t: the sign that puts the points in front
+        np.testing.assert_array_equal(inliers, p["is_inlier"])
 
 
 def test_range_gives_metric_translation() -> None:
