@@ -22,7 +22,9 @@
     Weights files through ``Coffee.relative_pose`` on the same validation pairs, pair by pair: per set and
     pooled, each model's mean and median rotation error, and for each model after the first the pairs it
     gets closer than the first and the two-sided Wilcoxon signed-rank p-value of the paired differences,
-    so that a gap between means made by one pair far off reads as what it is.
+    so that a gap between means made by one pair far off reads as what it is. ``--pose-refine on off``
+    (one per checkpoint, or one for all) sets each pipeline's ``pose_refine``: the same weights twice with
+    ``on`` and ``off`` measure the pose solver's polish alone.
 
 Run on validation sets only: the test splits stay for the final numbers.
 """
@@ -189,12 +191,15 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         more = _samples(*_parse_set(spec, p), args.pairs)
         samples += more
         names += [spec] * len(more)
-    coffees = [Coffee.from_pretrained(c) for c in args.checkpoint]
+    refine = args.pose_refine * len(args.checkpoint) if len(args.pose_refine) == 1 else args.pose_refine
+    if len(refine) != len(args.checkpoint):
+        p.error(f"--pose-refine takes one value or one per --checkpoint ({len(args.checkpoint)})")
+    coffees = [Coffee.from_pretrained(c, pose_refine=r == "on") for c, r in zip(args.checkpoint, refine)]
     e = paired_rotation_errors(coffees, samples)
     labels = [f"[{chr(65 + i)}]" for i in range(len(coffees))]
     print(f"{len(coffees)} models on {len(samples)} pairs, through Coffee.relative_pose; degrees")
-    for label, c in zip(labels, args.checkpoint, strict=True):
-        print(f"  {label} {c}")
+    for label, c, r in zip(labels, args.checkpoint, refine, strict=True):
+        print(f"  {label} {c}" + ("" if r == "on" else " (pose_refine off)"))
     of = np.asarray(names)
     groups = {name: of == name for name in dict.fromkeys(names)}
     groups["pooled"] = np.ones(len(names), bool)
@@ -210,7 +215,15 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         print(f"{name[-48:]:<48} {int(m.sum()):>5}  {cells}  " + "  ".join(paired))
     if args.json is not None:
         args.json.write_text(
-            json.dumps({"checkpoints": args.checkpoint, "sets": names, "errors_deg": e.tolist()}, indent=1)
+            json.dumps(
+                {
+                    "checkpoints": args.checkpoint,
+                    "pose_refine": refine,
+                    "sets": names,
+                    "errors_deg": e.tolist(),
+                },
+                indent=1,
+            )
         )
 
 
@@ -235,6 +248,13 @@ def main(argv: list[str] | None = None) -> None:
     cp.add_argument("sets", nargs="+", metavar="ROOT:SPLIT", help="validation sets, pooled")
     cp.add_argument(
         "--checkpoint", action="append", default=[], help="weights (.pt or .ckpt); the first is the baseline"
+    )
+    cp.add_argument(
+        "--pose-refine",
+        nargs="+",
+        choices=("on", "off"),
+        default=["on"],
+        help="each pipeline's pose_refine, one per --checkpoint or one for all (default: on)",
     )
     cp.add_argument("--json", type=Path, default=None, help="write every pair's error here")
     mr.add_argument("--checkpoint", default=None, help="weights (.pt or .ckpt); default: the shipped model")

@@ -105,7 +105,7 @@ def test_paired_errors_follow_the_pipeline(coffee: Coffee, tiny_pairs_root) -> N
     assert not (e[0] == e[2]).all()
 
 
-def test_cli_compare(tiny_pairs_root, capsys) -> None:
+def test_cli_compare(tiny_pairs_root, capsys, monkeypatch) -> None:
     from pathlib import Path
 
     import coffee
@@ -118,3 +118,18 @@ def test_cli_compare(tiny_pairs_root, capsys) -> None:
     assert pooled.split()[-2:] == ["0/0", "1.000"]  # a model against itself never differs
     with pytest.raises(SystemExit):
         calibrate.main(["compare", f"{tiny_pairs_root}:val", "--checkpoint", shipped])
+    # The same weights with the pose solver's polish off: labelled, and each pipeline built with its setting.
+    built = []
+    real = calibrate.paired_rotation_errors
+    monkeypatch.setattr(
+        calibrate,
+        "paired_rotation_errors",
+        lambda cs, ss: built.extend(c.pose_refine for c in cs) or real(cs, ss),
+    )
+    two = ["compare", f"{tiny_pairs_root}:val", "--checkpoint", shipped, "--checkpoint", shipped]
+    calibrate.main([*two, "--pose-refine", "on", "off"])
+    out = capsys.readouterr().out
+    assert built == [True, False]
+    assert "[B] " + shipped + " (pose_refine off)" in out and "[A] " + shipped + "\n" in out
+    with pytest.raises(SystemExit):  # three values for two checkpoints
+        calibrate.main([*two, "--pose-refine", "on", "off", "on"])
