@@ -118,7 +118,7 @@ class Coffee(ModelLayers, nn.Module):
         pose_threshold_px: RANSAC inlier threshold in pixels of the model's working frame (the frames it
             was trained at); converted to each pair's own pixels by :meth:`pose_threshold`.
         pose_refine: polish the solver's pose on its inliers (`coffee.geometry.estimate_relative_pose`'s
-            ``refine``, its default). False gives the backend's pose alone.
+            ``refine``; off by default, docs/pose.md).
     """
 
     def __init__(
@@ -126,7 +126,7 @@ class Coffee(ModelLayers, nn.Module):
         model: CoffeeModel,
         pose_method: str = "magsac",
         pose_threshold_px: float = 1.0,
-        pose_refine: bool = True,
+        pose_refine: bool = False,
     ) -> None:
         super().__init__()
         if not isinstance(model, CoffeeModel):

@@ -241,6 +241,7 @@ def run_baseline(
     pose_k: int = 2000,
     max_keypoints: int = 2048,
     ratio: float = 0.8,
+    refine: bool = False,
 ) -> MethodRun:
     """A baseline's matches, the ``pose_k`` best into MAGSAC five-point, as coffee.evaluate.
 
@@ -248,6 +249,7 @@ def run_baseline(
         method: a ``FeatureMethod``, or a ``coffee.eval.baselines.build_method`` name built here with
             ``max_keypoints`` and ``ratio`` (OpenCV SIFT by default; the learned ``disk``, ``aliked``,
             ``xfeat``, ...).
+        refine: polish each pose on its inliers (``estimate_relative_pose``'s ``refine``).
 
     Raises:
         ValueError: the method is unavailable here (its reason, e.g. the package to install).
@@ -267,7 +269,13 @@ def run_baseline(
         matches, scores = method.match(f0, f1)
         top = matches[metrics.rank_matches(scores)[:pose_k]]
         pose = estimate_relative_pose(
-            f0.keypoints[top[:, 0]], f1.keypoints[top[:, 1]], K0, K1, method="magsac", threshold_px=1.0
+            f0.keypoints[top[:, 0]],
+            f1.keypoints[top[:, 1]],
+            K0,
+            K1,
+            method="magsac",
+            threshold_px=1.0,
+            refine=refine,
         )
         return pose.ok, pose.R, len(matches), pose.reason
 

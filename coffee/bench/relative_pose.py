@@ -170,6 +170,11 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also the pose from the ground truth's matches between COFFEE's keypoints (a perfect matcher)",
     )
+    p.add_argument(
+        "--pose-refine",
+        action="store_true",
+        help="polish every pose, COFFEE's and SIFT's, on its inliers (estimate_relative_pose's refine)",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (0: leave as they are)")
     p.add_argument("--json", default=None, help="also write every per-pair number here")
     return p
@@ -189,14 +194,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ds = AsteroidPairs(args.data, args.split)
     samples = [ds[i] for i in range(len(ds) if args.pairs is None else min(args.pairs, len(ds)))]
     camera = split_camera(args.data, args.split)
-    coffee = Coffee.from_pretrained(args.checkpoint)
+    coffee = Coffee.from_pretrained(args.checkpoint, pose_refine=args.pose_refine)
     rule = coffee.model.match_rule
-    runs = {"COFFEE": run_coffee(coffee, samples), "SIFT": run_baseline(samples, "sift", args.pose_k)}
+    sift = run_baseline(samples, "sift", args.pose_k, refine=args.pose_refine)
+    runs = {"COFFEE": run_coffee(coffee, samples), "SIFT": sift}
     print(
         f"relative_pose benchmark: {len(samples)} pairs of {args.data}/{args.split}, COFFEE weights: "
         f"{args.checkpoint or 'the shipped reference'} ({rule}); "
         f"{platform.machine()}, {os.cpu_count()} cores, torch threads {torch.get_num_threads()}, "
         f"cv2 threads {cv2.getNumThreads()}"
+        + ("; poses polished on their inliers" if args.pose_refine else "")
     )
     print(format_table([(camera, runs["COFFEE"], runs["SIFT"])]))
     selected = runs["COFFEE"].summary()["mean_matches"]

@@ -22,9 +22,9 @@
     Weights files through ``Coffee.relative_pose`` on the same validation pairs, pair by pair: per set and
     pooled, each model's mean and median rotation error, and for each model after the first the pairs it
     gets closer than the first and the two-sided Wilcoxon signed-rank p-value of the paired differences,
-    so that a gap between means made by one pair far off reads as what it is. ``--pose-refine on off``
+    so that a gap between means made by one pair far off reads as what it is. ``--pose-refine off on``
     (one per checkpoint, or one for all) sets each pipeline's ``pose_refine``: the same weights twice with
-    ``on`` and ``off`` measure the pose solver's polish alone.
+    ``off`` and ``on`` measure the pose solver's polish alone.
 
 Run on validation sets only: the test splits stay for the final numbers.
 """
@@ -199,7 +199,7 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     labels = [f"[{chr(65 + i)}]" for i in range(len(coffees))]
     print(f"{len(coffees)} models on {len(samples)} pairs, through Coffee.relative_pose; degrees")
     for label, c, r in zip(labels, args.checkpoint, refine, strict=True):
-        print(f"  {label} {c}" + ("" if r == "on" else " (pose_refine off)"))
+        print(f"  {label} {c}" + (" (pose_refine on)" if r == "on" else ""))
     of = np.asarray(names)
     groups = {name: of == name for name in dict.fromkeys(names)}
     groups["pooled"] = np.ones(len(names), bool)
@@ -253,8 +253,8 @@ def main(argv: list[str] | None = None) -> None:
         "--pose-refine",
         nargs="+",
         choices=("on", "off"),
-        default=["on"],
-        help="each pipeline's pose_refine, one per --checkpoint or one for all (default: on)",
+        default=["off"],
+        help="each pipeline's pose_refine, one per --checkpoint or one for all (default: off, as Coffee's)",
     )
     cp.add_argument("--json", type=Path, default=None, help="write every pair's error here")
     mr.add_argument("--checkpoint", default=None, help="weights (.pt or .ckpt); default: the shipped model")

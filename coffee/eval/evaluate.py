@@ -200,7 +200,7 @@ def run_evaluation(
     pixel_counts: Sequence[int] = (10, 20, 50, 100, 200, 500, 1000, 2000),
     pose_method: str = "magsac",
     pose_threshold: float = 1.0,
-    pose_refine: bool = True,
+    pose_refine: bool = False,
     gt_threshold: float = 1.0,
     example_pair: int = 0,
     progress: bool = True,

@@ -273,7 +273,7 @@ def estimate_relative_pose(
     range_m: float | None = None,
     weights: np.ndarray | torch.Tensor | None = None,
     seed: int | None = 0,
-    refine: bool = True,
+    refine: bool = False,
 ) -> RelativePose:
     """Robust relative pose of camera 1 w.r.t. camera 0 from pixel correspondences.
 
@@ -294,9 +294,9 @@ def estimate_relative_pose(
             the kornia backend uses them to guide its sampling.
         seed: random seed of the kornia backend (OpenCV and PoseLib are deterministic).
         refine: polish the backend's pose on its inliers (Levenberg-Marquardt on the Sampson error under a
-            Cauchy loss of scale ``threshold_px``, see :func:`_refine`) and take the inliers again. On by
-            default: on 215 validation pairs of five cameras it lowered the rotation error of COFFEE's
-            and SIFT's matches alike (docs/pose.md); False gives the backend's pose alone.
+            Cauchy loss of scale ``threshold_px``, see :func:`_refine`) and take the inliers again. Off by
+            default: measured in docs/pose.md, it gains SIFT's matches on the tumbling benchmark and is a
+            draw for COFFEE's on the held-out splits.
 
     Returns:
         :class:`RelativePose`; ``ok=False`` with a ``reason`` (never an exception) on too few matches, NaN or
@@ -465,7 +465,7 @@ class RelativePoseEstimator(nn.Module):
         threshold_px: float = 1.0,
         confidence: float = 0.9999,
         max_iterations: int = 10000,
-        refine: bool = True,
+        refine: bool = False,
     ) -> None:
         super().__init__()
         if method not in POSE_METHODS:

@@ -127,9 +127,9 @@ def test_cli_compare(tiny_pairs_root, capsys, monkeypatch) -> None:
         lambda cs, ss: built.extend(c.pose_refine for c in cs) or real(cs, ss),
     )
     two = ["compare", f"{tiny_pairs_root}:val", "--checkpoint", shipped, "--checkpoint", shipped]
-    calibrate.main([*two, "--pose-refine", "on", "off"])
+    calibrate.main([*two, "--pose-refine", "off", "on"])
     out = capsys.readouterr().out
-    assert built == [True, False]
-    assert "[B] " + shipped + " (pose_refine off)" in out and "[A] " + shipped + "\n" in out
+    assert built == [False, True]
+    assert "[B] " + shipped + " (pose_refine on)" in out and "[A] " + shipped + "\n" in out
     with pytest.raises(SystemExit):  # three values for two checkpoints
         calibrate.main([*two, "--pose-refine", "on", "off", "on"])
