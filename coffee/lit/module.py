@@ -253,6 +253,11 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             finer than the training renders). Needs a fixed ``working_scale`` (a dict; with "auto" the first
             forward pass raises, since there is nothing to resample to yet). The ground truth and the
             validation's pixel errors stay in the frames' own pixels.
+        train_max_keypoints: the detector's keypoint budget in training steps only (its best keypoints by
+            score, cached as such); validation, the exported model and inference keep the detector's own
+            ``max_keypoints``. The matcher's cost grows with the keypoints: at 128 instead of 512 the
+            reference recipe ran 2.9x the steps in the same minutes and reached the same validation P@100
+            at 512 keypoints (docs/training.md, "The keypoint budget"). None: the detector's own budget.
         **legacy: ``lr``, ``weight_decay`` and ``lr_gamma`` of checkpoints written before ``optimizer`` and
             ``scheduler`` were targets (``optimizer="adam" | "adamw"``), converted by
             :func:`coffee.lit.targets.legacy_optimizer` so that those checkpoints still load; any other
@@ -286,6 +291,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         match_rule: Mapping[str, Any] | None = None,
         working_scale: Mapping[str, Any] | WorkingScale | str | None = "auto",
         train_at_working_scale: bool = False,
+        train_max_keypoints: int | None = None,
         **legacy: Any,
     ) -> None:
         super().__init__()
@@ -325,6 +331,12 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         working_scale = "auto" if auto else (None if scale is None else scale.config)
         if train_at_working_scale and working_scale is None:
             raise ValueError("train_at_working_scale needs a working_scale to resample to, got None")
+        if train_max_keypoints is not None and (
+            isinstance(train_max_keypoints, bool) or int(train_max_keypoints) < 1
+        ):
+            raise ValueError(
+                f"train_max_keypoints must be a positive number or None, got {train_max_keypoints!r}"
+            )
         # Every argument, as normalised above (the legacy keys are in optimizer and scheduler now).
         self.save_hyperparameters(ignore=list(legacy))
         self.model = CoffeeModel(detector, descriptor, matcher, rule, scale)
@@ -444,12 +456,23 @@ class CoffeeModule(ModelLayers, L.LightningModule):
                 "train_at_working_scale needs a fixed working_scale (a dict, or weights that carry one, "
                 "given by ckpt=...): this model's is still to be measured ('auto')"
             )
-        f0 = self.model.extract(
-            batch["image0"], batch["K0"], batch["sun0"], working_scale=resample, detections=det0, support=sup0
-        )
-        f1 = self.model.extract(
-            batch["image1"], batch["K1"], batch["sun1"], working_scale=resample, detections=det1, support=sup1
-        )
+        with self._keypoint_budget(split):
+            f0 = self.model.extract(
+                batch["image0"],
+                batch["K0"],
+                batch["sun0"],
+                working_scale=resample,
+                detections=det0,
+                support=sup0,
+            )
+            f1 = self.model.extract(
+                batch["image1"],
+                batch["K1"],
+                batch["sun1"],
+                working_scale=resample,
+                detections=det1,
+                support=sup1,
+            )
         m0, m1 = f0, f1
         if augment:
             # (H, W) of the frames the matcher sees (the working frames when resampled).
@@ -565,6 +588,19 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         for name, value in parts.items():
             self.log(f"train/{name}", value, batch_size=batch_size)
         return loss
+
+    @contextmanager
+    def _keypoint_budget(self, split: str | None) -> Iterator[None]:
+        """The detector at ``train_max_keypoints`` while a training batch is detected, else as it is."""
+        budget = self.hparams.get("train_max_keypoints")  # absent from older checkpoints
+        if split != "train" or budget is None:
+            yield
+            return
+        saved, self.detector.max_keypoints = self.detector.max_keypoints, int(budget)
+        try:
+            yield
+        finally:
+            self.detector.max_keypoints = saved
 
     @contextmanager
     def full_depth_matcher(self) -> Iterator[None]:

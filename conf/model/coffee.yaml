@@ -50,3 +50,4 @@ train_detector: false   # the paper trains descriptor + matcher; finetune_pose a
 train_descriptor: true  # false: the descriptor frozen (batch norm statistics too), only the matcher learns
 cache_detections: true  # frozen detector: keep each pair's keypoints and ground truth after its first epoch
 train_at_working_scale: false  # train on frames resampled to working_scale, as inference runs (needs a fixed one)
+train_max_keypoints: null  # keypoint budget of training steps only (e.g. 128: ~3x the steps); null: the detector's

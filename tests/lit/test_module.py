@@ -420,3 +420,26 @@ def test_frozen_descriptor_stays_as_it_was(tiny_pairs_root):
     assert stats
     trained.training_step(_batch(tiny_pairs_root, "train", [0, 1]), 0)
     assert any(not torch.equal(v, trained.descriptor.state_dict()[k]) for k, v in stats.items())
+
+
+def test_training_keypoint_budget_applies_to_training_steps_only(tiny_pairs_root):
+    """train_max_keypoints: a training batch keeps the detector's best keypoints, validation all of them."""
+    model = CoffeeModule(**SMALL, train_max_keypoints=8)
+    full = CoffeeModule(**SMALL)
+    full.load_state_dict(model.state_dict())
+    batch = _batch(tiny_pairs_root, "train", [0, 1])
+    with torch.no_grad():
+        train = model.forward_pair(batch, split="train")
+        val = model.forward_pair(batch, split="val")
+        reference = full.forward_pair(batch)
+    assert model.detector.max_keypoints == SMALL["detector"]["max_keypoints"]  # restored after the batch
+    n_train, n_full = train.keypoints0.mask.sum(1), reference.keypoints0.mask.sum(1)
+    assert (n_train == torch.clamp(n_full, max=8)).all() and (n_full > 8).all()
+    # The budget keeps the best keypoints (the detector ranks them): the first 8 of the full set.
+    for b in range(2):
+        k = int(n_train[b])
+        assert torch.equal(train.keypoints0.keypoints[b, :k], reference.keypoints0.keypoints[b, :k])
+    assert torch.equal(val.keypoints0.keypoints, reference.keypoints0.keypoints)  # validation: all
+    assert train.ground_truth.assignment.shape[1] <= 9  # the ground truth of the kept keypoints
+    with pytest.raises(ValueError, match="train_max_keypoints"):
+        CoffeeModule(**SMALL, train_max_keypoints=0)
