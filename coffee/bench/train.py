@@ -6,8 +6,9 @@ the same generated pairs for ``--epochs`` epochs without validation, and an :cla
 times every epoch on every process. ``before`` is the reference recipe as it was (one process, batch 4,
 every frame read and detected every epoch); ``after`` is ``conf/experiment/reference.yaml`` now (two CPU
 processes of batch 2 under DDP: the same 4 pairs a step; pairs kept in memory; the frozen detector's
-output and ground truth cached). The first epoch fills the caches, so the table gives it apart from the
-later ones, which are what a long run is made of.
+output and ground truth cached); ``after-k128`` (not in the default) is ``after`` with training steps at
+128 keypoints (``model.train_max_keypoints=128``). The first epoch fills the caches, so the table gives it
+apart from the later ones, which are what a long run is made of.
 
 Second (``--stages``), it times full training steps (detect both frames, describe, augment, match,
 ground truth, loss, backward, optimiser step) of :class:`coffee.lit.CoffeeModule` on generated pairs, per
@@ -39,6 +40,9 @@ RECIPES: dict[str, list[str]] = {
     # The reference recipe before the training speed-ups (the shipped model was trained so).
     "before": ["trainer=cpu", "data.batch_size=4", "data.in_memory=false", "model.cache_detections=false"],
     "after": [],  # conf/experiment/reference.yaml as it is
+    # ... with training steps at 128 keypoints (validation keeps 512): level with 512 at the same minutes in
+    # one ablation run each, 256 and 64 below (docs/training.md, "The keypoint budget"), so not the default.
+    "after-k128": ["model.train_max_keypoints=128"],
 }
 
 

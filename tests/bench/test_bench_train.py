@@ -19,6 +19,7 @@ def test_recipe_overrides_compose(name):
     else:
         assert cfg.trainer.devices * cfg.data.batch_size == 4 and cfg.trainer.strategy == "ddp"
         assert cfg.model.cache_detections and cfg.data.in_memory
+        assert cfg.model.train_max_keypoints == (128 if name == "after-k128" else None)
 
 
 @pytest.mark.slow  # two short trainings, one of them over 2 DDP processes
