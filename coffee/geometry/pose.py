@@ -229,10 +229,10 @@ def _refine(p0, p1, x0, x1, K0, K1, R, t, inliers, threshold_px: float, thr: flo
     Levenberg-Marquardt (PoseLib's ``refine_relative_pose``) on the Sampson error of the inlying (N,2)
     matches, in pixels (``p0``, ``p1`` with ``K0``, ``K1``), under a Cauchy loss of scale ``threshold_px``:
     a continuous fit of every inlier rather than the solver's last sample or consensus step. Only the
-    inliers: over all matches the loss lets consistent wrong matches pull (a weak model's matches on the
-    limb, which stays put, drew its poses towards no motion). The inliers are then those of the refined
-    pose among all matches: Sampson error under ``thr`` (the normalised points ``x0``, ``x1``) and in front
-    of both cameras, for the sign of ``t`` that puts more of them there.
+    inliers: over all matches the loss's tails let consistent wrong matches pull (a briefly trained
+    model's poses moved towards "no motion" in tests/test_pipeline.py). The inliers are then those of the
+    refined pose among all matches: Sampson error under ``thr`` (the normalised points ``x0``, ``x1``) and
+    in front of both cameras, for the sign of ``t`` that puts more of them there.
     """
     import poselib
 
@@ -456,7 +456,7 @@ class RelativePoseEstimator(nn.Module):
         threshold_px: inlier threshold in pixels.
         confidence: RANSAC confidence.
         max_iterations: RANSAC iteration cap.
-        refine: polish the pose on every match (see :func:`estimate_relative_pose`).
+        refine: polish the pose on its inliers (see :func:`estimate_relative_pose`).
     """
 
     def __init__(

@@ -457,22 +457,13 @@ class CoffeeModule(ModelLayers, L.LightningModule):
                 "given by ckpt=...): this model's is still to be measured ('auto')"
             )
         with self._keypoint_budget(split):
-            f0 = self.model.extract(
-                batch["image0"],
-                batch["K0"],
-                batch["sun0"],
-                working_scale=resample,
-                detections=det0,
-                support=sup0,
-            )
-            f1 = self.model.extract(
-                batch["image1"],
-                batch["K1"],
-                batch["sun1"],
-                working_scale=resample,
-                detections=det1,
-                support=sup1,
-            )
+            f0, f1 = (
+                self.model.extract(
+                    batch[f"image{i}"], batch[f"K{i}"], batch[f"sun{i}"],
+                    working_scale=resample, detections=d, support=sup,
+                )
+                for i, d, sup in ((0, det0, sup0), (1, det1, sup1))
+            )  # fmt: skip
         m0, m1 = f0, f1
         if augment:
             # (H, W) of the frames the matcher sees (the working frames when resampled).
