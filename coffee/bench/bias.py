@@ -277,6 +277,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--subdivisions", type=int, default=6, help="icosphere level of the body")
     p.add_argument("--workers", type=int, default=1, help="render processes")
     p.add_argument("--pose-k", type=int, default=2000, help="SIFT: best matches given to MAGSAC")
+    p.add_argument(
+        "--pose-refine",
+        action="store_true",
+        help="polish every pose, COFFEE's and SIFT's, on its inliers (estimate_relative_pose's refine)",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (0: leave as they are)")
     p.add_argument("--plot", default=None, help="write the figure here (PNG)")
     p.add_argument("--json", default=None, help="write every per-pair number here")
@@ -302,6 +307,7 @@ def _describe(manifest: dict, args: argparse.Namespace, threads: str) -> str:
         f"spin of {spin['step_deg']:g} deg a frame, sun fixed at {spin['phase_deg']:g} deg phase; seed "
         f"{args.seed}, spp {args.spp}, subdivisions {args.subdivisions})\nCOFFEE weights: {weights}; "
         f"{platform.machine()}, {os.cpu_count()} cores, {threads}"
+        + ("; poses polished on their inliers" if args.pose_refine else "")
     )
 
 
@@ -360,8 +366,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"frames ready in {time.perf_counter() - t0:.1f} s ({root})")
     ds = AsteroidPairs(root, "bias")
     samples = [ds[i] for i in range(args.frames - 1)]
-    model = Coffee.from_pretrained(args.checkpoint)
-    runs = [run_coffee(model, samples), run_baseline(samples, "sift", args.pose_k)]
+    model = Coffee.from_pretrained(args.checkpoint, pose_refine=args.pose_refine)
+    runs = [run_coffee(model, samples), run_baseline(samples, "sift", args.pose_k, refine=args.pose_refine)]
     threads = f"torch threads {torch.get_num_threads()}, cv2 threads {cv2.getNumThreads()}"
     header = _describe(ds.manifest, args, threads)
     table = format_table(runs)
