@@ -40,8 +40,8 @@ RECIPES: dict[str, list[str]] = {
     # The reference recipe before the training speed-ups (the shipped model was trained so).
     "before": ["trainer=cpu", "data.batch_size=4", "data.in_memory=false", "model.cache_detections=false"],
     "after": [],  # conf/experiment/reference.yaml as it is
-    # ... with training steps at 128 keypoints (validation keeps 512): level with 512 at the same minutes in
-    # one ablation run each, 256 and 64 below (docs/training.md, "The keypoint budget"), so not the default.
+    # ... with training steps at 128 keypoints (validation keeps 512): level with and ahead of 512 at the same
+    # minutes in two half-hour seeds (docs/training.md, "The keypoint budget"); not the default yet.
     "after-k128": ["model.train_max_keypoints=128"],
 }
 

@@ -256,8 +256,8 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         train_max_keypoints: the detector's keypoint budget in training steps only (its best keypoints by
             score, cached as such); validation, the exported model and inference keep the detector's own
             ``max_keypoints``. The matcher's cost grows with the keypoints: at 128 instead of 512 the
-            reference recipe ran 2.9x the steps in the same minutes and ended level at 512 keypoints, in one
-            run each (docs/training.md, "The keypoint budget"). None: the detector's own budget.
+            reference recipe ran 2.9x the steps in the same minutes and ended level with or ahead of it at
+            512 keypoints in two seeds (docs/training.md, "The keypoint budget"). None: the detector's own.
         **legacy: ``lr``, ``weight_decay`` and ``lr_gamma`` of checkpoints written before ``optimizer`` and
             ``scheduler`` were targets (``optimizer="adam" | "adamw"``), converted by
             :func:`coffee.lit.targets.legacy_optimizer` so that those checkpoints still load; any other
