@@ -65,7 +65,7 @@ def test_summary_counts_failures_apart_from_the_bias():
     assert "too few matches x1" in table and "SIFT + MAGSAC" in table and "n/a" in table
 
 
-def test_bench_bias_end_to_end(tmp_path, capsys, monkeypatch):
+def test_bench_bias_end_to_end(tmp_path, capsys, refine_calls):
     out = tmp_path / "out"
     out.mkdir()
     argv = [*TINY, "--root", str(tmp_path / "cache"), "--plot", str(out / "bias.png")]
@@ -94,18 +94,9 @@ def test_bench_bias_end_to_end(tmp_path, capsys, monkeypatch):
     assert generate_split.last_stats["pairs"] == 0
     assert again["SIFT"]["signed_error_deg"] == res["SIFT"]["signed_error_deg"]
     # --pose-refine reaches COFFEE's solver and SIFT's alike.
-    from coffee.geometry import pose
-
-    calls: list[bool] = []
-    real = pose.estimate_relative_pose
-
-    def spy(*args, **kwargs):
-        calls.append(kwargs.get("refine", False))
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr("coffee.pipeline.estimate_relative_pose", spy)
-    monkeypatch.setattr("coffee.geometry.estimate_relative_pose", spy)
+    assert refine_calls and not any(refine_calls)  # the runs above: off by default
+    refine_calls.clear()
     capsys.readouterr()
     B.main([*TINY, "--root", str(tmp_path / "cache"), "--pose-refine"])
     assert "poses polished on their inliers" in capsys.readouterr().out
-    assert calls and all(calls)
+    assert refine_calls and all(refine_calls)

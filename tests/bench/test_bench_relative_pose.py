@@ -70,21 +70,12 @@ def test_ceiling_hands_the_solver_every_ground_truth_match(tmp_path):
     assert all(run.ok)  # the truth's own matches always give the solver a pose
 
 
-def test_pose_refine_polishes_both_methods(tmp_path, monkeypatch):
+def test_pose_refine_polishes_both_methods(tmp_path, refine_calls):
     """``--pose-refine`` reaches COFFEE's solver and SIFT's alike (the comparison stays like for like)."""
     from coffee.data import make_tiny_split
-    from coffee.geometry import pose
 
     make_tiny_split(tmp_path / "data", "test", num_pairs=2, image_size=128, seed=4)
-    calls: list[bool] = []
-    real = pose.estimate_relative_pose
-
-    def spy(*args, **kwargs):
-        calls.append(kwargs.get("refine", False))
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr("coffee.pipeline.estimate_relative_pose", spy)
-    monkeypatch.setattr("coffee.geometry.estimate_relative_pose", spy)
+    calls = refine_calls
     R.main(["--data", str(tmp_path / "data")])
     n = len(calls)
     assert n >= 4 and not any(calls)  # two pairs, two methods (and their warm-ups), off by default
