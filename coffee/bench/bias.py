@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from coffee.bench import set_threads
+from coffee.bench import add_pose_refine_argument, set_threads
 from coffee.bench.cameras import GOOD_DEG, MethodRun, format_cell, no_pose_lines, run_baseline, run_coffee
 from coffee.geometry.rotation import rotation_vector
 
@@ -277,11 +277,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--subdivisions", type=int, default=6, help="icosphere level of the body")
     p.add_argument("--workers", type=int, default=1, help="render processes")
     p.add_argument("--pose-k", type=int, default=2000, help="SIFT: best matches given to MAGSAC")
-    p.add_argument(
-        "--pose-refine",
-        action="store_true",
-        help="polish every pose, COFFEE's and SIFT's, on its inliers (estimate_relative_pose's refine)",
-    )
+    add_pose_refine_argument(p)
     p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (0: leave as they are)")
     p.add_argument("--plot", default=None, help="write the figure here (PNG)")
     p.add_argument("--json", default=None, help="write every per-pair number here")

@@ -24,7 +24,7 @@ import platform
 from pathlib import Path
 from typing import Any
 
-from coffee.bench import set_threads
+from coffee.bench import add_pose_refine_argument, set_threads
 
 __all__ = ["main", "run_coffee_ceiling", "run_coffee_oracle", "split_camera"]
 
@@ -170,11 +170,7 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also the pose from the ground truth's matches between COFFEE's keypoints (a perfect matcher)",
     )
-    p.add_argument(
-        "--pose-refine",
-        action="store_true",
-        help="polish every pose, COFFEE's and SIFT's, on its inliers (estimate_relative_pose's refine)",
-    )
+    add_pose_refine_argument(p)
     p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (0: leave as they are)")
     p.add_argument("--json", default=None, help="also write every per-pair number here")
     return p
