@@ -5,10 +5,11 @@ real ``python -m coffee.train +experiment=reference`` run (Lightning, its data l
 the same generated pairs for ``--epochs`` epochs without validation, and an :class:`EpochClock` callback
 times every epoch on every process. ``before`` is the reference recipe as it was (one process, batch 4,
 every frame read and detected every epoch); ``after`` is ``conf/experiment/reference.yaml`` now (two CPU
-processes of batch 2 under DDP: the same 4 pairs a step; pairs kept in memory; the frozen detector's
-output and ground truth cached); ``after-k128`` (not in the default) is ``after`` with training steps at
-128 keypoints (``model.train_max_keypoints=128``). The first epoch fills the caches, so the table gives it
-apart from the later ones, which are what a long run is made of.
+processes of 4 pairs under DDP, 8 pairs a step; pairs kept in memory; the frozen detector's output and
+ground truth cached; training steps at the detector's best 128 keypoints); ``ddp-cache`` (not in the
+default) is ``after`` at 2 pairs a process and every keypoint, the recipe before the budget. The first
+epoch fills the caches, so the table gives it apart from the later ones, which are what a long run is
+made of.
 
 Second (``--stages``), it times full training steps (detect both frames, describe, augment, match,
 ground truth, loss, backward, optimiser step) of :class:`coffee.lit.CoffeeModule` on generated pairs, per
@@ -39,10 +40,12 @@ from lightning.pytorch.callbacks import Callback
 RECIPES: dict[str, list[str]] = {
     # The reference recipe before the training speed-ups (the shipped model was trained so).
     "before": ["trainer=cpu", "data.batch_size=4", "data.in_memory=false", "model.cache_detections=false"],
-    "after": [],  # conf/experiment/reference.yaml as it is
-    # ... with training steps at 128 keypoints (validation keeps 512): level with and ahead of 512 at the same
-    # minutes in two half-hour seeds (docs/training.md, "The keypoint budget"); not the default yet.
-    "after-k128": ["model.train_max_keypoints=128"],
+    # The speed-ups before the keypoint budget: 2 DDP processes of 2 pairs, pairs in memory, the frozen
+    # detector's output cached, every keypoint (the recipe of 2026-12-16 to 2026-12-18).
+    "ddp-cache": ["data.batch_size=2", "model.train_max_keypoints=null"],
+    # conf/experiment/reference.yaml as it is: those, with 4 pairs a process (8 a step) and training steps
+    # at 128 keypoints (docs/training.md, "The keypoint budget" and "Throughput").
+    "after": [],
 }
 
 

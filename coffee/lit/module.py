@@ -257,7 +257,8 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             score, cached as such); validation, the exported model and inference keep the detector's own
             ``max_keypoints``. The matcher's cost grows with the keypoints: at 128 instead of 512 the
             reference recipe ran 2.9x the steps in the same minutes and ended level with or ahead of it at
-            512 keypoints in two seeds (docs/training.md, "The keypoint budget"). None: the detector's own.
+            512 keypoints in three seeds, so ``+experiment=reference`` trains at 128 (docs/training.md, "The
+            keypoint budget"). None: the detector's own.
         **legacy: ``lr``, ``weight_decay`` and ``lr_gamma`` of checkpoints written before ``optimizer`` and
             ``scheduler`` were targets (``optimizer="adam" | "adamw"``), converted by
             :func:`coffee.lit.targets.legacy_optimizer` so that those checkpoints still load; any other

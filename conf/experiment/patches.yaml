@@ -8,8 +8,12 @@
 defaults:
   - /experiment/reference
 
+data:
+  batch_size: 2                # 4 pairs a step at every keypoint, as its measured run was trained
+
 ckpt_weights_only: true        # the grown weights' architecture; the optimiser starts afresh
 model:
+  train_max_keypoints: null    # (the reference recipe now: 8 pairs at 128 keypoints)
   optimizer:
     lr: 3.0e-4                 # the reference's schedule had decayed to 3.6e-4 when it stopped
 trainer:

@@ -6,8 +6,11 @@
 # 128-d LightGlue. Everything else is the paper's recipe but the learning rate (AdamW at 1e-3 with the
 # paper's 0.95 decay per epoch: two hours, not days). The data is generated on
 # first use with the same seeds, so the run is reproducible end to end.
-# The speed-ups (python -m coffee.bench train): two processes of 2 pairs (the same 4 pairs a step as the
-# first reference run, which used one process), pairs in memory, the frozen detector's output cached.
+# The speed-ups (python -m coffee.bench train): two processes of 4 pairs (8 pairs a step; the first
+# reference run took 4 in one process), pairs in memory, the frozen detector's output cached, and training
+# steps at the detector's best 128 keypoints (validation keeps 512): about 3x its pairs per second, and
+# at the same minutes it learned at least as much (docs/training.md, "The keypoint budget" and
+# "Throughput"). +experiment=lightglue and patches pin the recipe their stages were trained with.
 defaults:
   - override /trainer: cpu_ddp
   - override /logger: csv
@@ -16,7 +19,7 @@ defaults:
 data:
   root: data/reference
   image_size: 256
-  batch_size: 2               # per process: 4 pairs a step over trainer.devices=2
+  batch_size: 4               # per process: 8 pairs a step over trainer.devices=2
   num_workers: 0
   in_memory: true
   num_pairs:
@@ -36,6 +39,7 @@ model:
   scheduler:
     gamma: 0.95
   min_gt_matches: 16           # 65 at 1024 px; a 256 px frame with 512 keypoints holds fewer
+  train_max_keypoints: 128     # training steps only; the frames' ~220 keypoints cost 2.9x the steps
 
 # F1 at the matcher's 0.1 threshold stays 0 for the first epochs: rank checkpoints (and sweeps) by P@100.
 optimized_metric: val/precision@100

@@ -17,9 +17,10 @@ def test_recipe_overrides_compose(name):
     if name == "before":
         assert cfg.trainer.devices == 1 and cfg.data.batch_size == 4 and not cfg.model.cache_detections
     else:
-        assert cfg.trainer.devices * cfg.data.batch_size == 4 and cfg.trainer.strategy == "ddp"
+        pairs_a_step, budget = (8, 128) if name == "after" else (4, None)
+        assert cfg.trainer.devices * cfg.data.batch_size == pairs_a_step and cfg.trainer.strategy == "ddp"
         assert cfg.model.cache_detections and cfg.data.in_memory
-        assert cfg.model.train_max_keypoints == (128 if name == "after-k128" else None)
+        assert cfg.model.train_max_keypoints == budget
 
 
 @pytest.mark.slow  # two short trainings, one of them over 2 DDP processes
