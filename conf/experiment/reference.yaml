@@ -8,9 +8,9 @@
 # first use with the same seeds, so the run is reproducible end to end.
 # The speed-ups (python -m coffee.bench train): two processes of 4 pairs (8 pairs a step; the first
 # reference run took 4 in one process), pairs in memory, the frozen detector's output cached, and training
-# steps at the detector's best 128 keypoints (validation keeps 512): about 3x its pairs per second, and
-# at the same minutes it learned at least as much (docs/training.md, "The keypoint budget" and
-# "Throughput"). +experiment=lightglue and patches pin the recipe their stages were trained with.
+# steps at the detector's best 128 keypoints (validation keeps 512): 3.2x the pairs per core-minute of
+# 512 keypoints at 4 pairs a step, and as much learned per pair (docs/training.md, "The keypoint budget"
+# and "Throughput"). +experiment=lightglue and patches pin the recipe their stages were trained with.
 defaults:
   - override /trainer: cpu_ddp
   - override /logger: csv
