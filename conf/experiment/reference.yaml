@@ -39,7 +39,7 @@ model:
   scheduler:
     gamma: 0.95
   min_gt_matches: 16           # 65 at 1024 px; a 256 px frame with 512 keypoints holds fewer
-  train_max_keypoints: 128     # training steps only; the frames' ~220 keypoints cost 2.9x the steps
+  train_max_keypoints: 128     # training steps only (validation keeps 512): 2.9x the steps a minute
 
 # F1 at the matcher's 0.1 threshold stays 0 for the first epochs: rank checkpoints (and sweeps) by P@100.
 optimized_metric: val/precision@100

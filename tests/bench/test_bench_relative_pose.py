@@ -75,10 +75,9 @@ def test_pose_refine_polishes_both_methods(tmp_path, refine_calls):
     from coffee.data import make_tiny_split
 
     make_tiny_split(tmp_path / "data", "test", num_pairs=2, image_size=128, seed=4)
-    calls = refine_calls
     R.main(["--data", str(tmp_path / "data")])
-    n = len(calls)
-    assert n >= 4 and not any(calls)  # two pairs, two methods (and their warm-ups), off by default
-    calls.clear()
+    n = len(refine_calls)
+    assert n >= 4 and not any(refine_calls)  # two pairs, two methods (and their warm-ups), off by default
+    refine_calls.clear()
     R.main(["--data", str(tmp_path / "data"), "--pose-refine"])
-    assert calls == [True] * n
+    assert refine_calls == [True] * n

@@ -110,6 +110,17 @@ def test_lightglue_experiment_needs_its_grown_start(tmp_path):
         build(cfg)
 
 
+@pytest.mark.parametrize("name", [n for n in EXPERIMENTS if n.startswith("lightglue")] + ["patches"])
+def test_later_stages_keep_the_recipe_they_were_trained_with(name, tmp_path):
+    """The reference recipe trains at 8 pairs a step and 128 keypoints; the shipped model's stages (and the
+    measured patches run), which inherit its data and schedule, keep 4 pairs a step at every keypoint."""
+    reference = _compose(tmp_path, ["experiment=reference"])
+    assert reference.trainer.devices * reference.data.batch_size == 8
+    assert reference.model.train_max_keypoints == 128
+    cfg = _compose(tmp_path, [f"experiment={name}"])
+    assert cfg.trainer.devices * cfg.data.batch_size == 4 and cfg.model.train_max_keypoints is None
+
+
 def test_ddp_trainer_group(tmp_path):
     cfg = _compose(tmp_path, ["trainer=ddp", "trainer.devices=8", "trainer.num_nodes=2"])
     assert cfg.trainer.strategy == "ddp" and cfg.trainer.num_nodes == 2 and not cfg.trainer.sync_batchnorm
