@@ -29,6 +29,13 @@ the poses within 5 degrees (geodesic), the bias (mean ``e`` over the pairs with 
 without a pose counts as the identity (``e = -theta``: a tracker that keeps its last attitude,
 ``coffee.evaluate``'s rule). The figure's dotted line is that ``-theta``: where an estimate of "no motion"
 lands.
+
+One sequence of 31 pairs sharing their frames is one body and one start attitude, and its bias depends on
+them. ``--seed`` takes several seeds: each is a sequence of its own (another body, another start), measured
+and tabled as above, and then pooled (`pool_sequences`): every pair of every sequence in one table, and, since
+pairs within a sequence are not independent, the bias taken per sequence, its mean over the sequences with
+the standard error across them (std / sqrt(sequences)), and the same for COFFEE's bias minus SIFT's
+sequence by sequence, with the number of sequences where COFFEE's bias is the smaller in magnitude.
 """
 
 from __future__ import annotations
@@ -40,7 +47,8 @@ import math
 import os
 import platform
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -53,9 +61,11 @@ from coffee.geometry.rotation import rotation_vector
 __all__ = [
     "DEFAULT_FRAMES",
     "bias_summary",
+    "format_pooled",
     "format_table",
     "main",
     "plot_signed_errors",
+    "pool_sequences",
     "render_sequence",
     "signed_errors",
     "signed_rotation_error",
@@ -162,6 +172,82 @@ def format_table(runs: Sequence[MethodRun]) -> str:
         "with no pose counted as the identity (e = -true angle); ms/pair: 2 frames described + match + pose",
     ]
     lines += no_pose_lines((run.method, run) for run in runs)
+    return "\n".join(lines)
+
+
+def _mean_se(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and standard error (std / sqrt(n)) of the finite values; NaN where there are too few."""
+    v = np.asarray([x for x in values if math.isfinite(x)], np.float64)
+    mean = float(v.mean()) if len(v) else math.nan
+    return mean, float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else math.nan
+
+
+def pool_sequences(sequences: Sequence[Sequence[MethodRun]]) -> dict[str, Any]:
+    """Several sequences' runs pooled: per method, every pair in one run and the bias sequence by sequence.
+
+    Args:
+        sequences: per sequence, the methods' runs on its pairs, in the same order in every sequence (the
+            first is COFFEE, the second SIFT, as ``main`` runs them).
+
+    Returns:
+        ``runs``: per method one `MethodRun` of all pairs; ``methods``: per method name its per-sequence
+        biases ``sequence_bias_deg`` (degrees; NaN where a sequence has no pose), their mean
+        ``sequence_mean_deg`` and standard error ``sequence_stderr_deg`` across sequences;
+        ``difference``: the first method's bias minus the second's, per sequence (``sequence_deg``), its
+        mean and standard error, and ``smaller``: the sequences where the first method's bias is the
+        smaller in magnitude.
+    """
+    if not sequences or any(len(s) != len(sequences[0]) for s in sequences):
+        raise ValueError("pool_sequences needs the same methods in every sequence")
+    runs, methods = [], {}
+    for runs_of_method in zip(*sequences):
+        pooled = MethodRun(runs_of_method[0].method)
+        for run in runs_of_method:
+            if run.method != pooled.method:
+                raise ValueError(f"sequences list their methods in different orders: {run.method!r}")
+            for f in fields(pooled):  # the per-pair lists, and the no-pose reasons' counts
+                if f.name == "reasons":
+                    pooled.reasons.update(run.reasons)
+                elif f.name != "method":
+                    getattr(pooled, f.name).extend(getattr(run, f.name))
+        runs.append(pooled)
+        biases = [bias_summary(run)["bias_deg"] for run in runs_of_method]
+        mean, se = _mean_se(biases)
+        methods[pooled.method] = {
+            "sequence_bias_deg": biases,
+            "sequence_mean_deg": mean,
+            "sequence_stderr_deg": se,
+        }
+    result: dict[str, Any] = {"sequences": len(sequences), "runs": runs, "methods": methods}
+    if len(runs) > 1:
+        a, b = (methods[r.method]["sequence_bias_deg"] for r in runs[:2])
+        diff = [x - y for x, y in zip(a, b)]
+        mean, se = _mean_se(diff)
+        smaller = sum(abs(x) < abs(y) for x, y in zip(a, b) if math.isfinite(x) and math.isfinite(y))
+        result["difference"] = {"sequence_deg": diff, "mean_deg": mean, "stderr_deg": se, "smaller": smaller}
+    return result
+
+
+def format_pooled(pooled: Mapping[str, Any]) -> str:
+    """`pool_sequences`'s result as text: every pair in one table, then the bias sequence by sequence."""
+    runs = pooled["runs"]
+    lines = [
+        f"pooled: every pair of the {pooled['sequences']} sequences",
+        format_table(runs),
+        "bias sequence by sequence (degrees; mean over the sequences +- its standard error across them):",
+    ]
+    for run in runs:
+        m = pooled["methods"][run.method]
+        name = "SIFT + MAGSAC" if run.method == "SIFT" else run.method
+        per = " ".join(format_cell(x, 6, 1) for x in m["sequence_bias_deg"])
+        bias, se = format_cell(m["sequence_mean_deg"], 7, 2), format_cell(m["sequence_stderr_deg"], 4, 2)
+        lines.append(f"  {name:<14} {bias} +- {se}   [{per} ]")
+    if "difference" in pooled:
+        d, (a, b) = pooled["difference"], (run.method for run in runs[:2])
+        lines.append(
+            f"  {a} - {b}: {d['mean_deg']:+.2f} +- {d['stderr_deg']:.2f}; {a}'s bias the smaller in "
+            f"magnitude on {d['smaller']} of {pooled['sequences']} sequences"
+        )
     return "\n".join(lines)
 
 
@@ -272,7 +358,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=DEFAULT_FRAMES, help="frames of the sequence (pairs + 1)")
     p.add_argument("--size", type=int, default=256, help="image side in px (the reference trained at 256)")
     p.add_argument("--step-deg", type=float, default=12.0, help="spin between successive frames, degrees")
-    p.add_argument("--seed", type=int, default=0, help="generator seed (feature placement, start attitude)")
+    p.add_argument(
+        "--seed", type=int, nargs="+", default=[0],
+        help="generator seed (body, start attitude); several: one sequence each, then pooled",
+    )  # fmt: skip
     p.add_argument("--spp", type=int, default=4, help="samples per pixel (the reference data used 4)")
     p.add_argument("--subdivisions", type=int, default=6, help="icosphere level of the body")
     p.add_argument("--workers", type=int, default=1, help="render processes")
@@ -295,13 +384,17 @@ def _weights_label(checkpoint: str | None) -> str:
     return f"{path.name} (sha256 {digest}{'' if checkpoint else ', the shipped reference'})"
 
 
-def _describe(manifest: dict, args: argparse.Namespace, threads: str) -> str:
+def _describe(manifest: dict, args: argparse.Namespace, seeds: Sequence[int], threads: str) -> str:
+    """The header of a table: the sequence(s), the weights and the machine."""
     spin = manifest["tumbling"]
     weights = _weights_label(args.checkpoint)
+    pairs, seed = f"{len(manifest['pairs'])} pairs", f"seed {seeds[0]}"
+    if len(seeds) > 1:
+        pairs, seed = f"{len(seeds)} sequences of {pairs}", f"seeds {' '.join(str(s) for s in seeds)}"
     return (
-        f"bias benchmark: {len(manifest['pairs'])} pairs ({args.frames} frames at {args.size} px, steady "
-        f"spin of {spin['step_deg']:g} deg a frame, sun fixed at {spin['phase_deg']:g} deg phase; seed "
-        f"{args.seed}, spp {args.spp}, subdivisions {args.subdivisions})\nCOFFEE weights: {weights}; "
+        f"bias benchmark: {pairs} ({args.frames} frames at {args.size} px, steady "
+        f"spin of {spin['step_deg']:g} deg a frame, sun fixed at {spin['phase_deg']:g} deg phase; "
+        f"{seed}, spp {args.spp}, subdivisions {args.subdivisions})\nCOFFEE weights: {weights}; "
         f"{platform.machine()}, {os.cpu_count()} cores, {threads}"
         + ("; poses polished on their inliers" if args.pose_refine else "")
     )
@@ -319,7 +412,9 @@ def _per_pair(run: MethodRun) -> dict[str, list]:
     }
 
 
-def _markdown(command: str, header: str, table: str, figure: str | None, page: Path) -> str:
+def _markdown(command: str, table: str, sequences: Sequence[str], figure: str | None, page: Path) -> str:
+    """The results page: ``table`` (the one sequence's, or the pooled one) where docs/results.md includes
+    it, then each sequence's table when there are several."""
     fig = ""
     if figure is not None:
         rel = os.path.relpath(Path(figure).resolve(), page.resolve().parent)
@@ -330,10 +425,11 @@ def _markdown(command: str, header: str, table: str, figure: str | None, page: P
         "# Bias: the paper's bias experiment\n\n"
         f"```bash\n{command}\n```\n\n"
         f"<!-- --8<-- [start:{MARKER}] -->\n"
-        f"```\n{header}\n{table}\n```\n"
+        f"```\n{table}\n```\n"
         f"<!-- --8<-- [end:{MARKER}] -->\n\n"
         f"{fig}"
-        "## What is measured\n\n"
+        + ("## Each sequence\n\n" + "".join(f"```\n{t}\n```\n\n" for t in sequences) if sequences else "")
+        + "## What is measured\n\n"
         f"{doc}\n"
     )
 
@@ -353,38 +449,59 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.frames < 2:
         raise SystemExit("--frames must be at least 2 (one pair)")
     set_threads(args.threads)
-    t0 = time.perf_counter()
     options = {"spp": args.spp, "subdivisions": args.subdivisions, "step_deg": args.step_deg}
-    root = render_sequence(
-        args.root, args.frames, args.size, args.seed, args.workers, progress=not args.quiet, **options
-    )
-    if not args.quiet:
-        print(f"frames ready in {time.perf_counter() - t0:.1f} s ({root})")
-    ds = AsteroidPairs(root, "bias")
-    samples = [ds[i] for i in range(args.frames - 1)]
     model = Coffee.from_pretrained(args.checkpoint, pose_refine=args.pose_refine)
-    runs = [run_coffee(model, samples), run_baseline(samples, "sift", args.pose_k, refine=args.pose_refine)]
     threads = f"torch threads {torch.get_num_threads()}, cv2 threads {cv2.getNumThreads()}"
-    header = _describe(ds.manifest, args, threads)
-    table = format_table(runs)
-    print(header)
-    print(table)
-    if args.plot:
-        first = samples[0]["image0"].squeeze().numpy()
-        plot_signed_errors(
-            runs, args.plot, first, f"{len(samples)} pairs, {args.step_deg:g} deg spin a frame"
+    texts, sequences, per_seed = [], [], []
+    for seed in args.seed:
+        t0 = time.perf_counter()
+        root = render_sequence(
+            args.root, args.frames, args.size, seed, args.workers, progress=not args.quiet, **options
         )
-    result = {
-        "args": vars(args),
-        "sequence": {"root": str(root), "spin": ds.manifest["tumbling"], "shape": ds.manifest["shapes"][0]},
-        **{run.method: {**bias_summary(run), "reasons": dict(run.reasons), **_per_pair(run)} for run in runs},
-    }
+        if not args.quiet:
+            print(f"frames ready in {time.perf_counter() - t0:.1f} s ({root})")
+        ds = AsteroidPairs(root, "bias")
+        samples = [ds[i] for i in range(args.frames - 1)]
+        runs = [
+            run_coffee(model, samples),
+            run_baseline(samples, "sift", args.pose_k, refine=args.pose_refine),
+        ]
+        text = f"{_describe(ds.manifest, args, [seed], threads)}\n{format_table(runs)}"
+        print(text)
+        if args.plot and not sequences:  # the first sequence's figure
+            first = samples[0]["image0"].squeeze().numpy()
+            plot_signed_errors(
+                runs,
+                args.plot,
+                first,
+                f"{len(samples)} pairs, {args.step_deg:g} deg spin a frame, seed {seed}",
+            )
+        texts.append(text)
+        sequences.append(runs)
+        manifest = ds.manifest
+        sequence = {"root": str(root), "spin": manifest["tumbling"], "shape": manifest["shapes"][0]}
+        methods = {r.method: {**bias_summary(r), "reasons": dict(r.reasons), **_per_pair(r)} for r in runs}
+        per_seed.append({"seed": seed, "sequence": sequence, **methods})
+    result: dict[str, Any] = {"args": vars(args), **per_seed[0]}
+    if len(sequences) > 1:  # the top level holds the pooled numbers, each sequence's are under "sequences"
+        result = {"args": vars(args), "sequences": per_seed}
+        pooled = pool_sequences(sequences)
+        table = f"{_describe(ds.manifest, args, args.seed, threads)}\n{format_pooled(pooled)}"
+        print(table)
+        for run in pooled["runs"]:
+            result[run.method] = {
+                **bias_summary(run),
+                "reasons": dict(run.reasons),
+                **pooled["methods"][run.method],
+            }
+        result["difference"] = pooled["difference"]
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
     if args.markdown:
         page = Path(args.markdown)
         command = " ".join(["python -m coffee.bench bias", *argv])
-        page.write_text(_markdown(command, header, table, args.plot, page))
+        table, each = (texts[0], []) if len(texts) == 1 else (table, texts)
+        page.write_text(_markdown(command, table, each, args.plot, page))
     return result
 
 

@@ -65,6 +65,45 @@ def test_summary_counts_failures_apart_from_the_bias():
     assert "too few matches x1" in table and "SIFT + MAGSAC" in table and "n/a" in table
 
 
+def _spin_run(name: str, errors_deg: list[float | None]) -> MethodRun:
+    """A run of 10 degree spins about y, estimated with the given signed errors (None: no pose)."""
+    a, theta = np.array([0.0, 1.0, 0.0]), math.radians(10.0)
+    run = MethodRun(name)
+    for e in errors_deg:
+        R = np.eye(3) if e is None else axis_angle_matrix(a, theta + math.radians(e))
+        run.add(e is not None, R, axis_angle_matrix(a, theta), 0.1, 50, "" if e is not None else "too few")
+    return run
+
+
+def test_pooled_bias_is_taken_sequence_by_sequence():
+    # Sequence biases: COFFEE -1, -3, +1 (its second sequence has a failure, left out of that bias);
+    # SIFT -2, -2, -5.
+    sequences = [
+        [_spin_run("COFFEE", [-1.0, -1.0]), _spin_run("SIFT", [-2.0, -2.0])],
+        [_spin_run("COFFEE", [-3.0, None]), _spin_run("SIFT", [-1.0, -3.0])],
+        [_spin_run("COFFEE", [0.0, 2.0]), _spin_run("SIFT", [-5.0, -5.0])],
+    ]
+    pooled = B.pool_sequences(sequences)
+    coffee, sift = pooled["runs"]
+    assert len(coffee.ok) == len(sift.ok) == 6 and coffee.reasons["too few"] == 1
+    # Every pair in one run: COFFEE's pair-level bias weighs the sequences by their poses.
+    assert B.bias_summary(coffee)["bias_deg"] == pytest.approx((-1 - 1 - 3 + 0 + 2) / 5)
+    m = pooled["methods"]
+    assert m["COFFEE"]["sequence_bias_deg"] == pytest.approx([-1.0, -3.0, 1.0])
+    assert m["COFFEE"]["sequence_mean_deg"] == pytest.approx(-1.0)
+    assert m["COFFEE"]["sequence_stderr_deg"] == pytest.approx(2.0 / math.sqrt(3))  # std 2 over 3
+    assert m["SIFT"]["sequence_mean_deg"] == pytest.approx(-3.0)
+    d = pooled["difference"]
+    assert d["sequence_deg"] == pytest.approx([1.0, -1.0, 6.0]) and d["mean_deg"] == pytest.approx(2.0)
+    assert d["smaller"] == 2  # |-1| < |-2| and |1| < |-5|, not |-3| < |-2|
+    text = B.format_pooled(pooled)
+    assert "every pair of the 3 sequences" in text and "smaller in magnitude on 2 of 3" in text
+    with pytest.raises(ValueError, match="same methods"):
+        B.pool_sequences([sequences[0], sequences[1][:1]])
+    with pytest.raises(ValueError, match="different orders"):
+        B.pool_sequences([sequences[0], sequences[1][::-1]])
+
+
 def test_bench_bias_end_to_end(tmp_path, capsys, refine_calls):
     out = tmp_path / "out"
     out.mkdir()
@@ -100,3 +139,31 @@ def test_bench_bias_end_to_end(tmp_path, capsys, refine_calls):
     B.main([*TINY, "--root", str(tmp_path / "cache"), "--pose-refine"])
     assert "poses polished on their inliers" in capsys.readouterr().out
     assert refine_calls and all(refine_calls)
+
+
+def test_bench_bias_pools_several_seeds(tmp_path, capsys):
+    out = tmp_path / "bias.json"
+    page = tmp_path / "bias.md"
+    argv = [*TINY, "--root", str(tmp_path / "cache"), "--seed", "0", "3", "--json", str(out)]
+    res = B.main([*argv, "--markdown", str(page)])
+    text = capsys.readouterr().out
+    assert (
+        "seed 0," in text and "seed 3," in text and "2 sequences of 3 pairs" in text and "seeds 0 3" in text
+    )
+    # The page's included table is the pooled one; each sequence's follows it.
+    md = page.read_text()
+    included = md.split("[start:bias-table]")[1].split("[end:bias-table]")[0]
+    assert "every pair of the 2 sequences" in included and "seed 3," not in included
+    assert "## Each sequence" in md and "seed 3," in md.split("## Each sequence")[1]
+    assert [s["seed"] for s in res["sequences"]] == [0, 3]
+    one = B.main([*TINY, "--root", str(tmp_path / "cache"), "--seed", "3"])
+    assert res["sequences"][1]["SIFT"]["signed_error_deg"] == one["SIFT"]["signed_error_deg"]
+    for method in ("COFFEE", "SIFT"):
+        assert res[method]["pairs"] == 6 and len(res[method]["sequence_bias_deg"]) == 2
+    # Each sequence's bias in the pooled numbers is that sequence's own, as a run of it alone gives.
+    np.testing.assert_allclose(res["SIFT"]["sequence_bias_deg"][1], one["SIFT"]["bias_deg"])
+    saved = json.loads(out.read_text())
+    assert saved["difference"]["sequence_deg"] == pytest.approx(
+        [a - b for a, b in zip(res["COFFEE"]["sequence_bias_deg"], res["SIFT"]["sequence_bias_deg"])],
+        nan_ok=True,
+    )
