@@ -20,6 +20,7 @@ detector, descriptor and loss add).
 
     python -m coffee.bench train --pairs 32 --epochs 3
     python -m coffee.bench train --no-recipes --stages --sizes 256 512 --batch 2 --steps 4 --model paper
+    python -m coffee.bench train --no-recipes --stages --sizes 256 --keypoints 128 --batch 4 --model reference
 """
 
 from __future__ import annotations
@@ -76,20 +77,35 @@ class EpochClock(Callback):
         (self.out_dir / f"rank{trainer.global_rank}.json").write_text(json.dumps(record))
 
 
+_ADAMW = {"_target_": "torch.optim.AdamW", "lr": 1e-3, "weight_decay": 0.0}
+
+
 def _shipped_architecture() -> dict:
-    """CoffeeModule keyword arguments of the shipped reference model's layers, from its weights file."""
+    """CoffeeModule keyword arguments of the shipped model's layers, from its weights file."""
     from coffee.pipeline import default_checkpoint
 
     config = torch.load(default_checkpoint(), map_location="cpu", weights_only=True)["config"]
-    layers = {k: config[k] for k in ("detector", "descriptor", "matcher")}
-    return {**layers, "optimizer": {"_target_": "torch.optim.AdamW", "lr": 1e-3, "weight_decay": 0.0}}
+    return {**{k: config[k] for k in ("detector", "descriptor", "matcher")}, "optimizer": _ADAMW}
+
+
+def _recipe_architecture() -> dict:
+    """CoffeeModule keyword arguments of the reference recipe's layers (``conf/model/reference.yaml``, what
+    ``+experiment=reference`` and so the recipe rows train)."""
+    from omegaconf import OmegaConf
+
+    from coffee.config import config_dir
+
+    config = OmegaConf.to_container(OmegaConf.load(Path(config_dir()) / "model" / "reference.yaml"))
+    return {**{k: config[k] for k in ("detector", "descriptor", "matcher")}, "optimizer": _ADAMW}
 
 
 MODELS = {
-    # The paper's sizes (17-layer descriptor, LightGlue 256 x 9 x 4) and the shipped reference's (the
-    # 17-layer descriptor at 128-d, LightGlue 128 x 5 x 4: conf/model/reference.yaml).
+    # The paper's sizes (17-layer descriptor, LightGlue 256 x 9 x 4); the reference recipe's (the 17-layer
+    # descriptor at 128-d, LightGlue 128 x 5 x 4: conf/model/reference.yaml); the shipped model's (that
+    # descriptor, the pretrained LightGlue 256 x 9 x 4 it was fine-tuned with).
     "paper": lambda: {"matcher": {"descriptor_dim": 256, "n_layers": 9, "num_heads": 4}},
-    "reference": _shipped_architecture,
+    "reference": _recipe_architecture,
+    "shipped": _shipped_architecture,
 }
 
 
@@ -238,7 +254,10 @@ def main(argv: list[str]) -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[256, 512])
     parser.add_argument("--batch", type=int, default=2, help="pairs per training step")
     parser.add_argument("--steps", type=int, default=3, help="timed steps per size (after one warm-up)")
-    parser.add_argument("--model", choices=sorted(MODELS), default="paper")
+    parser.add_argument(
+        "--model", choices=sorted(MODELS), default="paper",
+        help="layers of the stage timing: the paper's, the reference recipe's or the shipped model's",
+    )  # fmt: skip
     parser.add_argument("--keypoints", type=int, nargs="+", default=None,
                         help="max keypoints per size (default: 512 at 256 px, 1024 at 512 px)")  # fmt: skip
     parser.add_argument("--data", type=Path, default=None, help="cache for the generated pairs")

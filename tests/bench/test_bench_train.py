@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
 from coffee.bench import train as B
 from coffee.config import config_dir
+from coffee.pipeline import default_checkpoint
 
 
 @pytest.mark.parametrize("name", sorted(B.RECIPES))
@@ -32,3 +34,15 @@ def test_run_recipe_times_every_process(tiny_pairs_root, tmp_path):
         assert r["first"] > 0 and r["later"] > 0 and r["wall"] > 0
     # Each rank of the DDP run wrote its epochs: 2 pairs a rank an epoch.
     assert sorted(p.name for p in (tmp_path / "after").glob("rank*.json")) == ["rank0.json", "rank1.json"]
+
+
+def test_stage_timing_models_are_the_recipes_and_the_shipped_layers():
+    """--model reference times the layers +experiment=reference trains; --model shipped the shipped ones."""
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=["experiment=reference"])
+    recipe = B.MODELS["reference"]()
+    for layer in ("detector", "descriptor", "matcher"):
+        for key, value in recipe[layer].items():
+            assert cfg.model[layer][key] == value, (layer, key)
+    shipped = torch.load(default_checkpoint(), map_location="cpu", weights_only=True)["config"]
+    assert B.MODELS["shipped"]()["matcher"] == shipped["matcher"] != recipe["matcher"]
