@@ -77,6 +77,7 @@ class EpochClock(Callback):
         (self.out_dir / f"rank{trainer.global_rank}.json").write_text(json.dumps(record))
 
 
+_LAYERS = ("detector", "descriptor", "matcher")
 _ADAMW = {"_target_": "torch.optim.AdamW", "lr": 1e-3, "weight_decay": 0.0}
 
 
@@ -85,18 +86,23 @@ def _shipped_architecture() -> dict:
     from coffee.pipeline import default_checkpoint
 
     config = torch.load(default_checkpoint(), map_location="cpu", weights_only=True)["config"]
-    return {**{k: config[k] for k in ("detector", "descriptor", "matcher")}, "optimizer": _ADAMW}
+    return {**{k: config[k] for k in _LAYERS}, "optimizer": _ADAMW}
 
 
 def _recipe_architecture() -> dict:
-    """CoffeeModule keyword arguments of the reference recipe's layers (``conf/model/reference.yaml``, what
-    ``+experiment=reference`` and so the recipe rows train)."""
+    """CoffeeModule keyword arguments of the reference recipe's layers: ``+experiment=reference``'s model
+    group composed (``conf/model/reference.yaml`` over ``coffee.yaml``), what the recipe rows train."""
+    from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
     from coffee.config import config_dir
 
-    config = OmegaConf.to_container(OmegaConf.load(Path(config_dir()) / "model" / "reference.yaml"))
-    return {**{k: config[k] for k in ("detector", "descriptor", "matcher")}, "optimizer": _ADAMW}
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+        model = compose(config_name="train", overrides=["experiment=reference"]).model
+    layers = OmegaConf.to_container(model, resolve=True)
+    # The layers' settings, not the Hydra targets that build them from the config.
+    plain = {k: {n: v for n, v in layers[k].items() if not n.startswith("_")} for k in _LAYERS}
+    return {**plain, "optimizer": _ADAMW}
 
 
 MODELS = {

@@ -16,11 +16,15 @@ defaults:
 
 data:
   batch_size: 2                # 4 pairs a step at every keypoint, as the shipped model's stages were trained
+  num_pairs:
+    train: 1280                # the stages' pairs (the reference recipe now: 3840; lightglue_continue: 2560)
 
 ckpt: null                     # required: the grown start (an error otherwise)
 ckpt_weights_only: true        # its architecture (256-d, 9 layers, 4 heads); the optimiser starts afresh
 model:
   train_max_keypoints: null    # (the reference recipe now: 8 pairs at 128 keypoints)
+  scheduler:
+    gamma: 0.95                # per epoch of 1280 pairs (the reference recipe now: 0.857 per epoch of 3840)
   loss: lightglue              # what the pretrained layers and their confidence heads were trained with
   optimizer:
     lr: 1.0e-4                 # fine-tuning a pretrained matcher (the reference from scratch: 1e-3)

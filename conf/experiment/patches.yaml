@@ -10,10 +10,14 @@ defaults:
 
 data:
   batch_size: 2                # 4 pairs a step at every keypoint, as its measured run was trained
+  num_pairs:
+    train: 1280                # (the reference recipe now: 3840)
 
 ckpt_weights_only: true        # the grown weights' architecture; the optimiser starts afresh
 model:
   train_max_keypoints: null    # (the reference recipe now: 8 pairs at 128 keypoints)
+  scheduler:
+    gamma: 0.95                # per epoch of 1280 pairs (the reference recipe now: 0.857 per epoch of 3840)
   optimizer:
     lr: 3.0e-4                 # the reference's schedule had decayed to 3.6e-4 when it stopped
 trainer:

@@ -10,7 +10,9 @@
 # reference run took 4 in one process), pairs in memory, the frozen detector's output cached, and training
 # steps at the detector's best 128 keypoints (validation keeps 512): 3.2x the pairs per core-minute of
 # 512 keypoints at 4 pairs a step, and as much learned per pair (docs/training.md, "The keypoint budget"
-# and "Throughput"). +experiment=lightglue and patches pin the recipe their stages were trained with.
+# and "Throughput"). 3840 training pairs: at 1280 the validation stopped improving after about 25 epochs
+# while the training loss kept falling; 3840 went past it at the same steps ("As long as it improves").
+# +experiment=lightglue and patches pin the recipe their stages were trained with.
 defaults:
   - override /trainer: cpu_ddp
   - override /logger: csv
@@ -23,7 +25,7 @@ data:
   num_workers: 0
   in_memory: true
   num_pairs:
-    train: 1280               # 320 overfitted after 9 epochs; rendering 960 more took 4 min on 2 cores
+    train: 3840               # 1280 levelled off after 25 epochs; 2560 more render in 14 min on 2 cores
     val: 32
   generate_if_missing: true
   generate_workers: 2
@@ -37,7 +39,7 @@ model:
     _target_: torch.optim.AdamW
     lr: 1.0e-3
   scheduler:
-    gamma: 0.95
+    gamma: 0.857               # 0.95 per 160 steps as at 1280 pairs (0.95^3; 480 steps an epoch)
   min_gt_matches: 16           # 65 at 1024 px; a 256 px frame with 512 keypoints holds fewer
   train_max_keypoints: 128     # training steps only (validation keeps 512): 2.9x the steps a minute
 

@@ -112,13 +112,20 @@ def test_lightglue_experiment_needs_its_grown_start(tmp_path):
 
 @pytest.mark.parametrize("name", [n for n in EXPERIMENTS if n.startswith("lightglue")] + ["patches"])
 def test_later_stages_keep_the_recipe_they_were_trained_with(name, tmp_path):
-    """The reference recipe trains at 8 pairs a step and 128 keypoints; the shipped model's stages (and the
-    measured patches run), which inherit its data and schedule, keep 4 pairs a step at every keypoint."""
+    """The reference recipe trains at 8 pairs a step and 128 keypoints on 3840 pairs; the shipped model's
+    stages (and the measured patches run), which inherit its data and schedule, keep 4 pairs a step at
+    every keypoint, their pairs and their decay."""
     reference = _compose(tmp_path, ["experiment=reference"])
     assert reference.trainer.devices * reference.data.batch_size == 8
     assert reference.model.train_max_keypoints == 128
+    assert reference.data.num_pairs.train == 3840 and reference.model.scheduler.gamma == 0.857
     cfg = _compose(tmp_path, [f"experiment={name}"])
     assert cfg.trainer.devices * cfg.data.batch_size == 4 and cfg.model.train_max_keypoints is None
+    # Their pairs (the continuation and what follows it rendered 1280 more) and, where it decays per
+    # epoch, their schedule.
+    assert cfg.data.num_pairs.train == (1280 if name in ("lightglue", "patches") else 2560)
+    if cfg.model.scheduler._target_.endswith("ExponentialLR"):
+        assert cfg.model.scheduler.gamma == 0.95
 
 
 def test_ddp_trainer_group(tmp_path):
