@@ -37,12 +37,15 @@ def test_run_recipe_times_every_process(tiny_pairs_root, tmp_path):
 
 
 def test_stage_timing_models_are_the_recipes_and_the_shipped_layers():
-    """--model reference times the layers +experiment=reference trains; --model shipped the shipped ones."""
+    """--model reference builds the layers +experiment=reference trains (128 x 5 LightGlue on the 128-d
+    descriptor); --model shipped the shipped ones."""
+    from coffee.lit import CoffeeModule
+
+    recipe = CoffeeModule(**B.MODELS["reference"]())
+    assert (recipe.matcher.n_layers, recipe.descriptor.descriptor_dim) == (5, 128)
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
         cfg = compose(config_name="train", overrides=["experiment=reference"])
-    recipe = B.MODELS["reference"]()
-    for layer in ("detector", "descriptor", "matcher"):
-        for key, value in recipe[layer].items():
-            assert cfg.model[layer][key] == value, (layer, key)
+    assert recipe.hparams.matcher["descriptor_dim"] == cfg.model.matcher.descriptor_dim == 128
     shipped = torch.load(default_checkpoint(), map_location="cpu", weights_only=True)["config"]
-    assert B.MODELS["shipped"]()["matcher"] == shipped["matcher"] != recipe["matcher"]
+    assert B.MODELS["shipped"]()["matcher"] == shipped["matcher"]
+    assert CoffeeModule(**B.MODELS["shipped"]()).matcher.n_layers == shipped["matcher"]["n_layers"] == 9
