@@ -48,7 +48,6 @@ import os
 import platform
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -201,15 +200,7 @@ def pool_sequences(sequences: Sequence[Sequence[MethodRun]]) -> dict[str, Any]:
         raise ValueError("pool_sequences needs the same methods in every sequence")
     runs, methods = [], {}
     for runs_of_method in zip(*sequences):
-        pooled = MethodRun(runs_of_method[0].method)
-        for run in runs_of_method:
-            if run.method != pooled.method:
-                raise ValueError(f"sequences list their methods in different orders: {run.method!r}")
-            for f in fields(pooled):  # the per-pair lists, and the no-pose reasons' counts
-                if f.name == "reasons":
-                    pooled.reasons.update(run.reasons)
-                elif f.name != "method":
-                    getattr(pooled, f.name).extend(getattr(run, f.name))
+        pooled = MethodRun.concatenate(runs_of_method)
         runs.append(pooled)
         biases = [bias_summary(run)["bias_deg"] for run in runs_of_method]
         mean, se = _mean_se(biases)
@@ -483,6 +474,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         methods = {r.method: {**bias_summary(r), "reasons": dict(r.reasons), **_per_pair(r)} for r in runs}
         per_seed.append({"seed": seed, "sequence": sequence, **methods})
     result: dict[str, Any] = {"args": vars(args), **per_seed[0]}
+    table, each = texts[0], []  # the page's included table, and each sequence's after it
     if len(sequences) > 1:  # the top level holds the pooled numbers, each sequence's are under "sequences"
         result = {"args": vars(args), "sequences": per_seed}
         pooled = pool_sequences(sequences)
@@ -495,12 +487,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 **pooled["methods"][run.method],
             }
         result["difference"] = pooled["difference"]
+        each = texts
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
     if args.markdown:
         page = Path(args.markdown)
         command = " ".join(["python -m coffee.bench bias", *argv])
-        table, each = (texts[0], []) if len(texts) == 1 else (table, texts)
         page.write_text(_markdown(command, table, each, args.plot, page))
     return result
 

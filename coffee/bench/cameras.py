@@ -36,7 +36,7 @@ import re
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -171,6 +171,24 @@ class MethodRun:
         self.R_gt.append(R_gt)
         if not ok:
             self.reasons[reason_kind(reason)] += 1
+
+    @classmethod
+    def concatenate(cls, runs: Sequence[MethodRun]) -> MethodRun:
+        """One method's runs on several sets of pairs as one run: every pair in order, the reasons summed.
+
+        Raises:
+            ValueError: no runs, or runs of different methods.
+        """
+        if not runs or any(run.method != runs[0].method for run in runs):
+            raise ValueError(f"concatenate needs runs of one method, got {[run.method for run in runs]}")
+        out = cls(runs[0].method)
+        for run in runs:
+            for f in fields(cls):  # the per-pair lists, and the no-pose reasons' counts
+                if f.name == "reasons":
+                    out.reasons.update(run.reasons)
+                elif f.name != "method":
+                    getattr(out, f.name).extend(getattr(run, f.name))
+        return out
 
     def summary(self, good_deg: float = GOOD_DEG) -> dict[str, float]:
         """Rates, errors (deg), mean matches and ms per pair; ``good_rate``: a pose within ``good_deg``."""

@@ -100,7 +100,7 @@ def test_pooled_bias_is_taken_sequence_by_sequence():
     assert "every pair of the 3 sequences" in text and "smaller in magnitude on 2 of 3" in text
     with pytest.raises(ValueError, match="same methods"):
         B.pool_sequences([sequences[0], sequences[1][:1]])
-    with pytest.raises(ValueError, match="different orders"):
+    with pytest.raises(ValueError, match="runs of one method"):
         B.pool_sequences([sequences[0], sequences[1][::-1]])
 
 
