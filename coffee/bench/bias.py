@@ -36,6 +36,15 @@ and tabled as above, and then pooled (`pool_sequences`): every pair of every seq
 pairs within a sequence are not independent, the bias taken per sequence, its mean over the sequences with
 the standard error across them (std / sqrt(sequences)), and the same for COFFEE's bias minus SIFT's
 sequence by sequence, with the number of sequences where COFFEE's bias is the smaller in magnitude.
+
+Where a bias comes from, on the same frames and solvers: ``--oracle 0.5 1`` adds each method with only
+those of its matches that the ground truth (depth and the true pose) puts within 0.5, or 1, px of the
+frames from their partner (``coffee.bench.relative_pose.run_coffee_oracle`` for COFFEE's selected matches,
+``coffee.bench.cameras.run_baseline``'s ``oracle_px`` for SIFT's): its wrong matches rejected perfectly, what
+is left is the localisation of the right ones and the geometry. ``--ceiling`` adds every pair of COFFEE's
+keypoints that the ground truth matches (``run_coffee_ceiling``: within 1 px of its working frame, as in
+training), a perfect matcher for its detector: the bias its keypoints themselves carry. These rows are
+bounds, not methods: the figure and the COFFEE - SIFT difference stay with the two as users run them.
 """
 
 from __future__ import annotations
@@ -136,6 +145,7 @@ def bias_summary(run: MethodRun) -> dict[str, float]:
         if len(e)
         else nan,
         "true_angle_deg": float(np.mean(run.true_angle_deg)) if len(e) else nan,
+        "mean_matches": float(np.mean(run.matches)) if run.matches else nan,
         "ms_per_pair": 1e3 * float(np.mean(run.seconds)) if run.seconds else nan,
     }
 
@@ -155,23 +165,38 @@ def format_table(runs: Sequence[MethodRun]) -> str:
         ("mean|e|", "mean_abs_deg", 7, 2),
         ("geodesic", "geodesic_mean_deg", 8, 2),
         ("bias*", "bias_no_pose_identity_deg", 7, 2),
+        ("matches", "mean_matches", 7, 1),
         ("ms/pair", "ms_per_pair", 7, 0),
     ]
-    head = f"{'method':<14} " + " ".join(f"{title:>{w}}" for title, _, w, _ in columns)
+    names = [_name(run) for run in runs]
+    width = max([14, *map(len, names)])
+    head = f"{'method':<{width}} " + " ".join(f"{title:>{w}}" for title, _, w, _ in columns)
     lines = [head, "-" * len(head)]
-    for run in runs:
+    for run, name in zip(runs, names):
         s = bias_summary(run)
         cells = [f"{s[key]:>{w}}" if d is None else format_cell(s[key], w, d) for _, key, w, d in columns]
-        name = "SIFT + MAGSAC" if run.method == "SIFT" else run.method
-        lines.append(f"{name:<14} " + " ".join(cells))
+        lines.append(f"{name:<{width}} " + " ".join(cells))
     lines += [
         "degrees unless 'rad'; e = signed error along the true rotation axis (negative: turned less than the",
         f"body); {good}: poses within {GOOD_DEG:g} deg (geodesic); bias = mean e over the pairs with a pose,",
         "s.e. its standard error; median and mean|e| of e; geodesic: mean full rotation error; bias*: mean e",
-        "with no pose counted as the identity (e = -true angle); ms/pair: 2 frames described + match + pose",
+        "with no pose counted as the identity (e = -true angle); matches: a pair's mean (a bound's: those",
+        "it keeps); ms/pair: 2 frames described + match + pose",
     ]
+    if any(" within " in name or "ground-truth" in name for name in names):
+        lines += [
+            "matches within X px: only the method's matches that the ground truth (depth, pose) puts",
+            "within X px of the frames from their partner, into the same solver (its wrong matches",
+            "rejected perfectly); COFFEE's keypoints, ground-truth matches: every pair of its keypoints",
+            "the ground truth matches (within 1 px of its working frame, as in training), a perfect",
+            "matcher for this detector. Bounds, not methods",
+        ]
     lines += no_pose_lines((run.method, run) for run in runs)
     return "\n".join(lines)
+
+
+def _name(run: MethodRun) -> str:
+    return "SIFT + MAGSAC" if run.method == "SIFT" else run.method
 
 
 def _mean_se(values: Sequence[float]) -> tuple[float, float]:
@@ -227,12 +252,12 @@ def format_pooled(pooled: Mapping[str, Any]) -> str:
         format_table(runs),
         "bias sequence by sequence (degrees; mean over the sequences +- its standard error across them):",
     ]
+    width = max([14, *(len(_name(run)) for run in runs)])
     for run in runs:
         m = pooled["methods"][run.method]
-        name = "SIFT + MAGSAC" if run.method == "SIFT" else run.method
         per = " ".join(format_cell(x, 6, 1) for x in m["sequence_bias_deg"])
         bias, se = format_cell(m["sequence_mean_deg"], 7, 2), format_cell(m["sequence_stderr_deg"], 4, 2)
-        lines.append(f"  {name:<14} {bias} +- {se}   [{per} ]")
+        lines.append(f"  {_name(run):<{width}} {bias} +- {se}   [{per} ]")
     if "difference" in pooled:
         d, (a, b) = pooled["difference"], (run.method for run in runs[:2])
         lines.append(
@@ -357,6 +382,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--subdivisions", type=int, default=6, help="icosphere level of the body")
     p.add_argument("--workers", type=int, default=1, help="render processes")
     p.add_argument("--pose-k", type=int, default=2000, help="SIFT: best matches given to MAGSAC")
+    p.add_argument(
+        "--oracle", type=float, nargs="+", default=[], metavar="PX",
+        help="also each method with only its matches the ground truth puts within PX px of the frames",
+    )  # fmt: skip
+    p.add_argument(
+        "--ceiling", action="store_true",
+        help="also COFFEE's keypoints with every ground-truth match (a perfect matcher for its detector)",
+    )  # fmt: skip
     add_pose_refine_argument(p)
     p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (0: leave as they are)")
     p.add_argument("--plot", default=None, help="write the figure here (PNG)")
@@ -432,6 +465,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     import cv2
     import torch
 
+    from coffee.bench.relative_pose import run_coffee_ceiling, run_coffee_oracle
     from coffee.data import AsteroidPairs
     from coffee.pipeline import Coffee
 
@@ -457,12 +491,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             run_coffee(model, samples),
             run_baseline(samples, "sift", args.pose_k, refine=args.pose_refine),
         ]
+        for px in args.oracle:
+            runs.append(run_coffee_oracle(model, samples, px, frame_pixels=True))
+            runs.append(run_baseline(samples, "sift", args.pose_k, refine=args.pose_refine, oracle_px=px))
+        if args.ceiling:
+            runs.append(run_coffee_ceiling(model, samples)[0])
         text = f"{_describe(ds.manifest, args, [seed], threads)}\n{format_table(runs)}"
         print(text)
         if args.plot and not sequences:  # the first sequence's figure
             first = samples[0]["image0"].squeeze().numpy()
             plot_signed_errors(
-                runs,
+                runs[:2],  # the methods as users run them
                 args.plot,
                 first,
                 f"{len(samples)} pairs, {args.step_deg:g} deg spin a frame, seed {seed}",

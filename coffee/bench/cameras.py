@@ -260,6 +260,7 @@ def run_baseline(
     max_keypoints: int = 2048,
     ratio: float = 0.8,
     refine: bool = False,
+    oracle_px: float | None = None,
 ) -> MethodRun:
     """A baseline's matches, the ``pose_k`` best into MAGSAC five-point, as coffee.evaluate.
 
@@ -268,6 +269,10 @@ def run_baseline(
             ``max_keypoints`` and ``ratio`` (OpenCV SIFT by default; the learned ``disk``, ``aliked``,
             ``xfeat``, ...).
         refine: polish each pose on its inliers (``estimate_relative_pose``'s ``refine``).
+        oracle_px: keep only those of the ``pose_k`` matches that the ground truth (depth, K and the true
+            pose: ``coffee.eval.metrics.pixel_errors``) puts within this many pixels of their partner,
+            what a perfect rejection of the wrong matches would give (the run is named so and counts the
+            matches kept). None: every match, the baseline as users run it.
 
     Raises:
         ValueError: the method is unavailable here (its reason, e.g. the package to install).
@@ -286,6 +291,9 @@ def run_baseline(
         f0, f1 = method.detect_and_describe(im0), method.detect_and_describe(im1)
         matches, scores = method.match(f0, f1)
         top = matches[metrics.rank_matches(scores)[:pose_k]]
+        if oracle_px is not None:
+            error = metrics.pixel_errors(f0.keypoints, f1.keypoints, top, s["depth0"], K0, K1, s["T_0to1"])
+            top = top[np.nan_to_num(error, nan=np.inf) <= oracle_px]
         pose = estimate_relative_pose(
             f0.keypoints[top[:, 0]],
             f1.keypoints[top[:, 1]],
@@ -295,9 +303,10 @@ def run_baseline(
             threshold_px=1.0,
             refine=refine,
         )
-        return pose.ok, pose.R, len(matches), pose.reason
+        return pose.ok, pose.R, len(matches) if oracle_px is None else len(top), pose.reason
 
-    return _timed_runs(samples, method.name, one)
+    name = method.name if oracle_px is None else f"{method.name}, matches within {oracle_px:g} px"
+    return _timed_runs(samples, name, one)
 
 
 def format_cell(v: float, width: int, digits: int) -> str:

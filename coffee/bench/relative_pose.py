@@ -63,10 +63,12 @@ def _truth(model, s: dict, f0, f1, k0, k1):
         )
 
 
-def run_coffee_oracle(model, samples, threshold_px: float):
+def run_coffee_oracle(model, samples, threshold_px: float, frame_pixels: bool = False):
     """COFFEE's selected matches, only those within ``threshold_px`` of the truth, into its pose solver.
 
-    ``threshold_px`` is in pixels of the model's working frame (the caller's when it has none).
+    ``threshold_px`` is in pixels of the model's working frame (the caller's when it has none), or with
+    ``frame_pixels`` in the frames' own pixels (as ``coffee.bench.cameras.run_baseline``'s ``oracle_px``,
+    to set the two side by side).
 
     The same extraction, match rule and solver as ``Coffee.relative_pose``; the reprojection of each
     match's frame-0 keypoint into frame 1 (``ground_truth_matches``: depth, K and the true pose) decides
@@ -82,8 +84,9 @@ def run_coffee_oracle(model, samples, threshold_px: float):
         pairs, scores = model.match(f0, f1)
         k0, k1 = model.keypoints(f0)[pairs[:, 0]], model.keypoints(f1)[pairs[:, 1]]
         error = np.linalg.norm(_truth(model, s, f0, f1, k0, k1).projected0[0].numpy() - k1, axis=1)
-        # In pixels of the working frame, where the keypoints were found (and the ceiling's 1 px is).
-        keep = np.nan_to_num(error, nan=np.inf) <= model.pose_threshold(f0, f1, threshold_px)
+        # By default in pixels of the working frame, where the keypoints were found (the ceiling's 1 px).
+        limit = threshold_px if frame_pixels else model.pose_threshold(f0, f1, threshold_px)
+        keep = np.nan_to_num(error, nan=np.inf) <= limit
         est = model.pose_from_matches(f0, f1, pairs[keep], scores[keep], K0, K1)
         return est.ok, est.R, int(keep.sum()), est.reason
 

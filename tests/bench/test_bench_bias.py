@@ -60,6 +60,7 @@ def test_summary_counts_failures_apart_from_the_bias():
     assert s["bias_rad"] == pytest.approx(math.radians(-1.0)) and s["median_deg"] == pytest.approx(-1.0)
     assert s["mean_abs_deg"] == pytest.approx(1.0) and s["geodesic_mean_deg"] == pytest.approx(1.0)
     assert s["bias_no_pose_identity_deg"] == pytest.approx((-3.0 - 10.0) / 4)  # the failure at -theta
+    assert s["mean_matches"] == pytest.approx((3 * 50 + 2) / 4)  # a failed pair's matches count too
     assert np.isnan(B.signed_errors(run)[3])
     table = B.format_table([run, MethodRun("SIFT")])
     assert "too few matches x1" in table and "SIFT + MAGSAC" in table and "n/a" in table
@@ -164,6 +165,35 @@ def test_bench_bias_pools_several_seeds(tmp_path, capsys):
     np.testing.assert_allclose(res["SIFT"]["sequence_bias_deg"][1], one["SIFT"]["bias_deg"])
     saved = json.loads(out.read_text())
     assert saved["difference"]["sequence_deg"] == pytest.approx(
+        [a - b for a, b in zip(res["COFFEE"]["sequence_bias_deg"], res["SIFT"]["sequence_bias_deg"])],
+        nan_ok=True,
+    )
+
+
+def test_bench_bias_bounds_are_rows_beside_the_methods(tmp_path, capsys):
+    argv = [*TINY, "--root", str(tmp_path / "cache"), "--seed", "0", "3", "--oracle", "0", "2", "--ceiling"]
+    res = B.main(argv)
+    text = capsys.readouterr().out
+    bounds = [
+        "COFFEE, matches within 0 px",
+        "SIFT, matches within 0 px",
+        "COFFEE, matches within 2 px",
+        "SIFT, matches within 2 px",
+        "COFFEE's keypoints, ground-truth matches",
+    ]
+    for name in bounds:
+        assert name in text and res[name]["pairs"] == 6, name
+    assert "matcher for this detector. Bounds, not methods" in text
+    # No match is within 0 px of the truth: no pose, for the reason the solver gives.
+    for name in bounds[:2]:
+        assert res[name]["no_pose"] == 6 and "too few matches" in res[name]["reasons"]
+    # A bound keeps a subset of the matches its method selects.
+    for seq in res["sequences"]:
+        for method in ("COFFEE", "SIFT"):
+            kept, full = seq[f"{method}, matches within 2 px"]["matches"], seq[method]["matches"]
+            assert all(k <= f for k, f in zip(kept, full)) and sum(kept) < sum(full)
+    # The difference is still COFFEE's bias minus SIFT's, the two as users run them.
+    assert res["difference"]["sequence_deg"] == pytest.approx(
         [a - b for a, b in zip(res["COFFEE"]["sequence_bias_deg"], res["SIFT"]["sequence_bias_deg"])],
         nan_ok=True,
     )

@@ -99,3 +99,29 @@ def test_bench_cameras_with_other_baselines(tmp_path, capsys, monkeypatch):
     assert set(cam) == {"camera", "COFFEE", "SIFT", "ORB"} and len(cam["ORB"]["rotation_error_deg"]) == 2
     with pytest.raises(ValueError, match="pip install something"):
         C.run_baseline([], "missing")
+
+
+def test_baseline_oracle_keeps_the_matches_within_its_radius(tmp_path):
+    from coffee.data import AsteroidPairs, make_tiny_split
+    from coffee.eval import metrics
+    from coffee.eval.baselines import build_method
+
+    make_tiny_split(tmp_path / "data", "test", num_pairs=2, image_size=128, seed=4)
+    samples = [AsteroidPairs(tmp_path / "data", "test")[i] for i in range(2)]
+    sift = build_method("sift", max_keypoints=2048, ratio=0.8)
+    errors = []
+    for s in samples:
+        im0, im1, K0, K1, *_ = C._frames(s)
+        f0, f1 = sift.detect_and_describe(im0), sift.detect_and_describe(im1)
+        matches, _ = sift.match(f0, f1)
+        e = metrics.pixel_errors(f0.keypoints, f1.keypoints, matches, s["depth0"], K0, K1, s["T_0to1"])
+        errors.append(np.nan_to_num(e, nan=np.inf))
+    full = C.run_baseline(samples, sift)
+    assert full.method == "SIFT" and full.matches == [len(e) for e in errors]
+    for px in (0.0, 1.0, 3.0):
+        run = C.run_baseline(samples, sift, oracle_px=px)
+        assert run.method == f"SIFT, matches within {px:g} px"
+        assert run.matches == [int((e <= px).sum()) for e in errors]
+    assert 0 < sum(C.run_baseline(samples, sift, oracle_px=3.0).matches) < sum(full.matches)
+    none = C.run_baseline(samples, sift, oracle_px=0.0)
+    assert not any(none.ok) and all("too few" in r for r in none.reasons)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from coffee.bench import relative_pose as R
 
 
@@ -81,3 +83,20 @@ def test_pose_refine_polishes_both_methods(tmp_path, refine_calls):
     refine_calls.clear()
     R.main(["--data", str(tmp_path / "data"), "--pose-refine"])
     assert refine_calls == [True] * n
+
+
+def test_oracle_in_the_frames_pixels_is_the_working_threshold_rescaled(tmp_path):
+    from coffee.data import AsteroidPairs, make_tiny_split
+    from coffee.pipeline import Coffee
+
+    make_tiny_split(tmp_path / "data", "test", num_pairs=2, image_size=128, seed=4)
+    samples = [AsteroidPairs(tmp_path / "data", "test")[i] for i in range(2)]
+    coffee = Coffee.from_pretrained()
+    for s in samples:
+        f0 = coffee.extract(s["image0"], s["K0"], s["sun0"])
+        f1 = coffee.extract(s["image1"], s["K1"], s["sun1"])
+        scale = 0.5 * float(f0.frame.scale[0] + f1.frame.scale[0])  # working px per frame px
+        assert scale != pytest.approx(1.0)  # the tiny frames are resampled: the units differ
+        for px in (0.5, 1.5):
+            frame = R.run_coffee_oracle(coffee, [s], px, frame_pixels=True)
+            assert frame.matches == R.run_coffee_oracle(coffee, [s], px * scale).matches
