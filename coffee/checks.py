@@ -90,7 +90,11 @@ def as_tensor(
     Raises:
         ValueError: a shape other than ``shape``, or a non-finite value with ``finite``.
     """
-    t = torch.as_tensor(x if isinstance(x, torch.Tensor) else np.asarray(x)).to(device=device, dtype=dtype)
+    if not isinstance(x, torch.Tensor):
+        x = np.asarray(x)
+        if any(step < 0 for step in x.strides):  # a flipped view (image[::-1]): torch refuses these
+            x = x.copy()
+    t = torch.as_tensor(x).to(device=device, dtype=dtype)
     if shape is not None:
         _check_dims(tuple(t.shape), shape, name)
     if finite:

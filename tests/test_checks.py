@@ -43,6 +43,8 @@ def test_as_tensor_dtype_device_shape_and_finiteness():
         as_tensor(np.zeros(4), shape=["3"], name="sun")
     with pytest.raises(ValueError, match="image contains NaN"):
         as_tensor(np.array([[np.nan]]), finite=True, name="image")
+    flipped = np.arange(12.0).reshape(3, 4)[::-1, ::-2]  # negative strides, which torch refuses
+    assert torch.equal(as_tensor(flipped), torch.from_numpy(flipped.copy()))
 
 
 def test_check_shape_message_and_type():

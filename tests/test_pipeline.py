@@ -180,6 +180,18 @@ def test_8_and_16_bit_frames_are_scaled_by_their_full_range(model, pairs):
         np.testing.assert_allclose(ints.R, floats.R, atol=1e-6)
 
 
+def test_flipped_views_are_frames_like_any_other(model, pairs):
+    """``image[::-1]`` (a numpy view with a negative stride) describes as its copy, not as a torch error."""
+    img0, img1, K, sun0, sun1 = _numpy_pair(pairs[0])
+    K_view, sun_view = K[::-1].copy()[::-1], sun0[::-1].copy()[::-1]  # K and sun0, read backwards
+    assert K_view.strides[0] < 0 and sun_view.strides[0] < 0
+    flipped = model.relative_pose(img0[::-1], img1[::-1], K_view, sun_view, sun1)
+    copied = model.relative_pose(img0[::-1].copy(), img1[::-1].copy(), K, sun0, sun1)
+    assert flipped.reason == copied.reason and "stride" not in flipped.reason
+    np.testing.assert_array_equal(flipped.keypoints0, copied.keypoints0)
+    np.testing.assert_array_equal(flipped.matches, copied.matches)
+
+
 def test_rgb_frames_are_turned_grey_by_luma(model, pairs):
     """RGB frames (H,W,3) as image files read, or (3,H,W) / (1,3,H,W), describe as their BT.601 grey."""
     img0, _, K, sun0, _ = _numpy_pair(pairs[0])
