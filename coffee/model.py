@@ -186,6 +186,7 @@ class CoffeeFeatures:
         image_size: (B,2) (width, height) of the working frame: what the matcher normalises by.
         frame: the map between the working frame and the caller's image (identity without resampling).
         support: the edge sites the descriptor convolved over (``descriptor.support == "edges"``), else None.
+        image: (B,1,H,W) the frames the detector saw (the working frames): what a match refinement reads.
     """
 
     detections: ShadowKeypoints
@@ -193,6 +194,7 @@ class CoffeeFeatures:
     image_size: torch.Tensor
     frame: WorkingFrame
     support: ShadowKeypoints | None = None
+    image: torch.Tensor | None = None
 
     @property
     def keypoints(self) -> torch.Tensor:
@@ -375,7 +377,7 @@ class CoffeeModel(nn.Module):
         clock.lap("detector")
         descriptors = self._describe(image, detections, support)
         clock.lap("descriptor")
-        return CoffeeFeatures(detections, descriptors, frame.size, frame, support)
+        return CoffeeFeatures(detections, descriptors, frame.size, frame, support, image)
 
     def _describe(
         self, image: torch.Tensor, detections: ShadowKeypoints, support: ShadowKeypoints | None

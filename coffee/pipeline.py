@@ -20,6 +20,7 @@ and pose come back in the caller's pixels and camera. ``Coffee.model`` is the
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -33,6 +34,7 @@ from coffee.checks import as_tensor
 from coffee.geometry.pose import RelativePose, estimate_relative_pose
 from coffee.geometry.rotation import pose_matrix
 from coffee.matching.glue import MatcherOutput
+from coffee.matching.refine import MatchRefiner, load_refiner
 from coffee.model import CoffeeFeatures, CoffeeModel, ModelLayers, load_weights, save_weights
 
 __all__ = ["Coffee", "CoffeeFeatures", "PoseEstimate", "default_checkpoint"]
@@ -47,13 +49,29 @@ def default_checkpoint() -> Path:
     return Path(__file__).resolve().parent / "weights" / "coffee-reference.pt"
 
 
+def default_refiner() -> Path:
+    """The match refiner shipped for the reference model (its provenance: the .json beside it)."""
+    return default_checkpoint().with_name("coffee-refiner.pt")
+
+
+def _refiner_fits(refiner: Path, weights: Path) -> bool:
+    """Whether the refiner file was trained on these weights (its metadata names their sha256)."""
+    if not refiner.is_file():
+        return False
+    meta = torch.load(refiner, map_location="cpu", weights_only=True).get("metadata", {})
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:12]
+    return f"sha256 {digest}" in str(meta.get("model_weights", ""))
+
+
 @dataclass
 class PoseEstimate:
     """The relative pose between two frames, ``X1 = R @ X0 + t``, and how it was found.
 
     ``ok`` is False when there is no pose, with the reason in ``reason``; R is then the identity and t zero.
     ``matches`` holds index pairs (M,2) into ``keypoints0`` / ``keypoints1``; ``inliers`` (M,) flags the
-    RANSAC inliers among them. ``timings`` gives seconds per stage.
+    RANSAC inliers among them. ``points1`` (M,2) are the frame-1 positions the solver was given: the
+    matched keypoints, moved by the model's match refiner when it has one. ``timings`` gives seconds per
+    stage.
     """
 
     R: np.ndarray
@@ -66,6 +84,7 @@ class PoseEstimate:
     match_scores: np.ndarray
     inliers: np.ndarray
     timings: dict[str, float] = field(default_factory=dict)
+    points1: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
     @property
     def T_0to1(self) -> np.ndarray:
@@ -79,7 +98,13 @@ def _total(timings: dict[str, float]) -> dict[str, float]:
 
 
 def _estimate(
-    pose: RelativePose, timings: dict[str, float], kpts0=None, kpts1=None, matches=None, scores=None
+    pose: RelativePose,
+    timings: dict[str, float],
+    kpts0=None,
+    kpts1=None,
+    matches=None,
+    scores=None,
+    points1=None,
 ) -> PoseEstimate:
     """A :class:`PoseEstimate` of the solver's result (``timings`` get their ``total``)."""
     return PoseEstimate(
@@ -93,6 +118,7 @@ def _estimate(
         match_scores=np.zeros(0) if scores is None else scores,
         inliers=np.asarray(pose.inliers, dtype=bool),
         timings=_total(timings),
+        points1=np.zeros((0, 2)) if points1 is None else points1,
     )
 
 
@@ -119,6 +145,8 @@ class Coffee(ModelLayers, nn.Module):
             was trained at); converted to each pair's own pixels by :meth:`pose_threshold`.
         pose_refine: polish the solver's pose on its inliers (`coffee.geometry.estimate_relative_pose`'s
             ``refine``; off by default, docs/pose.md).
+        refiner: a `coffee.matching.MatchRefiner` that moves each match's frame-1 position, in the working
+            frame, before the pose solver (:meth:`match_points`); None: the keypoints as matched.
     """
 
     def __init__(
@@ -127,18 +155,26 @@ class Coffee(ModelLayers, nn.Module):
         pose_method: str = "magsac",
         pose_threshold_px: float = 1.0,
         pose_refine: bool = False,
+        refiner: MatchRefiner | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(model, CoffeeModel):
             raise TypeError(f"Coffee wraps a CoffeeModel, got {type(model).__name__}")
+        if refiner is not None and not isinstance(refiner, MatchRefiner):
+            raise TypeError(f"refiner must be a MatchRefiner or None, got {type(refiner).__name__}")
         self.model = model
+        self.refiner = refiner
         self.pose_method = pose_method
         self.pose_threshold_px = float(pose_threshold_px)
         self.pose_refine = bool(pose_refine)
 
     @classmethod
     def from_pretrained(
-        cls, path: str | Path | None = None, map_location: str | torch.device = "cpu", **kwargs
+        cls,
+        path: str | Path | None = None,
+        map_location: str | torch.device = "cpu",
+        refiner: str | Path | None = "auto",
+        **kwargs,
     ) -> Coffee:
         """Load a weights file of :meth:`save_pretrained` or a checkpoint of ``python -m coffee.train``.
 
@@ -146,6 +182,10 @@ class Coffee(ModelLayers, nn.Module):
             path: a ``.pt`` weights file or a Lightning ``.ckpt`` (converted on the fly; no Lightning
                 needed); None loads the reference model shipped with the package.
             map_location: device to load onto.
+            refiner: a match-refiner file (``python -m coffee.lit.refiner``); ``"auto"``: the one shipped
+                in the package when it was trained on these very weights (its provenance names their
+                sha256: the reference model's, wherever the file is loaded from), else none; None: no
+                refinement.
             kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine).
         """
         weights = Path(path) if path is not None else default_checkpoint()
@@ -155,7 +195,11 @@ class Coffee(ModelLayers, nn.Module):
                 "`python -m coffee.train +experiment=quickstart` and pass the printed checkpoint path "
                 "to Coffee.from_pretrained(path)."
             )
-        return cls(load_weights(weights, map_location), **kwargs).eval()
+        model = load_weights(weights, map_location)  # first: a missing or bad file says so itself
+        if isinstance(refiner, str) and refiner == "auto":
+            refiner = default_refiner() if _refiner_fits(default_refiner(), weights) else None
+        refine = None if refiner is None else load_refiner(refiner, map_location)
+        return cls(model, refiner=refine, **kwargs).eval()
 
     def save_pretrained(self, path: str | Path) -> Path:
         """Write the model's config and weights to ``path`` (a plain ``torch.save``; see coffee.model)."""
@@ -241,6 +285,34 @@ class Coffee(ModelLayers, nn.Module):
         return pairs.cpu().numpy().astype(np.int64), scores.double().cpu().numpy()
 
     @staticmethod
+    def matched_sites(
+        f0: CoffeeFeatures, f1: CoffeeFeatures, pairs: np.ndarray
+    ) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
+        """Working-frame positions (L,2) and light directions (L,2) of both keypoints of each match (L,2)
+        of :meth:`match` (positions among the valid keypoints): ``((p0, d0), (p1, d1))``."""
+        out = []
+        for f, column in ((f0, 0), (f1, 1)):  # positions among the valid keypoints -> padded rows
+            index = torch.nonzero(f.mask[0]).squeeze(1)[torch.from_numpy(pairs[:, column]).to(f.mask.device)]
+            out.append((f.keypoints[0][index], f.detections.directions[0][index]))
+        return tuple(out)
+
+    @torch.inference_mode()
+    def match_points(self, f0: CoffeeFeatures, f1: CoffeeFeatures, pairs: np.ndarray) -> np.ndarray:
+        """(L,2) float64 frame-1 positions, in the caller's pixels, of matches (L,2) of :meth:`match`.
+
+        The matched keypoints of frame 1; with a :attr:`refiner`, each moved to where the refiner puts the
+        surface point of its frame-0 partner (in the working frames, whose images the features carry).
+        """
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        if self.refiner is None or len(pairs) == 0:
+            return self.keypoints(f1)[pairs[:, 1]]
+        if f0.image is None or f1.image is None:
+            raise ValueError("refining matches needs the features' working frames (CoffeeFeatures.image)")
+        (p0, d0), (p1, d1) = self.matched_sites(f0, f1, pairs)
+        moved = self.refiner.refine(f0.image, f1.image, p0, p1, d0, d1)
+        return f1.frame.to_image(moved[None])[0].double().cpu().numpy()
+
+    @staticmethod
     def keypoints(f: CoffeeFeatures) -> np.ndarray:
         """(N,2) float64 valid keypoints of a frame (batch of one) in the caller's pixels."""
         return f.image_keypoints[0][f.mask[0]].double().cpu().numpy()
@@ -293,9 +365,13 @@ class Coffee(ModelLayers, nn.Module):
         if len(pairs) < 5:
             return _no_pose(f"too few matches ({len(pairs)}, need 5)", timings, kpts0, kpts1, pairs, scores)
         t0 = time.perf_counter()
+        points1 = self.match_points(f0, f1, pairs)
+        t1 = time.perf_counter()
+        if self.refiner is not None:
+            timings["refine"] = t1 - t0
         pose = estimate_relative_pose(
             kpts0[pairs[:, 0]],
-            kpts1[pairs[:, 1]],
+            points1,
             np.asarray(K0, dtype=np.float64),
             np.asarray(K1, dtype=np.float64),
             method=self.pose_method,
@@ -303,8 +379,8 @@ class Coffee(ModelLayers, nn.Module):
             range_m=range_m,
             refine=self.pose_refine,
         )
-        timings["pose"] = time.perf_counter() - t0
-        return _estimate(pose, timings, kpts0, kpts1, pairs, scores)
+        timings["pose"] = time.perf_counter() - t1
+        return _estimate(pose, timings, kpts0, kpts1, pairs, scores, points1)
 
     def _timed_extract(self, image, K, sun, timings: dict[str, float], key: str) -> CoffeeFeatures | str:
         t0 = time.perf_counter()

@@ -230,7 +230,8 @@ def bench_coffee(
 
     Every stage is the one model's: ``CoffeeModel.extract`` (resampling to the working scale, detector,
     descriptor, timed inside it), ``match`` + ``select_matches`` (the matcher and the shipped match rule),
-    then the pose solver on the rule's best ``pose_k`` matches with the pipeline's threshold.
+    then the pose stage on the rule's best ``pose_k`` matches: ``Coffee.match_points`` (the match refiner,
+    when the weights have one) and the solver with the pipeline's threshold.
     """
     from coffee.geometry import estimate_relative_pose
     from coffee.model import CoffeeModel
@@ -266,14 +267,18 @@ def bench_coffee(
             f0 = model.extract(img0, K0, s0)
             f1 = model.extract(img1, K1, s1, timings=stages)
             t2 = now()
-            ((pairs, scores),) = model.select_matches(model.match(f0, f1), f0, f1)
+            pairs, scores = coffee.select(model.match(f0, f1), f0, f1)
             t3 = now()
-        top = _top(pairs.cpu().numpy(), scores.cpu().numpy(), pose_k)
-        k0 = f0.image_keypoints[0].double().cpu().numpy()
-        k1 = f1.image_keypoints[0].double().cpu().numpy()
+        top = _top(pairs, scores, pose_k)
+        # The pose stage: the match refinement (when the model ships one) and the solver, as relative_pose.
+        points1 = coffee.match_points(f0, f1, top)
         threshold = coffee.pose_threshold(f0, f1)
         estimate_relative_pose(
-            k0[top[:, 0]], k1[top[:, 1]], sample["K0"].numpy(), sample["K1"].numpy(), threshold_px=threshold
+            coffee.keypoints(f0)[top[:, 0]],
+            points1,
+            sample["K0"].numpy(),
+            sample["K1"].numpy(),
+            threshold_px=threshold,
         )
         t4 = time.perf_counter()
         if record:

@@ -70,9 +70,10 @@ def run_coffee_oracle(model, samples, threshold_px: float, frame_pixels: bool = 
     ``frame_pixels`` in the frames' own pixels (as ``coffee.bench.cameras.run_baseline``'s ``oracle_px``,
     to set the two side by side).
 
-    The same extraction, match rule and solver as ``Coffee.relative_pose``; the reprojection of each
-    match's frame-0 keypoint into frame 1 (``ground_truth_matches``: depth, K and the true pose) decides
-    which of the matches are kept. Returns a ``coffee.bench.cameras.MethodRun`` whose match count is the
+    The same extraction, match rule, refinement and solver as ``Coffee.relative_pose``; the reprojection
+    of each match's frame-0 keypoint into frame 1 (``ground_truth_matches``: depth, K and the true pose)
+    against its frame-1 position as the solver gets it (``Coffee.match_points``) decides which of the
+    matches are kept. Returns a ``coffee.bench.cameras.MethodRun`` whose match count is the
     number kept.
     """
     import numpy as np
@@ -83,7 +84,9 @@ def run_coffee_oracle(model, samples, threshold_px: float, frame_pixels: bool = 
         f0, f1, K0, K1 = _features(model, s)
         pairs, scores = model.match(f0, f1)
         k0, k1 = model.keypoints(f0)[pairs[:, 0]], model.keypoints(f1)[pairs[:, 1]]
-        error = np.linalg.norm(_truth(model, s, f0, f1, k0, k1).projected0[0].numpy() - k1, axis=1)
+        # Judged where the solver will see them: refined, when the model has a match refiner.
+        points1 = model.match_points(f0, f1, pairs)
+        error = np.linalg.norm(_truth(model, s, f0, f1, k0, k1).projected0[0].numpy() - points1, axis=1)
         # By default in pixels of the working frame, where the keypoints were found (the ceiling's 1 px).
         limit = threshold_px if frame_pixels else model.pose_threshold(f0, f1, threshold_px)
         keep = np.nan_to_num(error, nan=np.inf) <= limit

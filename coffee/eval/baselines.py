@@ -166,6 +166,11 @@ class FeatureMethod(ABC):
         """The pose solver's inlier threshold for this pair: ``threshold_px``, the keypoints' own pixels."""
         return threshold_px
 
+    def match_points(self, feats0: Features, feats1: Features, matches: np.ndarray) -> np.ndarray:
+        """(L,2) frame-1 positions of matches (L,2), as the method hands them to the pose solver: the
+        matched keypoints (a method that refines its matches moves them)."""
+        return feats1.keypoints[np.asarray(matches, np.int64).reshape(-1, 2)[:, 1]]
+
     def __repr__(self) -> str:
         state = self.unavailable or f"ratio={self.ratio}"
         return f"{type(self).__name__}({self.name!r}, {state})"

@@ -91,6 +91,10 @@ class CoffeeMethod(FeatureMethod):
             return np.zeros((0, 2), np.int64), np.zeros(0)
         return self.coffee.match(feats0.extra["features"], feats1.extra["features"])
 
+    def match_points(self, feats0: Features, feats1: Features, matches: np.ndarray) -> np.ndarray:
+        """``Coffee.match_points``: moved by the pipeline's match refiner when it has one."""
+        return self.coffee.match_points(feats0.extra["features"], feats1.extra["features"], matches)
+
     def pose_threshold(self, feats0: Features, feats1: Features, threshold_px: float) -> float:
         """``threshold_px`` (working-frame pixels, as the pipeline's) in this pair's pixels."""
         return self.coffee.pose_threshold(feats0.extra["features"], feats1.extra["features"], threshold_px)

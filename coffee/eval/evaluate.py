@@ -86,20 +86,22 @@ def _evaluate_pair(
     rec.scores.append(scores)
     rec.num_positives.append(int(G.sum()))
     rec.num_keypoints.append((len(f0), len(f1)))
-    rec.pixel_errors.append(
-        metrics.pixel_errors(f0.keypoints, f1.keypoints, matches, sample["depth0"], K0, K1, T)
-    )
+    # Where the method puts each match in frame 1 (a refined position for a method that refines): the
+    # pixel errors and the poses use these; G and the precision count the keypoints matched.
+    points1 = method.match_points(f0, f1, matches)
+    along = np.stack([matches[:, 0], np.arange(len(matches))], 1)
+    rec.pixel_errors.append(metrics.pixel_errors(f0.keypoints, points1, along, sample["depth0"], K0, K1, T))
     rec.t_detect.extend([t1 - t0, t2 - t1])
     rec.t_match.append(t3 - t2)
     order = metrics.rank_matches(scores)
     # COFFEE localises keypoints in its working frame: the threshold its pipeline uses, in this pair's pixels.
     threshold = method.pose_threshold(f0, f1, pose_threshold)
     for k in pose_ks:
-        top = matches[order[:k]]
+        top = order[:k]
         s = time.perf_counter()
         pose = estimate_relative_pose(
-            f0.keypoints[top[:, 0]],
-            f1.keypoints[top[:, 1]],
+            f0.keypoints[matches[top, 0]],
+            points1[top],
             K0,
             K1,
             method=pose_method,

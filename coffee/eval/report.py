@@ -120,9 +120,10 @@ def markdown_tables(results: dict[str, Any], paper: bool = True) -> str:
 
     parts.append(
         "## Precision by reprojection for a given number of features\n\n"
-        "A match is correct when its frame-1 keypoint lies within the ground-truth threshold of the "
-        "reprojection of its frame-0 keypoint, without G's one partner per keypoint (which calls a "
-        "neighbour's partner wrong where keypoints crowd closer than the threshold). Not in the paper."
+        "A match is correct when its frame-1 position (the keypoint, or where the method's match "
+        "refinement moved it) lies within the ground-truth threshold of the reprojection of its frame-0 "
+        "keypoint, without G's one partner per keypoint (which calls a neighbour's partner wrong where "
+        "keypoints crowd closer than the threshold). Not in the paper."
     )
     rows = []
     for name, m, na in _rows(results):

@@ -18,6 +18,7 @@ from coffee.matching.losses import (
     paper_matching_loss,
 )
 from coffee.matching.pose_loss import PoseAwareLoss, pose_aware_loss
+from coffee.matching.refine import MatchRefiner, light_patches, load_refiner, save_refiner
 
 __all__ = [
     "CoffeeGlue",
@@ -26,16 +27,20 @@ __all__ = [
     "GroundTruthMatcher",
     "LightGlueNLLLoss",
     "LossOutput",
+    "MatchRefiner",
     "MatcherOutput",
     "PaperMatchingLoss",
     "PoseAwareLoss",
     "build_matching_loss",
     "distillation_loss",
     "ground_truth_matches",
+    "light_patches",
     "lightglue_nll_loss",
+    "load_refiner",
     "masked_log_double_softmax",
     "normalize_keypoints",
     "paper_matching_loss",
     "pose_aware_loss",
     "sample_depth",
+    "save_refiner",
 ]

@@ -1,0 +1,225 @@
+"""Learned refinement of matches: where in frame 1 the surface point of a match's frame-0 keypoint lies.
+
+COFFEE's keypoints sit on shadow-casting edges and are localised across the edge (along the light's ray),
+not along it, and the edge itself shifts on the surface as the body turns under the sun. So the keypoint
+the matcher pairs in frame 1 can lie a pixel or more from the true position of the frame-0 point, on the
+right edge (``python -m coffee.bench bias --oracle 0.5 1 --ceiling`` measures what that costs the pose).
+Both neighbourhoods show where along the edge the two keypoints sit. :class:`MatchRefiner` reads a patch
+around each keypoint of a match, sampled in axes aligned with the light's image direction at that keypoint
+(:func:`light_patches`: an orientation that turns with the camera and the sun, not with the image axes),
+and regresses the offset from the frame-1 keypoint to the true position, in the frame-1 patch's axes and
+bounded by ``max_offset``. It works in the model's working frame (the scale it was trained at), after the
+matcher, before the pose solver; ``python -m coffee.lit.refiner`` trains it on a frozen model's matches
+against the depth's ground truth. Not in the paper: a learned sub-keypoint refinement of the kind
+Keypt2Subpx (Kim et al., 2024) adds to detector-based matchers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from coffee.checks import check_finite, check_shape
+
+__all__ = ["MatchRefiner", "light_patches", "load_refiner", "save_refiner"]
+
+REFINER_FORMAT, REFINER_VERSION = "coffee-refiner", 1
+
+
+def light_patches(
+    image: torch.Tensor, points: torch.Tensor, directions: torch.Tensor, radius: int, step: float = 1.0
+) -> torch.Tensor:
+    """Square patches around points, their first axis across the light and their second along it.
+
+    Patch ``P[m, v, u]`` is the image (bilinear, zero outside) at ``points[m] + (u - radius) * step * d +
+    (v - radius) * step * n`` with ``d = directions[m]`` (where light travels in the image) and ``n = (-d_y,
+    d_x)``: the light runs left to right in every patch, whatever the camera and the sun.
+
+    Args:
+        image: (1,1,H,W) or (H,W) float frame.
+        points: (M,2) xy pixels of the frame.
+        directions: (M,2) unit image directions of the light at the points (``ShadowKeypoints.directions``).
+        radius: patch half-size in samples; the patch is (2 radius + 1) samples a side.
+        step: pixels between samples.
+
+    Returns:
+        (M,S,S) patches, S = 2 radius + 1.
+
+    Raises:
+        ValueError: bad shapes, non-finite points or directions, or a radius / step that is not positive.
+    """
+    if image.dim() == 2:
+        image = image[None, None]
+    check_shape(image, ["1", "1", "H", "W"], "image")
+    check_shape(points, ["M", "2"], "points")
+    check_shape(directions, [str(points.shape[0]), "2"], "directions")
+    check_finite(points, "points")
+    check_finite(directions, "directions")
+    if int(radius) != radius or radius < 1 or not step > 0:
+        raise ValueError(f"radius must be a positive integer and step positive, got {radius}, {step}")
+    M, (H, W) = points.shape[0], image.shape[-2:]
+    if M == 0:
+        return image.new_zeros(0, 2 * radius + 1, 2 * radius + 1)
+    d = directions.to(image.dtype)
+    n = torch.stack([-d[:, 1], d[:, 0]], 1)
+    t = torch.arange(-radius, radius + 1, device=image.device, dtype=image.dtype) * step
+    # (M,S,S,2): row v runs across the light (n), column u along it (d).
+    loc = (
+        points.to(image.dtype)[:, None, None]
+        + t[None, None, :, None] * d[:, None, None]
+        + t[None, :, None, None] * n[:, None, None]
+    )
+    grid = torch.stack([loc[..., 0] * (2 / max(W - 1, 1)) - 1, loc[..., 1] * (2 / max(H - 1, 1)) - 1], -1)
+    out = F.grid_sample(
+        image.expand(M, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros", align_corners=True
+    )
+    return out[:, 0]
+
+
+class MatchRefiner(nn.Module):
+    """Regress where a match's frame-0 point lies in frame 1, from the two keypoints' light-aligned patches.
+
+    Each match's two patches (:func:`light_patches`, ``radius`` samples ``step`` px apart) are normalised
+    together (zero mean, unit standard deviation: the working frame's gain varies), stacked with their
+    difference, and go through a small strided CNN and two linear layers to an offset ``(along, across)``
+    the frame-1 light direction, in pixels, each component bounded by ``max_offset`` (a tanh): a refinement
+    moves a right match along its edge, it does not turn a wrong match into a right one.
+
+    Args:
+        radius: patch half-size in samples (patches are 2 radius + 1 a side).
+        step: pixels between patch samples.
+        widths: channels of the convolutions; every one after the first halves the resolution.
+        hidden: width of the hidden linear layer.
+        max_offset: bound of each offset component, pixels.
+    """
+
+    def __init__(
+        self,
+        radius: int = 14,
+        step: float = 1.0,
+        widths: Sequence[int] = (32, 32, 64, 64),
+        hidden: int = 128,
+        max_offset: float = 4.0,
+    ) -> None:
+        super().__init__()
+        if int(radius) != radius or radius < 1 or not step > 0 or not max_offset > 0:
+            raise ValueError(
+                f"radius must be a positive integer, step and max_offset positive; got {radius}, {step}, "
+                f"{max_offset}"
+            )
+        if not widths or any(int(w) < 1 for w in widths) or int(hidden) < 1:
+            raise ValueError(f"widths and hidden must be positive, got {list(widths)}, {hidden}")
+        self.radius, self.step, self.max_offset = int(radius), float(step), float(max_offset)
+        self.widths, self.hidden = [int(w) for w in widths], int(hidden)
+        layers: list[nn.Module] = []
+        c = 3
+        for i, w in enumerate(self.widths):
+            layers += [nn.Conv2d(c, w, 3, stride=1 if i == 0 else 2, padding=1), nn.ReLU(inplace=True)]
+            c = w
+        self.features = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(4), nn.Flatten())
+        self.head = nn.Sequential(
+            nn.Linear(c * 16, self.hidden), nn.ReLU(inplace=True), nn.Linear(self.hidden, 2)
+        )
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """The keyword arguments that rebuild this refiner."""
+        return {
+            "radius": self.radius,
+            "step": self.step,
+            "widths": list(self.widths),
+            "hidden": self.hidden,
+            "max_offset": self.max_offset,
+        }
+
+    @property
+    def patch_size(self) -> int:
+        return 2 * self.radius + 1
+
+    def forward(self, patches0: torch.Tensor, patches1: torch.Tensor) -> torch.Tensor:
+        """(M,S,S) patches of the frame-0 and frame-1 keypoints -> (M,2) offsets (along, across) the frame-1
+        light direction, pixels."""
+        S = self.patch_size
+        check_shape(patches0, ["M", str(S), str(S)], "patches0")
+        check_shape(patches1, [str(patches0.shape[0]), str(S), str(S)], "patches1")
+        if patches0.shape[0] == 0:
+            return patches0.new_zeros(0, 2)
+        x = torch.stack([patches0, patches1], 1)
+        x = (x - x.mean((1, 2, 3), keepdim=True)) / (x.std((1, 2, 3), keepdim=True) + 1e-3)
+        x = torch.cat([x, x[:, 1:] - x[:, :1]], 1)
+        return self.max_offset * torch.tanh(self.head(self.features(x)))
+
+    def patches(self, image: torch.Tensor, points: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+        """This refiner's :func:`light_patches` (its radius and step)."""
+        return light_patches(image, points, directions, self.radius, self.step)
+
+    def refine(
+        self,
+        image0: torch.Tensor,
+        image1: torch.Tensor,
+        points0: torch.Tensor,
+        points1: torch.Tensor,
+        directions0: torch.Tensor,
+        directions1: torch.Tensor,
+    ) -> torch.Tensor:
+        """The frame-1 positions of matches, moved by the predicted offsets.
+
+        Args:
+            image0, image1: (1,1,H,W) frames (the model's working frames).
+            points0, points1: (M,2) xy pixels of the matched keypoints, ``points1[m]`` matched to
+                ``points0[m]``.
+            directions0, directions1: (M,2) unit light directions at them.
+
+        Returns:
+            (M,2) refined frame-1 positions.
+        """
+        p0 = self.patches(image0, points0, directions0)
+        p1 = self.patches(image1, points1, directions1)
+        offset = self(p0, p1).to(points1.dtype)
+        d = directions1.to(points1.dtype)
+        n = torch.stack([-d[:, 1], d[:, 0]], 1)
+        return points1 + offset[:, :1] * d + offset[:, 1:] * n
+
+
+def save_refiner(refiner: MatchRefiner, path: str | Path, metadata: Mapping[str, Any] | None = None) -> Path:
+    """Write ``{"format", "version", "config", "state_dict", "metadata"}`` to ``path`` (atomically)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    blob = {
+        "format": REFINER_FORMAT,
+        "version": REFINER_VERSION,
+        "config": refiner.config,
+        "state_dict": {k: v.detach().cpu() for k, v in refiner.state_dict().items()},
+        "metadata": dict(metadata or {}),
+    }
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_refiner(path: str | Path, map_location: str | torch.device = "cpu") -> MatchRefiner:
+    """A :class:`MatchRefiner` from a file of :func:`save_refiner`, in eval mode.
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        ValueError: not a refiner file, or of a newer format version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"refiner weights not found: {path}")
+    blob = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(blob, Mapping) or blob.get("format") != REFINER_FORMAT:
+        raise ValueError(f"{path} is not a coffee match-refiner file")
+    if int(blob.get("version", 0)) > REFINER_VERSION:
+        raise ValueError(
+            f"{path} is refiner format version {blob['version']}; this coffee reads {REFINER_VERSION}"
+        )
+    refiner = MatchRefiner(**blob["config"])
+    refiner.load_state_dict(blob["state_dict"])
+    return refiner.to(map_location).eval()
