@@ -88,7 +88,9 @@ def _evaluate_pair(
     rec.num_keypoints.append((len(f0), len(f1)))
     # Where the method puts each match in frame 1 (a refined position for a method that refines): the
     # pixel errors and the poses use these; G and the precision count the keypoints matched.
+    t_refine = time.perf_counter()
     points1 = method.match_points(f0, f1, matches)
+    t_refine = time.perf_counter() - t_refine  # counted in the pose stage, as coffee.bench pipeline does
     along = np.stack([matches[:, 0], np.arange(len(matches))], 1)
     rec.pixel_errors.append(metrics.pixel_errors(f0.keypoints, points1, along, sample["depth0"], K0, K1, T))
     rec.t_detect.extend([t1 - t0, t2 - t1])
@@ -108,7 +110,7 @@ def _evaluate_pair(
             threshold_px=threshold,
             refine=pose_refine,
         )
-        rec.t_pose.setdefault(k, []).append(time.perf_counter() - s)
+        rec.t_pose.setdefault(k, []).append(time.perf_counter() - s + t_refine)
         # No pose: the identity (RelativePose.R is the identity when ok is False).
         R = pose.R if pose.ok else np.eye(3)
         rec.rotation_errors.setdefault(k, []).append(float(metrics.rotation_error(R, T[:3, :3])))

@@ -43,7 +43,7 @@ from torch.utils.data import DataLoader, TensorDataset
 
 from coffee.matching.refine import MatchRefiner, save_refiner
 
-__all__ = ["RefinerModule", "collect_samples", "main", "refinement_metrics"]
+__all__ = ["RefinerModule", "collect_samples", "main", "passes_metrics", "refinement_metrics"]
 
 
 def collect_samples(
@@ -61,27 +61,13 @@ def collect_samples(
         ``patches0``, ``patches1``: (M,S,S) float16; ``target``: (M,2) offsets (along, across) the frame-1
         light, working-frame pixels; ``pair``: (M,) index of each match's pair.
     """
-    from coffee.checks import as_numpy
-    from coffee.eval.metrics import reproject_keypoints
-
     out: dict[str, list[torch.Tensor]] = {"patches0": [], "patches1": [], "target": [], "pair": []}
     t0 = time.perf_counter()
     for k, s in enumerate(samples):
-        im0, im1 = (as_numpy(s[key], np.float32).squeeze() for key in ("image0", "image1"))
-        f0 = coffee.extract(im0, s["K0"], s["sun0"])
-        f1 = coffee.extract(im1, s["K1"], s["sun1"])
-        pairs, _ = coffee.match(f0, f1)
-        if len(pairs) == 0:
+        found = _matched_truth(coffee, s, refiner.max_offset)
+        if found is None:
             continue
-        (p0, d0), (p1, d1) = coffee.matched_sites(f0, f1, pairs)
-        truth, valid = reproject_keypoints(
-            coffee.keypoints(f0)[pairs[:, 0]], s["depth0"], s["K0"], s["K1"], s["T_0to1"]
-        )
-        truth_w = f1.frame.to_working(torch.from_numpy(np.nan_to_num(truth))[None].to(p1.dtype))[0]
-        delta = truth_w - p1
-        n1 = torch.stack([-d1[:, 1], d1[:, 0]], 1)
-        target = torch.stack([(delta * d1).sum(1), (delta * n1).sum(1)], 1)
-        keep = torch.from_numpy(valid).to(p1.device) & (target.abs() < refiner.max_offset).all(1)
+        f0, f1, (p0, d0), (p1, d1), target, keep = found
         with torch.no_grad():
             out["patches0"].append(refiner.patches(f0.image, p0[keep], d0[keep]).half().cpu())
             out["patches1"].append(refiner.patches(f1.image, p1[keep], d1[keep]).half().cpu())
@@ -98,6 +84,56 @@ def collect_samples(
         else torch.zeros(empty[key], dtype=torch.long if key == "pair" else torch.float)
         for key, v in out.items()
     }
+
+
+def _matched_truth(coffee, s: dict, max_offset: float) -> tuple | None:
+    """One pair's features, its matches' working-frame sites ``(p0, d0), (p1, d1)``, their targets (M,2)
+    (along, across the frame-1 light, to the truth) and which are kept (a truth, within ``max_offset``)."""
+    from coffee.checks import as_numpy
+    from coffee.eval.metrics import reproject_keypoints
+
+    im0, im1 = (as_numpy(s[key], np.float32).squeeze() for key in ("image0", "image1"))
+    f0 = coffee.extract(im0, s["K0"], s["sun0"])
+    f1 = coffee.extract(im1, s["K1"], s["sun1"])
+    pairs, _ = coffee.match(f0, f1)
+    if len(pairs) == 0:
+        return None
+    (p0, d0), (p1, d1) = coffee.matched_sites(f0, f1, pairs)
+    kpts0 = coffee.keypoints(f0)[pairs[:, 0]]
+    truth, valid = reproject_keypoints(kpts0, s["depth0"], s["K0"], s["K1"], s["T_0to1"])
+    truth_w = f1.frame.to_working(torch.from_numpy(np.nan_to_num(truth))[None].to(p1.dtype))[0]
+    delta = truth_w - p1
+    n1 = torch.stack([-d1[:, 1], d1[:, 0]], 1)
+    target = torch.stack([(delta * d1).sum(1), (delta * n1).sum(1)], 1)
+    keep = torch.from_numpy(valid).to(p1.device) & (target.abs() < max_offset).all(1)
+    return f0, f1, (p0, d0), (p1, d1), target, keep
+
+
+@torch.no_grad()
+def passes_metrics(coffee, samples: Iterable[dict], refiner: MatchRefiner, max_passes: int = 3) -> list[dict]:
+    """`refinement_metrics` of generated pairs' matches refined 1, 2, ... ``max_passes`` times (each pass
+    reads the frame-1 patch again where the last one left the point, as ``MatchRefiner.refine``)."""
+    targets: list[torch.Tensor] = []
+    moved: list[list[torch.Tensor]] = [[] for _ in range(max_passes)]
+    saved = refiner.iterations
+    try:
+        refiner.iterations = 1
+        for s in samples:
+            found = _matched_truth(coffee, s, refiner.max_offset)
+            if found is None:
+                continue
+            f0, f1, (p0, d0), (p1, d1), target, keep = found
+            n1 = torch.stack([-d1[:, 1], d1[:, 0]], 1)
+            targets.append(target[keep])
+            p = p1
+            for k in range(max_passes):
+                p = refiner.refine(f0.image, f1.image, p0, p, d0, d1)
+                shift = p - p1  # in the frame-1 light's axes, as the targets
+                moved[k].append(torch.stack([(shift * d1).sum(1), (shift * n1).sum(1)], 1)[keep])
+    finally:
+        refiner.iterations = saved
+    target = torch.cat(targets) if targets else torch.zeros(0, 2)
+    return [refinement_metrics(target, torch.cat(m) if m else torch.zeros(0, 2)) for m in moved]
 
 
 def refinement_metrics(target: torch.Tensor, predicted: torch.Tensor) -> dict[str, float]:
@@ -206,6 +242,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate")
     p.add_argument("--radius", type=int, default=14, help="patch half-size, working-frame pixels")
     p.add_argument("--max-offset", type=float, default=4.0, help="bound of the offsets, working-frame pixels")
+    p.add_argument("--max-passes", type=int, default=3, help="passes of inference to choose from")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads (0: leave as they are)")
     p.add_argument("--out", required=True, help="the refiner file to write (.pt; provenance in .json)")
@@ -215,6 +252,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Collect, train, validate and write the refiner; returns the last validation's metrics."""
+    from coffee.data import AsteroidPairs
     from coffee.pipeline import Coffee, default_checkpoint
 
     args = _parser().parse_args(argv)
@@ -253,16 +291,31 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     result = {
         k.removeprefix("val/"): float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")
     }
+    # How many passes inference makes: the fewest with the lowest RMS on the validation pairs' matches.
+    refiner.eval()
+    ds = AsteroidPairs(args.data, args.val_split)
+    n_val = min(args.val_pairs, len(ds))
+    by_passes = passes_metrics(coffee, (ds[i] for i in range(n_val)), refiner, args.max_passes)
+    rms = [m["rms_after"] for m in by_passes]
+    refiner.iterations = 1 + min(range(len(rms)), key=lambda k: (round(rms[k], 3), k))
+    for k, m in enumerate(by_passes, 1):
+        print(
+            f"validation, {k} pass(es): RMS {m['rms_before']:.3f} -> {m['rms_after']:.3f} px, within half a "
+            f"pixel {m['within_half_before']:.3f} -> {m['within_half_after']:.3f}"
+        )
+    print(f"inference makes {refiner.iterations} pass(es)")
     metadata = {
         "model_weights": f"{weights.name} (sha256 {digest})",
         "data": {"root": args.data, "split": args.split, "pairs": args.pairs, "val_split": args.val_split},
         "trained_with": " ".join(["python -m coffee.lit.refiner", *(argv if argv is not None else [])]),
         "matches": {"train": len(train["target"]), "val": len(val["target"])},
         "validation": result,
+        "validation_by_passes": by_passes,
+        "passes": refiner.iterations,
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {torch.get_num_threads()} torch threads",
-        "seconds": round(time.perf_counter() - t0, 1),
+        "seconds_this_run": round(time.perf_counter() - t0, 1),  # a resumed run: its own part
     }
-    out = save_refiner(refiner.eval(), args.out, metadata)
+    out = save_refiner(refiner, args.out, metadata)
     out.with_suffix(".json").write_text(json.dumps(metadata, indent=1, sort_keys=True) + "\n")
     print(json.dumps(result, indent=1))
     print(f"wrote {out}")

@@ -96,6 +96,9 @@ class MatchRefiner(nn.Module):
         widths: channels of the convolutions; every one after the first halves the resolution.
         hidden: width of the hidden linear layer.
         max_offset: bound of each offset component, pixels.
+        iterations: :meth:`refine` applies the refiner this many times, each time from the position it
+            moved to. Training fits one pass; ``python -m coffee.lit.refiner`` then writes the number of
+            passes that brings the validation matches closest to the truth (the shipped refiner: 2).
     """
 
     def __init__(
@@ -105,6 +108,7 @@ class MatchRefiner(nn.Module):
         widths: Sequence[int] = (32, 32, 64, 64),
         hidden: int = 128,
         max_offset: float = 4.0,
+        iterations: int = 2,
     ) -> None:
         super().__init__()
         if int(radius) != radius or radius < 1 or not step > 0 or not max_offset > 0:
@@ -112,8 +116,11 @@ class MatchRefiner(nn.Module):
                 f"radius must be a positive integer, step and max_offset positive; got {radius}, {step}, "
                 f"{max_offset}"
             )
-        if not widths or any(int(w) < 1 for w in widths) or int(hidden) < 1:
-            raise ValueError(f"widths and hidden must be positive, got {list(widths)}, {hidden}")
+        if not widths or any(int(w) < 1 for w in widths) or int(hidden) < 1 or int(iterations) < 1:
+            raise ValueError(
+                f"widths, hidden and iterations must be positive, got {list(widths)}, {hidden}, {iterations}"
+            )
+        self.iterations = int(iterations)
         self.radius, self.step, self.max_offset = int(radius), float(step), float(max_offset)
         self.widths, self.hidden = [int(w) for w in widths], int(hidden)
         layers: list[nn.Module] = []
@@ -135,6 +142,7 @@ class MatchRefiner(nn.Module):
             "widths": list(self.widths),
             "hidden": self.hidden,
             "max_offset": self.max_offset,
+            "iterations": self.iterations,
         }
 
     @property
@@ -167,7 +175,7 @@ class MatchRefiner(nn.Module):
         directions0: torch.Tensor,
         directions1: torch.Tensor,
     ) -> torch.Tensor:
-        """The frame-1 positions of matches, moved by the predicted offsets.
+        """The frame-1 positions of matches, moved by the predicted offsets (``iterations`` times).
 
         Args:
             image0, image1: (1,1,H,W) frames (the model's working frames).
@@ -179,11 +187,13 @@ class MatchRefiner(nn.Module):
             (M,2) refined frame-1 positions.
         """
         p0 = self.patches(image0, points0, directions0)
-        p1 = self.patches(image1, points1, directions1)
-        offset = self(p0, p1).to(points1.dtype)
         d = directions1.to(points1.dtype)
         n = torch.stack([-d[:, 1], d[:, 0]], 1)
-        return points1 + offset[:, :1] * d + offset[:, 1:] * n
+        for _ in range(self.iterations):
+            # The frame-1 patch is read again where the last pass put the point, along the same light.
+            offset = self(p0, self.patches(image1, points1, directions1)).to(points1.dtype)
+            points1 = points1 + offset[:, :1] * d + offset[:, 1:] * n
+        return points1
 
 
 def save_refiner(refiner: MatchRefiner, path: str | Path, metadata: Mapping[str, Any] | None = None) -> Path:

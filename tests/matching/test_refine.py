@@ -67,7 +67,7 @@ def _constant(refiner: MatchRefiner, along: float, across: float) -> MatchRefine
 
 
 def test_refine_moves_in_the_frame1_light_axes_within_the_bound():
-    refiner = _constant(MatchRefiner(radius=4, max_offset=2.0), 0.5, -1.25)
+    refiner = _constant(MatchRefiner(radius=4, max_offset=2.0, iterations=1), 0.5, -1.25)
     image = torch.rand(1, 1, 48, 48)
     p0, p1 = torch.tensor([[20.0, 21.0], [10.0, 30.0]]), torch.tensor([[22.0, 20.0], [12.5, 28.0]])
     a = torch.tensor([0.3, 2.0])
@@ -75,6 +75,10 @@ def test_refine_moves_in_the_frame1_light_axes_within_the_bound():
     moved = refiner.refine(image, image, p0, p1, torch.tensor([[1.0, 0.0]] * 2), d1)
     n1 = torch.stack([-d1[:, 1], d1[:, 0]], 1)
     torch.testing.assert_close(moved, p1 + 0.5 * d1 - 1.25 * n1)
+    refiner.iterations = 3  # each pass starts where the last one left the point
+    moved = refiner.refine(image, image, p0, p1, torch.tensor([[1.0, 0.0]] * 2), d1)
+    torch.testing.assert_close(moved, p1 + 3 * (0.5 * d1 - 1.25 * n1))
+    refiner.iterations = 1
     # However large the head's output, no component leaves the bound.
     with torch.no_grad():
         refiner.head[-1].bias.fill_(50.0)
@@ -102,6 +106,8 @@ def test_refiner_gradients_reach_every_parameter_and_its_file_round_trips(tmp_pa
         load_refiner(tmp_path / "missing.pt")
     with pytest.raises(ValueError, match="radius"):
         MatchRefiner(radius=0)
+    with pytest.raises(ValueError, match="iterations"):
+        MatchRefiner(iterations=0)
 
 
 @pytest.fixture(scope="module")
@@ -127,7 +133,7 @@ def test_coffee_hands_the_solver_the_refined_positions(tiny_pairs):
     assert plain.refiner is None or isinstance(plain.refiner, MatchRefiner)
     bare = Coffee.from_pretrained(refiner=None)
     zero = Coffee(bare.model, refiner=_constant(MatchRefiner(), 0.0, 0.0))
-    shift = Coffee(bare.model, refiner=_constant(MatchRefiner(), 1.0, 0.0))
+    shift = Coffee(bare.model, refiner=_constant(MatchRefiner(iterations=1), 1.0, 0.0))
     im0, im1, K, sun0, sun1 = _numpy(tiny_pairs[0])
     a, z, m = (c.relative_pose(im0, im1, K, sun0, sun1) for c in (bare, zero, shift))
     assert a.ok and len(a.matches) >= 5
