@@ -24,6 +24,7 @@ The weights file (:func:`save_weights` / :func:`load_weights`) is a plain ``torc
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import inspect
 import time
 from collections.abc import Mapping
@@ -436,20 +437,40 @@ class _Clock:
 # ---------------------------------------------------------------------------------------------- weights
 
 
-def save_weights(model: CoffeeModel, path: str | Path) -> Path:
-    """Write ``{"format", "version", "config", "state_dict"}`` to ``path`` with ``torch.save``."""
+def weights_digest(path: str | Path) -> str:
+    """The first 12 hex digits of a weights file's sha256: how results and refiners name the weights."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+
+
+def save_module_file(
+    module: nn.Module,
+    path: str | Path,
+    file_format: str,
+    version: int,
+    config: Mapping[str, Any],
+    **extra: Any,
+) -> Path:
+    """Write ``{"format", "version", "config", "state_dict", **extra}`` to ``path`` with ``torch.save``,
+    through a temporary file (an interrupted write leaves the old file): the one layout of coffee's
+    weights files (the model's, the match refiner's)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     blob = {
-        "format": WEIGHTS_FORMAT,
-        "version": WEIGHTS_VERSION,
-        "config": model.config,
-        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "format": file_format,
+        "version": version,
+        "config": dict(config),
+        "state_dict": {k: v.detach().cpu() for k, v in module.state_dict().items()},
+        **extra,
     }
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(blob, tmp)
     tmp.replace(path)
     return path
+
+
+def save_weights(model: CoffeeModel, path: str | Path) -> Path:
+    """Write ``{"format", "version", "config", "state_dict"}`` to ``path`` (:func:`save_module_file`)."""
+    return save_module_file(model, path, WEIGHTS_FORMAT, WEIGHTS_VERSION, model.config)
 
 
 _LAYERS = ("detector", "descriptor", "matcher")

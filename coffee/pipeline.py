@@ -20,7 +20,6 @@ and pose come back in the caller's pixels and camera. ``Coffee.model`` is the
 
 from __future__ import annotations
 
-import hashlib
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -35,7 +34,7 @@ from coffee.geometry.pose import RelativePose, estimate_relative_pose
 from coffee.geometry.rotation import pose_matrix
 from coffee.matching.glue import MatcherOutput
 from coffee.matching.refine import MatchRefiner, load_refiner
-from coffee.model import CoffeeFeatures, CoffeeModel, ModelLayers, load_weights, save_weights
+from coffee.model import CoffeeFeatures, CoffeeModel, ModelLayers, load_weights, save_weights, weights_digest
 
 __all__ = ["Coffee", "CoffeeFeatures", "PoseEstimate", "default_checkpoint"]
 
@@ -59,8 +58,7 @@ def _refiner_fits(refiner: Path, weights: Path) -> bool:
     if not refiner.is_file():
         return False
     meta = torch.load(refiner, map_location="cpu", weights_only=True).get("metadata", {})
-    digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:12]
-    return f"sha256 {digest}" in str(meta.get("model_weights", ""))
+    return f"sha256 {weights_digest(weights)}" in str(meta.get("model_weights", ""))
 
 
 @dataclass

@@ -401,10 +401,11 @@ def _parser() -> argparse.ArgumentParser:
 
 def _weights_label(checkpoint: str | None) -> str:
     """The weights measured, with a digest of the file: the shipped reference changes as it is retrained."""
+    from coffee.model import weights_digest
     from coffee.pipeline import default_checkpoint
 
     path = Path(checkpoint) if checkpoint else default_checkpoint()
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:12] if path.is_file() else "missing"
+    digest = weights_digest(path) if path.is_file() else "missing"
     return f"{path.name} (sha256 {digest}{'' if checkpoint else ', the shipped reference'})"
 
 

@@ -253,6 +253,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Collect, train, validate and write the refiner; returns the last validation's metrics."""
     from coffee.data import AsteroidPairs
+    from coffee.model import weights_digest
     from coffee.pipeline import Coffee, default_checkpoint
 
     args = _parser().parse_args(argv)
@@ -262,7 +263,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     run = Path(args.run_dir)
     run.mkdir(parents=True, exist_ok=True)
     weights = Path(args.checkpoint) if args.checkpoint else default_checkpoint()
-    digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:12]
+    digest = weights_digest(weights)
     coffee = Coffee.from_pretrained(args.checkpoint, refiner=None)
     refiner = MatchRefiner(radius=args.radius, max_offset=args.max_offset)
     cache = run / "samples"

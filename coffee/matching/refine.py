@@ -198,19 +198,11 @@ class MatchRefiner(nn.Module):
 
 def save_refiner(refiner: MatchRefiner, path: str | Path, metadata: Mapping[str, Any] | None = None) -> Path:
     """Write ``{"format", "version", "config", "state_dict", "metadata"}`` to ``path`` (atomically)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    blob = {
-        "format": REFINER_FORMAT,
-        "version": REFINER_VERSION,
-        "config": refiner.config,
-        "state_dict": {k: v.detach().cpu() for k, v in refiner.state_dict().items()},
-        "metadata": dict(metadata or {}),
-    }
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(blob, tmp)
-    tmp.replace(path)
-    return path
+    from coffee.model import save_module_file  # the model's module imports this package's matcher
+
+    return save_module_file(
+        refiner, path, REFINER_FORMAT, REFINER_VERSION, refiner.config, metadata=dict(metadata or {})
+    )
 
 
 def load_refiner(path: str | Path, map_location: str | torch.device = "cpu") -> MatchRefiner:
