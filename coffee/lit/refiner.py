@@ -17,8 +17,8 @@ validated on another split's matches (the RMS and median distance to the truth b
 the share within half a working pixel), logged to ``RUN/logs`` and resumable from ``RUN/last.ckpt``. The
 refiner is written with its provenance (``OUT.json`` beside ``OUT``) at the end::
 
-    python -m coffee.lit.refiner --data data/reference --pairs 1280 --epochs 6 \\
-        --out coffee/weights/coffee-refiner.pt --run-dir runs/refiner
+    python -m coffee.lit.refiner --data data/ref3840 --pairs 2560 --epochs 8 \\
+        --out coffee/weights/coffee-refiner.pt --run-dir runs/refiner    # the shipped refiner
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.utils.data import DataLoader, TensorDataset
 
-from coffee.matching.refine import MatchRefiner, save_refiner
+from coffee.matching.refine import MatchRefiner, save_refiner, to_light_axes
 
 __all__ = ["RefinerModule", "collect_samples", "main", "passes_metrics", "refinement_metrics"]
 
@@ -102,9 +102,7 @@ def _matched_truth(coffee, s: dict, max_offset: float) -> tuple | None:
     kpts0 = coffee.keypoints(f0)[pairs[:, 0]]
     truth, valid = reproject_keypoints(kpts0, s["depth0"], s["K0"], s["K1"], s["T_0to1"])
     truth_w = f1.frame.to_working(torch.from_numpy(np.nan_to_num(truth))[None].to(p1.dtype))[0]
-    delta = truth_w - p1
-    n1 = torch.stack([-d1[:, 1], d1[:, 0]], 1)
-    target = torch.stack([(delta * d1).sum(1), (delta * n1).sum(1)], 1)
+    target = to_light_axes(truth_w - p1, d1)
     keep = torch.from_numpy(valid).to(p1.device) & (target.abs() < max_offset).all(1)
     return f0, f1, (p0, d0), (p1, d1), target, keep
 
@@ -115,23 +113,16 @@ def passes_metrics(coffee, samples: Iterable[dict], refiner: MatchRefiner, max_p
     reads the frame-1 patch again where the last one left the point, as ``MatchRefiner.refine``)."""
     targets: list[torch.Tensor] = []
     moved: list[list[torch.Tensor]] = [[] for _ in range(max_passes)]
-    saved = refiner.iterations
-    try:
-        refiner.iterations = 1
-        for s in samples:
-            found = _matched_truth(coffee, s, refiner.max_offset)
-            if found is None:
-                continue
-            f0, f1, (p0, d0), (p1, d1), target, keep = found
-            n1 = torch.stack([-d1[:, 1], d1[:, 0]], 1)
-            targets.append(target[keep])
-            p = p1
-            for k in range(max_passes):
-                p = refiner.refine(f0.image, f1.image, p0, p, d0, d1)
-                shift = p - p1  # in the frame-1 light's axes, as the targets
-                moved[k].append(torch.stack([(shift * d1).sum(1), (shift * n1).sum(1)], 1)[keep])
-    finally:
-        refiner.iterations = saved
+    for s in samples:
+        found = _matched_truth(coffee, s, refiner.max_offset)
+        if found is None:
+            continue
+        f0, f1, (p0, d0), (p1, d1), target, keep = found
+        targets.append(target[keep])
+        p = p1
+        for k in range(max_passes):
+            p = refiner.refine(f0.image, f1.image, p0, p, d0, d1, iterations=1)
+            moved[k].append(to_light_axes(p - p1, d1)[keep])  # in the targets' axes
     target = torch.cat(targets) if targets else torch.zeros(0, 2)
     return [refinement_metrics(target, torch.cat(m) if m else torch.zeros(0, 2)) for m in moved]
 

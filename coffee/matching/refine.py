@@ -26,7 +26,14 @@ from torch import nn
 
 from coffee.checks import check_finite, check_shape
 
-__all__ = ["MatchRefiner", "light_patches", "load_refiner", "save_refiner"]
+__all__ = [
+    "MatchRefiner",
+    "from_light_axes",
+    "light_patches",
+    "load_refiner",
+    "save_refiner",
+    "to_light_axes",
+]
 
 REFINER_FORMAT, REFINER_VERSION = "coffee-refiner", 1
 
@@ -79,6 +86,20 @@ def light_patches(
         image.expand(M, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros", align_corners=True
     )
     return out[:, 0]
+
+
+def to_light_axes(vectors: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+    """(M,2) image vectors -> their (along, across) components in the light's axes: ``d`` the (M,2) unit
+    light directions, ``n = (-d_y, d_x)`` (the axes of :func:`light_patches`)."""
+    d = directions.to(vectors.dtype)
+    return torch.stack([(vectors * d).sum(1), vectors[:, 1] * d[:, 0] - vectors[:, 0] * d[:, 1]], 1)
+
+
+def from_light_axes(offsets: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+    """(M,2) (along, across) components -> image vectors: the inverse of :func:`to_light_axes`."""
+    d = directions.to(offsets.dtype)
+    n = torch.stack([-d[:, 1], d[:, 0]], 1)
+    return offsets[:, :1] * d + offsets[:, 1:] * n
 
 
 class MatchRefiner(nn.Module):
@@ -175,6 +196,7 @@ class MatchRefiner(nn.Module):
         points1: torch.Tensor,
         directions0: torch.Tensor,
         directions1: torch.Tensor,
+        iterations: int | None = None,
     ) -> torch.Tensor:
         """The frame-1 positions of matches, moved by the predicted offsets (``iterations`` times).
 
@@ -183,17 +205,16 @@ class MatchRefiner(nn.Module):
             points0, points1: (M,2) xy pixels of the matched keypoints, ``points1[m]`` matched to
                 ``points0[m]``.
             directions0, directions1: (M,2) unit light directions at them.
+            iterations: passes to make; None: this refiner's :attr:`iterations`.
 
         Returns:
             (M,2) refined frame-1 positions.
         """
         p0 = self.patches(image0, points0, directions0)
-        d = directions1.to(points1.dtype)
-        n = torch.stack([-d[:, 1], d[:, 0]], 1)
-        for _ in range(self.iterations):
+        for _ in range(self.iterations if iterations is None else int(iterations)):
             # The frame-1 patch is read again where the last pass put the point, along the same light.
             offset = self(p0, self.patches(image1, points1, directions1)).to(points1.dtype)
-            points1 = points1 + offset[:, :1] * d + offset[:, 1:] * n
+            points1 = points1 + from_light_axes(offset, directions1)
         return points1
 
 

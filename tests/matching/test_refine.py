@@ -10,7 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from coffee.matching.refine import MatchRefiner, light_patches, load_refiner, save_refiner
+from coffee.matching.refine import (
+    MatchRefiner,
+    from_light_axes,
+    light_patches,
+    load_refiner,
+    save_refiner,
+    to_light_axes,
+)
 
 
 def _ramp(H: int = 64, W: int = 80) -> torch.Tensor:
@@ -78,7 +85,13 @@ def test_refine_moves_in_the_frame1_light_axes_within_the_bound():
     refiner.iterations = 3  # each pass starts where the last one left the point
     moved = refiner.refine(image, image, p0, p1, torch.tensor([[1.0, 0.0]] * 2), d1)
     torch.testing.assert_close(moved, p1 + 3 * (0.5 * d1 - 1.25 * n1))
+    twice = refiner.refine(image, image, p0, p1, torch.tensor([[1.0, 0.0]] * 2), d1, iterations=2)
+    torch.testing.assert_close(twice, p1 + 2 * (0.5 * d1 - 1.25 * n1))  # the argument, not the attribute
     refiner.iterations = 1
+    # The light's axes: d and n = (-d_y, d_x), an inverse pair.
+    v = torch.tensor([[3.0, -1.0], [0.5, 2.0]])
+    torch.testing.assert_close(to_light_axes(v, d1), torch.stack([(v * d1).sum(1), (v * n1).sum(1)], 1))
+    torch.testing.assert_close(from_light_axes(to_light_axes(v, d1), d1), v)
     # However large the head's output, no component leaves the bound.
     with torch.no_grad():
         refiner.head[-1].bias.fill_(50.0)
@@ -129,8 +142,8 @@ def _numpy(s: dict) -> tuple:
 def test_coffee_hands_the_solver_the_refined_positions(tiny_pairs):
     from coffee import Coffee
 
-    plain = Coffee.from_pretrained()
-    assert plain.refiner is None or isinstance(plain.refiner, MatchRefiner)
+    shipped = Coffee.from_pretrained()  # the shipped refiner names the shipped weights: loaded
+    assert isinstance(shipped.refiner, MatchRefiner) and shipped.refiner.iterations >= 1
     bare = Coffee.from_pretrained(refiner=None)
     zero = Coffee(bare.model, refiner=_constant(MatchRefiner(), 0.0, 0.0))
     shift = Coffee(bare.model, refiner=_constant(MatchRefiner(iterations=1), 1.0, 0.0))
