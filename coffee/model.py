@@ -473,7 +473,8 @@ def save_weights(model: CoffeeModel, path: str | Path) -> Path:
     return save_module_file(model, path, WEIGHTS_FORMAT, WEIGHTS_VERSION, model.config)
 
 
-_LAYERS = ("detector", "descriptor", "matcher")
+# The model's three learned layers, by the names its config and state dict use.
+LAYER_NAMES = ("detector", "descriptor", "matcher")
 
 
 def convert_lightning_checkpoint(ckpt: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
@@ -486,14 +487,14 @@ def convert_lightning_checkpoint(ckpt: Mapping[str, Any]) -> tuple[dict[str, Any
     if not isinstance(ckpt, Mapping) or "state_dict" not in ckpt or "hyper_parameters" not in ckpt:
         raise ValueError("not a CoffeeModule checkpoint (no state_dict / hyper_parameters)")
     hp = ckpt["hyper_parameters"]
-    config: dict[str, Any] = {name: to_plain(hp.get(name) or {}) for name in _LAYERS}
+    config: dict[str, Any] = {name: to_plain(hp.get(name) or {}) for name in LAYER_NAMES}
     config["match_rule"] = MatchRule.from_config(hp.get("match_rule")).config
     scale = hp.get("working_scale")
     config["working_scale"] = None if scale in (None, "auto") else WorkingScale.from_config(scale).config
     state = {}
     for key, value in ckpt["state_dict"].items():
         key = key.removeprefix("model.")
-        if key.split(".", 1)[0] in _LAYERS:
+        if key.split(".", 1)[0] in LAYER_NAMES:
             state[key] = value
     return config, state
 

@@ -37,6 +37,8 @@ from pathlib import Path
 import torch
 from lightning.pytorch.callbacks import Callback
 
+from coffee.model import LAYER_NAMES
+
 # Hydra overrides of ``python -m coffee.train +experiment=reference``, per recipe.
 RECIPES: dict[str, list[str]] = {
     # The reference recipe before the training speed-ups (the shipped model was trained so).
@@ -77,7 +79,6 @@ class EpochClock(Callback):
         (self.out_dir / f"rank{trainer.global_rank}.json").write_text(json.dumps(record))
 
 
-_LAYERS = ("detector", "descriptor", "matcher")
 _ADAMW = {"_target_": "torch.optim.AdamW", "lr": 1e-3, "weight_decay": 0.0}
 
 
@@ -86,7 +87,7 @@ def _shipped_architecture() -> dict:
     from coffee.pipeline import default_checkpoint
 
     config = torch.load(default_checkpoint(), map_location="cpu", weights_only=True)["config"]
-    return {**{k: config[k] for k in _LAYERS}, "optimizer": _ADAMW}
+    return {**{k: config[k] for k in LAYER_NAMES}, "optimizer": _ADAMW}
 
 
 def _recipe_architecture() -> dict:
@@ -101,7 +102,7 @@ def _recipe_architecture() -> dict:
         model = compose(config_name="train", overrides=["experiment=reference"]).model
     layers = OmegaConf.to_container(model, resolve=True)
     # The layers' settings, not the Hydra targets that build them from the config.
-    plain = {k: {n: v for n, v in layers[k].items() if not n.startswith("_")} for k in _LAYERS}
+    plain = {k: {n: v for n, v in layers[k].items() if not n.startswith("_")} for k in LAYER_NAMES}
     return {**plain, "optimizer": _ADAMW}
 
 
