@@ -15,7 +15,9 @@ Training is Lightning's (``RefinerModule``): an L1 loss on the offset, the patch
 light at random (the target's across component negated), Adam under a one-cycle schedule; each epoch is
 validated on another split's matches (the RMS and median distance to the truth before and after, and
 the share within half a working pixel), logged to ``RUN/logs`` and resumable from ``RUN/last.ckpt``. The
-refiner is written with its provenance (``OUT.json`` beside ``OUT``) at the end::
+refiner is written with its provenance (``OUT.json`` beside ``OUT``) at the end. ``--init FILE`` starts
+from a refiner file instead of fresh weights (its patch geometry kept), to train on for longer or on more
+pairs; the samples do not depend on the weights, so they are collected as for a fresh one::
 
     python -m coffee.lit.refiner --data data/ref3840 --pairs 2560 --epochs 8 \\
         --out coffee/weights/coffee-refiner.pt --run-dir runs/refiner    # the shipped refiner
@@ -41,7 +43,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.utils.data import DataLoader, TensorDataset
 
-from coffee.matching.refine import MatchRefiner, save_refiner, to_light_axes
+from coffee.matching.refine import MatchRefiner, load_refiner, save_refiner, to_light_axes
 
 __all__ = ["RefinerModule", "collect_samples", "main", "passes_metrics", "refinement_metrics"]
 
@@ -205,7 +207,8 @@ def _samples(
         "root": str(Path(root).resolve()),
         "split": split,
         "pairs": n,
-        **refiner.config,
+        # What the samples depend on: the patch geometry and the bound that leaves wrong matches out.
+        **{k: refiner.config[k] for k in ("radius", "step", "max_offset")},
     }
     digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
     path = cache.with_name(f"{cache.name}.{split}-{digest}.pt")
@@ -220,6 +223,31 @@ def _samples(
     return data
 
 
+def _initial_refiner(
+    init: str | None, radius: int | None, max_offset: float | None
+) -> tuple[MatchRefiner, dict]:
+    """A fresh refiner, or the one in the file ``init`` with its provenance (``{}`` for a fresh one)."""
+    if init is None:
+        return MatchRefiner(
+            radius=14 if radius is None else radius, max_offset=4.0 if max_offset is None else max_offset
+        ), {}
+    refiner = load_refiner(init).train()
+    for name, asked in (("radius", radius), ("max_offset", max_offset)):
+        if asked is not None and asked != getattr(refiner, name):
+            raise SystemExit(
+                f"--init {init} has {name} {getattr(refiner, name)}; a started refiner keeps its patch "
+                f"geometry, so leave out --{name.replace('_', '-')} or give that value"
+            )
+    from coffee.model import weights_digest
+
+    meta = torch.load(init, map_location="cpu", weights_only=True).get("metadata") or {}
+    return refiner, {
+        "file": str(init),
+        "sha256": weights_digest(init),
+        **{k: meta[k] for k in ("trained_with", "model_weights", "validation") if k in meta},
+    }
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m coffee.lit.refiner", description=__doc__.splitlines()[0])
     p.add_argument("--data", required=True, help="generated data root (coffee.data.generate)")
@@ -231,8 +259,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=6)
     p.add_argument("--batch", type=int, default=256, help="matches per step")
     p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate")
-    p.add_argument("--radius", type=int, default=14, help="patch half-size, working-frame pixels")
-    p.add_argument("--max-offset", type=float, default=4.0, help="bound of the offsets, working-frame pixels")
+    p.add_argument("--radius", type=int, default=None, help="patch half-size, working-frame pixels (14)")
+    p.add_argument(
+        "--max-offset", type=float, default=None, help="bound of the offsets, working-frame pixels (4)"
+    )
+    p.add_argument("--init", default=None, help="start from this refiner file (keeps its patch geometry)")
     p.add_argument("--max-passes", type=int, default=3, help="passes of inference to choose from")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads (0: leave as they are)")
@@ -256,7 +287,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     weights = Path(args.checkpoint) if args.checkpoint else default_checkpoint()
     digest = weights_digest(weights)
     coffee = Coffee.from_pretrained(args.checkpoint, refiner=None)
-    refiner = MatchRefiner(radius=args.radius, max_offset=args.max_offset)
+    refiner, init = _initial_refiner(args.init, args.radius, args.max_offset)
     cache = run / "samples"
     train = _samples(coffee, args.data, args.split, args.pairs, refiner, cache, digest)
     val = _samples(coffee, args.data, args.val_split, args.val_pairs, refiner, cache, digest)
@@ -300,6 +331,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "model_weights": f"{weights.name} (sha256 {digest})",
         "data": {"root": args.data, "split": args.split, "pairs": args.pairs, "val_split": args.val_split},
         "trained_with": " ".join(["python -m coffee.lit.refiner", *(argv if argv is not None else [])]),
+        **({"initialised_from": init} if init else {}),
         "matches": {"train": len(train["target"]), "val": len(val["target"])},
         "validation": result,
         "validation_by_passes": by_passes,

@@ -277,3 +277,31 @@ def test_the_auto_refiner_is_the_one_trained_on_these_weights(tmp_path, monkeypa
     other.save_pretrained(tmp_path / "other.pt")
     assert P.Coffee.from_pretrained(tmp_path / "other.pt").refiner is None  # trained on other matches
     assert P.Coffee.from_pretrained(tmp_path / "other.pt", refiner=mine).refiner.radius == 3
+
+
+def test_refiner_training_continues_from_a_refiner_file(tmp_path):
+    from coffee.data import make_tiny_split
+    from coffee.lit import refiner as R
+
+    root = tmp_path / "data"
+    make_tiny_split(root, "train", num_pairs=2, image_size=128, seed=1)
+    make_tiny_split(root, "val", num_pairs=1, image_size=128, seed=2)
+    argv = ["--data", str(root), "--pairs", "2", "--val-pairs", "1", "--batch", "32", "--epochs", "1"]
+    R.main([*argv, "--radius", "5", "--out", str(tmp_path / "a.pt"), "--run-dir", str(tmp_path / "a")])
+    start = load_refiner(tmp_path / "a.pt")
+    # A second run from that file at a vanishing rate keeps its geometry and its weights: it starts there,
+    # and names where it started in its provenance.
+    b = ["--init", str(tmp_path / "a.pt"), "--lr", "1e-12", "--out", str(tmp_path / "b.pt")]
+    R.main([*argv, *b, "--run-dir", str(tmp_path / "b")])
+    out = load_refiner(tmp_path / "b.pt")
+    assert out.radius == 5 and out.max_offset == start.max_offset
+    for key, value in out.state_dict().items():
+        torch.testing.assert_close(value, start.state_dict()[key], atol=1e-6, rtol=0)
+    meta = json.loads((tmp_path / "b.json").read_text())
+    assert meta["initialised_from"]["file"] == str(tmp_path / "a.pt")
+    assert (
+        meta["initialised_from"]["validation"] == json.loads((tmp_path / "a.json").read_text())["validation"]
+    )
+    with pytest.raises(SystemExit, match="keeps its patch geometry"):
+        c = ["--init", str(tmp_path / "a.pt"), "--radius", "7", "--out", str(tmp_path / "c.pt")]
+        R.main([*argv, *c, "--run-dir", str(tmp_path / "c")])
