@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import inspect
+import json
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -47,6 +48,7 @@ __all__ = [
     "CoffeeModel",
     "MatchRule",
     "ModelLayers",
+    "keypoints_digest",
     "load_weights",
     "mutual_nearest_neighbours",
     "read_weights",
@@ -440,6 +442,23 @@ class _Clock:
 def weights_digest(path: str | Path) -> str:
     """The first 12 hex digits of a weights file's sha256: how results and refiners name the weights."""
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+
+
+def keypoints_digest(model: CoffeeModel) -> str:
+    """The first 12 hex digits of a sha256 of what places a model's keypoints in its working frame.
+
+    That is the detector's settings and tensors and the working scale. A match refiner reads the working
+    frames around matched keypoints, not their descriptors, so it fits every model of the same digest: a
+    fine-tune of the descriptor or the matcher keeps it, one of the detector or the scale does not.
+    """
+    config = model.config
+    h = hashlib.sha256(
+        json.dumps({k: config[k] for k in ("detector", "working_scale")}, sort_keys=True).encode()
+    )
+    for name, tensor in sorted(model.detector.state_dict().items()):
+        h.update(name.encode())
+        h.update(tensor.detach().to("cpu", torch.float64).contiguous().numpy().tobytes())
+    return h.hexdigest()[:12]
 
 
 def save_module_file(

@@ -34,9 +34,17 @@ from coffee.geometry.pose import RelativePose, estimate_relative_pose
 from coffee.geometry.rotation import pose_matrix
 from coffee.matching.glue import MatcherOutput
 from coffee.matching.refine import MatchRefiner, load_refiner
-from coffee.model import CoffeeFeatures, CoffeeModel, ModelLayers, load_weights, save_weights, weights_digest
+from coffee.model import (
+    CoffeeFeatures,
+    CoffeeModel,
+    ModelLayers,
+    keypoints_digest,
+    load_weights,
+    save_weights,
+    weights_digest,
+)
 
-__all__ = ["Coffee", "CoffeeFeatures", "PoseEstimate", "default_checkpoint"]
+__all__ = ["Coffee", "CoffeeFeatures", "PoseEstimate", "default_checkpoint", "fitting_refiner"]
 
 ArrayLike = np.ndarray | torch.Tensor
 # ITU-R BT.601 luma, kornia's rgb_to_grayscale: an RGB render from another engine becomes the grey frame.
@@ -53,12 +61,20 @@ def default_refiner() -> Path:
     return default_checkpoint().with_name("coffee-refiner.pt")
 
 
-def _refiner_fits(refiner: Path, weights: Path) -> bool:
-    """Whether the refiner file was trained on these weights (its metadata names their sha256)."""
+def fitting_refiner(model: CoffeeModel, weights: str | Path | None = None) -> Path | None:
+    """The shipped match refiner when it fits ``model``, else None (``Coffee.from_pretrained``'s "auto").
+
+    It fits the weights it was trained on (its provenance names their sha256: pass their file as
+    ``weights``) and any model whose keypoints come out the same (`coffee.model.keypoints_digest`: the same
+    detector and working scale, as after a fine-tune of the descriptor or the matcher).
+    """
+    refiner = default_refiner()
     if not refiner.is_file():
-        return False
+        return None
     meta = torch.load(refiner, map_location="cpu", weights_only=True).get("metadata", {})
-    return f"sha256 {weights_digest(weights)}" in str(meta.get("model_weights", ""))
+    if weights is not None and f"sha256 {weights_digest(weights)}" in str(meta.get("model_weights", "")):
+        return refiner
+    return refiner if meta.get("keypoints") == keypoints_digest(model) else None
 
 
 @dataclass
@@ -181,9 +197,9 @@ class Coffee(ModelLayers, nn.Module):
                 needed); None loads the reference model shipped with the package.
             map_location: device to load onto.
             refiner: a match-refiner file (``python -m coffee.lit.refiner``); ``"auto"``: the one shipped
-                in the package when it was trained on these very weights (its provenance names their
-                sha256: the reference model's, wherever the file is loaded from), else none; None: no
-                refinement.
+                in the package when it fits these weights (:func:`fitting_refiner`: trained on them, or
+                on a model with the same detector and working scale, such as the one a fine-tune of the
+                matcher started from), else none; None: no refinement.
             kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine).
         """
         weights = Path(path) if path is not None else default_checkpoint()
@@ -195,7 +211,7 @@ class Coffee(ModelLayers, nn.Module):
             )
         model = load_weights(weights, map_location)  # first: a missing or bad file says so itself
         if isinstance(refiner, str) and refiner == "auto":
-            refiner = default_refiner() if _refiner_fits(default_refiner(), weights) else None
+            refiner = fitting_refiner(model, weights)
         refine = None if refiner is None else load_refiner(refiner, map_location)
         return cls(model, refiner=refine, **kwargs).eval()
 

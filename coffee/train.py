@@ -80,6 +80,15 @@ def _read_resumable(path: Path) -> dict[str, Any]:
 _SAVED_NETWORK = ("detector", "descriptor", "matcher", "match_rule", "working_scale")
 
 
+def _start_weights(cfg: DictConfig) -> Path | None:
+    """The weights a fine-tune starts from (``ckpt=PATH`` or ``reference`` with ``ckpt_weights_only``)."""
+    if not (cfg.get("ckpt") and cfg.get("ckpt_weights_only", False)):
+        return None
+    from coffee.pipeline import default_checkpoint
+
+    return default_checkpoint() if str(cfg.ckpt) == "reference" else Path(str(cfg.ckpt)).expanduser()
+
+
 def _build_model(cfg: DictConfig, resume: str | None = "auto") -> CoffeeModule:
     if cfg.get("ckpt_weights_only", False) and not cfg.get("ckpt"):
         raise ValueError(
@@ -94,11 +103,9 @@ def _build_model(cfg: DictConfig, resume: str | None = "auto") -> CoffeeModule:
         saved = _read_resumable(Path(resume)).get("hyper_parameters") or {}
         network = {name: saved[name] for name in _SAVED_NETWORK if name in saved}
         return instantiate(cfg.model, _partial_=True)(**network)
-    if cfg.get("ckpt") and cfg.get("ckpt_weights_only", False):
+    if (path := _start_weights(cfg)) is not None:
         from coffee.model import load_weights
-        from coffee.pipeline import default_checkpoint
 
-        path = default_checkpoint() if str(cfg.ckpt) == "reference" else Path(str(cfg.ckpt)).expanduser()
         if not path.is_file():
             raise FileNotFoundError(f"ckpt={cfg.ckpt} does not exist ({path})")
         # The weights' architecture, match rule and working scale (CoffeeModel.config); this config's way
@@ -192,7 +199,8 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     if trainer.is_global_zero:
         _report(metrics, best, last, wall, trainer)
         if cfg.get("compare_with"):
-            comparison = compare_on_validation(model, datamodule, list(cfg.compare_with))
+            start = _start_weights(cfg)
+            comparison = compare_on_validation(model, datamodule, list(cfg.compare_with), start)
     return {
         "metrics": metrics,
         "callback_metrics": logged,
@@ -203,12 +211,18 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     }
 
 
-def compare_on_validation(model: CoffeeModule, datamodule, baselines: list[str]) -> dict[str, dict]:
+def compare_on_validation(
+    model: CoffeeModule, datamodule, baselines: list[str], start: str | Path | None = None
+) -> dict[str, dict]:
     """The trained model beside baseline methods on the validation pairs, measured by the evaluation.
 
-    COFFEE runs as users get it (``coffee.pipeline.Coffee`` with the model's match rule and working scale),
+    COFFEE runs as users get it (``coffee.pipeline.Coffee`` with the model's match rule and working scale,
+    and the shipped match refiner when it fits the model, as ``Coffee.from_pretrained`` would load it),
     the baselines as in ``python -m coffee.evaluate`` (untuned Lowe ratio): the same pairs, ground truth,
-    P@100, best F1 and rotation error of five-point MAGSAC on the 100 best matches. Prints one table.
+    P@100, best F1 and rotation error of five-point MAGSAC on the 100 best matches. With ``start`` (the
+    weights a fine-tune started from), those weights too, as ``Coffee.from_pretrained(start)`` runs them, in
+    the row "start": the table then shows what the run changed.
+    Prints one table.
 
     Returns:
         The evaluation's summary per method name.
@@ -216,26 +230,33 @@ def compare_on_validation(model: CoffeeModule, datamodule, baselines: list[str])
     from coffee.eval.baselines import build_method
     from coffee.eval.coffee_method import CoffeeMethod
     from coffee.eval.evaluate import run_evaluation
-    from coffee.pipeline import Coffee
+    from coffee.matching.refine import load_refiner
+    from coffee.pipeline import Coffee, fitting_refiner
 
     pairs = datamodule.datasets["val"]
-    coffee = Coffee(model.model).eval()
-    methods = [CoffeeMethod(coffee=coffee), *(build_method(name) for name in baselines)]
+    refiner = fitting_refiner(model.model)
+    coffee = Coffee(model.model, refiner=None if refiner is None else load_refiner(refiner)).eval()
+    methods = [CoffeeMethod(coffee=coffee)]
+    if start is not None:
+        methods.append(CoffeeMethod(coffee=Coffee.from_pretrained(start), name="start"))
+    methods += [build_method(name) for name in baselines]
     results, _ = run_evaluation(methods, pairs, ks=(100,), pose_ks=(100,), progress=False)
     summary = results["methods"]
     print(f"\non the {len(pairs)} validation pairs, as `python -m coffee.evaluate` measures them:")
-    head = f"{'method':<10} {'P@100':>7} {'best F1':>8} {'rot. err. mean / median (deg)':>31} {'no pose':>8}"
+    head = f"{'method':<12} {'P@100':>7} {'best F1':>8} {'rot. err. mean / median (deg)':>31} {'no pose':>8}"
     print(f"  {head}")
     for name, m in summary.items():
         if m.get("unavailable"):
-            print(f"  {name:<10} {m['unavailable']}")
+            print(f"  {name:<12} {m['unavailable']}")
             continue
         rot = m["rotation_error"]["100"]
         print(
-            f"  {name:<10} {m['precision_at_k']['100']:>7.3f} {m['best_f1']:>8.3f} "
+            f"  {name:<12} {m['precision_at_k']['100']:>7.3f} {m['best_f1']:>8.3f} "
             f"{math.degrees(rot['mean']):>17.2f} / {math.degrees(rot['median']):<11.2f} "
             f"{rot['failures']:>5}/{m['num_pairs']}"
         )
+    if refiner is None:
+        print("  (COFFEE without match refinement: the shipped refiner does not fit this model's keypoints)")
     return summary
 
 

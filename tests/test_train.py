@@ -289,8 +289,9 @@ def test_resuming_from_weights_only_says_how_to_start_from_them(tmp_path):
 
 @pytest.mark.slow
 def test_quickstart_prints_coffee_beside_sift(tmp_path):
-    """The quickstart's recipe on a tiny split: fine-tunes the shipped model, then one table of COFFEE
-    and SIFT measured by the evaluation on the same validation pairs."""
+    """The quickstart's recipe on a tiny split: fine-tunes the shipped model, then one table of COFFEE,
+    the shipped model it started from and SIFT measured by the evaluation on the same validation pairs;
+    the fine-tune leaves the detector as it was, so the shipped match refiner still fits."""
     from coffee.data import make_tiny_split
 
     root = tmp_path / "pairs"  # its own: other tests' experiments regenerate the shared tiny splits
@@ -305,7 +306,8 @@ def test_quickstart_prints_coffee_beside_sift(tmp_path):
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     table = out.stdout.split("as `python -m coffee.evaluate` measures them:")[1].splitlines()
     rows = {line.split()[0]: line.split() for line in table[2:] if line.strip()}
-    assert {"COFFEE", "SIFT"} <= set(rows), out.stdout[-2000:]
-    for name in ("COFFEE", "SIFT"):
+    assert {"COFFEE", "start", "SIFT"} <= set(rows), out.stdout[-2000:]
+    assert "without match refinement" not in out.stdout
+    for name in ("COFFEE", "start", "SIFT"):
         assert 0.0 <= float(rows[name][1]) <= 1.0  # P@100
         assert rows[name][-1].endswith("/2")  # failures out of the 2 validation pairs

@@ -275,7 +275,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Collect, train, validate and write the refiner; returns the last validation's metrics."""
     from coffee.data import AsteroidPairs
-    from coffee.model import weights_digest
+    from coffee.model import keypoints_digest, weights_digest
     from coffee.pipeline import Coffee, default_checkpoint
 
     args = _parser().parse_args(argv)
@@ -329,6 +329,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"inference makes {refiner.iterations} pass(es)")
     metadata = {
         "model_weights": f"{weights.name} (sha256 {digest})",
+        # What it fits beside these weights: models that place their keypoints the same (fitting_refiner).
+        "keypoints": keypoints_digest(coffee.model),
         "data": {"root": args.data, "split": args.split, "pairs": args.pairs, "val_split": args.val_split},
         "trained_with": " ".join(["python -m coffee.lit.refiner", *(argv if argv is not None else [])]),
         **({"initialised_from": init} if init else {}),

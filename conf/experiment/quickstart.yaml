@@ -3,7 +3,8 @@
 # The README's main command: on CPU, generates a small dataset when it is missing (64 training and 16
 # validation pairs at 256 px, the reference model's scale), fine-tunes the model shipped in the package on it
 # for one epoch, then prints the validation metrics and, measured by the evaluation on the same validation
-# pairs, COFFEE (as `Coffee.relative_pose` runs it) beside OpenCV SIFT. About two minutes on 2 cores.
+# pairs, COFFEE (as `Coffee.relative_pose` runs it) beside the shipped model it started from ("start") and
+# OpenCV SIFT. About two minutes on 2 cores.
 defaults:
   - override /trainer: cpu
   - override /logger: csv
@@ -33,7 +34,7 @@ model:                         # how to fine-tune; the architecture comes from t
   train_at_working_scale: true # on the frames inference sees, resampled to the weights' working scale
   optimizer:
     _target_: torch.optim.AdamW
-    lr: 1.0e-4
+    lr: 3.0e-5                 # the shipped model's last stage's rate (1e-4 lowered P@100: docs/training.md)
   scheduler: null              # a constant learning rate
   min_gt_matches: 16
 

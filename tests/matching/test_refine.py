@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -277,6 +278,54 @@ def test_the_auto_refiner_is_the_one_trained_on_these_weights(tmp_path, monkeypa
     other.save_pretrained(tmp_path / "other.pt")
     assert P.Coffee.from_pretrained(tmp_path / "other.pt").refiner is None  # trained on other matches
     assert P.Coffee.from_pretrained(tmp_path / "other.pt", refiner=mine).refiner.radius == 3
+
+
+def test_the_auto_refiner_fits_a_fine_tune_of_the_matcher_not_of_the_detector(tmp_path, monkeypatch):
+    import coffee.pipeline as P
+    from coffee.geometry.working_frame import WorkingScale
+    from coffee.model import keypoints_digest
+
+    base = P.Coffee.from_pretrained(refiner=None)
+    mine = save_refiner(
+        MatchRefiner(radius=3),
+        tmp_path / "refiner.pt",
+        {"model_weights": "x.pt (sha256 000000000000)", "keypoints": keypoints_digest(base.model)},
+    )
+    monkeypatch.setattr(P, "default_refiner", lambda: mine)
+
+    def saved(change) -> Path:
+        c = P.Coffee.from_pretrained(refiner=None)
+        with torch.no_grad():
+            change(c.model)
+        return c.save_pretrained(tmp_path / f"{change.__name__}.pt")
+
+    def matcher(m):
+        next(m.matcher.parameters()).add_(1.0)
+
+    def descriptor(m):
+        next(m.descriptor.parameters()).add_(1.0)
+
+    def detector(m):
+        next(m.detector.parameters()).add_(1.0)
+
+    def scale(m):
+        m.working.scale = WorkingScale(**{**m.working.scale.config, "extent": 200.0})
+
+    # Keypoints placed the same: the refiner reads the same frames around them, whatever their descriptors.
+    assert P.Coffee.from_pretrained(saved(matcher)).refiner.radius == 3
+    assert P.Coffee.from_pretrained(saved(descriptor)).refiner.radius == 3
+    # Another detector or working scale moves the keypoints and the frames: no refiner.
+    assert P.Coffee.from_pretrained(saved(detector)).refiner is None
+    assert P.Coffee.from_pretrained(saved(scale)).refiner is None
+    assert P.fitting_refiner(base.model) == mine
+
+
+def test_the_shipped_refiner_names_the_shipped_models_keypoints():
+    import coffee.pipeline as P
+    from coffee.model import keypoints_digest
+
+    meta = torch.load(P.default_refiner(), weights_only=True)["metadata"]
+    assert meta["keypoints"] == keypoints_digest(P.Coffee.from_pretrained(refiner=None).model)
 
 
 def test_refiner_training_continues_from_a_refiner_file(tmp_path):
