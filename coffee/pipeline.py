@@ -158,7 +158,8 @@ class Coffee(ModelLayers, nn.Module):
         pose_threshold_px: RANSAC inlier threshold in pixels of the model's working frame (the frames it
             was trained at); converted to each pair's own pixels by :meth:`pose_threshold`.
         pose_refine: polish the solver's pose on its inliers (`coffee.geometry.estimate_relative_pose`'s
-            ``refine``; off by default, docs/pose.md).
+            ``refine``). On by default: on refined matches it lowers the error on every split measured in
+            docs/pose.md.
         refiner: a `coffee.matching.MatchRefiner` that moves each match's frame-1 position, in the working
             frame, before the pose solver (:meth:`match_points`); None: the keypoints as matched.
     """
@@ -168,7 +169,7 @@ class Coffee(ModelLayers, nn.Module):
         model: CoffeeModel,
         pose_method: str = "magsac",
         pose_threshold_px: float = 1.0,
-        pose_refine: bool = False,
+        pose_refine: bool = True,
         refiner: MatchRefiner | None = None,
     ) -> None:
         super().__init__()

@@ -62,7 +62,7 @@ from typing import Any
 
 import numpy as np
 
-from coffee.bench import add_pose_refine_argument, set_threads
+from coffee.bench import add_pose_refine_argument, pose_refine_note, set_threads
 from coffee.bench.cameras import GOOD_DEG, MethodRun, format_cell, no_pose_lines, run_baseline, run_coffee
 from coffee.geometry.rotation import rotation_vector
 
@@ -409,7 +409,9 @@ def _weights_label(checkpoint: str | None) -> str:
     return f"{path.name} (sha256 {digest}{'' if checkpoint else ', the shipped reference'})"
 
 
-def _describe(manifest: dict, args: argparse.Namespace, seeds: Sequence[int], threads: str) -> str:
+def _describe(
+    manifest: dict, args: argparse.Namespace, seeds: Sequence[int], threads: str, coffee_polishes: bool
+) -> str:
     """The header of a table: the sequence(s), the weights and the machine."""
     spin = manifest["tumbling"]
     weights = _weights_label(args.checkpoint)
@@ -421,7 +423,7 @@ def _describe(manifest: dict, args: argparse.Namespace, seeds: Sequence[int], th
         f"spin of {spin['step_deg']:g} deg a frame, sun fixed at {spin['phase_deg']:g} deg phase; "
         f"{seed}, spp {args.spp}, subdivisions {args.subdivisions})\nCOFFEE weights: {weights}; "
         f"{platform.machine()}, {os.cpu_count()} cores, {threads}"
-        + ("; poses polished on their inliers" if args.pose_refine else "")
+        + pose_refine_note(coffee_polishes, args.pose_refine)
     )
 
 
@@ -476,7 +478,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         raise SystemExit("--frames must be at least 2 (one pair)")
     set_threads(args.threads)
     options = {"spp": args.spp, "subdivisions": args.subdivisions, "step_deg": args.step_deg}
-    model = Coffee.from_pretrained(args.checkpoint, pose_refine=args.pose_refine)
+    model = Coffee.from_pretrained(args.checkpoint)
     threads = f"torch threads {torch.get_num_threads()}, cv2 threads {cv2.getNumThreads()}"
     texts, sequences, per_seed = [], [], []
     for seed in args.seed:
@@ -497,7 +499,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             runs.append(run_baseline(samples, "sift", args.pose_k, refine=args.pose_refine, oracle_px=px))
         if args.ceiling:
             runs.append(run_coffee_ceiling(model, samples)[0])
-        text = f"{_describe(ds.manifest, args, [seed], threads)}\n{format_table(runs)}"
+        text = f"{_describe(ds.manifest, args, [seed], threads, model.pose_refine)}\n{format_table(runs)}"
         print(text)
         if args.plot and not sequences:  # the first sequence's figure
             first = samples[0]["image0"].squeeze().numpy()
@@ -518,7 +520,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if len(sequences) > 1:  # the top level holds the pooled numbers, each sequence's are under "sequences"
         result = {"args": vars(args), "sequences": per_seed}
         pooled = pool_sequences(sequences)
-        table = f"{_describe(ds.manifest, args, args.seed, threads)}\n{format_pooled(pooled)}"
+        table = (
+            f"{_describe(ds.manifest, args, args.seed, threads, model.pose_refine)}\n{format_pooled(pooled)}"
+        )
         print(table)
         for run in pooled["runs"]:
             result[run.method] = {

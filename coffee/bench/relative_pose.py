@@ -24,7 +24,7 @@ import platform
 from pathlib import Path
 from typing import Any
 
-from coffee.bench import add_pose_refine_argument, set_threads
+from coffee.bench import add_pose_refine_argument, pose_refine_note, set_threads
 
 __all__ = ["main", "run_coffee_ceiling", "run_coffee_oracle", "split_camera"]
 
@@ -196,7 +196,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ds = AsteroidPairs(args.data, args.split)
     samples = [ds[i] for i in range(len(ds) if args.pairs is None else min(args.pairs, len(ds)))]
     camera = split_camera(args.data, args.split)
-    coffee = Coffee.from_pretrained(args.checkpoint, pose_refine=args.pose_refine)
+    coffee = Coffee.from_pretrained(args.checkpoint)
     rule = coffee.model.match_rule
     sift = run_baseline(samples, "sift", args.pose_k, refine=args.pose_refine)
     runs = {"COFFEE": run_coffee(coffee, samples), "SIFT": sift}
@@ -204,8 +204,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         f"relative_pose benchmark: {len(samples)} pairs of {args.data}/{args.split}, COFFEE weights: "
         f"{args.checkpoint or 'the shipped reference'} ({rule}); "
         f"{platform.machine()}, {os.cpu_count()} cores, torch threads {torch.get_num_threads()}, "
-        f"cv2 threads {cv2.getNumThreads()}"
-        + ("; poses polished on their inliers" if args.pose_refine else "")
+        f"cv2 threads {cv2.getNumThreads()}" + pose_refine_note(coffee.pose_refine, args.pose_refine)
     )
     print(format_table([(camera, runs["COFFEE"], runs["SIFT"])]))
     selected = runs["COFFEE"].summary()["mean_matches"]

@@ -166,6 +166,10 @@ class FeatureMethod(ABC):
         """The pose solver's inlier threshold for this pair: ``threshold_px``, the keypoints' own pixels."""
         return threshold_px
 
+    def pose_refine(self, requested: bool) -> bool:
+        """Whether the pose solver polishes this method's poses on their inliers: as the run asks."""
+        return requested
+
     def match_points(self, feats0: Features, feats1: Features, matches: np.ndarray) -> np.ndarray:
         """(L,2) frame-1 positions of matches (L,2), as the method hands them to the pose solver: the
         matched keypoints (a method that refines its matches moves them)."""

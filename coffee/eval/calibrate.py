@@ -199,7 +199,7 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     labels = [f"[{chr(65 + i)}]" for i in range(len(coffees))]
     print(f"{len(coffees)} models on {len(samples)} pairs, through Coffee.relative_pose; degrees")
     for label, c, r in zip(labels, args.checkpoint, refine, strict=True):
-        print(f"  {label} {c}" + (" (pose_refine on)" if r == "on" else ""))
+        print(f"  {label} {c}" + ("" if r == "on" else " (pose_refine off)"))
     of = np.asarray(names)
     groups = {name: of == name for name in dict.fromkeys(names)}
     groups["pooled"] = np.ones(len(names), bool)
@@ -253,8 +253,8 @@ def main(argv: list[str] | None = None) -> None:
         "--pose-refine",
         nargs="+",
         choices=("on", "off"),
-        default=["off"],
-        help="each pipeline's pose_refine, one per --checkpoint or one for all (default: off, as Coffee's)",
+        default=["on"],
+        help="each pipeline's pose_refine, one per --checkpoint or one for all (default: on, as Coffee's)",
     )
     cp.add_argument("--json", type=Path, default=None, help="write every pair's error here")
     mr.add_argument("--checkpoint", default=None, help="weights (.pt or .ckpt); default: the shipped model")

@@ -95,6 +95,10 @@ class CoffeeMethod(FeatureMethod):
         """``Coffee.match_points``: moved by the pipeline's match refiner when it has one."""
         return self.coffee.match_points(feats0.extra["features"], feats1.extra["features"], matches)
 
+    def pose_refine(self, requested: bool) -> bool:
+        """As the run asks, or as the pipeline polishes its own (``Coffee.pose_refine``, on as shipped)."""
+        return requested or self.coffee.pose_refine
+
     def pose_threshold(self, feats0: Features, feats1: Features, threshold_px: float) -> float:
         """``threshold_px`` (working-frame pixels, as the pipeline's) in this pair's pixels."""
         return self.coffee.pose_threshold(feats0.extra["features"], feats1.extra["features"], threshold_px)

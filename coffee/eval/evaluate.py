@@ -98,6 +98,7 @@ def _evaluate_pair(
     order = metrics.rank_matches(scores)
     # COFFEE localises keypoints in its working frame: the threshold its pipeline uses, in this pair's pixels.
     threshold = method.pose_threshold(f0, f1, pose_threshold)
+    refine = method.pose_refine(pose_refine)
     for k in pose_ks:
         top = order[:k]
         s = time.perf_counter()
@@ -108,7 +109,7 @@ def _evaluate_pair(
             K1,
             method=pose_method,
             threshold_px=threshold,
-            refine=pose_refine,
+            refine=refine,
         )
         rec.t_pose.setdefault(k, []).append(time.perf_counter() - s + t_refine)
         # No pose: the identity (RelativePose.R is the identity when ok is False).

@@ -133,12 +133,12 @@ def test_bench_bias_end_to_end(tmp_path, capsys, refine_calls):
     again = B.main([*TINY, "--root", str(tmp_path / "cache")])
     assert generate_split.last_stats["pairs"] == 0
     assert again["SIFT"]["signed_error_deg"] == res["SIFT"]["signed_error_deg"]
-    # --pose-refine reaches COFFEE's solver and SIFT's alike.
-    assert refine_calls and not any(refine_calls)  # the runs above: off by default
+    # COFFEE polishes its poses as it ships; --pose-refine polishes SIFT's too.
+    assert any(refine_calls) and not all(refine_calls)  # the runs above: COFFEE's only
     refine_calls.clear()
     capsys.readouterr()
     B.main([*TINY, "--root", str(tmp_path / "cache"), "--pose-refine"])
-    assert "poses polished on their inliers" in capsys.readouterr().out
+    assert "COFFEE's and SIFT's poses polished on their inliers" in capsys.readouterr().out
     assert refine_calls and all(refine_calls)
 
 

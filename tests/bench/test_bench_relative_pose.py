@@ -72,17 +72,19 @@ def test_ceiling_hands_the_solver_every_ground_truth_match(tmp_path):
     assert all(run.ok)  # the truth's own matches always give the solver a pose
 
 
-def test_pose_refine_polishes_both_methods(tmp_path, refine_calls):
-    """``--pose-refine`` reaches COFFEE's solver and SIFT's alike (the comparison stays like for like)."""
+def test_coffee_polishes_its_poses_and_pose_refine_polishes_sifts_too(tmp_path, refine_calls, capsys):
+    """COFFEE's solver polishes as ``Coffee`` ships (``pose_refine``); SIFT's only with ``--pose-refine``."""
     from coffee.data import make_tiny_split
 
     make_tiny_split(tmp_path / "data", "test", num_pairs=2, image_size=128, seed=4)
     R.main(["--data", str(tmp_path / "data")])
     n = len(refine_calls)
-    assert n >= 4 and not any(refine_calls)  # two pairs, two methods (and their warm-ups), off by default
+    assert n >= 4 and any(refine_calls) and not all(refine_calls)  # COFFEE's on, SIFT's off
+    assert "COFFEE's poses polished" in capsys.readouterr().out
     refine_calls.clear()
     R.main(["--data", str(tmp_path / "data"), "--pose-refine"])
     assert refine_calls == [True] * n
+    assert "COFFEE's and SIFT's poses polished" in capsys.readouterr().out
 
 
 def test_oracle_in_the_frames_pixels_is_the_working_threshold_rescaled(tmp_path):

@@ -118,7 +118,7 @@ def test_cli_compare(tiny_pairs_root, capsys, monkeypatch) -> None:
     assert pooled.split()[-2:] == ["0/0", "1.000"]  # a model against itself never differs
     with pytest.raises(SystemExit):
         calibrate.main(["compare", f"{tiny_pairs_root}:val", "--checkpoint", shipped])
-    # The same weights with the pose solver's polish off: labelled, and each pipeline built with its setting.
+    # The same weights with the polish off (on by default): labelled, each pipeline built with its setting.
     built = []
     real = calibrate.paired_rotation_errors
     monkeypatch.setattr(
@@ -130,6 +130,6 @@ def test_cli_compare(tiny_pairs_root, capsys, monkeypatch) -> None:
     calibrate.main([*two, "--pose-refine", "off", "on"])
     out = capsys.readouterr().out
     assert built == [False, True]
-    assert "[B] " + shipped + " (pose_refine on)" in out and "[A] " + shipped + "\n" in out
+    assert "[A] " + shipped + " (pose_refine off)" in out and "[B] " + shipped + "\n" in out
     with pytest.raises(SystemExit):  # three values for two checkpoints
         calibrate.main([*two, "--pose-refine", "on", "off", "on"])
