@@ -231,7 +231,7 @@ def bench_coffee(
     Every stage is the one model's: ``CoffeeModel.extract`` (resampling to the working scale, detector,
     descriptor, timed inside it), ``match`` + ``select_matches`` (the matcher and the shipped match rule),
     then the pose stage on the rule's best ``pose_k`` matches: ``Coffee.match_points`` (the match refiner,
-    when the weights have one) and the solver with the pipeline's threshold.
+    when the weights have one) and the solver with the pipeline's threshold and polish (``pose_refine``).
     """
     from coffee.geometry import estimate_relative_pose
     from coffee.model import CoffeeModel
@@ -279,6 +279,7 @@ def bench_coffee(
             sample["K0"].numpy(),
             sample["K1"].numpy(),
             threshold_px=threshold,
+            refine=coffee.pose_refine,
         )
         t4 = time.perf_counter()
         if record:
