@@ -52,7 +52,7 @@ pixel_counts: [10, 20, 50, 100, 200, 500, 1000, 2000]
 pose:
   method: magsac            # coffee.geometry.estimate_relative_pose backend
   threshold_px: 1.0
-  refine: false             # true: polish each pose on its inliers (Levenberg-Marquardt, Cauchy loss; docs/pose.md)
+  refine: false             # true: polish every method's pose on its inliers (LM, Cauchy loss; COFFEE polishes its own as it ships: docs/pose.md)
 gt_threshold: 1.0           # ground-truth reprojection distance in pixels (the paper: 1)
 
 device: cpu

@@ -222,7 +222,8 @@ def run_evaluation(
         pixel_counts: numbers of matches of the pixel-error curve.
         pose_method: backend of ``coffee.geometry.estimate_relative_pose``.
         pose_threshold: its inlier threshold in pixels.
-        pose_refine: polish each pose on its inliers (``estimate_relative_pose``'s ``refine``).
+        pose_refine: polish every method's poses on their inliers (``estimate_relative_pose``'s ``refine``);
+            a method may polish its own anyway (``FeatureMethod.pose_refine``: COFFEE as it ships).
         gt_threshold: ground-truth reprojection threshold in pixels.
         example_pair: index of the pair whose matches are drawn for every method.
         progress: show a rich progress bar.

@@ -47,9 +47,12 @@ def test_evaluation_and_pipeline_select_the_same_matches(samples):
         assert method.pose_threshold(f0, f1, coffee.pose_threshold_px) == coffee.pose_threshold(e0, e1)
 
 
-def test_evaluation_pose_is_the_pipelines_pose(samples):
-    """With K at least the rule's match budget, the evaluation solves on exactly the pipeline's matches."""
-    coffee = Coffee.from_pretrained()
+@pytest.mark.parametrize("polish", [True, False])
+def test_evaluation_pose_is_the_pipelines_pose(samples, polish):
+    """With K at least the rule's match budget, the evaluation solves on exactly the pipeline's matches,
+    with the pipeline's own polish on or off (the run's ``pose_refine`` is off)."""
+    coffee = Coffee.from_pretrained(pose_refine=polish)
+    assert CoffeeMethod(coffee=coffee).pose_refine(False) is polish
     budget = coffee.model.match_rule.max_matches
     results, _ = run_evaluation(
         [CoffeeMethod(coffee=coffee)],
