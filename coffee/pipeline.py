@@ -33,7 +33,7 @@ from coffee.checks import as_tensor
 from coffee.geometry.pose import RelativePose, estimate_relative_pose
 from coffee.geometry.rotation import pose_matrix
 from coffee.matching.glue import MatcherOutput
-from coffee.matching.refine import MatchRefiner, load_refiner
+from coffee.matching.refine import MatchRefiner, load_refiner, refiner_metadata
 from coffee.model import (
     CoffeeFeatures,
     CoffeeModel,
@@ -64,17 +64,19 @@ def default_refiner() -> Path:
 def fitting_refiner(model: CoffeeModel, weights: str | Path | None = None) -> Path | None:
     """The shipped match refiner when it fits ``model``, else None (``Coffee.from_pretrained``'s "auto").
 
-    It fits the weights it was trained on (its provenance names their sha256: pass their file as
-    ``weights``) and any model whose keypoints come out the same (`coffee.model.keypoints_digest`: the same
-    detector and working scale, as after a fine-tune of the descriptor or the matcher).
+    It fits any model whose keypoints come out as those of the model it was trained on (its provenance
+    names their `coffee.model.keypoints_digest`: the same detector and working scale, as after a fine-tune
+    of the descriptor or the matcher). A refiner file from before that digest names only the weights it
+    was trained on, by their sha256: then ``weights``, their file, must be those.
     """
     refiner = default_refiner()
     if not refiner.is_file():
         return None
-    meta = torch.load(refiner, map_location="cpu", weights_only=True).get("metadata", {})
-    if weights is not None and f"sha256 {weights_digest(weights)}" in str(meta.get("model_weights", "")):
-        return refiner
-    return refiner if meta.get("keypoints") == keypoints_digest(model) else None
+    meta = refiner_metadata(refiner)
+    if "keypoints" in meta:
+        return refiner if meta["keypoints"] == keypoints_digest(model) else None
+    named = weights is not None and f"sha256 {weights_digest(weights)}" in str(meta.get("model_weights", ""))
+    return refiner if named else None
 
 
 @dataclass

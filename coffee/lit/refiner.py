@@ -43,7 +43,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.utils.data import DataLoader, TensorDataset
 
-from coffee.matching.refine import MatchRefiner, load_refiner, save_refiner, to_light_axes
+from coffee.matching.refine import MatchRefiner, load_refiner, refiner_metadata, save_refiner, to_light_axes
 
 __all__ = ["RefinerModule", "collect_samples", "main", "passes_metrics", "refinement_metrics"]
 
@@ -240,7 +240,7 @@ def _initial_refiner(
             )
     from coffee.model import weights_digest
 
-    meta = torch.load(init, map_location="cpu", weights_only=True).get("metadata") or {}
+    meta = refiner_metadata(init)
     return refiner, {
         "file": str(init),
         "sha256": weights_digest(init),

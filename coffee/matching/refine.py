@@ -31,6 +31,7 @@ __all__ = [
     "from_light_axes",
     "light_patches",
     "load_refiner",
+    "refiner_metadata",
     "save_refiner",
     "to_light_axes",
 ]
@@ -227,13 +228,7 @@ def save_refiner(refiner: MatchRefiner, path: str | Path, metadata: Mapping[str,
     )
 
 
-def load_refiner(path: str | Path, map_location: str | torch.device = "cpu") -> MatchRefiner:
-    """A :class:`MatchRefiner` from a file of :func:`save_refiner`, in eval mode.
-
-    Raises:
-        FileNotFoundError: no file at ``path``.
-        ValueError: not a refiner file, or of a newer format version.
-    """
+def _read_refiner_file(path: str | Path, map_location: str | torch.device = "cpu") -> Mapping[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"refiner weights not found: {path}")
@@ -244,6 +239,26 @@ def load_refiner(path: str | Path, map_location: str | torch.device = "cpu") -> 
         raise ValueError(
             f"{path} is refiner format version {blob['version']}; this coffee reads {REFINER_VERSION}"
         )
+    return blob
+
+
+def refiner_metadata(path: str | Path) -> dict[str, Any]:
+    """The provenance a refiner file of :func:`save_refiner` carries (``{}`` if it has none).
+
+    Raises:
+        FileNotFoundError, ValueError: as :func:`load_refiner`.
+    """
+    return dict(_read_refiner_file(path).get("metadata") or {})
+
+
+def load_refiner(path: str | Path, map_location: str | torch.device = "cpu") -> MatchRefiner:
+    """A :class:`MatchRefiner` from a file of :func:`save_refiner`, in eval mode.
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        ValueError: not a refiner file, or of a newer format version.
+    """
+    blob = _read_refiner_file(path, map_location)
     refiner = MatchRefiner(**blob["config"])
     refiner.load_state_dict(blob["state_dict"])
     return refiner.to(map_location).eval()
