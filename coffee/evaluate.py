@@ -124,6 +124,7 @@ def evaluate_from_config(cfg: DictConfig) -> dict[str, Any]:
         pose_method=str(cfg.pose.method),
         pose_threshold=float(cfg.pose.threshold_px),
         pose_refine=bool(cfg.pose.refine),
+        pose_trials=int(cfg.pose.trials),
         gt_threshold=float(cfg.gt_threshold),
         example_pair=int(cfg.example_pair),
         progress=bool(cfg.progress),

@@ -84,8 +84,9 @@ class PoseEstimate:
     """The relative pose between two frames, ``X1 = R @ X0 + t``, and how it was found.
 
     ``ok`` is False when there is no pose, with the reason in ``reason``; R is then the identity and t zero.
-    ``matches`` holds index pairs (M,2) into ``keypoints0`` / ``keypoints1``; ``inliers`` (M,) flags the
-    RANSAC inliers among them. ``points1`` (M,2) are the frame-1 positions the solver was given: the
+    ``matches`` holds index pairs (M,2) into ``keypoints0`` / ``keypoints1``, best first, and
+    ``match_scores`` (M,) their scores (:meth:`Coffee.match`); ``inliers`` (M,) flags the RANSAC inliers
+    among them. ``points1`` (M,2) are the frame-1 positions the solver was given: the
     matched keypoints, moved by the model's match refiner when it has one. ``timings`` gives seconds per
     stage.
     """
@@ -163,7 +164,10 @@ class Coffee(ModelLayers, nn.Module):
             ``refine``). On by default: on refined matches it lowers the error on every split measured in
             docs/pose.md.
         refiner: a `coffee.matching.MatchRefiner` that moves each match's frame-1 position, in the working
-            frame, before the pose solver (:meth:`match_points`); None: the keypoints as matched.
+            frame, before the pose solver (:meth:`match_points`), and weighs the matches' scores by its
+            confidence in the move (:meth:`refine_matches`); None: the keypoints as matched.
+        pose_trials: runs of the robust solver, the pose that explains the matches best kept
+            (`coffee.geometry.estimate_relative_pose`'s ``trials``; docs/pose.md).
     """
 
     def __init__(
@@ -173,6 +177,7 @@ class Coffee(ModelLayers, nn.Module):
         pose_threshold_px: float = 1.0,
         pose_refine: bool = True,
         refiner: MatchRefiner | None = None,
+        pose_trials: int = 3,
     ) -> None:
         super().__init__()
         if not isinstance(model, CoffeeModel):
@@ -184,6 +189,9 @@ class Coffee(ModelLayers, nn.Module):
         self.pose_method = pose_method
         self.pose_threshold_px = float(pose_threshold_px)
         self.pose_refine = bool(pose_refine)
+        if int(pose_trials) != pose_trials or pose_trials < 1:
+            raise ValueError(f"pose_trials must be a positive whole number, got {pose_trials!r}")
+        self.pose_trials = int(pose_trials)
 
     @classmethod
     def from_pretrained(
@@ -203,7 +211,7 @@ class Coffee(ModelLayers, nn.Module):
                 in the package when it fits these weights (:func:`fitting_refiner`: trained on them, or
                 on a model with the same detector and working scale, such as the one a fine-tune of the
                 matcher started from), else none; None: no refinement.
-            kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine).
+            kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine, pose_trials).
         """
         weights = Path(path) if path is not None else default_checkpoint()
         if path is None and not weights.is_file():
@@ -283,13 +291,23 @@ class Coffee(ModelLayers, nn.Module):
 
     @torch.inference_mode()
     def match(self, f0: CoffeeFeatures, f1: CoffeeFeatures) -> tuple[np.ndarray, np.ndarray]:
-        """The selected matches of two frames (batch of one each): the matcher, then the model's rule.
+        """The selected matches of two frames (batch of one each): the matcher, the model's rule, then the
+        refiner's confidence in them (:meth:`refine_matches`), as ``relative_pose`` ranks them.
 
         Returns:
             (L,2) int64 index pairs into the frames' valid keypoints (:meth:`keypoints`), best first, and
-            their (L,) probabilities.
+            their (L,) scores: the matcher's probabilities, times the refiner's confidence when it has one.
         """
-        return self.select(self.model.match(f0, f1), f0, f1)
+        pairs, scores, _ = self.match_and_refine(f0, f1)
+        return pairs, scores
+
+    @torch.inference_mode()
+    def match_and_refine(
+        self, f0: CoffeeFeatures, f1: CoffeeFeatures
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`match` and the matches' frame-1 positions (:meth:`match_points`) at once, the refiner run
+        once: ``(pairs, scores, points1)`` (:meth:`refine_matches`)."""
+        return self.refine_matches(f0, f1, *self.select(self.model.match(f0, f1), f0, f1))
 
     def select(
         self, output: MatcherOutput, f0: CoffeeFeatures, f1: CoffeeFeatures
@@ -320,14 +338,49 @@ class Coffee(ModelLayers, nn.Module):
         The matched keypoints of frame 1; with a :attr:`refiner`, each moved to where the refiner puts the
         surface point of its frame-0 partner (in the working frames, whose images the features carry).
         """
+        return self.refinement(f0, f1, pairs)[0]
+
+    @torch.inference_mode()
+    def refine_matches(
+        self, f0: CoffeeFeatures, f1: CoffeeFeatures, pairs: np.ndarray, scores: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rule's matches (:meth:`select`) as the pose solver gets them: ``(pairs, scores, points1)``.
+
+        ``points1`` (L,2) are :meth:`match_points`. When the :attr:`refiner` has a confidence
+        (``MatchRefiner.confidence_scale``), each score is multiplied by its confidence in the move it made
+        (a match whose frame-1 keypoint it must move far is less often the truly corresponding keypoint),
+        and the three are re-sorted best first. The set of matches is the rule's either way.
+        """
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+        if len(scores) != len(pairs):
+            raise ValueError(f"got {len(pairs)} matches but {len(scores)} scores")
+        points1, moves = self.refinement(f0, f1, pairs)
+        if self.refiner is None or self.refiner.confidence_scale is None or len(pairs) == 0:
+            return pairs, scores, points1
+        scores = scores * self.refiner.confidence(torch.from_numpy(moves)).numpy()
+        order = np.argsort(-scores, kind="stable")
+        return pairs[order], scores[order], points1[order]
+
+    @torch.inference_mode()
+    def refinement(
+        self, f0: CoffeeFeatures, f1: CoffeeFeatures, pairs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Where the :attr:`refiner` puts matches (L,2) of :meth:`match`: ``(points1, moves)``.
+
+        ``points1`` (L,2) float64 frame-1 positions in the caller's pixels (:meth:`match_points`);
+        ``moves`` (L,2) float64 vectors each was moved by, in working-frame pixels (zeros without a
+        refiner), which its confidence reads.
+        """
         pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         if self.refiner is None or len(pairs) == 0:
-            return self.keypoints(f1)[pairs[:, 1]]
+            return self.keypoints(f1)[pairs[:, 1]], np.zeros((len(pairs), 2))
         if f0.image is None or f1.image is None:
             raise ValueError("refining matches needs the features' working frames (CoffeeFeatures.image)")
         (p0, d0), (p1, d1) = self.matched_sites(f0, f1, pairs)
         moved = self.refiner.refine(f0.image, f1.image, p0, p1, d0, d1)
-        return f1.frame.to_image(moved[None])[0].double().cpu().numpy()
+        points1 = f1.frame.to_image(moved[None])[0].double().cpu().numpy()
+        return points1, (moved - p1).double().cpu().numpy()
 
     @staticmethod
     def keypoints(f: CoffeeFeatures) -> np.ndarray:
@@ -354,9 +407,14 @@ class Coffee(ModelLayers, nn.Module):
             kpts0, kpts1 = self.keypoints(f0), self.keypoints(f1)
             return _no_pose(f"no keypoints ({n0} in frame 0, {n1} in frame 1)", timings, kpts0, kpts1)
         t0 = time.perf_counter()
-        pairs, scores = self.match(f0, f1)
-        timings["match"] = time.perf_counter() - t0
-        return self.pose_from_matches(f0, f1, pairs, scores, K0, K1, range_m, timings)
+        with torch.inference_mode():
+            pairs, scores = self.select(self.model.match(f0, f1), f0, f1)
+        t1 = time.perf_counter()
+        timings["match"] = t1 - t0
+        pairs, scores, points1 = self.refine_matches(f0, f1, pairs, scores)
+        if self.refiner is not None:
+            timings["refine"] = time.perf_counter() - t1
+        return self.pose_from_matches(f0, f1, pairs, scores, K0, K1, range_m, timings, points1)
 
     def pose_from_matches(
         self,
@@ -368,6 +426,7 @@ class Coffee(ModelLayers, nn.Module):
         K1: ArrayLike,
         range_m: float | None = None,
         timings: dict[str, float] | None = None,
+        points1: np.ndarray | None = None,
     ) -> PoseEstimate:
         """The pose solver on selected matches (:meth:`match`), in the caller's pixels and intrinsics.
 
@@ -376,16 +435,21 @@ class Coffee(ModelLayers, nn.Module):
             K0, K1: (3,3) intrinsics of the caller's frames.
             range_m: see :meth:`relative_pose`.
             timings: stage times so far (``pose`` and ``total`` are added).
+            points1: (L,2) frame-1 positions of the matches when already refined (:meth:`refine_matches`);
+                None: :meth:`match_points` of them.
         """
         timings = {} if timings is None else timings
         kpts0, kpts1 = self.keypoints(f0), self.keypoints(f1)
         if len(pairs) < 5:
             return _no_pose(f"too few matches ({len(pairs)}, need 5)", timings, kpts0, kpts1, pairs, scores)
         t0 = time.perf_counter()
-        points1 = self.match_points(f0, f1, pairs)
+        if points1 is None:
+            points1 = self.match_points(f0, f1, pairs)
+            if self.refiner is not None:
+                timings["refine"] = time.perf_counter() - t0
+        elif len(points1) != len(pairs):
+            raise ValueError(f"got {len(pairs)} matches but {len(points1)} frame-1 points")
         t1 = time.perf_counter()
-        if self.refiner is not None:
-            timings["refine"] = t1 - t0
         pose = estimate_relative_pose(
             kpts0[pairs[:, 0]],
             points1,
@@ -395,6 +459,7 @@ class Coffee(ModelLayers, nn.Module):
             threshold_px=self.pose_threshold(f0, f1),
             range_m=range_m,
             refine=self.pose_refine,
+            trials=self.pose_trials,
         )
         timings["pose"] = time.perf_counter() - t1
         return _estimate(pose, timings, kpts0, kpts1, pairs, scores, points1)

@@ -53,6 +53,7 @@ pose:
   method: magsac            # coffee.geometry.estimate_relative_pose backend
   threshold_px: 1.0
   refine: false             # true: polish every method's pose on its inliers (LM, Cauchy loss; COFFEE polishes its own as it ships: docs/pose.md)
+  trials: 3                 # runs of the solver for every method, the pose that explains the matches best kept (docs/pose.md)
 gt_threshold: 1.0           # ground-truth reprojection distance in pixels (the paper: 1)
 
 device: cpu

@@ -130,6 +130,31 @@ def test_too_few_matches_is_no_pose_that_keeps_the_matches(pairs):
     assert not result.inliers.any() and "total" in result.timings
 
 
+def test_the_solver_runs_as_many_trials_as_the_pipeline_asks(pairs, monkeypatch):
+    import coffee.pipeline as pipeline
+
+    shipped = Coffee.from_pretrained()
+    img0, img1, K, sun0, sun1 = _numpy_pair(pairs[0])
+    asked = []
+    real = pipeline.estimate_relative_pose
+    monkeypatch.setattr(
+        pipeline, "estimate_relative_pose", lambda *a, **k: asked.append(k["trials"]) or real(*a, **k)
+    )
+    for trials in (1, 4):
+        c = Coffee(shipped.model, refiner=shipped.refiner, pose_trials=trials)
+        result = c.relative_pose(img0, img1, K, sun0, sun1)
+        again = real(
+            result.keypoints0[result.matches[:, 0]], result.points1, K, K,
+            threshold_px=c.pose_threshold(c.extract(img0, K, sun0), c.extract(img1, K, sun1)),
+            refine=True, trials=trials,
+        )  # fmt: skip
+        np.testing.assert_allclose(result.R, again.R, atol=1e-12)
+    assert asked == [1, 4] and Coffee.from_pretrained().pose_trials == 3
+    for bad in (0, 2.5):
+        with pytest.raises(ValueError, match="pose_trials"):
+            Coffee(shipped.model, pose_trials=bad)
+
+
 @pytest.mark.slow
 def test_track_describes_each_frame_once(model, pairs, monkeypatch):
     s = pairs[0]

@@ -230,8 +230,9 @@ def bench_coffee(
 
     Every stage is the one model's: ``CoffeeModel.extract`` (resampling to the working scale, detector,
     descriptor, timed inside it), ``match`` + ``select_matches`` (the matcher and the shipped match rule),
-    then the pose stage on the rule's best ``pose_k`` matches: ``Coffee.match_points`` (the match refiner,
-    when the weights have one) and the solver with the pipeline's threshold and polish (``pose_refine``).
+    then the pose stage: ``Coffee.refine_matches`` (the match refiner and its confidence, when the weights
+    have one) and the solver on the best ``pose_k`` with the pipeline's threshold and polish
+    (``pose_refine``).
     """
     from coffee.geometry import estimate_relative_pose
     from coffee.model import CoffeeModel
@@ -269,9 +270,10 @@ def bench_coffee(
             t2 = now()
             pairs, scores = coffee.select(model.match(f0, f1), f0, f1)
             t3 = now()
-        top = _top(pairs, scores, pose_k)
-        # The pose stage: the match refinement (when the model ships one) and the solver, as relative_pose.
-        points1 = coffee.match_points(f0, f1, top)
+        # The pose stage: the match refinement and its confidence (when the model ships a refiner), then
+        # the solver on the best pose_k, as relative_pose.
+        pairs, scores, points1 = coffee.refine_matches(f0, f1, pairs, scores)
+        top, points1 = pairs[:pose_k], points1[:pose_k]
         threshold = coffee.pose_threshold(f0, f1)
         estimate_relative_pose(
             coffee.keypoints(f0)[top[:, 0]],

@@ -1,4 +1,4 @@
-"""Where the model config's numbers come from: ``python -m coffee.eval.calibrate {working-scale,match-rule}``.
+"""Where the model's and refiner's numbers come from: ``python -m coffee.eval.calibrate SUBCOMMAND``.
 
 ``working-scale ROOT [--split val]``
     The working scale (``coffee.geometry.working_frame``) measured on a split's frames with the estimator
@@ -24,7 +24,16 @@
     gets closer than the first and the two-sided Wilcoxon signed-rank p-value of the paired differences,
     so that a gap between means made by one pair far off reads as what it is. ``--pose-refine off on``
     (one per checkpoint, or one for all) sets each pipeline's ``pose_refine``: the same weights twice with
-    ``off`` and ``on`` measure the pose solver's polish alone.
+    ``off`` and ``on`` measure the pose solver's polish alone; ``--pose-trials 1 3`` sets each pipeline's
+    ``pose_trials`` the same way (the solver's runs, the best kept).
+
+``refiner-confidence ROOT:SPLIT [ROOT:SPLIT ...] [--scales PX ...] [--refiner FILE] [--write]``
+    A sweep of the match refiner's ``confidence_scale`` (``coffee.matching.MatchRefiner.confidence``, by
+    which ``Coffee.match`` weighs the matcher's probabilities): the pooled precision of the 100 best
+    matches and best F1 of ``python -m coffee.evaluate`` (the paper's ground truth G, 1 px in the frames'
+    pixels) over the given validation sets, per set and pooled, for each scale and without a confidence.
+    The highest pooled best F1 wins; ``--write`` stores it in the refiner file (with the table in its
+    provenance, and in the ``.json`` beside it). The set of matches the pose solver gets does not change.
 
 Run on validation sets only: the test splits stay for the final numbers.
 """
@@ -35,6 +44,7 @@ import argparse
 import itertools
 import json
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,11 +52,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["RuleScore", "main", "paired_rotation_errors", "paired_test", "sweep_match_rules"]
+__all__ = [
+    "RuleScore",
+    "ScaleScore",
+    "main",
+    "paired_rotation_errors",
+    "paired_test",
+    "sweep_confidence_scales",
+    "sweep_match_rules",
+]
 
 MIN_SCORES = (0.0, 0.02, 0.05, 0.1, 0.2, 0.3)
 MAX_MATCHES = (32, 64, 100, 200, 400, 1000)
 MIN_MATCHES = (0, 16, 32, 64, 128, 256)
+CONFIDENCE_SCALES = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0)
 MIN_OK = 0.95  # fraction of pairs a rule must give a pose on: failures under 5 %, the pose target
 
 
@@ -144,6 +163,109 @@ def sweep_match_rules(
     return sorted(results, key=lambda r: r.objective)
 
 
+@dataclass
+class ScaleScore:
+    """One confidence scale's ranking of the matches (None: the matcher's probabilities alone)."""
+
+    scale: float | None
+    precision_at_100: float  # pooled, G
+    best_f1: float  # pooled, G
+    by_set: dict[str, tuple[float, float]] = field(default_factory=dict)  # (P@100, best F1) per set
+
+
+def sweep_confidence_scales(
+    coffee, samples: Sequence[dict], scales: Sequence[float], names: Sequence[str], gt_threshold: float = 1.0
+) -> list[ScaleScore]:
+    """Rank each pair's matches by ``Coffee.match``'s score under each refiner confidence scale.
+
+    Each pair is described, matched and refined once (``Coffee.select`` and ``Coffee.refinement``); every
+    scale re-weighs the same probabilities. Returns the scores, the one without a confidence first, then
+    the scales in the given order.
+    """
+    from coffee.eval import metrics
+
+    if coffee.refiner is None:
+        raise ValueError("these weights have no match refiner to take a confidence from")
+    if not scales or min(scales) <= 0:
+        raise ValueError(f"confidence scales must be positive pixels, got {list(scales)}")
+    rows = []  # (correct, probabilities, moves, positives) per pair
+    for s in samples:
+        f0 = coffee.extract(s["image0"], s["K0"], s["sun0"])
+        f1 = coffee.extract(s["image1"], s["K1"], s["sun1"])
+        with torch.inference_mode():
+            pairs, probs = coffee.select(coffee.model.match(f0, f1), f0, f1)
+        _, moves = coffee.refinement(f0, f1, pairs)
+        G = metrics.ground_truth_matrix(s, coffee.keypoints(f0), coffee.keypoints(f1), gt_threshold)
+        rows.append((metrics.match_correctness(G, pairs), probs, torch.from_numpy(moves), int(G.sum())))
+    of = np.asarray(names)
+    groups = {name: np.flatnonzero(of == name) for name in dict.fromkeys(names)}
+    shipped = coffee.refiner.confidence_scale
+    out = []
+    try:
+        for scale in (None, *scales):
+            coffee.refiner.confidence_scale = scale
+            ranked = [p * coffee.refiner.confidence(m).numpy() for _, p, m, _ in rows]
+
+            def score(index, ranked=ranked) -> tuple[float, float]:
+                correct = [rows[i][0] for i in index]
+                r = [ranked[i] for i in index]
+                curve = metrics.pr_curve(correct, r, [rows[i][3] for i in index])
+                return metrics.pooled_precision_at_k(correct, r, 100), curve.best_f1
+
+            p100, f1 = score(range(len(rows)))
+            out.append(ScaleScore(scale, p100, f1, {name: score(i) for name, i in groups.items()}))
+    finally:
+        coffee.refiner.confidence_scale = shipped
+    return out
+
+
+def _refiner_confidence(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
+    from coffee.matching.refine import load_refiner, refiner_metadata, save_refiner
+    from coffee.pipeline import Coffee
+
+    samples: list[dict] = []
+    names: list[str] = []
+    for spec in args.sets:
+        more = _samples(*_parse_set(spec, p), args.pairs)
+        samples += more
+        names += [spec] * len(more)
+    coffee = Coffee.from_pretrained(args.checkpoint, refiner=args.refiner or "auto")
+    if coffee.refiner is None:
+        p.error("no match refiner fits these weights: name one with --refiner")
+    results = sweep_confidence_scales(coffee, samples, args.scales, names)
+    best = max(results, key=lambda r: (round(r.best_f1, 4), r.precision_at_100))
+    legend = list(dict.fromkeys(names))
+    print(f"{len(samples)} pairs; precision of the 100 best matches / best F1 (G, 1 px), pooled and by set:")
+    for i, name in enumerate(legend):
+        print(f"  [{i}] {name}: {names.count(name)} pairs")
+    sets = "  ".join(f"{f'[{i}]':>11}" for i in range(len(legend)))
+    print(f"{'scale':>6} {'P@100':>6} {'F1':>6}  {sets}")
+    for r in results:
+        cells = "  ".join(f"{100 * r.by_set[n][0]:>5.1f}/{100 * r.by_set[n][1]:<5.1f}" for n in legend)
+        label = "none" if r.scale is None else f"{r.scale:g}"
+        mark = "  <- best" if r is best else ""
+        print(f"{label:>6} {100 * r.precision_at_100:>6.1f} {100 * r.best_f1:>6.1f}  {cells}{mark}")
+    if not args.write:
+        return
+    from coffee.pipeline import fitting_refiner
+
+    path = Path(args.refiner) if args.refiner else fitting_refiner(coffee.model, args.checkpoint)
+    refiner = load_refiner(path)
+    refiner.confidence_scale = best.scale
+    metadata = refiner_metadata(path)
+    metadata["confidence_scale"] = {
+        "value": best.scale,
+        "chosen_with": " ".join(["python -m coffee.eval.calibrate", *args.argv]),
+        "pairs": len(samples),
+        "sweep": [
+            {"scale": r.scale, "precision_at_100": r.precision_at_100, "best_f1": r.best_f1} for r in results
+        ],
+    }
+    save_refiner(refiner, path, metadata)
+    path.with_suffix(".json").write_text(json.dumps(metadata, indent=1, sort_keys=True) + "\n")
+    print(f"wrote confidence_scale={best.scale} into {path}")
+
+
 def paired_rotation_errors(coffees: Sequence, samples: Sequence[dict]) -> np.ndarray:
     """(M, N) rotation errors in degrees of M ``Coffee`` pipelines on the same N pairs, each through
     ``relative_pose`` (the user's path); a pair without a pose counts as the identity, as in
@@ -191,15 +313,24 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         more = _samples(*_parse_set(spec, p), args.pairs)
         samples += more
         names += [spec] * len(more)
-    refine = args.pose_refine * len(args.checkpoint) if len(args.pose_refine) == 1 else args.pose_refine
-    if len(refine) != len(args.checkpoint):
-        p.error(f"--pose-refine takes one value or one per --checkpoint ({len(args.checkpoint)})")
-    coffees = [Coffee.from_pretrained(c, pose_refine=r == "on") for c, r in zip(args.checkpoint, refine)]
+
+    def each(values: list, flag: str) -> list:
+        out = values * len(args.checkpoint) if len(values) == 1 else values
+        if len(out) != len(args.checkpoint):
+            p.error(f"{flag} takes one value or one per --checkpoint ({len(args.checkpoint)})")
+        return out
+
+    refine, trials = each(args.pose_refine, "--pose-refine"), each(args.pose_trials, "--pose-trials")
+    coffees = [
+        Coffee.from_pretrained(c, pose_refine=r == "on", pose_trials=n)
+        for c, r, n in zip(args.checkpoint, refine, trials)
+    ]
     e = paired_rotation_errors(coffees, samples)
     labels = [f"[{chr(65 + i)}]" for i in range(len(coffees))]
     print(f"{len(coffees)} models on {len(samples)} pairs, through Coffee.relative_pose; degrees")
-    for label, c, r in zip(labels, args.checkpoint, refine, strict=True):
-        print(f"  {label} {c}" + ("" if r == "on" else " (pose_refine off)"))
+    for label, c, r, n in zip(labels, args.checkpoint, refine, trials, strict=True):
+        notes = [" (pose_refine off)" if r == "off" else "", f" (pose_trials {n})" if n != 3 else ""]
+        print(f"  {label} {c}" + "".join(notes))
     of = np.asarray(names)
     groups = {name: of == name for name in dict.fromkeys(names)}
     groups["pooled"] = np.ones(len(names), bool)
@@ -219,6 +350,7 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
                 {
                     "checkpoints": args.checkpoint,
                     "pose_refine": refine,
+                    "pose_trials": trials,
                     "sets": names,
                     "errors_deg": e.tolist(),
                 },
@@ -240,11 +372,17 @@ def main(argv: list[str] | None = None) -> None:
     ws = sub.add_parser("working-scale", help="measure the working scale on a split's frames")
     mr = sub.add_parser("match-rule", help="sweep the match rule through the pose solver")
     cp = sub.add_parser("compare", help="weights files pair by pair through Coffee.relative_pose")
+    rc = sub.add_parser("refiner-confidence", help="sweep the match refiner's confidence scale")
     for q in (ws, mr):
         q.add_argument("root", type=Path, help="root of generated splits (python -m coffee.data.generate)")
         q.add_argument("--split", default="val")
-    for q in (ws, mr, cp):
+    for q in (ws, mr, cp, rc):
         q.add_argument("--pairs", type=int, default=None, help="first N pairs of each set (default: all)")
+    rc.add_argument("sets", nargs="+", metavar="ROOT:SPLIT", help="validation sets, pooled")
+    rc.add_argument("--checkpoint", default=None, help="weights (.pt or .ckpt); default: the shipped model")
+    rc.add_argument("--refiner", default=None, help="refiner file (default: the shipped one, if it fits)")
+    rc.add_argument("--scales", type=float, nargs="+", default=list(CONFIDENCE_SCALES), metavar="PX")
+    rc.add_argument("--write", action="store_true", help="store the best scale in the refiner file")
     cp.add_argument("sets", nargs="+", metavar="ROOT:SPLIT", help="validation sets, pooled")
     cp.add_argument(
         "--checkpoint", action="append", default=[], help="weights (.pt or .ckpt); the first is the baseline"
@@ -255,6 +393,14 @@ def main(argv: list[str] | None = None) -> None:
         choices=("on", "off"),
         default=["on"],
         help="each pipeline's pose_refine, one per --checkpoint or one for all (default: on, as Coffee's)",
+    )
+    cp.add_argument(
+        "--pose-trials",
+        nargs="+",
+        type=int,
+        default=[3],
+        metavar="N",
+        help="each pipeline's pose_trials, one per --checkpoint or one for all (default: 3, as Coffee's)",
     )
     cp.add_argument("--json", type=Path, default=None, help="write every pair's error here")
     mr.add_argument("--checkpoint", default=None, help="weights (.pt or .ckpt); default: the shipped model")
@@ -279,8 +425,12 @@ def main(argv: list[str] | None = None) -> None:
     mr.add_argument("--top", type=int, default=15, help="rules to print")
     mr.add_argument("--json", type=Path, default=None, help="write every rule's result here")
     args = p.parse_args(argv)
+    args.argv = list(argv) if argv is not None else sys.argv[1:]
     if args.what == "compare":
         _compare(args, p)
+        return
+    if args.what == "refiner-confidence":
+        _refiner_confidence(args, p)
         return
     samples = _samples(args.root, args.split, args.pairs)
     if args.what == "working-scale":

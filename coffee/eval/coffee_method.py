@@ -1,9 +1,10 @@
 """COFFEE behind the baselines' :class:`~coffee.eval.baselines.FeatureMethod` interface.
 
 A thin adapter over ``coffee.pipeline.Coffee``: ``detect_and_describe`` is ``Coffee.extract`` and ``match`` is
-``Coffee.match`` (the model's matcher and its shipped :class:`~coffee.model.MatchRule`), so that the
-evaluation measures exactly what ``Coffee.relative_pose`` hands its pose solver, and solves with the same
-pixel threshold (:meth:`CoffeeMethod.pose_threshold`). COFFEE has no Lowe ratio: its rule is the model's.
+``Coffee.match`` (the model's matcher, its shipped :class:`~coffee.model.MatchRule` and the refiner's
+confidence), so that the evaluation measures exactly what ``Coffee.relative_pose`` hands its pose solver,
+and solves with the same pixel threshold (:meth:`CoffeeMethod.pose_threshold`). COFFEE has no Lowe ratio:
+its rule is the model's.
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ class CoffeeMethod(FeatureMethod):
             else:
                 coffee = Coffee.from_pretrained(checkpoint)
         self.coffee = coffee.to(torch.device(device)).eval()
+        self._refined: tuple | None = None  # the last match's features, pairs and frame-1 points
         if max_keypoints is not None:
             self.coffee.detector.max_keypoints = int(max_keypoints)
         if match_rule is not None:
@@ -89,10 +91,17 @@ class CoffeeMethod(FeatureMethod):
     ) -> tuple[np.ndarray, np.ndarray]:
         if len(feats0) == 0 or len(feats1) == 0:
             return np.zeros((0, 2), np.int64), np.zeros(0)
-        return self.coffee.match(feats0.extra["features"], feats1.extra["features"])
+        f0, f1 = feats0.extra["features"], feats1.extra["features"]
+        pairs, scores, points1 = self.coffee.match_and_refine(f0, f1)
+        # The refiner ran to score them: match_points hands its positions back for these very matches.
+        self._refined = (feats0, feats1, pairs, points1)
+        return pairs, scores
 
     def match_points(self, feats0: Features, feats1: Features, matches: np.ndarray) -> np.ndarray:
         """``Coffee.match_points``: moved by the pipeline's match refiner when it has one."""
+        cached = self._refined
+        if cached is not None and cached[0] is feats0 and cached[1] is feats1 and cached[2] is matches:
+            return cached[3]
         return self.coffee.match_points(feats0.extra["features"], feats1.extra["features"], matches)
 
     def pose_refine(self, requested: bool) -> bool:

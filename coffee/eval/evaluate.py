@@ -70,6 +70,7 @@ def _evaluate_pair(
     pose_refine: bool,
     gt_threshold: float,
     keep_example: bool,
+    pose_trials: int = 3,
 ) -> None:
     from coffee.geometry import estimate_relative_pose
 
@@ -90,7 +91,9 @@ def _evaluate_pair(
     # pixel errors and the poses use these; G and the precision count the keypoints matched.
     t_refine = time.perf_counter()
     points1 = method.match_points(f0, f1, matches)
-    t_refine = time.perf_counter() - t_refine  # counted in the pose stage, as coffee.bench pipeline does
+    # Counted in the pose stage, as coffee.bench pipeline does (COFFEE's refiner runs in its match, which
+    # scores by it, and hands the positions back here).
+    t_refine = time.perf_counter() - t_refine
     along = np.stack([matches[:, 0], np.arange(len(matches))], 1)
     rec.pixel_errors.append(metrics.pixel_errors(f0.keypoints, points1, along, sample["depth0"], K0, K1, T))
     rec.t_detect.extend([t1 - t0, t2 - t1])
@@ -110,6 +113,7 @@ def _evaluate_pair(
             method=pose_method,
             threshold_px=threshold,
             refine=refine,
+            trials=pose_trials,
         )
         rec.t_pose.setdefault(k, []).append(time.perf_counter() - s + t_refine)
         # No pose: the identity (RelativePose.R is the identity when ok is False).
@@ -206,6 +210,7 @@ def run_evaluation(
     pose_method: str = "magsac",
     pose_threshold: float = 1.0,
     pose_refine: bool = False,
+    pose_trials: int = 3,
     gt_threshold: float = 1.0,
     example_pair: int = 0,
     progress: bool = True,
@@ -224,6 +229,7 @@ def run_evaluation(
         pose_threshold: its inlier threshold in pixels.
         pose_refine: polish every method's poses on their inliers (``estimate_relative_pose``'s ``refine``);
             a method may polish its own anyway (``FeatureMethod.pose_refine``: COFFEE as it ships).
+        pose_trials: runs of the solver for every method (``estimate_relative_pose``'s ``trials``).
         gt_threshold: ground-truth reprojection threshold in pixels.
         example_pair: index of the pair whose matches are drawn for every method.
         progress: show a rich progress bar.
@@ -261,6 +267,7 @@ def run_evaluation(
                     pose_refine,
                     gt_threshold,
                     index == example_pair,
+                    pose_trials,
                 )
                 bar.advance(task)
     for m in methods:
@@ -273,6 +280,7 @@ def run_evaluation(
             "pose_method": pose_method,
             "pose_threshold_px": pose_threshold,
             "pose_refine": pose_refine,
+            "pose_trials": pose_trials,
             "gt_threshold_px": gt_threshold,
             "aggregation": "pooled over pairs (P/R/F1, PR curve, P@K); per-pair mean/std (rotation)",
             "pr_auc_rule": "average precision: sum over thresholds of (R_t - R_{t-1}) * P_t",

@@ -261,6 +261,17 @@ def _refine(p0, p1, x0, x1, K0, K1, R, t, inliers, threshold_px: float, thr: flo
     return best if best[2].sum() >= _MIN_MATCHES else None
 
 
+def _msac_cost(x0: np.ndarray, x1: np.ndarray, R: np.ndarray, t: np.ndarray, thr: float) -> float:
+    """``sum min((e / thr)^2, 1)`` of the Sampson errors ``e`` of (N,2) normalised matches under the pose
+    ``(R, t)``: how well it explains them all, each match beyond the threshold costing the same (MSAC's
+    score). A loss whose cost keeps growing past the threshold, such as the polish's Cauchy loss, would let
+    many consistent wrong matches pull the choice (a briefly trained model's towards "no motion")."""
+    t = np.ravel(t) / max(float(np.linalg.norm(t)), 1e-12)
+    E = torch.from_numpy(_skew(t) @ np.asarray(R, np.float64))[None]
+    err = sampson_error(torch.from_numpy(x0)[None], torch.from_numpy(x1)[None], E, squared=False)[0].numpy()
+    return float(np.minimum((err / thr) ** 2, 1.0).sum())
+
+
 def estimate_relative_pose(
     kpts0: np.ndarray | torch.Tensor,
     kpts1: np.ndarray | torch.Tensor,
@@ -274,6 +285,7 @@ def estimate_relative_pose(
     weights: np.ndarray | torch.Tensor | None = None,
     seed: int | None = 0,
     refine: bool = False,
+    trials: int = 3,
 ) -> RelativePose:
     """Robust relative pose of camera 1 w.r.t. camera 0 from pixel correspondences.
 
@@ -292,11 +304,19 @@ def estimate_relative_pose(
             translation metric (see :func:`_range_scale`). A non-finite or non-positive range: ``ok=False``.
         weights: optional (N,) match confidences; matches with weight <= 0 (or non-finite) are left out, and
             the kornia backend uses them to guide its sampling.
-        seed: random seed of the kornia backend (OpenCV and PoseLib are deterministic).
+        seed: random seed of the kornia backend and of the trials' orders (OpenCV and PoseLib are
+            deterministic for one order of the matches).
         refine: polish the backend's pose on its inliers (Levenberg-Marquardt on the Sampson error under a
             Cauchy loss of scale ``threshold_px``, see :func:`_refine`) and take the inliers again. Off by
             default: measured in docs/pose.md, it gains SIFT's matches on the tumbling benchmark and is a
             draw for COFFEE's on the held-out splits.
+        trials: run the backend (and the polish) this many times, the first on the matches as given and
+            the others on random orders of them, and keep the pose that explains all the matches best (the
+            lowest MSAC cost of their Sampson errors at ``threshold_px``, :func:`_msac_cost`).
+            A robust estimator stops once its best model seems certain enough, and now and then it stops
+            on a wrong one that holds half the inliers: OpenCV's MAGSAC on a few percent of the orders of
+            the same matches (docs/pose.md). 3 (the default) was chosen on validation pairs; 1 runs the
+            backend once, on the matches as given.
 
     Returns:
         :class:`RelativePose`; ``ok=False`` with a ``reason`` (never an exception) on too few matches, NaN or
@@ -331,21 +351,37 @@ def estimate_relative_pose(
         if why:
             return _failure(n, f"degenerate geometry: {why} in {name}", method, start)
 
+    if int(trials) != trials or trials < 1:
+        raise ValueError(f"trials must be a positive whole number, got {trials!r}")
     import cv2
 
-    try:
-        wk = None if w is None else w[idx]
-        pixels = (p0[idx], p1[idx], K0n, threshold_px) if np.allclose(K0n, K1n) else None
-        E, inl, R, t = _run_backend(method, x0, x1, thr, pixels, wk, confidence, max_iterations, seed)
-    except (cv2.error, RuntimeError, ValueError, np.linalg.LinAlgError) as err:
-        return _failure(n, f"{method} solver failed: {err}", method, start)
-    if E is None or R is None or t is None or not (np.isfinite(R).all() and np.isfinite(t).all()):
+    shared_K = np.allclose(K0n, K1n)
+    rng = np.random.default_rng(seed)
+    found = None  # (cost, E, inl, R, t) of the best trial so far
+    for trial in range(int(trials)):
+        order = np.arange(len(idx)) if trial == 0 else rng.permutation(len(idx))
+        try:
+            wk = None if w is None else w[idx][order]
+            pixels = (p0[idx][order], p1[idx][order], K0n, threshold_px) if shared_K else None
+            E, inl, R, t = _run_backend(
+                method, x0[order], x1[order], thr, pixels, wk, confidence, max_iterations, seed
+            )
+        except (cv2.error, RuntimeError, ValueError, np.linalg.LinAlgError) as err:
+            return _failure(n, f"{method} solver failed: {err}", method, start)
+        if E is None or R is None or t is None or not (np.isfinite(R).all() and np.isfinite(t).all()):
+            continue
+        inl = inl[np.argsort(order)]  # back to the matches' own order
+        R, t = np.asarray(R, np.float64), np.ravel(np.asarray(t, np.float64))
+        if refine and inl.sum() >= _MIN_MATCHES:
+            polished = _refine(p0[idx], p1[idx], x0, x1, K0n, K1n, R, t, inl, threshold_px, thr)
+            if polished is not None:
+                R, t, inl = polished
+        cost = _msac_cost(x0, x1, R, t, thr) if trials > 1 else 0.0
+        if found is None or cost < found[0]:
+            found = (cost, E, inl, R, t)
+    if found is None:
         return _failure(n, f"{method} found no essential matrix with enough support", method, start)
-    if refine and inl.sum() >= _MIN_MATCHES:
-        R, t = np.asarray(R, np.float64), np.ravel(t)
-        polished = _refine(p0[idx], p1[idx], x0, x1, K0n, K1n, R, t, inl, threshold_px, thr)
-        if polished is not None:
-            R, t, inl = polished
+    _, E, inl, R, t = found
     if inl.sum() < _MIN_MATCHES:
         return _failure(
             n, f"too few inliers after the cheirality check: {int(inl.sum())} < {_MIN_MATCHES}", method, start
@@ -457,6 +493,7 @@ class RelativePoseEstimator(nn.Module):
         confidence: RANSAC confidence.
         max_iterations: RANSAC iteration cap.
         refine: polish the pose on its inliers (see :func:`estimate_relative_pose`).
+        trials: runs of the backend, the best kept (see :func:`estimate_relative_pose`).
     """
 
     def __init__(
@@ -466,12 +503,16 @@ class RelativePoseEstimator(nn.Module):
         confidence: float = 0.9999,
         max_iterations: int = 10000,
         refine: bool = False,
+        trials: int = 3,
     ) -> None:
         super().__init__()
         if method not in POSE_METHODS:
             raise ValueError(f"unknown pose method {method!r}; choose one of {POSE_METHODS}")
+        if int(trials) != trials or trials < 1:
+            raise ValueError(f"trials must be a positive whole number, got {trials!r}")
         self.method, self.threshold_px = method, threshold_px
         self.confidence, self.max_iterations, self.refine = confidence, max_iterations, refine
+        self.trials = int(trials)
 
     def forward(self, kpts0, kpts1, K0, K1, range_m: float | None = None, weights=None) -> RelativePose:
         return estimate_relative_pose(
@@ -486,6 +527,7 @@ class RelativePoseEstimator(nn.Module):
             range_m=range_m,
             weights=weights,
             refine=self.refine,
+            trials=self.trials,
         )
 
 

@@ -21,6 +21,10 @@ pairs; the samples do not depend on the weights, so they are collected as for a 
 
     python -m coffee.lit.refiner --data data/ref3840 --pairs 2560 --epochs 8 \\
         --out coffee/weights/coffee-refiner.pt --run-dir runs/refiner    # the shipped refiner
+
+The file it writes has no confidence scale (``MatchRefiner.confidence_scale``, by which ``Coffee.match``
+ranks the matches): ``python -m coffee.eval.calibrate refiner-confidence ... --refiner OUT --write`` chooses
+one on validation sets, as it was for the shipped refiner.
 """
 
 from __future__ import annotations
@@ -327,6 +331,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             f"pixel {m['within_half_before']:.3f} -> {m['within_half_after']:.3f}"
         )
     print(f"inference makes {refiner.iterations} pass(es)")
+    # A confidence scale is chosen for one refiner's moves (an --init file's no longer fits): none until
+    # `calibrate refiner-confidence` chooses this one's.
+    refiner.confidence_scale = None
     metadata = {
         "model_weights": f"{weights.name} (sha256 {digest})",
         # What it fits beside these weights: models that place their keypoints the same (fitting_refiner).
@@ -345,6 +352,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out.with_suffix(".json").write_text(json.dumps(metadata, indent=1, sort_keys=True) + "\n")
     print(json.dumps(result, indent=1))
     print(f"wrote {out}")
+    print(
+        "its confidence in the matches: python -m coffee.eval.calibrate refiner-confidence ROOT:SPLIT ... "
+        f"--refiner {out} --checkpoint {weights} --write (validation sets)"
+    )
     return result
 
 

@@ -36,7 +36,8 @@ __all__ = [
     "to_light_axes",
 ]
 
-REFINER_FORMAT, REFINER_VERSION = "coffee-refiner", 1
+# Version 2 added ``confidence_scale`` to the config (files of version 1 load without it).
+REFINER_FORMAT, REFINER_VERSION = "coffee-refiner", 2
 
 
 def light_patches(
@@ -121,6 +122,11 @@ class MatchRefiner(nn.Module):
         iterations: :meth:`refine` applies the refiner this many times, each time from the position it
             moved to. Training fits one pass; ``python -m coffee.lit.refiner`` then writes the number of
             passes that brings the validation matches closest to the truth (the shipped refiner: 2).
+        confidence_scale: how far (working-frame pixels) a refinement may move a match before it counts
+            against the match: :meth:`confidence` is ``exp(-(|offset| / confidence_scale)^2)``. A match whose
+            frame-1 keypoint needs a large correction is less often the keypoint that truly corresponds;
+            ``Coffee`` multiplies the matcher's probabilities by it. None: no confidence (all ones). Chosen
+            on validation sets by ``python -m coffee.eval.calibrate refiner-confidence``.
     """
 
     def __init__(
@@ -131,6 +137,7 @@ class MatchRefiner(nn.Module):
         hidden: int = 128,
         max_offset: float = 4.0,
         iterations: int = 2,
+        confidence_scale: float | None = None,
     ) -> None:
         super().__init__()
         if int(radius) != radius or radius < 1 or not step > 0 or not max_offset > 0:
@@ -142,7 +149,10 @@ class MatchRefiner(nn.Module):
             raise ValueError(
                 f"widths, hidden and iterations must be positive, got {list(widths)}, {hidden}, {iterations}"
             )
+        if confidence_scale is not None and not confidence_scale > 0:
+            raise ValueError(f"confidence_scale must be positive or None, got {confidence_scale}")
         self.iterations = int(iterations)
+        self.confidence_scale = None if confidence_scale is None else float(confidence_scale)
         self.radius, self.step, self.max_offset = int(radius), float(step), float(max_offset)
         self.widths, self.hidden = [int(w) for w in widths], int(hidden)
         layers: list[nn.Module] = []
@@ -165,6 +175,7 @@ class MatchRefiner(nn.Module):
             "hidden": self.hidden,
             "max_offset": self.max_offset,
             "iterations": self.iterations,
+            "confidence_scale": self.confidence_scale,
         }
 
     @property
@@ -184,6 +195,14 @@ class MatchRefiner(nn.Module):
         # Channels-last: oneDNN's convolutions on these small patches run about a quarter faster.
         x = torch.cat([x, x[:, 1:] - x[:, :1]], 1).contiguous(memory_format=torch.channels_last)
         return self.max_offset * torch.tanh(self.head(self.features(x)))
+
+    def confidence(self, offsets: torch.Tensor) -> torch.Tensor:
+        """(M,2) image vectors the refinement moved matches by (working-frame pixels) -> (M,) confidences in
+        (0, 1]: ``exp(-(|offset| / confidence_scale)^2)``, or ones when the refiner has no scale."""
+        check_shape(offsets, ["M", "2"], "offsets")
+        if self.confidence_scale is None:
+            return offsets.new_ones(offsets.shape[0])
+        return torch.exp(-((offsets.norm(dim=1) / self.confidence_scale) ** 2))
 
     def patches(self, image: torch.Tensor, points: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
         """This refiner's :func:`light_patches` (its radius and step)."""

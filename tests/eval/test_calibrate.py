@@ -124,12 +124,64 @@ def test_cli_compare(tiny_pairs_root, capsys, monkeypatch) -> None:
     monkeypatch.setattr(
         calibrate,
         "paired_rotation_errors",
-        lambda cs, ss: built.extend(c.pose_refine for c in cs) or real(cs, ss),
+        lambda cs, ss: built.extend((c.pose_refine, c.pose_trials) for c in cs) or real(cs, ss),
     )
     two = ["compare", f"{tiny_pairs_root}:val", "--checkpoint", shipped, "--checkpoint", shipped]
     calibrate.main([*two, "--pose-refine", "off", "on"])
     out = capsys.readouterr().out
-    assert built == [False, True]
+    assert built == [(False, 3), (True, 3)]
     assert "[A] " + shipped + " (pose_refine off)" in out and "[B] " + shipped + "\n" in out
+    built.clear()
+    calibrate.main([*two, "--pose-trials", "1", "3"])
+    out = capsys.readouterr().out
+    assert built == [(True, 1), (True, 3)] and "[A] " + shipped + " (pose_trials 1)" in out
     with pytest.raises(SystemExit):  # three values for two checkpoints
         calibrate.main([*two, "--pose-refine", "on", "off", "on"])
+    with pytest.raises(SystemExit):
+        calibrate.main([*two, "--pose-trials", "1", "2", "3"])
+
+
+def test_confidence_sweep_ranks_as_the_pipeline_and_writes_the_refiner(tiny_pairs_root, tmp_path, capsys):
+    import copy
+    import json
+    import shutil
+
+    from coffee.eval import metrics
+    from coffee.matching.refine import load_refiner
+    from coffee.pipeline import default_refiner
+
+    shipped = Coffee.from_pretrained()
+    val = AsteroidPairs(tiny_pairs_root, "val")
+    samples = [val[0], val[1]]
+    results = calibrate.sweep_confidence_scales(shipped, samples, [0.5, 2.0], ["val", "val"])
+    assert [r.scale for r in results] == [None, 0.5, 2.0]
+    assert shipped.refiner.confidence_scale == load_refiner(default_refiner()).confidence_scale  # restored
+    # Each row is the evaluation's pooled P@100 and best F1 of Coffee.match under that scale.
+    for r in results:
+        refiner = copy.deepcopy(shipped.refiner)
+        refiner.confidence_scale = r.scale
+        c = Coffee(shipped.model, refiner=refiner)
+        correct, scores, positives = [], [], []
+        for s in samples:
+            f0, f1 = c.extract(s["image0"], s["K0"], s["sun0"]), c.extract(s["image1"], s["K1"], s["sun1"])
+            pairs, sc = c.match(f0, f1)
+            G = metrics.ground_truth_matrix(s, c.keypoints(f0), c.keypoints(f1), 1.0)
+            correct.append(metrics.match_correctness(G, pairs))
+            scores.append(sc)
+            positives.append(int(G.sum()))
+        assert r.precision_at_100 == pytest.approx(metrics.pooled_precision_at_k(correct, scores, 100))
+        assert r.best_f1 == pytest.approx(metrics.pr_curve(correct, scores, positives).best_f1)
+        assert r.by_set["val"] == pytest.approx((r.precision_at_100, r.best_f1))
+    with pytest.raises(ValueError, match="positive"):
+        calibrate.sweep_confidence_scales(shipped, samples, [0.0], ["val", "val"])
+    with pytest.raises(ValueError, match="no match refiner"):
+        calibrate.sweep_confidence_scales(Coffee(shipped.model), samples, [1.0], ["val", "val"])
+    # The CLI writes the best scale into the refiner file it swept, with the sweep in its provenance.
+    mine = tmp_path / "refiner.pt"
+    shutil.copy(default_refiner(), mine)
+    calibrate.main(["refiner-confidence", f"{tiny_pairs_root}:val", "--refiner", str(mine), "--write"])
+    out = capsys.readouterr().out
+    assert out.count("<- best") == 1 and "wrote confidence_scale=" in out
+    meta = json.loads(mine.with_suffix(".json").read_text())
+    assert load_refiner(mine).confidence_scale == meta["confidence_scale"]["value"]
+    assert len(meta["confidence_scale"]["sweep"]) == 1 + len(calibrate.CONFIDENCE_SCALES)

@@ -105,6 +105,30 @@ def test_refine_keeps_exact_poses_exact_and_outliers_out() -> None:
         assert est.num_inliers >= 0.95 * p["is_inlier"].sum()
 
 
+def test_trials_keep_the_pose_that_explains_the_matches_best() -> None:
+    from coffee.geometry.pose import _msac_cost, _normalise
+
+    for seed in range(3):
+        p = synthetic_matches(150, outlier_ratio=0.4, noise_px=0.5, seed=seed, **CLOSE)
+        args = (p["kpts0"], p["kpts1"], p["K"], p["K"])
+        one = estimate_relative_pose(*args, threshold_px=1.0, refine=True, trials=1)
+        five = estimate_relative_pose(*args, threshold_px=1.0, refine=True, trials=5)
+        assert one.ok and five.ok
+
+        x0, x1 = _normalise(p["kpts0"], p["K"]), _normalise(p["kpts1"], p["K"])
+        cost_one, cost_five = (_msac_cost(x0, x1, e.R, e.t, 1.0 / p["K"][0, 0]) for e in (one, five))
+        assert cost_five <= cost_one + 1e-9  # the first trial is the single run: the best can only gain
+        # Inliers come back in the matches' own order whatever order a trial ran on.
+        assert (five.inliers & ~p["is_inlier"]).sum() <= 3
+        assert five.num_inliers >= 0.9 * p["is_inlier"].sum()
+        assert rotation_error(five.R, p["R"]) < 0.01
+    for bad in (0, -1, 1.5):
+        with pytest.raises(ValueError, match="trials"):
+            estimate_relative_pose(*args, trials=bad)
+        with pytest.raises(ValueError, match="trials"):
+            RelativePoseEstimator(trials=bad)
+
+
 def test_refinement_converges_and_picks_the_sign_of_t_in_front() -> None:
     from coffee.geometry.pose import _normalise, _refine
 

@@ -354,3 +354,60 @@ def test_refiner_training_continues_from_a_refiner_file(tmp_path):
     with pytest.raises(SystemExit, match="keeps its patch geometry"):
         c = ["--init", str(tmp_path / "a.pt"), "--radius", "7", "--out", str(tmp_path / "c.pt")]
         R.main([*argv, *c, "--run-dir", str(tmp_path / "c")])
+
+
+def test_confidence_reads_the_move_against_its_scale_and_reaches_the_file(tmp_path):
+    moves = torch.tensor([[0.0, 0.0], [2.0, 0.0], [3.0, -4.0]], dtype=torch.float64)
+    torch.testing.assert_close(MatchRefiner().confidence(moves), torch.ones(3, dtype=torch.float64))
+    refiner = MatchRefiner(radius=4, widths=(8,), hidden=8, confidence_scale=2.0)
+    expected = torch.tensor([1.0, math.exp(-1.0), math.exp(-25 / 4)], dtype=torch.float64)
+    torch.testing.assert_close(refiner.confidence(moves), expected)
+    assert load_refiner(save_refiner(refiner, tmp_path / "r.pt")).confidence_scale == 2.0
+    for bad in (0.0, -1.0, math.nan):
+        with pytest.raises(ValueError, match="confidence_scale"):
+            MatchRefiner(confidence_scale=bad)
+    with pytest.raises(ValueError, match="offsets"):
+        refiner.confidence(torch.zeros(3))
+    # A file of format version 1 has no scale in its config: it loads without a confidence.
+    blob = torch.load(tmp_path / "r.pt", weights_only=True)
+    blob["version"], blob["config"] = 1, {k: v for k, v in blob["config"].items() if k != "confidence_scale"}
+    torch.save(blob, tmp_path / "v1.pt")
+    assert load_refiner(tmp_path / "v1.pt").confidence_scale is None
+
+
+def test_the_refiners_confidence_ranks_the_rules_matches(tiny_pairs):
+    import copy
+
+    from coffee import Coffee
+    from coffee.eval.coffee_method import CoffeeMethod
+
+    shipped = Coffee.from_pretrained()
+    plain, weighed = copy.deepcopy(shipped.refiner), copy.deepcopy(shipped.refiner)
+    plain.confidence_scale, weighed.confidence_scale = None, 1.0
+    a, b = Coffee(shipped.model, refiner=plain), Coffee(shipped.model, refiner=weighed)
+    im0, im1, K, sun0, sun1 = _numpy(tiny_pairs[0])
+    f0, f1 = a.extract(im0, K, sun0), a.extract(im1, K, sun1)
+    pa, sa = a.match(f0, f1)
+    pb, sb = b.match(f0, f1)
+    assert len(pa) >= 5 and (np.diff(sb) <= 0).all()
+    # The same matches (the rule's), each probability times exp(-|move|^2) of the refiner's move.
+    _, moves = a.refinement(f0, f1, pa)
+    expected = dict(zip(map(tuple, pa), sa * np.exp(-(np.linalg.norm(moves, axis=1) ** 2))))
+    assert sorted(map(tuple, pb)) == sorted(expected)
+    np.testing.assert_allclose(sb, [expected[tuple(p)] for p in pb], rtol=1e-9)
+    assert not np.array_equal(pa, pb)  # the moves differ, so the order does
+    # relative_pose solves on those matches in that order, at the positions match_points gives them.
+    est = b.relative_pose(im0, im1, K, sun0, sun1)
+    np.testing.assert_array_equal(est.matches, pb)
+    np.testing.assert_allclose(est.match_scores, sb)
+    np.testing.assert_allclose(est.points1, b.match_points(f0, f1, pb))
+    # The evaluation's method scores and places them as the pipeline does.
+    method = CoffeeMethod(coffee=b)
+    g0, g1 = method.detect_and_describe(im0, K, sun0), method.detect_and_describe(im1, K, sun1)
+    matches, scores = method.match(g0, g1)
+    np.testing.assert_array_equal(matches, pb)
+    np.testing.assert_allclose(scores, sb)
+    np.testing.assert_allclose(method.match_points(g0, g1, matches), est.points1)
+    np.testing.assert_allclose(method.match_points(g0, g1, matches[:3].copy()), est.points1[:3])
+    with pytest.raises(ValueError, match="scores"):
+        b.refine_matches(f0, f1, pa, sa[:-1])
