@@ -308,8 +308,8 @@ def estimate_relative_pose(
             deterministic for one order of the matches).
         refine: polish the backend's pose on its inliers (Levenberg-Marquardt on the Sampson error under a
             Cauchy loss of scale ``threshold_px``, see :func:`_refine`) and take the inliers again. Off by
-            default: measured in docs/pose.md, it gains SIFT's matches on the tumbling benchmark and is a
-            draw for COFFEE's on the held-out splits.
+            default here; ``Coffee`` turns it on for its refined matches (``pose_refine``, measured in
+            docs/pose.md).
         trials: run the backend (and the polish) this many times, the first on the matches as given and
             the others on random orders of them, and keep the pose that explains all the matches best (the
             lowest MSAC cost of their Sampson errors at ``threshold_px``, :func:`_msac_cost`).
