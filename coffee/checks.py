@@ -118,3 +118,14 @@ def check_same_batch(*named: tuple[str, torch.Tensor]) -> int:
     if len(set(sizes.values())) > 1:
         raise ValueError(f"batch sizes differ: {sizes}")
     return next(iter(sizes.values()))
+
+
+def check_count(value, name: str, least: int = 1) -> int:
+    """``value`` as an int if it is a whole number of at least ``least``, else ``ValueError`` naming it."""
+    try:
+        whole = not isinstance(value, bool) and int(value) == value
+    except (TypeError, ValueError, OverflowError):
+        whole = False
+    if not whole or value < least:
+        raise ValueError(f"{name} must be a whole number of at least {least}, got {value!r}")
+    return int(value)

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from coffee.checks import as_tensor
+from coffee.checks import as_tensor, check_count
 from coffee.geometry.pose import RelativePose, estimate_relative_pose
 from coffee.geometry.rotation import pose_matrix
 from coffee.matching.glue import MatcherOutput
@@ -168,6 +168,9 @@ class Coffee(ModelLayers, nn.Module):
             confidence in the move (:meth:`refine_matches`); None: the keypoints as matched.
         pose_trials: runs of the robust solver, the pose that explains the matches best kept
             (`coffee.geometry.estimate_relative_pose`'s ``trials``; docs/pose.md).
+        pose_min_inliers: the fewest inliers a pose may rest on, else no pose (``min_inliers``): a pair
+            the matcher cannot match still hands the solver the rule's 16 best guesses, and a pose on a
+            handful of them is noise (docs/pose.md).
     """
 
     def __init__(
@@ -178,6 +181,7 @@ class Coffee(ModelLayers, nn.Module):
         pose_refine: bool = True,
         refiner: MatchRefiner | None = None,
         pose_trials: int = 3,
+        pose_min_inliers: int = 10,
     ) -> None:
         super().__init__()
         if not isinstance(model, CoffeeModel):
@@ -189,9 +193,8 @@ class Coffee(ModelLayers, nn.Module):
         self.pose_method = pose_method
         self.pose_threshold_px = float(pose_threshold_px)
         self.pose_refine = bool(pose_refine)
-        if int(pose_trials) != pose_trials or pose_trials < 1:
-            raise ValueError(f"pose_trials must be a positive whole number, got {pose_trials!r}")
-        self.pose_trials = int(pose_trials)
+        self.pose_trials = check_count(pose_trials, "pose_trials")
+        self.pose_min_inliers = check_count(pose_min_inliers, "pose_min_inliers", 5)
 
     @classmethod
     def from_pretrained(
@@ -211,7 +214,8 @@ class Coffee(ModelLayers, nn.Module):
                 in the package when it fits these weights (:func:`fitting_refiner`: trained on them, or
                 on a model with the same detector and working scale, such as the one a fine-tune of the
                 matcher started from), else none; None: no refinement.
-            kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine, pose_trials).
+            kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine, pose_trials,
+                pose_min_inliers).
         """
         weights = Path(path) if path is not None else default_checkpoint()
         if path is None and not weights.is_file():
@@ -460,6 +464,7 @@ class Coffee(ModelLayers, nn.Module):
             range_m=range_m,
             refine=self.pose_refine,
             trials=self.pose_trials,
+            min_inliers=self.pose_min_inliers,
         )
         timings["pose"] = time.perf_counter() - t1
         return _estimate(pose, timings, kpts0, kpts1, pairs, scores, points1)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -65,3 +67,15 @@ def test_check_finite_finds_one_bad_entry_and_passes_sums_that_overflow(bad):
         t.view(-1)[137] = bad
         with pytest.raises(ValueError, match="frame contains NaN or infinite"):
             check_finite(t, "frame")
+
+
+def test_check_count_takes_whole_numbers_of_at_least_its_floor():
+    from coffee.checks import check_count
+
+    assert check_count(3, "n") == 3 and check_count(5.0, "n", 5) == 5
+    assert isinstance(check_count(np.int64(7), "n"), int)
+    for bad in (0, -2, 2.5, math.nan, math.inf, True, "3", None):
+        with pytest.raises(ValueError, match="n must be a whole number of at least 1"):
+            check_count(bad, "n")
+    with pytest.raises(ValueError, match="at least 5, got 4"):
+        check_count(4, "n", 5)

@@ -151,8 +151,16 @@ def test_the_solver_runs_as_many_trials_as_the_pipeline_asks(pairs, monkeypatch)
         np.testing.assert_allclose(result.R, again.R, atol=1e-12)
     assert asked == [1, 4] and Coffee.from_pretrained().pose_trials == 3
     for bad in (0, 2.5):
-        with pytest.raises(ValueError, match="pose_trials"):
+        with pytest.raises(ValueError, match="pose_trials must be a whole number"):
             Coffee(shipped.model, pose_trials=bad)
+    # A pose resting on fewer inliers than the pipeline's floor is no pose, with the reason.
+    assert shipped.pose_min_inliers == 10
+    strict = Coffee(shipped.model, refiner=shipped.refiner, pose_min_inliers=1000)
+    result = strict.relative_pose(img0, img1, K, sun0, sun1)
+    assert not result.ok and result.reason.startswith("too few inliers after the cheirality check")
+    assert result.reason.endswith("< 1000") and np.array_equal(result.R, np.eye(3))
+    with pytest.raises(ValueError, match="pose_min_inliers must be a whole number of at least 5"):
+        Coffee(shipped.model, pose_min_inliers=4)
 
 
 @pytest.mark.slow

@@ -28,7 +28,9 @@ from coffee.bench.pipeline import (
 __all__ = ["bench_method", "main"]
 
 
-def bench_method(method, frames: list[dict], pose_k: int = 500, repeats: int = 1) -> StageTimes:
+def bench_method(
+    method, frames: list[dict], pose_k: int = 500, repeats: int = 1, pose_trials: int = 3
+) -> StageTimes:
     """Time a :class:`~coffee.eval.baselines.FeatureMethod` on every pair (frame 1 described, matched, posed).
 
     Args:
@@ -36,6 +38,7 @@ def bench_method(method, frames: list[dict], pose_k: int = 500, repeats: int = 1
         frames: pair samples (``image0, image1 (1,H,W)``, ``K0, K1 (3,3)``).
         pose_k: best matches given to RANSAC + five-point.
         repeats: passes over the frames.
+        pose_trials: runs of the solver, the best kept (``estimate_relative_pose``'s ``trials``).
 
     Returns:
         Per-frame times: ``detect+describe``, ``matcher``, ``pose``; keypoint and match counts. The record is
@@ -61,7 +64,7 @@ def bench_method(method, frames: list[dict], pose_k: int = 500, repeats: int = 1
         t2 = sync()
         top = _top(matches, scores, pose_k)
         K0, K1 = (np.asarray(sample[k], np.float64) for k in ("K0", "K1"))
-        estimate_relative_pose(f0.keypoints[top[:, 0]], f1.keypoints[top[:, 1]], K0, K1)
+        estimate_relative_pose(f0.keypoints[top[:, 0]], f1.keypoints[top[:, 1]], K0, K1, trials=pose_trials)
         t3 = time.perf_counter()
         if record:
             rec.add(DETECT_DESCRIBE, t1 - t0)

@@ -225,6 +225,7 @@ def bench_coffee(
     pose_k: int = 500,
     adaptive: bool = True,
     repeats: int = 1,
+    pose_trials: int = 3,
 ) -> StageTimes:
     """Time COFFEE's stages on every pair (frame 1 described, matched with frame 0, pose solved).
 
@@ -232,7 +233,7 @@ def bench_coffee(
     descriptor, timed inside it), ``match`` + ``select_matches`` (the matcher and the shipped match rule),
     then the pose stage: ``Coffee.refine_matches`` (the match refiner and its confidence, when the weights
     have one) and the solver on the best ``pose_k`` with the pipeline's threshold and polish
-    (``pose_refine``).
+    (``pose_refine``), run ``pose_trials`` times.
     """
     from coffee.geometry import estimate_relative_pose
     from coffee.model import CoffeeModel
@@ -282,6 +283,8 @@ def bench_coffee(
             sample["K1"].numpy(),
             threshold_px=threshold,
             refine=coffee.pose_refine,
+            trials=pose_trials,
+            min_inliers=coffee.pose_min_inliers,
         )
         t4 = time.perf_counter()
         if record:
@@ -300,8 +303,10 @@ def bench_opencv(
     ratio: float = 0.8,
     pose_k: int = 500,
     repeats: int = 1,
+    pose_trials: int = 3,
 ) -> StageTimes:
-    """Time an OpenCV pipeline: detect, describe, 2-NN ratio-test match, RANSAC five-point."""
+    """Time an OpenCV pipeline: detect, describe, 2-NN ratio-test match, RANSAC five-point (run
+    ``pose_trials`` times, as ``estimate_relative_pose``)."""
     from coffee.eval.baselines import OpenCVMethod, match_descriptors
     from coffee.geometry import estimate_relative_pose
 
@@ -329,7 +334,11 @@ def bench_opencv(
         k1 = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
         top = _top(matches, scores, pose_k)
         estimate_relative_pose(
-            f0.keypoints[top[:, 0]], k1[top[:, 1]], sample["K0"].numpy(), sample["K1"].numpy()
+            f0.keypoints[top[:, 0]],
+            k1[top[:, 1]],
+            sample["K0"].numpy(),
+            sample["K1"].numpy(),
+            trials=pose_trials,
         )
         t4 = time.perf_counter()
         if record:
@@ -410,6 +419,9 @@ def bench_parser(prog: str, description: str) -> argparse.ArgumentParser:
     )
     p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads, the same for all")
     p.add_argument("--no-adaptive", action="store_true", help="COFFEE's matcher without adaptive depth/width")
+    p.add_argument(
+        "--pose-trials", type=int, default=3, help="runs of every pose solver, the best kept (1: one run)"
+    )
     return p
 
 
@@ -440,16 +452,19 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
         f"machine: {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} cores, "
         f"{torch.get_num_threads()} torch / {cv2.getNumThreads()} OpenCV threads, {gpu}; {len(frames)} pairs "
         f"of {w}x{h}, {args.repeats} rounds, {args.max_keypoints} keypoints max, pose on the {args.pose_k} "
-        "best matches"
+        f"best matches, {args.pose_trials} run(s) of the solver"
     )
+    trials = args.pose_trials
     coffee = [
         lambda dev=dev: bench_coffee(
-            frames, dev, args.checkpoint, args.max_keypoints, args.pose_k, not args.no_adaptive
+            frames, dev, args.checkpoint, args.max_keypoints, args.pose_k, not args.no_adaptive, 1, trials
         )
         for dev in devices
     ]
     classical = [
-        lambda name=name: bench_opencv(name, frames, args.max_keypoints, pose_k=args.pose_k)
+        lambda name=name: bench_opencv(
+            name, frames, args.max_keypoints, pose_k=args.pose_k, pose_trials=trials
+        )
         for name in opencv
     ]
     deep = []
@@ -459,7 +474,7 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
             if method.unavailable:
                 print(f"{method.name}: {method.unavailable}")
                 continue
-            deep.append(lambda method=method: bench_method(method, frames, args.pose_k))
+            deep.append(lambda method=method: bench_method(method, frames, args.pose_k, pose_trials=trials))
     records = run_rounds([*coffee, *classical, *deep], args.repeats)
     print(report(records))
     _targets(records, w)

@@ -170,6 +170,10 @@ class FeatureMethod(ABC):
         """Whether the pose solver polishes this method's poses on their inliers: as the run asks."""
         return requested
 
+    def pose_min_inliers(self) -> int:
+        """The fewest inliers the pose solver may rest this method's pose on (the five-point's 5)."""
+        return 5
+
     def match_points(self, feats0: Features, feats1: Features, matches: np.ndarray) -> np.ndarray:
         """(L,2) frame-1 positions of matches (L,2), as the method hands them to the pose solver: the
         matched keypoints (a method that refines its matches moves them)."""

@@ -25,7 +25,8 @@
     so that a gap between means made by one pair far off reads as what it is. ``--pose-refine off on``
     (one per checkpoint, or one for all) sets each pipeline's ``pose_refine``: the same weights twice with
     ``off`` and ``on`` measure the pose solver's polish alone; ``--pose-trials 1 3`` sets each pipeline's
-    ``pose_trials`` the same way (the solver's runs, the best kept).
+    ``pose_trials`` the same way (the solver's runs, the best kept), ``--pose-min-inliers 5 10`` its
+    ``pose_min_inliers`` (the fewest inliers a pose may rest on).
 
 ``refiner-confidence ROOT:SPLIT [ROOT:SPLIT ...] [--scales PX ...] [--refiner FILE] [--write]``
     A sweep of the match refiner's ``confidence_scale`` (``coffee.matching.MatchRefiner.confidence``, by
@@ -321,15 +322,20 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         return out
 
     refine, trials = each(args.pose_refine, "--pose-refine"), each(args.pose_trials, "--pose-trials")
+    least = each(args.pose_min_inliers, "--pose-min-inliers")
     coffees = [
-        Coffee.from_pretrained(c, pose_refine=r == "on", pose_trials=n)
-        for c, r, n in zip(args.checkpoint, refine, trials)
+        Coffee.from_pretrained(c, pose_refine=r == "on", pose_trials=n, pose_min_inliers=m)
+        for c, r, n, m in zip(args.checkpoint, refine, trials, least)
     ]
     e = paired_rotation_errors(coffees, samples)
     labels = [f"[{chr(65 + i)}]" for i in range(len(coffees))]
     print(f"{len(coffees)} models on {len(samples)} pairs, through Coffee.relative_pose; degrees")
-    for label, c, r, n in zip(labels, args.checkpoint, refine, trials, strict=True):
-        notes = [" (pose_refine off)" if r == "off" else "", f" (pose_trials {n})" if n != 3 else ""]
+    for label, c, r, n, m in zip(labels, args.checkpoint, refine, trials, least, strict=True):
+        notes = [
+            " (pose_refine off)" if r == "off" else "",
+            f" (pose_trials {n})" if n != 3 else "",
+            f" (pose_min_inliers {m})" if m != 10 else "",
+        ]
         print(f"  {label} {c}" + "".join(notes))
     of = np.asarray(names)
     groups = {name: of == name for name in dict.fromkeys(names)}
@@ -351,6 +357,7 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
                     "checkpoints": args.checkpoint,
                     "pose_refine": refine,
                     "pose_trials": trials,
+                    "pose_min_inliers": least,
                     "sets": names,
                     "errors_deg": e.tolist(),
                 },
@@ -401,6 +408,14 @@ def main(argv: list[str] | None = None) -> None:
         default=[3],
         metavar="N",
         help="each pipeline's pose_trials, one per --checkpoint or one for all (default: 3, as Coffee's)",
+    )
+    cp.add_argument(
+        "--pose-min-inliers",
+        nargs="+",
+        type=int,
+        default=[10],
+        metavar="N",
+        help="each pipeline's pose_min_inliers, one per --checkpoint or one for all (default: 10, Coffee's)",
     )
     cp.add_argument("--json", type=Path, default=None, help="write every pair's error here")
     mr.add_argument("--checkpoint", default=None, help="weights (.pt or .ckpt); default: the shipped model")

@@ -108,6 +108,10 @@ class CoffeeMethod(FeatureMethod):
         """As the run asks, or as the pipeline polishes its own (``Coffee.pose_refine``, on as shipped)."""
         return requested or self.coffee.pose_refine
 
+    def pose_min_inliers(self) -> int:
+        """The pipeline's own (``Coffee.pose_min_inliers``)."""
+        return self.coffee.pose_min_inliers
+
     def pose_threshold(self, feats0: Features, feats1: Features, threshold_px: float) -> float:
         """``threshold_px`` (working-frame pixels, as the pipeline's) in this pair's pixels."""
         return self.coffee.pose_threshold(feats0.extra["features"], feats1.extra["features"], threshold_px)

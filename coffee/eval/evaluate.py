@@ -114,6 +114,7 @@ def _evaluate_pair(
             threshold_px=threshold,
             refine=refine,
             trials=pose_trials,
+            min_inliers=method.pose_min_inliers(),
         )
         rec.t_pose.setdefault(k, []).append(time.perf_counter() - s + t_refine)
         # No pose: the identity (RelativePose.R is the identity when ok is False).

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from coffee.checks import as_numpy
+from coffee.checks import as_numpy, check_count
 from coffee.geometry.epipolar import sampson_error
 from coffee.geometry.rotation import _safe_norm, pose_matrix
 from coffee.geometry.rotation import rotation_error as rotation_error  # the pose errors, beside the solver
@@ -286,6 +286,7 @@ def estimate_relative_pose(
     seed: int | None = 0,
     refine: bool = False,
     trials: int = 3,
+    min_inliers: int = _MIN_MATCHES,
 ) -> RelativePose:
     """Robust relative pose of camera 1 w.r.t. camera 0 from pixel correspondences.
 
@@ -317,6 +318,9 @@ def estimate_relative_pose(
             on a wrong one that holds half the inliers: OpenCV's MAGSAC on a few percent of the orders of
             the same matches (docs/pose.md). 3 (the default) was chosen on validation pairs; 1 runs the
             backend once, on the matches as given.
+        min_inliers: the fewest inliers (after the cheirality check) a pose may rest on; fewer give
+            ``ok=False``. The five-point solver's 5 by default; a pipeline whose hopeless pairs still
+            hand over a handful of matches (``Coffee``'s rule tops them up) asks for more (docs/pose.md).
 
     Returns:
         :class:`RelativePose`; ``ok=False`` with a ``reason`` (never an exception) on too few matches, NaN or
@@ -326,6 +330,8 @@ def estimate_relative_pose(
     start = time.perf_counter()
     if method not in POSE_METHODS:
         raise ValueError(f"unknown pose method {method!r}; choose one of {POSE_METHODS}")
+    trials = check_count(trials, "trials")
+    min_inliers = check_count(min_inliers, "min_inliers", _MIN_MATCHES)
     try:
         p0, p1 = as_numpy(kpts0, np.float64), as_numpy(kpts1, np.float64)
         K0n, K1n = as_numpy(K0, np.float64), as_numpy(K1, np.float64)
@@ -351,14 +357,12 @@ def estimate_relative_pose(
         if why:
             return _failure(n, f"degenerate geometry: {why} in {name}", method, start)
 
-    if int(trials) != trials or trials < 1:
-        raise ValueError(f"trials must be a positive whole number, got {trials!r}")
     import cv2
 
     shared_K = np.allclose(K0n, K1n)
     rng = np.random.default_rng(seed)
     found = None  # (cost, E, inl, R, t) of the best trial so far
-    for trial in range(int(trials)):
+    for trial in range(trials):
         order = np.arange(len(idx)) if trial == 0 else rng.permutation(len(idx))
         try:
             wk = None if w is None else w[idx][order]
@@ -382,9 +386,12 @@ def estimate_relative_pose(
     if found is None:
         return _failure(n, f"{method} found no essential matrix with enough support", method, start)
     _, E, inl, R, t = found
-    if inl.sum() < _MIN_MATCHES:
+    if inl.sum() < min_inliers:
         return _failure(
-            n, f"too few inliers after the cheirality check: {int(inl.sum())} < {_MIN_MATCHES}", method, start
+            n,
+            f"too few inliers after the cheirality check: {int(inl.sum())} < {min_inliers}",
+            method,
+            start,
         )
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64).reshape(3)
@@ -494,6 +501,7 @@ class RelativePoseEstimator(nn.Module):
         max_iterations: RANSAC iteration cap.
         refine: polish the pose on its inliers (see :func:`estimate_relative_pose`).
         trials: runs of the backend, the best kept (see :func:`estimate_relative_pose`).
+        min_inliers: the fewest inliers a pose may rest on (see :func:`estimate_relative_pose`).
     """
 
     def __init__(
@@ -504,15 +512,15 @@ class RelativePoseEstimator(nn.Module):
         max_iterations: int = 10000,
         refine: bool = False,
         trials: int = 3,
+        min_inliers: int = _MIN_MATCHES,
     ) -> None:
         super().__init__()
         if method not in POSE_METHODS:
             raise ValueError(f"unknown pose method {method!r}; choose one of {POSE_METHODS}")
-        if int(trials) != trials or trials < 1:
-            raise ValueError(f"trials must be a positive whole number, got {trials!r}")
         self.method, self.threshold_px = method, threshold_px
         self.confidence, self.max_iterations, self.refine = confidence, max_iterations, refine
-        self.trials = int(trials)
+        self.trials = check_count(trials, "trials")
+        self.min_inliers = check_count(min_inliers, "min_inliers", _MIN_MATCHES)
 
     def forward(self, kpts0, kpts1, K0, K1, range_m: float | None = None, weights=None) -> RelativePose:
         return estimate_relative_pose(
@@ -528,6 +536,7 @@ class RelativePoseEstimator(nn.Module):
             weights=weights,
             refine=self.refine,
             trials=self.trials,
+            min_inliers=self.min_inliers,
         )
 
 

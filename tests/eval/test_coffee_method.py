@@ -51,8 +51,9 @@ def test_evaluation_and_pipeline_select_the_same_matches(samples):
 def test_evaluation_pose_is_the_pipelines_pose(samples, polish):
     """With K at least the rule's match budget, the evaluation solves on exactly the pipeline's matches,
     with the pipeline's own polish on or off (the run's ``pose_refine`` is off)."""
-    coffee = Coffee.from_pretrained(pose_refine=polish)
+    coffee = Coffee.from_pretrained(pose_refine=polish, pose_min_inliers=10 if polish else 40)
     assert CoffeeMethod(coffee=coffee).pose_refine(False) is polish
+    assert CoffeeMethod(coffee=coffee).pose_min_inliers() == coffee.pose_min_inliers
     budget = coffee.model.match_rule.max_matches
     results, _ = run_evaluation(
         [CoffeeMethod(coffee=coffee)],

@@ -123,10 +123,25 @@ def test_trials_keep_the_pose_that_explains_the_matches_best() -> None:
         assert five.num_inliers >= 0.9 * p["is_inlier"].sum()
         assert rotation_error(five.R, p["R"]) < 0.01
     for bad in (0, -1, 1.5):
-        with pytest.raises(ValueError, match="trials"):
+        with pytest.raises(ValueError, match="trials must be a whole number"):
             estimate_relative_pose(*args, trials=bad)
-        with pytest.raises(ValueError, match="trials"):
+        with pytest.raises(ValueError, match="trials must be a whole number"):
             RelativePoseEstimator(trials=bad)
+
+
+def test_min_inliers_turns_a_thin_pose_into_no_pose_with_its_reason() -> None:
+    p = synthetic_matches(40, outlier_ratio=0.5, noise_px=0.0, seed=3, **CLOSE)
+    args = (p["kpts0"], p["kpts1"], p["K"], p["K"])
+    est = estimate_relative_pose(*args, threshold_px=0.2)
+    assert est.ok and est.num_inliers >= 15
+    n = est.num_inliers
+    assert estimate_relative_pose(*args, threshold_px=0.2, min_inliers=n).ok
+    thin = estimate_relative_pose(*args, threshold_px=0.2, min_inliers=n + 1)
+    assert not thin.ok and thin.reason == f"too few inliers after the cheirality check: {n} < {n + 1}"
+    assert RelativePoseEstimator(threshold_px=0.2, min_inliers=n + 1)(*args).reason == thin.reason
+    for bad in (4, 10.5):
+        with pytest.raises(ValueError, match="min_inliers must be a whole number of at least 5"):
+            estimate_relative_pose(*args, min_inliers=bad)
 
 
 def test_refinement_converges_and_picks_the_sign_of_t_in_front() -> None:
