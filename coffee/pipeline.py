@@ -168,9 +168,10 @@ class Coffee(ModelLayers, nn.Module):
             confidence in the move (:meth:`refine_matches`); None: the keypoints as matched.
         pose_trials: runs of the robust solver, the pose that explains the matches best kept
             (`coffee.geometry.estimate_relative_pose`'s ``trials``; docs/pose.md).
-        pose_min_inliers: the fewest inliers a pose may rest on, else no pose (``min_inliers``): a pair
-            the matcher cannot match still hands the solver the rule's 16 best guesses, and a pose on a
-            handful of them is noise (docs/pose.md).
+        pose_min_inliers: the fewest inliers a pose may rest on, else no pose (``min_inliers``; the
+            five-point solver's 5 by default). A pair the matcher cannot match still hands the solver the
+            rule's 16 best guesses, and a pose on a handful of them is noise: 10 turns those into "no
+            pose", at the price of more pairs without one (docs/pose.md).
     """
 
     def __init__(
@@ -181,7 +182,7 @@ class Coffee(ModelLayers, nn.Module):
         pose_refine: bool = True,
         refiner: MatchRefiner | None = None,
         pose_trials: int = 3,
-        pose_min_inliers: int = 10,
+        pose_min_inliers: int = 5,
     ) -> None:
         super().__init__()
         if not isinstance(model, CoffeeModel):

@@ -154,7 +154,7 @@ def test_the_solver_runs_as_many_trials_as_the_pipeline_asks(pairs, monkeypatch)
         with pytest.raises(ValueError, match="pose_trials must be a whole number"):
             Coffee(shipped.model, pose_trials=bad)
     # A pose resting on fewer inliers than the pipeline's floor is no pose, with the reason.
-    assert shipped.pose_min_inliers == 10
+    assert shipped.pose_min_inliers == 5
     strict = Coffee(shipped.model, refiner=shipped.refiner, pose_min_inliers=1000)
     result = strict.relative_pose(img0, img1, K, sun0, sun1)
     assert not result.ok and result.reason.startswith("too few inliers after the cheirality check")

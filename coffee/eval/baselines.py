@@ -171,7 +171,7 @@ class FeatureMethod(ABC):
         return requested
 
     def pose_min_inliers(self) -> int:
-        """The fewest inliers the pose solver may rest this method's pose on (the five-point's 5)."""
+        """The fewest inliers the pose solver may rest this method's pose on (the five-point solver's 5)."""
         return 5
 
     def match_points(self, feats0: Features, feats1: Features, matches: np.ndarray) -> np.ndarray:

@@ -334,7 +334,7 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         notes = [
             " (pose_refine off)" if r == "off" else "",
             f" (pose_trials {n})" if n != 3 else "",
-            f" (pose_min_inliers {m})" if m != 10 else "",
+            f" (pose_min_inliers {m})" if m != 5 else "",
         ]
         print(f"  {label} {c}" + "".join(notes))
     of = np.asarray(names)
@@ -413,9 +413,9 @@ def main(argv: list[str] | None = None) -> None:
         "--pose-min-inliers",
         nargs="+",
         type=int,
-        default=[10],
+        default=[5],
         metavar="N",
-        help="each pipeline's pose_min_inliers, one per --checkpoint or one for all (default: 10, Coffee's)",
+        help="each pipeline's pose_min_inliers, one per --checkpoint or one for all (default: 5, Coffee's)",
     )
     cp.add_argument("--json", type=Path, default=None, help="write every pair's error here")
     mr.add_argument("--checkpoint", default=None, help="weights (.pt or .ckpt); default: the shipped model")

@@ -319,8 +319,9 @@ def estimate_relative_pose(
             the same matches (docs/pose.md). 3 (the default) was chosen on validation pairs; 1 runs the
             backend once, on the matches as given.
         min_inliers: the fewest inliers (after the cheirality check) a pose may rest on; fewer give
-            ``ok=False``. The five-point solver's 5 by default; a pipeline whose hopeless pairs still
-            hand over a handful of matches (``Coffee``'s rule tops them up) asks for more (docs/pose.md).
+            ``ok=False``. The five-point solver's 5 by default; a caller that would rather have no pose
+            than one resting on a handful of matches asks for more (``Coffee.pose_min_inliers``,
+            docs/pose.md).
 
     Returns:
         :class:`RelativePose`; ``ok=False`` with a ``reason`` (never an exception) on too few matches, NaN or

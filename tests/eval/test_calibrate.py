@@ -135,8 +135,8 @@ def test_cli_compare(tiny_pairs_root, capsys, monkeypatch) -> None:
     calibrate.main([*two, "--pose-trials", "1", "3"])
     out = capsys.readouterr().out
     assert built == [(True, 1), (True, 3)] and "[A] " + shipped + " (pose_trials 1)" in out
-    calibrate.main([*two, "--pose-min-inliers", "5", "10"])
-    assert "[A] " + shipped + " (pose_min_inliers 5)" in capsys.readouterr().out
+    calibrate.main([*two, "--pose-min-inliers", "10", "5"])
+    assert "[A] " + shipped + " (pose_min_inliers 10)" in capsys.readouterr().out
     with pytest.raises(SystemExit):  # three values for two checkpoints
         calibrate.main([*two, "--pose-refine", "on", "off", "on"])
     with pytest.raises(SystemExit):
