@@ -91,8 +91,8 @@ def _evaluate_pair(
     # pixel errors and the poses use these; G and the precision count the keypoints matched.
     t_refine = time.perf_counter()
     points1 = method.match_points(f0, f1, matches)
-    # Counted in the pose stage, as coffee.bench pipeline does (COFFEE's refiner runs in its match, which
-    # scores by it, and hands the positions back here).
+    # Counted in the pose stage, as coffee.bench pipeline counts a refinement. COFFEE's refiner runs in its
+    # match, which ranks by it, and hands the positions back here: its time is in the match column.
     t_refine = time.perf_counter() - t_refine
     along = np.stack([matches[:, 0], np.arange(len(matches))], 1)
     rec.pixel_errors.append(metrics.pixel_errors(f0.keypoints, points1, along, sample["depth0"], K0, K1, T))
