@@ -224,12 +224,7 @@ def _refiner_confidence(args: argparse.Namespace, p: argparse.ArgumentParser) ->
     from coffee.matching.refine import load_refiner, refiner_metadata, save_refiner
     from coffee.pipeline import Coffee
 
-    samples: list[dict] = []
-    names: list[str] = []
-    for spec in args.sets:
-        more = _samples(*_parse_set(spec, p), args.pairs)
-        samples += more
-        names += [spec] * len(more)
+    samples, names = _pooled_sets(args.sets, args.pairs, p)
     coffee = Coffee.from_pretrained(args.checkpoint, refiner=args.refiner or "auto")
     if coffee.refiner is None:
         p.error("no match refiner fits these weights: name one with --refiner")
@@ -308,12 +303,7 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
 
     if len(args.checkpoint) < 2:
         p.error("compare needs at least two --checkpoint")
-    samples: list[dict] = []
-    names: list[str] = []
-    for spec in args.sets:
-        more = _samples(*_parse_set(spec, p), args.pairs)
-        samples += more
-        names += [spec] * len(more)
+    samples, names = _pooled_sets(args.sets, args.pairs, p)
 
     def each(values: list, flag: str) -> list:
         out = values * len(args.checkpoint) if len(values) == 1 else values
@@ -366,6 +356,19 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         )
 
 
+def _pooled_sets(
+    specs: Sequence[str], num_pairs: int | None, p: argparse.ArgumentParser
+) -> tuple[list[dict], list[str]]:
+    """The pairs of the ROOT:SPLIT sets one after the other, and each pair's set."""
+    samples: list[dict] = []
+    names: list[str] = []
+    for spec in specs:
+        more = _samples(*_parse_set(spec, p), num_pairs)
+        samples += more
+        names += [spec] * len(more)
+    return samples, names
+
+
 def _samples(root: Path, split: str, num_pairs: int | None) -> list[dict]:
     from coffee.data import AsteroidPairs
 
@@ -394,29 +397,16 @@ def main(argv: list[str] | None = None) -> None:
     cp.add_argument(
         "--checkpoint", action="append", default=[], help="weights (.pt or .ckpt); the first is the baseline"
     )
-    cp.add_argument(
-        "--pose-refine",
-        nargs="+",
-        choices=("on", "off"),
-        default=["on"],
-        help="each pipeline's pose_refine, one per --checkpoint or one for all (default: on, as Coffee's)",
-    )
-    cp.add_argument(
-        "--pose-trials",
-        nargs="+",
-        type=int,
-        default=[3],
-        metavar="N",
-        help="each pipeline's pose_trials, one per --checkpoint or one for all (default: 3, as Coffee's)",
-    )
-    cp.add_argument(
-        "--pose-min-inliers",
-        nargs="+",
-        type=int,
-        default=[5],
-        metavar="N",
-        help="each pipeline's pose_min_inliers, one per --checkpoint or one for all (default: 5, Coffee's)",
-    )
+    # Each pipeline's settings: one value for all the checkpoints, or one per --checkpoint.
+    settings = {
+        "--pose-refine": {"choices": ("on", "off"), "default": ["on"]},
+        "--pose-trials": {"type": int, "default": [3], "metavar": "N"},
+        "--pose-min-inliers": {"type": int, "default": [5], "metavar": "N"},
+    }
+    for flag, kw in settings.items():
+        name, default = flag[2:].replace("-", "_"), kw["default"][0]
+        help = f"each pipeline's {name}, one per --checkpoint or one for all (default: {default}, Coffee's)"
+        cp.add_argument(flag, nargs="+", help=help, **kw)
     cp.add_argument("--json", type=Path, default=None, help="write every pair's error here")
     mr.add_argument("--checkpoint", default=None, help="weights (.pt or .ckpt); default: the shipped model")
     mr.add_argument(
