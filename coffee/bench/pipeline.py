@@ -233,17 +233,16 @@ def bench_coffee(
     descriptor, timed inside it), ``match`` + ``select_matches`` (the matcher and the shipped match rule),
     then the pose stage: ``Coffee.refine_matches`` (the match refiner and its confidence, when the weights
     have one) and the solver on the best ``pose_k`` with the pipeline's threshold and polish
-    (``pose_refine``), run ``pose_trials`` times.
+    (``pose_refine``), run ``pose_trials`` times: ``Coffee.pose_from_matches``, as ``relative_pose``.
     """
-    from coffee.geometry import estimate_relative_pose
     from coffee.model import CoffeeModel
     from coffee.pipeline import Coffee
 
     if checkpoint:
-        coffee = Coffee.from_pretrained(checkpoint, map_location=device)
+        coffee = Coffee.from_pretrained(checkpoint, map_location=device, pose_trials=pose_trials)
         note = f"weights: {checkpoint}"
     else:
-        coffee = Coffee(CoffeeModel())
+        coffee = Coffee(CoffeeModel(), pose_trials=pose_trials)
         note = "random weights (timing of detector/descriptor does not depend on them; matcher: upper bound)"
     if max_keypoints is not None:
         coffee.detector.max_keypoints = max_keypoints
@@ -274,18 +273,9 @@ def bench_coffee(
         # The pose stage: the match refinement and its confidence (when the model ships a refiner), then
         # the solver on the best pose_k, as relative_pose.
         pairs, scores, points1 = coffee.refine_matches(f0, f1, pairs, scores)
-        top, points1 = pairs[:pose_k], points1[:pose_k]
-        threshold = coffee.pose_threshold(f0, f1)
-        estimate_relative_pose(
-            coffee.keypoints(f0)[top[:, 0]],
-            points1,
-            sample["K0"].numpy(),
-            sample["K1"].numpy(),
-            threshold_px=threshold,
-            refine=coffee.pose_refine,
-            trials=pose_trials,
-            min_inliers=coffee.pose_min_inliers,
-        )
+        top = slice(0, pose_k)
+        K0, K1 = sample["K0"].numpy(), sample["K1"].numpy()
+        coffee.pose_from_matches(f0, f1, pairs[top], scores[top], K0, K1, points1=points1[top])
         t4 = time.perf_counter()
         if record:
             for stage, seconds in {**stages, "matcher": t3 - t2, "pose": t4 - t3}.items():
@@ -457,7 +447,13 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
     trials = args.pose_trials
     coffee = [
         lambda dev=dev: bench_coffee(
-            frames, dev, args.checkpoint, args.max_keypoints, args.pose_k, not args.no_adaptive, 1, trials
+            frames,
+            dev,
+            args.checkpoint,
+            args.max_keypoints,
+            args.pose_k,
+            adaptive=not args.no_adaptive,
+            pose_trials=trials,
         )
         for dev in devices
     ]

@@ -184,6 +184,7 @@ def sweep_confidence_scales(
     the scales in the given order.
     """
     from coffee.eval import metrics
+    from coffee.matching.refine import move_confidence
 
     if coffee.refiner is None:
         raise ValueError("these weights have no match refiner to take a confidence from")
@@ -200,29 +201,24 @@ def sweep_confidence_scales(
         rows.append((metrics.match_correctness(G, pairs), probs, torch.from_numpy(moves), int(G.sum())))
     of = np.asarray(names)
     groups = {name: np.flatnonzero(of == name) for name in dict.fromkeys(names)}
-    shipped = coffee.refiner.confidence_scale
     out = []
-    try:
-        for scale in (None, *scales):
-            coffee.refiner.confidence_scale = scale
-            ranked = [p * coffee.refiner.confidence(m).numpy() for _, p, m, _ in rows]
+    for scale in (None, *scales):
+        ranked = [p * move_confidence(m, scale).numpy() for _, p, m, _ in rows]
 
-            def score(index, ranked=ranked) -> tuple[float, float]:
-                correct = [rows[i][0] for i in index]
-                r = [ranked[i] for i in index]
-                curve = metrics.pr_curve(correct, r, [rows[i][3] for i in index])
-                return metrics.pooled_precision_at_k(correct, r, 100), curve.best_f1
+        def score(index, ranked=ranked) -> tuple[float, float]:
+            correct = [rows[i][0] for i in index]
+            r = [ranked[i] for i in index]
+            curve = metrics.pr_curve(correct, r, [rows[i][3] for i in index])
+            return metrics.pooled_precision_at_k(correct, r, 100), curve.best_f1
 
-            p100, f1 = score(range(len(rows)))
-            out.append(ScaleScore(scale, p100, f1, {name: score(i) for name, i in groups.items()}))
-    finally:
-        coffee.refiner.confidence_scale = shipped
+        p100, f1 = score(range(len(rows)))
+        out.append(ScaleScore(scale, p100, f1, {name: score(i) for name, i in groups.items()}))
     return out
 
 
 def _refiner_confidence(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
-    from coffee.matching.refine import load_refiner, refiner_metadata, save_refiner
-    from coffee.pipeline import Coffee
+    from coffee.matching.refine import refiner_metadata, save_refiner
+    from coffee.pipeline import Coffee, fitting_refiner
 
     samples, names = _pooled_sets(args.sets, args.pairs, p)
     coffee = Coffee.from_pretrained(args.checkpoint, refiner=args.refiner or "auto")
@@ -243,10 +239,8 @@ def _refiner_confidence(args: argparse.Namespace, p: argparse.ArgumentParser) ->
         print(f"{label:>6} {100 * r.precision_at_100:>6.1f} {100 * r.best_f1:>6.1f}  {cells}{mark}")
     if not args.write:
         return
-    from coffee.pipeline import fitting_refiner
-
     path = Path(args.refiner) if args.refiner else fitting_refiner(coffee.model, args.checkpoint)
-    refiner = load_refiner(path)
+    refiner = coffee.refiner  # the file's refiner, loaded above
     refiner.confidence_scale = best.scale
     metadata = refiner_metadata(path)
     metadata["confidence_scale"] = {

@@ -363,6 +363,7 @@ def estimate_relative_pose(
     shared_K = np.allclose(K0n, K1n)
     rng = np.random.default_rng(seed)
     found = None  # (cost, E, inl, R, t) of the best trial so far
+    error = None  # the first solver error, reported if no trial gives a pose
     for trial in range(trials):
         order = np.arange(len(idx)) if trial == 0 else rng.permutation(len(idx))
         try:
@@ -372,7 +373,8 @@ def estimate_relative_pose(
                 method, x0[order], x1[order], thr, pixels, wk, confidence, max_iterations, seed
             )
         except (cv2.error, RuntimeError, ValueError, np.linalg.LinAlgError) as err:
-            return _failure(n, f"{method} solver failed: {err}", method, start)
+            error = error or err
+            continue
         if E is None or R is None or t is None or not (np.isfinite(R).all() and np.isfinite(t).all()):
             continue
         inl = inl[np.argsort(order)]  # back to the matches' own order
@@ -384,6 +386,8 @@ def estimate_relative_pose(
         cost = _msac_cost(x0, x1, R, t, thr) if trials > 1 else 0.0
         if found is None or cost < found[0]:
             found = (cost, E, inl, R, t)
+    if found is None and error is not None:
+        return _failure(n, f"{method} solver failed: {error}", method, start)
     if found is None:
         return _failure(n, f"{method} found no essential matrix with enough support", method, start)
     _, E, inl, R, t = found

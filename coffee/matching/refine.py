@@ -31,6 +31,7 @@ __all__ = [
     "from_light_axes",
     "light_patches",
     "load_refiner",
+    "move_confidence",
     "refiner_metadata",
     "save_refiner",
     "to_light_axes",
@@ -88,6 +89,15 @@ def light_patches(
         image.expand(M, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros", align_corners=True
     )
     return out[:, 0]
+
+
+def move_confidence(offsets: torch.Tensor, scale: float | None) -> torch.Tensor:
+    """(M,2) image vectors a refinement moved matches by (working-frame pixels) -> (M,) confidences in
+    (0, 1]: ``exp(-(|offset| / scale)^2)``, or ones when ``scale`` is None."""
+    check_shape(offsets, ["M", "2"], "offsets")
+    if scale is None:
+        return offsets.new_ones(offsets.shape[0])
+    return torch.exp(-((offsets.norm(dim=1) / scale) ** 2))
 
 
 def to_light_axes(vectors: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
@@ -197,12 +207,8 @@ class MatchRefiner(nn.Module):
         return self.max_offset * torch.tanh(self.head(self.features(x)))
 
     def confidence(self, offsets: torch.Tensor) -> torch.Tensor:
-        """(M,2) image vectors the refinement moved matches by (working-frame pixels) -> (M,) confidences in
-        (0, 1]: ``exp(-(|offset| / confidence_scale)^2)``, or ones when the refiner has no scale."""
-        check_shape(offsets, ["M", "2"], "offsets")
-        if self.confidence_scale is None:
-            return offsets.new_ones(offsets.shape[0])
-        return torch.exp(-((offsets.norm(dim=1) / self.confidence_scale) ** 2))
+        """:func:`move_confidence` at this refiner's ``confidence_scale``."""
+        return move_confidence(offsets, self.confidence_scale)
 
     def patches(self, image: torch.Tensor, points: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
         """This refiner's :func:`light_patches` (its radius and step)."""

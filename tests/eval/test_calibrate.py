@@ -157,7 +157,7 @@ def test_confidence_sweep_ranks_as_the_pipeline_and_writes_the_refiner(tiny_pair
     samples = [val[0], val[1]]
     results = calibrate.sweep_confidence_scales(shipped, samples, [0.5, 2.0], ["val", "val"])
     assert [r.scale for r in results] == [None, 0.5, 2.0]
-    assert shipped.refiner.confidence_scale == load_refiner(default_refiner()).confidence_scale  # restored
+    assert shipped.refiner.confidence_scale == load_refiner(default_refiner()).confidence_scale  # untouched
     # Each row is the evaluation's pooled P@100 and best F1 of Coffee.match under that scale.
     for r in results:
         refiner = copy.deepcopy(shipped.refiner)

@@ -129,6 +129,41 @@ def test_trials_keep_the_pose_that_explains_the_matches_best() -> None:
             RelativePoseEstimator(trials=bad)
 
 
+def test_trials_recover_from_a_first_run_that_stops_on_a_wrong_pose(monkeypatch) -> None:
+    import coffee.geometry.pose as pose
+
+    p = synthetic_matches(150, outlier_ratio=0.3, noise_px=0.0, seed=1, **CLOSE)
+    args = (p["kpts0"], p["kpts1"], p["K"], p["K"])
+    real, calls = pose._run_backend, []
+    off = Rotation.from_rotvec([0.0, 0.0, math.radians(5.0)]).as_matrix()
+
+    def first_run_wrong(*a, **k):
+        E, inl, R, t = real(*a, **k)
+        calls.append(1)
+        return (E, inl, off @ R, t) if len(calls) == 1 else (E, inl, R, t)  # a model 5 deg off
+
+    for trials, wrong in ((1, True), (3, False)):
+        calls.clear()
+        monkeypatch.setattr(pose, "_run_backend", first_run_wrong)
+        est = estimate_relative_pose(*args, threshold_px=0.5, trials=trials)
+        assert est.ok and len(calls) == trials
+        assert bool(rotation_error(est.R, p["R"]) > math.radians(4)) == wrong
+    # A solver that fails on one order only still gives the pose of the others.
+    calls.clear()
+
+    def first_run_fails(*a, **k):
+        calls.append(1)
+        if len(calls) == 1:
+            raise cv2.error("a failed run")
+        return real(*a, **k)
+
+    monkeypatch.setattr(pose, "_run_backend", first_run_fails)
+    assert rotation_error(estimate_relative_pose(*args, threshold_px=0.5).R, p["R"]) < 1e-3
+    calls.clear()
+    bad = estimate_relative_pose(*args, threshold_px=0.5, trials=1)
+    assert not bad.ok and bad.reason.startswith("magsac solver failed")
+
+
 def test_min_inliers_turns_a_thin_pose_into_no_pose_with_its_reason() -> None:
     p = synthetic_matches(40, outlier_ratio=0.5, noise_px=0.0, seed=3, **CLOSE)
     args = (p["kpts0"], p["kpts1"], p["K"], p["K"])
