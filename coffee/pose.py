@@ -3,7 +3,7 @@
 Two frames::
 
     python -m coffee.pose IMAGE0 IMAGE1 --K FX FY CX CY --sun X Y Z [--sun1 X Y Z]
-        [--checkpoint PATH] [--json OUT.json] [--plot OUT.png] [--white VALUE]
+        [--checkpoint PATH] [--json OUT.json] [--plot OUT.png] [--white VALUE] [--srgb]
 
 A sequence (a folder or a glob of frames, sorted by name; one pose per successive pair)::
 
@@ -12,8 +12,10 @@ A sequence (a folder or a glob of frames, sorted by name; one pose per successiv
 
 Frames are PNG or TIFF (anything OpenCV reads works too), 8 or 16 bit, grey or RGB(A): colour becomes
 Rec. 709 luma, alpha is dropped, and integers are divided by their type's maximum (or by ``--white``, e.g.
-4095 for a 12-bit sensor in 16-bit files) into float [0, 1]. ``--sun`` is the vector from the scene
-towards the sun in camera coordinates (OpenCV frame: x right, y down, z forward; any length).
+4095 for a 12-bit sensor in 16-bit files) into float [0, 1]. COFFEE works on frames linear in radiance
+(as sensors give them); ``--srgb`` decodes gamma-encoded ones first (docs/results.md, "Photometric
+changes"). ``--sun`` is the vector from the scene towards the sun in camera coordinates (OpenCV frame: x
+right, y down, z forward; any length).
 
 Exit status: 0 a pose was found (sequence: the sequence was processed), 1 no pose (the reason is printed
 and written), 2 bad input (missing or unreadable file, bad K, zero sun vector, ...): one line on stderr.
@@ -92,13 +94,15 @@ def _read_raw(path: Path) -> np.ndarray:
     return a
 
 
-def read_frame(path: str | Path, white: float | None = None) -> np.ndarray:
+def read_frame(path: str | Path, white: float | None = None, srgb: bool = False) -> np.ndarray:
     """Read one frame as the pipeline takes it: (H,W) float32 in [0, 1].
 
     Args:
         path: a PNG or TIFF file (8/16-bit integers or float; grey, grey+alpha, RGB or RGBA).
         white: the stored value that maps to 1.0 (default: the integer type's maximum, 1.0 for floats);
             brighter values clip to 1.
+        srgb: the file holds sRGB-encoded values (most 8-bit PNG writers store a render so): decode them
+            to linear intensities (``coffee.data.photometric.srgb_to_linear``), what COFFEE works on.
 
     Returns:
         (H,W) float32: Rec. 709 luma of colour frames, alpha dropped.
@@ -128,8 +132,6 @@ def read_frame(path: str | Path, white: float | None = None) -> np.ndarray:
     else:
         raise InputError(f"{path}: unsupported pixel type {a.dtype}")
     img = a.astype(np.float64) / scale
-    if img.ndim == 3:
-        img = img @ _LUMA
     if not np.isfinite(img).all():
         raise InputError(f"{path}: NaN or infinite pixel values")
     if white is None and (img.min() < 0.0 or img.max() > 1.0):
@@ -137,6 +139,13 @@ def read_frame(path: str | Path, white: float | None = None) -> np.ndarray:
             f"{path}: float pixel values span [{img.min():.3g}, {img.max():.3g}], not [0, 1]; "
             "pass --white VALUE (the value that maps to 1) or store integers"
         )
+    img = np.clip(img, 0.0, 1.0)
+    if srgb:  # before the luma: the encoding is per channel
+        from coffee.data.photometric import srgb_to_linear
+
+        img = srgb_to_linear(img)
+    if img.ndim == 3:
+        img = img @ _LUMA
     return np.clip(img, 0.0, 1.0).astype(np.float32)
 
 
@@ -166,8 +175,8 @@ def list_frames(spec: str | Path) -> list[Path]:
 class _LazyFrames(Sequence):
     """Frames read on access, so that a long sequence is never all in memory."""
 
-    def __init__(self, paths: list[Path], white: float | None, shape: tuple[int, int]) -> None:
-        self.paths, self.white, self.shape = paths, white, shape
+    def __init__(self, paths: list[Path], white: float | None, shape: tuple[int, int], srgb: bool) -> None:
+        self.paths, self.white, self.shape, self.srgb = paths, white, shape, srgb
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -175,7 +184,7 @@ class _LazyFrames(Sequence):
     def __getitem__(self, i):  # type: ignore[override]
         if isinstance(i, slice):
             return [self[j] for j in range(*i.indices(len(self)))]
-        img = read_frame(self.paths[i], self.white)
+        img = read_frame(self.paths[i], self.white, self.srgb)
         _check_same_size(img.shape, self.shape, self.paths[i], self.paths[0])
         return img
 
@@ -403,6 +412,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--suns", metavar="CSV", help="sequence: one sun vector per frame (x,y,z or name,x,y,z)")
     p.add_argument("--checkpoint", help="model weights (default: the reference model shipped with coffee)")
     p.add_argument("--white", type=float, help="stored value that maps to 1.0 (default: the type's maximum)")
+    p.add_argument(
+        "--srgb",
+        action="store_true",
+        help="the frames are sRGB-encoded (as most 8-bit PNG writers store renders): decode to linear first",
+    )
     p.add_argument("--json", metavar="OUT", help="write the result as JSON")
     p.add_argument("--plot", metavar="OUT.png", help="draw the frames and their matches")
     p.add_argument("--csv", metavar="OUT", help="sequence: write the rows here instead of to stdout")
@@ -455,7 +469,7 @@ def _run_pair(a: argparse.Namespace) -> int:
     sun0 = check_sun(a.sun, "--sun")
     sun1 = sun0 if a.sun1 is None else check_sun(a.sun1, "--sun1")
     p0, p1 = Path(a.images[0]), Path(a.images[1])
-    img0, img1 = read_frame(p0, a.white), read_frame(p1, a.white)
+    img0, img1 = read_frame(p0, a.white, a.srgb), read_frame(p1, a.white, a.srgb)
     _check_same_size(img1.shape, img0.shape, p1, p0)
     t0 = time.perf_counter()
     model = _load_model(a.checkpoint)
@@ -500,9 +514,9 @@ def _run_sequence(a: argparse.Namespace) -> int:
     K = check_intrinsics(a.K)
     frames = list_frames(a.sequence)
     suns = read_suns_csv(a.suns, frames) if a.suns else [check_sun(a.sun, "--sun")] * len(frames)
-    first = read_frame(frames[0], a.white)  # fail on a bad first frame before loading the model
+    first = read_frame(frames[0], a.white, a.srgb)  # fail on a bad first frame before loading the model
     model = _load_model(a.checkpoint)
-    results = model.track(_LazyFrames(frames, a.white, first.shape), K, suns)
+    results = model.track(_LazyFrames(frames, a.white, first.shape, a.srgb), K, suns)
     rows = [SEQUENCE_COLUMNS] + [_sequence_row(i, frames, est) for i, est in enumerate(results)]
     if a.csv:
         try:

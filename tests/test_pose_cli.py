@@ -91,6 +91,21 @@ def test_read_frame_colour_and_white(tmp_path):
     assert np.allclose(cli.read_frame(tmp_path / "f.tif"), [[0.0, 0.5]])
 
 
+def test_read_frame_decodes_srgb_per_channel(tmp_path):
+    from coffee.data.photometric import srgb_to_linear
+
+    grey = np.array([[0, 10, 118, 255]], np.uint8)
+    cv2.imwrite(str(tmp_path / "g.png"), grey)
+    assert np.allclose(cli.read_frame(tmp_path / "g.png", srgb=True), srgb_to_linear(grey / 255.0), atol=1e-7)
+    assert cli.read_frame(tmp_path / "g.png", srgb=True)[0, 2] == pytest.approx(0.18, abs=0.002)  # mid grey
+    rgb = np.zeros((2, 2, 3), np.uint8)
+    rgb[..., 0], rgb[..., 1], rgb[..., 2] = 200, 50, 0
+    cv2.imwrite(str(tmp_path / "c.png"), rgb[..., ::-1])
+    lin = srgb_to_linear(np.array([200, 50, 0]) / 255.0)
+    expected = 0.2126 * lin[0] + 0.7152 * lin[1] + 0.0722 * lin[2]  # decoded, then the luma
+    assert np.allclose(cli.read_frame(tmp_path / "c.png", srgb=True), expected, atol=1e-6)
+
+
 def test_read_frame_errors(tmp_path):
     with pytest.raises(cli.InputError, match=r"no such file: .*gone\.png"):
         cli.read_frame(tmp_path / "gone.png")

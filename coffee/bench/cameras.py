@@ -324,17 +324,29 @@ def no_pose_lines(runs: Iterable[tuple[str, MethodRun]]) -> list[str]:
     return ["no pose, by reason:", *reasons] if reasons else ["no pose: none"]
 
 
-def format_table(rows: Sequence[tuple[Camera, MethodRun, ...]], good_deg: float = GOOD_DEG) -> str:
-    """The table: one row per camera, its methods side by side (COFFEE first), then the no-pose reasons."""
+def format_table(
+    rows: Sequence[tuple[Camera, MethodRun, ...]],
+    good_deg: float = GOOD_DEG,
+    labels: Sequence[str] | None = None,
+    title: str = "camera",
+) -> str:
+    """The table: one row per camera, its methods side by side (COFFEE first), then the no-pose reasons.
+
+    ``labels`` name the rows instead of the cameras' names (one per row; ``title`` heads their column).
+    """
+    names = [cam.name for cam, *_ in rows] if labels is None else list(labels)
+    if len(names) != len(rows):
+        raise ValueError(f"got {len(names)} labels for {len(rows)} rows")
+    width = max([19, len(title), *map(len, names)])
     good = f"<{good_deg:g}deg"
     sub = f"{'ok':>5} {good:>6} {'mean':>6} {'median':>6} {'ok med':>6} {'match':>5} {'ms/pair':>7}"
-    cam_cols = f"{'camera':<19} {'f [px]':>6} {'pairs':>5} {'true':>5}"
+    cam_cols = f"{title:<{width}} {'f [px]':>6} {'pairs':>5} {'true':>5}"
     runs0 = rows[0][1:] if rows else ()
     titles = [run.method if run.method == "COFFEE" else f"{run.method} + MAGSAC" for run in runs0]
     head = " | ".join([cam_cols, *(f"{t:^{len(sub)}}" for t in titles)])
     cols = " | ".join([f"{'':<{len(cam_cols)}}", *([sub] * len(titles))])
     lines = [head, cols, "-" * len(cols)]
-    for cam, *runs in rows:
+    for name, (cam, *runs) in zip(names, rows, strict=True):
         cells = []
         for run in runs:
             s = run.summary(good_deg)
@@ -345,14 +357,17 @@ def format_table(rows: Sequence[tuple[Camera, MethodRun, ...]], good_deg: float 
                 f"{format_cell(s['ms_per_pair'], 7, 0)}"
             )
         true = format_cell(runs[0].summary()["median_true_angle_deg"], 5, 1)
-        lines.append(" | ".join([f"{cam.name:<19} {cam.focal_px:>6.0f} {len(runs[0].ok):>5} {true}", *cells]))
+        head = f"{name:<{width}} {cam.focal_px:>6.0f} {len(runs[0].ok):>5} {true}"
+        lines.append(" | ".join([head, *cells]))
     lines += [
         "degrees; true: median ground-truth rotation (the error of answering 'no motion'); ok: a pose;",
         f"{good}: a pose within {good_deg:g} deg; no pose counts as the identity in mean/median; 'ok med':",
         "median over pairs with a pose; match: mean matches found (before RANSAC); ms/pair: 2 frames",
         "described + match + pose",
     ]
-    lines += no_pose_lines((f"{cam.name} {run.method}", run) for cam, *runs in rows for run in runs)
+    lines += no_pose_lines(
+        (f"{name} {run.method}", run) for name, (_, *runs) in zip(names, rows) for run in runs
+    )
     return "\n".join(lines)
 
 

@@ -18,6 +18,8 @@ _EXPORTS = {
     "GenerateOptions": "coffee.data.options",
     "generate_split": "coffee.data.generate",
     "reprojection_agreement": "coffee.data.verify",
+    "parse_change": "coffee.data.photometric",
+    "srgb_to_linear": "coffee.data.photometric",
 }
 
 __all__ = sorted(_EXPORTS)
