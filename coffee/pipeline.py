@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from coffee.checks import as_tensor, check_count
+from coffee.data.photometric import RGB_LUMINANCE
 from coffee.geometry.pose import RelativePose, estimate_relative_pose
 from coffee.geometry.rotation import pose_matrix
 from coffee.matching.glue import MatcherOutput
@@ -47,8 +48,6 @@ from coffee.model import (
 __all__ = ["Coffee", "CoffeeFeatures", "PoseEstimate", "default_checkpoint", "fitting_refiner"]
 
 ArrayLike = np.ndarray | torch.Tensor
-# ITU-R BT.601 luma, kornia's rgb_to_grayscale: an RGB render from another engine becomes the grey frame.
-_RGB_TO_GREY = (0.299, 0.587, 0.114)
 
 
 def default_checkpoint() -> Path:
@@ -263,7 +262,7 @@ class Coffee(ModelLayers, nn.Module):
                 "[0, 1] by its full range)"
             )
         if img.shape[1] == 3:
-            img = (img * img.new_tensor(_RGB_TO_GREY)[:, None, None]).sum(1, keepdim=True)
+            img = (img * img.new_tensor(RGB_LUMINANCE)[:, None, None]).sum(1, keepdim=True)
         return img.to(device=device, dtype=dtype)
 
     @staticmethod
@@ -495,7 +494,9 @@ class Coffee(ModelLayers, nn.Module):
             image0, image1: (H,W), (1,H,W) or (1,1,H,W), numpy or torch, floats in [0, 1] or unsigned
                 8/16-bit integers (divided by their full scale), any size (each is resampled to the model's
                 working scale; the results are in these frames' pixels). RGB frames, (H,W,3) as image
-                files read or (3,H,W) / (1,3,H,W), are turned grey by BT.601 luma first.
+                files read or (3,H,W) / (1,3,H,W), are turned grey by their luminance first
+                (``coffee.data.photometric.RGB_LUMINANCE``). Frames must be linear in radiance, as
+                sensors give them: decode an sRGB-encoded file with ``coffee.data.srgb_to_linear``.
             K: (3,3) intrinsics of frame 0 (and of frame 1 unless ``K1`` is given).
             sun0, sun1: (3,) unit vectors towards the sun, in each frame's camera coordinates.
             K1: (3,3) intrinsics of frame 1 when they differ.

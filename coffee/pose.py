@@ -11,11 +11,11 @@ A sequence (a folder or a glob of frames, sorted by name; one pose per successiv
         [--csv OUT.csv]
 
 Frames are PNG or TIFF (anything OpenCV reads works too), 8 or 16 bit, grey or RGB(A): colour becomes
-Rec. 709 luma, alpha is dropped, and integers are divided by their type's maximum (or by ``--white``, e.g.
-4095 for a 12-bit sensor in 16-bit files) into float [0, 1]. COFFEE works on frames linear in radiance
-(as sensors give them); ``--srgb`` decodes gamma-encoded ones first (docs/results.md, "Photometric
-changes"). ``--sun`` is the vector from the scene towards the sun in camera coordinates (OpenCV frame: x
-right, y down, z forward; any length).
+its luminance (``coffee.data.photometric.RGB_LUMINANCE``), alpha is dropped, and integers are divided by
+their type's maximum (or by ``--white``, e.g. 4095 for a 12-bit sensor in 16-bit files) into float [0, 1].
+COFFEE works on frames linear in radiance (as sensors give them); ``--srgb`` decodes gamma-encoded ones
+first (docs/results.md, "Photometric changes"). ``--sun`` is the vector from the scene towards the sun in
+camera coordinates (OpenCV frame: x right, y down, z forward; any length).
 
 Exit status: 0 a pose was found (sequence: the sequence was processed), 1 no pose (the reason is printed
 and written), 2 bad input (missing or unreadable file, bad K, zero sun vector, ...): one line on stderr.
@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from coffee.data.photometric import RGB_LUMINANCE, srgb_to_linear
+
 __all__ = [
     "InputError",
     "axis_angle_deg",
@@ -51,8 +53,6 @@ __all__ = [
 ]
 
 PROG = "python -m coffee.pose"
-# Rec. 709 luma weights (those of skimage.color.rgb2gray), applied to the stored values.
-_LUMA = np.array([0.2126, 0.7152, 0.0722])
 _TIFF = (".tif", ".tiff")
 _FRAME_SUFFIXES = (".png", *_TIFF)
 _STATUS_POSE, _STATUS_NO_POSE, _STATUS_BAD_INPUT = 0, 1, 2
@@ -105,7 +105,7 @@ def read_frame(path: str | Path, white: float | None = None, srgb: bool = False)
             to linear intensities (``coffee.data.photometric.srgb_to_linear``), what COFFEE works on.
 
     Returns:
-        (H,W) float32: Rec. 709 luma of colour frames, alpha dropped.
+        (H,W) float32: the luminance of colour frames, alpha dropped.
 
     Raises:
         InputError: naming the file, if it is missing, unreadable, not 2-D, or holds values out of range.
@@ -140,12 +140,10 @@ def read_frame(path: str | Path, white: float | None = None, srgb: bool = False)
             "pass --white VALUE (the value that maps to 1) or store integers"
         )
     img = np.clip(img, 0.0, 1.0)
-    if srgb:  # before the luma: the encoding is per channel
-        from coffee.data.photometric import srgb_to_linear
-
+    if srgb:  # before the luminance: the encoding is per channel
         img = srgb_to_linear(img)
     if img.ndim == 3:
-        img = img @ _LUMA
+        img = img @ np.asarray(RGB_LUMINANCE)
     return np.clip(img, 0.0, 1.0).astype(np.float32)
 
 

@@ -226,11 +226,11 @@ def test_flipped_views_are_frames_like_any_other(model, pairs):
 
 
 def test_rgb_frames_are_turned_grey_by_luma(model, pairs):
-    """RGB frames (H,W,3) as image files read, or (3,H,W) / (1,3,H,W), describe as their BT.601 grey."""
+    """RGB frames (H,W,3) as image files read, or (3,H,W) / (1,3,H,W), describe as their luminance."""
     img0, _, K, sun0, _ = _numpy_pair(pairs[0])
     rng = np.random.default_rng(0)
     tint = np.clip(img0[None] * rng.uniform(0.8, 1.2, (3, 1, 1)), 0, 1).astype(np.float32)  # (3,H,W)
-    grey = (0.299 * tint[0] + 0.587 * tint[1] + 0.114 * tint[2]).astype(np.float32)
+    grey = (0.2126 * tint[0] + 0.7152 * tint[1] + 0.0722 * tint[2]).astype(np.float32)  # Rec. 709
     want = model.extract(grey, K, sun0)
     hwc = np.ascontiguousarray(tint.transpose(1, 2, 0))
     for rgb in (hwc, torch.from_numpy(tint), torch.from_numpy(tint)[None]):
@@ -238,7 +238,7 @@ def test_rgb_frames_are_turned_grey_by_luma(model, pairs):
         torch.testing.assert_close(got.keypoints, want.keypoints)
         torch.testing.assert_close(got.descriptors, want.descriptors)
     q = np.round(tint.transpose(1, 2, 0) * 255).astype(np.uint8)  # an 8-bit RGB file
-    qgrey = (q.astype(np.float64) / 255 * (0.299, 0.587, 0.114)).sum(-1).astype(np.float32)
+    qgrey = (q.astype(np.float64) / 255 * (0.2126, 0.7152, 0.0722)).sum(-1).astype(np.float32)
     torch.testing.assert_close(model.extract(q, K, sun0).keypoints, model.extract(qgrey, K, sun0).keypoints)
     with pytest.raises(ValueError, match="RGB"):
         model.extract(np.zeros((2, 64, 64), np.float32), K, sun0)

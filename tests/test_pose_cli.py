@@ -102,7 +102,7 @@ def test_read_frame_decodes_srgb_per_channel(tmp_path):
     rgb[..., 0], rgb[..., 1], rgb[..., 2] = 200, 50, 0
     cv2.imwrite(str(tmp_path / "c.png"), rgb[..., ::-1])
     lin = srgb_to_linear(np.array([200, 50, 0]) / 255.0)
-    expected = 0.2126 * lin[0] + 0.7152 * lin[1] + 0.0722 * lin[2]  # decoded, then the luma
+    expected = 0.2126 * lin[0] + 0.7152 * lin[1] + 0.0722 * lin[2]  # decoded, then the luminance
     assert np.allclose(cli.read_frame(tmp_path / "c.png", srgb=True), expected, atol=1e-6)
 
 

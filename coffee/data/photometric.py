@@ -25,7 +25,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CHANGES", "PhotometricChange", "linear_to_srgb", "parse_change", "srgb_to_linear"]
+__all__ = [
+    "CHANGES",
+    "RGB_LUMINANCE",
+    "PhotometricChange",
+    "linear_to_srgb",
+    "parse_change",
+    "srgb_to_linear",
+]
+
+# The relative luminance of linear Rec. 709 / sRGB primaries (IEC 61966-2-1): the grey frame of a linear
+# colour render, the quantity COFFEE's frames hold. (BT.601's 0.299 / 0.587 / 0.114 weigh gamma-encoded
+# video signals.)
+RGB_LUMINANCE = (0.2126, 0.7152, 0.0722)
 
 # IEC 61966-2-1: the linear segment below these values, the power segment above.
 _SRGB_LINEAR_MAX, _SRGB_ENCODED_MAX = 0.0031308, 0.04045
