@@ -49,11 +49,14 @@ __all__ = [
     "TRAINING_CAMERA",
     "Camera",
     "MethodRun",
+    "add_run_arguments",
+    "build_baselines",
     "format_cell",
     "format_table",
     "main",
     "no_pose_lines",
     "parse_camera",
+    "parse_run_arguments",
     "reason_kind",
     "render_camera",
     "run_baseline",
@@ -371,32 +374,16 @@ def format_table(
     return "\n".join(lines)
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m coffee.bench cameras", description=__doc__.splitlines()[0])
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """The options this bench shares with the others that render test pairs through a camera
+    (``--root``, ``--pairs``, ``--seed``, ``--checkpoint``, ``--spp``, ``--subdivisions``, ``--methods``,
+    ``--pose-k``, ``--threads``, ``--good-deg``, ``--json``, ``--quiet``)."""
     p.add_argument("--root", default="data/bench-cameras", help="render cache (one folder per camera)")
-    p.add_argument(
-        "--cameras",
-        nargs="+",
-        type=parse_camera,
-        default=list(DEFAULT_CAMERAS),
-        metavar="SIZE:FOV[:BITS]",
-        help="cameras to test (default: 512:30 1024:15, 16 bit)",
-    )
-    p.add_argument("--reference", action="store_true", help="add the training camera (256:53.13:8)")
     p.add_argument("--pairs", type=int, default=12, help="test pairs per camera")
     p.add_argument("--seed", type=int, default=7, help="generator seed (training used 0)")
     p.add_argument("--checkpoint", default=None, help="COFFEE weights (default: the shipped reference)")
     p.add_argument("--spp", type=int, default=4, help="samples per pixel (the reference data used 4)")
     p.add_argument("--subdivisions", type=int, default=6, help="icosphere level of the shapes")
-    p.add_argument(
-        "--fill",
-        nargs=2,
-        type=float,
-        default=None,
-        metavar=("LO", "HI"),
-        help="fraction of the frame height the body spans (default: the generator's 0.55 0.85)",
-    )
-    p.add_argument("--workers", type=int, default=1, help="render processes")
     p.add_argument(
         "--methods",
         nargs="*",
@@ -410,6 +397,54 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--good-deg", type=float, default=GOOD_DEG, help="rotation error of a right pose")
     p.add_argument("--json", default=None, help="also write every per-pair number here")
     p.add_argument("--quiet", action="store_true", help="no render progress")
+
+
+def parse_run_arguments(p: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parse ``argv`` with ``p`` (built on :func:`add_run_arguments`), check ``--pairs`` and set the
+    threads."""
+    args = p.parse_args(argv)
+    if args.pairs < 1:
+        raise SystemExit("--pairs must be at least 1")
+    set_threads(args.threads)
+    return args
+
+
+def build_baselines(names: Sequence[str]) -> list:
+    """SIFT and the named ``build_method`` baselines, each built once; an unavailable one is said (its
+    reason printed) and left out."""
+    from coffee.eval.baselines import build_method
+
+    baselines = []
+    for name in ["sift", *names]:
+        method = build_method(name)
+        if method.unavailable:
+            print(f"{name}: {method.unavailable}")
+        else:
+            baselines.append(method)
+    return baselines
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m coffee.bench cameras", description=__doc__.splitlines()[0])
+    add_run_arguments(p)
+    p.add_argument(
+        "--cameras",
+        nargs="+",
+        type=parse_camera,
+        default=list(DEFAULT_CAMERAS),
+        metavar="SIZE:FOV[:BITS]",
+        help="cameras to test (default: 512:30 1024:15, 16 bit)",
+    )
+    p.add_argument("--reference", action="store_true", help="add the training camera (256:53.13:8)")
+    p.add_argument(
+        "--fill",
+        nargs=2,
+        type=float,
+        default=None,
+        metavar=("LO", "HI"),
+        help="fraction of the frame height the body spans (default: the generator's 0.55 0.85)",
+    )
+    p.add_argument("--workers", type=int, default=1, help="render processes")
     return p
 
 
@@ -421,10 +456,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from coffee.data import AsteroidPairs
     from coffee.pipeline import Coffee
 
-    args = _parser().parse_args(argv)
-    if args.pairs < 1:
-        raise SystemExit("--pairs must be at least 1")
-    set_threads(args.threads)
+    args = parse_run_arguments(_parser(), argv)
     cameras = ([TRAINING_CAMERA] if args.reference else []) + list(args.cameras)
     options: dict[str, Any] = {"spp": args.spp, "subdivisions": args.subdivisions}
     if args.fill is not None:
@@ -438,15 +470,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if not args.quiet:
             print(f"{cam.name}: frames ready in {time.perf_counter() - t0:.1f} s ({roots[cam]})")
     model = Coffee.from_pretrained(args.checkpoint)
-    from coffee.eval.baselines import build_method
-
-    baselines = []
-    for name in ["sift", *args.methods]:  # built once; an unavailable one is said and left out
-        method = build_method(name)
-        if method.unavailable:
-            print(f"{name}: {method.unavailable}")
-        else:
-            baselines.append(method)
+    baselines = build_baselines(args.methods)
     rows = []
     for cam in cameras:
         ds = AsteroidPairs(roots[cam], "test")

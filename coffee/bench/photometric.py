@@ -25,13 +25,14 @@ from typing import Any
 
 import numpy as np
 
-from coffee.bench import set_threads
 from coffee.bench.cameras import (
-    GOOD_DEG,
     TRAINING_CAMERA,
     _per_pair,
+    add_run_arguments,
+    build_baselines,
     format_table,
     parse_camera,
+    parse_run_arguments,
     render_camera,
     run_baseline,
     run_coffee,
@@ -90,11 +91,8 @@ def _parser() -> argparse.ArgumentParser:
         metavar="SIZE:FOV[:BITS]",
         help="cameras (default: the training camera, 256:53.13:8)",
     )
-    p.add_argument("--root", default="data/bench-cameras", help="render cache (the cameras bench's)")
-    p.add_argument("--pairs", type=int, default=12, help="test pairs per camera")
-    p.add_argument("--seed", type=int, default=7, help="generator seed (training used 0)")
+    add_run_arguments(p)
     p.add_argument("--noise-seed", type=int, default=0, help="seed of the noise changes")
-    p.add_argument("--checkpoint", default=None, help="COFFEE weights (default: the shipped reference)")
     p.add_argument(
         "--edge-threshold",
         type=float,
@@ -102,16 +100,6 @@ def _parser() -> argparse.ArgumentParser:
         help="COFFEE's detector edge threshold (default: the weights'; lower finds the edges of blurred "
         "frames)",
     )
-    p.add_argument("--spp", type=int, default=4, help="samples per pixel (the reference data used 4)")
-    p.add_argument("--subdivisions", type=int, default=6, help="icosphere level of the shapes")
-    p.add_argument(
-        "--methods", nargs="*", default=[], metavar="NAME", help="baselines beside SIFT (build_method names)"
-    )
-    p.add_argument("--pose-k", type=int, default=2000, help="baselines: best matches given to MAGSAC")
-    p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (0: leave as they are)")
-    p.add_argument("--good-deg", type=float, default=GOOD_DEG, help="rotation error of a right pose")
-    p.add_argument("--json", default=None, help="also write every per-pair number here")
-    p.add_argument("--quiet", action="store_true", help="no render progress")
     return p
 
 
@@ -121,13 +109,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     import torch
 
     from coffee.data import AsteroidPairs
-    from coffee.eval.baselines import build_method
     from coffee.pipeline import Coffee
 
-    args = _parser().parse_args(argv)
-    if args.pairs < 1:
-        raise SystemExit("--pairs must be at least 1")
-    set_threads(args.threads)
+    args = parse_run_arguments(_parser(), argv)
     options = {"spp": args.spp, "subdivisions": args.subdivisions}
     model = Coffee.from_pretrained(args.checkpoint)
     if args.edge_threshold is not None:
@@ -136,13 +120,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         with torch.no_grad():
             model.detector.edge_threshold.fill_(args.edge_threshold)
     edge = float(model.detector.edge_threshold.detach())
-    baselines = []
-    for name in ["sift", *args.methods]:
-        method = build_method(name)
-        if method.unavailable:
-            print(f"{name}: {method.unavailable}")
-        else:
-            baselines.append(method)
+    baselines = build_baselines(args.methods)
     rows, labels, result = [], [], []
     for cam in args.cameras:
         t0 = time.perf_counter()
