@@ -43,6 +43,7 @@ from coffee.geometry.working_frame import WorkingFrame, WorkingFrameSampler, Wor
 from coffee.matching.glue import CoffeeGlue, MatcherOutput
 
 __all__ = [
+    "DETECTOR_DEFAULTS",
     "REFERENCE_WORKING_SCALE",
     "CoffeeFeatures",
     "CoffeeModel",
@@ -64,6 +65,12 @@ WEIGHTS_FORMAT, WEIGHTS_VERSION = "coffee-model", 1
 # above 0.15 x the robust maximum): median 133 px, 5-95 % 97-176 px; robust maximum: median 0.867, 5-95 %
 # 0.68-0.89. So a training frame is resampled by 0.76-1.37, the median one by 1.
 REFERENCE_WORKING_SCALE = WorkingScale(extent=133.0, peak=0.867, size=256, fraction=0.15)
+
+# The model's detector detects a frame again at a lower edge threshold when it gives fewer keypoints than
+# this (``ShadowKeypointDetector.min_keypoints``): a body with few or soft shadow edges, a high sun, blurred
+# optics. Chosen on the 215 validation pairs through Coffee.relative_pose (docs/training.md, "A keypoint
+# floor"); a detector config that names them keeps its own.
+DETECTOR_DEFAULTS = {"min_keypoints": 150, "fallback_edge_threshold": 0.025}
 
 
 # --------------------------------------------------------------------------------------------- match rule
@@ -279,7 +286,8 @@ class CoffeeModel(nn.Module):
     """COFFEE's shadow detector, sparse descriptor and LightGlue matcher, with the match rule.
 
     Args:
-        detector: keyword arguments of ``coffee.feature.ShadowKeypointDetector``.
+        detector: keyword arguments of ``coffee.feature.ShadowKeypointDetector``, over
+            :data:`DETECTOR_DEFAULTS` (the keypoint floor).
         descriptor: keyword arguments of ``coffee.feature.SparseResNetDescriptor``.
         matcher: keyword arguments of ``coffee.matching.CoffeeGlue``.
         match_rule: :class:`MatchRule` or its dict (None: the defaults).
@@ -298,7 +306,11 @@ class CoffeeModel(nn.Module):
         working_scale: Mapping[str, Any] | WorkingScale | None = None,
     ) -> None:
         super().__init__()
-        layers = {"detector": detector, "descriptor": descriptor, "matcher": matcher}
+        layers = {
+            "detector": {**DETECTOR_DEFAULTS, **(detector or {})},
+            "descriptor": descriptor,
+            "matcher": matcher,
+        }
         self._layers = {name: to_plain(kw or {}) for name, kw in layers.items()}
         self.detector = ShadowKeypointDetector(**self._layers["detector"])
         self.descriptor = SparseResNetDescriptor(**self._layers["descriptor"])

@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from coffee.model import (
+    DETECTOR_DEFAULTS,
     REFERENCE_WORKING_SCALE,
     CoffeeModel,
     MatchRule,
@@ -105,6 +106,16 @@ def test_config_round_trip_and_a_mismatched_matcher_is_refused():
         CoffeeModel(**{**SMALL, "matcher": {**SMALL["matcher"], "input_dim": 64, "descriptor_dim": 64}})
     with pytest.raises(TypeError):
         CoffeeModel.from_config({**model.config, "unknown": 1})
+
+
+def test_the_model_detector_has_the_keypoint_floor_unless_told_otherwise():
+    model = CoffeeModel(**SMALL)
+    assert model.detector.min_keypoints == DETECTOR_DEFAULTS["min_keypoints"] > 0
+    assert model.detector.fallback_edge_threshold == DETECTOR_DEFAULTS["fallback_edge_threshold"]
+    assert model.detector.fallback_edge_threshold < float(model.detector.edge_threshold)
+    assert CoffeeModel.from_config(model.config).detector.min_keypoints == model.detector.min_keypoints
+    off = CoffeeModel(**{**SMALL, "detector": {"max_keypoints": 512, "min_keypoints": 0}})
+    assert off.detector.min_keypoints == 0 and off.config["detector"]["min_keypoints"] == 0
 
 
 def test_weights_file_round_trip_and_refusals(tmp_path):

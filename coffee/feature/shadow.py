@@ -412,6 +412,8 @@ def detect_shadow_keypoints(
     march_step: float = 1.0,
     nms_radius: int = 1,
     sites: torch.Tensor | None = None,
+    min_keypoints: int = 0,
+    fallback_edge_threshold: Scalar | None = None,
 ) -> ShadowKeypoints:
     """Detect the points that cast shadows, and the size of each shadow.
 
@@ -434,6 +436,12 @@ def detect_shadow_keypoints(
         sites: optional (B,N,2) integer xy pixels that replace the discrete selection (all rows valid,
             order kept): measures sub-pixel position, score and shadow size there. Training uses it to
             fix the selection; so does gradcheck.
+        min_keypoints: a frame that gives fewer keypoints than this is detected again, alone, at
+            ``fallback_edge_threshold``, and keeps that pass's keypoints: a frame with few or soft shadow
+            edges (a smooth body, a high sun, blurred optics) still gets enough to match. 0 (default): one
+            pass. Not with ``sites``.
+        fallback_edge_threshold: the second pass's ``edge_threshold`` (a lower one); required with
+            ``min_keypoints``.
 
     Returns:
         :class:`ShadowKeypoints`, N = the largest count in the batch (N = 0 when no image has a shadow).
@@ -442,6 +450,29 @@ def detect_shadow_keypoints(
         ValueError: bad image (shape, dtype, NaN, range, smaller than 4x4), K or sun, or batch mismatch.
     """
     sun = _check_arguments(image, K, sun, max_keypoints, max_shadow_length, march_step, nms_radius)
+    if int(min_keypoints) != min_keypoints or min_keypoints < 0:
+        raise ValueError(f"min_keypoints must be a non-negative integer, got {min_keypoints}")
+    if min_keypoints > 0:
+        if fallback_edge_threshold is None or not float(fallback_edge_threshold) > 0:
+            raise ValueError(
+                f"min_keypoints={min_keypoints} needs a positive fallback_edge_threshold, got "
+                f"{fallback_edge_threshold}"
+            )
+        if sites is not None:
+            raise ValueError("min_keypoints chooses the sites again: it cannot be used with sites")
+        settings = dict(
+            max_keypoints=max_keypoints, sigma=sigma, temperature=temperature, lit_threshold=lit_threshold,
+            lit_temperature=lit_temperature, lit_distance=lit_distance, max_shadow_length=max_shadow_length,
+            march_step=march_step, nms_radius=nms_radius,
+        )  # fmt: skip
+        first = detect_shadow_keypoints(image, K, sun, edge_threshold=edge_threshold, **settings)
+        few = (first.mask.sum(1) < min_keypoints).nonzero().squeeze(1).tolist()
+        if not few:
+            return first
+        again = detect_shadow_keypoints(
+            image[few], K[few], sun[few], edge_threshold=fallback_edge_threshold, **settings
+        )
+        return _replace_frames(first, again, few)
     B, _, H, W = image.shape
     dtype, device = image.dtype, image.device
     sigma_t, thr_t, temp_t = (_as_tensor(v, image) for v in (sigma, edge_threshold, temperature))
@@ -605,6 +636,23 @@ def _shadow_size(
     return torch.where(found, size.clamp(max=max_shadow_length), torch.full_like(size, max_shadow_length))
 
 
+def _replace_frames(first: ShadowKeypoints, again: ShadowKeypoints, frames: list[int]) -> ShadowKeypoints:
+    """``first`` with the frames ``frames`` replaced by the rows of ``again`` (in that order), padded to the
+    larger keypoint count."""
+    N = max(first.mask.shape[1], again.mask.shape[1])
+
+    def pad(x: torch.Tensor) -> torch.Tensor:
+        extra = N - x.shape[1]
+        return x if extra == 0 else torch.cat([x, x.new_zeros(x.shape[0], extra, *x.shape[2:])], 1)
+
+    fields = {}
+    for name in ("keypoints", "shadow_size", "scores", "mask", "directions"):
+        out = pad(getattr(first, name)).clone()
+        out[frames] = pad(getattr(again, name))
+        fields[name] = out
+    return ShadowKeypoints(**fields)
+
+
 def _best_first(
     kp: torch.Tensor,
     size: torch.Tensor,
@@ -650,6 +698,9 @@ class ShadowKeypointDetector(nn.Module):
         march_step: px between march samples (fixed).
         nms_radius: 2D non-max suppression radius, px (fixed; 0 turns it off).
         trainable: whether the parameters start with ``requires_grad`` (see :meth:`freeze`).
+        min_keypoints: a frame with fewer keypoints is detected again at ``fallback_edge_threshold``
+            (fixed; 0: one pass). ``coffee.model.CoffeeModel`` sets 150 and 0.025 unless told otherwise.
+        fallback_edge_threshold: the second pass's edge threshold (fixed).
     """
 
     def __init__(
@@ -665,9 +716,20 @@ class ShadowKeypointDetector(nn.Module):
         march_step: float = 1.0,
         nms_radius: int = 1,
         trainable: bool = True,
+        min_keypoints: int = 0,
+        fallback_edge_threshold: float | None = None,
     ) -> None:
         super().__init__()
         self.max_keypoints = int(max_keypoints)
+        self.min_keypoints = int(min_keypoints)
+        self.fallback_edge_threshold = (
+            None if fallback_edge_threshold is None else float(fallback_edge_threshold)
+        )
+        if self.min_keypoints < 0 or (self.min_keypoints > 0 and not (self.fallback_edge_threshold or 0) > 0):
+            raise ValueError(
+                f"min_keypoints must be >= 0, and a positive fallback_edge_threshold goes with it; got "
+                f"{min_keypoints}, {fallback_edge_threshold}"
+            )
         self.lit_distance = float(lit_distance)
         self.max_shadow_length = float(max_shadow_length)
         self.march_step = float(march_step)
@@ -687,7 +749,7 @@ class ShadowKeypointDetector(nn.Module):
 
     def forward(self, image: torch.Tensor, K: torch.Tensor, sun: torch.Tensor) -> ShadowKeypoints:
         """(B,1,H,W) image, (B,3,3) K, (B,3) sun -> :class:`ShadowKeypoints`."""
-        return self._detect(image, K, sun, self.max_keypoints, self.nms_radius)
+        return self._detect(image, K, sun, self.max_keypoints, self.nms_radius, self.min_keypoints)
 
     @torch.no_grad()
     def edge_sites(
@@ -702,7 +764,13 @@ class ShadowKeypointDetector(nn.Module):
         return self._detect(image, K, sun, max_sites, 0)
 
     def _detect(
-        self, image: torch.Tensor, K: torch.Tensor, sun: torch.Tensor, max_keypoints: int, nms_radius: int
+        self,
+        image: torch.Tensor,
+        K: torch.Tensor,
+        sun: torch.Tensor,
+        max_keypoints: int,
+        nms_radius: int,
+        min_keypoints: int = 0,
     ) -> ShadowKeypoints:
         return detect_shadow_keypoints(
             image,
@@ -718,11 +786,14 @@ class ShadowKeypointDetector(nn.Module):
             max_shadow_length=self.max_shadow_length,
             march_step=self.march_step,
             nms_radius=nms_radius,
+            min_keypoints=min_keypoints,
+            fallback_edge_threshold=self.fallback_edge_threshold,
         )
 
     def extra_repr(self) -> str:
         return (
             f"max_keypoints={self.max_keypoints}, lit_distance={self.lit_distance}, "
             f"max_shadow_length={self.max_shadow_length}, march_step={self.march_step}, "
-            f"nms_radius={self.nms_radius}"
+            f"nms_radius={self.nms_radius}, min_keypoints={self.min_keypoints}, "
+            f"fallback_edge_threshold={self.fallback_edge_threshold}"
         )

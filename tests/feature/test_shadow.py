@@ -643,3 +643,51 @@ def test_edge_sites_are_every_candidate_and_hold_the_keypoints() -> None:
         not edges.keypoints.requires_grad
         and int(det.edge_sites(scene.image, scene.K, scene.sun, 7).mask.sum()) == 7
     )
+
+
+def test_keypoint_floor_detects_sparse_frames_again_at_the_fallback_threshold() -> None:
+    """min_keypoints: a frame with fewer keypoints is detected again, alone, at the lower threshold; the
+    others keep their one pass, padded to the batch's count."""
+    rich = render_scene(90, 110, _boxes_for(90))
+    sparse = render_scene(60, 200, _boxes_for(60)[:1])
+    args = dict(max_keypoints=4096, nms_radius=1)
+    one = {
+        n: detect_shadow_keypoints(s.image, s.K, s.sun, **args)
+        for n, s in (("rich", rich), ("sparse", sparse))
+    }
+    low = detect_shadow_keypoints(sparse.image, sparse.K, sparse.sun, edge_threshold=0.02, **args)
+    n_rich, n_sparse = int(one["rich"].mask.sum()), int(one["sparse"].mask.sum())
+    assert n_sparse < n_rich and int(low.mask.sum()) > n_sparse  # the lower threshold finds more
+    floor = (n_sparse + n_rich) // 2
+    image = torch.cat([sparse.image, rich.image])
+    K, sun = torch.cat([sparse.K, rich.K]), torch.cat([sparse.sun, rich.sun])
+    got = detect_shadow_keypoints(image, K, sun, min_keypoints=floor, fallback_edge_threshold=0.02, **args)
+    for b, want in ((0, low), (1, one["rich"])):
+        n = int(want.mask.sum())
+        assert int(got.mask[b].sum()) == n and not got.mask[b, n:].any()
+        for name in ("keypoints", "shadow_size", "scores", "directions"):
+            torch.testing.assert_close(getattr(got, name)[b, :n], getattr(want, name)[0, :n])
+    # Above the floor nothing changes; the module runs the same rule.
+    same = detect_shadow_keypoints(
+        rich.image, rich.K, rich.sun, min_keypoints=n_rich, fallback_edge_threshold=0.02, **args
+    )
+    torch.testing.assert_close(same.keypoints, one["rich"].keypoints)
+    det = ShadowKeypointDetector(min_keypoints=floor, fallback_edge_threshold=0.02, **args)
+    torch.testing.assert_close(det(sparse.image, sparse.K, sparse.sun).keypoints, low.keypoints)
+
+
+def test_keypoint_floor_bad_settings_raise() -> None:
+    scene = render_scene(90, 110, _boxes_for(90))
+    with pytest.raises(ValueError, match="fallback_edge_threshold"):
+        detect_shadow_keypoints(scene.image, scene.K, scene.sun, min_keypoints=10)
+    with pytest.raises(ValueError, match="non-negative"):
+        detect_shadow_keypoints(
+            scene.image, scene.K, scene.sun, min_keypoints=-1, fallback_edge_threshold=0.02
+        )
+    with pytest.raises(ValueError, match="sites"):
+        sites = torch.zeros(1, 3, 2, dtype=torch.long)
+        detect_shadow_keypoints(
+            scene.image, scene.K, scene.sun, sites=sites, min_keypoints=5, fallback_edge_threshold=0.02
+        )
+    with pytest.raises(ValueError, match="fallback_edge_threshold"):
+        ShadowKeypointDetector(min_keypoints=5)
