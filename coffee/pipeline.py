@@ -65,15 +65,18 @@ def fitting_refiner(model: CoffeeModel, weights: str | Path | None = None) -> Pa
 
     It fits any model whose keypoints come out as those of the model it was trained on (its provenance
     names their `coffee.model.keypoints_digest`: the same detector and working scale, as after a fine-tune
-    of the descriptor or the matcher). A refiner file from before that digest names only the weights it
-    was trained on, by their sha256: then ``weights``, their file, must be those.
+    of the descriptor or the matcher), or as those of the other detectors its provenance lists, each
+    measured with it (a list of digests: the shipped refiner also fits the detector with the keypoint
+    floor). A refiner file from before that digest names only the weights it was trained on, by their
+    sha256: then ``weights``, their file, must be those.
     """
     refiner = default_refiner()
     if not refiner.is_file():
         return None
     meta = refiner_metadata(refiner)
     if "keypoints" in meta:
-        return refiner if meta["keypoints"] == keypoints_digest(model) else None
+        fits = meta["keypoints"]
+        return refiner if keypoints_digest(model) in ([fits] if isinstance(fits, str) else fits) else None
     named = weights is not None and f"sha256 {weights_digest(weights)}" in str(meta.get("model_weights", ""))
     return refiner if named else None
 

@@ -325,7 +325,8 @@ def test_the_shipped_refiner_names_the_shipped_models_keypoints():
     from coffee.model import keypoints_digest
 
     meta = torch.load(P.default_refiner(), weights_only=True)["metadata"]
-    assert meta["keypoints"] == keypoints_digest(P.Coffee.from_pretrained(refiner=None).model)
+    assert keypoints_digest(P.Coffee.from_pretrained(refiner=None).model) in meta["keypoints"]
+    assert P.Coffee.from_pretrained().refiner is not None
 
 
 def test_refiner_training_continues_from_a_refiner_file(tmp_path):
