@@ -436,7 +436,8 @@ def detect_shadow_keypoints(
         sites: optional (B,N,2) integer xy pixels that replace the discrete selection (all rows valid,
             order kept): measures sub-pixel position, score and shadow size there. Training uses it to
             fix the selection; so does gradcheck.
-        min_keypoints: a frame that gives fewer keypoints than this is detected again, alone, at
+        min_keypoints: a frame that gives fewer keypoints than this (counted without a smaller
+            ``max_keypoints``: a budget is not a shortfall) is detected again, alone, at
             ``fallback_edge_threshold``, and keeps that pass's keypoints: a frame with few or soft shadow
             edges (a smooth body, a high sun, blurred optics) still gets enough to match. 0 (default): one
             pass. Not with ``sites``.
@@ -466,7 +467,13 @@ def detect_shadow_keypoints(
             march_step=march_step, nms_radius=nms_radius,
         )  # fmt: skip
         first = detect_shadow_keypoints(image, K, sun, edge_threshold=edge_threshold, **settings)
-        few = (first.mask.sum(1) < min_keypoints).nonzero().squeeze(1).tolist()
+        counts = first.mask.sum(1)
+        if max_keypoints < min_keypoints:  # a budget under the floor: count the frame's keypoints uncapped
+            uncapped = {**settings, "max_keypoints": int(min_keypoints)}
+            counts = detect_shadow_keypoints(
+                image, K, sun, edge_threshold=edge_threshold, **uncapped
+            ).mask.sum(1)
+        few = (counts < min_keypoints).nonzero().squeeze(1).tolist()
         if not few:
             return first
         again = detect_shadow_keypoints(
@@ -759,9 +766,26 @@ class ShadowKeypointDetector(nn.Module):
 
         The paper's sparse representation, the continuous curves the keypoints are picked from: a
         descriptor built with ``support="edges"`` convolves over them. Same settings as :meth:`forward`
-        but ``nms_radius=0`` and ``max_sites``; no gradient (the sites are the descriptor's context).
+        but ``nms_radius=0`` and ``max_sites``; no gradient (the sites are the descriptor's context). With
+        a keypoint floor, the frames whose keypoints come from the second pass give their sites at its
+        threshold too.
         """
-        return self._detect(image, K, sun, max_sites, 0)
+        sites = self._detect(image, K, sun, max_sites, 0)
+        if self.min_keypoints == 0:
+            return sites
+        cap = max(self.max_keypoints, self.min_keypoints)  # as the keypoints' own count: uncapped by a budget
+        counts = self._detect(image, K, sun, cap, self.nms_radius).mask.sum(1)
+        few = (counts < self.min_keypoints).nonzero().squeeze(1).tolist()
+        if not few:
+            return sites
+        again = detect_shadow_keypoints(
+            image[few], K[few], sun[few], max_keypoints=max_sites, sigma=self.sigma,
+            edge_threshold=self.fallback_edge_threshold, temperature=self.temperature,
+            lit_threshold=self.lit_threshold, lit_temperature=self.lit_temperature,
+            lit_distance=self.lit_distance, max_shadow_length=self.max_shadow_length,
+            march_step=self.march_step, nms_radius=0,
+        )  # fmt: skip
+        return _replace_frames(sites, again, few)
 
     def _detect(
         self,

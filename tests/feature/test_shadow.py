@@ -672,6 +672,21 @@ def test_keypoint_floor_detects_sparse_frames_again_at_the_fallback_threshold() 
         rich.image, rich.K, rich.sun, min_keypoints=n_rich, fallback_edge_threshold=0.02, **args
     )
     torch.testing.assert_close(same.keypoints, one["rich"].keypoints)
+    # A budget under the floor is not a shortfall: the frame's uncapped count decides.
+    capped = dict(args, max_keypoints=5)
+    budget = detect_shadow_keypoints(
+        rich.image, rich.K, rich.sun, min_keypoints=n_rich, fallback_edge_threshold=0.02, **capped
+    )
+    torch.testing.assert_close(
+        budget.keypoints, detect_shadow_keypoints(rich.image, rich.K, rich.sun, **capped).keypoints
+    )
+    short = detect_shadow_keypoints(
+        sparse.image, sparse.K, sparse.sun, min_keypoints=floor, fallback_edge_threshold=0.02, **capped
+    )
+    torch.testing.assert_close(
+        short.keypoints,
+        detect_shadow_keypoints(sparse.image, sparse.K, sparse.sun, edge_threshold=0.02, **capped).keypoints,
+    )
     det = ShadowKeypointDetector(min_keypoints=floor, fallback_edge_threshold=0.02, **args)
     torch.testing.assert_close(det(sparse.image, sparse.K, sparse.sun).keypoints, low.keypoints)
 

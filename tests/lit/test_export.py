@@ -61,7 +61,7 @@ def test_the_shipped_weights_are_the_first_reference_grown_and_fine_tuned(
     --working-scale reference --matcher-from aliked` (conf/experiment/lightglue.yaml): the same network, the
     frozen detector's settings unchanged but its spacing (re-exported with --nms-radius 2 for the fifth
     stage), the descriptor and the matcher trained."""
-    from coffee.model import REFERENCE_WORKING_SCALE
+    from coffee.model import DETECTOR_DEFAULTS, REFERENCE_WORKING_SCALE
     from coffee.pipeline import default_checkpoint
 
     shipped = torch.load(default_checkpoint(), weights_only=True)
@@ -71,7 +71,12 @@ def test_the_shipped_weights_are_the_first_reference_grown_and_fine_tuned(
     start = torch.load(tmp_path / "start.pt", weights_only=True)
     for key in ("descriptor", "matcher"):
         assert start["config"][key] == shipped["config"][key], key
-    assert start["config"]["detector"] == {**shipped["config"]["detector"], "nms_radius": 1}
+    # The shipped file predates the keypoint floor, which every model takes unless its config names it.
+    assert start["config"]["detector"] == {
+        **DETECTOR_DEFAULTS,
+        **shipped["config"]["detector"],
+        "nms_radius": 1,
+    }
     assert shipped["config"]["detector"]["nms_radius"] == 2
     # Exported with --working-scale-factor 2: the reference data's scale, twice as fine.
     assert start["config"]["working_scale"] == REFERENCE_WORKING_SCALE.config

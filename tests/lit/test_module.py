@@ -424,8 +424,11 @@ def test_frozen_descriptor_stays_as_it_was(tiny_pairs_root):
 
 def test_training_keypoint_budget_applies_to_training_steps_only(tiny_pairs_root):
     """train_max_keypoints: a training batch keeps the detector's best keypoints, validation all of them."""
-    model = CoffeeModule(**SMALL, train_max_keypoints=8)
-    full = CoffeeModule(**SMALL)
+    # Without the keypoint floor: these small frames fall short of it, and its second pass ranks by a score
+    # whose order is not its selection's (the floor's own test covers a budget under the floor).
+    small = {**SMALL, "detector": {**SMALL["detector"], "min_keypoints": 0}}
+    model = CoffeeModule(**small, train_max_keypoints=8)
+    full = CoffeeModule(**small)
     full.load_state_dict(model.state_dict())
     batch = _batch(tiny_pairs_root, "train", [0, 1])
     with torch.no_grad():
