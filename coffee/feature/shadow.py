@@ -778,13 +778,9 @@ class ShadowKeypointDetector(nn.Module):
         few = (counts < self.min_keypoints).nonzero().squeeze(1).tolist()
         if not few:
             return sites
-        again = detect_shadow_keypoints(
-            image[few], K[few], sun[few], max_keypoints=max_sites, sigma=self.sigma,
-            edge_threshold=self.fallback_edge_threshold, temperature=self.temperature,
-            lit_threshold=self.lit_threshold, lit_temperature=self.lit_temperature,
-            lit_distance=self.lit_distance, max_shadow_length=self.max_shadow_length,
-            march_step=self.march_step, nms_radius=0,
-        )  # fmt: skip
+        again = self._detect(
+            image[few], K[few], sun[few], max_sites, 0, edge_threshold=self.fallback_edge_threshold
+        )
         return _replace_frames(sites, again, few)
 
     def _detect(
@@ -795,14 +791,17 @@ class ShadowKeypointDetector(nn.Module):
         max_keypoints: int,
         nms_radius: int,
         min_keypoints: int = 0,
+        edge_threshold: float | None = None,
     ) -> ShadowKeypoints:
+        """:func:`detect_shadow_keypoints` with this detector's settings (``edge_threshold``: another
+        than its own)."""
         return detect_shadow_keypoints(
             image,
             K,
             sun,
             max_keypoints=max_keypoints,
             sigma=self.sigma,
-            edge_threshold=self.edge_threshold,
+            edge_threshold=self.edge_threshold if edge_threshold is None else edge_threshold,
             temperature=self.temperature,
             lit_threshold=self.lit_threshold,
             lit_temperature=self.lit_temperature,
