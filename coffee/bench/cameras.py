@@ -210,6 +210,15 @@ class MethodRun:
             "median_true_angle_deg": float(np.median(self.true_angle_deg)) if self.true_angle_deg else nan,
         }
 
+    def per_pair(self) -> dict[str, list]:
+        """Per pair, as a bench's ``--json`` holds them: pose found, error and true angle (deg), seconds."""
+        return {
+            "ok": self.ok,
+            "rotation_error_deg": self.rotation_error_deg,
+            "true_angle_deg": self.true_angle_deg,
+            "seconds": self.seconds,
+        }
+
 
 def reason_kind(reason: str) -> str:
     """A no-pose reason without its numbers: "too few matches (0, need 5)" -> "too few matches"."""
@@ -490,7 +499,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             {
                 "camera": {**asdict(cam), "name": cam.name, "focal_px": cam.focal_px},
                 **{
-                    run.method: {**run.summary(), "reasons": dict(run.reasons), **_per_pair(run)}
+                    run.method: {**run.summary(), "reasons": dict(run.reasons), **run.per_pair()}
                     for run in runs
                 },
             }
@@ -500,15 +509,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
     return result
-
-
-def _per_pair(run: MethodRun) -> dict[str, list]:
-    return {
-        "ok": run.ok,
-        "rotation_error_deg": run.rotation_error_deg,
-        "true_angle_deg": run.true_angle_deg,
-        "seconds": run.seconds,
-    }
 
 
 if __name__ == "__main__":

@@ -27,7 +27,6 @@ import numpy as np
 
 from coffee.bench.cameras import (
     TRAINING_CAMERA,
-    _per_pair,
     add_run_arguments,
     build_baselines,
     format_table,
@@ -138,7 +137,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 {
                     "camera": cam.name,
                     "change": change.name,
-                    **{r.method: {**r.summary(), "reasons": dict(r.reasons), **_per_pair(r)} for r in runs},
+                    **{r.method: {**r.summary(), "reasons": dict(r.reasons), **r.per_pair()} for r in runs},
                 }
             )
     print(
