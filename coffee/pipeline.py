@@ -31,7 +31,7 @@ from torch import nn
 
 from coffee.checks import as_tensor, check_count
 from coffee.data.photometric import RGB_LUMINANCE
-from coffee.geometry.pose import RelativePose, estimate_relative_pose
+from coffee.geometry.pose import MIN_MATCHES, RelativePose, estimate_relative_pose
 from coffee.geometry.rotation import pose_matrix
 from coffee.matching.glue import MatcherOutput
 from coffee.matching.refine import MatchRefiner, load_refiner, refiner_metadata
@@ -184,7 +184,7 @@ class Coffee(ModelLayers, nn.Module):
         pose_refine: bool = True,
         refiner: MatchRefiner | None = None,
         pose_trials: int = 3,
-        pose_min_inliers: int = 5,
+        pose_min_inliers: int = MIN_MATCHES,
     ) -> None:
         super().__init__()
         if not isinstance(model, CoffeeModel):
@@ -197,7 +197,7 @@ class Coffee(ModelLayers, nn.Module):
         self.pose_threshold_px = float(pose_threshold_px)
         self.pose_refine = bool(pose_refine)
         self.pose_trials = check_count(pose_trials, "pose_trials")
-        self.pose_min_inliers = check_count(pose_min_inliers, "pose_min_inliers", 5)
+        self.pose_min_inliers = check_count(pose_min_inliers, "pose_min_inliers", MIN_MATCHES)
 
     @classmethod
     def from_pretrained(

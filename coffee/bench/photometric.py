@@ -132,11 +132,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             changed = change_samples(samples, change, args.noise_seed)
             runs = [run_coffee(model, changed), *(run_baseline(changed, m, args.pose_k) for m in baselines)]
             rows.append((cam, *runs))
-            labels.append(f"{cam.name} {change.name}" if len(args.cameras) > 1 else change.name)
+            labels.append(f"{cam.name} {change.spec}" if len(args.cameras) > 1 else change.spec)
             result.append(
                 {
                     "camera": cam.name,
-                    "change": change.name,
+                    "change": change.spec,
                     **{r.method: {**r.summary(), "reasons": dict(r.reasons), **r.per_pair()} for r in runs},
                 }
             )
@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     title = "camera and change" if len(args.cameras) > 1 else f"{args.cameras[0].name}: change"
     print(format_table(rows, args.good_deg, labels=labels, title=title))
-    out = {"args": {**vars(args), "changes": [c.name for c in args.changes],
+    out = {"args": {**vars(args), "changes": [c.spec for c in args.changes],
                     "cameras": [c.name for c in args.cameras]}, "rows": result}  # fmt: skip
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1) + "\n")

@@ -85,29 +85,29 @@ def _blur(sigma: float) -> Callable:
     import cv2  # lazy: only this change needs OpenCV
 
     def blur(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        return cv2.GaussianBlur(_check_frame(x), (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+        return cv2.GaussianBlur(x, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
 
     return blur
 
 
 def _gain(factor: float) -> Callable:
     def gain(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        return np.clip(_check_frame(x) * factor, 0.0, 1.0)
+        return np.clip(x * factor, 0.0, 1.0)
 
     return gain
 
 
 def _noise(sigma: float) -> Callable:
     def noise(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        x = _check_frame(x)
         return np.clip(x + rng.normal(0.0, sigma, x.shape), 0.0, 1.0)
 
     return noise
 
 
-# name -> (takes a value, builder); a builder without a value returns the change itself.
+# name -> (takes a value, builder); a builder without a value returns the change itself. A step gets the
+# frame checked once by PhotometricChange (float64, (H,W), in [0, 1]) and keeps it in [0, 1].
 CHANGES: dict[str, tuple[bool, Callable]] = {
-    "none": (False, lambda x, rng: _check_frame(x)),
+    "none": (False, lambda x, rng: x),
     "srgb": (False, _srgb_png),
     "linear": (False, _linear),
     "blur": (True, _blur),
@@ -126,10 +126,6 @@ class PhotometricChange:
 
     spec: str
     steps: tuple[Callable, ...]
-
-    @property
-    def name(self) -> str:
-        return self.spec
 
     def __call__(self, frame: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         x = _check_frame(frame)

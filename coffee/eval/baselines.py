@@ -29,6 +29,7 @@ import torch
 
 from coffee.checks import as_numpy
 from coffee.eval import metrics
+from coffee.geometry.pose import MIN_MATCHES
 
 __all__ = [
     "FeatureMethod",
@@ -172,7 +173,7 @@ class FeatureMethod(ABC):
 
     def pose_min_inliers(self) -> int:
         """The fewest inliers the pose solver may rest this method's pose on (the five-point solver's 5)."""
-        return 5
+        return MIN_MATCHES
 
     def match_points(self, feats0: Features, feats1: Features, matches: np.ndarray) -> np.ndarray:
         """(L,2) frame-1 positions of matches (L,2), as the method hands them to the pose solver: the

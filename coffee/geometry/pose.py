@@ -29,6 +29,7 @@ from coffee.geometry.rotation import _safe_norm, pose_matrix
 from coffee.geometry.rotation import rotation_error as rotation_error  # the pose errors, beside the solver
 
 __all__ = [
+    "MIN_MATCHES",
     "POSE_METHODS",
     "RelativePose",
     "RelativePoseEstimator",
@@ -38,7 +39,7 @@ __all__ = [
 ]
 
 POSE_METHODS = ("magsac", "ransac", "kornia", "poselib")
-_MIN_MATCHES = 5  # the five-point solver's minimal sample
+MIN_MATCHES = 5  # the five-point solver's minimal sample
 # |det K| below this is a singular camera: a real one has focal lengths of a pixel or more (det >= 1).
 _MIN_DET_K = 1e-12
 # A median inlier parallax under this fraction of the inlier threshold is no parallax at all.
@@ -167,7 +168,7 @@ def _kornia(x0, x1, thr, confidence, max_iterations, weights, seed):
     )  # max_iter would count batches of 2048 samples: budget the samples themselves, like OpenCV
     w = None if weights is None else torch.from_numpy(weights)
     E, inl = ransac(p0, p1, w)
-    if not bool(torch.isfinite(E).all()) or float(E.abs().sum()) == 0.0 or int(inl.sum()) < _MIN_MATCHES:
+    if not bool(torch.isfinite(E).all()) or float(E.abs().sum()) == 0.0 or int(inl.sum()) < MIN_MATCHES:
         return None, inl.numpy().astype(bool), None, None
     eye = torch.eye(3, dtype=torch.float64)
     R, t, X, _ = motion_from_essential_choose_solution(E, eye, eye, p0, p1, mask=inl)
@@ -186,7 +187,7 @@ def _poselib(x0, x1, thr, confidence, max_iterations):
     opts = {"max_epipolar_error": thr, "success_prob": confidence, "max_iterations": max_iterations}
     pose, info = poselib.estimate_relative_pose(x0, x1, camera, camera, opts, {})
     inl = np.asarray(info.get("inliers", []), dtype=bool)
-    if inl.shape != (len(x0),) or info.get("num_inliers", 0) < _MIN_MATCHES:
+    if inl.shape != (len(x0),) or info.get("num_inliers", 0) < MIN_MATCHES:
         return None, np.zeros(len(x0), bool), None, None
     R, t = np.asarray(pose.R), np.asarray(pose.t)
     return _skew(t / max(np.linalg.norm(t), 1e-300)) @ R, inl, R, t
@@ -258,7 +259,7 @@ def _refine(p0, p1, x0, x1, K0, K1, R, t, inliers, threshold_px: float, thr: flo
         keep = (err < thr) & front
         if best is None or keep.sum() > best[2].sum():
             best = (R, sign * t, keep)
-    return best if best[2].sum() >= _MIN_MATCHES else None
+    return best if best[2].sum() >= MIN_MATCHES else None
 
 
 def _msac_cost(x0: np.ndarray, x1: np.ndarray, R: np.ndarray, t: np.ndarray, thr: float) -> float:
@@ -286,7 +287,7 @@ def estimate_relative_pose(
     seed: int | None = 0,
     refine: bool = False,
     trials: int = 3,
-    min_inliers: int = _MIN_MATCHES,
+    min_inliers: int = MIN_MATCHES,
 ) -> RelativePose:
     """Robust relative pose of camera 1 w.r.t. camera 0 from pixel correspondences.
 
@@ -332,7 +333,7 @@ def estimate_relative_pose(
     if method not in POSE_METHODS:
         raise ValueError(f"unknown pose method {method!r}; choose one of {POSE_METHODS}")
     trials = check_count(trials, "trials")
-    min_inliers = check_count(min_inliers, "min_inliers", _MIN_MATCHES)
+    min_inliers = check_count(min_inliers, "min_inliers", MIN_MATCHES)
     try:
         p0, p1 = as_numpy(kpts0, np.float64), as_numpy(kpts1, np.float64)
         K0n, K1n = as_numpy(K0, np.float64), as_numpy(K1, np.float64)
@@ -345,9 +346,9 @@ def estimate_relative_pose(
         return _failure(n, why, method, start)
 
     use = np.ones(n, dtype=bool) if w is None else (np.isfinite(w) & (w > 0))
-    if use.sum() < _MIN_MATCHES:
+    if use.sum() < MIN_MATCHES:
         return _failure(
-            n, f"too few matches with positive weight: {int(use.sum())} < {_MIN_MATCHES}", method, start
+            n, f"too few matches with positive weight: {int(use.sum())} < {MIN_MATCHES}", method, start
         )
     idx = np.flatnonzero(use)
     x0, x1 = _normalise(p0[idx], K0n), _normalise(p1[idx], K1n)
@@ -379,7 +380,7 @@ def estimate_relative_pose(
             continue
         inl = inl[np.argsort(order)]  # back to the matches' own order
         R, t = np.asarray(R, np.float64), np.ravel(np.asarray(t, np.float64))
-        if refine and inl.sum() >= _MIN_MATCHES:
+        if refine and inl.sum() >= MIN_MATCHES:
             polished = _refine(p0[idx], p1[idx], x0, x1, K0n, K1n, R, t, inl, threshold_px, thr)
             if polished is not None:
                 R, t, inl = polished
@@ -479,8 +480,8 @@ def _data_problem(
     finite = np.isfinite(p0).all(axis=1) & np.isfinite(p1).all(axis=1)
     if not finite.all():
         return f"{int((~finite).sum())} of {n} matches contain NaN or infinite values"
-    if n < _MIN_MATCHES:
-        return f"too few matches: {n} < {_MIN_MATCHES} needed by the five-point solver"
+    if n < MIN_MATCHES:
+        return f"too few matches: {n} < {MIN_MATCHES} needed by the five-point solver"
     return ""
 
 
@@ -517,7 +518,7 @@ class RelativePoseEstimator(nn.Module):
         max_iterations: int = 10000,
         refine: bool = False,
         trials: int = 3,
-        min_inliers: int = _MIN_MATCHES,
+        min_inliers: int = MIN_MATCHES,
     ) -> None:
         super().__init__()
         if method not in POSE_METHODS:
@@ -525,7 +526,7 @@ class RelativePoseEstimator(nn.Module):
         self.method, self.threshold_px = method, threshold_px
         self.confidence, self.max_iterations, self.refine = confidence, max_iterations, refine
         self.trials = check_count(trials, "trials")
-        self.min_inliers = check_count(min_inliers, "min_inliers", _MIN_MATCHES)
+        self.min_inliers = check_count(min_inliers, "min_inliers", MIN_MATCHES)
 
     def forward(self, kpts0, kpts1, K0, K1, range_m: float | None = None, weights=None) -> RelativePose:
         return estimate_relative_pose(
