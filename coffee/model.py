@@ -197,6 +197,8 @@ class CoffeeFeatures:
         frame: the map between the working frame and the caller's image (identity without resampling).
         support: the edge sites the descriptor convolved over (``descriptor.support == "edges"``), else None.
         image: (B,1,H,W) the frames the detector saw (the working frames): what a match refinement reads.
+        K: (B,3,3) the working frames' intrinsics and sun: (B,3) the sun vectors the detector was given;
+            with ``image``, what :meth:`CoffeeModel.redetect` detects again.
     """
 
     detections: ShadowKeypoints
@@ -205,6 +207,8 @@ class CoffeeFeatures:
     frame: WorkingFrame
     support: ShadowKeypoints | None = None
     image: torch.Tensor | None = None
+    K: torch.Tensor | None = None
+    sun: torch.Tensor | None = None
 
     @property
     def keypoints(self) -> torch.Tensor:
@@ -392,7 +396,33 @@ class CoffeeModel(nn.Module):
         clock.lap("detector")
         descriptors = self._describe(image, detections, support)
         clock.lap("descriptor")
-        return CoffeeFeatures(detections, descriptors, frame.size, frame, support, image)
+        return CoffeeFeatures(detections, descriptors, frame.size, frame, support, image, K, sun)
+
+    def redetect(self, features: CoffeeFeatures, edge_threshold: float) -> CoffeeFeatures:
+        """The same frames detected again in one pass at another edge threshold, and described.
+
+        Reads the working frames the features carry (no resampling again); ``coffee.pipeline.Coffee``'s
+        second look at a pair it could hardly match (``Coffee.retry_matches``).
+
+        Raises:
+            ValueError: features without their working frames (``image``, ``K``, ``sun``), or a threshold
+                that is not positive.
+        """
+        if features.image is None or features.K is None or features.sun is None:
+            raise ValueError("redetect needs the features' working frames, their K and sun (image, K, sun)")
+        if not float(edge_threshold) > 0:
+            raise ValueError(f"edge_threshold must be positive, got {edge_threshold}")
+        image, K, sun = features.image, features.K, features.sun
+        detections = self.detector(image, K, sun, edge_threshold=float(edge_threshold))
+        support = None
+        if self.descriptor.support == "edges":
+            support = self.detector.edge_sites(
+                image, K, sun, self.descriptor.max_support_sites, edge_threshold=float(edge_threshold)
+            )
+        descriptors = self._describe(image, detections, support)
+        return CoffeeFeatures(
+            detections, descriptors, features.image_size, features.frame, support, image, K, sun
+        )
 
     def _describe(
         self, image: torch.Tensor, detections: ShadowKeypoints, support: ShadowKeypoints | None

@@ -45,9 +45,20 @@ from coffee.model import (
     weights_digest,
 )
 
-__all__ = ["Coffee", "CoffeeFeatures", "PoseEstimate", "default_checkpoint", "fitting_refiner"]
+__all__ = [
+    "RETRY_MATCHES",
+    "Coffee",
+    "CoffeeFeatures",
+    "PoseEstimate",
+    "default_checkpoint",
+    "fitting_refiner",
+]
 
 ArrayLike = np.ndarray | torch.Tensor
+
+# Coffee.retry_matches: a pair the rule gives fewer matches is matched again at the detector's fallback edge
+# threshold. Chosen on the 215 validation pairs through relative_pose (docs/pose.md, "A second look").
+RETRY_MATCHES = 80
 
 
 def default_checkpoint() -> Path:
@@ -174,6 +185,13 @@ class Coffee(ModelLayers, nn.Module):
             five-point solver's 5 by default). A pair the matcher cannot match still hands the solver the
             rule's 16 best guesses, and a pose on a handful of them is noise: 10 turns those into "no
             pose", at the price of more pairs without one (docs/pose.md).
+        retry_matches: the second look. A pair whose match rule gives fewer matches than this is
+            matched again with both frames detected at the detector's ``fallback_edge_threshold`` (the
+            keypoint floor's, 0.025 as shipped: more, weaker shadow edges), and the attempt with more
+            matches is kept (:meth:`match_pair`). Few matches is what a wrong pose looks like before it is
+            solved: on the 215 validation pairs every pair with fewer than 80 had a rotation error over
+            5 degrees (docs/pose.md, "A second look"). 0, or a detector without a fallback threshold:
+            one look.
     """
 
     def __init__(
@@ -185,6 +203,7 @@ class Coffee(ModelLayers, nn.Module):
         refiner: MatchRefiner | None = None,
         pose_trials: int = 3,
         pose_min_inliers: int = MIN_MATCHES,
+        retry_matches: int = RETRY_MATCHES,
     ) -> None:
         super().__init__()
         if not isinstance(model, CoffeeModel):
@@ -198,6 +217,7 @@ class Coffee(ModelLayers, nn.Module):
         self.pose_refine = bool(pose_refine)
         self.pose_trials = check_count(pose_trials, "pose_trials")
         self.pose_min_inliers = check_count(pose_min_inliers, "pose_min_inliers", MIN_MATCHES)
+        self.retry_matches = check_count(retry_matches, "retry_matches", 0)
 
     @classmethod
     def from_pretrained(
@@ -218,7 +238,7 @@ class Coffee(ModelLayers, nn.Module):
                 on a model with the same detector and working scale, such as the one a fine-tune of the
                 matcher started from), else none; None: no refinement.
             kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine, pose_trials,
-                pose_min_inliers).
+                pose_min_inliers, retry_matches).
         """
         weights = Path(path) if path is not None else default_checkpoint()
         if path is None and not weights.is_file():
@@ -310,11 +330,45 @@ class Coffee(ModelLayers, nn.Module):
 
     @torch.inference_mode()
     def match_and_refine(
-        self, f0: CoffeeFeatures, f1: CoffeeFeatures
+        self, f0: CoffeeFeatures, f1: CoffeeFeatures, timings: dict[str, float] | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`match` and the matches' frame-1 positions (:meth:`match_points`) at once, the refiner run
-        once: ``(pairs, scores, points1)`` (:meth:`refine_matches`)."""
-        return self.refine_matches(f0, f1, *self.select(self.model.match(f0, f1), f0, f1))
+        once: ``(pairs, scores, points1)`` (:meth:`refine_matches`). ``timings``: seconds of ``match``
+        (matcher and rule) and, with a refiner, ``refine`` are added."""
+        t0 = time.perf_counter()
+        pairs, scores = self.select(self.model.match(f0, f1), f0, f1)
+        t1 = time.perf_counter()
+        out = self.refine_matches(f0, f1, pairs, scores)
+        if timings is not None:
+            timings["match"] = timings.get("match", 0.0) + t1 - t0
+            if self.refiner is not None:
+                timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t1
+        return out
+
+    @torch.inference_mode()
+    def match_pair(
+        self, f0: CoffeeFeatures, f1: CoffeeFeatures, timings: dict[str, float] | None = None
+    ) -> tuple[CoffeeFeatures, CoffeeFeatures, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`match_and_refine` with the second look (:attr:`retry_matches`): what ``relative_pose``
+        solves on. Returns ``(f0, f1, pairs, scores, points1)``: the features the matches index (those
+        given, or both frames detected again at the detector's fallback edge threshold when that attempt
+        found more matches) and :meth:`match_and_refine` of them. ``timings``: as
+        :meth:`match_and_refine`'s, with ``redetect`` when the second look ran.
+        """
+        pairs, scores, points1 = self.match_and_refine(f0, f1, timings)
+        threshold = self.detector.fallback_edge_threshold
+        if len(pairs) >= self.retry_matches or threshold is None:
+            return f0, f1, pairs, scores, points1
+        t0 = time.perf_counter()
+        g0, g1 = self.model.redetect(f0, threshold), self.model.redetect(f1, threshold)
+        if timings is not None:
+            timings["redetect"] = time.perf_counter() - t0
+        if not (g0.mask.any() and g1.mask.any()):
+            return f0, f1, pairs, scores, points1
+        again = self.match_and_refine(g0, g1, timings)
+        if len(again[0]) > len(pairs):
+            return g0, g1, *again
+        return f0, f1, pairs, scores, points1
 
     def select(
         self, output: MatcherOutput, f0: CoffeeFeatures, f1: CoffeeFeatures
@@ -413,14 +467,7 @@ class Coffee(ModelLayers, nn.Module):
             n0, n1 = int(f0.mask.sum()), int(f1.mask.sum())
             kpts0, kpts1 = self.keypoints(f0), self.keypoints(f1)
             return _no_pose(f"no keypoints ({n0} in frame 0, {n1} in frame 1)", timings, kpts0, kpts1)
-        t0 = time.perf_counter()
-        with torch.inference_mode():
-            pairs, scores = self.select(self.model.match(f0, f1), f0, f1)
-        t1 = time.perf_counter()
-        timings["match"] = t1 - t0
-        pairs, scores, points1 = self.refine_matches(f0, f1, pairs, scores)
-        if self.refiner is not None:
-            timings["refine"] = time.perf_counter() - t1
+        f0, f1, pairs, scores, points1 = self.match_pair(f0, f1, timings)
         return self.pose_from_matches(f0, f1, pairs, scores, K0, K1, range_m, timings, points1)
 
     def pose_from_matches(

@@ -163,6 +163,58 @@ def test_the_solver_runs_as_many_trials_as_the_pipeline_asks(pairs, monkeypatch)
         Coffee(shipped.model, pose_min_inliers=4)
 
 
+def test_a_pair_with_few_matches_gets_a_second_look(pairs, monkeypatch):
+    """Fewer matches than ``retry_matches``: both frames are detected again at the fallback threshold, and
+    the attempt with more matches is the one solved on; 0 never looks again."""
+    from coffee.feature import detect_shadow_keypoints
+    from coffee.model import CoffeeModel
+
+    shipped = Coffee.from_pretrained()
+    assert shipped.retry_matches == 80 and shipped.detector.fallback_edge_threshold == 0.025
+    img0, img1, K, sun0, sun1 = _numpy_pair(pairs[0])
+    # A first pass that finds a handful of keypoints (no floor), so the second look finds more matches.
+    squint = Coffee(shipped.model, refiner=shipped.refiner)
+    squint.detector.edge_threshold.data.fill_(0.1)
+    squint.detector.min_keypoints = 0
+    f0, f1 = squint.extract(img0, K, sun0), squint.extract(img1, K, sun1)
+    first, _, _ = squint.match_and_refine(f0, f1)
+    g0, g1, again, *_ = squint.match_pair(f0, f1)
+    assert len(first) < 80 and len(again) > len(first) and g0 is not f0 and g1 is not f1
+    # The second look's keypoints: one pass at the fallback threshold on the working frame it had.
+    low = detect_shadow_keypoints(
+        f0.image, f0.K, f0.sun, max_keypoints=squint.detector.max_keypoints, sigma=squint.detector.sigma,
+        edge_threshold=0.025, nms_radius=squint.detector.nms_radius,
+    )  # fmt: skip
+    torch.testing.assert_close(g0.keypoints, low.keypoints)
+    assert g0.frame is f0.frame and g0.image is f0.image
+    result = squint.relative_pose(img0, img1, K, sun0, sun1)
+    np.testing.assert_array_equal(result.matches, again)
+    np.testing.assert_array_equal(result.keypoints0, squint.keypoints(g0))
+    assert result.ok and "redetect" in result.timings
+    # One look: never detected again.
+    calls = []
+    monkeypatch.setattr(CoffeeModel, "redetect", lambda self, f, t: calls.append(t) or f)
+    squint.retry_matches = 0
+    once = squint.relative_pose(img0, img1, K, sun0, sun1)
+    np.testing.assert_array_equal(once.matches, first)
+    assert calls == [] and "redetect" not in once.timings
+    for bad in (-1, 2.5):
+        with pytest.raises(ValueError, match="retry_matches must be a whole number"):
+            Coffee(shipped.model, retry_matches=bad)
+
+
+def test_redetect_needs_the_working_frames(pairs):
+    import dataclasses
+
+    model = Coffee.from_pretrained()
+    img0, _, K, sun0, _ = _numpy_pair(pairs[0])
+    f = model.extract(img0, K, sun0)
+    with pytest.raises(ValueError, match="working frames"):
+        model.model.redetect(dataclasses.replace(f, image=None), 0.025)
+    with pytest.raises(ValueError, match="edge_threshold must be positive"):
+        model.model.redetect(f, 0.0)
+
+
 @pytest.mark.slow
 def test_track_describes_each_frame_once(model, pairs, monkeypatch):
     s = pairs[0]

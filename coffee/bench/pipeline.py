@@ -230,10 +230,11 @@ def bench_coffee(
     """Time COFFEE's stages on every pair (frame 1 described, matched with frame 0, pose solved).
 
     Every stage is the one model's: ``CoffeeModel.extract`` (resampling to the working scale, detector,
-    descriptor, timed inside it), ``match`` + ``select_matches`` (the matcher and the shipped match rule),
-    then the pose stage: ``Coffee.refine_matches`` (the match refiner and its confidence, when the weights
-    have one) and the solver on the best ``pose_k`` with the pipeline's threshold and polish
-    (``pose_refine``), run ``pose_trials`` times: ``Coffee.pose_from_matches``, as ``relative_pose``.
+    descriptor, timed inside it), ``Coffee.match_pair`` (the matcher and the shipped match rule, and the
+    second look on a pair with few matches), then the pose stage: the match refiner and its confidence
+    (when the weights have one; it runs inside ``match_pair``, its time is moved here) and the solver on
+    the best ``pose_k`` with the pipeline's threshold and polish (``pose_refine``), run ``pose_trials``
+    times: ``Coffee.pose_from_matches``, as ``relative_pose``.
     """
     from coffee.model import CoffeeModel
     from coffee.pipeline import Coffee
@@ -267,18 +268,20 @@ def bench_coffee(
         with torch.inference_mode():
             f0 = model.extract(img0, K0, s0)
             f1 = model.extract(img1, K1, s1, timings=stages)
-            t2 = now()
-            pairs, scores = coffee.select(model.match(f0, f1), f0, f1)
-            t3 = now()
-        # The pose stage: the match refinement and its confidence (when the model ships a refiner), then
-        # the solver on the best pose_k, as relative_pose.
-        pairs, scores, points1 = coffee.refine_matches(f0, f1, pairs, scores)
+        # Coffee.match_pair, as relative_pose: the matcher and the rule (with the second look, when the pair
+        # takes it: its detection counts here too), then the match refinement and its confidence (when the
+        # model ships a refiner), which is counted in the pose stage with the solver on the best pose_k.
+        match: dict[str, float] = {}
+        t2 = now()
+        f0, f1, pairs, scores, points1 = coffee.match_pair(f0, f1, match)
+        t3 = now()
         top = slice(0, pose_k)
         K0, K1 = sample["K0"].numpy(), sample["K1"].numpy()
         coffee.pose_from_matches(f0, f1, pairs[top], scores[top], K0, K1, points1=points1[top])
         t4 = time.perf_counter()
         if record:
-            for stage, seconds in {**stages, "matcher": t3 - t2, "pose": t4 - t3}.items():
+            refine = match.get("refine", 0.0)
+            for stage, seconds in {**stages, "matcher": t3 - t2 - refine, "pose": t4 - t3 + refine}.items():
                 rec.add(stage, seconds)
             rec.keypoints.append(int(f1.mask.sum()))
             rec.matches.append(len(pairs))

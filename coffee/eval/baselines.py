@@ -163,6 +163,14 @@ class FeatureMethod(ABC):
             feats0.descriptors, feats1.descriptors, self.ratio if ratio is None else ratio, self.binary
         )
 
+    def match_pair(
+        self, feats0: Features, feats1: Features
+    ) -> tuple[Features, Features, np.ndarray, np.ndarray]:
+        """:meth:`match` as the method's pipeline matches a pair: ``(feats0, feats1, matches, scores)``,
+        the features the matches index. A method that may look at a pair again with other features
+        (COFFEE's second look, ``Coffee.match_pair``) returns those; here the features given."""
+        return feats0, feats1, *self.match(feats0, feats1)
+
     def pose_threshold(self, feats0: Features, feats1: Features, threshold_px: float) -> float:
         """The pose solver's inlier threshold for this pair: ``threshold_px``, the keypoints' own pixels."""
         return threshold_px

@@ -26,7 +26,8 @@
     (one per checkpoint, or one for all) sets each pipeline's ``pose_refine``: the same weights twice with
     ``off`` and ``on`` measure the pose solver's polish alone; ``--pose-trials 1 3`` sets each pipeline's
     ``pose_trials`` the same way (the solver's runs, the best kept), ``--pose-min-inliers 5 10`` its
-    ``pose_min_inliers`` (the fewest inliers a pose may rest on).
+    ``pose_min_inliers`` (the fewest inliers a pose may rest on), ``--retry-matches 0 80`` its
+    ``retry_matches`` (the second look at a pair with fewer matches).
 
 ``refiner-confidence ROOT:SPLIT [ROOT:SPLIT ...] [--scales PX ...] [--refiner FILE] [--write]``
     A sweep of the match refiner's ``confidence_scale`` (``coffee.matching.MatchRefiner.confidence``, by
@@ -293,7 +294,7 @@ def _parse_set(spec: str, p: argparse.ArgumentParser) -> tuple[Path, str]:
 
 
 def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
-    from coffee.pipeline import Coffee
+    from coffee.pipeline import RETRY_MATCHES, Coffee
 
     if len(args.checkpoint) < 2:
         p.error("compare needs at least two --checkpoint")
@@ -307,18 +308,20 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
 
     refine, trials = each(args.pose_refine, "--pose-refine"), each(args.pose_trials, "--pose-trials")
     least = each(args.pose_min_inliers, "--pose-min-inliers")
+    retry = each(args.retry_matches, "--retry-matches")
     coffees = [
-        Coffee.from_pretrained(c, pose_refine=r == "on", pose_trials=n, pose_min_inliers=m)
-        for c, r, n, m in zip(args.checkpoint, refine, trials, least)
+        Coffee.from_pretrained(c, pose_refine=r == "on", pose_trials=n, pose_min_inliers=m, retry_matches=q)
+        for c, r, n, m, q in zip(args.checkpoint, refine, trials, least, retry)
     ]
     e = paired_rotation_errors(coffees, samples)
     labels = [f"[{chr(65 + i)}]" for i in range(len(coffees))]
     print(f"{len(coffees)} models on {len(samples)} pairs, through Coffee.relative_pose; degrees")
-    for label, c, r, n, m in zip(labels, args.checkpoint, refine, trials, least, strict=True):
+    for label, c, r, n, m, q in zip(labels, args.checkpoint, refine, trials, least, retry, strict=True):
         notes = [
             " (pose_refine off)" if r == "off" else "",
             f" (pose_trials {n})" if n != 3 else "",
             f" (pose_min_inliers {m})" if m != 5 else "",
+            f" (retry_matches {q})" if q != RETRY_MATCHES else "",
         ]
         print(f"  {label} {c}" + "".join(notes))
     of = np.asarray(names)
@@ -342,6 +345,7 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
                     "pose_refine": refine,
                     "pose_trials": trials,
                     "pose_min_inliers": least,
+                    "retry_matches": retry,
                     "sets": names,
                     "errors_deg": e.tolist(),
                 },
@@ -371,6 +375,8 @@ def _samples(root: Path, split: str, num_pairs: int | None) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from coffee.pipeline import RETRY_MATCHES
+
     p = argparse.ArgumentParser(prog="python -m coffee.eval.calibrate", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="what", required=True)
     ws = sub.add_parser("working-scale", help="measure the working scale on a split's frames")
@@ -396,6 +402,7 @@ def main(argv: list[str] | None = None) -> None:
         "--pose-refine": {"choices": ("on", "off"), "default": ["on"]},
         "--pose-trials": {"type": int, "default": [3], "metavar": "N"},
         "--pose-min-inliers": {"type": int, "default": [5], "metavar": "N"},
+        "--retry-matches": {"type": int, "default": [RETRY_MATCHES], "metavar": "N"},
     }
     for flag, kw in settings.items():
         name, default = flag[2:].replace("-", "_"), kw["default"][0]

@@ -20,6 +20,7 @@ from coffee.checks import as_numpy
 from coffee.eval.baselines import FeatureMethod, Features
 
 if TYPE_CHECKING:
+    from coffee.model import CoffeeFeatures
     from coffee.pipeline import Coffee
 
 __all__ = ["CoffeeMethod"]
@@ -77,7 +78,9 @@ class CoffeeMethod(FeatureMethod):
     def detect_and_describe(self, image, K=None, sun=None) -> Features:
         if K is None or sun is None:
             raise ValueError("COFFEE needs the intrinsics K (3,3) and the sun vector (3,) of each image")
-        f = self.coffee.extract(as_numpy(image, np.float32).squeeze(), K, sun)
+        return self._features(self.coffee.extract(as_numpy(image, np.float32).squeeze(), K, sun))
+
+    def _features(self, f: CoffeeFeatures) -> Features:
         keep = f.mask[0]
         return Features(
             self.coffee.keypoints(f),
@@ -96,6 +99,20 @@ class CoffeeMethod(FeatureMethod):
         # The refiner ran to score them: match_points hands its positions back for these very matches.
         self._refined = (feats0, feats1, pairs, points1)
         return pairs, scores
+
+    def match_pair(
+        self, feats0: Features, feats1: Features
+    ) -> tuple[Features, Features, np.ndarray, np.ndarray]:
+        """``Coffee.match_pair``: :meth:`match` with the pipeline's second look, whose features (both frames
+        detected again) replace the given ones when it found more matches."""
+        if len(feats0) == 0 or len(feats1) == 0:
+            return feats0, feats1, np.zeros((0, 2), np.int64), np.zeros(0)
+        f0, f1 = feats0.extra["features"], feats1.extra["features"]
+        g0, g1, pairs, scores, points1 = self.coffee.match_pair(f0, f1)
+        if g0 is not f0:
+            feats0, feats1 = self._features(g0), self._features(g1)
+        self._refined = (feats0, feats1, pairs, points1)
+        return feats0, feats1, pairs, scores
 
     def match_points(self, feats0: Features, feats1: Features, matches: np.ndarray) -> np.ndarray:
         """``Coffee.match_points``: moved by the pipeline's match refiner when it has one."""

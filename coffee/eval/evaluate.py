@@ -79,7 +79,9 @@ def _evaluate_pair(
     t1 = time.perf_counter()
     f1: Features = method.detect_and_describe(sample["image1"], sample.get("K1"), sample.get("sun1"))
     t2 = time.perf_counter()
-    matches, scores = method.match(f0, f1)
+    # As the method's pipeline matches a pair: COFFEE may look again with both frames detected anew, and
+    # then the ground truth, the precision and the pose are those features'.
+    f0, f1, matches, scores = method.match_pair(f0, f1)
     t3 = time.perf_counter()
     G = ground_truth_matrix(sample, f0.keypoints, f1.keypoints, gt_threshold)
     K0, K1, T = as_numpy(sample["K0"]), as_numpy(sample["K1"]), as_numpy(sample["T_0to1"]).astype(np.float64)

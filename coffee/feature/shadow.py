@@ -754,13 +754,27 @@ class ShadowKeypointDetector(nn.Module):
             p.requires_grad_(not frozen)
         return self
 
-    def forward(self, image: torch.Tensor, K: torch.Tensor, sun: torch.Tensor) -> ShadowKeypoints:
-        """(B,1,H,W) image, (B,3,3) K, (B,3) sun -> :class:`ShadowKeypoints`."""
+    def forward(
+        self, image: torch.Tensor, K: torch.Tensor, sun: torch.Tensor, edge_threshold: float | None = None
+    ) -> ShadowKeypoints:
+        """(B,1,H,W) image, (B,3,3) K, (B,3) sun -> :class:`ShadowKeypoints`.
+
+        ``edge_threshold``: one pass at this threshold instead of the detector's own (and its keypoint
+        floor); ``coffee.pipeline.Coffee``'s second look at a pair it could hardly match.
+        """
+        if edge_threshold is not None:
+            nms = self.nms_radius
+            return self._detect(image, K, sun, self.max_keypoints, nms, edge_threshold=edge_threshold)
         return self._detect(image, K, sun, self.max_keypoints, self.nms_radius, self.min_keypoints)
 
     @torch.no_grad()
     def edge_sites(
-        self, image: torch.Tensor, K: torch.Tensor, sun: torch.Tensor, max_sites: int
+        self,
+        image: torch.Tensor,
+        K: torch.Tensor,
+        sun: torch.Tensor,
+        max_sites: int,
+        edge_threshold: float | None = None,
     ) -> ShadowKeypoints:
         """Every lit-to-dark edge site (no 2D non-max suppression), strongest first, with its shadow size.
 
@@ -768,8 +782,10 @@ class ShadowKeypointDetector(nn.Module):
         descriptor built with ``support="edges"`` convolves over them. Same settings as :meth:`forward`
         but ``nms_radius=0`` and ``max_sites``; no gradient (the sites are the descriptor's context). With
         a keypoint floor, the frames whose keypoints come from the second pass give their sites at its
-        threshold too.
+        threshold too. ``edge_threshold``: one pass at this threshold, as :meth:`forward`'s.
         """
+        if edge_threshold is not None:
+            return self._detect(image, K, sun, max_sites, 0, edge_threshold=edge_threshold)
         sites = self._detect(image, K, sun, max_sites, 0)
         if self.min_keypoints == 0:
             return sites

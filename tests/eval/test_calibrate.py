@@ -137,6 +137,17 @@ def test_cli_compare(tiny_pairs_root, capsys, monkeypatch) -> None:
     assert built == [(True, 1), (True, 3)] and "[A] " + shipped + " (pose_trials 1)" in out
     calibrate.main([*two, "--pose-min-inliers", "10", "5"])
     assert "[A] " + shipped + " (pose_min_inliers 10)" in capsys.readouterr().out
+    monkeypatch.setattr(
+        calibrate,
+        "paired_rotation_errors",
+        lambda cs, ss: built.extend(c.retry_matches for c in cs) or real(cs, ss),
+    )
+    built.clear()
+    calibrate.main([*two, "--retry-matches", "0", "80"])
+    out = capsys.readouterr().out
+    assert (
+        built == [0, 80] and "[A] " + shipped + " (retry_matches 0)" in out and "[B] " + shipped + "\n" in out
+    )
     with pytest.raises(SystemExit):  # three values for two checkpoints
         calibrate.main([*two, "--pose-refine", "on", "off", "on"])
     with pytest.raises(SystemExit):

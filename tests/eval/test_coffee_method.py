@@ -27,18 +27,32 @@ def _pipeline(coffee: Coffee, s: dict):
     )
 
 
-def test_evaluation_and_pipeline_select_the_same_matches(samples):
-    """Same pair through both paths -> identical keypoints, matches, scores and pose threshold."""
+def _squint(coffee: Coffee) -> Coffee:
+    """A detector whose first pass finds a handful of keypoints (no floor): every pair takes the second
+    look at the fallback threshold, and keeps it."""
+    coffee.detector.edge_threshold.data.fill_(0.1)
+    coffee.detector.min_keypoints = 0
+    return coffee
+
+
+@pytest.mark.parametrize("second_look", [False, True])
+def test_evaluation_and_pipeline_select_the_same_matches(samples, second_look):
+    """Same pair through both paths -> identical keypoints, matches, scores and pose threshold, also when
+    the pair takes the second look (both frames detected again at the fallback threshold)."""
     coffee = Coffee.from_pretrained()
     # Built apart, from the shipped file: a second path, not a shared object.
     method = CoffeeMethod(default_checkpoint())
+    if second_look:
+        coffee, method.coffee = _squint(coffee), _squint(method.coffee)
     assert method.name == "COFFEE" and not method.unavailable and not method.random_weights
     for s in samples:
         result = _pipeline(coffee, s)
-        f0 = method.detect_and_describe(s["image0"], s["K0"], s["sun0"])
-        f1 = method.detect_and_describe(s["image1"], s["K1"], s["sun1"])
-        matches, scores = method.match(f0, f1)
+        first0 = method.detect_and_describe(s["image0"], s["K0"], s["sun0"])
+        first1 = method.detect_and_describe(s["image1"], s["K1"], s["sun1"])
+        f0, f1, matches, scores = method.match_pair(first0, first1)
         assert len(matches) >= 5
+        # The second look's features replace the first only where it ran and found more matches.
+        assert (f0 is not first0) == second_look == (len(method.match(first0, first1)[0]) < 16)
         np.testing.assert_array_equal(f0.keypoints, result.keypoints0)
         np.testing.assert_array_equal(f1.keypoints, result.keypoints1)
         np.testing.assert_array_equal(matches, result.matches)
@@ -47,11 +61,14 @@ def test_evaluation_and_pipeline_select_the_same_matches(samples):
         assert method.pose_threshold(f0, f1, coffee.pose_threshold_px) == coffee.pose_threshold(e0, e1)
 
 
-@pytest.mark.parametrize("polish", [True, False])
-def test_evaluation_pose_is_the_pipelines_pose(samples, polish):
+@pytest.mark.parametrize("polish, second_look", [(True, False), (False, False), (True, True)])
+def test_evaluation_pose_is_the_pipelines_pose(samples, polish, second_look):
     """With K at least the rule's match budget, the evaluation solves on exactly the pipeline's matches,
-    with the pipeline's own polish on or off (the run's ``pose_refine`` is off)."""
+    with the pipeline's own polish on or off (the run's ``pose_refine`` is off), and after its second
+    look."""
     coffee = Coffee.from_pretrained(pose_refine=polish, pose_min_inliers=10 if polish else 40)
+    if second_look:
+        coffee = _squint(coffee)
     assert CoffeeMethod(coffee=coffee).pose_refine(False) is polish
     assert CoffeeMethod(coffee=coffee).pose_min_inliers() == coffee.pose_min_inliers
     budget = coffee.model.match_rule.max_matches

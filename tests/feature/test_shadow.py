@@ -689,6 +689,18 @@ def test_keypoint_floor_detects_sparse_frames_again_at_the_fallback_threshold() 
     )
     det = ShadowKeypointDetector(min_keypoints=floor, fallback_edge_threshold=0.02, **args)
     torch.testing.assert_close(det(sparse.image, sparse.K, sparse.sun).keypoints, low.keypoints)
+    # Another threshold asked for (the pipeline's second look) is one pass at it, floor or not.
+    rich_low = detect_shadow_keypoints(rich.image, rich.K, rich.sun, edge_threshold=0.02, **args)
+    assert int(rich_low.mask.sum()) > n_rich
+    torch.testing.assert_close(
+        det(rich.image, rich.K, rich.sun, edge_threshold=0.02).keypoints, rich_low.keypoints
+    )
+    sites = detect_shadow_keypoints(
+        rich.image, rich.K, rich.sun, edge_threshold=0.02, max_keypoints=64, nms_radius=0
+    )
+    torch.testing.assert_close(
+        det.edge_sites(rich.image, rich.K, rich.sun, 64, edge_threshold=0.02).keypoints, sites.keypoints
+    )
 
 
 def test_keypoint_floor_bad_settings_raise() -> None:
