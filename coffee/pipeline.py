@@ -319,7 +319,8 @@ class Coffee(ModelLayers, nn.Module):
     @torch.inference_mode()
     def match(self, f0: CoffeeFeatures, f1: CoffeeFeatures) -> tuple[np.ndarray, np.ndarray]:
         """The selected matches of two frames (batch of one each): the matcher, the model's rule, then the
-        refiner's confidence in them (:meth:`refine_matches`), as ``relative_pose`` ranks them.
+        refiner's confidence in them (:meth:`refine_matches`), as ``relative_pose`` ranks them. One look:
+        :meth:`match_pair` adds the second look at a pair with few matches.
 
         Returns:
             (L,2) int64 index pairs into the frames' valid keypoints (:meth:`keypoints`), best first, and

@@ -82,10 +82,10 @@ def run_coffee_oracle(model, samples, threshold_px: float, frame_pixels: bool = 
 
     def one(s: dict) -> tuple:
         f0, f1, K0, K1 = _features(model, s)
-        pairs, scores = model.match(f0, f1)
+        # As relative_pose matches (its second look included); judged where the solver will see them:
+        # refined, when the model has a match refiner.
+        f0, f1, pairs, scores, points1 = model.match_pair(f0, f1)
         k0, k1 = model.keypoints(f0)[pairs[:, 0]], model.keypoints(f1)[pairs[:, 1]]
-        # Judged where the solver will see them: refined, when the model has a match refiner.
-        points1 = model.match_points(f0, f1, pairs)
         error = np.linalg.norm(_truth(model, s, f0, f1, k0, k1).projected0[0].numpy() - points1, axis=1)
         # By default in pixels of the working frame, where the keypoints were found (the ceiling's 1 px).
         limit = threshold_px if frame_pixels else model.pose_threshold(f0, f1, threshold_px)
