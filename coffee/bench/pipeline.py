@@ -226,6 +226,7 @@ def bench_coffee(
     adaptive: bool = True,
     repeats: int = 1,
     pose_trials: int = 3,
+    retry_matches: int | None = None,
 ) -> StageTimes:
     """Time COFFEE's stages on every pair (frame 1 described, matched with frame 0, pose solved).
 
@@ -234,7 +235,8 @@ def bench_coffee(
     second look on a pair with few matches), then the pose stage: the match refiner and its confidence
     (when the weights have one; it runs inside ``match_pair``, its time is moved here) and the solver on
     the best ``pose_k`` with the pipeline's threshold and polish (``pose_refine``), run ``pose_trials``
-    times: ``Coffee.pose_from_matches``, as ``relative_pose``.
+    times: ``Coffee.pose_from_matches``, as ``relative_pose``. ``retry_matches``: the pipeline's second
+    look (None: as it ships); the note says on how many pairs it ran.
     """
     from coffee.model import CoffeeModel
     from coffee.pipeline import Coffee
@@ -249,6 +251,8 @@ def bench_coffee(
         coffee.detector.max_keypoints = max_keypoints
     if not adaptive:
         coffee.matcher.depth_confidence, coffee.matcher.width_confidence = -1.0, -1.0
+    if retry_matches is not None:
+        coffee.retry_matches = int(retry_matches)
     coffee = coffee.to(device).eval()
     model = coffee.model
     now = _timer(device)
@@ -285,8 +289,12 @@ def bench_coffee(
                 rec.add(stage, seconds)
             rec.keypoints.append(int(f1.mask.sum()))
             rec.matches.append(len(pairs))
+            looks.append("redetect" in match)
 
-    return run_frames(rec, one, frames, device, repeats)
+    looks: list[bool] = []
+    run_frames(rec, one, frames, device, repeats)
+    rec.note += f"; second look (retry_matches {coffee.retry_matches}) on {sum(looks)} of {len(looks)} pairs"
+    return rec
 
 
 def bench_opencv(
@@ -415,6 +423,10 @@ def bench_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument(
         "--pose-trials", type=int, default=3, help="runs of every pose solver, the best kept (1: one run)"
     )
+    p.add_argument(
+        "--retry-matches", type=int, default=None, help="COFFEE's second look below this many matches "
+        "(Coffee.retry_matches; default: as it ships, 0: one look)",
+    )  # fmt: skip
     return p
 
 
@@ -457,6 +469,7 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
             args.pose_k,
             adaptive=not args.no_adaptive,
             pose_trials=trials,
+            retry_matches=args.retry_matches,
         )
         for dev in devices
     ]
