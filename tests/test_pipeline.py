@@ -191,6 +191,16 @@ def test_a_pair_with_few_matches_gets_a_second_look(pairs, monkeypatch):
     np.testing.assert_array_equal(result.matches, again)
     np.testing.assert_array_equal(result.keypoints0, squint.keypoints(g0))
     assert result.ok and "redetect" in result.timings
+    # Frames already detected at the fallback threshold come out the same: not matched again.
+    squint.detector.edge_threshold.data.fill_(0.025)
+    h0, h1 = squint.extract(img0, K, sun0), squint.extract(img1, K, sun1)
+    matched = []
+    real = Coffee.match_and_refine
+    monkeypatch.setattr(Coffee, "match_and_refine", lambda self, *a: matched.append(1) or real(self, *a))
+    squint.retry_matches = 10**6
+    assert squint.match_pair(h0, h1)[0] is h0 and len(matched) == 1
+    monkeypatch.undo()
+    squint.detector.edge_threshold.data.fill_(0.1)
     # One look: never detected again.
     calls = []
     monkeypatch.setattr(CoffeeModel, "redetect", lambda self, f, t: calls.append(t) or f)
