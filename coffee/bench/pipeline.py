@@ -260,6 +260,8 @@ def bench_coffee(
         f"COFFEE ({device.type})", note=note + "; resample: to the working scale", device=device.type
     )
 
+    looks: list[bool] = []  # per recorded pair: did it take the second look
+
     def prep(x, shape):
         return as_tensor(x, torch.float32, device).reshape(shape)
 
@@ -291,7 +293,6 @@ def bench_coffee(
             rec.matches.append(len(pairs))
             looks.append("redetect" in match)
 
-    looks: list[bool] = []
     run_frames(rec, one, frames, device, repeats)
     rec.note += f"; second look (retry_matches {coffee.retry_matches}) on {sum(looks)} of {len(looks)} pairs"
     return rec
