@@ -392,7 +392,8 @@ class CoffeeModel(nn.Module):
                 f"detections hold {detections.keypoints.shape[0]} frames, image {image.shape[0]}"
             )
         if support is None and self.descriptor.support == "edges":
-            support = self.detector.edge_sites(image, K, sun, self.descriptor.max_support_sites)
+            sites = self.descriptor.max_support_sites
+            support = self.detector.edge_sites(image, K, sun, sites, detections.edge_threshold)
         clock.lap("detector")
         descriptors = self._describe(image, detections, support)
         clock.lap("descriptor")
@@ -402,7 +403,9 @@ class CoffeeModel(nn.Module):
         """The same frames detected again in one pass at another edge threshold, and described.
 
         Reads the working frames the features carry (no resampling again); ``coffee.pipeline.Coffee``'s
-        second look at a pair it could hardly match (``Coffee.retry_matches``).
+        second look at a pair it could hardly match (``Coffee.retry_matches``). Returns ``features``
+        itself when every frame was detected at that threshold already (a keypoint floor's fallback):
+        detecting them again would give the same keypoints.
 
         Raises:
             ValueError: features without their working frames (``image``, ``K``, ``sun``), or a threshold
@@ -412,6 +415,9 @@ class CoffeeModel(nn.Module):
             raise ValueError("redetect needs the features' working frames, their K and sun (image, K, sun)")
         if not float(edge_threshold) > 0:
             raise ValueError(f"edge_threshold must be positive, got {edge_threshold}")
+        found = features.detections.edge_threshold
+        if found is not None and torch.equal(found, torch.full_like(found, float(edge_threshold))):
+            return features
         image, K, sun = features.image, features.K, features.sun
         detections = self.detector(image, K, sun, edge_threshold=float(edge_threshold))
         support = None

@@ -364,12 +364,8 @@ class Coffee(ModelLayers, nn.Module):
         g0, g1 = self.model.redetect(f0, threshold), self.model.redetect(f1, threshold)
         if timings is not None:
             timings["redetect"] = time.perf_counter() - t0
-        # Frames the keypoint floor already detected at that threshold come out the same: no new match.
-        same = all(
-            g.keypoints.shape == f.keypoints.shape and torch.equal(g.keypoints, f.keypoints)
-            for g, f in ((g0, f0), (g1, f1))
-        )
-        if same or not (g0.mask.any() and g1.mask.any()):
+        # Both frames already detected at that threshold (the keypoint floor's): no new match to find.
+        if (g0 is f0 and g1 is f1) or not (g0.mask.any() and g1.mask.any()):
             return f0, f1, pairs, scores, points1
         again = self.match_and_refine(g0, g1, timings)
         if len(again[0]) > len(pairs):

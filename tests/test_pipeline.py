@@ -200,6 +200,11 @@ def test_a_pair_with_few_matches_gets_a_second_look(pairs, monkeypatch):
     squint.retry_matches = 10**6
     assert squint.match_pair(h0, h1)[0] is h0 and len(matched) == 1
     monkeypatch.undo()
+    # Only the frame found at another threshold is detected again.
+    assert squint.model.redetect(h1, 0.025) is h1
+    g0, g1, *_ = squint.match_pair(f0, h1)
+    assert g1 is h1 and g0 is not f0
+    torch.testing.assert_close(g0.keypoints, low.keypoints)
     squint.detector.edge_threshold.data.fill_(0.1)
     # One look: never detected again.
     calls = []

@@ -75,6 +75,9 @@ class ShadowKeypoints:
         directions: (B,N,2) unit image direction in which light travels at each keypoint's site (the ray
             the detector walked): a repeatable orientation for describing the keypoint, since it turns
             with the camera and the sun, not with the image axes. Zero on padding rows.
+        edge_threshold: (B,) the edge threshold each frame was detected at (a keypoint floor's fallback
+            threshold for the frames it detected again), detached; None when the keypoints were not found
+            by the detector (built by hand).
     """
 
     keypoints: torch.Tensor
@@ -82,6 +85,7 @@ class ShadowKeypoints:
     scores: torch.Tensor
     mask: torch.Tensor
     directions: torch.Tensor
+    edge_threshold: torch.Tensor | None = None
 
     def to(self, *args, **kwargs) -> ShadowKeypoints:
         """Move/cast every field like ``Tensor.to`` (the mask stays bool)."""
@@ -92,6 +96,7 @@ class ShadowKeypoints:
             self.scores.to(*args, **kwargs),
             self.mask.to(device=kp.device),
             self.directions.to(*args, **kwargs),
+            None if self.edge_threshold is None else self.edge_threshold.to(*args, **kwargs),
         )
 
 
@@ -500,7 +505,8 @@ def detect_shadow_keypoints(
     N = site.shape[1]
     if N == 0:
         empty = image.new_zeros(B, 0)
-        return ShadowKeypoints(image.new_zeros(B, 0, 2), empty, empty.clone(), mask, image.new_zeros(B, 0, 2))
+        zero = image.new_zeros(B, 0, 2)
+        return ShadowKeypoints(zero, empty, empty.clone(), mask, zero.clone(), image.new_full((B,), thr))
 
     # ---- differentiable values at the kept sites ---------------------------------------------------
     bb = torch.arange(B, device=device).repeat_interleave(N)  # (B*N,)
@@ -523,7 +529,7 @@ def detect_shadow_keypoints(
     size = _shadow_size(
         smooth_flat, bb, kp, d, level, q[:, 2:], bright[:, 2:], steps, march_step, max_shadow_length, H, W
     )
-    return _best_first(kp, size, score, d, mask, ordered=sites is None)
+    return _best_first(kp, size, score, d, mask, image.new_full((B,), thr), ordered=sites is None)
 
 
 def _check_arguments(
@@ -657,7 +663,9 @@ def _replace_frames(first: ShadowKeypoints, again: ShadowKeypoints, frames: list
         out = pad(getattr(first, name)).clone()
         out[frames] = pad(getattr(again, name))
         fields[name] = out
-    return ShadowKeypoints(**fields)
+    threshold = first.edge_threshold.clone()
+    threshold[frames] = again.edge_threshold
+    return ShadowKeypoints(**fields, edge_threshold=threshold)
 
 
 def _best_first(
@@ -666,10 +674,11 @@ def _best_first(
     score: torch.Tensor,
     d: torch.Tensor,
     mask: torch.Tensor,
+    threshold: torch.Tensor,
     ordered: bool,
 ) -> ShadowKeypoints:
-    """(B*N,…) values -> :class:`ShadowKeypoints` with padding rows zeroed and, if ``ordered``, best first by
-    the final score (padding last)."""
+    """(B*N,…) values and the frames' (B,) edge threshold -> :class:`ShadowKeypoints` with padding rows
+    zeroed and, if ``ordered``, best first by the final score (padding last)."""
     B, N = mask.shape
     m = mask.reshape(-1)
     zero = torch.zeros((), dtype=kp.dtype, device=kp.device)
@@ -678,7 +687,7 @@ def _best_first(
     kp = torch.where(m.unsqueeze(-1), kp, zero).view(B, N, 2)
     d = torch.where(m.unsqueeze(-1), d.detach(), zero).view(B, N, 2)
     if not ordered:
-        return ShadowKeypoints(kp, size, score, mask, d)
+        return ShadowKeypoints(kp, size, score, mask, d, threshold)
     order = torch.argsort(torch.where(mask, score.detach(), -1.0), dim=1, descending=True, stable=True)
     order2 = order.unsqueeze(-1).expand(-1, -1, 2)
     return ShadowKeypoints(
@@ -687,6 +696,7 @@ def _best_first(
         scores=score.gather(1, order),
         mask=mask.gather(1, order),
         directions=d.gather(1, order2),
+        edge_threshold=threshold,
     )
 
 
@@ -774,30 +784,40 @@ class ShadowKeypointDetector(nn.Module):
         K: torch.Tensor,
         sun: torch.Tensor,
         max_sites: int,
-        edge_threshold: float | None = None,
+        edge_threshold: float | torch.Tensor | None = None,
     ) -> ShadowKeypoints:
         """Every lit-to-dark edge site (no 2D non-max suppression), strongest first, with its shadow size.
 
         The paper's sparse representation, the continuous curves the keypoints are picked from: a
         descriptor built with ``support="edges"`` convolves over them. Same settings as :meth:`forward`
-        but ``nms_radius=0`` and ``max_sites``; no gradient (the sites are the descriptor's context). With
-        a keypoint floor, the frames whose keypoints come from the second pass give their sites at its
-        threshold too. ``edge_threshold``: one pass at this threshold, as :meth:`forward`'s.
+        but ``nms_radius=0`` and ``max_sites``, and no keypoint floor; no gradient (the sites are the
+        descriptor's context).
+
+        Args:
+            edge_threshold: the threshold the sites are found at: one for every frame (a float), one per
+                frame (a (B,) tensor: the keypoints' ``ShadowKeypoints.edge_threshold``, so that the
+                frames a keypoint floor detected again give their sites at its threshold too), or None
+                for the detector's own.
         """
-        if edge_threshold is not None:
-            return self._detect(image, K, sun, max_sites, 0, edge_threshold=edge_threshold)
-        sites = self._detect(image, K, sun, max_sites, 0)
-        if self.min_keypoints == 0:
-            return sites
-        cap = max(self.max_keypoints, self.min_keypoints)  # as the keypoints' own count: uncapped by a budget
-        counts = self._detect(image, K, sun, cap, self.nms_radius).mask.sum(1)
-        few = (counts < self.min_keypoints).nonzero().squeeze(1).tolist()
-        if not few:
-            return sites
-        again = self._detect(
-            image[few], K[few], sun[few], max_sites, 0, edge_threshold=self.fallback_edge_threshold
-        )
-        return _replace_frames(sites, again, few)
+        if not isinstance(edge_threshold, torch.Tensor) or edge_threshold.dim() == 0:
+            threshold = None if edge_threshold is None else float(edge_threshold)
+            return self._detect(image, K, sun, max_sites, 0, edge_threshold=threshold)
+        if tuple(edge_threshold.shape) != (image.shape[0],):
+            raise ValueError(
+                f"edge_threshold must be a float or one per frame ({image.shape[0]},), "
+                f"got shape {tuple(edge_threshold.shape)}"
+            )
+        frames: dict[float, list[int]] = {}
+        for b, value in enumerate(edge_threshold.tolist()):
+            frames.setdefault(value, []).append(b)
+        # The most common threshold over the whole batch, then the other frames at theirs.
+        common, *others = sorted(frames, key=lambda v: -len(frames[v]))
+        sites = self._detect(image, K, sun, max_sites, 0, edge_threshold=common)
+        for value in others:
+            idx = frames[value]
+            again = self._detect(image[idx], K[idx], sun[idx], max_sites, 0, edge_threshold=value)
+            sites = _replace_frames(sites, again, idx)
+        return sites
 
     def _detect(
         self,

@@ -52,11 +52,20 @@ class CachedPair:
     support1: ShadowKeypoints | None = None
 
 
+# ShadowKeypoints fields with one value per frame, not per keypoint row.
+_PER_FRAME = ("edge_threshold",)
+
+
 def _unpad_detections(d: ShadowKeypoints, b: int) -> ShadowKeypoints:
     n = int(d.mask[b].sum())  # padding rows come last (the detector sorts them there)
-    return ShadowKeypoints(
-        *(getattr(d, f.name)[b : b + 1, :n].detach().clone() for f in fields(ShadowKeypoints))
-    )
+
+    def rows(name: str) -> torch.Tensor | None:
+        x = getattr(d, name)
+        if x is None:
+            return None
+        return (x[b : b + 1] if name in _PER_FRAME else x[b : b + 1, :n]).detach().clone()
+
+    return ShadowKeypoints(**{f.name: rows(f.name) for f in fields(ShadowKeypoints)})
 
 
 def _unpad_ground_truth(gt: GroundTruth, b: int, n: int, m: int) -> GroundTruth:
@@ -86,10 +95,14 @@ def pad_detections(items: Sequence[ShadowKeypoints]) -> ShadowKeypoints:
     """
     if not items:
         raise ValueError("pad_detections needs at least one set of detections")
-    return ShadowKeypoints(
-        *(_pad_rows([getattr(d, f.name) for d in items], False if f.name == "mask" else 0)
-          for f in fields(ShadowKeypoints))
-    )  # fmt: skip
+
+    def stack(name: str) -> torch.Tensor | None:
+        values = [getattr(d, name) for d in items]
+        if name in _PER_FRAME:
+            return None if any(v is None for v in values) else torch.cat(values)
+        return _pad_rows(values, False if name == "mask" else 0)
+
+    return ShadowKeypoints(**{f.name: stack(f.name) for f in fields(ShadowKeypoints)})
 
 
 def pad_ground_truth(items: Sequence[GroundTruth]) -> GroundTruth:

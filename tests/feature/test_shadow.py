@@ -667,6 +667,19 @@ def test_keypoint_floor_detects_sparse_frames_again_at_the_fallback_threshold() 
         assert int(got.mask[b].sum()) == n and not got.mask[b, n:].any()
         for name in ("keypoints", "shadow_size", "scores", "directions"):
             torch.testing.assert_close(getattr(got, name)[b, :n], getattr(want, name)[0, :n])
+    # Each frame records the threshold it was found at; its edge sites follow it.
+    torch.testing.assert_close(got.edge_threshold, image.new_tensor([0.02, 0.05]))
+    det = ShadowKeypointDetector(min_keypoints=floor, fallback_edge_threshold=0.02, **args)
+    sites = det.edge_sites(image, K, sun, 4096, got.edge_threshold)
+    for b, (scene, threshold) in enumerate(((sparse, 0.02), (rich, 0.05))):
+        want = detect_shadow_keypoints(
+            scene.image, scene.K, scene.sun, edge_threshold=threshold, max_keypoints=4096, nms_radius=0
+        )
+        n = int(want.mask.sum())
+        assert int(sites.mask[b].sum()) == n
+        torch.testing.assert_close(sites.keypoints[b, :n], want.keypoints[0])
+    with pytest.raises(ValueError, match="one per frame"):
+        det.edge_sites(image, K, sun, 64, torch.tensor([0.02, 0.05, 0.05]))
     # Above the floor nothing changes; the module runs the same rule.
     same = detect_shadow_keypoints(
         rich.image, rich.K, rich.sun, min_keypoints=n_rich, fallback_edge_threshold=0.02, **args
@@ -687,7 +700,6 @@ def test_keypoint_floor_detects_sparse_frames_again_at_the_fallback_threshold() 
         short.keypoints,
         detect_shadow_keypoints(sparse.image, sparse.K, sparse.sun, edge_threshold=0.02, **capped).keypoints,
     )
-    det = ShadowKeypointDetector(min_keypoints=floor, fallback_edge_threshold=0.02, **args)
     torch.testing.assert_close(det(sparse.image, sparse.K, sparse.sun).keypoints, low.keypoints)
     # Another threshold asked for (the pipeline's second look) is one pass at it, floor or not.
     rich_low = detect_shadow_keypoints(rich.image, rich.K, rich.sun, edge_threshold=0.02, **args)

@@ -14,6 +14,8 @@ from tests.lit.test_module import SMALL, _batch, _twice_finer
 
 
 def _rows(x: torch.Tensor, b: int, n: int, m: int | None = None) -> torch.Tensor:
+    if x.dim() == 1:  # a per-frame field (ShadowKeypoints.edge_threshold)
+        return x[b]
     return x[b, :n] if m is None else x[b, :n, :m]
 
 
