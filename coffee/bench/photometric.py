@@ -79,7 +79,7 @@ def _parser() -> argparse.ArgumentParser:
         type=_change,
         default=[_change(c) for c in DEFAULT_CHANGES],
         metavar="SPEC",
-        help="image changes, each STEP[+STEP]: none, srgb, linear, blur:S, gain:F, noise:S "
+        help="image changes, each STEP[+STEP]: none, srgb, linear, blur:S, gain:F, noise:S, offset:B "
         f"(default: {' '.join(DEFAULT_CHANGES)})",
     )
     p.add_argument(

@@ -13,7 +13,9 @@ another:
   ``srgb+linear`` measures it);
 - ``blur:S``: a Gaussian point-spread function of standard deviation S px;
 - ``gain:F``: the exposure times F, clipped at full scale (F > 1 saturates the lit side);
-- ``noise:S``: added Gaussian noise of standard deviation S (full scale 1), clipped to [0, 1].
+- ``noise:S``: added Gaussian noise of standard deviation S (full scale 1), clipped to [0, 1];
+- ``offset:B``: a black level B in [0, 1) (a sensor's pedestal left in, stray light): ``B + (1 - B) x``,
+  so that space reads B and full scale stays 1.
 
 A spec joins steps with ``+`` and applies them left to right (``blur:1+srgb``).
 """
@@ -104,6 +106,13 @@ def _noise(sigma: float) -> Callable:
     return noise
 
 
+def _offset(level: float) -> Callable:
+    def offset(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return level + (1.0 - level) * x
+
+    return offset
+
+
 # name -> (takes a value, builder); a builder without a value returns the change itself. A step gets the
 # frame checked once by PhotometricChange (float64, (H,W), in [0, 1]) and keeps it in [0, 1].
 CHANGES: dict[str, tuple[bool, Callable]] = {
@@ -113,6 +122,7 @@ CHANGES: dict[str, tuple[bool, Callable]] = {
     "blur": (True, _blur),
     "gain": (True, _gain),
     "noise": (True, _noise),
+    "offset": (True, _offset),
 }
 
 
@@ -137,7 +147,7 @@ class PhotometricChange:
 
 def parse_change(spec: str) -> PhotometricChange:
     """A :class:`PhotometricChange` from ``STEP[+STEP...]``, each ``NAME`` or ``NAME:VALUE`` of
-    :data:`CHANGES` (``blur:S`` S > 0 px, ``gain:F`` F > 0, ``noise:S`` S >= 0).
+    :data:`CHANGES` (``blur:S`` S > 0 px, ``gain:F`` F > 0, ``noise:S`` S >= 0, ``offset:B`` 0 < B < 1).
 
     Raises:
         ValueError: an unknown name, a missing, extra or out-of-range value.
@@ -159,5 +169,7 @@ def parse_change(spec: str) -> PhotometricChange:
             raise ValueError(f"change {name!r} needs a number, as {name}:1, got {part!r}") from None
         if not np.isfinite(v) or v < 0.0 or (v == 0.0 and name != "noise"):
             raise ValueError(f"change {name!r} needs a positive value, got {part!r}")
+        if name == "offset" and v >= 1.0:
+            raise ValueError(f"change 'offset' needs a black level below full scale (1), got {part!r}")
         steps.append(build(v))
     return PhotometricChange(spec, tuple(steps))

@@ -32,6 +32,9 @@ def test_changes_compose_and_quantise():
     assert np.array_equal(parse_change("none")(frame), frame.astype(np.float32))
     sat = parse_change("gain:2")(frame)
     assert sat.max() == 1.0 and np.allclose(sat[frame < 0.5], 2 * frame[frame < 0.5], atol=1e-6)
+    # A black level: space reads it, full scale stays full scale, and it is affine between.
+    lifted = parse_change("offset:0.05")(np.array([[0.0, 0.5, 1.0]]))
+    assert np.allclose(lifted, [[0.05, 0.525, 1.0]], atol=1e-7)
 
 
 def test_blur_is_a_gaussian_psf():
@@ -54,7 +57,8 @@ def test_noise_is_seeded_and_clipped():
 
 
 @pytest.mark.parametrize(
-    "spec", ["sharpen", "blur", "blur:x", "blur:0", "gain:-1", "srgb:2", "noise:nan", ""]
+    "spec",
+    ["sharpen", "blur", "blur:x", "blur:0", "gain:-1", "srgb:2", "noise:nan", "offset:1", "offset:0", ""],
 )
 def test_bad_specs_say_what_is_wrong(spec):
     with pytest.raises(ValueError, match="change"):
