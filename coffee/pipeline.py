@@ -352,8 +352,9 @@ class Coffee(ModelLayers, nn.Module):
     ) -> tuple[CoffeeFeatures, CoffeeFeatures, np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`match_and_refine` with the second look (:attr:`retry_matches`): what ``relative_pose``
         solves on. Returns ``(f0, f1, pairs, scores, points1)``: the features the matches index (those
-        given, or both frames detected again at the detector's fallback edge threshold when that attempt
-        found more matches) and :meth:`match_and_refine` of them. ``timings``: as
+        given, or both frames at the detector's fallback edge threshold when that attempt found more
+        matches: each frame not already detected at it is detected again, ``CoffeeModel.redetect``) and
+        :meth:`match_and_refine` of them. ``timings``: as
         :meth:`match_and_refine`'s, with ``redetect`` when the second look ran.
         """
         pairs, scores, points1 = self.match_and_refine(f0, f1, timings)
