@@ -416,7 +416,7 @@ class CoffeeModel(nn.Module):
         if not float(edge_threshold) > 0:
             raise ValueError(f"edge_threshold must be positive, got {edge_threshold}")
         found = features.detections.edge_threshold
-        if found is not None and torch.equal(found, torch.full_like(found, float(edge_threshold))):
+        if found is not None and bool((found == float(edge_threshold)).all()):
             return features
         image, K, sun = features.image, features.K, features.sun
         detections = self.detector(image, K, sun, edge_threshold=float(edge_threshold))

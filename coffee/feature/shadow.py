@@ -27,7 +27,8 @@ Pipeline (selection is discrete, every value is differentiable w.r.t. the image)
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -86,6 +87,9 @@ class ShadowKeypoints:
     mask: torch.Tensor
     directions: torch.Tensor
     edge_threshold: torch.Tensor | None = None
+
+    # The fields with one value per frame; every other field has one row per keypoint.
+    PER_FRAME: ClassVar[tuple[str, ...]] = ("edge_threshold",)
 
     def to(self, *args, **kwargs) -> ShadowKeypoints:
         """Move/cast every field like ``Tensor.to`` (the mask stays bool)."""
@@ -658,14 +662,13 @@ def _replace_frames(first: ShadowKeypoints, again: ShadowKeypoints, frames: list
         extra = N - x.shape[1]
         return x if extra == 0 else torch.cat([x, x.new_zeros(x.shape[0], extra, *x.shape[2:])], 1)
 
-    fields = {}
-    for name in ("keypoints", "shadow_size", "scores", "mask", "directions"):
-        out = pad(getattr(first, name)).clone()
-        out[frames] = pad(getattr(again, name))
-        fields[name] = out
-    threshold = first.edge_threshold.clone()
-    threshold[frames] = again.edge_threshold
-    return ShadowKeypoints(**fields, edge_threshold=threshold)
+    out = {}
+    for f in fields(ShadowKeypoints):
+        per_frame = f.name in ShadowKeypoints.PER_FRAME
+        x = getattr(first, f.name)
+        out[f.name] = x.clone() if per_frame else pad(x).clone()
+        out[f.name][frames] = getattr(again, f.name) if per_frame else pad(getattr(again, f.name))
+    return ShadowKeypoints(**out)
 
 
 def _best_first(

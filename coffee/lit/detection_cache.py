@@ -52,10 +52,6 @@ class CachedPair:
     support1: ShadowKeypoints | None = None
 
 
-# ShadowKeypoints fields with one value per frame, not per keypoint row.
-_PER_FRAME = ("edge_threshold",)
-
-
 def _unpad_detections(d: ShadowKeypoints, b: int) -> ShadowKeypoints:
     n = int(d.mask[b].sum())  # padding rows come last (the detector sorts them there)
 
@@ -63,7 +59,7 @@ def _unpad_detections(d: ShadowKeypoints, b: int) -> ShadowKeypoints:
         x = getattr(d, name)
         if x is None:
             return None
-        return (x[b : b + 1] if name in _PER_FRAME else x[b : b + 1, :n]).detach().clone()
+        return (x[b : b + 1] if name in ShadowKeypoints.PER_FRAME else x[b : b + 1, :n]).detach().clone()
 
     return ShadowKeypoints(**{f.name: rows(f.name) for f in fields(ShadowKeypoints)})
 
@@ -98,7 +94,7 @@ def pad_detections(items: Sequence[ShadowKeypoints]) -> ShadowKeypoints:
 
     def stack(name: str) -> torch.Tensor | None:
         values = [getattr(d, name) for d in items]
-        if name in _PER_FRAME:
+        if name in ShadowKeypoints.PER_FRAME:
             return None if any(v is None for v in values) else torch.cat(values)
         return _pad_rows(values, False if name == "mask" else 0)
 
