@@ -456,6 +456,7 @@ class CoffeeModel(nn.Module):
         return self.matcher(
             f0.keypoints, f1.keypoints, f0.descriptors, f1.descriptors,
             f0.image_size, f1.image_size, f0.mask, f1.mask,
+            f0.detections.directions, f1.detections.directions,
         )  # fmt: skip
 
     def select_matches(

@@ -196,6 +196,22 @@ def test_extract_and_match_keep_the_graph(model, frames):
     model.zero_grad()
 
 
+def test_a_light_frame_matcher_reads_the_detections_light(model, frames):
+    """``matcher.position_frame="light"``: ``match`` turns each frame by its own keypoints' light."""
+    from coffee.geometry import light_frame
+
+    config = {**model.config, "matcher": {**model.config["matcher"], "position_frame": "light"}}
+    light = CoffeeModel.from_config(config).eval()
+    light.load_state_dict(model.state_dict())
+    (img0, K0, s0), (img1, K1, s1) = frames[:2]
+    with torch.no_grad():
+        f0, f1 = model.extract(img0, K0, s0), model.extract(img1, K1, s1)
+        turned = [light_frame(f.keypoints, f.detections.directions, f.image_size, f.mask) for f in (f0, f1)]
+        want = model.match(f0.with_keypoints(turned[0]), f1.with_keypoints(turned[1])).log_assignment
+        torch.testing.assert_close(light.match(f0, f1).log_assignment, want)
+        assert not torch.allclose(model.match(f0, f1).log_assignment, want)
+
+
 def test_edge_support_describes_the_same_keypoints_from_more_sites(model, frames, tmp_path):
     img, K, sun = frames[0]
     cfg = {**SMALL, "descriptor": {**SMALL["descriptor"], "support": "edges"}}

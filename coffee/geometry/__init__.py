@@ -24,6 +24,7 @@ _EXPORTS = {
     "check_sun": "coffee.geometry.light",
     "light_direction": "coffee.geometry.light",
     "light_direction_at": "coffee.geometry.light",
+    "light_frame": "coffee.geometry.light",
     "vanishing_point": "coffee.geometry.light",
     "POSE_METHODS": "coffee.geometry.pose",
     "RelativePose": "coffee.geometry.pose",
@@ -49,6 +50,7 @@ __all__ = [
     "fundamental_from_essential",
     "light_direction",
     "light_direction_at",
+    "light_frame",
     "pixel_grid",
     "pose_matrix",
     "project",
@@ -77,6 +79,7 @@ if TYPE_CHECKING:  # static analysers and IDEs see the real names
         check_sun,
         light_direction,
         light_direction_at,
+        light_frame,
         vanishing_point,
     )
     from coffee.geometry.pose import (

@@ -20,7 +20,14 @@ from torch import nn
 from coffee.checks import check_finite, check_same_batch, check_shape
 from coffee.geometry.camera import check_intrinsics, pixel_grid
 
-__all__ = ["LightDirection", "check_sun", "light_direction", "light_direction_at", "vanishing_point"]
+__all__ = [
+    "LightDirection",
+    "check_sun",
+    "light_direction",
+    "light_direction_at",
+    "light_frame",
+    "vanishing_point",
+]
 
 
 def check_sun(sun: torch.Tensor, name: str = "sun") -> torch.Tensor:
@@ -123,3 +130,54 @@ class LightDirection(nn.Module):
     def forward(self, K: torch.Tensor, sun: torch.Tensor) -> torch.Tensor:
         """(B,3,3) K, (B,3) sun -> (B,2,H,W) unit directions."""
         return light_direction(K, sun, self.height, self.width)
+
+
+def light_frame(
+    points: torch.Tensor,
+    directions: torch.Tensor,
+    image_size: torch.Tensor,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Points turned about their frame's centre so that the light travels along +x.
+
+    The turn is the angle of the mean light direction over a frame's valid points, one angle a frame: the
+    positions keep their layout, only the camera's roll about its axis is taken out. Two frames of a body
+    under one sun then agree on where the light comes from, whatever the roll between them (a matcher's
+    positional encoding sees the same layout). A frame whose directions cancel (or that has no valid
+    point) is left as it is.
+
+    Args:
+        points: (B,N,2) xy pixels.
+        directions: (B,N,2) unit image directions of travelling light at the points
+            (:func:`light_direction_at`, the detector's ``ShadowKeypoints.directions``).
+        image_size: (B,2) or (2,) width, height: the turn is about ``image_size / 2``.
+        mask: (B,N) bool, False on padding rows (not counted in the mean), or None.
+
+    Returns:
+        (B,N,2) turned xy pixels, padding rows turned alike.
+
+    Raises:
+        ValueError: mismatched shapes or a size that is not positive.
+    """
+    check_shape(points, ["B", "N", "2"], "points")
+    check_shape(directions, [str(s) for s in points.shape], "directions")
+    b = points.shape[0]
+    size = torch.as_tensor(image_size, device=points.device, dtype=points.dtype)
+    if size.dim() == 1:
+        size = size[None].expand(b, -1)
+    check_shape(size, [str(b), "2"], "image_size")
+    if bool((size <= 0).any()):
+        raise ValueError(f"image_size must be positive (width, height), got {size.tolist()}")
+    d = directions.to(points.dtype)
+    if mask is not None:
+        check_shape(mask, [str(b), str(points.shape[1])], "mask")
+        d = d * mask[..., None].to(d.dtype)
+    mean = d.sum(1)
+    norm = torch.linalg.vector_norm(mean, dim=-1, keepdim=True)
+    identity = mean.new_tensor([1.0, 0.0]).expand_as(mean)
+    u = torch.where(norm > 1e-9, mean / norm.clamp(min=1e-9), identity)
+    c, s = u[:, 0], u[:, 1]
+    # The rotation taking u to +x: its rows are u and u turned by +90 degrees.
+    R = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)
+    centre = size[:, None] / 2
+    return (points - centre) @ R.transpose(-1, -2) + centre

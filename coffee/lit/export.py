@@ -77,6 +77,7 @@ def export_weights(
     match_rule: Mapping[str, Any] | None = None,
     nms_radius: int | None = None,
     matcher_layers: int | None = None,
+    position_frame: str | None = None,
 ) -> Path:
     """Convert the Lightning checkpoint ``src`` into the weights file ``dst`` of ``Coffee.save_pretrained``.
 
@@ -108,6 +109,9 @@ def export_weights(
         matcher_layers: keep the first this many layers of the checkpoint's own matcher, with their heads
             (:func:`~coffee.matching.glue.first_layers_state_dict`): a shallower, faster matcher as it
             stands, or the start of a fine-tune of one. Not with ``matcher``.
+        position_frame: where the matcher reads the keypoints (``"image"`` or ``"light"``, see
+            ``coffee.matching.CoffeeGlue``) instead of the checkpoint's: the start of a fine-tune in the
+            light's frame (the weights are the same; what they see moves).
 
     Raises:
         ValueError: ``src`` neither a checkpoint nor a weights file (naming it), or a bad ``working_scale``.
@@ -138,6 +142,8 @@ def export_weights(
         config["match_rule"] = MatchRule.from_config(dict(match_rule)).config
     if nms_radius is not None:
         config["detector"] = {**config["detector"], "nms_radius": nms_radius}
+    if position_frame is not None:
+        config["matcher"] = {**config["matcher"], "position_frame": position_frame}
     if matcher_layers is not None:
         from coffee.matching.glue import first_layers_state_dict
 
@@ -170,7 +176,8 @@ def export_weights(
                 f"the {matcher[0]} LightGlue takes {glue['input_dim']}-d descriptors, this model's "
                 f"descriptor gives {model.matcher.input_dim}"
             )
-        config["matcher"] = glue
+        # A position frame asked for holds for the new matcher too.
+        config["matcher"] = {**glue, **{k: v for k, v in config["matcher"].items() if k == "position_frame"}}
         state = {k: v for k, v in model.state_dict().items() if not k.startswith("matcher.")}
         state.update({f"matcher.{k}": v for k, v in glue_state.items()})
         model = CoffeeModel.from_config(config)
@@ -183,6 +190,8 @@ def export_weights(
 
 
 def main(argv: list[str] | None = None) -> None:
+    from coffee.matching.glue import POSITION_FRAMES
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("src", type=Path, help="checkpoint written by python -m coffee.train")
     parser.add_argument("dst", type=Path, help="weights file to write: .pt (plain) or .ckpt (slim Lightning)")
@@ -238,6 +247,12 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         help=".pt only: the detector's non-max suppression radius in working-frame px (2 at a 2x frame)",
     )
+    parser.add_argument(
+        "--position-frame",
+        choices=POSITION_FRAMES,
+        default=None,
+        help=".pt only: where the matcher reads the keypoints (light: turned so the light travels along +x)",
+    )
     args = parser.parse_args(argv)
     matcher = None
     if args.matcher_from is not None:
@@ -248,11 +263,11 @@ def main(argv: list[str] | None = None) -> None:
     meta = json.loads(args.meta.read_text()) if args.meta else None
     if args.dst.suffix == ".ckpt":
         grows = (args.add_patches, args.support, matcher, args.match_rule)
-        cuts = (args.nms_radius, args.matcher_layers)
+        cuts = (args.nms_radius, args.matcher_layers, args.position_frame)
         if any(grows) or args.working_scale_factor != 1.0 or any(c is not None for c in cuts):
             parser.error(
                 "--add-patches, --support, --matcher-from, --working-scale-factor, --match-rule, "
-                "--nms-radius and --matcher-layers write a .pt weights file"
+                "--nms-radius, --matcher-layers and --position-frame write a .pt weights file"
             )
         out = export_checkpoint(args.src, args.dst, meta)
     else:
@@ -273,7 +288,7 @@ def main(argv: list[str] | None = None) -> None:
         try:
             out = export_weights(
                 args.src, args.dst, meta, **scale, **grow, match_rule=rule, nms_radius=args.nms_radius,
-                matcher_layers=args.matcher_layers,
+                matcher_layers=args.matcher_layers, position_frame=args.position_frame,
             )  # fmt: skip
         except ValueError as err:
             parser.error(str(err))

@@ -483,8 +483,9 @@ class CoffeeModule(ModelLayers, L.LightningModule):
                 self.teacher.eval()  # Lightning's train() reaches it too; it always runs as at inference
                 d0, d1 = m0.descriptors.detach(), m1.descriptors.detach()
                 teacher = self.teacher(
-                    m0.keypoints, m1.keypoints, d0, d1, m0.image_size, m1.image_size, m0.mask, m1.mask
-                ).log_assignment
+                    m0.keypoints, m1.keypoints, d0, d1, m0.image_size, m1.image_size, m0.mask, m1.mask,
+                    m0.detections.directions, m1.detections.directions,
+                ).log_assignment  # fmt: skip
         if gt is None:
             gt = self.ground_truth(f0, f1, batch)
             if use_cache:

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from coffee.geometry import LightDirection, light_direction, light_direction_at, vanishing_point
+from coffee.geometry import LightDirection, light_direction, light_direction_at, light_frame, vanishing_point
 
 
 def _random_K(B: int, dtype: torch.dtype) -> torch.Tensor:
@@ -121,3 +121,53 @@ def test_bad_inputs_raise(K: torch.Tensor, sun: torch.Tensor, match: str) -> Non
 def test_bad_size_raises() -> None:
     with pytest.raises(ValueError, match="positive"):
         light_direction(torch.eye(3)[None], torch.ones(1, 3), 0, 8)
+
+
+def _roll(theta: float, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """(3,3) rotation of the camera frame about its optical axis."""
+    c, s = math.cos(theta), math.sin(theta)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=dtype)
+
+
+@pytest.mark.parametrize("theta", [0.4, -2.0, math.pi])
+def test_light_frame_takes_the_roll_out(theta: float) -> None:
+    """A body seen by a camera and by it rolled about its axis: the same points in the light's frame."""
+    g = torch.Generator().manual_seed(3)
+    W, H = 96.0, 96.0
+    K = torch.tensor([[90.0, 0, W / 2], [0, 90.0, H / 2], [0, 0, 1]], dtype=torch.float64)
+    X = torch.randn(40, 3, generator=g, dtype=torch.float64) * 0.4 + torch.tensor(
+        [0, 0, 3.0], dtype=torch.float64
+    )
+    sun = torch.tensor([0.5, -0.3, -0.8], dtype=torch.float64)
+    frames = []
+    for R in (torch.eye(3, dtype=torch.float64), _roll(theta)):
+        x = (K @ (X @ R.T).T).T
+        p = (x[:, :2] / x[:, 2:])[None]
+        d = light_direction_at(vanishing_point(K[None], (R @ sun)[None]), p)
+        frames.append(light_frame(p, d, torch.tensor([W, H], dtype=torch.float64)))
+    torch.testing.assert_close(frames[1], frames[0])
+
+
+def test_light_frame_turns_the_mean_light_direction_onto_x() -> None:
+    """Light along +y: a point 10 px below the centre moves 10 px right of it; padding is not counted."""
+    size = torch.tensor([[40.0, 20.0]])
+    points = torch.tensor([[[20.0, 20.0], [25.0, 10.0], [0.0, 0.0]]])
+    directions = torch.tensor([[[0.0, 1.0], [0.0, 1.0], [-1.0, 0.0]]])
+    mask = torch.tensor([[True, True, False]])
+    got = light_frame(points, directions, size, mask)
+    torch.testing.assert_close(got[0, :2], torch.tensor([[30.0, 10.0], [20.0, 5.0]]))
+    # The padding row is turned alike; its direction, counted, would have pulled the mean off +y.
+    torch.testing.assert_close(got[0, 2], torch.tensor([10.0, 30.0]))
+    assert not torch.allclose(light_frame(points, directions, size), got)
+    # No valid point: the frame stays as it is.
+    torch.testing.assert_close(light_frame(points, directions, size, torch.zeros_like(mask)), points)
+
+
+def test_light_frame_bad_inputs_raise() -> None:
+    p, d = torch.zeros(2, 5, 2), torch.ones(2, 5, 2)
+    with pytest.raises(ValueError, match="directions"):
+        light_frame(p, d[:, :4], torch.tensor([8.0, 8.0]))
+    with pytest.raises(ValueError, match="image_size"):
+        light_frame(p, d, torch.tensor([8.0, 0.0]))
+    with pytest.raises(ValueError, match="mask"):
+        light_frame(p, d, torch.tensor([8.0, 8.0]), torch.ones(2, 4, dtype=torch.bool))

@@ -236,3 +236,19 @@ def test_matcher_layers_keeps_the_first_layers_and_their_heads(tmp_path):
             main([str(src), str(tmp_path / "bad.pt"), "--matcher-layers", bad])
     with pytest.raises(SystemExit):
         main([str(src), str(tmp_path / "cut.ckpt"), "--matcher-layers", "2"])
+
+
+def test_position_frame_ships_with_the_weights(tmp_path):
+    """``--position-frame light``: the same weights, the matcher reading keypoints in the light's frame."""
+    from coffee.model import load_weights, save_weights
+
+    model = CoffeeModule(**SMALL, working_scale=None).eval().model
+    src = save_weights(model, tmp_path / "shipped.pt")
+    main([str(src), str(tmp_path / "light.pt"), "--position-frame", "light"])
+    light = load_weights(tmp_path / "light.pt")
+    assert light.matcher.position_frame == "light" != model.matcher.position_frame
+    assert light.config == {**model.config, "matcher": {**model.config["matcher"], "position_frame": "light"}}
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in light.state_dict().items())
+    for bad in (["--position-frame", "sun"], ["--position-frame", "light", "--nms-radius", "2"]):
+        with pytest.raises(SystemExit):
+            main([str(src), str(tmp_path / "light.ckpt"), *bad])
