@@ -104,13 +104,17 @@ class CoffeeMethod(FeatureMethod):
         self, feats0: Features, feats1: Features
     ) -> tuple[Features, Features, np.ndarray, np.ndarray]:
         """``Coffee.match_pair``: :meth:`match` with the pipeline's second look, whose features (both frames
-        detected again) replace the given ones when it found more matches."""
+        detected again, each unless the keypoint floor had already detected it at the fallback threshold)
+        replace the given ones when it found more matches."""
         if len(feats0) == 0 or len(feats1) == 0:
             return feats0, feats1, np.zeros((0, 2), np.int64), np.zeros(0)
         f0, f1 = feats0.extra["features"], feats1.extra["features"]
         g0, g1, pairs, scores, points1 = self.coffee.match_pair(f0, f1)
+        # Each frame apart: one the keypoint floor already detected at the fallback threshold is kept.
         if g0 is not f0:
-            feats0, feats1 = self._features(g0), self._features(g1)
+            feats0 = self._features(g0)
+        if g1 is not f1:
+            feats1 = self._features(g1)
         self._refined = (feats0, feats1, pairs, points1)
         return feats0, feats1, pairs, scores
 

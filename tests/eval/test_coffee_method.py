@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from coffee.eval.coffee_method import CoffeeMethod
 from coffee.eval.evaluate import run_evaluation
@@ -59,6 +60,26 @@ def test_evaluation_and_pipeline_select_the_same_matches(samples, second_look):
         np.testing.assert_array_equal(scores, result.match_scores)
         e0, e1 = f0.extra["features"], f1.extra["features"]
         assert method.pose_threshold(f0, f1, coffee.pose_threshold_px) == coffee.pose_threshold(e0, e1)
+
+
+def test_second_look_at_one_frame_the_floor_had_already_redetected(samples):
+    """Frame 0 detected at the fallback threshold by the keypoint floor, frame 1 not: the second look
+    detects only frame 1 again, and the evaluation's frame-1 features are the ones its matches index."""
+    method = CoffeeMethod(default_checkpoint())
+    _squint(method.coffee)
+    s = samples[0]
+    method.coffee.detector.min_keypoints = 10**6  # the floor takes every frame
+    first0 = method.detect_and_describe(s["image0"], s["K0"], s["sun0"])
+    method.coffee.detector.min_keypoints = 0
+    first1 = method.detect_and_describe(s["image1"], s["K1"], s["sun1"])
+    f0, f1, matches, _ = method.match_pair(first0, first1)
+    assert f0 is first0 and f1 is not first1 and len(f1) > len(first1)
+    with torch.inference_mode():
+        again = method.coffee.model.redetect(
+            first1.extra["features"], method.coffee.detector.fallback_edge_threshold
+        )
+    np.testing.assert_array_equal(f1.keypoints, method.coffee.keypoints(again))
+    assert matches[:, 1].max() < len(f1) and matches[:, 0].max() < len(f0)
 
 
 @pytest.mark.parametrize("polish, second_look", [(True, False), (False, False), (True, True)])
