@@ -69,11 +69,11 @@ def test_the_shipped_weights_are_the_first_reference_grown_and_fine_tuned(
           "--matcher-from", "aliked"])  # fmt: skip
     assert "wrote" in capsys.readouterr().out
     start = torch.load(tmp_path / "start.pt", weights_only=True)
-    for key in ("descriptor", "matcher"):
-        assert start["config"][key] == shipped["config"][key], key
-    # The shipped file predates the keypoint floor, which every model takes unless its config names it.
-    assert start["config"]["detector"] == {
-        **DETECTOR_DEFAULTS,
+    assert start["config"]["descriptor"] == shipped["config"]["descriptor"]
+    # The shipped file names the frame its matcher reads keypoints in, the default one.
+    assert {"position_frame": "image", **start["config"]["matcher"]} == shipped["config"]["matcher"]
+    # The shipped file names the keypoint floor; the start takes it as every model does that names none.
+    assert {**DETECTOR_DEFAULTS, **start["config"]["detector"]} == {
         **shipped["config"]["detector"],
         "nms_radius": 1,
     }
