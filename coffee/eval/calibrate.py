@@ -27,7 +27,8 @@
     ``off`` and ``on`` measure the pose solver's polish alone; ``--pose-trials 1 3`` sets each pipeline's
     ``pose_trials`` the same way (the solver's runs, the best kept), ``--pose-min-inliers 5 10`` its
     ``pose_min_inliers`` (the fewest inliers a pose may rest on), ``--retry-matches 0 80`` its
-    ``retry_matches`` (the second look at a pair with fewer matches).
+    ``retry_matches`` (the second look at a pair with fewer matches), ``--refiner OLD.pt auto`` its match
+    refiner (a file, ``auto``: the shipped one when it fits the weights, or ``none``).
 
 ``refiner-confidence ROOT:SPLIT [ROOT:SPLIT ...] [--scales PX ...] [--refiner FILE] [--write]``
     A sweep of the match refiner's ``confidence_scale`` (``coffee.matching.MatchRefiner.confidence``, by
@@ -309,15 +310,26 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     refine, trials = each(args.pose_refine, "--pose-refine"), each(args.pose_trials, "--pose-trials")
     least = each(args.pose_min_inliers, "--pose-min-inliers")
     retry = each(args.retry_matches, "--retry-matches")
+    refiners = each(args.refiner, "--refiner")
     coffees = [
-        Coffee.from_pretrained(c, pose_refine=r == "on", pose_trials=n, pose_min_inliers=m, retry_matches=q)
-        for c, r, n, m, q in zip(args.checkpoint, refine, trials, least, retry)
+        Coffee.from_pretrained(
+            c,
+            refiner=None if f == "none" else f,
+            pose_refine=r == "on",
+            pose_trials=n,
+            pose_min_inliers=m,
+            retry_matches=q,
+        )
+        for c, f, r, n, m, q in zip(args.checkpoint, refiners, refine, trials, least, retry)
     ]
     e = paired_rotation_errors(coffees, samples)
     labels = [f"[{chr(65 + i)}]" for i in range(len(coffees))]
     print(f"{len(coffees)} models on {len(samples)} pairs, through Coffee.relative_pose; degrees")
-    for label, c, r, n, m, q in zip(labels, args.checkpoint, refine, trials, least, retry, strict=True):
+    for label, c, f, r, n, m, q in zip(
+        labels, args.checkpoint, refiners, refine, trials, least, retry, strict=True
+    ):
         notes = [
+            f" (refiner {f})" if f != "auto" else "",
             " (pose_refine off)" if r == "off" else "",
             f" (pose_trials {n})" if n != 3 else "",
             f" (pose_min_inliers {m})" if m != 5 else "",
@@ -346,6 +358,7 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
                     "pose_trials": trials,
                     "pose_min_inliers": least,
                     "retry_matches": retry,
+                    "refiner": refiners,
                     "sets": names,
                     "errors_deg": e.tolist(),
                 },
@@ -403,6 +416,8 @@ def main(argv: list[str] | None = None) -> None:
         "--pose-trials": {"type": int, "default": [3], "metavar": "N"},
         "--pose-min-inliers": {"type": int, "default": [5], "metavar": "N"},
         "--retry-matches": {"type": int, "default": [RETRY_MATCHES], "metavar": "N"},
+        # A match-refiner file, "auto" (the shipped one when it fits the weights) or "none".
+        "--refiner": {"default": ["auto"], "metavar": "FILE"},
     }
     for flag, kw in settings.items():
         name, default = flag[2:].replace("-", "_"), kw["default"][0]

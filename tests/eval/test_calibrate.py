@@ -105,7 +105,7 @@ def test_paired_errors_follow_the_pipeline(coffee: Coffee, tiny_pairs_root) -> N
     assert not (e[0] == e[2]).all()
 
 
-def test_cli_compare(tiny_pairs_root, capsys, monkeypatch) -> None:
+def test_cli_compare(tiny_pairs_root, tmp_path, capsys, monkeypatch) -> None:
     from pathlib import Path
 
     import coffee
@@ -148,6 +148,21 @@ def test_cli_compare(tiny_pairs_root, capsys, monkeypatch) -> None:
     assert (
         built == [0, 80] and "[A] " + shipped + " (retry_matches 0)" in out and "[B] " + shipped + "\n" in out
     )
+    monkeypatch.setattr(
+        calibrate,
+        "paired_rotation_errors",
+        lambda cs, ss: built.extend(c.refiner is None for c in cs) or real(cs, ss),
+    )
+    built.clear()
+    calibrate.main([*two, "--refiner", "none", "auto"])
+    out = capsys.readouterr().out
+    assert (
+        built == [True, False]
+        and "[A] " + shipped + " (refiner none)" in out
+        and "[B] " + shipped + "\n" in out
+    )
+    with pytest.raises(FileNotFoundError):
+        calibrate.main([*two, "--refiner", str(tmp_path / "missing.pt")])
     with pytest.raises(SystemExit):  # three values for two checkpoints
         calibrate.main([*two, "--pose-refine", "on", "off", "on"])
     with pytest.raises(SystemExit):
