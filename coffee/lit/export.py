@@ -97,7 +97,8 @@ def export_weights(
             net more sites to convolve over, the start of a fine-tune on the paper's sparse representation.
         matcher: ``(features, n_layers)`` replaces the matcher by the first ``n_layers`` (None: all) of a
             packaged, pretrained LightGlue (``coffee.eval.learned.pretrained_matcher``: ``"aliked"`` or
-            ``"disk"``, 256 wide); the descriptor must give its 128-d input. The start of a fine-tune that
+            ``"disk"``, 256 wide, or ``"xfeat"``, XFeat's 96-wide LighterGlue); an input projection for
+            another descriptor width is made by ``widen_input_projection``. The start of a fine-tune that
             keeps what LightGlue learned about matching from a large corpus of real image pairs.
         working_scale_factor: the chosen working scale made this many times finer
             (``WorkingScale.scaled``); the shipped model runs at 2, chosen on the validation split.
@@ -170,12 +171,8 @@ def export_weights(
     if matcher is not None:
         from coffee.eval.learned import pretrained_matcher
 
-        glue, glue_state = pretrained_matcher(*matcher)
-        if glue["input_dim"] != model.matcher.input_dim:  # the width the descriptor gives
-            raise ValueError(
-                f"the {matcher[0]} LightGlue takes {glue['input_dim']}-d descriptors, this model's "
-                f"descriptor gives {model.matcher.input_dim}"
-            )
+        # Its input projection made to take the width this descriptor gives, where that differs.
+        glue, glue_state = pretrained_matcher(*matcher, input_dim=model.matcher.input_dim)
         # A position frame asked for holds for the new matcher too.
         config["matcher"] = {**glue, **{k: v for k, v in config["matcher"].items() if k == "position_frame"}}
         state = {k: v for k, v in model.state_dict().items() if not k.startswith("matcher.")}
@@ -226,7 +223,7 @@ def main(argv: list[str] | None = None) -> None:
         nargs="+",
         metavar=("FEATURES", "N_LAYERS"),
         default=None,
-        help=".pt only: the matcher from a packaged LightGlue (aliked or disk), its first N_LAYERS layers",
+        help=".pt only: a packaged LightGlue as the matcher (aliked, disk, xfeat), its first N_LAYERS layers",
     )
     parser.add_argument(
         "--match-rule",

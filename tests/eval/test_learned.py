@@ -257,5 +257,46 @@ def test_pretrained_matcher_is_kornias_lightglue_and_truncates_to_its_first_laye
     assert "token_confidence.3.token.0.weight" in state5 and "log_assignment.4.final_proj.weight" in state5
     with pytest.raises(ValueError, match="n_layers"):
         L.pretrained_matcher("aliked", 10)
-    with pytest.raises(ValueError, match="'aliked' or 'disk'"):
-        L.pretrained_matcher("xfeat")
+    with pytest.raises(ValueError, match="'aliked', 'disk' or 'xfeat'"):
+        L.pretrained_matcher("sift")
+
+
+def test_pretrained_lighterglue_is_kornias_and_takes_other_descriptor_widths(learned_packages):
+    """``pretrained_matcher("xfeat")``: XFeat's LighterGlue as kornia runs it; for 128-d descriptors its
+    input projection reads them through a fixed map with orthonormal rows P, so a descriptor ``x`` gives
+    what the original gives for ``P x`` (scaled), and only that weight differs."""
+    from coffee.matching import CoffeeGlue
+
+    config, state = L.pretrained_matcher("xfeat")
+    shape = (config["descriptor_dim"], config["n_layers"], config["num_heads"], config["input_dim"])
+    assert shape == (96, 6, 1, 64)
+    glue = CoffeeGlue(**{**config, "depth_confidence": -1, "width_confidence": -1}).eval()
+    missing, unexpected = glue.load_state_dict(state, strict=False)
+    assert missing == ["confidence_thresholds"] and unexpected == []
+    ref = L.load_lightglue("xfeat", L.weight_file("xfeat-lightglue"))
+    ref.conf.depth_confidence = ref.conf.width_confidence = -1
+    g = torch.Generator().manual_seed(0)
+    size = torch.tensor([[256.0, 256.0]])
+    kp0, kp1 = torch.rand(1, 40, 2, generator=g) * 256, torch.rand(1, 30, 2, generator=g) * 256
+    d0 = torch.nn.functional.normalize(torch.randn(1, 40, 64, generator=g), dim=-1)
+    d1 = torch.nn.functional.normalize(torch.randn(1, 30, 64, generator=g), dim=-1)
+    with torch.no_grad():
+        ours = glue(kp0, kp1, d0, d1, size, size).log_assignment
+        theirs = ref(
+            {"image0": {"keypoints": kp0, "descriptors": d0, "image_size": size},
+             "image1": {"keypoints": kp1, "descriptors": d1, "image_size": size}}
+        )["log_assignment"]  # fmt: skip
+    torch.testing.assert_close(ours, theirs, atol=1e-3, rtol=1e-3)  # fused layers: rounding
+
+    wide_config, wide = L.pretrained_matcher("xfeat", input_dim=128)
+    assert wide_config["input_dim"] == 128 and wide["input_proj.weight"].shape == (96, 128)
+    assert all(torch.equal(v, state[k]) for k, v in wide.items() if k != "input_proj.weight")
+    p = L.widen_input_projection(torch.eye(64), 128)  # the map itself: (64, 128)
+    torch.testing.assert_close(p @ p.T, torch.eye(64) * 2.0, atol=1e-5, rtol=0)  # orthogonal rows
+    x = torch.nn.functional.normalize(torch.randn(500, 128, generator=g), dim=-1)
+    assert abs((x @ p.T).norm(dim=-1).mean().item() - 1.0) < 0.05  # unit descriptors stay about unit
+    torch.testing.assert_close(x @ wide["input_proj.weight"].T, (x @ p.T) @ state["input_proj.weight"].T)
+    with pytest.raises(ValueError, match=r"n_layers must be in 1 \.\.\. 6"):
+        L.pretrained_matcher("xfeat", 7)
+    with pytest.raises(ValueError, match="input_dim"):
+        L.widen_input_projection(torch.eye(64), 0)

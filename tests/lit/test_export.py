@@ -147,7 +147,7 @@ def test_support_edges_keeps_the_weights_and_changes_the_sites(tmp_path):
 
 def test_matcher_from_a_packaged_lightglue_keeps_the_descriptor(tmp_path, learned_packages):
     """``--matcher-from aliked 3``: the descriptor's weights as they were, LightGlue's first 3 layers as the
-    matcher; a descriptor of another width is refused with the widths named."""
+    matcher; for a descriptor of another width only the input projection is new, made to take it."""
     from coffee.eval.learned import pretrained_matcher
     from coffee.model import load_weights
 
@@ -167,8 +167,12 @@ def test_matcher_from_a_packaged_lightglue_keeps_the_descriptor(tmp_path, learne
     assert all(torch.equal(after[f"matcher.{k}"], v) for k, v in state.items())
     narrow = CoffeeModule(**SMALL, working_scale=None)
     torch.save({"state_dict": narrow.state_dict(), "hyper_parameters": dict(narrow.hparams)}, src)
-    with pytest.raises(ValueError, match="takes 128-d descriptors, this model's descriptor gives 32"):
-        export_weights(src, tmp_path / "bad.pt", matcher=("aliked", 3))
+    export_weights(src, tmp_path / "narrow.pt", matcher=("aliked", 3))
+    narrowed = load_weights(tmp_path / "narrow.pt").state_dict()
+    assert narrowed["matcher.input_proj.weight"].shape == (256, 32)
+    _, state32 = pretrained_matcher("aliked", 3, input_dim=32)
+    assert all(torch.equal(narrowed[f"matcher.{k}"], v) for k, v in state32.items())
+    assert not torch.equal(state32["input_proj.weight"][:, :32], state["input_proj.weight"][:, :32])
     with pytest.raises(SystemExit):
         main([str(src), str(tmp_path / "lg.ckpt"), "--matcher-from", "aliked"])
 
