@@ -320,7 +320,7 @@ def pretrained_matcher(
 
     Its first ``n_layers`` layers with their heads (:func:`lightglue_state_dict`): the layers past
     ``n_layers`` are dropped, nothing is re-initialised but, for another ``input_dim``, the input
-    projection (:func:`widen_input_projection`).
+    projection (:func:`adapt_input_projection`).
 
     Args:
         features: ``"aliked"`` or ``"disk"`` (9 layers, 256 wide, 4 heads, 128-d input descriptors) or
@@ -348,21 +348,19 @@ def pretrained_matcher(
     state = lightglue_state_dict(torch.load(str(path), map_location="cpu", weights_only=True), n_layers)
     config = {"descriptor_dim": 256, "n_layers": n_layers, "num_heads": 4, **preset}
     if input_dim is not None and int(input_dim) != config["input_dim"]:
-        state["input_proj.weight"] = widen_input_projection(state["input_proj.weight"], int(input_dim))
+        state["input_proj.weight"] = adapt_input_projection(state["input_proj.weight"], int(input_dim))
         config["input_dim"] = int(input_dim)
     return config, state
 
 
-def widen_input_projection(weight: torch.Tensor, input_dim: int, seed: int = 0) -> torch.Tensor:
+def adapt_input_projection(weight: torch.Tensor, input_dim: int, seed: int = 0) -> torch.Tensor:
     """A pretrained input projection (D, C) made to take unit-length ``input_dim``-d descriptors.
 
-    The new descriptors are mapped onto the C-d space the matcher was trained on by a random map with
-    orthonormal rows, scaled so that a unit vector keeps unit length on average: what the pretrained
-    layers see keeps the scale of the unit descriptors they were trained on, and fine-tuning learns the
-    map. ``weight @ P`` with ``P`` (C, input_dim), fixed by ``seed``.
-
-    Raises:
-        ValueError: ``input_dim`` below 1.
+    ``weight @ P``, with ``P`` (C, input_dim) a random map fixed by ``seed`` that sends the new
+    descriptors into the C-d space the matcher was trained on: orthonormal rows scaled by
+    ``sqrt(input_dim / C)`` for wider descriptors (a unit vector keeps unit length on average),
+    orthonormal columns for narrower ones (it keeps it exactly). So the pretrained layers see inputs of the
+    scale they were trained on, and fine-tuning learns the rest of the map.
 
     Args:
         weight: (D, C) the pretrained projection's weight.
@@ -371,13 +369,15 @@ def widen_input_projection(weight: torch.Tensor, input_dim: int, seed: int = 0) 
 
     Returns:
         (D, input_dim) weight.
+
+    Raises:
+        ValueError: ``input_dim`` below 1.
     """
     c = weight.shape[1]
     if input_dim < 1:
         raise ValueError(f"input_dim must be >= 1, got {input_dim}")
     g = torch.Generator().manual_seed(seed)
     q, _ = torch.linalg.qr(torch.randn(max(c, input_dim), min(c, input_dim), generator=g))
-    # (C, input_dim): orthonormal rows keep a 1 / sqrt(input_dim / C) of a unit vector, columns all of it.
     p = q.T * math.sqrt(input_dim / c) if input_dim >= c else q
     return weight @ p.to(weight)
 

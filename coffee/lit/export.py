@@ -98,7 +98,7 @@ def export_weights(
         matcher: ``(features, n_layers)`` replaces the matcher by the first ``n_layers`` (None: all) of a
             packaged, pretrained LightGlue (``coffee.eval.learned.pretrained_matcher``: ``"aliked"`` or
             ``"disk"``, 256 wide, or ``"xfeat"``, XFeat's 96-wide LighterGlue); an input projection for
-            another descriptor width is made by ``widen_input_projection``. The start of a fine-tune that
+            another descriptor width is made by ``adapt_input_projection``. The start of a fine-tune that
             keeps what LightGlue learned about matching from a large corpus of real image pairs.
         working_scale_factor: the chosen working scale made this many times finer
             (``WorkingScale.scaled``); the shipped model runs at 2, chosen on the validation split.

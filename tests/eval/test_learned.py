@@ -291,7 +291,7 @@ def test_pretrained_lighterglue_is_kornias_and_takes_other_descriptor_widths(lea
     wide_config, wide = L.pretrained_matcher("xfeat", input_dim=128)
     assert wide_config["input_dim"] == 128 and wide["input_proj.weight"].shape == (96, 128)
     assert all(torch.equal(v, state[k]) for k, v in wide.items() if k != "input_proj.weight")
-    p = L.widen_input_projection(torch.eye(64), 128)  # the map itself: (64, 128)
+    p = L.adapt_input_projection(torch.eye(64), 128)  # the map itself: (64, 128)
     torch.testing.assert_close(p @ p.T, torch.eye(64) * 2.0, atol=1e-5, rtol=0)  # orthogonal rows
     x = torch.nn.functional.normalize(torch.randn(500, 128, generator=g), dim=-1)
     assert abs((x @ p.T).norm(dim=-1).mean().item() - 1.0) < 0.05  # unit descriptors stay about unit
@@ -299,4 +299,4 @@ def test_pretrained_lighterglue_is_kornias_and_takes_other_descriptor_widths(lea
     with pytest.raises(ValueError, match=r"n_layers must be in 1 \.\.\. 6"):
         L.pretrained_matcher("xfeat", 7)
     with pytest.raises(ValueError, match="input_dim"):
-        L.widen_input_projection(torch.eye(64), 0)
+        L.adapt_input_projection(torch.eye(64), 0)
