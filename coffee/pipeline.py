@@ -61,9 +61,20 @@ ArrayLike = np.ndarray | torch.Tensor
 RETRY_MATCHES = 80
 
 
-def default_checkpoint() -> Path:
-    """The reference model's weights file inside the package (its provenance: the .json beside it)."""
-    return Path(__file__).resolve().parent / "weights" / "coffee-reference.pt"
+# The weights files shipped in the package, by the names ``Coffee.from_pretrained`` takes (provenance: the
+# .json beside each). "fast": the narrow LighterGlue matcher, for a tracking step faster than SIFT's.
+SHIPPED_WEIGHTS: dict[str, str] = {"reference": "coffee-reference.pt", "fast": "coffee-fast.pt"}
+
+
+def default_checkpoint(name: str = "reference") -> Path:
+    """A shipped weights file inside the package, by its name in ``SHIPPED_WEIGHTS`` (default the reference).
+
+    Raises:
+        ValueError: a name that is not shipped.
+    """
+    if name not in SHIPPED_WEIGHTS:
+        raise ValueError(f"no shipped weights named {name!r}: choose one of {sorted(SHIPPED_WEIGHTS)}")
+    return Path(__file__).resolve().parent / "weights" / SHIPPED_WEIGHTS[name]
 
 
 def default_refiner() -> Path:
@@ -231,7 +242,9 @@ class Coffee(ModelLayers, nn.Module):
 
         Args:
             path: a ``.pt`` weights file or a Lightning ``.ckpt`` (converted on the fly; no Lightning
-                needed); None loads the reference model shipped with the package.
+                needed); None or ``"reference"`` loads the reference model shipped with the package,
+                ``"fast"`` the shipped model with the narrow matcher (a tracking step faster than SIFT's
+                at 512 px, its poses farther than the reference's: docs/training.md).
             map_location: device to load onto.
             refiner: a match-refiner file (``python -m coffee.lit.refiner``); ``"auto"``: the one shipped
                 in the package when it fits these weights (:func:`fitting_refiner`: trained on them, or
@@ -240,10 +253,11 @@ class Coffee(ModelLayers, nn.Module):
             kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine, pose_trials,
                 pose_min_inliers, retry_matches).
         """
-        weights = Path(path) if path is not None else default_checkpoint()
-        if path is None and not weights.is_file():
+        shipped = path is None or (isinstance(path, str) and path in SHIPPED_WEIGHTS)
+        weights = default_checkpoint(path or "reference") if shipped else Path(path)
+        if shipped and not weights.is_file():
             raise FileNotFoundError(
-                f"no reference model is shipped at {weights}. Train one with "
+                f"no model is shipped at {weights}. Train one with "
                 "`python -m coffee.train +experiment=quickstart` and pass the printed checkpoint path "
                 "to Coffee.from_pretrained(path)."
             )

@@ -329,6 +329,35 @@ def test_shipped_reference_model_loads_and_runs(pairs):
     assert len(result.keypoints0) > 0 and {"extract0", "extract1"} <= set(result.timings)
 
 
+def test_shipped_fast_model_is_the_narrow_matcher_and_gives_a_pose(pairs):
+    """``Coffee.from_pretrained("fast")``: the same detector and descriptor, LighterGlue's 6 x 96 matcher,
+    the shipped refiner (it fits: the same keypoints), and poses close to the truth on these frames."""
+    import json
+
+    from coffee.pipeline import SHIPPED_WEIGHTS, default_checkpoint
+
+    meta = json.loads(default_checkpoint("fast").with_suffix(".json").read_text())
+    assert "LighterGlue" in meta["licence_note"] and "1551" in meta["validation_by_step"]
+    fast, reference = Coffee.from_pretrained("fast"), Coffee.from_pretrained("reference")
+    assert (fast.matcher.n_layers, fast.matcher.descriptor_dim, fast.matcher.num_heads) == (6, 96, 1)
+    assert fast.refiner is not None
+    # The reference's descriptor weights (its batch-norm statistics moved a little in that run: the json).
+    ref_params = dict(reference.model.descriptor.named_parameters())
+    assert all(torch.equal(v, ref_params[k]) for k, v in fast.model.descriptor.named_parameters())
+    errors, truths = [], []
+    for sample in pairs:
+        result = fast.relative_pose(*_numpy_pair(sample))
+        assert result.ok, result.reason
+        true_r = sample["T_0to1"][:3, :3].double().numpy()
+        errors.append(float(rotation_error(result.R, true_r)))
+        truths.append(float(rotation_error(np.eye(3), true_r)))  # the error of "no motion"
+    # Closer than no motion on every pair, within 3 degrees on most (it measured 0.7-7.5 degrees here).
+    assert all(e < t for e, t in zip(errors, truths)) and np.median(errors) < 0.05, errors
+    with pytest.raises(ValueError, match="no shipped weights named 'fastest'"):
+        default_checkpoint("fastest")
+    assert set(SHIPPED_WEIGHTS) == {"reference", "fast"}
+
+
 def test_from_pretrained_without_a_model_says_how_to_train(tmp_path):
     with pytest.raises(FileNotFoundError, match="not found"):
         Coffee.from_pretrained(tmp_path / "missing.ckpt")

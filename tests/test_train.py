@@ -205,7 +205,8 @@ def test_conf_ships_in_the_wheel_and_works_from_a_plain_install(tmp_path):
                    "coffee/conf/model/reference.yaml", "coffee/conf/methods/coffee.yaml",
                    "coffee/train.py", "coffee/data/models/apophis.obj",
                    "coffee/weights/coffee-reference.pt",
-                   "coffee/weights/coffee-reference.json"]:  # fmt: skip
+                   "coffee/weights/coffee-reference.json", "coffee/weights/coffee-fast.pt",
+                   "coffee/weights/coffee-fast.json"]:  # fmt: skip
         assert needed in names, f"{needed} is not in {wheel.name}"
 
     site = tmp_path / "site"

@@ -344,6 +344,10 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         self._working_meter = WorkingScaleMeter() if auto else None
         self.detector.freeze(not train_detector)
         self.descriptor.requires_grad_(train_descriptor)
+        if not train_descriptor:
+            # Now, not only in train(): Lightning (2.2 on) no longer calls train() when a fit starts, so a
+            # frozen descriptor left in the mode it was built in would move its batch-norm statistics.
+            self.descriptor.eval()
         self._detection_cache = DetectionCache()
         self.matching_loss = build_matching_loss(loss, **loss_kwargs)
         self.matcher.layer_outputs = bool(self.matching_loss.reads_layers)

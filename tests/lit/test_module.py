@@ -398,10 +398,13 @@ def test_validation_scores_the_shipped_rule(tiny_pairs_root):
 
 
 def test_frozen_descriptor_stays_as_it_was(tiny_pairs_root):
-    """train_descriptor=False: an optimiser step moves the matcher only, and batch norm statistics stay."""
+    """train_descriptor=False: an optimiser step moves the matcher only, and batch norm statistics stay,
+    as built (Lightning calls no ``train()`` when a fit starts) and after ``train()``."""
     model = CoffeeModule(**SMALL, train_descriptor=False)
+    assert not model.descriptor.training and model.matcher.training
     model.train()
     assert not model.descriptor.training and model.matcher.training
+    model = CoffeeModule(**SMALL, train_descriptor=False)  # as a fit starts: no train()
     before = {k: v.clone() for k, v in model.descriptor.state_dict().items()}
     matcher_before = model.matcher.log_assignment[-1].final_proj.weight.clone()
     optimizer = model.configure_optimizers()["optimizer"]
