@@ -69,6 +69,12 @@ SHIPPED_WEIGHTS: dict[str, str] = {"reference": "coffee-reference.pt", "fast": "
 def default_checkpoint(name: str = "reference") -> Path:
     """A shipped weights file inside the package, by its name in ``SHIPPED_WEIGHTS`` (default the reference).
 
+    Args:
+        name: ``"reference"`` or ``"fast"``.
+
+    Returns:
+        The path of the weights file (its provenance: the same path with ``.json``).
+
     Raises:
         ValueError: a name that is not shipped.
     """
