@@ -225,29 +225,38 @@ def test_install_command_dry_run(capsys):
     assert "--no-deps" in out and all(f"{p}=={v}" in out for p, v in L.PACKAGES.items())
 
 
-def test_pretrained_matcher_is_kornias_lightglue_and_truncates_to_its_first_layers(learned_packages):
-    """``pretrained_matcher``: CoffeeGlue with the packaged ALIKED LightGlue gives kornia's log-assignment at
-    full depth; its first 5 layers are the same tensors, with every head of those layers and none past."""
+def _assert_kornias_log_assignment(features: str, config: dict, state: dict, n: tuple[int, int], tol: float):
+    """CoffeeGlue built from ``(config, state)`` gives kornia's LightGlue log-assignment for ``features``'
+    packaged weights at full depth, on random unit descriptors of ``n`` keypoints."""
     from coffee.matching import CoffeeGlue
 
-    config, state = L.pretrained_matcher("aliked")
-    glue = CoffeeGlue(**config, depth_confidence=-1, width_confidence=-1).eval()
+    glue = CoffeeGlue(**{**config, "depth_confidence": -1, "width_confidence": -1}).eval()
     missing, unexpected = glue.load_state_dict(state, strict=False)
     assert missing == ["confidence_thresholds"] and unexpected == []
-    ref = L.load_lightglue("aliked", L.weight_file("aliked-lightglue"))
+    ref = L.load_lightglue(features, L.weight_file(f"{features}-lightglue"))
     ref.conf.depth_confidence = ref.conf.width_confidence = -1
     g = torch.Generator().manual_seed(0)
     size = torch.tensor([[256.0, 256.0]])
-    kp0, kp1 = torch.rand(1, 60, 2, generator=g) * 256, torch.rand(1, 50, 2, generator=g) * 256
-    d0 = torch.nn.functional.normalize(torch.randn(1, 60, 128, generator=g), dim=-1)
-    d1 = torch.nn.functional.normalize(torch.randn(1, 50, 128, generator=g), dim=-1)
+    kp0, kp1 = (torch.rand(1, k, 2, generator=g) * 256 for k in n)
+    d0, d1 = (
+        torch.nn.functional.normalize(torch.randn(1, k, config["input_dim"], generator=g), dim=-1) for k in n
+    )
     with torch.no_grad():
         ours = glue(kp0, kp1, d0, d1, size, size).log_assignment
         theirs = ref(
             {"image0": {"keypoints": kp0, "descriptors": d0, "image_size": size},
              "image1": {"keypoints": kp1, "descriptors": d1, "image_size": size}}
         )["log_assignment"]  # fmt: skip
-    torch.testing.assert_close(ours, theirs, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(ours, theirs, atol=tol, rtol=tol)
+
+
+def test_pretrained_matcher_is_kornias_lightglue_and_truncates_to_its_first_layers(learned_packages):
+    """``pretrained_matcher``: CoffeeGlue with the packaged ALIKED LightGlue gives kornia's log-assignment at
+    full depth; its first 5 layers are the same tensors, with every head of those layers and none past."""
+    from coffee.matching import CoffeeGlue
+
+    config, state = L.pretrained_matcher("aliked")
+    _assert_kornias_log_assignment("aliked", config, state, (60, 50), tol=1e-4)
     config5, state5 = L.pretrained_matcher("aliked", 5)
     assert config5["n_layers"] == 5 and set(state5) < set(state)
     assert all(torch.equal(v, state[k]) for k, v in state5.items())
@@ -265,35 +274,19 @@ def test_pretrained_lighterglue_is_kornias_and_takes_other_descriptor_widths(lea
     """``pretrained_matcher("xfeat")``: XFeat's LighterGlue as kornia runs it; for 128-d descriptors its
     input projection reads them through a fixed map with orthonormal rows P, so a descriptor ``x`` gives
     what the original gives for ``P x`` (scaled), and only that weight differs."""
-    from coffee.matching import CoffeeGlue
-
     config, state = L.pretrained_matcher("xfeat")
     shape = (config["descriptor_dim"], config["n_layers"], config["num_heads"], config["input_dim"])
     assert shape == (96, 6, 1, 64)
-    glue = CoffeeGlue(**{**config, "depth_confidence": -1, "width_confidence": -1}).eval()
-    missing, unexpected = glue.load_state_dict(state, strict=False)
-    assert missing == ["confidence_thresholds"] and unexpected == []
-    ref = L.load_lightglue("xfeat", L.weight_file("xfeat-lightglue"))
-    ref.conf.depth_confidence = ref.conf.width_confidence = -1
-    g = torch.Generator().manual_seed(0)
-    size = torch.tensor([[256.0, 256.0]])
-    kp0, kp1 = torch.rand(1, 40, 2, generator=g) * 256, torch.rand(1, 30, 2, generator=g) * 256
-    d0 = torch.nn.functional.normalize(torch.randn(1, 40, 64, generator=g), dim=-1)
-    d1 = torch.nn.functional.normalize(torch.randn(1, 30, 64, generator=g), dim=-1)
-    with torch.no_grad():
-        ours = glue(kp0, kp1, d0, d1, size, size).log_assignment
-        theirs = ref(
-            {"image0": {"keypoints": kp0, "descriptors": d0, "image_size": size},
-             "image1": {"keypoints": kp1, "descriptors": d1, "image_size": size}}
-        )["log_assignment"]  # fmt: skip
-    torch.testing.assert_close(ours, theirs, atol=1e-3, rtol=1e-3)  # fused layers: rounding
+    _assert_kornias_log_assignment("xfeat", config, state, (40, 30), tol=1e-3)  # fused layers: rounding
 
     wide_config, wide = L.pretrained_matcher("xfeat", input_dim=128)
     assert wide_config["input_dim"] == 128 and wide["input_proj.weight"].shape == (96, 128)
     assert all(torch.equal(v, state[k]) for k, v in wide.items() if k != "input_proj.weight")
     p = L.adapt_input_projection(torch.eye(64), 128)  # the map itself: (64, 128)
     torch.testing.assert_close(p @ p.T, torch.eye(64) * 2.0, atol=1e-5, rtol=0)  # orthogonal rows
-    x = torch.nn.functional.normalize(torch.randn(500, 128, generator=g), dim=-1)
+    x = torch.nn.functional.normalize(
+        torch.randn(500, 128, generator=torch.Generator().manual_seed(1)), dim=-1
+    )
     assert abs((x @ p.T).norm(dim=-1).mean().item() - 1.0) < 0.05  # unit descriptors stay about unit
     torch.testing.assert_close(x @ wide["input_proj.weight"].T, (x @ p.T) @ state["input_proj.weight"].T)
     with pytest.raises(ValueError, match=r"n_layers must be in 1 \.\.\. 6"):
