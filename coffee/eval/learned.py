@@ -344,7 +344,7 @@ def pretrained_matcher(
     n_layers = full if n_layers is None else int(n_layers)
     if not 1 <= n_layers <= full:
         raise ValueError(f"n_layers must be in 1 ... {full}, got {n_layers}")
-    path = weight_file("xfeat-lightglue" if features == "xfeat" else f"{features}-lightglue")
+    path = weight_file(f"{features}-lightglue")
     state = lightglue_state_dict(torch.load(str(path), map_location="cpu", weights_only=True), n_layers)
     config = {"descriptor_dim": 256, "n_layers": n_layers, "num_heads": 4, **preset}
     if input_dim is not None and int(input_dim) != config["input_dim"]:
