@@ -325,7 +325,7 @@ def pretrained_matcher(
     Args:
         features: ``"aliked"`` or ``"disk"`` (9 layers, 256 wide, 4 heads, 128-d input descriptors) or
             ``"xfeat"`` (XFeat's LighterGlue: 6 layers, 96 wide, 1 head, 64-d input descriptors, about a
-            seventh of the arithmetic a keypoint).
+            tenth of the arithmetic a keypoint).
         n_layers: keep this many of its layers (default all).
         input_dim: the width of the descriptors it will take (default its own).
 
