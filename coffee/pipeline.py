@@ -52,6 +52,7 @@ __all__ = [
     "PoseEstimate",
     "default_checkpoint",
     "fitting_refiner",
+    "weights_path",
 ]
 
 ArrayLike = np.ndarray | torch.Tensor
@@ -81,6 +82,15 @@ def default_checkpoint(name: str = "reference") -> Path:
     if name not in SHIPPED_WEIGHTS:
         raise ValueError(f"no shipped weights named {name!r}: choose one of {sorted(SHIPPED_WEIGHTS)}")
     return Path(__file__).resolve().parent / "weights" / SHIPPED_WEIGHTS[name]
+
+
+def weights_path(path: str | Path) -> Path:
+    """The file a weights argument names: a name in ``SHIPPED_WEIGHTS`` (``"reference"``, ``"fast"``) is the
+    shipped file (:func:`default_checkpoint`), anything else a path (``~`` expanded). What
+    ``Coffee.from_pretrained``, ``ckpt=`` and ``model.teacher=`` take."""
+    if isinstance(path, str) and path in SHIPPED_WEIGHTS:
+        return default_checkpoint(path)
+    return Path(path).expanduser()
 
 
 def default_refiner() -> Path:
@@ -260,7 +270,7 @@ class Coffee(ModelLayers, nn.Module):
                 pose_min_inliers, retry_matches).
         """
         shipped = path is None or (isinstance(path, str) and path in SHIPPED_WEIGHTS)
-        weights = default_checkpoint(path or "reference") if shipped else Path(path)
+        weights = weights_path(path or "reference")
         if shipped and not weights.is_file():
             raise FileNotFoundError(
                 f"no model is shipped at {weights}. Train one with "

@@ -81,12 +81,13 @@ _SAVED_NETWORK = ("detector", "descriptor", "matcher", "match_rule", "working_sc
 
 
 def _start_weights(cfg: DictConfig) -> Path | None:
-    """The weights a fine-tune starts from (``ckpt=PATH`` or ``reference`` with ``ckpt_weights_only``)."""
+    """The weights a fine-tune starts from (``ckpt=PATH`` or a shipped name, ``reference`` or ``fast``, with
+    ``ckpt_weights_only``)."""
     if not (cfg.get("ckpt") and cfg.get("ckpt_weights_only", False)):
         return None
-    from coffee.pipeline import default_checkpoint
+    from coffee.pipeline import weights_path
 
-    return default_checkpoint() if str(cfg.ckpt) == "reference" else Path(str(cfg.ckpt)).expanduser()
+    return weights_path(str(cfg.ckpt))
 
 
 def _build_model(cfg: DictConfig, resume: str | None = "auto") -> CoffeeModule:

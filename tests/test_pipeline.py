@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -356,6 +358,20 @@ def test_shipped_fast_model_is_the_narrow_matcher_and_gives_a_pose(pairs):
     with pytest.raises(ValueError, match="no shipped weights named 'fastest'"):
         default_checkpoint("fastest")
     assert set(SHIPPED_WEIGHTS) == {"reference", "fast"}
+
+
+def test_weights_path_names_the_shipped_files_and_keeps_paths(tmp_path, monkeypatch):
+    """``weights_path`` (what ``ckpt=`` and ``model.teacher=`` take): a shipped name wins over a file of that
+    name in the working directory, anything else stays a path, ``~`` expanded."""
+    from coffee.pipeline import default_checkpoint, weights_path
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "fast").write_bytes(b"not weights")
+    assert weights_path("fast") == default_checkpoint("fast") != Path("fast").resolve()
+    assert weights_path("reference") == default_checkpoint()
+    assert weights_path("my.pt") == Path("my.pt") and weights_path(tmp_path / "fast") == tmp_path / "fast"
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert weights_path("~/w.pt") == tmp_path / "w.pt"
 
 
 def test_from_pretrained_without_a_model_says_how_to_train(tmp_path):

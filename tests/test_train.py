@@ -260,6 +260,13 @@ def test_weights_only_start_from_the_shipped_model(tmp_path, reference_v1):
         )
     with pytest.raises(FileNotFoundError, match=r"no\.pt"):
         _build_model(cfg)
+    # The other shipped name starts from the other shipped file: the 6-layer LighterGlue matcher.
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose(
+            config_name="train",
+            overrides=["experiment=quickstart", f"paths.output_dir={tmp_path}", "ckpt=fast"],
+        )
+    assert _build_model(cfg).model.config == load_weights(default_checkpoint("fast")).config
     # Weights without a working scale (the first reference predates it) take the config's ("auto":
     # measured over the first epoch), so the fine-tuned model does not ship without one.
     old = reference_v1

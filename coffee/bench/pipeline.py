@@ -413,7 +413,13 @@ def bench_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument(
         "--checkpoint", default=None, help="COFFEE weights, .pt or .ckpt (default: random weights)"
     )
-    p.add_argument("--max-keypoints", type=int, default=2048, help="keypoint budget of every method")
+    p.add_argument("--max-keypoints", type=int, default=2048, help="keypoint budget of the other methods")
+    p.add_argument(
+        "--coffee-max-keypoints",
+        type=int,
+        default=None,
+        help="COFFEE's keypoint budget (default: its weights', as Coffee.relative_pose runs them)",
+    )
     p.add_argument("--pose-k", type=int, default=500, help="best matches given to every pose solver")
     p.add_argument("--repeats", type=int, default=2, help="rounds: each method once over the frames")
     p.add_argument(
@@ -454,11 +460,12 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
     devices = _devices(args.device)
     h, w = frames[0]["image0"].shape[-2:]
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    coffee_budget = args.coffee_max_keypoints or "its weights'"
     print(
         f"machine: {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} cores, "
         f"{torch.get_num_threads()} torch / {cv2.getNumThreads()} OpenCV threads, {gpu}; {len(frames)} pairs "
-        f"of {w}x{h}, {args.repeats} rounds, {args.max_keypoints} keypoints max, pose on the {args.pose_k} "
-        f"best matches, {args.pose_trials} run(s) of the solver"
+        f"of {w}x{h}, {args.repeats} rounds, {args.max_keypoints} keypoints max (COFFEE: {coffee_budget}), "
+        f"pose on the {args.pose_k} best matches, {args.pose_trials} run(s) of the solver"
     )
     trials = args.pose_trials
     coffee = [
@@ -466,7 +473,7 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
             frames,
             dev,
             args.checkpoint,
-            args.max_keypoints,
+            args.coffee_max_keypoints,
             args.pose_k,
             adaptive=not args.no_adaptive,
             pose_trials=trials,

@@ -212,11 +212,11 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         loss_kwargs: extra keyword arguments of that loss.
         pose_loss_weight: weight of ``coffee.matching.pose_loss.pose_aware_loss``; 0 turns it off.
         pose_loss_kwargs: extra keyword arguments of the pose-aware loss (e.g. ``top_k``).
-        teacher: a weights file or checkpoint (``"reference"``: the shipped model) whose matcher teaches
-            this one: in training it runs, frozen and at full depth, on the keypoints and descriptors this
-            matcher sees, and :func:`coffee.matching.losses.distillation_loss` pulls this matcher's
-            assignments towards its own (a shallower matcher trained to match the shipped one). Its input
-            width must be this descriptor's. None: no teacher.
+        teacher: a weights file or checkpoint, or a shipped name (``"reference"``, ``"fast"``), whose
+            matcher teaches this one: in training it runs, frozen and at full depth, on the keypoints and
+            descriptors this matcher sees, and :func:`coffee.matching.losses.distillation_loss` pulls this
+            matcher's assignments towards its own (a shallower matcher trained to match the shipped one).
+            Its input width must be this descriptor's. None: no teacher.
         distill_weight: weight of that loss (> 0 needs a ``teacher``); 0 turns it off.
         optimizer: called with the trainable parameters in ``configure_optimizers``: a ``functools.partial``
             (``partial(torch.optim.AdamW, lr=1e-3)``, what Hydra makes of a ``_partial_: true`` node) or its
@@ -370,12 +370,12 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         self.val_pixel_error = CatMetric(nan_strategy="ignore")
 
     def _load_teacher(self, path: str) -> CoffeeGlue:
-        """The matcher of the weights file ``path`` (``"reference"``: the shipped model's), frozen, at full
-        depth (no adaptive depth or width)."""
+        """The matcher of the weights file ``path`` (a shipped name, ``"reference"`` or ``"fast"``: that
+        model's), frozen, at full depth (no adaptive depth or width)."""
         from coffee.model import load_weights
-        from coffee.pipeline import default_checkpoint
+        from coffee.pipeline import weights_path
 
-        teacher = load_weights(default_checkpoint() if path == "reference" else path).matcher
+        teacher = load_weights(weights_path(path)).matcher
         if teacher.input_dim != self.matcher.input_dim:
             raise ValueError(
                 f"the teacher {path} takes {teacher.input_dim}-d descriptors, this descriptor gives "
