@@ -366,14 +366,30 @@ class Coffee(ModelLayers, nn.Module):
         """:meth:`match` and the matches' frame-1 positions (:meth:`match_points`) at once, the refiner run
         once: ``(pairs, scores, points1)`` (:meth:`refine_matches`). ``timings``: seconds of ``match``
         (matcher and rule) and, with a refiner, ``refine`` are added."""
+        pairs, scores = self._timed_select(f0, f1, timings)
+        return self._timed_refine(f0, f1, pairs, scores, timings)
+
+    def _timed_select(
+        self, f0: CoffeeFeatures, f1: CoffeeFeatures, timings: dict[str, float] | None
+    ) -> tuple[np.ndarray, np.ndarray]:
         t0 = time.perf_counter()
         pairs, scores = self.select(self.model.match(f0, f1), f0, f1)
-        t1 = time.perf_counter()
-        out = self.refine_matches(f0, f1, pairs, scores)
         if timings is not None:
-            timings["match"] = timings.get("match", 0.0) + t1 - t0
-            if self.refiner is not None:
-                timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t1
+            timings["match"] = timings.get("match", 0.0) + time.perf_counter() - t0
+        return pairs, scores
+
+    def _timed_refine(
+        self,
+        f0: CoffeeFeatures,
+        f1: CoffeeFeatures,
+        pairs: np.ndarray,
+        scores: np.ndarray,
+        timings: dict[str, float] | None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t0 = time.perf_counter()
+        out = self.refine_matches(f0, f1, pairs, scores)
+        if timings is not None and self.refiner is not None:
+            timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
         return out
 
     @torch.inference_mode()
@@ -384,24 +400,23 @@ class Coffee(ModelLayers, nn.Module):
         solves on. Returns ``(f0, f1, pairs, scores, points1)``: the features the matches index (those
         given, or both frames at the detector's fallback edge threshold when that attempt found more
         matches: each frame not already detected at it is detected again, ``CoffeeModel.redetect``) and
-        :meth:`match_and_refine` of them. ``timings``: as
-        :meth:`match_and_refine`'s, with ``redetect`` when the second look ran.
+        :meth:`match_and_refine` of them. The refiner runs once, on the look kept (which look is kept
+        depends on the rule's match counts only). ``timings``: as :meth:`match_and_refine`'s, with
+        ``redetect`` when the second look ran.
         """
-        pairs, scores, points1 = self.match_and_refine(f0, f1, timings)
+        pairs, scores = self._timed_select(f0, f1, timings)
         threshold = self.detector.fallback_edge_threshold
-        if len(pairs) >= self.retry_matches or threshold is None:
-            return f0, f1, pairs, scores, points1
-        t0 = time.perf_counter()
-        g0, g1 = self.model.redetect(f0, threshold), self.model.redetect(f1, threshold)
-        if timings is not None:
-            timings["redetect"] = time.perf_counter() - t0
-        # Both frames already detected at that threshold (the keypoint floor's): no new match to find.
-        if (g0 is f0 and g1 is f1) or not (g0.mask.any() and g1.mask.any()):
-            return f0, f1, pairs, scores, points1
-        again = self.match_and_refine(g0, g1, timings)
-        if len(again[0]) > len(pairs):
-            return g0, g1, *again
-        return f0, f1, pairs, scores, points1
+        if len(pairs) < self.retry_matches and threshold is not None:
+            t0 = time.perf_counter()
+            g0, g1 = self.model.redetect(f0, threshold), self.model.redetect(f1, threshold)
+            if timings is not None:
+                timings["redetect"] = time.perf_counter() - t0
+            # Both frames already detected at that threshold (the keypoint floor's): no new match to find.
+            if not (g0 is f0 and g1 is f1) and g0.mask.any() and g1.mask.any():
+                again = self._timed_select(g0, g1, timings)
+                if len(again[0]) > len(pairs):
+                    f0, f1, (pairs, scores) = g0, g1, again
+        return f0, f1, *self._timed_refine(f0, f1, pairs, scores, timings)
 
     def select(
         self, output: MatcherOutput, f0: CoffeeFeatures, f1: CoffeeFeatures

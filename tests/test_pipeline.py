@@ -196,11 +196,15 @@ def test_a_pair_with_few_matches_gets_a_second_look(pairs, monkeypatch):
     # Frames already detected at the fallback threshold come out the same: not matched again.
     squint.detector.edge_threshold.data.fill_(0.025)
     h0, h1 = squint.extract(img0, K, sun0), squint.extract(img1, K, sun1)
-    matched = []
-    real = Coffee.match_and_refine
-    monkeypatch.setattr(Coffee, "match_and_refine", lambda self, *a: matched.append(1) or real(self, *a))
+    matched, refined = [], []
+    real_match, real_refine = CoffeeModel.match, Coffee.refine_matches
+    monkeypatch.setattr(CoffeeModel, "match", lambda self, *a: matched.append(1) or real_match(self, *a))
+    monkeypatch.setattr(Coffee, "refine_matches", lambda self, *a: refined.append(1) or real_refine(self, *a))
     squint.retry_matches = 10**6
     assert squint.match_pair(h0, h1)[0] is h0 and len(matched) == 1
+    # Two looks, one refinement: the refiner runs only on the look kept.
+    matched.clear(), refined.clear()
+    assert squint.match_pair(f0, f1)[2].tolist() == again.tolist() and (len(matched), len(refined)) == (2, 1)
     monkeypatch.undo()
     # Only the frame found at another threshold is detected again.
     assert squint.model.redetect(h1, 0.025) is h1
