@@ -73,6 +73,25 @@ def test_bench_pipeline_main(capsys):
     assert "random weights" in out and "LightGlue" not in out
 
 
+def _keypoints_column(out: str) -> dict[str, int]:
+    lines = out.splitlines()
+    table = lines[next(i for i, ln in enumerate(lines) if ln.startswith("pipeline")) + 1 :]
+    return {ln.split()[0]: int(ln.split()[-2]) for ln in table if ln.endswith(tuple("0123456789"))}
+
+
+@pytest.mark.slow
+def test_bench_pipeline_keeps_coffees_own_keypoint_budget(capsys):
+    """``--max-keypoints`` caps the baselines; COFFEE runs at its weights' budget as ``relative_pose`` does,
+    unless ``--coffee-max-keypoints`` sets one."""
+    args = ["--size", "96", "--pairs", "1", "--repeats", "1", "--methods", "sift", "--no-learned"]
+    P.main([*args, "--max-keypoints", "8"])
+    kept = _keypoints_column(capsys.readouterr().out)
+    assert kept["SIFT"] <= 8 < kept["COFFEE"], kept
+    P.main([*args, "--max-keypoints", "8", "--coffee-max-keypoints", "8"])
+    capped = _keypoints_column(capsys.readouterr().out)
+    assert capped["COFFEE"] <= 8, capped
+
+
 @pytest.mark.slow
 def test_bench_pipeline_learned_rows(capsys, learned_packages):
     args = ["--size", "96", "--pairs", "1", "--repeats", "1", "--max-keypoints", "128", "--methods", "sift"]
