@@ -203,7 +203,8 @@ def test_a_pair_with_few_matches_gets_a_second_look(pairs, monkeypatch):
     squint.retry_matches = 10**6
     assert squint.match_pair(h0, h1)[0] is h0 and len(matched) == 1
     # Two looks, one refinement: the refiner runs only on the look kept.
-    matched.clear(), refined.clear()
+    matched.clear()
+    refined.clear()
     assert squint.match_pair(f0, f1)[2].tolist() == again.tolist() and (len(matched), len(refined)) == (2, 1)
     monkeypatch.undo()
     # Only the frame found at another threshold is detected again.
