@@ -47,7 +47,10 @@ __all__ = ["build", "cli", "main", "metric_value", "plain_experiment_overrides",
 def resolve_resume(cfg: DictConfig) -> str | None:
     """The checkpoint to resume from: ``cfg.ckpt`` unless weights-only, else ``last.ckpt`` of this run."""
     if cfg.get("ckpt") and not cfg.get("ckpt_weights_only", False):
-        path = Path(str(cfg.ckpt)).expanduser()
+        from coffee.pipeline import weights_path
+
+        # A shipped name too, so that `ckpt=reference` alone is told to add ckpt_weights_only.
+        path = weights_path(str(cfg.ckpt))
         if not path.is_file():
             raise FileNotFoundError(f"ckpt={cfg.ckpt} does not exist")
         _read_resumable(path)  # a clear error now, not Lightning's KeyError after the build

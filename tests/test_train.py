@@ -289,6 +289,8 @@ def test_resuming_from_weights_only_says_how_to_start_from_them(tmp_path):
 
     with pytest.raises(ValueError, match="ckpt_weights_only=true"):
         resolve_resume(OmegaConf.create({"ckpt": str(default_checkpoint())}))
+    with pytest.raises(ValueError, match="ckpt_weights_only=true"):  # a shipped name, not a missing file
+        resolve_resume(OmegaConf.create({"ckpt": "fast"}))
     corrupt = tmp_path / "corrupt.ckpt"
     corrupt.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="not a readable checkpoint"):
