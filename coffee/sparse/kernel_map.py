@@ -18,13 +18,38 @@ check that it fits instead of silently reading garbage (spconv's ``indice_key`` 
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import torch
 
 from coffee.sparse.tensor import SparseTensor
 
 __all__ = ["KernelMap", "default_padding", "downsample", "strided_kernel_map", "submanifold_kernel_map"]
+
+
+F = TypeVar("F", bound=Callable)
+
+
+def _not_traced(fn: F) -> F:
+    """``torch.compiler.disable(fn)``, made the first time ``torch.compile`` reaches ``fn``.
+
+    Map building has data-dependent shapes, so compiled graphs must break around it. Disabling at import
+    would import ``torch._dynamo`` (about 1.5 s) for every user, most of whom never compile.
+    """
+    disabled: list[Callable] = []
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        if not torch.compiler.is_compiling():
+            return fn(*args, **kwargs)
+        if not disabled:
+            disabled.append(torch.compiler.disable(fn))
+        return disabled[0](*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
 
 
 def _pair(v: int | tuple[int, int], name: str) -> tuple[int, int]:
@@ -137,7 +162,7 @@ def _group(found: torch.Tensor, pos: torch.Tensor) -> tuple[torch.Tensor, torch.
     return rows, pos[k_idx, rows], segments
 
 
-@torch.compiler.disable
+@_not_traced
 def submanifold_kernel_map(
     x: SparseTensor, kernel_size: int | tuple[int, int], dilation: int = 1
 ) -> KernelMap:
@@ -198,7 +223,7 @@ def submanifold_kernel_map(
     return kmap
 
 
-@torch.compiler.disable
+@_not_traced
 def downsample(x: SparseTensor, stride: int) -> SparseTensor:
     """The (cached) coarse coordinate set ``{floor(site / stride)}`` of ``x``, with zero-width feats.
 
@@ -232,7 +257,7 @@ def downsample(x: SparseTensor, stride: int) -> SparseTensor:
     return out
 
 
-@torch.compiler.disable
+@_not_traced
 def strided_kernel_map(
     x: SparseTensor,
     kernel_size: int | tuple[int, int],

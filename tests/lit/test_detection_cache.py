@@ -19,6 +19,19 @@ def _rows(x: torch.Tensor, b: int, n: int, m: int | None = None) -> torch.Tensor
     return x[b, :n] if m is None else x[b, :n, :m]
 
 
+def _assert_rows_agree(got: torch.Tensor, want: torch.Tensor, name: str) -> None:
+    """Integer and boolean fields (sites, masks, indices) exactly; floats to float32 rounding.
+
+    The cache holds rows computed in another batch composition, and the detector's convolutions and the
+    ground truth's projections take other kernel paths for other batch shapes on some CPUs (AVX-512 against
+    AVX2): the same rows then differ in the last bits, never by more than a few ulps of their magnitude.
+    """
+    if got.is_floating_point():
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5, equal_nan=True, msg=name)
+    else:
+        assert torch.equal(got, want), name
+
+
 @pytest.mark.parametrize(("support", "resample"), [("keypoints", False), ("edges", False), ("edges", True)])
 def test_cached_pass_equals_uncached(tiny_pairs_root, support, resample):
     """Fill the cache with batches [0, 1] and [2, 3], read it back as [3, 0]: same rows, same loss (also
@@ -44,22 +57,19 @@ def test_cached_pass_equals_uncached(tiny_pairs_root, support, resample):
         assert int(cached.keypoints0.mask[b].sum()) == n0
         for f in fields(ShadowKeypoints):
             a, c = getattr(fresh.keypoints0.detections, f.name), getattr(cached.keypoints0.detections, f.name)
-            assert torch.equal(_rows(a, b, n0), _rows(c, b, n0)), f.name
+            _assert_rows_agree(_rows(c, b, n0), _rows(a, b, n0), f.name)
         for f in fields(GroundTruth):
             a, c = getattr(fresh.ground_truth, f.name), getattr(cached.ground_truth, f.name)
             n = n1 if f.name.endswith("1") else n0
             m = n1 if f.name == "assignment" else None
             # NaN marks an unknown depth (projected*): equal where both are NaN.
-            torch.testing.assert_close(_rows(c, b, n, m), _rows(a, b, n, m), rtol=0, atol=0, equal_nan=True)
+            _assert_rows_agree(_rows(c, b, n, m), _rows(a, b, n, m), f.name)
         if support == "edges":  # the edge sites are cached too
             m0 = int(fresh.keypoints0.support.mask[b].sum())
             assert m0 > n0 and int(cached.keypoints0.support.mask[b].sum()) == m0
             for f in fields(ShadowKeypoints):
                 a, c = getattr(fresh.keypoints0.support, f.name), getattr(cached.keypoints0.support, f.name)
-                # Exact on the frames as they are; at the working scale the scores may differ in the last
-                # bits (the detector's convolutions on another batch composition of the larger frames).
-                tol = {"rtol": 1e-5, "atol": 1e-6} if resample else {"rtol": 0, "atol": 0}
-                torch.testing.assert_close(_rows(c, b, m0), _rows(a, b, m0), **tol, msg=f.name)
+                _assert_rows_agree(_rows(c, b, m0), _rows(a, b, m0), f.name)
         else:
             assert cached.keypoints0.support is None
         assert torch.allclose(_rows(fresh.descriptors0, b, n0), _rows(cached.descriptors0, b, n0), atol=1e-5)
