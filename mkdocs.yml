@@ -41,3 +41,18 @@ nav:
   - Results: results.md
   - Baselines: baselines.md
   - API: api.md
+  - Notes:
+      - About the notes: notes/index.md
+      - 2026-12-16 The first reference model ablations and dead ends: notes/2026-12-16-first-reference-ablations.md
+      - 2026-12-17 Two and six cameras at once, and the pose term: notes/2026-12-17-more-cameras-and-pose-term.md
+      - 2026-12-17 The shipped model's stages two to six: notes/2026-12-17-shipped-stages-2-to-6.md
+      - 2026-12-18 A learned match refinement: notes/2026-12-18-match-refiner.md
+      - 2026-12-18 A shallower matcher for speed: notes/2026-12-18-shallower-matcher.md
+      - 2026-12-18 Training throughput of the reference recipe: notes/2026-12-18-training-throughput.md
+      - 2026-12-23 A keypoint floor: notes/2026-12-23-keypoint-floor.md
+      - 2026-12-23 How the pose pipeline's defaults were chosen: notes/2026-12-23-pose-choices.md
+      - 2026-12-24 The experiment files before the 0.1 release: notes/2026-12-24-experiments-before-the-cut.md
+      - 2026-12-24 Large turns, the light frame, and the shipped fine-tune: notes/2026-12-24-large-turns.md
+      - 2026-12-24 The README's Results, honestly: notes/2026-12-24-readme-results.md
+      - 2026-12-24 The results page before the 0.1 release: notes/2026-12-24-results-page.md
+      - 2026-12-24 XFeat's LighterGlue as the matcher (coffee-fast.pt): notes/2026-12-24-xfeat-lighterglue.md

@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import platform
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import hydra
 import torch
@@ -18,29 +18,18 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from coffee.config import config_dir
-
-if TYPE_CHECKING:
-    from coffee.eval.baselines import FeatureMethod
+from coffee.eval.baselines import FeatureMethod, tune_ratio
+from coffee.eval.data import PairSubset, open_split
+from coffee.eval.evaluate import run_evaluation, write_outputs
 
 __all__ = ["build_methods", "evaluate_from_config", "main"]
 
 
 def _split(root: Path, split: str, cfg: DictConfig, num_pairs: int):
-    """The AsteroidPairs of a split, generating it first when allowed and missing."""
-    from coffee.data import AsteroidPairs
-
-    if not (root / split / "manifest.json").is_file():
-        if not cfg.data.generate_if_missing:
-            raise FileNotFoundError(
-                f"no split {split!r} under {root}: generate it (python -m coffee.data.generate root={root} "
-                f"split={split} ...) or set data.generate_if_missing=true"
-            )
-        from coffee.data import generate_split
-
-        g = cfg.data.generate
-        options = OmegaConf.to_container(g.options, resolve=True) if g.get("options") else {}
-        generate_split(root, split, num_pairs, int(g.image_size), seed=int(g.seed), **options)
-    return AsteroidPairs(root, split)
+    """The AsteroidPairs of a split, generated first when allowed and missing."""
+    g = cfg.data.generate
+    recipe = OmegaConf.to_container(g, resolve=True) if cfg.data.generate_if_missing else None
+    return open_split(root, split, num_pairs, recipe)
 
 
 def build_methods(cfg: DictConfig) -> list[FeatureMethod]:
@@ -52,25 +41,11 @@ def build_methods(cfg: DictConfig) -> list[FeatureMethod]:
     return [instantiate(node, _convert_="all") for node in cfg.methods.values()]
 
 
-class _Subset:
-    def __init__(self, data, n: int | None) -> None:
-        self.data, self.n = data, len(data) if n is None else min(int(n), len(data))
-
-    def __len__(self) -> int:
-        return self.n
-
-    def __iter__(self):
-        return (self.data[i] for i in range(self.n))
-
-
 def evaluate_from_config(cfg: DictConfig) -> dict[str, Any]:
     """Tune, evaluate and write every output; returns the results dict (also in ``out_dir/results.json``)."""
-    from coffee.eval.baselines import tune_ratio
-    from coffee.eval.evaluate import run_evaluation, write_outputs
-
     root = Path(str(cfg.data.root))
     g = cfg.data.generate
-    test = _Subset(_split(root, str(cfg.split), cfg, int(g.num_pairs)), cfg.data.num_pairs)
+    test = PairSubset(_split(root, str(cfg.split), cfg, int(g.num_pairs)), cfg.data.num_pairs)
     methods = build_methods(cfg)
     tuning: dict[str, Any] = {}
     tuning_note = None
@@ -85,7 +60,7 @@ def evaluate_from_config(cfg: DictConfig) -> dict[str, Any]:
         print(f"note: {tuning_note}")
         tune = False
     if tune:
-        val = _Subset(_split(root, val_split, cfg, int(g.val_pairs)), cfg.tune.val_pairs)
+        val = PairSubset(_split(root, val_split, cfg, int(g.val_pairs)), cfg.tune.val_pairs)
         val_pairs = list(val)
         for m in methods:
             if m.tunable and not m.unavailable:
@@ -96,8 +71,8 @@ def evaluate_from_config(cfg: DictConfig) -> dict[str, Any]:
     meta = {
         "split": str(cfg.split),
         "num_pairs": len(test),
-        # Which pairs: runs of the same split may only be combined (docs/results/make_results.py) when these
-        # agree, and a regenerated split under the same root changes the manifest.
+        # Which pairs: runs of the same split combine only when these agree; a regenerated split under the
+        # same root changes the manifest.
         "data_root": str(root.resolve()),
         "manifest_sha256": hashlib.sha256((root / str(cfg.split) / "manifest.json").read_bytes()).hexdigest(),
         "checkpoint": cfg.checkpoint,

@@ -16,21 +16,16 @@ in ``torch.inference_mode`` for users. Before detection ``extract`` resamples ea
 working scale (``coffee.geometry.working_frame``); features live in that working frame and
 ``CoffeeFeatures.image_keypoints`` maps them back to the caller's pixels.
 
-The weights file (:func:`save_weights` / :func:`load_weights`) is a plain ``torch.save`` of
-``{"format": "coffee-model", "version": 1, "config": ..., "state_dict": ...}``; a Lightning checkpoint of
-``coffee.lit.CoffeeModule`` is converted on load. Nothing here imports Lightning.
+Its weights files (save, load, the shipped ones, digests) live in :mod:`coffee.weights`. Nothing here
+imports Lightning.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import inspect
-import json
-import time
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -41,6 +36,7 @@ from coffee.feature.descriptor import SparseResNetDescriptor
 from coffee.feature.shadow import ShadowKeypointDetector, ShadowKeypoints
 from coffee.geometry.working_frame import WorkingFrame, WorkingFrameSampler, WorkingScale
 from coffee.matching.glue import CoffeeGlue, MatcherOutput
+from coffee.timing import Laps
 
 __all__ = [
     "DETECTOR_DEFAULTS",
@@ -49,15 +45,10 @@ __all__ = [
     "CoffeeModel",
     "MatchRule",
     "ModelLayers",
-    "keypoints_digest",
-    "load_weights",
     "mutual_nearest_neighbours",
-    "read_weights",
-    "save_weights",
     "to_plain",
 ]
 
-WEIGHTS_FORMAT, WEIGHTS_VERSION = "coffee-model", 1
 
 # The reference data's working scale, which the shipped model carries: ``python -m coffee.eval.calibrate
 # working-scale data/reference`` on the 64 frames of its validation split (256 px, f = 256 px, the body's
@@ -68,8 +59,7 @@ REFERENCE_WORKING_SCALE = WorkingScale(extent=133.0, peak=0.867, size=256, fract
 
 # The model's detector detects a frame again at a lower edge threshold when it gives fewer keypoints than
 # this (``ShadowKeypointDetector.min_keypoints``): a body with few or soft shadow edges, a high sun, blurred
-# optics. Chosen on the 215 validation pairs through Coffee.relative_pose (docs/training.md, "A keypoint
-# floor"); a detector config that names them keeps its own.
+# optics. A detector config that names them keeps its own.
 DETECTOR_DEFAULTS = {"min_keypoints": 150, "fallback_edge_threshold": 0.025}
 
 
@@ -115,10 +105,9 @@ class MatchRule:
     ``max_matches``, and, when fewer than ``min_matches`` pass the floor, the best ones below it too, so
     that the pose solver gets enough whenever the model has them (its robust estimator sorts them out).
 
-    The dataclass defaults (the 100 best, no floor) are the first reference model's choice; a model's own
-    rule lives in its config, chosen for it on validation sets only (``python -m coffee.eval.calibrate
-    match-rule``, through the real pose solver, pooled over the training camera's validation split and
-    frames of other cameras and bodies: docs/pose.md has the sweep and the shipped rule).
+    The dataclass defaults are the 100 best, no floor; a model's own rule lives in its config, chosen for
+    it on validation sets only (``python -m coffee.eval.calibrate match-rule`` ranks rules through the real
+    pose solver).
 
     Attributes:
         min_score: probability floor of a confident match.
@@ -233,6 +222,13 @@ class CoffeeFeatures:
     def image_keypoints(self) -> torch.Tensor:
         """(B,N,2) xy pixels of the caller's image (what ground truth and the pose solver use)."""
         return self.frame.to_image(self.keypoints)
+
+    def valid_keypoints(self) -> torch.Tensor:
+        """(N,2) float64 valid keypoints of a batch of one, in the caller's pixels (CPU): the rows that
+        match indices (``Coffee.match``'s pairs) point at."""
+        if self.mask.shape[0] != 1:
+            raise ValueError(f"valid_keypoints reads a batch of one frame, got {self.mask.shape[0]}")
+        return self.image_keypoints[0][self.mask[0]].double().cpu()
 
     def with_keypoints(self, keypoints: torch.Tensor) -> CoffeeFeatures:
         """The same features with other (B,N,2) working-frame positions (training's augmentation)."""
@@ -379,7 +375,7 @@ class CoffeeModel(nn.Module):
         check_shape(image, ["B", "1", "H", "W"], "image")
         if not image.is_floating_point():
             raise ValueError(f"image must be float in [0, 1], got dtype {image.dtype}")
-        clock = _Clock(timings, image.device)
+        clock = Laps(timings, cuda=image.device.type == "cuda")
         if self.working is not None and working_scale:
             image, K, frame = self.working(image, K)
         else:
@@ -440,15 +436,8 @@ class CoffeeModel(nn.Module):
             detections: the detector's output.
             support: the edge sites (``descriptor.support == "edges"``) or None.
         """
-        # The descriptor reads an oriented image patch when built with patch_size > 0 (else ignores both).
         return self.descriptor(
-            detections.keypoints,
-            detections.shadow_size,
-            detections.mask,
-            image.shape[-2:],
-            image=image,
-            directions=detections.directions,
-            support=support,
+            detections.keypoints, detections.shadow_size, detections.mask, image.shape[-2:], support=support
         )
 
     def match(self, f0: CoffeeFeatures, f1: CoffeeFeatures) -> MatcherOutput:
@@ -456,7 +445,6 @@ class CoffeeModel(nn.Module):
         return self.matcher(
             f0.keypoints, f1.keypoints, f0.descriptors, f1.descriptors,
             f0.image_size, f1.image_size, f0.mask, f1.mask,
-            f0.detections.directions, f1.detections.directions,
         )  # fmt: skip
 
     def select_matches(
@@ -464,144 +452,3 @@ class CoffeeModel(nn.Module):
     ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """The match rule on the matcher's output: per pair, (L,2) int64 rows into f0/f1 and (L,) scores."""
         return self.match_rule.select(output.log_assignment, f0.mask, f1.mask)
-
-
-class _Clock:
-    """Adds lap times to a dict when one is given (synchronising CUDA so that a lap is its stage's)."""
-
-    def __init__(self, timings: dict[str, float] | None, device: torch.device) -> None:
-        self.timings, self.cuda = timings, device.type == "cuda"
-        self.t = self._now() if timings is not None else 0.0
-
-    def _now(self) -> float:
-        if self.cuda:
-            torch.cuda.synchronize()
-        return time.perf_counter()
-
-    def lap(self, key: str) -> None:
-        if self.timings is not None:
-            t = self._now()
-            self.timings[key] = self.timings.get(key, 0.0) + t - self.t
-            self.t = t
-
-
-# ---------------------------------------------------------------------------------------------- weights
-
-
-def weights_digest(path: str | Path) -> str:
-    """The first 12 hex digits of a weights file's sha256: how results and refiners name the weights."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
-
-
-def keypoints_digest(model: CoffeeModel) -> str:
-    """The first 12 hex digits of a sha256 of what places a model's keypoints in its working frame.
-
-    That is the detector's settings and tensors and the working scale. A match refiner reads the working
-    frames around matched keypoints, not their descriptors, so it fits every model of the same digest: a
-    fine-tune of the descriptor or the matcher keeps it, one of the detector or the scale does not.
-    """
-    config = model.config
-    h = hashlib.sha256(
-        json.dumps({k: config[k] for k in ("detector", "working_scale")}, sort_keys=True).encode()
-    )
-    for name, tensor in sorted(model.detector.state_dict().items()):
-        h.update(name.encode())
-        h.update(tensor.detach().to("cpu", torch.float64).contiguous().numpy().tobytes())
-    return h.hexdigest()[:12]
-
-
-def save_module_file(
-    module: nn.Module,
-    path: str | Path,
-    file_format: str,
-    version: int,
-    config: Mapping[str, Any],
-    **extra: Any,
-) -> Path:
-    """Write ``{"format", "version", "config", "state_dict", **extra}`` to ``path`` with ``torch.save``,
-    through a temporary file (an interrupted write leaves the old file): the one layout of coffee's
-    weights files (the model's, the match refiner's)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    blob = {
-        "format": file_format,
-        "version": version,
-        "config": dict(config),
-        "state_dict": {k: v.detach().cpu() for k, v in module.state_dict().items()},
-        **extra,
-    }
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(blob, tmp)
-    tmp.replace(path)
-    return path
-
-
-def save_weights(model: CoffeeModel, path: str | Path) -> Path:
-    """Write ``{"format", "version", "config", "state_dict"}`` to ``path`` (:func:`save_module_file`)."""
-    return save_module_file(model, path, WEIGHTS_FORMAT, WEIGHTS_VERSION, model.config)
-
-
-# The model's three learned layers, by the names its config and state dict use.
-LAYER_NAMES = ("detector", "descriptor", "matcher")
-
-
-def convert_lightning_checkpoint(ckpt: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
-    """(config, state_dict) of a ``CoffeeModule`` Lightning checkpoint dict, old or new key layout.
-
-    Old checkpoints hold ``detector.* / descriptor.* / matcher.*`` and no match rule (the default applies)
-    or working scale (none: frames as they come, as those models ran); new ones ``model.*`` and both (a
-    working scale still ``"auto"``, never measured because the run never trained, counts as none).
-    """
-    if not isinstance(ckpt, Mapping) or "state_dict" not in ckpt or "hyper_parameters" not in ckpt:
-        raise ValueError("not a CoffeeModule checkpoint (no state_dict / hyper_parameters)")
-    hp = ckpt["hyper_parameters"]
-    config: dict[str, Any] = {name: to_plain(hp.get(name) or {}) for name in LAYER_NAMES}
-    config["match_rule"] = MatchRule.from_config(hp.get("match_rule")).config
-    scale = hp.get("working_scale")
-    config["working_scale"] = None if scale in (None, "auto") else WorkingScale.from_config(scale).config
-    state = {}
-    for key, value in ckpt["state_dict"].items():
-        key = key.removeprefix("model.")
-        if key.split(".", 1)[0] in LAYER_NAMES:
-            state[key] = value
-    return config, state
-
-
-def read_weights(
-    path: str | Path, map_location: str | torch.device = "cpu"
-) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
-    """(config, state_dict) of a weights file of :func:`save_weights` or a Lightning checkpoint, read once.
-
-    Raises:
-        FileNotFoundError: no file at ``path``.
-        ValueError: the file is neither (or of a newer format version).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"weights not found: {path}")
-    blob = torch.load(path, map_location=map_location, weights_only=True)
-    if isinstance(blob, Mapping) and blob.get("format") == WEIGHTS_FORMAT:
-        if int(blob.get("version", 0)) > WEIGHTS_VERSION:
-            raise ValueError(
-                f"{path} is format version {blob['version']}; this coffee reads up to {WEIGHTS_VERSION}"
-            )
-        return dict(blob["config"]), dict(blob["state_dict"])
-    try:
-        return convert_lightning_checkpoint(blob)
-    except ValueError as err:
-        raise ValueError(
-            f"{path} is neither a coffee-model weights file nor a CoffeeModule checkpoint"
-        ) from err
-
-
-def load_weights(path: str | Path, map_location: str | torch.device = "cpu") -> CoffeeModel:
-    """A :class:`CoffeeModel` from a weights file of :func:`save_weights` or a Lightning checkpoint.
-
-    Raises:
-        FileNotFoundError: no file at ``path``.
-        ValueError: the file is neither (or of a newer format version).
-    """
-    config, state = read_weights(path, map_location)
-    model = CoffeeModel.from_config(config)
-    model.load_state_dict(state)
-    return model.to(map_location)

@@ -14,7 +14,7 @@ Frames are PNG or TIFF (anything OpenCV reads works too), 8 or 16 bit, grey or R
 its luminance (``coffee.data.photometric.RGB_LUMINANCE``), alpha is dropped, and integers are divided by
 their type's maximum (or by ``--white``, e.g. 4095 for a 12-bit sensor in 16-bit files) into float [0, 1].
 COFFEE works on frames linear in radiance (as sensors give them); ``--srgb`` decodes gamma-encoded ones
-first (docs/results.md, "Photometric changes"). ``--sun`` is the vector from the scene towards the sun in
+first. ``--sun`` is the vector from the scene towards the sun in
 camera coordinates (OpenCV frame: x right, y down, z forward; any length).
 
 Exit status: 0 a pose was found (sequence: the sequence was processed), 1 no pose (the reason is printed
@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from coffee.data.photometric import RGB_LUMINANCE, srgb_to_linear
+from coffee.geometry.uncertainty import rotation_std_rad
 
 __all__ = [
     "InputError",
@@ -295,9 +296,21 @@ def _num_inliers(est) -> int:
     return int(np.count_nonzero(est.inliers)) if est.ok else 0
 
 
+def _matrix_or_none(m: np.ndarray) -> list[list[float]] | None:
+    """A finite matrix as nested lists; None (JSON null) for an undetermined (infinite) covariance."""
+    m = np.asarray(m, dtype=float)
+    return m.tolist() if np.isfinite(m).all() else None
+
+
+def _rotation_std_deg(est) -> float:
+    """The rotation's 1-sigma error along its worst axis, in degrees (inf without a pose)."""
+    return float(np.degrees(rotation_std_rad(est.rotation_covariance)))
+
+
 def result_dict(est) -> dict[str, Any]:
     """The JSON form of a ``PoseEstimate``: ``ok, reason, R (3x3), t (3), num_matches, num_inliers,
-    timings`` (seconds), and the axis-angle and keypoint counts."""
+    timings`` (seconds), the axis-angle and keypoint counts, and ``rotation_covariance`` /
+    ``translation_covariance`` (3x3, rad^2; null without a pose) with ``rotation_std_deg``."""
     axis, angle = axis_angle_deg(est.R)
     return {
         "ok": bool(est.ok),
@@ -310,6 +323,9 @@ def result_dict(est) -> dict[str, Any]:
         "rotation_axis": axis.tolist(),
         "rotation_angle_deg": angle,
         "num_keypoints": [len(est.keypoints0), len(est.keypoints1)],
+        "rotation_covariance": _matrix_or_none(est.rotation_covariance),
+        "translation_covariance": _matrix_or_none(est.translation_covariance),
+        "rotation_std_deg": _rotation_std_deg(est) if est.ok else None,
     }
 
 
@@ -321,6 +337,7 @@ def _format_result(est) -> str:
         lines += ["  [" + "  ".join(f"{v:+.6f}" for v in row) + "]" for row in np.asarray(est.R)]
         lines.append(f"  axis-angle: {angle:.3f} deg about [{', '.join(f'{v:+.4f}' for v in axis)}]")
         lines.append(f"translation t (unit): [{', '.join(f'{v:+.6f}' for v in np.asarray(est.t))}]")
+        lines.append(f"rotation 1-sigma (worst axis, from the inliers): {_rotation_std_deg(est):.3f} deg")
     else:
         lines.append(f"no pose: {est.reason}")
     lines.append(
@@ -491,7 +508,8 @@ SEQUENCE_COLUMNS = (
     ["i", "j", "frame0", "frame1", "ok", "reason"]
     + [f"r{r}{c}" for r in range(3) for c in range(3)]
     + ["rotvec_x_deg", "rotvec_y_deg", "rotvec_z_deg", "angle_deg", "tx", "ty", "tz"]
-    + ["num_matches", "num_inliers", "time_s"]
+    + ["num_matches", "num_inliers", "time_s", "rotation_std_deg"]
+    + [f"rcov{r}{c}" for r in range(3) for c in range(3)]
 )
 
 
@@ -504,7 +522,8 @@ def _sequence_row(i: int, frames: list[Path], est) -> list:
         *(f"{v:.9f}" for v in np.asarray(est.R).ravel()),
         *(f"{v:.6f}" for v in axis * angle), f"{angle:.6f}",
         *(f"{v:.9f}" for v in np.asarray(est.t).ravel()),
-        len(est.matches), _num_inliers(est), f"{total:.4f}",
+        len(est.matches), _num_inliers(est), f"{total:.4f}", f"{_rotation_std_deg(est):.6g}",
+        *(f"{v:.6g}" for v in np.asarray(est.rotation_covariance, dtype=float).ravel()),
     ]  # fmt: skip
 
 

@@ -2,14 +2,13 @@
 
 The configuration is ``conf/train.yaml`` (shipped in the wheel as ``coffee.conf``) with the groups data,
 model, trainer, logger and callbacks (and ``schedule``, which replaces the model's learning-rate schedule when
-an experiment or ``+schedule=NAME`` asks); ``conf/experiment/*.yaml`` bundles recipes (quickstart, reference,
-lightglue, lightglue_continue, lightglue_working_scale, lightglue_working_scale_continue, paper,
-finetune_pose, patches, smoke), chosen with ``experiment=NAME`` or ``+experiment=NAME``.
+an experiment or ``+schedule=NAME`` asks); ``conf/experiment/*.yaml`` bundles recipes (quickstart, smoke,
+paper, reference, finetune, shipped), chosen with ``experiment=NAME`` or ``+experiment=NAME``.
 ``main`` returns the final value of ``optimized_metric`` for Hydra's sweepers.
 
 ``ckpt=PATH`` resumes a run from a checkpoint, with the network it saved whatever the model group says;
 with ``ckpt_weights_only=true`` only the network is taken from it and a new run starts (what
-``finetune_pose`` and ``quickstart`` do): then ``ckpt`` may also be a weights file of
+``finetune`` and ``quickstart`` do): then ``ckpt`` may also be a weights file of
 ``Coffee.save_pretrained`` or ``reference``, the model shipped in the package. Without ``ckpt``, a run
 whose output directory already holds ``checkpoints/last.ckpt`` resumes from it (fix the directory with
 ``hydra.run.dir=DIR``).
@@ -47,7 +46,7 @@ __all__ = ["build", "cli", "main", "metric_value", "plain_experiment_overrides",
 def resolve_resume(cfg: DictConfig) -> str | None:
     """The checkpoint to resume from: ``cfg.ckpt`` unless weights-only, else ``last.ckpt`` of this run."""
     if cfg.get("ckpt") and not cfg.get("ckpt_weights_only", False):
-        from coffee.pipeline import weights_path
+        from coffee.weights import weights_path
 
         # A shipped name too, so that `ckpt=reference` alone is told to add ckpt_weights_only.
         path = weights_path(str(cfg.ckpt))
@@ -88,7 +87,7 @@ def _start_weights(cfg: DictConfig) -> Path | None:
     ``ckpt_weights_only``)."""
     if not (cfg.get("ckpt") and cfg.get("ckpt_weights_only", False)):
         return None
-    from coffee.pipeline import weights_path
+    from coffee.weights import weights_path
 
     return weights_path(str(cfg.ckpt))
 
@@ -96,8 +95,8 @@ def _start_weights(cfg: DictConfig) -> Path | None:
 def _build_model(cfg: DictConfig, resume: str | None = "auto") -> CoffeeModule:
     if cfg.get("ckpt_weights_only", False) and not cfg.get("ckpt"):
         raise ValueError(
-            "ckpt_weights_only=true (e.g. experiment=finetune_pose) fine-tunes a trained network: "
-            "give it with ckpt=PATH/TO/checkpoint.ckpt"
+            "ckpt_weights_only=true fine-tunes a trained network: give it with ckpt=PATH (a checkpoint "
+            "or weights file) or ckpt=reference (the shipped model)"
         )
     if resume == "auto":
         resume = resolve_resume(cfg)
@@ -108,7 +107,7 @@ def _build_model(cfg: DictConfig, resume: str | None = "auto") -> CoffeeModule:
         network = {name: saved[name] for name in _SAVED_NETWORK if name in saved}
         return instantiate(cfg.model, _partial_=True)(**network)
     if (path := _start_weights(cfg)) is not None:
-        from coffee.model import load_weights
+        from coffee.weights import load_weights
 
         if not path.is_file():
             raise FileNotFoundError(f"ckpt={cfg.ckpt} does not exist ({path})")
@@ -116,12 +115,7 @@ def _build_model(cfg: DictConfig, resume: str | None = "auto") -> CoffeeModule:
         # of training them (loss, pose term, optimiser, ...): every other argument of the module.
         # Lightning checkpoints and weights files load the same way.
         network = load_weights(path)
-        config = dict(network.config)
-        if config.get("working_scale") is None:
-            # Weights that never measured a scale (an old checkpoint, e.g. the shipped .ckpt): this
-            # config's, by default measured on the training frames, not silently none at all.
-            del config["working_scale"]
-        module = instantiate(cfg.model, _partial_=True)(**config)
+        module = instantiate(cfg.model, _partial_=True)(**network.config)
         module.model.load_state_dict(network.state_dict())
         return module
     return instantiate(cfg.model)
@@ -234,8 +228,8 @@ def compare_on_validation(
     from coffee.eval.baselines import build_method
     from coffee.eval.coffee_method import CoffeeMethod
     from coffee.eval.evaluate import run_evaluation
-    from coffee.matching.refine import load_refiner
-    from coffee.pipeline import Coffee, fitting_refiner
+    from coffee.pipeline import Coffee
+    from coffee.weights import fitting_refiner, load_refiner
 
     pairs = datamodule.datasets["val"]
     refiner = fitting_refiner(model.model)

@@ -52,8 +52,8 @@ pixel_counts: [10, 20, 50, 100, 200, 500, 1000, 2000]
 pose:
   method: magsac            # coffee.geometry.estimate_relative_pose backend
   threshold_px: 1.0
-  refine: false             # true: polish every method's pose on its inliers (LM, Cauchy loss; COFFEE polishes its own as it ships: docs/pose.md)
-  trials: 3                 # runs of the solver for every method, the pose that explains the matches best kept (docs/pose.md)
+  refine: false             # true: polish every method's pose on its inliers (LM, Cauchy loss; COFFEE polishes its own as it ships)
+  trials: 3                 # runs of the solver for every method, the pose that explains the matches best kept
 gt_threshold: 1.0           # ground-truth reprojection distance in pixels (the paper: 1)
 
 device: cpu

@@ -44,15 +44,6 @@ def tiny_pairs_root(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def reference_v1() -> Path:
-    """The first reference model (``+experiment=reference``, a Lightning checkpoint of the earlier key
-    layout): the detector and descriptor the shipped model started from."""
-    from coffee.pipeline import default_checkpoint
-
-    return default_checkpoint().with_name("coffee-reference-v1.ckpt")
-
-
-@pytest.fixture(scope="session")
 def learned_packages() -> None:
     """Skip without the learned baselines' packages, except under CI (which installs them), where a skip
     would hide a missing step."""

@@ -14,11 +14,9 @@ from coffee.model import (
     REFERENCE_WORKING_SCALE,
     CoffeeModel,
     MatchRule,
-    convert_lightning_checkpoint,
-    load_weights,
     mutual_nearest_neighbours,
-    save_weights,
 )
+from coffee.weights import convert_lightning_checkpoint, load_weights, save_weights
 
 SMALL = {
     "detector": {"max_keypoints": 512},
@@ -136,27 +134,46 @@ def test_weights_file_round_trip_and_refusals(tmp_path):
         load_weights(tmp_path / "missing.pt")
 
 
-def test_old_lightning_layout_converts_with_the_defaults():
-    """A checkpoint of the earlier layout (layers at the top level, no rule / scale): the default rule, no
-    working scale (frames as they come, as it ran); one of the new layout keeps its own."""
+def test_a_lightning_checkpoint_converts_with_its_rule_and_scale():
+    """``model.*`` entries are the network (the module's other state is not); the hyper-parameters give the
+    rule and the working scale, one never measured ("auto": the run never trained) counting as none."""
     model = CoffeeModel(**SMALL)
-    old = {
-        "state_dict": {**model.state_dict(), "matching_loss.dummy": torch.zeros(1)},
-        "hyper_parameters": {**SMALL, "lr": 1e-3},
-    }
-    config, state = convert_lightning_checkpoint(old)
-    assert config["match_rule"] == MatchRule().config and config["working_scale"] is None
-    CoffeeModel.from_config(config).load_state_dict(state)  # strict: exactly the layers
     hparams = {**SMALL, "match_rule": {"max_matches": 7}, "working_scale": REFERENCE_WORKING_SCALE.config}
-    new = {
-        "state_dict": {f"model.{k}": v for k, v in model.state_dict().items()},
+    ckpt = {
+        "state_dict": {
+            **{f"model.{k}": v for k, v in model.state_dict().items()},
+            "matching_loss.dummy": torch.zeros(1),
+        },
         "hyper_parameters": hparams,
     }
-    config, state = convert_lightning_checkpoint(new)
+    config, state = convert_lightning_checkpoint(ckpt)
     assert config["match_rule"]["max_matches"] == 7 and config["working_scale"]["extent"] == 133.0
-    config, _ = convert_lightning_checkpoint({**new, "hyper_parameters": {**SMALL, "working_scale": "auto"}})
-    assert config["working_scale"] is None  # never measured: the run never trained
     assert set(state) == set(model.state_dict())
+    CoffeeModel.from_config(config).load_state_dict(state)  # strict: exactly the layers
+    config, _ = convert_lightning_checkpoint({**ckpt, "hyper_parameters": {**SMALL, "working_scale": "auto"}})
+    assert config["working_scale"] is None and config["match_rule"] == MatchRule().config
+    # Layers at the top level are not the network: nothing of them is taken.
+    top = {"state_dict": model.state_dict(), "hyper_parameters": hparams}
+    assert convert_lightning_checkpoint(top)[1] == {}
+
+
+def test_the_shipped_weights_load_as_the_model_they_ship(tmp_path):
+    """Both shipped files load strictly into today's model, their matcher's stored position frame (the
+    image's, the only one) read over; saved again, their config no longer names it."""
+    from coffee.weights import default_checkpoint
+
+    for name in ("reference", "fast"):
+        path = default_checkpoint(name)
+        assert torch.load(path, weights_only=True)["config"]["matcher"]["position_frame"] == "image"
+        shipped = load_weights(path)
+        assert "position_frame" not in shipped.config["matcher"]
+        again = load_weights(save_weights(shipped, tmp_path / f"{name}.pt"))
+        assert again.config == shipped.config
+    blob = torch.load(default_checkpoint(), weights_only=True)
+    blob["config"]["matcher"]["position_frame"] = "light"
+    torch.save(blob, tmp_path / "light.pt")
+    with pytest.raises(TypeError, match="position_frame"):
+        load_weights(tmp_path / "light.pt")
 
 
 # ---- on rendered frames ------------------------------------------------------------------------------------
@@ -194,22 +211,6 @@ def test_extract_and_match_keep_the_graph(model, frames):
     grads = [p.grad for p in model.descriptor.parameters() if p.grad is not None]
     assert grads and any(float(g.abs().sum()) > 0 for g in grads)
     model.zero_grad()
-
-
-def test_a_light_frame_matcher_reads_the_detections_light(model, frames):
-    """``matcher.position_frame="light"``: ``match`` turns each frame by its own keypoints' light."""
-    from coffee.geometry import light_frame
-
-    config = {**model.config, "matcher": {**model.config["matcher"], "position_frame": "light"}}
-    light = CoffeeModel.from_config(config).eval()
-    light.load_state_dict(model.state_dict())
-    (img0, K0, s0), (img1, K1, s1) = frames[:2]
-    with torch.no_grad():
-        f0, f1 = model.extract(img0, K0, s0), model.extract(img1, K1, s1)
-        turned = [light_frame(f.keypoints, f.detections.directions, f.image_size, f.mask) for f in (f0, f1)]
-        want = model.match(f0.with_keypoints(turned[0]), f1.with_keypoints(turned[1])).log_assignment
-        torch.testing.assert_close(light.match(f0, f1).log_assignment, want)
-        assert not torch.allclose(model.match(f0, f1).log_assignment, want)
 
 
 def test_edge_support_describes_the_same_keypoints_from_more_sites(model, frames, tmp_path):

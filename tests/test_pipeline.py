@@ -18,9 +18,8 @@ SMALL = {
     "matcher": {"descriptor_dim": 64, "input_dim": 64, "n_layers": 2, "num_heads": 4},
     "min_gt_matches": 1,
     "augment": False,
-    "optimizer": "adamw",
-    "lr": 3e-3,
-    "lr_gamma": 1.0,
+    "optimizer": {"_target_": "torch.optim.AdamW", "_partial_": True, "lr": 3e-3},
+    "scheduler": None,
     # A minute's training memorises these frames pixel for pixel (even an integer shift of the crop moves
     # the sparse descriptor's stride grid): asked about them as they are, not resampled to a working scale.
     # The working scale's own tests are in tests/test_model.py and tests/geometry/test_working_frame.py.
@@ -123,12 +122,12 @@ def test_too_few_matches_is_no_pose_that_keeps_the_matches(pairs):
     model = Coffee.from_pretrained()
     img0, img1, K, sun0, sun1 = _numpy_pair(pairs[0])
     f0, f1 = model.extract(img0, K, sun0), model.extract(img1, K, sun1)
-    pairs_, scores = model.match(f0, f1)
-    result = model.pose_from_matches(f0, f1, pairs_[:3], scores[:3], K, K)
+    matches = model.match(f0, f1)
+    result = model.solve(matches[:3], K)
     assert not result.ok and result.reason == "too few matches (3, need 5)"
     assert np.array_equal(result.R, np.eye(3)) and np.array_equal(result.T_0to1, np.eye(4))
     # The matches it had stay, none an inlier (RelativePose.failure's convention).
-    assert np.array_equal(result.matches, pairs_[:3]) and result.inliers.shape == (3,)
+    assert np.array_equal(result.matches, matches.pairs[:3]) and result.inliers.shape == (3,)
     assert not result.inliers.any() and "total" in result.timings
 
 
@@ -147,7 +146,7 @@ def test_the_solver_runs_as_many_trials_as_the_pipeline_asks(pairs, monkeypatch)
         result = c.relative_pose(img0, img1, K, sun0, sun1)
         again = real(
             result.keypoints0[result.matches[:, 0]], result.points1, K, K,
-            threshold_px=c.pose_threshold(c.extract(img0, K, sun0), c.extract(img1, K, sun1)),
+            threshold_px=c.match(c.extract(img0, K, sun0), c.extract(img1, K, sun1)).frame_pixels(1.0),
             refine=True, trials=trials,
         )  # fmt: skip
         np.testing.assert_allclose(result.R, again.R, atol=1e-12)
@@ -179,8 +178,9 @@ def test_a_pair_with_few_matches_gets_a_second_look(pairs, monkeypatch):
     squint.detector.edge_threshold.data.fill_(0.1)
     squint.detector.min_keypoints = 0
     f0, f1 = squint.extract(img0, K, sun0), squint.extract(img1, K, sun1)
-    first, _, _ = squint.match_and_refine(f0, f1)
-    g0, g1, again, *_ = squint.match_pair(f0, f1)
+    first = squint.match(f0, f1, second_look=False).pairs
+    kept = squint.match(f0, f1)
+    g0, g1, again = kept.features0, kept.features1, kept.pairs
     assert len(first) < 80 and len(again) > len(first) and g0 is not f0 and g1 is not f1
     # The second look's keypoints: one pass at the fallback threshold on the working frame it had.
     low = detect_shadow_keypoints(
@@ -191,25 +191,26 @@ def test_a_pair_with_few_matches_gets_a_second_look(pairs, monkeypatch):
     assert g0.frame is f0.frame and g0.image is f0.image
     result = squint.relative_pose(img0, img1, K, sun0, sun1)
     np.testing.assert_array_equal(result.matches, again)
-    np.testing.assert_array_equal(result.keypoints0, squint.keypoints(g0))
+    np.testing.assert_array_equal(result.keypoints0, g0.valid_keypoints().numpy())
     assert result.ok and "redetect" in result.timings
     # Frames already detected at the fallback threshold come out the same: not matched again.
     squint.detector.edge_threshold.data.fill_(0.025)
     h0, h1 = squint.extract(img0, K, sun0), squint.extract(img1, K, sun1)
     matched, refined = [], []
-    real_match, real_refine = CoffeeModel.match, Coffee.refine_matches
+    real_match, real_refine = CoffeeModel.match, Coffee._refine
     monkeypatch.setattr(CoffeeModel, "match", lambda self, *a: matched.append(1) or real_match(self, *a))
-    monkeypatch.setattr(Coffee, "refine_matches", lambda self, *a: refined.append(1) or real_refine(self, *a))
+    monkeypatch.setattr(Coffee, "_refine", lambda self, *a: refined.append(1) or real_refine(self, *a))
     squint.retry_matches = 10**6
-    assert squint.match_pair(h0, h1)[0] is h0 and len(matched) == 1
+    assert squint.match(h0, h1).features0 is h0 and len(matched) == 1
     # Two looks, one refinement: the refiner runs only on the look kept.
     matched.clear()
     refined.clear()
-    assert squint.match_pair(f0, f1)[2].tolist() == again.tolist() and (len(matched), len(refined)) == (2, 1)
+    assert squint.match(f0, f1).pairs.tolist() == again.tolist() and (len(matched), len(refined)) == (2, 1)
     monkeypatch.undo()
     # Only the frame found at another threshold is detected again.
     assert squint.model.redetect(h1, 0.025) is h1
-    g0, g1, *_ = squint.match_pair(f0, h1)
+    second = squint.match(f0, h1)
+    g0, g1 = second.features0, second.features1
     assert g1 is h1 and g0 is not f0
     torch.testing.assert_close(g0.keypoints, low.keypoints)
     squint.detector.edge_threshold.data.fill_(0.1)
@@ -322,7 +323,7 @@ def test_shipped_reference_model_loads_and_runs(pairs):
     """Coffee.from_pretrained() with no path loads the reference model inside the package."""
     import json
 
-    from coffee.pipeline import default_checkpoint
+    from coffee.weights import default_checkpoint
 
     meta = json.loads(default_checkpoint().with_suffix(".json").read_text())
     assert meta["data"]["seed"] == 0 and "val/precision@100" in meta["validation"]
@@ -334,6 +335,12 @@ def test_shipped_reference_model_loads_and_runs(pairs):
     assert result.ok, result.reason
     assert len(result.matches) >= 5 and result.inliers.sum() >= 5
     assert len(result.keypoints0) > 0 and {"extract0", "extract1"} <= set(result.timings)
+    # The pose's uncertainty comes with it: a symmetric positive definite rotation covariance (rad^2) of
+    # an error of degrees at most on frames it matches this well.
+    cov = result.rotation_covariance
+    assert cov.shape == (3, 3) and np.allclose(cov, cov.T) and np.linalg.eigvalsh(cov).min() > 0
+    assert np.degrees(np.sqrt(np.linalg.eigvalsh(cov).max())) < 5.0
+    assert np.allclose(result.translation_covariance @ result.t / np.linalg.norm(result.t), 0, atol=1e-9)
 
 
 def test_shipped_fast_model_is_the_narrow_matcher_and_gives_a_pose(pairs):
@@ -341,7 +348,7 @@ def test_shipped_fast_model_is_the_narrow_matcher_and_gives_a_pose(pairs):
     the shipped refiner (it fits: the same keypoints), and poses close to the truth on these frames."""
     import json
 
-    from coffee.pipeline import SHIPPED_WEIGHTS, default_checkpoint
+    from coffee.weights import SHIPPED_WEIGHTS, default_checkpoint
 
     meta = json.loads(default_checkpoint("fast").with_suffix(".json").read_text())
     assert "LighterGlue" in meta["licence_note"] and "1551" in meta["validation_by_step"]
@@ -366,9 +373,9 @@ def test_shipped_fast_model_is_the_narrow_matcher_and_gives_a_pose(pairs):
 
 
 def test_weights_path_names_the_shipped_files_and_keeps_paths(tmp_path, monkeypatch):
-    """``weights_path`` (what ``ckpt=`` and ``model.teacher=`` take): a shipped name wins over a file of that
+    """``weights_path`` (what ``ckpt=`` and ``from_pretrained`` take): a shipped name wins over a file of that
     name in the working directory, anything else stays a path, ``~`` expanded."""
-    from coffee.pipeline import default_checkpoint, weights_path
+    from coffee.weights import default_checkpoint, weights_path
 
     monkeypatch.chdir(tmp_path)
     (tmp_path / "fast").write_bytes(b"not weights")
@@ -384,8 +391,8 @@ def test_from_pretrained_without_a_model_says_how_to_train(tmp_path):
         Coffee.from_pretrained(tmp_path / "missing.ckpt")
 
 
-def test_weights_file_round_trip_and_the_lightning_checkpoint_converts(tmp_path, reference_v1):
-    """save_pretrained -> from_pretrained rebuilds the model; a Lightning .ckpt (the first reference) and
+def test_weights_file_round_trip_and_the_lightning_checkpoint_converts(tmp_path, checkpoint):
+    """save_pretrained -> from_pretrained rebuilds the model; a Lightning .ckpt of ``coffee.train`` and
     its exported weights file load as the same model."""
     from coffee.lit.export import export_weights
 
@@ -395,9 +402,9 @@ def test_weights_file_round_trip_and_the_lightning_checkpoint_converts(tmp_path,
     assert (
         blob["format"] == "coffee-model" and blob["version"] == 1 and blob["config"] == shipped.model.config
     )
-    first = export_weights(reference_v1, tmp_path / "first.pt", working_scale="reference")
+    exported = export_weights(checkpoint, tmp_path / "exported.pt")
     pairs = [(shipped, Coffee.from_pretrained(path))]
-    pairs.append((Coffee.from_pretrained(first), Coffee.from_pretrained(reference_v1)))
+    pairs.append((Coffee.from_pretrained(exported), Coffee.from_pretrained(checkpoint)))
     for a_model, b_model in pairs:
         assert a_model.model.config["matcher"] == b_model.model.config["matcher"]
         for (name, a), (_, b) in zip(a_model.state_dict().items(), b_model.state_dict().items()):

@@ -155,6 +155,11 @@ def test_shipped_model_through_the_cli(pair, tmp_path, capsys):
     )
     assert result["num_matches"] == len(direct.matches) and result["ok"] == direct.ok
     assert np.allclose(result["R"], direct.R, atol=1e-6)
+    if direct.ok:  # the pose's uncertainty as the library gives it, null only without a pose
+        np.testing.assert_allclose(result["rotation_covariance"], direct.rotation_covariance, rtol=1e-6)
+        assert result["rotation_std_deg"] > 0 and np.asarray(result["translation_covariance"]).shape == (3, 3)
+    else:
+        assert result["rotation_covariance"] is None and result["rotation_std_deg"] is None
 
 
 def _stub_estimate(n: int = 12) -> PoseEstimate:

@@ -158,9 +158,9 @@ def test_train_checkpoint_resume_and_finetune(tiny_pairs_root, tmp_path):
 
     ft_dir = tmp_path / "ft"
     out = _run(
-        ["+experiment=finetune_pose", f"ckpt={best}", f"data.root={root}", "data.image_size=128",
-         "data.batch_size=2", "trainer.max_epochs=1", f"hydra.run.dir={ft_dir}", "model.min_gt_matches=1",
-         "validate_first=true"],
+        ["+experiment=finetune", f"ckpt={best}", f"data.root={root}", "trainer.max_epochs=1",
+         f"hydra.run.dir={ft_dir}", "model.min_gt_matches=1", "model.pose_loss_weight=1.0",
+         "model.train_detector=true"],
         cwd=tmp_path,
     )  # fmt: skip
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
@@ -170,7 +170,7 @@ def test_train_checkpoint_resume_and_finetune(tiny_pairs_root, tmp_path):
     assert len(val_steps) == 2 and val_steps[0] == 0 < val_steps[1], val_steps
     assert "start validation: val/f1 " in out.stdout, out.stdout[-3000:]
     tuned = CoffeeModule.load_from_checkpoint(ft_dir / "checkpoints" / "last.ckpt", map_location="cpu")
-    assert tuned.hparams.pose_loss_weight > 0
+    assert tuned.hparams.pose_loss_weight > 0 and tuned.hparams.train_detector
     assert (
         tuned.hparams.matcher == CoffeeModule.load_from_checkpoint(best, map_location="cpu").hparams.matcher
     )
@@ -201,13 +201,16 @@ def test_conf_ships_in_the_wheel_and_works_from_a_plain_install(tmp_path):
     names = set(zipfile.ZipFile(wheel).namelist())
     for needed in ["coffee/conf/train.yaml", "coffee/conf/model/coffee.yaml", "coffee/conf/trainer/ddp.yaml",
                    "coffee/conf/experiment/quickstart.yaml", "coffee/conf/experiment/paper.yaml",
-                   "coffee/conf/experiment/finetune_pose.yaml", "coffee/conf/experiment/smoke.yaml",
+                   "coffee/conf/experiment/finetune.yaml", "coffee/conf/experiment/smoke.yaml",
+                   "coffee/conf/experiment/shipped.yaml", "coffee/conf/experiment/reference.yaml",
                    "coffee/conf/model/reference.yaml", "coffee/conf/methods/coffee.yaml",
                    "coffee/train.py", "coffee/data/models/apophis.obj",
                    "coffee/weights/coffee-reference.pt",
                    "coffee/weights/coffee-reference.json", "coffee/weights/coffee-fast.pt",
                    "coffee/weights/coffee-fast.json"]:  # fmt: skip
         assert needed in names, f"{needed} is not in {wheel.name}"
+    assert len([n for n in names if n.startswith("coffee/conf/experiment/")]) == 6
+    assert not [n for n in names if n.startswith("coffee/weights/") and n.endswith(".ckpt")]
 
     site = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(site)  # what pip install does with a pure-Python wheel
@@ -226,16 +229,15 @@ def test_conf_ships_in_the_wheel_and_works_from_a_plain_install(tmp_path):
     assert "coffee.lit.CoffeeModule" in out.stdout and "ckpt: reference" in out.stdout
 
 
-def test_weights_only_start_from_the_shipped_model(tmp_path, reference_v1):
+def test_weights_only_start_from_the_shipped_model(tmp_path):
     """``ckpt=reference ckpt_weights_only=true`` (the quickstart) starts from the shipped weights exactly,
     with the weights' architecture and this config's training knobs."""
     import torch
     from hydra import compose, initialize_config_dir
 
     from coffee.config import config_dir
-    from coffee.model import load_weights
-    from coffee.pipeline import default_checkpoint
     from coffee.train import _build_model
+    from coffee.weights import default_checkpoint, load_weights
 
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
         cfg = compose(
@@ -267,16 +269,6 @@ def test_weights_only_start_from_the_shipped_model(tmp_path, reference_v1):
             overrides=["experiment=quickstart", f"paths.output_dir={tmp_path}", "ckpt=fast"],
         )
     assert _build_model(cfg).model.config == load_weights(default_checkpoint("fast")).config
-    # Weights without a working scale (the first reference predates it) take the config's ("auto":
-    # measured over the first epoch), so the fine-tuned model does not ship without one.
-    old = reference_v1
-    assert load_weights(old).config["working_scale"] is None
-    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
-        cfg = compose(
-            config_name="train",
-            overrides=["experiment=quickstart", f"paths.output_dir={tmp_path}", f"ckpt={old}"],
-        )
-    assert _build_model(cfg).hparams.working_scale == "auto"
 
 
 def test_resuming_from_weights_only_says_how_to_start_from_them(tmp_path):
@@ -284,8 +276,8 @@ def test_resuming_from_weights_only_says_how_to_start_from_them(tmp_path):
     error at the start (Lightning's own is a KeyError after the model is built)."""
     from omegaconf import OmegaConf
 
-    from coffee.pipeline import default_checkpoint
     from coffee.train import resolve_resume
+    from coffee.weights import default_checkpoint
 
     with pytest.raises(ValueError, match="ckpt_weights_only=true"):
         resolve_resume(OmegaConf.create({"ckpt": str(default_checkpoint())}))

@@ -35,7 +35,7 @@ class AsteroidPairs(Dataset):
             file reads: about 4 float32 planes a pair (1 MB at 256 px, 16 MB at 1024 px). Each DataLoader
             worker and DDP process holds its own copy of what it has read.
 
-    Each item is a dict of float32 tensors (docs/data.md): ``image0, image1`` (1,H,W) in [0,1] (8- and
+    Each item is a dict of float32 tensors, the pair sample: ``image0, image1`` (1,H,W) in [0,1] (8- and
     16-bit frames divided by 255 and 65535);
     ``depth0, depth1`` (1,H,W) camera z, 0.0 where there is no surface; ``K0, K1`` (3,3); ``T_0to1`` (4,4)
     with ``X1 = R @ X0 + t``; ``sun0, sun1`` (3,) unit vectors towards the sun in each camera frame. Also

@@ -27,7 +27,7 @@ __all__ = [
     "write_sample",
 ]
 
-# Arrays every pair file holds (the sample dict of docs/data.md); images are uint8 / uint16 (8 / 16-bit
+# Arrays every pair file holds (the pair sample's); images are uint8 / uint16 (8 / 16-bit
 # sensor) or float32 (noise off).
 SAMPLE_KEYS = ("image0", "image1", "depth0", "depth1", "K0", "K1", "T_0to1", "sun0", "sun1")
 MANIFEST = "manifest.json"

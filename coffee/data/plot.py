@@ -1,4 +1,4 @@
-"""A picture of a few pairs of a split: both images and both depth maps (``docs/images/samples.png``)."""
+"""A picture of a few pairs of a split: both images and both depth maps."""
 
 from __future__ import annotations
 

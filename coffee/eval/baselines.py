@@ -26,10 +26,13 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+from hydra.utils import get_class
+from omegaconf import OmegaConf
 
-from coffee.checks import as_numpy
-from coffee.eval import metrics
+from coffee.config import config_dir
+from coffee.eval.data import as_image
 from coffee.geometry.pose import MIN_MATCHES
+from coffee.matching import metrics
 
 __all__ = [
     "FeatureMethod",
@@ -62,18 +65,6 @@ class Features:
 
     def __len__(self) -> int:
         return len(self.keypoints)
-
-
-def _as_image(image) -> np.ndarray:
-    """(H,W) float [0,1] numpy from numpy/torch (H,W), (1,H,W) or (1,1,H,W)."""
-    img = as_numpy(image, np.float32)
-    while img.ndim > 2 and img.shape[0] == 1:
-        img = img[0]
-    if img.ndim != 2:
-        raise ValueError(f"image must be (H,W) grayscale, got shape {np.shape(image)}")
-    if not np.isfinite(img).all():
-        raise ValueError("image contains NaN or infinite values")
-    return img
 
 
 def match_descriptors(
@@ -168,7 +159,7 @@ class FeatureMethod(ABC):
     ) -> tuple[Features, Features, np.ndarray, np.ndarray]:
         """:meth:`match` as the method's pipeline matches a pair: ``(feats0, feats1, matches, scores)``,
         the features the matches index. A method that may look at a pair again with other features
-        (COFFEE's second look, ``Coffee.match_pair``) returns those; here the features given."""
+        (COFFEE's second look, ``Coffee.match``) returns those; here the features given."""
         return feats0, feats1, *self.match(feats0, feats1)
 
     def pose_threshold(self, feats0: Features, feats1: Features, threshold_px: float) -> float:
@@ -209,6 +200,9 @@ def _cv_features(kps, desc, n_desc_cols: int, binary: bool) -> Features:
 class OpenCVMethod(FeatureMethod):
     """OpenCV SIFT, ORB or AKAZE (AKAZE from ``cv2.xfeatures2d`` in OpenCV 5 contrib, else ``cv2``).
 
+    Attributes:
+        detector: the OpenCV feature object (``detect``, ``compute``, ``detectAndCompute``).
+
     Args:
         kind: ``"sift"``, ``"orb"`` or ``"akaze"``.
         max_keypoints: cap on detections (the strongest by response); AKAZE has no cap of its own.
@@ -220,18 +214,18 @@ class OpenCVMethod(FeatureMethod):
         self.kind, self.max_keypoints, self.ratio = kind, int(max_keypoints), float(ratio)
         self.name = {"sift": "SIFT", "orb": "ORB", "akaze": "AKAZE"}.get(kind, kind)
         if kind == "sift":
-            self._det, self.binary, self._cols = cv2.SIFT_create(nfeatures=self.max_keypoints), False, 128
+            self.detector, self.binary, self._cols = cv2.SIFT_create(nfeatures=self.max_keypoints), False, 128
         elif kind == "orb":
-            self._det, self.binary, self._cols = cv2.ORB_create(nfeatures=self.max_keypoints), True, 32
+            self.detector, self.binary, self._cols = cv2.ORB_create(nfeatures=self.max_keypoints), True, 32
         elif kind == "akaze":
             create = getattr(cv2, "AKAZE_create", None) or getattr(cv2, "xfeatures2d", None).AKAZE_create
-            self._det, self.binary, self._cols = create(), True, 61
+            self.detector, self.binary, self._cols = create(), True, 61
         else:
             raise ValueError(f"unknown OpenCV method {kind!r}: choose sift, orb or akaze")
 
     def detect_and_describe(self, image, K=None, sun=None) -> Features:
-        img8 = np.clip(np.rint(_as_image(image) * 255.0), 0, 255).astype(np.uint8)
-        kps, desc = self._det.detectAndCompute(img8, None)
+        img8 = np.clip(np.rint(as_image(image) * 255.0), 0, 255).astype(np.uint8)
+        kps, desc = self.detector.detectAndCompute(img8, None)
         if self.kind == "akaze" and len(kps) > self.max_keypoints:
             keep = np.argsort([-k.response for k in kps], kind="stable")[: self.max_keypoints]
             kps, desc = [kps[i] for i in keep], desc[keep]
@@ -251,7 +245,7 @@ class KorniaSIFT(FeatureMethod):
 
     @torch.inference_mode()
     def detect_and_describe(self, image, K=None, sun=None) -> Features:
-        img = torch.from_numpy(_as_image(image))[None, None].to(self.device)
+        img = torch.from_numpy(as_image(image))[None, None].to(self.device)
         lafs, responses, descs = self._model(img)
         xy = lafs[0, :, :, 2].double().cpu().numpy()
         return Features(xy, descs[0].float().cpu().numpy(), responses[0].double().cpu().numpy())
@@ -259,8 +253,6 @@ class KorniaSIFT(FeatureMethod):
 
 def method_names() -> list[str]:
     """The methods with a file in ``conf/methods/``: what ``build_method`` and the evaluation build."""
-    from coffee.config import config_dir
-
     return sorted(p.stem for p in (Path(config_dir()) / "methods").glob("*.yaml"))
 
 
@@ -291,11 +283,6 @@ def build_method(
     Raises:
         ValueError: unknown name.
     """
-    from hydra.utils import get_class
-    from omegaconf import OmegaConf
-
-    from coffee.config import config_dir
-
     key = name.lower().replace("_", "-")
     path = Path(config_dir()) / "methods" / f"{key}.yaml"
     if not path.is_file():
@@ -349,7 +336,7 @@ def tune_ratio(
         ratios: the candidates.
         objective: ``"f1"`` or ``"p@K"``.
         ground_truth: ``(sample, kpts0, kpts1) -> G (N,M) bool``; default
-            :func:`coffee.eval.evaluate.ground_truth_matrix` (depth reprojection, 1 px).
+            :func:`coffee.matching.metrics.ground_truth_matrix` (depth reprojection, 1 px).
         set_ratio: store the winner in ``method.ratio``.
 
     Returns:
@@ -363,8 +350,7 @@ def tune_ratio(
         raise ValueError("ratios is empty")
     if objective != "f1" and not (objective.startswith("p@") and objective[2:].isdigit()):
         raise ValueError(f"objective must be 'f1' or 'p@K', got {objective!r}")
-    if ground_truth is None:
-        from coffee.eval.evaluate import ground_truth_matrix as ground_truth
+    ground_truth = metrics.ground_truth_matrix if ground_truth is None else ground_truth
     prepared = []
     for sample in val_pairs:
         f0 = method.detect_and_describe(sample["image0"], sample.get("K0"), sample.get("sun0"))

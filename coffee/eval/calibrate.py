@@ -8,15 +8,15 @@
 ``match-rule ROOT [--split val] [--checkpoint PATH] [--also ROOT:SPLIT ...] [--thresholds PX ...]``
     A sweep of :class:`~coffee.model.MatchRule` (probability floor x at most x at least), and with
     ``--thresholds`` of the pose solver's inlier threshold (``Coffee.pose_threshold_px``, working-frame
-    pixels), through the real pose solver, the pipeline's own: each pair is described and matched once, every
-    rule selects from the same matcher output, and ``Coffee.pose_from_matches`` solves. Rules that give a
-    pose on at least 95 % of the pairs come first (the pose target's bar, failures under 5 %: a rule that
-    refuses hard pairs scores well on error alone, and helps no one); among them the lowest mean rotation
-    error wins, a pair without a pose counted as the identity (the rule of ``python -m coffee.evaluate``),
-    then the most poses. ``--also ROOT:SPLIT`` (repeatable) pools other validation sets with the first, e.g.
-    frames of other cameras or bodies rendered with seeds the test sets do not use, so that the rule is
-    chosen for more than one camera; the table gives each set's mean error beside the pooled one. The shipped
-    model's config carries the chosen rule; docs/pose.md records the sweep.
+    pixels), through the real pose solver, the pipeline's own: each pair is described and matched once,
+    every rule selects from the same matcher output (``Coffee.match``'s ``output``), and ``Coffee.solve``
+    solves. Rules that give a pose on at least 95 % of the pairs come first (the pose target's bar,
+    failures under 5 %: a rule that refuses hard pairs scores well on error alone, and helps no one);
+    among them the lowest mean rotation error wins, a pair without a pose counted as the identity (the
+    rule of ``python -m coffee.evaluate``), then the most poses. ``--also ROOT:SPLIT`` (repeatable) pools
+    other validation sets with the first, e.g. frames of other cameras or bodies rendered with seeds the
+    test sets do not use, so that the rule is chosen for more than one camera; the table gives each set's
+    mean error beside the pooled one. The shipped model's config carries the chosen rule.
 
 ``compare ROOT:SPLIT [ROOT:SPLIT ...] --checkpoint A --checkpoint B [...]``
     Weights files through ``Coffee.relative_pose`` on the same validation pairs, pair by pair: per set and
@@ -54,6 +54,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.stats import wilcoxon
+
+from coffee.data.dataset import parse_split
+from coffee.eval.data import load_pairs
+from coffee.geometry import rotation_error
+from coffee.geometry.working_frame import calibrate_working_scale
+from coffee.matching import metrics
+from coffee.matching.refine import move_confidence
+from coffee.model import MatchRule
+from coffee.pipeline import RETRY_MATCHES, Coffee
+from coffee.weights import fitting_refiner, refiner_metadata, save_refiner
 
 __all__ = [
     "RuleScore",
@@ -115,8 +126,6 @@ def sweep_match_rules(
     sets = list(sets) if sets is not None else ["all"] * len(samples)
     if len(sets) != len(samples):
         raise ValueError(f"{len(sets)} set names for {len(samples)} samples")
-    from coffee.geometry import rotation_error
-    from coffee.model import MatchRule
 
     cached = []
     for s in samples:
@@ -141,12 +150,12 @@ def sweep_match_rules(
             coffee.pose_threshold_px = px
             errors, ok_errors, counts = [], [], []
             for f0, f1, out, K0, K1, R_gt in cached:
-                pairs, scores = coffee.select(out, f0, f1)
-                pose = coffee.pose_from_matches(f0, f1, pairs, scores, K0, K1)
+                matches = coffee.match(f0, f1, second_look=False, output=out)
+                pose = coffee.solve(matches, K0, K1)
                 errors.append(math.degrees(float(rotation_error(pose.R, R_gt))))  # R = I without a pose
                 if pose.ok:
                     ok_errors.append(errors[-1])
-                counts.append(len(pairs))
+                counts.append(len(matches))
             e = np.asarray(errors)
             results.append(
                 RuleScore(
@@ -181,13 +190,10 @@ def sweep_confidence_scales(
 ) -> list[ScaleScore]:
     """Rank each pair's matches by ``Coffee.match``'s score under each refiner confidence scale.
 
-    Each pair is described, matched and refined once (``Coffee.select`` and ``Coffee.refinement``); every
-    scale re-weighs the same probabilities. Returns the scores, the one without a confidence first, then
+    Each pair is described, matched and refined once (``Coffee.match``, one look); every scale re-weighs
+    the same probabilities. Returns the scores, the one without a confidence first, then
     the scales in the given order.
     """
-    from coffee.eval import metrics
-    from coffee.matching.refine import move_confidence
-
     if coffee.refiner is None:
         raise ValueError("these weights have no match refiner to take a confidence from")
     if not scales or min(scales) <= 0:
@@ -196,11 +202,11 @@ def sweep_confidence_scales(
     for s in samples:
         f0 = coffee.extract(s["image0"], s["K0"], s["sun0"])
         f1 = coffee.extract(s["image1"], s["K1"], s["sun1"])
-        with torch.inference_mode():
-            pairs, probs = coffee.select(coffee.model.match(f0, f1), f0, f1)
-        _, moves = coffee.refinement(f0, f1, pairs)
-        G = metrics.ground_truth_matrix(s, coffee.keypoints(f0), coffee.keypoints(f1), gt_threshold)
-        rows.append((metrics.match_correctness(G, pairs), probs, torch.from_numpy(moves), int(G.sum())))
+        m = coffee.match(f0, f1, second_look=False)
+        G = metrics.ground_truth_matrix(s, m.keypoints0, m.keypoints1, gt_threshold)
+        rows.append(
+            (metrics.match_correctness(G, m.pairs), m.probabilities, torch.from_numpy(m.moves), int(G.sum()))
+        )
     of = np.asarray(names)
     groups = {name: np.flatnonzero(of == name) for name in dict.fromkeys(names)}
     out = []
@@ -219,9 +225,6 @@ def sweep_confidence_scales(
 
 
 def _refiner_confidence(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
-    from coffee.matching.refine import refiner_metadata, save_refiner
-    from coffee.pipeline import Coffee, fitting_refiner
-
     samples, names = _pooled_sets(args.sets, args.pairs, p)
     coffee = Coffee.from_pretrained(args.checkpoint, refiner=args.refiner or "auto")
     if coffee.refiner is None:
@@ -241,7 +244,7 @@ def _refiner_confidence(args: argparse.Namespace, p: argparse.ArgumentParser) ->
         print(f"{label:>6} {100 * r.precision_at_100:>6.1f} {100 * r.best_f1:>6.1f}  {cells}{mark}")
     if not args.write:
         return
-    path = Path(args.refiner) if args.refiner else fitting_refiner(coffee.model, args.checkpoint)
+    path = Path(args.refiner) if args.refiner else fitting_refiner(coffee.model)
     refiner = coffee.refiner  # the file's refiner, loaded above
     refiner.confidence_scale = best.scale
     metadata = refiner_metadata(path)
@@ -262,8 +265,6 @@ def paired_rotation_errors(coffees: Sequence, samples: Sequence[dict]) -> np.nda
     """(M, N) rotation errors in degrees of M ``Coffee`` pipelines on the same N pairs, each through
     ``relative_pose`` (the user's path); a pair without a pose counts as the identity, as in
     ``python -m coffee.evaluate``."""
-    from coffee.geometry import rotation_error
-
     out = np.empty((len(coffees), len(samples)))
     for j, s in enumerate(samples):
         R_gt = np.asarray(s["T_0to1"], np.float64)[:3, :3]
@@ -280,14 +281,10 @@ def paired_test(first: np.ndarray, other: np.ndarray) -> tuple[int, int, float]:
     better, worse = int((d < 0).sum()), int((d > 0).sum())
     if better + worse == 0:
         return 0, 0, 1.0
-    from scipy.stats import wilcoxon
-
     return better, worse, float(wilcoxon(d[d != 0]).pvalue)
 
 
 def _parse_set(spec: str, p: argparse.ArgumentParser) -> tuple[Path, str]:
-    from coffee.data.dataset import parse_split
-
     try:
         return parse_split(spec)
     except ValueError as e:
@@ -295,8 +292,6 @@ def _parse_set(spec: str, p: argparse.ArgumentParser) -> tuple[Path, str]:
 
 
 def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
-    from coffee.pipeline import RETRY_MATCHES, Coffee
-
     if len(args.checkpoint) < 2:
         p.error("compare needs at least two --checkpoint")
     samples, names = _pooled_sets(args.sets, args.pairs, p)
@@ -374,22 +369,13 @@ def _pooled_sets(
     samples: list[dict] = []
     names: list[str] = []
     for spec in specs:
-        more = _samples(*_parse_set(spec, p), num_pairs)
+        more = load_pairs(*_parse_set(spec, p), num_pairs)
         samples += more
         names += [spec] * len(more)
     return samples, names
 
 
-def _samples(root: Path, split: str, num_pairs: int | None) -> list[dict]:
-    from coffee.data import AsteroidPairs
-
-    ds = AsteroidPairs(root, split)
-    return [ds[i] for i in range(len(ds) if num_pairs is None else min(num_pairs, len(ds)))]
-
-
 def main(argv: list[str] | None = None) -> None:
-    from coffee.pipeline import RETRY_MATCHES
-
     p = argparse.ArgumentParser(prog="python -m coffee.eval.calibrate", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="what", required=True)
     ws = sub.add_parser("working-scale", help="measure the working scale on a split's frames")
@@ -453,18 +439,14 @@ def main(argv: list[str] | None = None) -> None:
     if args.what == "refiner-confidence":
         _refiner_confidence(args, p)
         return
-    samples = _samples(args.root, args.split, args.pairs)
+    samples = load_pairs(args.root, args.split, args.pairs)
     if args.what == "working-scale":
-        from coffee.geometry.working_frame import calibrate_working_scale
-
         frames = [s[k] for s in samples for k in ("image0", "image1")]
         print(json.dumps(calibrate_working_scale(frames), indent=2))
         return
-    from coffee.pipeline import Coffee
-
     names = [f"{args.root}/{args.split}"] * len(samples)
     for spec in args.also:
-        more = _samples(*_parse_set(spec, p), args.pairs)
+        more = load_pairs(*_parse_set(spec, p), args.pairs)
         samples += more
         names += [spec.replace(":", "/")] * len(more)
     coffee = Coffee.from_pretrained(args.checkpoint)

@@ -11,17 +11,15 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
 
 from coffee.checks import as_numpy
 from coffee.eval.baselines import FeatureMethod, Features
-
-if TYPE_CHECKING:
-    from coffee.model import CoffeeFeatures
-    from coffee.pipeline import Coffee
+from coffee.model import CoffeeFeatures, CoffeeModel, MatchRule
+from coffee.pipeline import Coffee, Matches
 
 __all__ = ["CoffeeMethod"]
 
@@ -55,9 +53,6 @@ class CoffeeMethod(FeatureMethod):
         name: str = "COFFEE",
         coffee: Coffee | None = None,
     ) -> None:
-        from coffee.model import CoffeeModel, MatchRule
-        from coffee.pipeline import Coffee
-
         self.name = name
         self.ratio = float("nan")
         self.random_weights = coffee is None and checkpoint is None and allow_random
@@ -69,7 +64,7 @@ class CoffeeMethod(FeatureMethod):
             else:
                 coffee = Coffee.from_pretrained(checkpoint)
         self.coffee = coffee.to(torch.device(device)).eval()
-        self._refined: tuple | None = None  # the last match's features, pairs and frame-1 points
+        self._matched: tuple[Features, Features, Matches] | None = None  # the last match, for match_points
         if max_keypoints is not None:
             self.coffee.detector.max_keypoints = int(max_keypoints)
         if match_rule is not None:
@@ -83,7 +78,7 @@ class CoffeeMethod(FeatureMethod):
     def _features(self, f: CoffeeFeatures) -> Features:
         keep = f.mask[0]
         return Features(
-            self.coffee.keypoints(f),
+            f.valid_keypoints().numpy(),
             f.descriptors[0][keep].float().cpu().numpy(),
             f.scores[0][keep].double().cpu().numpy(),
             extra={"features": f},
@@ -94,36 +89,37 @@ class CoffeeMethod(FeatureMethod):
     ) -> tuple[np.ndarray, np.ndarray]:
         if len(feats0) == 0 or len(feats1) == 0:
             return np.zeros((0, 2), np.int64), np.zeros(0)
-        f0, f1 = feats0.extra["features"], feats1.extra["features"]
-        pairs, scores, points1 = self.coffee.match_and_refine(f0, f1)
+        matches = self.coffee.match(feats0.extra["features"], feats1.extra["features"], second_look=False)
         # The refiner ran to score them: match_points hands its positions back for these very matches.
-        self._refined = (feats0, feats1, pairs, points1)
-        return pairs, scores
+        self._matched = (feats0, feats1, matches)
+        return matches.pairs, matches.scores
 
     def match_pair(
         self, feats0: Features, feats1: Features
     ) -> tuple[Features, Features, np.ndarray, np.ndarray]:
-        """``Coffee.match_pair``: :meth:`match` with the pipeline's second look, whose features (both frames
+        """``Coffee.match``: :meth:`match` with the pipeline's second look, whose features (both frames
         detected again, each unless the keypoint floor had already detected it at the fallback threshold)
         replace the given ones when it found more matches."""
         if len(feats0) == 0 or len(feats1) == 0:
             return feats0, feats1, np.zeros((0, 2), np.int64), np.zeros(0)
         f0, f1 = feats0.extra["features"], feats1.extra["features"]
-        g0, g1, pairs, scores, points1 = self.coffee.match_pair(f0, f1)
+        matches = self.coffee.match(f0, f1)
         # Each frame apart: one the keypoint floor already detected at the fallback threshold is kept.
-        if g0 is not f0:
-            feats0 = self._features(g0)
-        if g1 is not f1:
-            feats1 = self._features(g1)
-        self._refined = (feats0, feats1, pairs, points1)
-        return feats0, feats1, pairs, scores
+        if matches.features0 is not f0:
+            feats0 = self._features(matches.features0)
+        if matches.features1 is not f1:
+            feats1 = self._features(matches.features1)
+        self._matched = (feats0, feats1, matches)
+        return feats0, feats1, matches.pairs, matches.scores
 
     def match_points(self, feats0: Features, feats1: Features, matches: np.ndarray) -> np.ndarray:
-        """``Coffee.match_points``: moved by the pipeline's match refiner when it has one."""
-        cached = self._refined
-        if cached is not None and cached[0] is feats0 and cached[1] is feats1 and cached[2] is matches:
-            return cached[3]
-        return self.coffee.match_points(feats0.extra["features"], feats1.extra["features"], matches)
+        """The frame-1 positions ``Coffee.match`` gave these matches: moved by the pipeline's match refiner
+        when it has one."""
+        cached = self._matched
+        if cached is not None and cached[0] is feats0 and cached[1] is feats1 and cached[2].pairs is matches:
+            return cached[2].points1
+        f0, f1 = feats0.extra["features"], feats1.extra["features"]
+        return self.coffee.match(f0, f1, pairs=matches).points1
 
     def pose_refine(self, requested: bool) -> bool:
         """As the run asks, or as the pipeline polishes its own (``Coffee.pose_refine``, on as shipped)."""
@@ -135,4 +131,5 @@ class CoffeeMethod(FeatureMethod):
 
     def pose_threshold(self, feats0: Features, feats1: Features, threshold_px: float) -> float:
         """``threshold_px`` (working-frame pixels, as the pipeline's) in this pair's pixels."""
-        return self.coffee.pose_threshold(feats0.extra["features"], feats1.extra["features"], threshold_px)
+        f0, f1 = feats0.extra["features"], feats1.extra["features"]
+        return self.coffee.match(f0, f1, pairs=np.zeros((0, 2), np.int64)).frame_pixels(threshold_px)

@@ -19,25 +19,24 @@ markdown tables and plots (see :mod:`coffee.eval.report` and :mod:`coffee.eval.p
 
 from __future__ import annotations
 
+import json
 import math
-import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from coffee.checks import as_numpy
-from coffee.eval import metrics
+from coffee.eval import plots, report
+from coffee.eval.baselines import FeatureMethod
+from coffee.geometry import estimate_relative_pose
+from coffee.matching import metrics
+from coffee.timing import stage
 
-# G lives in the metrics (re-exported here for callers that import it from the evaluation).
-from coffee.eval.metrics import ground_truth_matrix
-
-if TYPE_CHECKING:  # only the interface: the baselines import this module, not the other way round
-    from coffee.eval.baselines import FeatureMethod, Features
-
-__all__ = ["MethodRecord", "ground_truth_matrix", "run_evaluation", "summarise", "write_outputs"]
+__all__ = ["MethodRecord", "run_evaluation", "summarise", "write_outputs"]
 
 
 @dataclass
@@ -72,53 +71,50 @@ def _evaluate_pair(
     keep_example: bool,
     pose_trials: int = 3,
 ) -> None:
-    from coffee.geometry import estimate_relative_pose
-
-    t0 = time.perf_counter()
-    f0: Features = method.detect_and_describe(sample["image0"], sample.get("K0"), sample.get("sun0"))
-    t1 = time.perf_counter()
-    f1: Features = method.detect_and_describe(sample["image1"], sample.get("K1"), sample.get("sun1"))
-    t2 = time.perf_counter()
+    times: dict[str, float] = {}
+    with stage(times, "detect0"):
+        f0 = method.detect_and_describe(sample["image0"], sample.get("K0"), sample.get("sun0"))
+    with stage(times, "detect1"):
+        f1 = method.detect_and_describe(sample["image1"], sample.get("K1"), sample.get("sun1"))
     # As the method's pipeline matches a pair: COFFEE may look again with both frames detected anew, and
     # then the ground truth, the precision and the pose are those features'.
-    f0, f1, matches, scores = method.match_pair(f0, f1)
-    t3 = time.perf_counter()
-    G = ground_truth_matrix(sample, f0.keypoints, f1.keypoints, gt_threshold)
+    with stage(times, "match"):
+        f0, f1, matches, scores = method.match_pair(f0, f1)
+    G = metrics.ground_truth_matrix(sample, f0.keypoints, f1.keypoints, gt_threshold)
     K0, K1, T = as_numpy(sample["K0"]), as_numpy(sample["K1"]), as_numpy(sample["T_0to1"]).astype(np.float64)
     rec.correct.append(metrics.match_correctness(G, matches))
     rec.scores.append(scores)
     rec.num_positives.append(int(G.sum()))
     rec.num_keypoints.append((len(f0), len(f1)))
     # Where the method puts each match in frame 1 (a refined position for a method that refines): the
-    # pixel errors and the poses use these; G and the precision count the keypoints matched.
-    t_refine = time.perf_counter()
-    points1 = method.match_points(f0, f1, matches)
-    # Counted in the pose stage, as coffee.bench pipeline counts a refinement. COFFEE's refiner runs in its
-    # match, which ranks by it, and hands the positions back here: its time is in the match column.
-    t_refine = time.perf_counter() - t_refine
+    # pixel errors and the poses use these; G and the precision count the keypoints matched. Its time
+    # counts in the pose stage (COFFEE's refiner runs inside its match, which ranks by it).
+    with stage(times, "refine"):
+        points1 = method.match_points(f0, f1, matches)
     along = np.stack([matches[:, 0], np.arange(len(matches))], 1)
     rec.pixel_errors.append(metrics.pixel_errors(f0.keypoints, points1, along, sample["depth0"], K0, K1, T))
-    rec.t_detect.extend([t1 - t0, t2 - t1])
-    rec.t_match.append(t3 - t2)
+    rec.t_detect.extend([times["detect0"], times["detect1"]])
+    rec.t_match.append(times["match"])
     order = metrics.rank_matches(scores)
     # COFFEE localises keypoints in its working frame: the threshold its pipeline uses, in this pair's pixels.
     threshold = method.pose_threshold(f0, f1, pose_threshold)
     refine = method.pose_refine(pose_refine)
     for k in pose_ks:
         top = order[:k]
-        s = time.perf_counter()
-        pose = estimate_relative_pose(
-            f0.keypoints[matches[top, 0]],
-            points1[top],
-            K0,
-            K1,
-            method=pose_method,
-            threshold_px=threshold,
-            refine=refine,
-            trials=pose_trials,
-            min_inliers=method.pose_min_inliers(),
-        )
-        rec.t_pose.setdefault(k, []).append(time.perf_counter() - s + t_refine)
+        pose_time = {"pose": times["refine"]}
+        with stage(pose_time, "pose"):
+            pose = estimate_relative_pose(
+                f0.keypoints[matches[top, 0]],
+                points1[top],
+                K0,
+                K1,
+                method=pose_method,
+                threshold_px=threshold,
+                refine=refine,
+                trials=pose_trials,
+                min_inliers=method.pose_min_inliers(),
+            )
+        rec.t_pose.setdefault(k, []).append(pose_time["pose"])
         # No pose: the identity (RelativePose.R is the identity when ok is False).
         R = pose.R if pose.ok else np.eye(3)
         rec.rotation_errors.setdefault(k, []).append(float(metrics.rotation_error(R, T[:3, :3])))
@@ -246,8 +242,6 @@ def run_evaluation(
     active = [m for m in methods if not m.unavailable]
     total = num_pairs if num_pairs is not None else (len(pairs) if hasattr(pairs, "__len__") else None)
     first = True
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, disable=not progress, transient=False) as bar:
         task = bar.add_task("evaluating", total=None if total is None else total * max(len(active), 1))
@@ -302,10 +296,6 @@ def write_outputs(
     results: dict[str, Any], records: dict[str, MethodRecord], out_dir: str | Path
 ) -> list[Path]:
     """Write ``results.json``, ``results.md`` and the plots into ``out_dir``; return the written paths."""
-    import json
-
-    from coffee.eval import plots, report
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []

@@ -42,7 +42,9 @@ import numpy as np
 import torch
 
 from coffee.checks import as_tensor
-from coffee.eval.baselines import FeatureMethod, Features, _as_image
+from coffee.eval.baselines import FeatureMethod, Features
+from coffee.eval.data import as_image
+from coffee.matching.glue import first_layers_state_dict
 
 __all__ = [
     "EXTRACTORS",
@@ -261,8 +263,6 @@ def lightglue_state_dict(state: dict[str, torch.Tensor], n_layers: int) -> dict[
         A new dict that ``kornia.feature.LightGlue.load_state_dict`` takes (``confidence_thresholds`` is
         derived by kornia and absent from checkpoints).
     """
-    from coffee.matching.glue import first_layers_state_dict
-
     out = {}
     for key, value in state.items():
         if key.startswith("extractor."):
@@ -499,7 +499,7 @@ class LearnedMethod(FeatureMethod):
     def detect_and_describe(self, image, K=None, sun=None) -> Features:
         if self._extract is None:
             raise RuntimeError(f"{self.name} is {self.unavailable}")
-        img = _as_image(image)
+        img = as_image(image)
         xy, desc, sc = self._extract(torch.from_numpy(img)[None, None].to(self.device))
         return Features(
             xy.double().cpu().numpy().reshape(-1, 2),

@@ -7,13 +7,19 @@ import re
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
 __all__ = ["all_plots", "plot_matches", "results_plots", "slug"]
+
+
+def _pyplot():
+    """matplotlib's pyplot on the Agg backend (no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def _available(results: dict[str, Any]):
@@ -28,11 +34,12 @@ def _num(v) -> float:
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _pyplot().close(fig)
     return path
 
 
 def plot_pr_curves(results: dict[str, Any], path: Path) -> Path:
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 4.5))
     for name, m in _available(results):
         c = m["pr_curve"]
@@ -45,6 +52,7 @@ def plot_pr_curves(results: dict[str, Any], path: Path) -> Path:
 
 def plot_pixel_error(results: dict[str, Any], path: Path) -> Path:
     counts = results["meta"]["pixel_counts"]
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 4.5))
     for name, m in _available(results):
         ax.plot(counts, [_num(m["median_pixel_error"][str(n)]) for n in counts], marker="o", ms=3, label=name)
@@ -56,6 +64,7 @@ def plot_pixel_error(results: dict[str, Any], path: Path) -> Path:
 
 def plot_tradeoff(results: dict[str, Any], path: Path) -> Path:
     k = str(max(results["meta"]["pose_ks"]))
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4.8))
     # A dozen methods outrun one colour cycle: 10 colours by 7 markers tell 70 apart, and each point carries
     # its name.
@@ -79,6 +88,7 @@ def plot_tradeoff(results: dict[str, Any], path: Path) -> Path:
 
 def plot_bias(results: dict[str, Any], path: Path) -> Path:
     ks = results["meta"]["pose_ks"]
+    plt = _pyplot()
     fig, axes = plt.subplots(len(ks), 1, figsize=(6, 2.6 * len(ks)), squeeze=False)
     for ax, k in zip(axes[:, 0], ks):
         for name, m in _available(results):
@@ -97,6 +107,7 @@ def plot_matches(example: dict[str, Any], name: str, path: Path, max_lines: int 
     canvas = np.zeros((h, im0.shape[1] + im1.shape[1]), np.float32)
     canvas[: im0.shape[0], : im0.shape[1]] = im0
     canvas[: im1.shape[0], im0.shape[1] :] = im1
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.2))
     ax.imshow(canvas, cmap="gray", vmin=0, vmax=1)
     m, s, c = example["matches"], example["scores"], example["correct"]

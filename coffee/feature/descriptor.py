@@ -11,10 +11,8 @@ locations of the negative edges"), and the keypoints read the vectors of theirs.
 from __future__ import annotations
 
 import itertools
-import math
 from collections.abc import Sequence
 
-import kornia
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -32,11 +30,10 @@ from coffee.sparse import (
     sparse_relu,
 )
 
-__all__ = ["SparseBottleneck", "SparseResNetDescriptor", "keypoints_to_sparse", "oriented_patches"]
+__all__ = ["SparseBottleneck", "SparseResNetDescriptor", "keypoints_to_sparse"]
 
 SUPPORTS = ("keypoints", "edges")
 _CONVS = (SubmanifoldConv2d, SparseConv2d, SparseConvTranspose2d)
-_PATCH_MIN_SPREAD = 0.02  # brightness: about 5 grey levels of an 8-bit frame, above its sensor noise
 
 
 def _norm(kind: str, channels: int) -> nn.Module:
@@ -108,57 +105,6 @@ class SparseBottleneck(nn.Module):
         if skip.set_id != out.set_id:  # both paths must sit on one coordinate set, row for row
             raise RuntimeError("bottleneck shortcut and main path landed on different coordinate sets")
         return out.replace_feats(F.relu(out.feats + skip.feats))
-
-
-def oriented_patches(
-    image: torch.Tensor,
-    keypoints: torch.Tensor,
-    directions: torch.Tensor,
-    size: int = 5,
-    spacing: float = 2.0,
-) -> torch.Tensor:
-    """Sample a ``size x size`` grid of the image around each keypoint, turned to the light's direction.
-
-    Grid axis u is the light direction ``directions`` at the keypoint (the way its shadow runs), axis v
-    its left normal, so a patch reads the same whatever the camera's roll: the sun fixes the orientation,
-    as a dominant gradient orientation does for SIFT. The image is smoothed at ``spacing / 2`` first, so
-    the bilinear samples do not alias. Goes beyond the paper, whose descriptor sees shadow sizes only.
-
-    Args:
-        image: (B,1,H,W) float image.
-        keypoints: (B,N,2) xy pixels (origin at the top-left pixel centre).
-        directions: (B,N,2) unit light directions at the keypoints.
-        size: grid side (odd); samples at ``spacing * (-(size-1)/2 .. (size-1)/2)`` px along u and v.
-        spacing: pixels between samples.
-
-    Returns:
-        (B,N,size*size) brightness samples (zero outside the image), row-major over (v, u).
-    """
-    check_shape(image, ["B", "1", "H", "W"], "image")
-    check_shape(keypoints, [str(image.shape[0]), "N", "2"], "keypoints")
-    check_shape(directions, [str(image.shape[0]), str(keypoints.shape[1]), "2"], "directions")
-    if size < 1 or size % 2 == 0:
-        raise ValueError(f"patch size must be a positive odd integer, got {size}")
-    if not spacing > 0:
-        raise ValueError(f"patch spacing must be positive, got {spacing}")
-    height, width = image.shape[-2:]
-    if spacing > 1:
-        sigma = 0.5 * spacing
-        k = 2 * math.ceil(2 * sigma) + 1
-        image = kornia.filters.gaussian_blur2d(image, (k, k), (sigma, sigma), border_type="replicate")
-    steps = spacing * (torch.arange(size, device=image.device, dtype=image.dtype) - (size - 1) / 2)
-    gv, gu = torch.meshgrid(steps, steps, indexing="ij")
-    u = directions.to(image.dtype)
-    v = torch.stack([-u[..., 1], u[..., 0]], -1)
-    pts = (
-        keypoints.to(image.dtype)[:, :, None]
-        + gu.reshape(1, 1, -1, 1) * u[:, :, None]
-        + gv.reshape(1, 1, -1, 1) * v[:, :, None]
-    )  # (B,N,P,2)
-    norm = pts.new_tensor([2.0 / max(width - 1, 1), 2.0 / max(height - 1, 1)])
-    grid = pts * norm - 1.0
-    samples = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-    return samples[:, 0]
 
 
 def keypoints_to_sparse(
@@ -239,10 +185,6 @@ class SparseResNetDescriptor(nn.Module):
         stem_pool: 2x2 max pool after the stem.
         shortcut_kernel: kernel of the strided shortcuts (1, as the paper's ResNet blocks).
         feature_scale: raw features (shadow sizes in px) enter as ``atan(size / feature_scale)``.
-        patch_size: 0 (the paper: shadow sizes only) or the side of an :func:`oriented_patches` grid read
-            at each keypoint and fed beside its shadow size, contrast-normalised, with its mean brightness
-            as one more channel (beyond the paper). ``forward`` then needs ``image`` and ``directions``.
-        patch_spacing: pixels between the patch's samples.
         support: the sites the net convolves over: ``"keypoints"`` (the selected keypoints only) or
             ``"edges"`` (the paper's sparse representation: every lit-to-dark edge site with its shadow
             size, the continuous curves that the 2D non-max suppression of the keypoints breaks up;
@@ -252,8 +194,8 @@ class SparseResNetDescriptor(nn.Module):
 
     Shape:
         ``forward(keypoints (B, N, 2), features (B, N) or (B, N, C), mask (B, N) | None, image_size (H, W),
-        image (B, 1, H, W) | None, directions (B, N, 2) | None) -> (B, N, D)``, unit rows in the
-        keypoints' order, zero rows where ``mask`` is False.
+        support | None) -> (B, N, D)``, unit rows in the keypoints' order, zero rows where ``mask`` is
+        False.
     """
 
     def __init__(
@@ -269,8 +211,6 @@ class SparseResNetDescriptor(nn.Module):
         stem_pool: bool = True,
         shortcut_kernel: int = 1,
         feature_scale: float = 1.0,
-        patch_size: int = 0,
-        patch_spacing: float = 2.0,
         support: str = "keypoints",
         max_support_sites: int = 4096,
     ) -> None:
@@ -293,9 +233,7 @@ class SparseResNetDescriptor(nn.Module):
             )
         if feature_scale <= 0:
             raise ValueError(f"feature_scale must be positive, got {feature_scale}")
-        if patch_size < 0 or (patch_size and patch_size % 2 == 0):
-            raise ValueError(f"patch_size must be 0 or a positive odd integer, got {patch_size}")
-        # The constructor's arguments, to build a copy (see with_patches).
+        # The constructor's arguments as plain values (:attr:`config`).
         self._config = {
             "in_channels": int(in_channels),
             "descriptor_dim": int(descriptor_dim),
@@ -308,20 +246,15 @@ class SparseResNetDescriptor(nn.Module):
             "stem_pool": bool(stem_pool),
             "shortcut_kernel": int(shortcut_kernel),
             "feature_scale": float(feature_scale),
-            "patch_size": int(patch_size),
-            "patch_spacing": float(patch_spacing),
             "support": support,
             "max_support_sites": int(max_support_sites),
         }
         self.in_channels = int(in_channels)
         self.descriptor_dim = int(descriptor_dim)
         self.feature_scale = float(feature_scale)
-        self.patch_size = int(patch_size)
-        self.patch_spacing = float(patch_spacing)
         self.support = support
         self.max_support_sites = int(max_support_sites)
-        net_in = in_channels + (patch_size * patch_size + 1 if patch_size else 0)
-        self.stem = SubmanifoldConv2d(net_in, stem_width, 3, bias=False)
+        self.stem = SubmanifoldConv2d(in_channels, stem_width, 3, bias=False)
         self.stem_norm = _norm(norm, stem_width)
         self.stem_pool = SparseMaxPool2d(2, 2) if stem_pool else None
         blocks, width = [], stem_width
@@ -352,29 +285,6 @@ class SparseResNetDescriptor(nn.Module):
     def config(self) -> dict:
         """The constructor's arguments as plain values."""
         return dict(self._config)
-
-    def with_patches(self, patch_size: int = 5, patch_spacing: float = 2.0) -> SparseResNetDescriptor:
-        """A copy that also reads :func:`oriented_patches`, describing exactly as this one does at first.
-
-        The copy's stem takes the new patch channels with zero weights and every other weight from this
-        net, so that its descriptors equal this one's until training moves them: a trained shadow-size
-        descriptor grows the patch input without starting over (how the shipped reference was made).
-
-        Raises:
-            ValueError: this descriptor already reads patches, or a bad ``patch_size``.
-        """
-        if self.patch_size:
-            raise ValueError(f"this descriptor already reads {self.patch_size}x{self.patch_size} patches")
-        grown = SparseResNetDescriptor(
-            **{**self._config, "patch_size": patch_size, "patch_spacing": patch_spacing}
-        )
-        state = self.state_dict()
-        old = state["stem.weight"]
-        state["stem.weight"] = torch.cat(
-            [old, old.new_zeros(old.shape[0], grown.stem.weight.shape[1] - old.shape[1], *old.shape[2:])], 1
-        )
-        grown.load_state_dict(state)
-        return grown.train(self.training)
 
     @property
     def num_conv_layers(self) -> int:
@@ -412,8 +322,6 @@ class SparseResNetDescriptor(nn.Module):
         features: torch.Tensor,
         mask: torch.Tensor | None,
         image_size: Sequence[int] | torch.Tensor,
-        image: torch.Tensor | None = None,
-        directions: torch.Tensor | None = None,
         support: ShadowKeypoints | None = None,
     ) -> torch.Tensor:
         """Describe every keypoint.
@@ -424,9 +332,6 @@ class SparseResNetDescriptor(nn.Module):
             features: (B, N) or (B, N, C) RAW features (shadow sizes in pixels); encoded here.
             mask: (B, N) bool, False = padding (zero output rows); None = all valid.
             image_size: (H, W) of the image the keypoints live in.
-            image: (B,1,H,W) the frame, when ``patch_size > 0``.
-            directions: (B,N,2) unit light directions at the keypoints (the detector's), when
-                ``patch_size > 0``.
             support: the edge sites (B,M) of the same frames, when built with ``support="edges"``: convolved
                 over with the keypoints (a keypoint on an edge site shares its row), never described.
 
@@ -449,9 +354,7 @@ class SparseResNetDescriptor(nn.Module):
                 "exactly when it is 'edges'"
             )
         if support is not None:
-            keypoints, features, mask, directions = _with_support(
-                keypoints, features, mask, directions, support
-            )
+            keypoints, features, mask = _with_support(keypoints, features, mask, support)
         size = (
             torch.as_tensor(image_size).flatten().tolist()
             if isinstance(image_size, torch.Tensor)
@@ -461,18 +364,6 @@ class SparseResNetDescriptor(nn.Module):
             raise ValueError(f"image_size must be (H, W), two positive ints, got {image_size}")
         height, width = int(size[0]), int(size[1])
         encoded = torch.atan(features / self.feature_scale)
-        if self.patch_size:
-            if image is None or directions is None:
-                raise ValueError("this descriptor reads image patches: pass image and directions")
-            if tuple(image.shape[-2:]) != (height, width):
-                raise ValueError(f"image is {tuple(image.shape[-2:])}, image_size says {(height, width)}")
-            patch = oriented_patches(image, keypoints, directions, self.patch_size, self.patch_spacing)
-            mean = patch.mean(-1, keepdim=True)
-            # Contrast-normalised, with a floor on the spread so that flat dark patches stay near zero
-            # instead of amplifying sensor noise; the mean keeps how bright the site is.
-            centred = patch - mean
-            spread = centred.square().mean(-1, keepdim=True).sqrt().clamp(min=_PATCH_MIN_SPREAD)
-            encoded = torch.cat([encoded, centred / spread, mean], -1)
         sites, flat, inverse = keypoints_to_sparse(keypoints, encoded, mask, (height, width))
         desc = F.normalize(self.forward_sparse(sites).feats, dim=1)
         rows = keypoints.shape[1]  # n, plus the support's sites
@@ -485,9 +376,8 @@ def _with_support(
     keypoints: torch.Tensor,
     features: torch.Tensor,
     mask: torch.Tensor,
-    directions: torch.Tensor | None,
     support: ShadowKeypoints,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The keypoints' rows followed by the support's: (B, N + M, ...) inputs of one sparse pass."""
     bsz = keypoints.shape[0]
     check_shape(support.keypoints, [str(bsz), "M", "2"], "support.keypoints")
@@ -501,6 +391,4 @@ def _with_support(
     keypoints = torch.cat([keypoints, support.keypoints.to(keypoints.dtype)], 1)
     features = torch.cat([features, support.shadow_size.to(features.dtype).unsqueeze(-1)], 1)
     mask = torch.cat([mask, support.mask], 1)
-    if directions is not None:
-        directions = torch.cat([directions, support.directions.to(directions.dtype)], 1)
-    return keypoints, features, mask, directions
+    return keypoints, features, mask

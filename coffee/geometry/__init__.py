@@ -31,6 +31,8 @@ _EXPORTS = {
     "RelativePoseEstimator": "coffee.geometry.pose",
     "estimate_relative_pose": "coffee.geometry.pose",
     "translation_angle_error": "coffee.geometry.pose",
+    "PoseCovariance": "coffee.geometry.uncertainty",
+    "pose_covariance": "coffee.geometry.uncertainty",
     "pose_matrix": "coffee.geometry.rotation",
     "rotation_angle": "coffee.geometry.rotation",
     "rotation_error": "coffee.geometry.rotation",
@@ -40,6 +42,7 @@ _EXPORTS = {
 __all__ = [
     "POSE_METHODS",
     "LightDirection",
+    "PoseCovariance",
     "RelativePose",
     "RelativePoseEstimator",
     "SampsonError",
@@ -52,6 +55,7 @@ __all__ = [
     "light_direction_at",
     "light_frame",
     "pixel_grid",
+    "pose_covariance",
     "pose_matrix",
     "project",
     "rotation_angle",
@@ -90,6 +94,7 @@ if TYPE_CHECKING:  # static analysers and IDEs see the real names
         translation_angle_error,
     )
     from coffee.geometry.rotation import pose_matrix, rotation_angle, rotation_error, rotation_vector
+    from coffee.geometry.uncertainty import PoseCovariance, pose_covariance
 
 
 def __getattr__(name: str):

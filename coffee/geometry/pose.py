@@ -27,6 +27,7 @@ from coffee.checks import as_numpy, check_count
 from coffee.geometry.epipolar import sampson_error
 from coffee.geometry.rotation import _safe_norm, pose_matrix
 from coffee.geometry.rotation import rotation_error as rotation_error  # the pose errors, beside the solver
+from coffee.geometry.uncertainty import PoseCovariance, pose_covariance
 
 __all__ = [
     "MIN_MATCHES",
@@ -66,6 +67,9 @@ class RelativePose:
         scale: the factor applied to the unit ``t`` (1.0 without a range).
         method: the backend that produced it.
         time_s: wall time of the call.
+        covariance: how well the inliers determine the pose (:func:`coffee.geometry.pose_covariance`):
+            covariances of the rotation error vector and of the translation direction, in radians^2;
+            infinite when ``ok`` is False.
     """
 
     R: np.ndarray
@@ -78,6 +82,7 @@ class RelativePose:
     scale: float = 1.0
     method: str = ""
     time_s: float = 0.0
+    covariance: PoseCovariance = field(default_factory=PoseCovariance.undetermined)
 
     @property
     def T_0to1(self) -> np.ndarray:
@@ -134,7 +139,7 @@ def _degeneracy(xn: np.ndarray, tol: float) -> str:
 
 
 def _opencv(x0, x1, K, thr, confidence, max_iterations, method_flag):
-    import cv2  # on use: the pose errors below (imported by coffee.eval.metrics) need no OpenCV
+    import cv2  # on use: the pose errors below (imported by coffee.matching.metrics) need no OpenCV
 
     # Pixels with a shared K when the cameras agree (OpenCV's USAC is tuned for pixel thresholds and was more
     # reliable so); normalised points with the identity camera and a scaled threshold otherwise.
@@ -208,7 +213,7 @@ def _triangulate(x0: np.ndarray, x1: np.ndarray, R: np.ndarray, t: np.ndarray) -
 def _range_scale(x0: np.ndarray, x1: np.ndarray, R: np.ndarray, t: np.ndarray, range_m: float) -> float:
     """Scale that makes the unit ``t`` metric: the range over the median triangulated inlier depth (camera 0).
 
-    Assumption (documented in docs/pose.md): ``range_m`` is the depth (camera-0 z, along the optical axis) of
+    Assumption: ``range_m`` is the depth (camera-0 z, along the optical axis) of
     the observed target surface at frame 0, as a boresighted laser range finder gives it; the median depth
     of the triangulated inliers stands in for that surface depth.
     """
@@ -310,19 +315,17 @@ def estimate_relative_pose(
             deterministic for one order of the matches).
         refine: polish the backend's pose on its inliers (Levenberg-Marquardt on the Sampson error under a
             Cauchy loss of scale ``threshold_px``, see :func:`_refine`) and take the inliers again. Off by
-            default here; ``Coffee`` turns it on for its refined matches (``pose_refine``, measured in
-            docs/pose.md).
+            default here; ``Coffee`` turns it on for its refined matches (``pose_refine``).
         trials: run the backend (and the polish) this many times, the first on the matches as given and
             the others on random orders of them, and keep the pose that explains all the matches best (the
             lowest MSAC cost of their Sampson errors at ``threshold_px``, :func:`_msac_cost`).
             A robust estimator stops once its best model seems certain enough, and now and then it stops
             on a wrong one that holds half the inliers: OpenCV's MAGSAC on a few percent of the orders of
-            the same matches (docs/pose.md). 3 (the default) was chosen on validation pairs; 1 runs the
-            backend once, on the matches as given.
+            the same matches. 3 (the default) was chosen on validation pairs; 1 runs the backend once, on
+            the matches as given.
         min_inliers: the fewest inliers (after the cheirality check) a pose may rest on; fewer give
             ``ok=False``. The five-point solver's 5 by default; a caller that would rather have no pose
-            than one resting on a handful of matches asks for more (``Coffee.pose_min_inliers``,
-            docs/pose.md).
+            than one resting on a handful of matches asks for more (``Coffee.pose_min_inliers``).
 
     Returns:
         :class:`RelativePose`; ``ok=False`` with a ``reason`` (never an exception) on too few matches, NaN or
@@ -420,6 +423,7 @@ def estimate_relative_pose(
 
     inliers = np.zeros(n, dtype=bool)
     inliers[idx[inl]] = True
+    covariance = pose_covariance(x0[inl], x1[inl], R, t)
     return RelativePose(
         R=R,
         t=t * scale,
@@ -431,6 +435,7 @@ def estimate_relative_pose(
         scale=scale,
         method=method,
         time_s=time.perf_counter() - start,
+        covariance=covariance,
     )
 
 

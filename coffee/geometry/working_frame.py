@@ -112,8 +112,7 @@ class WorkingScale:
         """The same frame ``factor`` times finer: extent and size times ``factor`` (size rounded).
 
         A finer working frame puts more keypoints on each shadow edge, closer to their reprojections, than
-        the training frames' scale; ``factor`` 2 doubles the resolution (the shipped model's choice, made on
-        the validation split: docs/training.md).
+        the training frames' scale; ``factor`` 2 doubles the resolution (the shipped model's choice).
         """
         if not factor > 0:
             raise ValueError(f"factor must be positive, got {factor}")

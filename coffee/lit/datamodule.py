@@ -34,8 +34,10 @@ class AsteroidDataModule(L.LightningDataModule):
         num_workers: DataLoader workers.
         num_pairs: pairs per split to generate, e.g. ``{"train": 64, "val": 16}``; splits missing from the
             mapping are not generated (``test`` and ``benchmark`` are loaded only if they exist or are
-            listed).
-        generate_if_missing: generate splits that are missing or incomplete in ``prepare_data``.
+            listed). A split is read whole, whatever its size.
+        generate_if_missing: generate splits that are missing, incomplete or of another size than
+            ``num_pairs`` in ``prepare_data``; False: each listed split must exist, intact, at any size (your
+            own renders).
         seed: generation seed.
         generate_workers: render processes used when generating.
         generate_options: extra ``GenerateOptions`` fields (e.g. ``{"subdivisions": 5, "spp": 4}``).
@@ -112,6 +114,8 @@ class AsteroidDataModule(L.LightningDataModule):
             if self._complete(split):
                 continue
             if not self.generate_if_missing:
+                if self._complete(split, self.root):  # intact; its size is only a target of generation
+                    continue
                 raise DatasetError(
                     f"split {split!r} is missing or incomplete under {self.root}: generate it with "
                     f"`python -m coffee.data.generate root={self.root} split={split} num_pairs={n}` "

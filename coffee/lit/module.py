@@ -10,8 +10,7 @@ The network is a ``coffee.model.CoffeeModel`` (``self.model``), built from plain
 (``detector``, ``descriptor``, ``matcher``, plus the ``match_rule`` and ``working_scale`` it ships with),
 saved as hyper-parameters, so that ``CoffeeModule.load_from_checkpoint(path)`` rebuilds the whole model
 without Hydra and a notebook can construct the module directly. Training and validation call the model's
-``extract`` / ``match`` / ``select_matches``, as inference does; checkpoints of the earlier layout (layers at
-the top level: ``detector.*``, ...) load through :meth:`CoffeeModule.on_load_checkpoint`.
+``extract`` / ``match`` / ``select_matches``, as inference does.
 """
 
 from __future__ import annotations
@@ -30,18 +29,11 @@ from torch import nn
 from torchmetrics import CatMetric, MeanMetric, SumMetric
 
 from coffee.checks import check_shape
-from coffee.eval import metrics
 from coffee.feature import ShadowKeypointDetector, SparseResNetDescriptor
 from coffee.geometry.working_frame import WorkingFrameSampler, WorkingScale, WorkingScaleMeter
 from coffee.lit.detection_cache import DetectionCache
-from coffee.lit.targets import (
-    LEGACY_OPTIMIZER_KEYS,
-    TargetSpec,
-    call_target,
-    layer_kwargs,
-    legacy_optimizer,
-    target_spec,
-)
+from coffee.lit.targets import TargetSpec, call_target, layer_kwargs, target_spec
+from coffee.matching import metrics
 from coffee.matching.glue import CoffeeGlue
 from coffee.matching.ground_truth import GroundTruth
 from coffee.model import CoffeeFeatures, CoffeeModel, MatchRule, ModelLayers, to_plain
@@ -191,7 +183,6 @@ class PairOutput:
     descriptors1: torch.Tensor
     matches: Any
     ground_truth: Any
-    teacher: torch.Tensor | None = None
 
 
 class CoffeeModule(ModelLayers, L.LightningModule):
@@ -212,12 +203,6 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         loss_kwargs: extra keyword arguments of that loss.
         pose_loss_weight: weight of ``coffee.matching.pose_loss.pose_aware_loss``; 0 turns it off.
         pose_loss_kwargs: extra keyword arguments of the pose-aware loss (e.g. ``top_k``).
-        teacher: a weights file or checkpoint, or a shipped name (``"reference"``, ``"fast"``), whose
-            matcher teaches this one: in training it runs, frozen and at full depth, on the keypoints and
-            descriptors this matcher sees, and :func:`coffee.matching.losses.distillation_loss` pulls this
-            matcher's assignments towards its own (a shallower matcher trained to match the shipped one).
-            Its input width must be this descriptor's. None: no teacher.
-        distill_weight: weight of that loss (> 0 needs a ``teacher``); 0 turns it off.
         optimizer: called with the trainable parameters in ``configure_optimizers``: a ``functools.partial``
             (``partial(torch.optim.AdamW, lr=1e-3)``, what Hydra makes of a ``_partial_: true`` node) or its
             dict ``{"_target_": "torch.optim.AdamW", "lr": 1e-3}``; stored as that dict. The default is the
@@ -226,7 +211,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             constant. The default is the paper's ``ExponentialLR`` with gamma 0.95 per epoch.
         scheduler_interval: ``"epoch"`` (the paper's) or ``"step"``: how often the scheduler steps. A
             fine-tune of a few epochs decays per step (e.g. ``CosineAnnealingLR`` with ``T_max`` in
-            optimiser steps, as the shipped model's last run: docs/training.md).
+            optimiser steps, as ``+experiment=shipped`` does).
         gt_threshold: pixel distance under which a reprojected keypoint matches (the paper: 1 px).
         min_gt_matches: pairs with fewer ground-truth matches get zero weight in the loss (the authors
             skip pairs with 64 or fewer, i.e. 65 here at 1024 px; scale it down with the image size).
@@ -255,14 +240,9 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             validation's pixel errors stay in the frames' own pixels.
         train_max_keypoints: the detector's keypoint budget in training steps only (its best keypoints by
             score, cached as such); validation, the exported model and inference keep the detector's own
-            ``max_keypoints``. The matcher's cost grows with the keypoints: at 128 instead of 512 the
-            reference recipe ran 2.9x the steps in the same minutes and ended level with or ahead of it at
-            512 keypoints in three seeds, so ``+experiment=reference`` trains at 128 (docs/training.md, "The
-            keypoint budget"). None: the detector's own.
-        **legacy: ``lr``, ``weight_decay`` and ``lr_gamma`` of checkpoints written before ``optimizer`` and
-            ``scheduler`` were targets (``optimizer="adam" | "adamw"``), converted by
-            :func:`coffee.lit.targets.legacy_optimizer` so that those checkpoints still load; any other
-            keyword is an error.
+            ``max_keypoints``. The matcher's cost grows with the keypoints, so a smaller training budget
+            buys more steps a minute (``+experiment=reference`` trains at 128, validates at 512). None: the
+            detector's own.
     """
 
     def __init__(
@@ -274,9 +254,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         loss_kwargs: Mapping[str, Any] | None = None,
         pose_loss_weight: float = 0.0,
         pose_loss_kwargs: Mapping[str, Any] | None = None,
-        teacher: str | None = None,
-        distill_weight: float = 0.0,
-        optimizer: Mapping[str, Any] | Callable[..., torch.optim.Optimizer] | str = PAPER_OPTIMIZER,
+        optimizer: Mapping[str, Any] | Callable[..., torch.optim.Optimizer] = PAPER_OPTIMIZER,
         scheduler: Mapping[str, Any] | Callable[..., Any] | None = PAPER_SCHEDULER,
         scheduler_interval: str = "epoch",
         gt_threshold: float = 1.0,
@@ -293,27 +271,14 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         working_scale: Mapping[str, Any] | WorkingScale | str | None = "auto",
         train_at_working_scale: bool = False,
         train_max_keypoints: int | None = None,
-        **legacy: Any,
     ) -> None:
         super().__init__()
         from coffee.matching import build_matching_loss
 
-        unknown = sorted(set(legacy) - set(LEGACY_OPTIMIZER_KEYS))
-        if unknown:
-            raise TypeError(f"CoffeeModule got unexpected keyword arguments {unknown}")
-        if isinstance(optimizer, str) or legacy:
-            if not isinstance(optimizer, str):
-                raise ValueError(
-                    f"{sorted(legacy)} go with optimizer='adam' | 'adamw' (old checkpoints): put them in the "
-                    "optimizer and scheduler targets"
-                )
-            optimizer, scheduler = legacy_optimizer(optimizer, **legacy)
         if scheduler_interval not in ("epoch", "step"):
             raise ValueError(f"scheduler_interval must be 'epoch' or 'step', got {scheduler_interval!r}")
         if pose_loss_weight < 0:
             raise ValueError(f"pose_loss_weight must be >= 0, got {pose_loss_weight}")
-        if distill_weight < 0 or (distill_weight > 0 and not teacher):
-            raise ValueError(f"distill_weight must be >= 0 and > 0 only with a teacher, got {distill_weight}")
         # Plain containers only: hparams must pickle into a checkpoint and reload without Hydra.
         detector = layer_kwargs(detector, ShadowKeypointDetector, "detector")
         descriptor = layer_kwargs(descriptor, SparseResNetDescriptor, "descriptor")
@@ -338,8 +303,8 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             raise ValueError(
                 f"train_max_keypoints must be a positive number or None, got {train_max_keypoints!r}"
             )
-        # Every argument, as normalised above (the legacy keys are in optimizer and scheduler now).
-        self.save_hyperparameters(ignore=list(legacy))
+        # Every argument, as normalised above.
+        self.save_hyperparameters()
         self.model = CoffeeModel(detector, descriptor, matcher, rule, scale)
         self._working_meter = WorkingScaleMeter() if auto else None
         self.detector.freeze(not train_detector)
@@ -356,7 +321,6 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             # so that DDP finds no parameter without a gradient and the optimiser skips them, as before.
             for head in [*self.matcher.log_assignment[:-1], *self.matcher.token_confidence]:
                 head.requires_grad_(False)
-        self.teacher = None if not teacher else self._load_teacher(str(teacher))
         self._pose_loss = None
         if pose_loss_weight > 0:
             from coffee.matching.pose_loss import pose_aware_loss
@@ -368,21 +332,6 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         self.val_tp, self.val_pred, self.val_gt = SumMetric(), SumMetric(), SumMetric()
         self.val_k_hit, self.val_k_sel = SumMetric(), SumMetric()
         self.val_pixel_error = CatMetric(nan_strategy="ignore")
-
-    def _load_teacher(self, path: str) -> CoffeeGlue:
-        """The matcher of the weights file ``path`` (a shipped name, ``"reference"`` or ``"fast"``: that
-        model's), frozen, at full depth (no adaptive depth or width)."""
-        from coffee.model import load_weights
-        from coffee.pipeline import weights_path
-
-        teacher = load_weights(weights_path(path)).matcher
-        if teacher.input_dim != self.matcher.input_dim:
-            raise ValueError(
-                f"the teacher {path} takes {teacher.input_dim}-d descriptors, this descriptor gives "
-                f"{self.matcher.input_dim}"
-            )
-        teacher.depth_confidence, teacher.width_confidence = -1.0, -1.0
-        return teacher.requires_grad_(False).eval()
 
     # ---- the working scale, measured on the training frames ---------------------------------------------
 
@@ -418,12 +367,6 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         if meter is not None and len(meter) and "hyper_parameters" in checkpoint:
             checkpoint["hyper_parameters"]["working_scale"] = meter.working_scale().config
 
-    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Move the layers of the earlier layout (``detector.*``, ``descriptor.*``, ...) into the model."""
-        state = checkpoint.get("state_dict", {})
-        for key in [k for k in state if k.split(".", 1)[0] in ("detector", "descriptor", "matcher")]:
-            state[f"model.{key}"] = state.pop(key)
-
     # ---- the forward pass shared by training and validation ------------------------------------------
 
     def forward_pair(
@@ -454,7 +397,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             det0, det1, gt = cached.detections0, cached.detections1, cached.ground_truth
             sup0, sup1 = cached.support0, cached.support1
         # Training frames are the training distribution as they are, or resampled as inference does.
-        resample = bool(self.hparams.get("train_at_working_scale", False))
+        resample = bool(self.hparams.train_at_working_scale)
         if resample and self.model.working is None:
             # "auto" is measured on the frames as they come; it cannot also be what they are resampled to.
             raise ValueError(
@@ -481,22 +424,13 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             )
             m0, m1 = f0.with_keypoints(pts0), f1.with_keypoints(pts1)
         out = self.model.match(m0, m1)
-        teacher = None
-        if self.teacher is not None and self.training and self.hparams.distill_weight > 0:
-            with torch.no_grad():
-                self.teacher.eval()  # Lightning's train() reaches it too; it always runs as at inference
-                d0, d1 = m0.descriptors.detach(), m1.descriptors.detach()
-                teacher = self.teacher(
-                    m0.keypoints, m1.keypoints, d0, d1, m0.image_size, m1.image_size, m0.mask, m1.mask,
-                    m0.detections.directions, m1.detections.directions,
-                ).log_assignment  # fmt: skip
         if gt is None:
             gt = self.ground_truth(f0, f1, batch)
             if use_cache:
                 self.detection_cache.store(
                     split, indices, f0.detections, f1.detections, gt, f0.support, f1.support
                 )
-        return PairOutput(f0, f1, f0.descriptors, f1.descriptors, out, gt, teacher)
+        return PairOutput(f0, f1, f0.descriptors, f1.descriptors, out, gt)
 
     def ground_truth(
         self, f0: CoffeeFeatures, f1: CoffeeFeatures, batch: Mapping[str, torch.Tensor]
@@ -521,7 +455,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
     @property
     def detection_cache(self) -> DetectionCache | None:
         """The frozen detector's per-pair cache (None when ``cache_detections`` is off or it is trained)."""
-        if not self.hparams.get("cache_detections", False) or self.hparams.train_detector:
+        if not self.hparams.cache_detections or self.hparams.train_detector:
             return None
         return self._detection_cache
 
@@ -544,15 +478,6 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         parts = {"matching": loss.detach(), "pairs_used": weight.mean(), "gt_matches": num_gt.float().mean()}
         for name, term in getattr(matching, "terms", {}).items():
             parts[f"matching_{name}"] = (term.detach() * weight).sum() / weight.sum().clamp(min=1)
-        if pair.teacher is not None:
-            from coffee.matching.losses import distillation_loss
-
-            # Every pair: the teacher needs no ground truth, so pairs with too little of it teach too.
-            distill = distillation_loss(pair.matches, pair.teacher)
-            loss = loss + self.hparams.distill_weight * distill.total
-            parts["distill"] = distill.total.detach()
-            for name, term in distill.terms.items():
-                parts[name] = term.float().mean()
         if self._pose_loss is not None:
             # Keypoints in the frames' own pixels, where K0 and K1 hold (resampled for training or not).
             pose = self._pose_loss(
@@ -589,7 +514,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
     @contextmanager
     def _keypoint_budget(self, split: str | None) -> Iterator[None]:
         """The detector at ``train_max_keypoints`` while a training batch is detected, else as it is."""
-        budget = self.hparams.get("train_max_keypoints")  # absent from older checkpoints
+        budget = self.hparams.train_max_keypoints
         if split != "train" or budget is None:
             yield
             return
@@ -618,8 +543,8 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         self.val_loss.update(loss.detach(), weight=batch["image0"].shape[0])
         # P, R, F1 and pixel error of the matches the model ships (its rule, as inference selects them);
         # P@K of every keypoint's row-wise best candidate (the paper's K-best criterion), defined from the
-        # first epoch on. coffee.eval.metrics is the one home of these numbers; the sums are pooled over the
-        # epoch (and over processes under DDP) before dividing.
+        # first epoch on. coffee.matching.metrics is the one home of these numbers; the sums are pooled over
+        # the epoch (and over processes under DDP) before dividing.
         selected = self.model.select_matches(out, f0, f1)
         best0, best_scores0 = candidate_matches(out.log_assignment.detach(), f0.mask, f1.mask)
         k = self.hparams.eval_top_k
@@ -681,7 +606,7 @@ class CoffeeModule(ModelLayers, L.LightningModule):
 
     def train(self, mode: bool = True) -> CoffeeModule:
         super().train(mode)
-        if not self.hparams.get("train_descriptor", True):  # absent from older checkpoints
+        if not self.hparams.train_descriptor:
             self.descriptor.eval()  # frozen: its batch norms keep their running statistics
         return self
 

@@ -4,7 +4,7 @@ The refiner (`coffee.matching.MatchRefiner`) learns where, near the frame-1 keyp
 surface point of its frame-0 keypoint really lies. Its samples are the model's own selected matches, as
 ``Coffee.match`` gives them, on the pairs of a generated split: both keypoints' light-aligned patches in the
 working frames and, as the target, the offset from the frame-1 keypoint to the depth's reprojection of the
-frame-0 keypoint (``coffee.eval.metrics.reproject_keypoints``), in the frame-1 patch's axes (along and
+frame-0 keypoint (``coffee.matching.metrics.reproject_keypoints``), in the frame-1 patch's axes (along and
 across the light) and in working-frame pixels. Matches the depth cannot check, or whose target lies
 beyond the refiner's ``max_offset`` (a wrong match, not a loose one), are left out. Collecting them runs
 the model once over the pairs (about a quarter of a second a pair on one core at 256 px) and is cached
@@ -47,7 +47,8 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.utils.data import DataLoader, TensorDataset
 
-from coffee.matching.refine import MatchRefiner, load_refiner, refiner_metadata, save_refiner, to_light_axes
+from coffee.matching.refine import MatchRefiner, to_light_axes
+from coffee.weights import load_refiner, refiner_metadata, save_refiner
 
 __all__ = ["RefinerModule", "collect_samples", "main", "passes_metrics", "refinement_metrics"]
 
@@ -96,17 +97,16 @@ def _matched_truth(coffee, s: dict, max_offset: float) -> tuple | None:
     """One pair's features, its matches' working-frame sites ``(p0, d0), (p1, d1)``, their targets (M,2)
     (along, across the frame-1 light, to the truth) and which are kept (a truth, within ``max_offset``)."""
     from coffee.checks import as_numpy
-    from coffee.eval.metrics import reproject_keypoints
+    from coffee.matching.metrics import reproject_keypoints
 
     im0, im1 = (as_numpy(s[key], np.float32).squeeze() for key in ("image0", "image1"))
     f0 = coffee.extract(im0, s["K0"], s["sun0"])
     f1 = coffee.extract(im1, s["K1"], s["sun1"])
-    pairs, _ = coffee.match(f0, f1)
-    if len(pairs) == 0:
+    matches = coffee.match(f0, f1, second_look=False)
+    if len(matches) == 0:
         return None
-    (p0, d0), (p1, d1) = coffee.matched_sites(f0, f1, pairs)
-    kpts0 = coffee.keypoints(f0)[pairs[:, 0]]
-    truth, valid = reproject_keypoints(kpts0, s["depth0"], s["K0"], s["K1"], s["T_0to1"])
+    (p0, d0), (p1, d1) = matches.sites()
+    truth, valid = reproject_keypoints(matches.points0, s["depth0"], s["K0"], s["K1"], s["T_0to1"])
     truth_w = f1.frame.to_working(torch.from_numpy(np.nan_to_num(truth))[None].to(p1.dtype))[0]
     target = to_light_axes(truth_w - p1, d1)
     keep = torch.from_numpy(valid).to(p1.device) & (target.abs() < max_offset).all(1)
@@ -242,7 +242,7 @@ def _initial_refiner(
                 f"--init {init} has {name} {getattr(refiner, name)}; a started refiner keeps its patch "
                 f"geometry, so leave out --{name.replace('_', '-')} or give that value"
             )
-    from coffee.model import weights_digest
+    from coffee.weights import weights_digest
 
     meta = refiner_metadata(init)
     return refiner, {
@@ -279,8 +279,8 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Collect, train, validate and write the refiner; returns the last validation's metrics."""
     from coffee.data import AsteroidPairs
-    from coffee.model import keypoints_digest, weights_digest
-    from coffee.pipeline import Coffee, default_checkpoint
+    from coffee.pipeline import Coffee
+    from coffee.weights import default_checkpoint, keypoints_digest, weights_digest
 
     args = _parser().parse_args(argv)
     if args.threads > 0:

@@ -1,8 +1,7 @@
 """Learning-rate schedules that torch does not ship as one scheduler, for ``model.scheduler`` targets.
 
-A fine-tune from trained weights with a fresh optimiser loses ground in its first steps at the full rate
-(every continued run in docs/training.md first fell 4-6 points of validation precision); a linear warm-up
-lets Adam's moment estimates settle before the steps grow.
+A fine-tune from trained weights with a fresh optimiser loses ground in its first steps at the full rate,
+before Adam's moment estimates settle; a linear warm-up lets them settle before the steps grow.
 """
 
 from __future__ import annotations

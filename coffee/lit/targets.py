@@ -9,9 +9,7 @@ happens:
 - a layer (detector, descriptor, matcher) becomes its keyword arguments: the class is fixed by
   ``coffee.model.CoffeeModel``, a checkpoint stores only what to pass it (:func:`layer_kwargs`);
 - an optimiser or scheduler becomes ``{"_target_": "dotted.path", "_partial_": True, **kwargs}``, which
-  reads like the config it came from, and :func:`call_target` calls it with the parameters / the optimiser;
-- the hyper-parameters of checkpoints written before both were targets (``optimizer: "adamw"``, ``lr``,
-  ``weight_decay``, ``lr_gamma``) become those two dicts (:func:`legacy_optimizer`).
+  reads like the config it came from, and :func:`call_target` calls it with the parameters / the optimiser.
 
 Nothing here imports Hydra.
 """
@@ -25,20 +23,11 @@ from typing import Any
 
 from coffee.model import to_plain
 
-__all__ = [
-    "LEGACY_OPTIMIZER_KEYS",
-    "TargetSpec",
-    "call_target",
-    "layer_kwargs",
-    "legacy_optimizer",
-    "locate",
-    "target_spec",
-]
+__all__ = ["TargetSpec", "call_target", "layer_kwargs", "locate", "target_spec"]
 
 # ``{"_target_": "torch.optim.AdamW", "_partial_": True, "lr": 1e-3}``: a callable by name and its keywords.
 TargetSpec = dict[str, Any]
 _META = ("_target_", "_partial_", "_convert_", "_recursive_", "_args_")
-LEGACY_OPTIMIZER_KEYS = ("lr", "weight_decay", "lr_gamma")
 
 
 def _qualified_name(obj: Any) -> str:
@@ -169,26 +158,3 @@ def call_target(spec: Mapping[str, Any], *args: Any) -> Any:
     keywords = {k: v for k, v in spec.items() if k not in _META}
     factory: Callable[..., Any] = locate(str(spec["_target_"]))
     return factory(*args, **keywords)
-
-
-def legacy_optimizer(
-    optimizer: str = "adam", lr: float = 1e-5, weight_decay: float = 0.0, lr_gamma: float = 0.95
-) -> tuple[TargetSpec, TargetSpec]:
-    """The optimiser and scheduler of a checkpoint written before they were targets.
-
-    Those checkpoints hold ``optimizer: "adam" | "adamw"``, ``lr``, ``weight_decay`` and ``lr_gamma``
-    (``ExponentialLR`` decay per epoch), which are exactly ``torch.optim.Adam(W)(params, lr=lr,
-    weight_decay=weight_decay)`` and ``ExponentialLR(optimizer, gamma=lr_gamma)``.
-    """
-    name = str(optimizer).lower()
-    classes = {"adam": "torch.optim.Adam", "adamw": "torch.optim.AdamW"}
-    if name not in classes:
-        raise ValueError(
-            f"optimizer must be 'adam' or 'adamw' (or a `_partial_: true` target), got {optimizer!r}"
-        )
-    if not 0 < lr_gamma <= 1:
-        raise ValueError(f"lr_gamma must be in (0, 1], got {lr_gamma}")
-    return (
-        {"_target_": classes[name], "_partial_": True, "lr": float(lr), "weight_decay": float(weight_decay)},
-        {"_target_": "torch.optim.lr_scheduler.ExponentialLR", "_partial_": True, "gamma": float(lr_gamma)},
-    )

@@ -13,12 +13,11 @@ from coffee.matching.losses import (
     LossOutput,
     PaperMatchingLoss,
     build_matching_loss,
-    distillation_loss,
     lightglue_nll_loss,
     paper_matching_loss,
 )
 from coffee.matching.pose_loss import PoseAwareLoss, pose_aware_loss
-from coffee.matching.refine import MatchRefiner, light_patches, load_refiner, save_refiner
+from coffee.matching.refine import MatchRefiner, light_patches
 
 __all__ = [
     "CoffeeGlue",
@@ -32,15 +31,12 @@ __all__ = [
     "PaperMatchingLoss",
     "PoseAwareLoss",
     "build_matching_loss",
-    "distillation_loss",
     "ground_truth_matches",
     "light_patches",
     "lightglue_nll_loss",
-    "load_refiner",
     "masked_log_double_softmax",
     "normalize_keypoints",
     "paper_matching_loss",
     "pose_aware_loss",
     "sample_depth",
-    "save_refiner",
 ]

@@ -36,10 +36,8 @@ from kornia.feature.lightglue import (
 from torch import nn
 
 from coffee.checks import check_same_batch, check_shape
-from coffee.geometry.light import light_frame
 
 __all__ = [
-    "POSITION_FRAMES",
     "CoffeeGlue",
     "FusedTransformerLayer",
     "MatcherOutput",
@@ -47,9 +45,6 @@ __all__ = [
     "masked_log_double_softmax",
     "normalize_keypoints",
 ]
-
-# What the positional encoding reads: the keypoints as they are, or turned into the light's frame.
-POSITION_FRAMES = ("image", "light")
 
 # Pruning costs gathers; like kornia, only prune above this many points (-1: always).
 _PRUNING_MIN_KEYPOINTS = {"cpu": -1, "mps": -1, "cuda": 1024, "flash": 1536}
@@ -384,10 +379,6 @@ class CoffeeGlue(nn.Module):
         keypoint_bound: normalised keypoints are clamped to [-bound, bound] (see ``normalize_keypoints``).
         pruning_min_keypoints: prune only images with more points than this; None uses kornia's
             per-device defaults (-1 on CPU: always).
-        position_frame: where the positional encoding reads the keypoints: ``"image"`` (as they are) or
-            ``"light"`` (each frame turned about its centre so that the light travels along +x,
-            :func:`coffee.geometry.light_frame`; ``forward`` then needs the light ``directions``): the
-            camera's roll between two frames is then no longer in the positions (beyond the paper).
 
     Attribute ``layer_outputs`` (True; not part of the config, training sets it from its loss): in training,
     also give every layer's log-assignment and token-confidence logits (deep supervision). False when the
@@ -406,11 +397,8 @@ class CoffeeGlue(nn.Module):
         filter_threshold: float = 0.1,
         keypoint_bound: float = 4.0,
         pruning_min_keypoints: int | None = None,
-        position_frame: str = "image",
     ) -> None:
         super().__init__()
-        if position_frame not in POSITION_FRAMES:
-            raise ValueError(f"position_frame must be one of {POSITION_FRAMES}, got {position_frame!r}")
         if descriptor_dim % num_heads != 0:
             raise ValueError(
                 f"descriptor_dim ({descriptor_dim}) must be divisible by num_heads ({num_heads})"
@@ -427,7 +415,6 @@ class CoffeeGlue(nn.Module):
         self.filter_threshold = filter_threshold
         self.keypoint_bound = keypoint_bound
         self.pruning_min_keypoints = pruning_min_keypoints
-        self.position_frame = position_frame
         self.layer_outputs = True
 
         self.input_proj: nn.Module = (
@@ -457,8 +444,6 @@ class CoffeeGlue(nn.Module):
         image_size1: torch.Tensor,
         mask0: torch.Tensor | None = None,
         mask1: torch.Tensor | None = None,
-        directions0: torch.Tensor | None = None,
-        directions1: torch.Tensor | None = None,
     ) -> MatcherOutput:
         """Match two sets of keypoints.
 
@@ -471,9 +456,6 @@ class CoffeeGlue(nn.Module):
             image_size1: (B,2) or (2,).
             mask0: (B,N) bool, False for padding, or None.
             mask1: (B,M) bool, or None.
-            directions0: (B,N,2) unit image directions of the light at the keypoints of image 0, needed
-                with ``position_frame="light"`` (ignored otherwise).
-            directions1: (B,M,2) the same for image 1.
 
         Returns:
             :class:`MatcherOutput`.
@@ -481,11 +463,6 @@ class CoffeeGlue(nn.Module):
         kpts0, kpts1, desc0, desc1, size0, size1, mask0, mask1 = self._check(
             kpts0, kpts1, desc0, desc1, image_size0, image_size1, mask0, mask1
         )
-        if self.position_frame == "light":
-            if directions0 is None or directions1 is None:
-                raise ValueError("position_frame='light' needs the light directions0 and directions1")
-            kpts0 = light_frame(kpts0, directions0, size0, mask0)
-            kpts1 = light_frame(kpts1, directions1, size1, mask1)
         b, n, m = kpts0.shape[0], kpts0.shape[1], kpts1.shape[1]
         if n == 0 or m == 0:
             return self._empty(desc0, desc1, mask0, mask1)

@@ -33,7 +33,6 @@ __all__ = [
     "PaperMatchingLoss",
     "build_matching_loss",
     "confidence_loss",
-    "distillation_loss",
     "lightglue_nll_loss",
     "nll_per_layer",
     "paper_matching_loss",
@@ -283,54 +282,6 @@ def lightglue_nll_loss(
     per = nll + confidence_weight * conf
     terms = {"nll": nll.detach(), "nll_final": final.detach(), "nll_pos": pos.detach(),
              "nll_neg": neg.detach(), "confidence": conf.detach()}  # fmt: skip
-    return LossOutput(per_sample=per, total=per.mean(), terms=terms)
-
-
-def distillation_loss(
-    student: MatcherOutput | list[torch.Tensor] | torch.Tensor,
-    teacher: torch.Tensor,
-    mask0: torch.Tensor | None = None,
-    mask1: torch.Tensor | None = None,
-    balancing: float = 0.5,
-) -> LossOutput:
-    """LightGlue's balanced NLL with a teacher's soft assignment in place of the ground truth.
-
-    A matcher taught by another (a shallower one by the whole: docs/training.md) learns from every point's
-    full distribution, the near misses along a shadow edge and the dustbin included, not only from the
-    few ground-truth pairs. With ``P = exp(teacher)``, per layer of the student ``S``:
-    ``pos = -sum_ij P_ij S_ij / sum_ij P_ij`` over the real block, ``neg`` the same over the two dustbins,
-    ``balancing * pos + (1 - balancing) * neg``; the mean over the student's layers (deep supervision).
-
-    Args:
-        student: the student's output in training mode (every layer's log-assignment), a list of
-            (B,N+1,M+1) log-assignments, or one.
-        teacher: (B,N+1,M+1) the teacher's log-assignment on the same keypoints (no gradient reaches it).
-        mask0: (B,N) bool, real points; from ``student`` when it is a MatcherOutput, else all.
-        mask1: (B,M) bool.
-        balancing: weight of the matched block against the dustbins.
-
-    Returns:
-        :class:`LossOutput` with terms "distill_pos" and "distill_neg" (last layer).
-    """
-    layers, mask0, mask1 = _layers(student, mask0, mask1)
-    if teacher.shape != layers[-1].shape:
-        raise ValueError(f"teacher {tuple(teacher.shape)} and student {tuple(layers[-1].shape)} differ")
-    b, n1, m1 = teacher.shape
-    v0 = torch.ones((b, n1 - 1), dtype=torch.bool, device=teacher.device) if mask0 is None else mask0.bool()
-    v1 = torch.ones((b, m1 - 1), dtype=torch.bool, device=teacher.device) if mask1 is None else mask1.bool()
-    p = teacher.detach().exp()
-    pair = (v0[:, :, None] & v1[:, None, :]).to(p.dtype)
-    p_pos = p[:, :-1, :-1] * pair
-    p_bin0, p_bin1 = p[:, :-1, -1] * v0, p[:, -1, :-1] * v1
-    mass_pos = p_pos.sum((1, 2)).clamp(min=1e-6)
-    mass_neg = (p_bin0.sum(-1) + p_bin1.sum(-1)).clamp(min=1e-6)
-    total = teacher.new_zeros(b)
-    for la in layers:
-        pos = -(p_pos * la[:, :-1, :-1]).sum((1, 2)) / mass_pos
-        neg = -((p_bin0 * la[:, :-1, -1]).sum(-1) + (p_bin1 * la[:, -1, :-1]).sum(-1)) / mass_neg
-        total = total + balancing * pos + (1 - balancing) * neg
-    per = total / len(layers)
-    terms = {"distill_pos": pos.detach(), "distill_neg": neg.detach()}
     return LossOutput(per_sample=per, total=per.mean(), terms=terms)
 
 

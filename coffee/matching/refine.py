@@ -16,8 +16,7 @@ Keypt2Subpx (Kim et al., 2024) adds to detector-based matchers.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -30,15 +29,9 @@ __all__ = [
     "MatchRefiner",
     "from_light_axes",
     "light_patches",
-    "load_refiner",
     "move_confidence",
-    "refiner_metadata",
-    "save_refiner",
     "to_light_axes",
 ]
-
-# Version 2 added ``confidence_scale`` to the config (files of version 1 load without it).
-REFINER_FORMAT, REFINER_VERSION = "coffee-refiner", 2
 
 
 def light_patches(
@@ -242,48 +235,3 @@ class MatchRefiner(nn.Module):
             offset = self(p0, self.patches(image1, points1, directions1)).to(points1.dtype)
             points1 = points1 + from_light_axes(offset, directions1)
         return points1
-
-
-def save_refiner(refiner: MatchRefiner, path: str | Path, metadata: Mapping[str, Any] | None = None) -> Path:
-    """Write ``{"format", "version", "config", "state_dict", "metadata"}`` to ``path`` (atomically)."""
-    from coffee.model import save_module_file  # the model's module imports this package's matcher
-
-    return save_module_file(
-        refiner, path, REFINER_FORMAT, REFINER_VERSION, refiner.config, metadata=dict(metadata or {})
-    )
-
-
-def _read_refiner_file(path: str | Path, map_location: str | torch.device = "cpu") -> Mapping[str, Any]:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"refiner weights not found: {path}")
-    blob = torch.load(path, map_location=map_location, weights_only=True)
-    if not isinstance(blob, Mapping) or blob.get("format") != REFINER_FORMAT:
-        raise ValueError(f"{path} is not a coffee match-refiner file")
-    if int(blob.get("version", 0)) > REFINER_VERSION:
-        raise ValueError(
-            f"{path} is refiner format version {blob['version']}; this coffee reads {REFINER_VERSION}"
-        )
-    return blob
-
-
-def refiner_metadata(path: str | Path) -> dict[str, Any]:
-    """The provenance a refiner file of :func:`save_refiner` carries (``{}`` if it has none).
-
-    Raises:
-        FileNotFoundError, ValueError: as :func:`load_refiner`.
-    """
-    return dict(_read_refiner_file(path).get("metadata") or {})
-
-
-def load_refiner(path: str | Path, map_location: str | torch.device = "cpu") -> MatchRefiner:
-    """A :class:`MatchRefiner` from a file of :func:`save_refiner`, in eval mode.
-
-    Raises:
-        FileNotFoundError: no file at ``path``.
-        ValueError: not a refiner file, or of a newer format version.
-    """
-    blob = _read_refiner_file(path, map_location)
-    refiner = MatchRefiner(**blob["config"])
-    refiner.load_state_dict(blob["state_dict"])
-    return refiner.to(map_location).eval()

@@ -2,8 +2,9 @@
 # The paper's recipe ("Training"): Adam, learning rate 1e-5, exponential decay 0.95 per epoch, 50 epochs,
 # the full model (17-layer sparse ResNet, LightGlue 256-d x 9 layers x 4 heads), 1 px ground truth.
 # The authors rendered 1024x1024 8-bit frames at f = 1024 px and kept 4096 keypoints; the dataset size is
-# not given in the paper. Meant for a GPU: python -m coffee.train +experiment=paper trainer=gpu
-# (or trainer=ddp, see docs/training.md).
+# not given in the paper. The descriptor convolves over the selected keypoints, as the authors' code does;
+# +model.descriptor.support=edges convolves over every lit-to-dark edge site, the paper's wording.
+# Meant for a GPU: python -m coffee.train +experiment=paper trainer=gpu (or trainer=ddp).
 defaults:
   - override /trainer: gpu
   - override /logger: tensorboard

@@ -30,11 +30,11 @@ data:
   seed: 1
 
 model:                         # how to fine-tune; the architecture comes from the weights
-  loss: lightglue              # the shipped model's own (conf/experiment/lightglue.yaml)
+  loss: lightglue              # the shipped model's own (+experiment=shipped)
   train_at_working_scale: true # on the frames inference sees, resampled to the weights' working scale
   optimizer:
     _target_: torch.optim.AdamW
-    lr: 3.0e-5                 # the shipped model's last stage's rate (1e-4 lowered P@100: docs/training.md)
+    lr: 3.0e-5                 # the shipped model's last stage's rate
   scheduler: null              # a constant learning rate
   min_gt_matches: 16
 

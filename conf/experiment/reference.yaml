@@ -1,18 +1,12 @@
 # @package _global_
 # python -m coffee.train +experiment=reference
-# The first reference model, coffee/weights/coffee-reference-v1.ckpt (the start of the shipped one:
-# +experiment=lightglue), trained on one CPU core in under two hours: 1280 training and 32 validation
-# pairs at 256 px, 512 keypoints, the paper's 17-layer descriptor at half width (128-d) and a 5-layer
-# 128-d LightGlue. Everything else is the paper's recipe but the learning rate (AdamW at 1e-3 with the
-# paper's 0.95 decay per epoch: two hours, not days). The data is generated on
-# first use with the same seeds, so the run is reproducible end to end.
-# The speed-ups (python -m coffee.bench train): two processes of 4 pairs (8 pairs a step; the first
-# reference run took 4 in one process), pairs in memory, the frozen detector's output cached, and training
-# steps at the detector's best 128 keypoints (validation keeps 512): 3.2x the pairs per core-minute of
-# 512 keypoints at 4 pairs a step, and as much learned per pair (docs/training.md, "The keypoint budget"
-# and "Throughput"). 3840 training pairs: at 1280 the validation stopped improving after about 25 epochs
-# while the training loss kept falling; 3840 went past it at the same steps ("As long as it improves").
-# +experiment=lightglue and patches pin the recipe their stages were trained with.
+# A reference model from scratch on 2 CPU cores in under two hours (the first stage of the shipped model
+# ran it with the overrides in +experiment=shipped's header): 3840 training and 32 validation pairs at 256 px (generated under data/reference on
+# first use, with fixed seeds, so the run is reproducible end to end), 512 keypoints, the paper's 17-layer
+# descriptor at half width (128-d) and a 5-layer 128-d LightGlue. Everything else is the paper's recipe but
+# the learning rate (AdamW at 1e-3 with the paper's 0.95 decay per 160 steps: two hours, not days).
+# For speed: two DDP processes of 4 pairs (8 a step), pairs in memory, the frozen detector's output cached,
+# and training steps at the detector's best 128 keypoints (validation keeps 512).
 defaults:
   - override /trainer: cpu_ddp
   - override /logger: csv
@@ -25,7 +19,7 @@ data:
   num_workers: 0
   in_memory: true
   num_pairs:
-    train: 3840               # 1280 levelled off after 25 epochs; 2560 more render in 14 min on 2 cores
+    train: 3840
     val: 32
   generate_if_missing: true
   generate_workers: 2
@@ -39,7 +33,7 @@ model:
     _target_: torch.optim.AdamW
     lr: 1.0e-3
   scheduler:
-    gamma: 0.857               # 0.95 per 160 steps as at 1280 pairs (0.95^3; 480 steps an epoch)
+    gamma: 0.857               # 0.95 per 160 steps (0.95^3 an epoch of 480 steps)
   min_gt_matches: 16           # 65 at 1024 px; a 256 px frame with 512 keypoints holds fewer
   train_max_keypoints: 128     # training steps only (validation keeps 512): 2.9x the steps a minute
 

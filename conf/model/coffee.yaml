@@ -27,8 +27,6 @@ loss: paper             # paper: -sum(S * G) with uniform noise on G | lightglue
 loss_kwargs: {}
 pose_loss_weight: 0.0   # > 0 adds the pose-aware loss through kornia's five-point solver
 pose_loss_kwargs: {}
-teacher: null           # weights whose matcher teaches this one (reference: the shipped model's); e.g. a
-distill_weight: 0.0     # shallower matcher cut from it (coffee.lit.export --matcher-layers) learning it whole
 optimizer:              # the paper: Adam; the authors' code: AdamW at 1e-4
   _target_: torch.optim.Adam
   _partial_: true
@@ -46,7 +44,7 @@ augment_scale: [0.8, 1.25]
 augment_shift: 0.1
 augment_rotation: 3.141592653589793
 eval_top_k: 100         # validation precision at K (the paper's table: K = 100, 200, 500)
-train_detector: false   # the paper trains descriptor + matcher; finetune_pose also the detector
+train_detector: false   # the paper trains descriptor + matcher; true: the detector's settings too
 train_descriptor: true  # false: the descriptor frozen (batch norm statistics too), only the matcher learns
 cache_detections: true  # frozen detector: keep each pair's keypoints and ground truth after its first epoch
 train_at_working_scale: false  # train on frames resampled to working_scale, as inference runs (needs a fixed one)

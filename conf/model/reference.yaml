@@ -1,6 +1,6 @@
-# The architecture of the first reference model (coffee/weights/coffee-reference-v1.ckpt): 512 keypoints,
-# the paper's 17-layer descriptor at half width (128-d), a 5-layer 128-d LightGlue. The shipped model
-# (+experiment=lightglue) keeps its detector and descriptor and takes a pretrained 9-layer 256-d LightGlue.
+# The reference architecture (+experiment=reference): 512 keypoints, the paper's 17-layer descriptor at
+# half width (128-d), a 5-layer 128-d LightGlue. The shipped model (+experiment=shipped) keeps its detector
+# and descriptor and takes a pretrained 9-layer 256-d LightGlue.
 defaults:
   - coffee
   - _self_

@@ -1,4 +1,4 @@
-# Multi-GPU / multi-node data parallel (docs/training.md). Under SLURM, `srun python -m coffee.train
+# Multi-GPU / multi-node data parallel. Under SLURM, `srun python -m coffee.train
 # trainer=ddp trainer.devices=<gpus per node> trainer.num_nodes=<nodes>`; Lightning reads the ranks from
 # SLURM's environment. The batch size in data/ is per process.
 defaults:

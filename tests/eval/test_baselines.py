@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from coffee.eval import baselines as B
-from coffee.eval import metrics as M
+from coffee.matching import metrics as M
 
 H_TRUE = np.array([[0.98, -0.12, 14.0], [0.10, 0.97, -6.0], [1e-4, -5e-5, 1.0]])
 

@@ -174,9 +174,8 @@ def test_confidence_sweep_ranks_as_the_pipeline_and_writes_the_refiner(tiny_pair
     import json
     import shutil
 
-    from coffee.eval import metrics
-    from coffee.matching.refine import load_refiner
-    from coffee.pipeline import default_refiner
+    from coffee.matching import metrics
+    from coffee.weights import default_refiner, load_refiner
 
     shipped = Coffee.from_pretrained()
     val = AsteroidPairs(tiny_pairs_root, "val")
@@ -192,10 +191,10 @@ def test_confidence_sweep_ranks_as_the_pipeline_and_writes_the_refiner(tiny_pair
         correct, scores, positives = [], [], []
         for s in samples:
             f0, f1 = c.extract(s["image0"], s["K0"], s["sun0"]), c.extract(s["image1"], s["K1"], s["sun1"])
-            pairs, sc = c.match(f0, f1)
-            G = metrics.ground_truth_matrix(s, c.keypoints(f0), c.keypoints(f1), 1.0)
-            correct.append(metrics.match_correctness(G, pairs))
-            scores.append(sc)
+            m = c.match(f0, f1, second_look=False)
+            G = metrics.ground_truth_matrix(s, m.keypoints0, m.keypoints1, 1.0)
+            correct.append(metrics.match_correctness(G, m.pairs))
+            scores.append(m.scores)
             positives.append(int(G.sum()))
         assert r.precision_at_100 == pytest.approx(metrics.pooled_precision_at_k(correct, scores, 100))
         assert r.best_f1 == pytest.approx(metrics.pr_curve(correct, scores, positives).best_f1)

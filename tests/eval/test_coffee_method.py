@@ -9,7 +9,8 @@ import torch
 from coffee.eval.coffee_method import CoffeeMethod
 from coffee.eval.evaluate import run_evaluation
 from coffee.geometry import rotation_error
-from coffee.pipeline import Coffee, default_checkpoint
+from coffee.pipeline import Coffee
+from coffee.weights import default_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +60,9 @@ def test_evaluation_and_pipeline_select_the_same_matches(samples, second_look):
         np.testing.assert_array_equal(matches, result.matches)
         np.testing.assert_array_equal(scores, result.match_scores)
         e0, e1 = f0.extra["features"], f1.extra["features"]
-        assert method.pose_threshold(f0, f1, coffee.pose_threshold_px) == coffee.pose_threshold(e0, e1)
+        frame = coffee.match(e0, e1, pairs=np.zeros((0, 2), np.int64))
+        threshold = frame.frame_pixels(coffee.pose_threshold_px)
+        assert method.pose_threshold(f0, f1, coffee.pose_threshold_px) == threshold
 
 
 def test_second_look_at_one_frame_the_floor_had_already_redetected(samples):
@@ -78,7 +81,7 @@ def test_second_look_at_one_frame_the_floor_had_already_redetected(samples):
         again = method.coffee.model.redetect(
             first1.extra["features"], method.coffee.detector.fallback_edge_threshold
         )
-    np.testing.assert_array_equal(f1.keypoints, method.coffee.keypoints(again))
+    np.testing.assert_array_equal(f1.keypoints, again.valid_keypoints().numpy())
     assert matches[:, 1].max() < len(f1) and matches[:, 0].max() < len(f0)
 
 

@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from coffee.eval import metrics as M
 from coffee.eval.baselines import build_method
-from coffee.eval.evaluate import ground_truth_matrix, run_evaluation, write_outputs
+from coffee.eval.evaluate import run_evaluation, write_outputs
+from coffee.matching import metrics as M
 from tests.eval.scene import scene_pair
 
 
@@ -27,7 +27,7 @@ def test_ground_truth_matrix_on_the_scene(pairs):
     )
     assert valid.all()
     k1 = np.vstack([xy, xy + 5.0])
-    G = ground_truth_matrix(s, np.array([[40.0, 50.0], [90.0, 70.0]]), k1)
+    G = M.ground_truth_matrix(s, np.array([[40.0, 50.0], [90.0, 70.0]]), k1)
     assert G.shape == (2, 4)
     np.testing.assert_array_equal(G, [[True, False, False, False], [False, True, False, False]])
 

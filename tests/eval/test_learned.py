@@ -18,9 +18,8 @@ import pytest
 import torch
 
 from coffee.eval import learned as L
-from coffee.eval import metrics as M
 from coffee.eval.baselines import build_method
-from coffee.eval.evaluate import ground_truth_matrix
+from coffee.matching import metrics as M
 
 PACKAGED = ["aliked", "aliked-nn", "disk", "disk-nn", "xfeat", "xfeat-nn"]  # dedode: no package ships it
 
@@ -63,7 +62,7 @@ def test_each_baseline_matches_far_better_than_chance(runs, pair, name):
     assert matches.dtype == np.int64 and matches.shape == (len(scores), 2) and np.isfinite(scores).all()
     assert (matches[:, 0] < len(f0)).all() and (matches[:, 1] < len(f1)).all()
     assert len(np.unique(matches[:, 0])) == len(matches) == len(np.unique(matches[:, 1]))  # one-to-one
-    G = ground_truth_matrix(pair, f0.keypoints, f1.keypoints)
+    G = M.ground_truth_matrix(pair, f0.keypoints, f1.keypoints)
     correct = M.match_correctness(G, matches)
     # A random partner is right with probability G.sum() / (N M): under 1 % on this pair.
     chance = G.sum() / G.size

@@ -8,9 +8,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from coffee.bench.descriptor import random_curve_keypoints
+from coffee.eval.bench.descriptor import random_curve_keypoints
 from coffee.feature import SparseResNetDescriptor
-from coffee.feature.descriptor import oriented_patches
 from coffee.feature.shadow import ShadowKeypoints
 from coffee.sparse import SparseTensor
 
@@ -158,90 +157,6 @@ def test_configurable_depth_multichannel_and_autocast():
             db = net(kp, feats, None, (48, 48))
     assert d.shape == (2, 100, 64) and db.dtype == torch.bfloat16 and torch.isfinite(db.float()).all()
     assert F.cosine_similarity(db.float(), d, dim=-1).min() > 0.95
-
-
-# ---- oriented image patches (beyond the paper: the descriptor may read the image around a keypoint) ----
-
-
-def _ramp(h: int, w: int, a: float, b: float, c: float, dtype=torch.float64) -> torch.Tensor:
-    y, x = torch.meshgrid(torch.arange(h, dtype=dtype), torch.arange(w, dtype=dtype), indexing="ij")
-    return (a * x + b * y + c)[None, None]
-
-
-def test_oriented_patches_read_a_linear_image_exactly(dtype):
-    # Bilinear sampling and a symmetric blur both leave a linear image unchanged away from the borders,
-    # so every sample must equal the ramp at the rotated grid point.
-    a, b, c = 0.003, -0.002, 0.5
-    image = _ramp(64, 80, a, b, c, dtype)
-    kp = torch.tensor([[[30.3, 25.7], [41.0, 33.2]]], dtype=dtype)
-    ang = torch.tensor([0.4, -2.1], dtype=dtype)
-    u = torch.stack([ang.cos(), ang.sin()], -1)[None]
-    out = oriented_patches(image, kp, u, size=5, spacing=2.0)
-    steps = 2.0 * (torch.arange(5, dtype=dtype) - 2)
-    gv, gu = torch.meshgrid(steps, steps, indexing="ij")
-    v = torch.stack([-u[..., 1], u[..., 0]], -1)
-    pts = kp[:, :, None] + gu.reshape(1, 1, -1, 1) * u[:, :, None] + gv.reshape(1, 1, -1, 1) * v[:, :, None]
-    expected = a * pts[..., 0] + b * pts[..., 1] + c
-    torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
-
-
-def test_oriented_patches_turn_with_the_image():
-    # Rotating the frame by 90 degrees and the light direction with it gives the same patch.
-    g = torch.Generator().manual_seed(1)
-    image = torch.rand(1, 1, 48, 48, generator=g, dtype=torch.float64)
-    rot = torch.rot90(image, 1, dims=(2, 3))  # new[y, x] = old[x, 47 - y]: old (x, y) -> new (y, 47 - x)
-    kp = torch.tensor([[[20.0, 17.0]]], dtype=torch.float64)
-    u = torch.tensor([[[0.6, 0.8]]], dtype=torch.float64)
-    kp_r = torch.stack([kp[..., 1], 47 - kp[..., 0]], -1)
-    u_r = torch.stack([u[..., 1], -u[..., 0]], -1)
-    p = oriented_patches(image, kp, u, size=5, spacing=1.5)
-    p_r = oriented_patches(rot, kp_r, u_r, size=5, spacing=1.5)
-    torch.testing.assert_close(p, p_r, atol=1e-9, rtol=0)
-
-
-def test_oriented_patches_bad_input():
-    image, kp, u = torch.rand(1, 1, 16, 16), torch.rand(1, 3, 2) * 15, torch.tensor([[[1.0, 0.0]] * 3])
-    with pytest.raises(ValueError, match="odd"):
-        oriented_patches(image, kp, u, size=4)
-    with pytest.raises(ValueError, match="spacing"):
-        oriented_patches(image, kp, u, spacing=0.0)
-    with pytest.raises(ValueError, match="directions"):
-        oriented_patches(image, kp, u[:, :2])
-
-
-def test_patch_descriptor_needs_the_image_and_gets_its_gradient():
-    net = _small(patch_size=5, feature_scale=16.0)
-    image = torch.rand(1, 1, 32, 32, requires_grad=True)
-    kp, sizes = _curves(1, 40, 32)
-    u = F.normalize(torch.randn(1, 40, 2), dim=-1)
-    with pytest.raises(ValueError, match="image and directions"):
-        net(kp, sizes, None, (32, 32))
-    with pytest.raises(ValueError, match="image_size"):
-        net(kp, sizes, None, (32, 40), image, u)
-    d = net(kp, sizes, None, (32, 32), image, u)
-    assert d.shape == (1, 40, 32)
-    d[..., 0].sum().backward()
-    assert image.grad is not None and image.grad.abs().sum() > 0
-    # The patch changes the descriptor: the same sites over another image describe differently.
-    with torch.no_grad():
-        d2 = net(kp, sizes, None, (32, 32), torch.rand(1, 1, 32, 32), u)
-    assert (d.detach() - d2).abs().max() > 1e-3
-
-
-def test_with_patches_starts_as_the_same_function_and_learns_from_the_patch():
-    net = _small().eval()
-    grown = net.with_patches(5, 2.0)
-    assert grown.patch_size == 5 and grown.config == {**net.config, "patch_size": 5, "patch_spacing": 2.0}
-    image = torch.rand(1, 1, 32, 32)
-    kp, sizes = _curves(1, 40, 32)
-    u = F.normalize(torch.randn(1, 40, 2), dim=-1)
-    with torch.no_grad():
-        torch.testing.assert_close(grown(kp, sizes, None, (32, 32), image, u), net(kp, sizes, None, (32, 32)))
-    grown.train()
-    grown(kp, sizes, None, (32, 32), image, u)[..., 0].sum().backward()
-    assert grown.stem.weight.grad[:, 1:].abs().sum() > 0  # the zero patch weights get a gradient
-    with pytest.raises(ValueError, match="already reads"):
-        grown.with_patches()
 
 
 def _support(kp: torch.Tensor, sizes: torch.Tensor) -> ShadowKeypoints:

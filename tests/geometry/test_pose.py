@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from coffee.bench.pose import compare_backends, synthetic_matches
+from coffee.eval.bench.pose import compare_backends, synthetic_matches
 from coffee.geometry import (
     POSE_METHODS,
     RelativePoseEstimator,

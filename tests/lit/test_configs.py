@@ -25,16 +25,16 @@ def _compose(tmp_path: Path, overrides: list[str]):
         )
 
 
-def test_every_experiment_is_listed():
-    assert {"quickstart", "paper", "finetune_pose", "smoke"} <= set(EXPERIMENTS)
+def test_the_experiments_are_the_six_recipes():
+    assert set(EXPERIMENTS) == {"quickstart", "smoke", "paper", "reference", "finetune", "shipped"}
 
 
 @pytest.mark.parametrize("name", EXPERIMENTS)
 def test_experiment_composes_and_instantiates(name, tmp_path):
     import lightning as L
 
-    # Instantiating the paper's full model is cheap; a GPU trainer is not available here. (finetune_pose
-    # builds its model from a checkpoint in train.build; here the config's own model is instantiated.)
+    # Instantiating the paper's full model is cheap; a GPU trainer is not available here. (finetune and
+    # shipped build their model from weights in train.build; here the config's own model is instantiated.)
     cfg = _compose(tmp_path, [f"experiment={name}", "trainer.accelerator=cpu"])
     OmegaConf.resolve(cfg)
     assert cfg.model._target_ == "coffee.lit.CoffeeModule"
@@ -89,60 +89,9 @@ def test_model_options_build_their_architecture(name, tmp_path):
     assert cfg.model.matcher.input_dim == 32
 
 
-def test_reference_option_is_the_first_reference_architecture(tmp_path, reference_v1):
-    """model=reference builds the network of coffee/weights/coffee-reference-v1.ckpt (its weights load)."""
-    from coffee.model import load_weights
-
-    first = load_weights(reference_v1)
-    model = instantiate(_compose(tmp_path, ["model=reference"]).model)
-    for name in ("detector", "descriptor", "matcher"):
-        assert model.model.config[name] == first.config[name], name
-    model.model.load_state_dict(first.state_dict())
-
-
-def test_lightglue_experiment_needs_its_grown_start(tmp_path):
-    """+experiment=lightglue (the shipped model's recipe) fine-tunes a grown start, given with ckpt=."""
-    from coffee.train import build
-
-    cfg = _compose(tmp_path, ["experiment=lightglue"])
-    assert cfg.model.loss == "lightglue" and cfg.ckpt_weights_only and cfg.data.num_pairs.train == 1280
-    with pytest.raises(ValueError, match="ckpt=PATH"):
-        build(cfg)
-
-
-@pytest.mark.parametrize("name", [n for n in EXPERIMENTS if n.startswith("lightglue")] + ["patches"])
-def test_later_stages_keep_the_recipe_they_were_trained_with(name, tmp_path):
-    """The reference recipe trains at 8 pairs a step and 128 keypoints on 3840 pairs; the shipped model's
-    stages (and the measured patches run), which inherit its data and schedule, keep 4 pairs a step at
-    every keypoint, their pairs and their decay."""
-    reference = _compose(tmp_path, ["experiment=reference"])
-    assert reference.trainer.devices * reference.data.batch_size == 8
-    assert reference.model.train_max_keypoints == 128
-    assert reference.data.num_pairs.train == 3840 and reference.model.scheduler.gamma == 0.857
-    cfg = _compose(tmp_path, [f"experiment={name}"])
-    assert cfg.trainer.devices * cfg.data.batch_size == 4 and cfg.model.train_max_keypoints is None
-    # Their pairs (the continuation and what follows it rendered 1280 more) and, where it decays per
-    # epoch, their schedule.
-    assert cfg.data.num_pairs.train == (1280 if name in ("lightglue", "patches") else 2560)
-    if cfg.model.scheduler._target_.endswith("ExponentialLR"):
-        assert cfg.model.scheduler.gamma == 0.95
-
-
 def test_ddp_trainer_group(tmp_path):
     cfg = _compose(tmp_path, ["trainer=ddp", "trainer.devices=8", "trainer.num_nodes=2"])
     assert cfg.trainer.strategy == "ddp" and cfg.trainer.num_nodes == 2 and not cfg.trainer.sync_batchnorm
-
-
-def test_finetune_pose_needs_a_checkpoint(tmp_path):
-    from coffee.train import build
-
-    cfg = _compose(tmp_path, ["experiment=finetune_pose"])
-    assert cfg.ckpt_weights_only and cfg.model.pose_loss_weight > 0 and cfg.model.train_detector
-    with pytest.raises(ValueError, match="ckpt=PATH"):
-        build(cfg)
-    cfg = _compose(tmp_path, ["experiment=finetune_pose", f"ckpt={tmp_path / 'absent.ckpt'}"])
-    with pytest.raises(FileNotFoundError, match=r"absent\.ckpt"):
-        build(cfg)
 
 
 def test_typo_gives_hydra_error(tmp_path):
@@ -190,57 +139,66 @@ def test_generator_options_are_one_dataclass(tmp_path):
         _compose(tmp_path, ["data.generate_options.sppp=1"])
 
 
-def test_lightglue_continue_decays_by_cosine_per_step(tmp_path):
-    """The shipped model's last run: the model's ExponentialLR replaced (no gamma left), stepped per step."""
+def test_the_reference_recipe_trains_fast_and_validates_whole(tmp_path):
+    """8 pairs a step over two processes, training steps at 128 keypoints, validation at 512, on 3840
+    pairs, the paper's 0.95 decay per 160 steps."""
+    cfg = _compose(tmp_path, ["experiment=reference"])
+    assert cfg.trainer.devices * cfg.data.batch_size == 8 and cfg.trainer.strategy == "ddp"
+    assert cfg.model.train_max_keypoints == 128 and cfg.model.detector.max_keypoints == 512
+    assert cfg.data.num_pairs.train == 3840 and cfg.model.scheduler.gamma == pytest.approx(0.95**3, abs=1e-3)
+
+
+def test_shipped_is_the_last_stage_and_needs_its_start(tmp_path):
+    """+experiment=shipped: the sixth stage's weights given with ckpt=, LightGlue's loss at every keypoint on
+    the working frames, the large turns beside the reference pairs, a warm-up then a cosine per step."""
     import torch
 
-    cfg = _compose(tmp_path, ["experiment=lightglue_continue", "trainer.accelerator=cpu"])
-    assert "gamma" not in cfg.model.scheduler
-    assert cfg.model.scheduler.T_max == cfg.trainer.max_steps == 1600
-    out = instantiate(cfg.model).configure_optimizers()
-    sched = out["lr_scheduler"]["scheduler"]
+    from coffee.train import build
+
+    cfg = _compose(tmp_path, ["experiment=shipped", "trainer.accelerator=cpu"])
+    assert cfg.ckpt is None and cfg.ckpt_weights_only and cfg.validate_first
+    assert cfg.trainer.devices == 1 and cfg.trainer.get("strategy") is None and cfg.data.batch_size == 2
+    assert cfg.model.loss == "lightglue" and cfg.model.train_at_working_scale
+    assert cfg.model.train_max_keypoints is None
+    assert cfg.data.num_pairs.train == 3840 and list(cfg.data.extra_train) == ["data/turns", "data/turns"]
     assert (
-        type(sched) is torch.optim.lr_scheduler.CosineAnnealingLR
-        and out["lr_scheduler"]["interval"] == "step"
+        cfg.model.scheduler._target_ == "coffee.lit.schedules.warmup_cosine"
+        and "gamma" not in cfg.model.scheduler
     )
-    assert sched.eta_min == pytest.approx(2e-6) and out["optimizer"].defaults["lr"] == pytest.approx(1e-4)
-
-
-def test_lightglue_working_scale_resamples_from_the_weights_scale(tmp_path):
-    """The working-scale fine-tune resamples its frames to the scale the start's weights carry."""
-    from coffee.train import _build_model
-
-    cfg = _compose(
-        tmp_path, ["experiment=lightglue_working_scale", "trainer.accelerator=cpu", "ckpt=reference"]
-    )
-    assert cfg.model.train_at_working_scale and cfg.model.scheduler.T_max == cfg.trainer.max_steps
-    module = _build_model(cfg)
-    shipped = Coffee.from_pretrained().model.working.scale
-    assert module.hparams.train_at_working_scale and module.model.working.scale == shipped
-
-
-def test_lightglue_working_scale_continue_warms_up_then_decays(tmp_path):
-    """The fifth stage: the warm-up + cosine replaces the cosine, per step, from a fraction of the rate."""
-    import torch
-
-    cfg = _compose(tmp_path, ["experiment=lightglue_working_scale_continue", "trainer.accelerator=cpu"])
-    assert cfg.model.scheduler._target_ == "coffee.lit.schedules.warmup_cosine"
-    assert cfg.validate_first and cfg.model.train_at_working_scale
-    assert cfg.model.scheduler.T_max == cfg.trainer.max_steps and cfg.model.scheduler.warmup_steps > 0
+    assert cfg.model.scheduler.T_max == cfg.trainer.max_steps == 1600
+    assert cfg.callbacks.model_checkpoint.save_top_k == -1
     out = instantiate(cfg.model).configure_optimizers()
     opt, sched = out["optimizer"], out["lr_scheduler"]["scheduler"]
     assert out["lr_scheduler"]["interval"] == "step" and isinstance(sched, torch.optim.lr_scheduler.LambdaLR)
-    peak = cfg.model.optimizer.lr
-    assert opt.param_groups[0]["lr"] == pytest.approx(peak / cfg.model.scheduler.warmup_steps)
+    assert type(opt) is torch.optim.AdamW
+    assert opt.param_groups[0]["lr"] == pytest.approx(3e-5 / cfg.model.scheduler.warmup_steps)
+    with pytest.raises(ValueError, match="ckpt=PATH"):
+        build(cfg)
 
 
-def test_lightglue_cameras_reads_a_second_camera_and_keeps_every_checkpoint(tmp_path):
-    """The seventh stage: the sixth's recipe with the 512 px / 30 degree renders beside the reference's."""
-    from pathlib import Path
+def test_finetune_starts_from_the_shipped_weights_at_their_working_scale(tmp_path):
+    """+experiment=finetune: the shipped network (architecture, rule, scale, weights), this recipe's way of
+    training it; the pose term is one override away; a missing start names itself."""
+    import torch
 
-    cfg = _compose(tmp_path, ["experiment=lightglue_cameras", "trainer.accelerator=cpu"])
-    assert list(cfg.data.extra_train) == ["data/cam512"] and cfg.model.train_at_working_scale
+    from coffee.train import _build_model
+    from coffee.weights import default_checkpoint
+
+    cfg = _compose(tmp_path, ["experiment=finetune", "trainer.accelerator=cpu"])
+    assert cfg.ckpt == "reference" and cfg.ckpt_weights_only and not cfg.data.generate_if_missing
     assert cfg.model.scheduler.T_max == cfg.trainer.max_steps
-    assert cfg.model.optimizer.lr == pytest.approx(3e-5)
-    assert cfg.callbacks.model_checkpoint.save_top_k == -1
-    assert instantiate(cfg.data).extra_train == [(Path("data/cam512"), "train")]
+    module = _build_model(cfg)
+    shipped = Coffee.from_pretrained(default_checkpoint()).model
+    assert module.model.config == shipped.config and module.hparams.train_at_working_scale
+    assert module.model.working.scale == shipped.working.scale
+    assert all(torch.equal(v, shipped.state_dict()[k]) for k, v in module.model.state_dict().items())
+    assert module.hparams.loss == "lightglue" and module._pose_loss is None
+    posed = _build_model(
+        _compose(tmp_path, ["experiment=finetune", "model.pose_loss_weight=1.0", "model.train_detector=true"])
+    )
+    assert posed._pose_loss is not None and posed.hparams.pose_loss_kwargs == {"top_k": 256}
+    assert any(p.requires_grad for p in posed.detector.parameters())
+    with pytest.raises(FileNotFoundError, match=r"absent\.ckpt"):
+        _build_model(_compose(tmp_path, ["experiment=finetune", f"ckpt={tmp_path / 'absent.ckpt'}"]))
+    with pytest.raises(ValueError, match="ckpt=PATH"):
+        _build_model(_compose(tmp_path, ["experiment=finetune", "ckpt=null"]))

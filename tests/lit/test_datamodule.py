@@ -51,6 +51,18 @@ def test_missing_extra_set_names_the_command(two_cameras, tmp_path):
         dm.prepare_data()
 
 
+def test_own_renders_are_read_at_their_size_without_generating(two_cameras, tmp_path):
+    """Without generation a listed split only has to exist intact: its size need not be num_pairs'."""
+    ref, _ = two_cameras
+    dm = AsteroidDataModule(ref, num_pairs={"train": 64, "val": 16}, generate_if_missing=False)
+    dm.prepare_data()
+    dm.setup("fit")
+    assert (len(dm.datasets["train"]), len(dm.datasets["val"])) == (4, 2)
+    missing = AsteroidDataModule(ref, num_pairs={"train": 4, "test": 2}, generate_if_missing=False)
+    with pytest.raises(DatasetError, match=r"'test' is missing"):
+        missing.prepare_data()
+
+
 def test_split_spec():
     assert parse_split("data/cam512", default="train") == (Path("data/cam512"), "train")
     assert parse_split("data/cam512:val", default="train") == (Path("data/cam512"), "val")

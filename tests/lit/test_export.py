@@ -54,132 +54,122 @@ def test_export_refuses_what_is_not_a_checkpoint(tmp_path):
         export_checkpoint(bad, tmp_path / "out.ckpt")
 
 
-def test_the_shipped_weights_are_the_first_reference_grown_and_fine_tuned(
-    tmp_path, capsys, reference_v1, learned_packages
-):
-    """coffee-reference.pt started as `python -m coffee.lit.export coffee-reference-v1.ckpt start.pt
-    --working-scale reference --matcher-from aliked` (conf/experiment/lightglue.yaml): the same network, the
-    frozen detector's settings unchanged but its spacing (re-exported with --nms-radius 2 for the fifth
-    stage), the descriptor and the matcher trained."""
-    from coffee.model import DETECTOR_DEFAULTS, REFERENCE_WORKING_SCALE
-    from coffee.pipeline import default_checkpoint
+def _checkpoint(module: CoffeeModule, path):
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, path)
+    return path
 
-    shipped = torch.load(default_checkpoint(), weights_only=True)
-    main([str(reference_v1), str(tmp_path / "start.pt"), "--working-scale", "reference",
-          "--matcher-from", "aliked"])  # fmt: skip
-    assert "wrote" in capsys.readouterr().out
-    start = torch.load(tmp_path / "start.pt", weights_only=True)
-    assert start["config"]["descriptor"] == shipped["config"]["descriptor"]
-    # The shipped file names the frame its matcher reads keypoints in, the default one.
-    assert {"position_frame": "image", **start["config"]["matcher"]} == shipped["config"]["matcher"]
-    # The shipped file names the keypoint floor; the start takes it as every model does that names none.
-    assert {**DETECTOR_DEFAULTS, **start["config"]["detector"]} == {
-        **shipped["config"]["detector"],
-        "nms_radius": 1,
-    }
-    assert shipped["config"]["detector"]["nms_radius"] == 2
-    # Exported with --working-scale-factor 2: the reference data's scale, twice as fine.
-    assert start["config"]["working_scale"] == REFERENCE_WORKING_SCALE.config
-    assert shipped["config"]["working_scale"] == REFERENCE_WORKING_SCALE.scaled(2.0).config
-    assert start["state_dict"].keys() == shipped["state_dict"].keys()
-    moved = {
-        k.partition(".")[0]
-        for k, v in shipped["state_dict"].items()
-        if not torch.equal(start["state_dict"][k], v)
-    }
-    assert moved == {"descriptor", "matcher"}
-    # Without the flag an old checkpoint carries no working scale (it never measured one), so it cannot be
-    # made finer; with one, --working-scale-factor 2 doubles it.
-    assert export_weights(reference_v1, tmp_path / "plain.pt").is_file()
-    assert torch.load(tmp_path / "plain.pt", weights_only=True)["config"]["working_scale"] is None
-    with pytest.raises(ValueError, match="needs a working scale"):
-        export_weights(reference_v1, tmp_path / "no.pt", working_scale_factor=2.0)
+
+def test_the_shipped_recipes_exports_give_the_shipped_network(tmp_path, capsys, learned_packages):
+    """+experiment=shipped's exports: a reference model grown with ``--working-scale reference
+    --matcher-from aliked``, its scale made 2x finer and its keypoints 2 px apart, ships as the network of
+    coffee-reference.pt (the same config, the same tensors' names and shapes; the match rule aside)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    from coffee.config import config_dir
+    from coffee.model import REFERENCE_WORKING_SCALE
+    from coffee.weights import default_checkpoint, load_weights
+
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=["experiment=reference", f"paths.output_dir={tmp_path}"])
+    first = _checkpoint(
+        instantiate(cfg.model), tmp_path / "first.ckpt"
+    )  # working_scale "auto": never measured
     main(
-        [
-            str(reference_v1),
-            str(tmp_path / "fine.pt"),
-            "--working-scale",
-            "reference",
-            "--working-scale-factor",
-            "2",
-        ]
+        [str(first), str(tmp_path / "stage1.pt"), "--working-scale", "reference", "--matcher-from", "aliked"]
     )
-    fine = torch.load(tmp_path / "fine.pt", weights_only=True)["config"]["working_scale"]
-    assert fine == REFERENCE_WORKING_SCALE.scaled(2.0).config
+    assert "wrote" in capsys.readouterr().out
+    stage1 = load_weights(tmp_path / "stage1.pt")
+    assert stage1.working.scale.config == REFERENCE_WORKING_SCALE.config
+    main([str(tmp_path / "stage1.pt"), str(tmp_path / "stage2.pt"), "--working-scale-factor", "2"])
+    main([str(tmp_path / "stage2.pt"), str(tmp_path / "start5.pt"), "--nms-radius", "2"])
+    start5 = load_weights(tmp_path / "start5.pt")
+    shipped = load_weights(default_checkpoint())
+    assert {k: v for k, v in start5.config.items() if k != "match_rule"} == {
+        k: v for k, v in shipped.config.items() if k != "match_rule"
+    }
+    theirs = shipped.state_dict()
+    assert {k: v.shape for k, v in start5.state_dict().items()} == {k: v.shape for k, v in theirs.items()}
+    # The frozen detector's tensors are the start's; the descriptor's and the matcher's trained.
+    moved = {k.partition(".")[0] for k, v in start5.state_dict().items() if not torch.equal(v, theirs[k])}
+    assert moved == {"descriptor", "matcher"}
 
 
-def test_add_patches_grows_the_descriptor_without_changing_its_output(tmp_path):
-    """``--add-patches``: the weights file reads oriented patches, and describes as before until trained."""
-    from coffee.model import load_weights
+def test_a_working_scale_factor_needs_a_working_scale(tmp_path):
+    """A checkpoint that never measured a scale cannot be made finer; the reference data's can."""
+    from coffee.model import REFERENCE_WORKING_SCALE
 
-    module = CoffeeModule(**SMALL, working_scale=None).eval()
-    src = tmp_path / "run.ckpt"
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, src)
-    main([str(src), str(tmp_path / "grown.pt"), "--add-patches", "5", "2.0"])
-    grown = load_weights(tmp_path / "grown.pt").eval()
-    assert grown.config["descriptor"]["patch_size"] == 5
-    image = torch.rand(1, 1, 48, 48) * 0.8
-    K = torch.tensor([[[48.0, 0, 23.5], [0, 48.0, 23.5], [0, 0, 1]]])
-    sun = torch.tensor([[0.5, -0.3, 0.8]])
-    with torch.no_grad():
-        a = module.model.extract(image, K, sun, working_scale=False)
-        b = grown.extract(image, K, sun, working_scale=False)
-    assert a.mask.any()
-    torch.testing.assert_close(b.descriptors, a.descriptors)
+    src = _checkpoint(CoffeeModule(**SMALL, working_scale=None), tmp_path / "run.ckpt")
+    assert (
+        torch.load(export_weights(src, tmp_path / "plain.pt"), weights_only=True)["config"]["working_scale"]
+        is None
+    )
+    with pytest.raises(ValueError, match="needs a working scale"):
+        export_weights(src, tmp_path / "no.pt", working_scale_factor=2.0)
     with pytest.raises(SystemExit):
-        main([str(src), str(tmp_path / "grown.ckpt"), "--add-patches", "5", "2.0"])
-
-
-def test_support_edges_keeps_the_weights_and_changes_the_sites(tmp_path):
-    """``--support edges``: the same weights, convolving over every edge site from then on."""
-    from coffee.model import load_weights
-
-    module = CoffeeModule(**SMALL, working_scale=None).eval()
-    src = tmp_path / "run.ckpt"
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, src)
-    main([str(src), str(tmp_path / "edges.pt"), "--support", "edges"])
-    edges = load_weights(tmp_path / "edges.pt")
-    assert edges.descriptor.support == "edges"
-    assert all(torch.equal(v, module.model.state_dict()[k]) for k, v in edges.state_dict().items())
+        main([str(src), str(tmp_path / "no.pt"), "--working-scale-factor", "2"])
+    fine = export_weights(src, tmp_path / "fine.pt", working_scale="reference", working_scale_factor=2.0)
+    assert (
+        torch.load(fine, weights_only=True)["config"]["working_scale"]
+        == REFERENCE_WORKING_SCALE.scaled(2.0).config
+    )
+    with pytest.raises(ValueError, match="working_scale"):
+        export_weights(src, tmp_path / "bad.pt", working_scale="measured")
     with pytest.raises(SystemExit):
-        main([str(src), str(tmp_path / "edges.ckpt"), "--support", "edges"])
+        main([str(src), str(tmp_path / "fine.ckpt"), "--working-scale", "reference"])
+
+
+@pytest.mark.parametrize(
+    "flag",
+    [["--matcher-layers", "2"], ["--add-patches", "5", "2.0"], ["--support", "edges"],
+     ["--position-frame", "light"], ["--matcher-from", "aliked", "3"], ["--matcher-from", "disk"]],
+)  # fmt: skip
+def test_weight_surgery_is_not_an_export_option(tmp_path, flag):
+    src = _checkpoint(CoffeeModule(**SMALL, working_scale=None), tmp_path / "run.ckpt")
+    with pytest.raises(SystemExit):
+        main([str(src), str(tmp_path / "out.pt"), *flag])
+    assert not (tmp_path / "out.pt").exists()
 
 
 def test_matcher_from_a_packaged_lightglue_keeps_the_descriptor(tmp_path, learned_packages):
-    """``--matcher-from aliked 3``: the descriptor's weights as they were, LightGlue's first 3 layers as the
-    matcher; for a descriptor of another width only the input projection is new, made to take it."""
+    """``--matcher-from aliked``: the detector's and descriptor's weights as they were, ALIKED's LightGlue as
+    the matcher; for a descriptor of another width only the input projection is new, made to take it.
+    ``xfeat``: XFeat's LighterGlue, 6 layers 96 wide."""
     from coffee.eval.learned import pretrained_matcher
-    from coffee.model import load_weights
+    from coffee.weights import load_weights
 
     small = {**SMALL, "descriptor": {**SMALL["descriptor"], "descriptor_dim": 128}}
     small["matcher"] = {**SMALL["matcher"], "input_dim": 128}
     module = CoffeeModule(**small, working_scale=None).eval()
-    src = tmp_path / "run.ckpt"
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, src)
-    main([str(src), str(tmp_path / "lg.pt"), "--matcher-from", "aliked", "3"])
+    src = _checkpoint(module, tmp_path / "run.ckpt")
+    main([str(src), str(tmp_path / "lg.pt"), "--matcher-from", "aliked"])
     grown = load_weights(tmp_path / "lg.pt")
-    assert grown.config["matcher"]["n_layers"] == 3 and grown.config["matcher"]["descriptor_dim"] == 256
+    assert grown.config["matcher"]["n_layers"] == 9 and grown.config["matcher"]["descriptor_dim"] == 256
     before = module.model.state_dict()
     after = grown.state_dict()
     kept = [k for k in before if k.startswith(("descriptor.", "detector."))]
     assert kept and all(torch.equal(after[k], before[k]) for k in kept)
-    _, state = pretrained_matcher("aliked", 3)
+    _, state = pretrained_matcher("aliked")
     assert all(torch.equal(after[f"matcher.{k}"], v) for k, v in state.items())
     narrow = CoffeeModule(**SMALL, working_scale=None)
-    torch.save({"state_dict": narrow.state_dict(), "hyper_parameters": dict(narrow.hparams)}, src)
-    export_weights(src, tmp_path / "narrow.pt", matcher=("aliked", 3))
-    narrowed = load_weights(tmp_path / "narrow.pt").state_dict()
+    src = _checkpoint(narrow, tmp_path / "narrow.ckpt")
+    narrowed = load_weights(export_weights(src, tmp_path / "narrow.pt", matcher_from="aliked")).state_dict()
     assert narrowed["matcher.input_proj.weight"].shape == (256, 32)
-    _, state32 = pretrained_matcher("aliked", 3, input_dim=32)
+    _, state32 = pretrained_matcher("aliked", input_dim=32)
     assert all(torch.equal(narrowed[f"matcher.{k}"], v) for k, v in state32.items())
     assert not torch.equal(state32["input_proj.weight"][:, :32], state["input_proj.weight"][:, :32])
+    fast = load_weights(export_weights(src, tmp_path / "fast.pt", matcher_from="xfeat"))
+    assert (fast.matcher.n_layers, fast.matcher.descriptor_dim, fast.matcher.input_dim) == (6, 96, 32)
+    with pytest.raises(ValueError, match="matcher_from"):
+        export_weights(src, tmp_path / "disk.pt", matcher_from="disk")
     with pytest.raises(SystemExit):
         main([str(src), str(tmp_path / "lg.ckpt"), "--matcher-from", "aliked"])
 
 
 def test_match_rule_ships_with_the_weights(tmp_path):
     """``--match-rule``: the weights carry the chosen rule and the same layers; bad rules are refused."""
-    from coffee.model import MatchRule, load_weights
+    from coffee.model import MatchRule
+    from coffee.weights import load_weights
 
     module = CoffeeModule(**SMALL, working_scale=None).eval()
     src = tmp_path / "run.ckpt"
@@ -198,7 +188,7 @@ def test_match_rule_ships_with_the_weights(tmp_path):
 
 def test_a_weights_file_reexports_with_another_keypoint_spacing(tmp_path):
     """A weights file is a source too: ``--nms-radius`` changes the detector's spacing and nothing else."""
-    from coffee.model import load_weights, save_weights
+    from coffee.weights import load_weights, save_weights
 
     model = CoffeeModule(**SMALL, working_scale=None).eval().model
     src = save_weights(model, tmp_path / "shipped.pt")
@@ -209,50 +199,3 @@ def test_a_weights_file_reexports_with_another_keypoint_spacing(tmp_path):
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in spaced.state_dict().items())
     with pytest.raises(SystemExit):
         main([str(src), str(tmp_path / "nms2.ckpt"), "--nms-radius", "2"])
-
-
-def test_matcher_layers_keeps_the_first_layers_and_their_heads(tmp_path):
-    """``--matcher-layers K``: the cut matcher gives what the full one gives after its K-th layer."""
-    from coffee.model import load_weights, save_weights
-
-    deeper = {**SMALL, "matcher": {**SMALL["matcher"], "n_layers": 3}}
-    model = CoffeeModule(**deeper, working_scale=None).model
-    src = save_weights(model.eval(), tmp_path / "full.pt")
-    main([str(src), str(tmp_path / "cut.pt"), "--matcher-layers", "2"])
-    cut = load_weights(tmp_path / "cut.pt")
-    assert cut.matcher.n_layers == 2 and len(cut.matcher.transformers) == 2
-    assert len(cut.matcher.log_assignment) == 2 and len(cut.matcher.token_confidence) == 1
-    torch.manual_seed(0)
-    d = model.matcher.input_dim
-    kpts = (torch.rand(1, 20, 2) * 64, torch.rand(1, 15, 2) * 64)
-    args = (*kpts, torch.randn(1, 20, d), torch.randn(1, 15, d))
-    size = torch.tensor([64.0, 64.0])
-    full, short = model.matcher.train(), cut.matcher.train()
-    full.layer_outputs = True  # training mode with deep supervision: every layer's assignment
-    want = full(*args, size, size).layer_log_assignments[1]
-    got = short(*args, size, size)
-    torch.testing.assert_close(got.log_assignment, want)
-    kept = model.state_dict()
-    same = (torch.equal(v, kept[k]) for k, v in cut.state_dict().items() if "confidence_thresholds" not in k)
-    assert all(same)
-    for bad in ("0", "4"):
-        with pytest.raises(SystemExit):
-            main([str(src), str(tmp_path / "bad.pt"), "--matcher-layers", bad])
-    with pytest.raises(SystemExit):
-        main([str(src), str(tmp_path / "cut.ckpt"), "--matcher-layers", "2"])
-
-
-def test_position_frame_ships_with_the_weights(tmp_path):
-    """``--position-frame light``: the same weights, the matcher reading keypoints in the light's frame."""
-    from coffee.model import load_weights, save_weights
-
-    model = CoffeeModule(**SMALL, working_scale=None).eval().model
-    src = save_weights(model, tmp_path / "shipped.pt")
-    main([str(src), str(tmp_path / "light.pt"), "--position-frame", "light"])
-    light = load_weights(tmp_path / "light.pt")
-    assert light.matcher.position_frame == "light" != model.matcher.position_frame
-    assert light.config == {**model.config, "matcher": {**model.config["matcher"], "position_frame": "light"}}
-    assert all(torch.equal(v, model.state_dict()[k]) for k, v in light.state_dict().items())
-    for bad in (["--position-frame", "sun"], ["--position-frame", "light", "--nms-radius", "2"]):
-        with pytest.raises(SystemExit):
-            main([str(src), str(tmp_path / "light.ckpt"), *bad])

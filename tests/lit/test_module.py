@@ -91,12 +91,10 @@ def test_bad_configuration_is_refused():
     from coffee.feature import SparseResNetDescriptor
 
     with pytest.raises(ValueError, match="optimizer"):
-        CoffeeModule(**SMALL, optimizer="sgd")
-    with pytest.raises(ValueError, match="lr_gamma"):
-        CoffeeModule(**SMALL, lr_gamma=0.0)
+        CoffeeModule(**SMALL, optimizer="sgd")  # a name is not a target
     with pytest.raises(TypeError, match="lrr"):
         CoffeeModule(**SMALL, lrr=0.1)
-    with pytest.raises(ValueError, match="lr"):  # the old keys do not mix with a target
+    with pytest.raises(TypeError, match="lr"):  # the learning rate belongs to the optimizer target
         CoffeeModule(**SMALL, optimizer=functools.partial(torch.optim.SGD, lr=0.1), lr=0.1)
     # A layer is its class's keyword arguments: another class, or a built layer, cannot be stored.
     with pytest.raises(ValueError, match="ShadowKeypointDetector"):
@@ -141,26 +139,18 @@ def test_targets_become_plain_hyper_parameters():
         CoffeeModule(**SMALL, scheduler_interval="batch")
 
 
-def test_old_optimizer_keys_convert():
-    """Checkpoints before the targets hold optimizer="adam"|"adamw", lr, weight_decay, lr_gamma."""
-    model = CoffeeModule(**SMALL, optimizer="AdamW", lr=1e-3, weight_decay=0.01, lr_gamma=0.9)
-    h = model.hparams
-    assert h.optimizer == {
-        "_target_": "torch.optim.AdamW",
+def test_the_default_optimiser_is_the_papers():
+    """Adam at 1e-5, decayed x0.95 per epoch."""
+    model = CoffeeModule(**SMALL)
+    assert model.hparams.optimizer == {
+        "_target_": "torch.optim.Adam",
         "_partial_": True,
-        "lr": 1e-3,
-        "weight_decay": 0.01,
+        "lr": 1e-5,
+        "weight_decay": 0.0,
     }
-    assert h.scheduler == {
-        "_target_": "torch.optim.lr_scheduler.ExponentialLR",
-        "_partial_": True,
-        "gamma": 0.9,
-    }
-    assert not {"lr", "weight_decay", "lr_gamma"} & set(h)
-    # The defaults are the paper's: Adam at 1e-5, x0.95 per epoch.
-    out = CoffeeModule(**SMALL).configure_optimizers()
+    out = model.configure_optimizers()
     assert type(out["optimizer"]) is torch.optim.Adam and out["optimizer"].defaults["lr"] == 1e-5
-    assert out["lr_scheduler"]["scheduler"].gamma == 0.95
+    assert out["lr_scheduler"]["scheduler"].gamma == 0.95 and out["lr_scheduler"]["interval"] == "epoch"
 
 
 # ---- the training step -------------------------------------------------------------------------------------
@@ -189,47 +179,6 @@ def test_pairs_without_enough_ground_truth_get_zero_weight(tiny_pairs_root):
     assert float(loss.detach()) == 0.0 and loss.requires_grad
 
 
-def test_a_teacher_matcher_teaches_the_student_only(tiny_pairs_root, tmp_path):
-    """distill_weight with a teacher: its loss trains the student's matcher; the teacher stays as it was."""
-    from coffee.matching.losses import distillation_loss
-    from coffee.model import convert_lightning_checkpoint, save_weights
-
-    deeper = {**SMALL, "matcher": {**SMALL["matcher"], "n_layers": 3}}
-    path = save_weights(CoffeeModule(**deeper).model, tmp_path / "teacher.pt")
-    # No pair has enough ground truth: the teacher's term is the whole loss.
-    model = CoffeeModule(
-        **{**SMALL, "min_gt_matches": 10**6}, augment=False, teacher=str(path), distill_weight=1.0
-    )
-    model.train()
-    batch = _batch(tiny_pairs_root, "train", [0, 1])
-    loss = model.training_step(batch, 0)
-    pair = model.forward_pair(batch)
-    assert not model.teacher.training and pair.teacher is not None
-    torch.testing.assert_close(loss, distillation_loss(pair.matches, pair.teacher).total)
-    before = {k: v.clone() for k, v in model.teacher.state_dict().items()}
-    optimizer = model.configure_optimizers()["optimizer"]
-    loss.backward()
-    assert model.matcher.log_assignment[-1].final_proj.weight.grad.abs().sum() > 0
-    assert all(p.grad is None for p in model.teacher.parameters())
-    optimizer.step()
-    assert all(torch.equal(v, model.teacher.state_dict()[k]) for k, v in before.items())
-    # A checkpoint keeps the teacher for resuming; the exported weights are the student's alone.
-    _, state = convert_lightning_checkpoint(
-        {"state_dict": model.state_dict(), "hyper_parameters": model.hparams}
-    )
-    assert not any(k.startswith("teacher") for k in state) and any(k.startswith("matcher.") for k in state)
-    with pytest.raises(ValueError, match="teacher"):
-        CoffeeModule(**SMALL, distill_weight=1.0)
-    narrow = {
-        **deeper,
-        "descriptor": {**DESCRIPTOR, "descriptor_dim": 32},
-        "matcher": {**deeper["matcher"], "input_dim": 32},
-    }
-    other = save_weights(CoffeeModule(**narrow).model, tmp_path / "narrow.pt")
-    with pytest.raises(ValueError, match="32-d"):
-        CoffeeModule(**SMALL, teacher=str(other), distill_weight=1.0)
-
-
 @pytest.mark.slow
 def test_checkpoint_round_trip(tiny_pairs_root, tmp_path, quiet_trainer):
     """load_from_checkpoint rebuilds the same network from the saved plain hyper-parameters."""
@@ -254,7 +203,7 @@ def test_overfit_precision_climbs_far_above_chance(tiny_pairs_root):
 
     K = min(100, number of ground-truth matches). Measured here: 0.0 before, about 0.97 after 30 steps.
     """
-    from coffee.eval import metrics
+    from coffee.matching import metrics
 
     torch.manual_seed(0)
     model = CoffeeModule(
@@ -300,25 +249,7 @@ def test_overfit_precision_climbs_far_above_chance(tiny_pairs_root):
     assert after > before
 
 
-# ---- one model: the old checkpoint layout, the working scale, validation through the rule ------------------
-
-
-def test_the_old_checkpoint_layout_loads(reference_v1):
-    """The first reference's .ckpt holds detector.*, descriptor.*, matcher.*: it loads into the model's
-    layers, the same through Lightning as through the weights-file loader."""
-    from coffee.pipeline import Coffee
-
-    module = CoffeeModule.load_from_checkpoint(reference_v1, map_location="cpu")
-    assert module.matcher is module.model.matcher and module.hparams.match_rule is not None
-    # Its optimiser keys (optimizer: adamw, lr, lr_gamma) became the targets it was trained with.
-    assert (
-        module.hparams.optimizer["_target_"] == "torch.optim.AdamW" and module.hparams.optimizer["lr"] == 1e-3
-    )
-    assert module.hparams.scheduler["gamma"] == 0.95
-    loaded = Coffee.from_pretrained(reference_v1)
-    assert loaded.model.config["matcher"] == module.model.config["matcher"]
-    for (name, a), (_, b) in zip(loaded.model.state_dict().items(), module.model.state_dict().items()):
-        assert torch.equal(a, b), name
+# ---- one model: the working scale, validation through the rule -------------------------------------------
 
 
 def test_working_scale_is_measured_on_the_training_frames(tiny_pairs_root):

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
 from kornia.feature import LightGlue
 from kornia.feature.lightglue import normalize_keypoints as kornia_normalize
 
-from coffee.geometry import light_frame
 from coffee.matching import (
     CoffeeGlue,
     FusedTransformerLayer,
@@ -340,40 +337,3 @@ def test_eval_with_gradients_runs_the_kornia_layers() -> None:
     with torch.no_grad():
         fast = model(k0, k1, d0, d1, s, s)
     torch.testing.assert_close(fast.log_assignment, out.log_assignment.detach(), atol=1e-5, rtol=1e-5)
-
-
-def _turn(points: torch.Tensor, theta: float, centre: torch.Tensor) -> torch.Tensor:
-    c, s = math.cos(theta), math.sin(theta)
-    R = points.new_tensor([[c, -s], [s, c]])
-    return (points - centre) @ R.T + centre
-
-
-def test_light_frame_matcher_is_the_image_matcher_on_turned_keypoints() -> None:
-    """``position_frame="light"``: the same weights on keypoints turned into the light's frame, and a roll
-    of one frame (its keypoints and light turned together) leaves the assignment as it was."""
-    torch.manual_seed(0)
-    image = CoffeeGlue(DIM, LAYERS, HEADS, DIM, depth_confidence=-1, width_confidence=-1).eval()
-    light = CoffeeGlue(
-        DIM, LAYERS, HEADS, DIM, depth_confidence=-1, width_confidence=-1, position_frame="light"
-    )
-    light.load_state_dict(image.state_dict())
-    light.eval()
-    k0, k1, d0, d1, _ = _inputs(b=1)
-    size = torch.tensor([[64.0, 64.0]])
-    dir0 = torch.nn.functional.normalize(torch.randn(1, 1, 2).expand_as(k0), dim=-1)
-    dir1 = torch.nn.functional.normalize(torch.randn(1, 1, 2).expand_as(k1), dim=-1)
-    with torch.no_grad():
-        got = light(k0, k1, d0, d1, size, size, None, None, dir0, dir1).log_assignment
-        turned = (light_frame(k, d, size) for k, d in ((k0, dir0), (k1, dir1)))
-        want = image(*turned, d0, d1, size, size).log_assignment
-        torch.testing.assert_close(got, want)
-        centre = size / 2
-        rolled = _turn(k1, 0.7, centre), _turn(dir1, 0.7, torch.zeros(2))
-        again = light(k0, rolled[0], d0, d1, size, size, None, None, dir0, rolled[1]).log_assignment
-        torch.testing.assert_close(again, got, atol=1e-4, rtol=1e-4)
-        plain = image(k0, rolled[0], d0, d1, size, size).log_assignment
-        assert not torch.allclose(plain, image(k0, k1, d0, d1, size, size).log_assignment, atol=1e-3)
-    with pytest.raises(ValueError, match="directions"):
-        light(k0, k1, d0, d1, size, size)
-    with pytest.raises(ValueError, match="position_frame"):
-        CoffeeGlue(DIM, LAYERS, HEADS, DIM, position_frame="sun")

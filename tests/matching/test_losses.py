@@ -12,7 +12,7 @@ from coffee.matching import (
     lightglue_nll_loss,
     paper_matching_loss,
 )
-from coffee.matching.losses import confidence_loss, distillation_loss, paper_target
+from coffee.matching.losses import confidence_loss, paper_target
 
 
 def _gt(matches0, matches1, assignment) -> GroundTruth:
@@ -167,36 +167,3 @@ def test_shape_mismatch_raises() -> None:
     gt = _gt([[1, -1]], [[-1, 0]], [[[0, 1], [0, 0]]])
     with pytest.raises(ValueError, match="does not fit"):
         paper_matching_loss(torch.zeros(1, 4, 3), gt)
-
-
-def test_distillation_from_a_hard_teacher_is_lightglues_nll() -> None:
-    """A teacher certain of the ground truth (probability 1 on its pairs and dustbins) teaches its NLL."""
-    *_, mask0, mask1, gt = _padded_pair()
-    gt.matches0[gt.matches0 == -2] = -1  # the teacher has a word on every real point
-    neg = torch.finfo(torch.float32).min / 4
-    hard = torch.full((2, 13, 11), neg)
-    hard[:, :-1, :-1] = torch.where(gt.assignment, 0.0, neg)
-    hard[:, :-1, -1] = torch.where((gt.matches0 == -1) & mask0, 0.0, neg)
-    hard[:, -1, :-1] = torch.where(gt.matches1 == -1, 0.0, neg)
-    student = torch.log_softmax(torch.randn(2, 13, 11, dtype=torch.float32), -1)
-    got = distillation_loss(student, hard, mask0, mask1)
-    want = lightglue_nll_loss(student, gt, mask0=mask0, mask1=mask1, confidence_weight=0.0)
-    torch.testing.assert_close(got.per_sample, want.per_sample)
-
-
-def test_distillation_trains_the_student_only_and_checks_shapes() -> None:
-    kpts0, kpts1, desc0, desc1, mask0, mask1, _ = _padded_pair()
-    size = torch.tensor([64.0, 64.0])
-    teacher = CoffeeGlue(descriptor_dim=32, n_layers=3, num_heads=2, input_dim=32, depth_confidence=-1,
-                         width_confidence=-1).eval()  # fmt: skip
-    student = CoffeeGlue(descriptor_dim=32, n_layers=2, num_heads=2, input_dim=32).train()
-    t = teacher(kpts0, kpts1, desc0, desc1, size, size, mask0, mask1).log_assignment
-    out = student(kpts0, kpts1, desc0, desc1, size, size, mask0, mask1)
-    loss = distillation_loss(out, t)
-    assert loss.per_sample.shape == (2,) and torch.isfinite(loss.per_sample).all()
-    loss.total.backward()
-    assert student.log_assignment[0].final_proj.weight.grad.abs().sum() > 0  # every layer is taught
-    assert all(p.grad is None for p in teacher.parameters())
-    assert float(desc0.grad[1, 8:].abs().sum()) == 0  # padding teaches nothing
-    with pytest.raises(ValueError, match="differ"):
-        distillation_loss(out, t[:, :-1])

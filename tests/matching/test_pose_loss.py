@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from coffee.bench.pose import synthetic_matches
+from coffee.eval.bench.pose import synthetic_matches
 from coffee.matching.pose_loss import PoseAwareLoss, pose_aware_loss
 
 CLOSE = {"distance": 3.0, "focal": 1000.0, "rotation_deg": (10.0, 30.0)}

@@ -11,14 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from coffee.matching.refine import (
-    MatchRefiner,
-    from_light_axes,
-    light_patches,
-    load_refiner,
-    save_refiner,
-    to_light_axes,
-)
+from coffee.matching.refine import MatchRefiner, from_light_axes, light_patches, to_light_axes
+from coffee.weights import load_refiner, save_refiner
 
 
 def _ramp(H: int = 64, W: int = 80) -> torch.Tensor:
@@ -157,7 +151,7 @@ def test_coffee_hands_the_solver_the_refined_positions(tiny_pairs):
     assert "refine" in m.timings
     # One working pixel along the light, in the caller's pixels: 1 / scale along the frame-1 light.
     f1 = shift.extract(im1, K, sun1)
-    (_, _), (_, d1) = shift.matched_sites(shift.extract(im0, K, sun0), f1, m.matches)
+    (_, _), (_, d1) = shift.match(shift.extract(im0, K, sun0), f1, pairs=m.matches).sites()
     step = (m.points1 - m.keypoints1[m.matches[:, 1]]) * float(f1.frame.scale[0])
     np.testing.assert_allclose(step, d1.double().numpy(), atol=1e-4)
     assert not np.allclose(m.R, a.R)  # the solver saw the moved points
@@ -179,7 +173,7 @@ def test_evaluation_uses_the_pipelines_positions(tiny_pairs):
         matches, _ = method.match(f0, f1)
         points = method.match_points(f0, f1, matches)
         np.testing.assert_allclose(
-            points, coffee.match_points(f0.extra["features"], f1.extra["features"], matches)
+            points, coffee.match(f0.extra["features"], f1.extra["features"], pairs=matches).points1
         )
         moved = np.linalg.norm(points - f1.keypoints[matches[:, 1]], axis=1)
         assert (moved.max() < 1e-9) if coffee is bare else (moved.min() > 0.1)
@@ -187,8 +181,8 @@ def test_evaluation_uses_the_pipelines_positions(tiny_pairs):
 
 def test_collected_targets_point_from_the_keypoint_to_the_truth(tiny_pairs):
     from coffee import Coffee
-    from coffee.eval.metrics import reproject_keypoints
     from coffee.lit.refiner import collect_samples
+    from coffee.matching.metrics import reproject_keypoints
 
     coffee = Coffee.from_pretrained(refiner=None)
     refiner = MatchRefiner(radius=5, max_offset=3.0)
@@ -198,11 +192,9 @@ def test_collected_targets_point_from_the_keypoint_to_the_truth(tiny_pairs):
     s = tiny_pairs[0]
     im0, im1, K, sun0, sun1 = _numpy(s)
     f0, f1 = coffee.extract(im0, K, sun0), coffee.extract(im1, K, sun1)
-    pairs, _ = coffee.match(f0, f1)
-    (_, _), (p1, d1) = coffee.matched_sites(f0, f1, pairs)
-    truth, valid = reproject_keypoints(
-        coffee.keypoints(f0)[pairs[:, 0]], s["depth0"], s["K0"], s["K1"], s["T_0to1"]
-    )
+    matches = coffee.match(f0, f1, second_look=False)
+    (_, _), (p1, d1) = matches.sites()
+    truth, valid = reproject_keypoints(matches.points0, s["depth0"], s["K0"], s["K1"], s["T_0to1"])
     truth_w = f1.frame.to_working(torch.from_numpy(np.nan_to_num(truth))[None].float())[0]
     n1 = torch.stack([-d1[:, 1], d1[:, 0]], 1)
     mine = data["target"][data["pair"] == 0]
@@ -212,7 +204,7 @@ def test_collected_targets_point_from_the_keypoint_to_the_truth(tiny_pairs):
     inside = torch.from_numpy(valid) & (
         torch.stack([(delta * d1).sum(1), (delta * n1).sum(1)], 1).abs() < 3.0
     ).all(1)
-    assert 0 < len(mine) == int(inside.sum()) < len(pairs)  # a wrong match or two stays out
+    assert 0 < len(mine) == int(inside.sum()) < len(matches)  # a wrong match or two stays out
     back = p1[inside] + mine[:, :1] * d1[inside] + mine[:, 1:] * n1[inside]
     torch.testing.assert_close(back, truth_w[inside], atol=1e-4, rtol=0)
 
@@ -256,42 +248,18 @@ def test_refinement_metrics():
     assert math.isnan(refinement_metrics(target[:0], target[:0])["rms_after"])
 
 
-def test_the_auto_refiner_is_the_one_trained_on_these_weights(tmp_path, monkeypatch):
-    import hashlib
-    import shutil
-
-    import coffee.pipeline as P
-
-    shipped = P.default_checkpoint()
-    digest = hashlib.sha256(shipped.read_bytes()).hexdigest()[:12]
-    mine = save_refiner(
-        MatchRefiner(radius=3), tmp_path / "refiner.pt", {"model_weights": f"x.pt (sha256 {digest})"}
-    )
-    monkeypatch.setattr(P, "default_refiner", lambda: mine)
-    assert P.Coffee.from_pretrained().refiner.radius == 3
-    copy = shutil.copy(shipped, tmp_path / "copy.pt")  # the same weights elsewhere: the same refiner
-    assert P.Coffee.from_pretrained(copy).refiner.radius == 3
-    assert P.Coffee.from_pretrained(copy, refiner=None).refiner is None
-    other = P.Coffee.from_pretrained(refiner=None)
-    with torch.no_grad():
-        next(other.model.parameters()).add_(1.0)
-    other.save_pretrained(tmp_path / "other.pt")
-    assert P.Coffee.from_pretrained(tmp_path / "other.pt").refiner is None  # trained on other matches
-    assert P.Coffee.from_pretrained(tmp_path / "other.pt", refiner=mine).refiner.radius == 3
-
-
 def test_the_auto_refiner_fits_a_fine_tune_of_the_matcher_not_of_the_detector(tmp_path, monkeypatch):
     import coffee.pipeline as P
+    import coffee.weights as W
     from coffee.geometry.working_frame import WorkingScale
-    from coffee.model import keypoints_digest
 
     base = P.Coffee.from_pretrained(refiner=None)
     mine = save_refiner(
-        MatchRefiner(radius=3),
-        tmp_path / "refiner.pt",
-        {"model_weights": "x.pt (sha256 000000000000)", "keypoints": keypoints_digest(base.model)},
+        MatchRefiner(radius=3), tmp_path / "refiner.pt", {"keypoints": W.keypoints_digest(base.model)}
     )
-    monkeypatch.setattr(P, "default_refiner", lambda: mine)
+    monkeypatch.setattr(W, "default_refiner", lambda: mine)
+    assert P.Coffee.from_pretrained().refiner.radius == 3
+    assert P.Coffee.from_pretrained(refiner=None).refiner is None
 
     def saved(change) -> Path:
         c = P.Coffee.from_pretrained(refiner=None)
@@ -317,14 +285,15 @@ def test_the_auto_refiner_fits_a_fine_tune_of_the_matcher_not_of_the_detector(tm
     # Another detector or working scale moves the keypoints and the frames: no refiner.
     assert P.Coffee.from_pretrained(saved(detector)).refiner is None
     assert P.Coffee.from_pretrained(saved(scale)).refiner is None
-    assert P.fitting_refiner(base.model) == mine
+    assert P.Coffee.from_pretrained(saved(detector), refiner=mine).refiner.radius == 3  # asked for by name
+    assert W.fitting_refiner(base.model) == mine
 
 
 def test_the_shipped_refiner_names_the_shipped_models_keypoints():
     import coffee.pipeline as P
-    from coffee.model import keypoints_digest
+    from coffee.weights import default_refiner, keypoints_digest
 
-    meta = torch.load(P.default_refiner(), weights_only=True)["metadata"]
+    meta = torch.load(default_refiner(), weights_only=True)["metadata"]
     assert keypoints_digest(P.Coffee.from_pretrained(refiner=None).model) in meta["keypoints"]
     assert P.Coffee.from_pretrained().refiner is not None
 
@@ -388,11 +357,12 @@ def test_the_refiners_confidence_ranks_the_rules_matches(tiny_pairs):
     a, b = Coffee(shipped.model, refiner=plain), Coffee(shipped.model, refiner=weighed)
     im0, im1, K, sun0, sun1 = _numpy(tiny_pairs[0])
     f0, f1 = a.extract(im0, K, sun0), a.extract(im1, K, sun1)
-    pa, sa = a.match(f0, f1)
-    pb, sb = b.match(f0, f1)
+    ma, mb = a.match(f0, f1), b.match(f0, f1)
+    (pa, sa), (pb, sb) = (ma.pairs, ma.scores), (mb.pairs, mb.scores)
     assert len(pa) >= 5 and (np.diff(sb) <= 0).all()
     # The same matches (the rule's), each probability times exp(-|move|^2) of the refiner's move.
-    _, moves = a.refinement(f0, f1, pa)
+    moves = ma.moves
+    np.testing.assert_allclose(mb.probabilities, [dict(zip(map(tuple, pa), sa))[tuple(p)] for p in pb])
     expected = dict(zip(map(tuple, pa), sa * np.exp(-(np.linalg.norm(moves, axis=1) ** 2))))
     assert sorted(map(tuple, pb)) == sorted(expected)
     np.testing.assert_allclose(sb, [expected[tuple(p)] for p in pb], rtol=1e-9)
@@ -401,7 +371,8 @@ def test_the_refiners_confidence_ranks_the_rules_matches(tiny_pairs):
     est = b.relative_pose(im0, im1, K, sun0, sun1)
     np.testing.assert_array_equal(est.matches, pb)
     np.testing.assert_allclose(est.match_scores, sb)
-    np.testing.assert_allclose(est.points1, b.match_points(f0, f1, pb))
+    np.testing.assert_allclose(est.points1, mb.points1)
+    np.testing.assert_allclose(est.points1, b.match(mb.features0, mb.features1, pairs=pb).points1)
     # The evaluation's method scores and places them as the pipeline does.
     method = CoffeeMethod(coffee=b)
     g0, g1 = method.detect_and_describe(im0, K, sun0), method.detect_and_describe(im1, K, sun1)
@@ -410,5 +381,3 @@ def test_the_refiners_confidence_ranks_the_rules_matches(tiny_pairs):
     np.testing.assert_allclose(scores, sb)
     np.testing.assert_allclose(method.match_points(g0, g1, matches), est.points1)
     np.testing.assert_allclose(method.match_points(g0, g1, matches[:3].copy()), est.points1[:3])
-    with pytest.raises(ValueError, match="scores"):
-        b.refine_matches(f0, f1, pa, sa[:-1])
