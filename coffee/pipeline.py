@@ -53,6 +53,7 @@ __all__ = [
     "CoffeeFeatures",
     "Matches",
     "PoseEstimate",
+    "frame_pixels",
 ]
 
 ArrayLike = np.ndarray | torch.Tensor
@@ -188,10 +189,14 @@ class Matches:
         return _sites(self.features0, self.pairs[:, 0]), _sites(self.features1, self.pairs[:, 1])
 
     def frame_pixels(self, working_px: float) -> float:
-        """A distance in working-frame pixels (where the keypoints were found) in this pair's own pixels:
-        divided by the pair's mean working scale."""
-        scale = 0.5 * float(self.features0.frame.scale[0] + self.features1.frame.scale[0])
-        return float(working_px) / scale
+        """:func:`frame_pixels` of this pair's features."""
+        return frame_pixels(self.features0, self.features1, working_px)
+
+
+def frame_pixels(f0: CoffeeFeatures, f1: CoffeeFeatures, working_px: float) -> float:
+    """A distance in working-frame pixels (where the keypoints were found) in a pair's own pixels: divided
+    by the two frames' mean working scale (batches of one)."""
+    return float(working_px) / (0.5 * float(f0.frame.scale[0] + f1.frame.scale[0]))
 
 
 def _sites(f: CoffeeFeatures, column: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:

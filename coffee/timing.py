@@ -21,18 +21,29 @@ from contextlib import contextmanager
 __all__ = ["Laps", "stage", "total"]
 
 
+def _now(cuda: bool) -> float:
+    """The clock, after the GPU's queued kernels when ``cuda`` (so that a time holds its own stage's work)."""
+    if cuda:
+        import torch  # only on a GPU: the timing module itself stays free of torch
+
+        torch.cuda.synchronize()
+    return time.perf_counter()
+
+
 @contextmanager
-def stage(timings: dict[str, float] | None, name: str) -> Iterator[None]:
+def stage(timings: dict[str, float] | None, name: str, cuda: bool = False) -> Iterator[None]:
     """Add the wall-clock seconds of the ``with`` block to ``timings[name]`` (nothing when ``timings`` is
-    None). The time is added when the block raises too: a failed stage still cost it."""
+    None). The time is added when the block raises too: a failed stage still cost it. With ``cuda`` the
+    clock is read after the GPU's queued work on entry and on exit, so that the block's kernels count in it
+    and earlier ones do not."""
     if timings is None:
         yield
         return
-    t0 = time.perf_counter()
+    t0 = _now(cuda)
     try:
         yield
     finally:
-        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+        timings[name] = timings.get(name, 0.0) + _now(cuda) - t0
 
 
 def total(timings: Mapping[str, float]) -> float:
@@ -49,17 +60,10 @@ class Laps:
 
     def __init__(self, timings: dict[str, float] | None, cuda: bool = False) -> None:
         self.timings, self.cuda = timings, cuda
-        self.t = self._now() if timings is not None else 0.0
-
-    def _now(self) -> float:
-        if self.cuda:
-            import torch  # only on a GPU: the timing module itself stays free of torch
-
-            torch.cuda.synchronize()
-        return time.perf_counter()
+        self.t = _now(cuda) if timings is not None else 0.0
 
     def lap(self, name: str) -> None:
         if self.timings is not None:
-            t = self._now()
+            t = _now(self.cuda)
             self.timings[name] = self.timings.get(name, 0.0) + t - self.t
             self.t = t

@@ -19,7 +19,7 @@ import torch
 from coffee.checks import as_numpy
 from coffee.eval.baselines import FeatureMethod, Features
 from coffee.model import CoffeeFeatures, CoffeeModel, MatchRule
-from coffee.pipeline import Coffee, Matches
+from coffee.pipeline import Coffee, Matches, frame_pixels
 
 __all__ = ["CoffeeMethod"]
 
@@ -131,5 +131,4 @@ class CoffeeMethod(FeatureMethod):
 
     def pose_threshold(self, feats0: Features, feats1: Features, threshold_px: float) -> float:
         """``threshold_px`` (working-frame pixels, as the pipeline's) in this pair's pixels."""
-        f0, f1 = feats0.extra["features"], feats1.extra["features"]
-        return self.coffee.match(f0, f1, pairs=np.zeros((0, 2), np.int64)).frame_pixels(threshold_px)
+        return frame_pixels(feats0.extra["features"], feats1.extra["features"], threshold_px)

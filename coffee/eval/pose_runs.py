@@ -29,7 +29,8 @@ from coffee.eval.baselines import FeatureMethod
 from coffee.eval.data import sample_frames
 from coffee.geometry import estimate_relative_pose, rotation_angle, rotation_error
 from coffee.matching import ground_truth_matches, metrics
-from coffee.pipeline import Coffee, Matches
+from coffee.model import CoffeeFeatures
+from coffee.pipeline import Coffee, frame_pixels
 
 __all__ = [
     "GOOD_DEG",
@@ -217,14 +218,14 @@ def _features(model: Coffee, s: dict) -> tuple:
     return model.extract(f.image0, f.K0, f.sun0), model.extract(f.image1, f.K1, f.sun1), f.K0, f.K1
 
 
-def _truth(s: dict, matches: Matches, k0: np.ndarray, k1: np.ndarray):
+def _truth(s: dict, f0: CoffeeFeatures, f1: CoffeeFeatures, k0: np.ndarray, k1: np.ndarray):
     """``ground_truth_matches`` of keypoints ``k0`` / ``k1`` (caller's pixels, numpy) of a sample's frames,
-    within 1 px of the working frame of ``matches``' features (as in training)."""
+    within 1 px of the features' working frame (as in training)."""
     with torch.no_grad():
         return ground_truth_matches(
             *(torch.from_numpy(k)[None] for k in (k0, k1)),
             *(s[k][None].double() for k in ("depth0", "depth1", "K0", "K1", "T_0to1")),
-            threshold=matches.frame_pixels(1.0),
+            threshold=frame_pixels(f0, f1, 1.0),
         )
 
 
@@ -247,7 +248,8 @@ def run_coffee_oracle(
         f0, f1, K0, K1 = _features(model, s)
         m = model.match(f0, f1)  # as relative_pose matches: its second look, its refiner
         k1 = m.keypoints1[m.pairs[:, 1]]
-        error = np.linalg.norm(_truth(s, m, m.points0, k1).projected0[0].numpy() - m.points1, axis=1)
+        truth = _truth(s, m.features0, m.features1, m.points0, k1)
+        error = np.linalg.norm(truth.projected0[0].numpy() - m.points1, axis=1)
         limit = threshold_px if frame_pixels else m.frame_pixels(threshold_px)
         keep = np.nan_to_num(error, nan=np.inf) <= limit
         est = model.solve(m[keep], K0, K1)
@@ -272,8 +274,8 @@ def run_coffee_ceiling(model: Coffee, samples: Sequence[dict]) -> tuple[MethodRu
 
     def one(s: dict) -> tuple:
         f0, f1, K0, K1 = _features(model, s)
-        frames = model.match(f0, f1, pairs=np.zeros((0, 2), np.int64))  # the keypoints, no matches
-        m0 = _truth(s, frames, frames.keypoints0, frames.keypoints1).matches0[0].numpy()
+        k0, k1 = f0.valid_keypoints().numpy(), f1.valid_keypoints().numpy()
+        m0 = _truth(s, f0, f1, k0, k1).matches0[0].numpy()
         with torch.no_grad():
             scores = model.model.match(f0, f1).log_assignment[0, :-1, :-1][f0.mask[0]][:, f1.mask[0]]
         i0 = np.flatnonzero(m0 >= 0)

@@ -1,7 +1,7 @@
 """The evaluation's timing: stage clocks that wait for the GPU, peak memory, per-frame stage records.
 
-Stages are timed with :func:`coffee.timing.stage` (seconds added to a dict); :func:`device_stage` is the same
-on a device whose kernels run asynchronously. :class:`StageTimes` keeps every frame's stages of one method,
+Stages are timed with :func:`coffee.timing.stage` (seconds added to a dict; ``cuda=True`` on a GPU, whose
+kernels run asynchronously). :class:`StageTimes` keeps every frame's stages of one method,
 :func:`run_frames` and :func:`run_rounds` run the methods over the frames.
 """
 
@@ -13,25 +13,21 @@ import os
 import statistics
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-
-from coffee.timing import stage
 
 __all__ = [
     "DETECT_DESCRIBE",
     "PARTS",
     "PeakMemory",
     "StageTimes",
-    "device_stage",
     "median_seconds",
     "run_frames",
     "run_rounds",
     "set_threads",
-    "synchronize",
 ]
 
 # One stage for methods whose network detects and describes in one pass (the learned baselines); for the
@@ -47,22 +43,6 @@ def set_threads(threads: int | None) -> None:
 
         torch.set_num_threads(int(threads))
         cv2.setNumThreads(int(threads))
-
-
-def synchronize(device: torch.device) -> None:
-    """Wait for the device's queued kernels (a no-op on the CPU), so that a clock read after it is true."""
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-@contextlib.contextmanager
-def device_stage(timings: dict[str, float] | None, name: str, device: torch.device) -> Iterator[None]:
-    """:func:`coffee.timing.stage` for work on ``device``: synchronised on entry and exit, so that the block's
-    kernels count in it and earlier ones do not."""
-    synchronize(device)
-    with stage(timings, name):
-        yield
-        synchronize(device)
 
 
 def median_seconds(fn: Callable[[], object], repeats: int) -> float:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import mmap
-import time
 
 import pytest
 import torch
@@ -36,16 +35,6 @@ def test_run_rounds_takes_turns_and_merges():
     a, _ = T.run_rounds([bench("a"), bench("b")], rounds=2)
     assert calls == ["a", "b", "a", "b"]
     assert a.stages["pose"] == pytest.approx([0.001, 0.003]) and a.peak_mib == 3.0
-
-
-def test_device_stage_adds_the_block_and_counts_a_failed_one():
-    timings: dict[str, float] = {}
-    with T.device_stage(timings, "a", torch.device("cpu")):
-        time.sleep(0.01)
-    with pytest.raises(RuntimeError), T.device_stage(timings, "a", torch.device("cpu")):
-        time.sleep(0.01)
-        raise RuntimeError
-    assert set(timings) == {"a"} and timings["a"] >= 0.02
 
 
 def test_stage_times_add_frame_and_detect_describe_sum():

@@ -37,7 +37,6 @@ from coffee.eval.timing import (
     DETECT_DESCRIBE,
     PARTS,
     StageTimes,
-    device_stage,
     run_frames,
     run_rounds,
     set_threads,
@@ -118,7 +117,7 @@ def bench_coffee(
             f0 = model.extract(img0, K0, s0)
             f1 = model.extract(img1, K1, s1, timings=timings)
         inner: dict[str, float] = {}
-        with device_stage(timings, "matcher", device):
+        with stage(timings, "matcher", cuda=device.type == "cuda"):
             matches = coffee.match(f0, f1, timings=inner)
         with stage(timings, "pose"):
             coffee.solve(matches[:pose_k], sample["K0"].numpy(), sample["K1"].numpy())
@@ -212,9 +211,9 @@ def bench_method(
     def one(sample: dict, record: bool) -> None:
         f0 = method.detect_and_describe(sample["image0"])
         timings: dict[str, float] = {}
-        with device_stage(timings, DETECT_DESCRIBE, device):
+        with stage(timings, DETECT_DESCRIBE, cuda=device.type == "cuda"):
             f1 = method.detect_and_describe(sample["image1"])
-        with device_stage(timings, "matcher", device):
+        with stage(timings, "matcher", cuda=device.type == "cuda"):
             matches, scores = method.match(f0, f1)
         with stage(timings, "pose"):
             top = _top(matches, scores, pose_k)
