@@ -47,15 +47,15 @@ def tiny_pairs_root(tmp_path_factory) -> Path:
 def learned_packages() -> None:
     """Skip without the learned baselines' packages, except under CI (which installs them), where a skip
     would hide a missing step."""
-    from coffee.eval import learned as L
+    from coffee.matching import pretrained as P
 
     try:
-        for name in L.WEIGHT_FILES:
-            L.weight_file(name)
-    except L.BaselineUnavailable:
+        for name in P.WEIGHT_FILES:
+            P.weight_file(name)
+    except P.BaselineUnavailable:
         if os.environ.get("CI"):
-            pytest.fail(f"CI must install the learned baselines: {L.INSTALL_COMMAND}")
-        pytest.skip(f"learned baselines not installed ({L.INSTALL_COMMAND})")
+            pytest.fail(f"CI must install the learned baselines: {P.INSTALL_COMMAND}")
+        pytest.skip(f"learned baselines not installed ({P.INSTALL_COMMAND})")
 
 
 @pytest.fixture(scope="session")

@@ -24,6 +24,11 @@ from typing import Any
 
 import torch
 
+from coffee.geometry.working_frame import WorkingScale
+from coffee.matching.pretrained import pretrained_matcher
+from coffee.model import REFERENCE_WORKING_SCALE, CoffeeModel, MatchRule
+from coffee.weights import read_weights, save_weights
+
 __all__ = ["export_checkpoint", "export_weights"]
 
 _KEEP = ("state_dict", "hyper_parameters", "pytorch-lightning_version", "epoch", "global_step")
@@ -89,7 +94,7 @@ def export_weights(
             keypoints as far apart as the 1 px ground truth tells apart.
         match_rule: the :class:`~coffee.model.MatchRule` (its fields) the weights ship with instead of the
             checkpoint's, e.g. the one ``python -m coffee.eval.calibrate match-rule`` ranks first.
-        matcher_from: replace the matcher by a packaged, pretrained LightGlue (``coffee.eval.learned
+        matcher_from: replace the matcher by a packaged, pretrained LightGlue (``coffee.matching.pretrained
             .pretrained_matcher``: ``"aliked"``, 256 wide, or ``"xfeat"``, XFeat's 96-wide LighterGlue),
             its input projection made for this descriptor's width where that differs.
 
@@ -97,10 +102,6 @@ def export_weights(
         ValueError: ``src`` neither a checkpoint nor a weights file (naming it), a bad ``working_scale``,
             or a factor without a working scale.
     """
-    from coffee.geometry.working_frame import WorkingScale
-    from coffee.model import REFERENCE_WORKING_SCALE, CoffeeModel, MatchRule
-    from coffee.weights import read_weights, save_weights
-
     choices = {"reference": REFERENCE_WORKING_SCALE.config, "none": None}
     if working_scale != "checkpoint" and working_scale not in choices:
         raise ValueError(f"working_scale must be 'checkpoint', 'reference' or 'none', got {working_scale!r}")
@@ -120,8 +121,6 @@ def export_weights(
     model = CoffeeModel.from_config(config)
     model.load_state_dict(state)  # strict: every layer's weights are there, and nothing else
     if matcher_from is not None:
-        from coffee.eval.learned import pretrained_matcher
-
         config["matcher"], glue_state = pretrained_matcher(matcher_from, input_dim=model.matcher.input_dim)
         state = {k: v for k, v in model.state_dict().items() if not k.startswith("matcher.")}
         state.update({f"matcher.{k}": v for k, v in glue_state.items()})

@@ -33,7 +33,7 @@ from coffee.feature import ShadowKeypointDetector, SparseResNetDescriptor
 from coffee.geometry.working_frame import WorkingFrameSampler, WorkingScale, WorkingScaleMeter
 from coffee.lit.detection_cache import DetectionCache
 from coffee.lit.targets import TargetSpec, call_target, layer_kwargs, target_spec
-from coffee.matching import metrics
+from coffee.matching import build_matching_loss, ground_truth_matches, metrics
 from coffee.matching.glue import CoffeeGlue
 from coffee.matching.ground_truth import GroundTruth
 from coffee.model import CoffeeFeatures, CoffeeModel, MatchRule, ModelLayers, to_plain
@@ -273,8 +273,6 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         train_max_keypoints: int | None = None,
     ) -> None:
         super().__init__()
-        from coffee.matching import build_matching_loss
-
         if scheduler_interval not in ("epoch", "step"):
             raise ValueError(f"scheduler_interval must be 'epoch' or 'step', got {scheduler_interval!r}")
         if pose_loss_weight < 0:
@@ -436,8 +434,6 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         self, f0: CoffeeFeatures, f1: CoffeeFeatures, batch: Mapping[str, torch.Tensor]
     ) -> GroundTruth:
         """The correspondences between two frames' keypoints (``gt_threshold`` pixels), without gradient."""
-        from coffee.matching import ground_truth_matches
-
         with torch.no_grad():
             return ground_truth_matches(
                 f0.image_keypoints,

@@ -47,8 +47,19 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.utils.data import DataLoader, TensorDataset
 
+from coffee.checks import as_numpy
+from coffee.data import AsteroidPairs
+from coffee.matching.metrics import reproject_keypoints
 from coffee.matching.refine import MatchRefiner, to_light_axes
-from coffee.weights import load_refiner, refiner_metadata, save_refiner
+from coffee.pipeline import Coffee
+from coffee.weights import (
+    default_checkpoint,
+    keypoints_digest,
+    load_refiner,
+    refiner_metadata,
+    save_refiner,
+    weights_digest,
+)
 
 __all__ = ["RefinerModule", "collect_samples", "main", "passes_metrics", "refinement_metrics"]
 
@@ -96,9 +107,6 @@ def collect_samples(
 def _matched_truth(coffee, s: dict, max_offset: float) -> tuple | None:
     """One pair's features, its matches' working-frame sites ``(p0, d0), (p1, d1)``, their targets (M,2)
     (along, across the frame-1 light, to the truth) and which are kept (a truth, within ``max_offset``)."""
-    from coffee.checks import as_numpy
-    from coffee.matching.metrics import reproject_keypoints
-
     im0, im1 = (as_numpy(s[key], np.float32).squeeze() for key in ("image0", "image1"))
     f0 = coffee.extract(im0, s["K0"], s["sun0"])
     f1 = coffee.extract(im1, s["K1"], s["sun1"])
@@ -202,8 +210,6 @@ def _samples(
     coffee, root: str, split: str, pairs: int, refiner: MatchRefiner, cache: Path, weights: str
 ) -> dict:
     """Collected samples of a split, cached at ``cache`` under a key of everything they depend on."""
-    from coffee.data import AsteroidPairs
-
     ds = AsteroidPairs(root, split)
     n = min(int(pairs), len(ds))
     key = {
@@ -242,8 +248,6 @@ def _initial_refiner(
                 f"--init {init} has {name} {getattr(refiner, name)}; a started refiner keeps its patch "
                 f"geometry, so leave out --{name.replace('_', '-')} or give that value"
             )
-    from coffee.weights import weights_digest
-
     meta = refiner_metadata(init)
     return refiner, {
         "file": str(init),
@@ -278,10 +282,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Collect, train, validate and write the refiner; returns the last validation's metrics."""
-    from coffee.data import AsteroidPairs
-    from coffee.pipeline import Coffee
-    from coffee.weights import default_checkpoint, keypoints_digest, weights_digest
-
     args = _parser().parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)

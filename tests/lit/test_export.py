@@ -135,7 +135,7 @@ def test_matcher_from_a_packaged_lightglue_keeps_the_descriptor(tmp_path, learne
     """``--matcher-from aliked``: the detector's and descriptor's weights as they were, ALIKED's LightGlue as
     the matcher; for a descriptor of another width only the input projection is new, made to take it.
     ``xfeat``: XFeat's LighterGlue, 6 layers 96 wide."""
-    from coffee.eval.learned import pretrained_matcher
+    from coffee.matching.pretrained import pretrained_matcher
     from coffee.weights import load_weights
 
     small = {**SMALL, "descriptor": {**SMALL["descriptor"], "descriptor_dim": 128}}
