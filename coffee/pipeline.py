@@ -22,6 +22,7 @@ run too; ``Coffee.save_pretrained`` / ``from_pretrained`` read and write its wei
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -168,12 +169,12 @@ class Matches:
             moves=pick(self.moves),
         )
 
-    @property
+    @functools.cached_property
     def keypoints0(self) -> np.ndarray:
         """(N0,2) float64 valid keypoints of frame 0 in the caller's pixels (what ``pairs[:, 0]`` indexes)."""
         return self.features0.valid_keypoints().numpy()
 
-    @property
+    @functools.cached_property
     def keypoints1(self) -> np.ndarray:
         """(N1,2) float64 valid keypoints of frame 1 in the caller's pixels (what ``pairs[:, 1]`` indexes)."""
         return self.features1.valid_keypoints().numpy()
