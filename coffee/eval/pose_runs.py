@@ -27,7 +27,7 @@ import torch
 from coffee.eval import baselines
 from coffee.eval.baselines import FeatureMethod
 from coffee.eval.data import sample_frames
-from coffee.geometry import estimate_relative_pose, rotation_angle, rotation_error
+from coffee.geometry import estimate_relative_pose, rotation_angle, rotation_error, rotation_vector
 from coffee.matching import ground_truth_matches, metrics
 from coffee.model import CoffeeFeatures
 from coffee.pipeline import Coffee, frame_pixels
@@ -56,7 +56,8 @@ class MethodRun:
     """One method's per-pair results on one set of pairs (rotation errors in degrees, identity when no pose).
 
     ``R_est`` keeps each estimated rotation (None where there is no pose) and ``R_gt`` the truth, for
-    measures beyond the geodesic error (the bias bench's signed error).
+    measures beyond the geodesic error (the bias bench's signed error); ``rotation_covariance`` each pose's
+    (3,3) covariance of its rotation error vector (infinite where there is none), for :meth:`nees`.
     """
 
     method: str
@@ -68,9 +69,17 @@ class MethodRun:
     reasons: Counter = field(default_factory=Counter)
     R_est: list[np.ndarray | None] = field(default_factory=list)
     R_gt: list[np.ndarray] = field(default_factory=list)
+    rotation_covariance: list[np.ndarray] = field(default_factory=list)
 
     def add(
-        self, ok: bool, R: np.ndarray, R_gt: np.ndarray, seconds: float, matches: int, reason: str
+        self,
+        ok: bool,
+        R: np.ndarray,
+        R_gt: np.ndarray,
+        seconds: float,
+        matches: int,
+        reason: str,
+        rotation_covariance: np.ndarray | None = None,
     ) -> None:
         self.ok.append(bool(ok))
         R_gt = np.asarray(R_gt, np.float64)
@@ -81,6 +90,8 @@ class MethodRun:
         self.matches.append(int(matches))
         self.R_est.append(np.asarray(R, np.float64) if ok else None)
         self.R_gt.append(R_gt)
+        cov = np.full((3, 3), np.inf) if rotation_covariance is None or not ok else rotation_covariance
+        self.rotation_covariance.append(np.asarray(cov, np.float64))
         if not ok:
             self.reasons[reason_kind(reason)] += 1
 
@@ -101,6 +112,17 @@ class MethodRun:
                 elif f.name != "method":
                     getattr(out, f.name).extend(getattr(run, f.name))
         return out
+
+    def nees(self) -> np.ndarray:
+        """(P,) normalised squared rotation errors ``w^T C^-1 w`` of the poses with a finite covariance
+        (``R_gt = expm([w]x) @ R_est``): a chi-square of 3 degrees of freedom when the covariance is
+        calibrated."""
+        out = []
+        for R, R_gt, cov in zip(self.R_est, self.R_gt, self.rotation_covariance):
+            if R is not None and np.isfinite(cov).all():
+                w = rotation_vector(R_gt @ R.T)
+                out.append(float(w @ np.linalg.solve(cov, w)))
+        return np.asarray(out)
 
     def summary(self, good_deg: float = GOOD_DEG) -> dict[str, float]:
         """Rates, errors (deg), mean matches and ms per pair; ``good_rate``: a pose within ``good_deg``."""
@@ -137,14 +159,15 @@ def reason_kind(reason: str) -> str:
 
 
 def timed_runs(samples: Sequence[dict], name: str, one: Callable[[dict], tuple]) -> MethodRun:
-    """``one(sample) -> (ok, R, num_matches, reason)`` over every sample after a warm-up on the first."""
+    """``one(sample) -> (ok, R, num_matches, reason[, rotation_covariance])`` over every sample after a
+    warm-up on the first."""
     run = MethodRun(name)
     if samples:
         one(samples[0])  # lazy initialisation and allocations at this frame size stay out of the times
     for s in samples:
         t0 = time.perf_counter()
-        ok, R, n, reason = one(s)
-        run.add(ok, R, sample_frames(s).R, time.perf_counter() - t0, n, reason)
+        ok, R, n, reason, *cov = one(s)
+        run.add(ok, R, sample_frames(s).R, time.perf_counter() - t0, n, reason, *cov)
     return run
 
 
@@ -154,7 +177,7 @@ def run_coffee(model: Coffee, samples: Sequence[dict]) -> MethodRun:
     def one(s: dict) -> tuple:
         f = sample_frames(s)
         est = model.relative_pose(f.image0, f.image1, f.K0, f.sun0, f.sun1)
-        return est.ok, est.R, len(est.matches), est.reason
+        return est.ok, est.R, len(est.matches), est.reason, est.rotation_covariance
 
     return timed_runs(samples, "COFFEE", one)
 
@@ -206,7 +229,8 @@ def run_baseline(
             threshold_px=1.0,
             refine=refine,
         )
-        return pose.ok, pose.R, len(matches) if oracle_px is None else len(top), pose.reason
+        n = len(matches) if oracle_px is None else len(top)
+        return pose.ok, pose.R, n, pose.reason, pose.covariance.rotation
 
     name = method.name if oracle_px is None else f"{method.name}, matches within {oracle_px:g} px"
     return timed_runs(samples, name, one)
