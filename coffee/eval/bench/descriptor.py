@@ -5,10 +5,9 @@ SparseResNetDescriptor per frame (quantisation, kernel maps and network: everyth
 the same architecture built from dense ``nn.Conv2d`` layers over the full image, and prints both with the
 speed ratio, in one run.
 
-Peak memory: each configuration runs in a fresh child process. On CPU the peak is the largest resident set
-size (``/proc/self/statm``, sampled every 0.2 ms by a thread while the first forward runs) minus the RSS
-just before it, so it includes allocator slack; on CUDA it is ``torch.cuda.max_memory_allocated`` minus
-the memory allocated before the forward.
+Peak memory: each configuration runs in a fresh child process, and its first forward's peak is
+:class:`coffee.eval.timing.PeakMemory` (the sampled resident set above the level before it on CPU, so it
+includes allocator slack; the CUDA allocator's peak on a GPU).
 
 The descriptor is the shipped model's (its architecture and weights); ``--architecture paper`` times the
 paper's 256-d one with random weights. The dense stack has the same widths.
@@ -28,13 +27,13 @@ import os
 import platform
 import subprocess
 import sys
-import threading
 import time
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from coffee.eval.timing import PeakMemory
 from coffee.feature.descriptor import SparseResNetDescriptor
 from coffee.pipeline import Coffee
 
@@ -130,33 +129,6 @@ class DenseResNetStack(nn.Module):
         return F.normalize(self.net(image), dim=1)
 
 
-def _rss_bytes() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-
-
-class _PeakRSS:
-    """Samples the resident set size in a thread (torch releases the GIL inside its ops)."""
-
-    def __enter__(self) -> _PeakRSS:
-        self.base = _rss_bytes()
-        self.peak = self.base
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-        return self
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            self.peak = max(self.peak, _rss_bytes())
-            time.sleep(0.0002)
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.peak = max(self.peak, _rss_bytes())
-
-
 def _worker(kind: str, n: int, args: argparse.Namespace) -> dict:
     """One configuration in this (fresh) process: peak memory of the first call, then median time."""
     torch.set_num_threads(args.threads)
@@ -193,16 +165,8 @@ def _worker(kind: str, n: int, args: argparse.Namespace) -> dict:
         if device.type == "cuda":
             torch.cuda.synchronize()
 
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-        torch.cuda.reset_peak_memory_stats()
-        before = torch.cuda.memory_allocated()
+    with PeakMemory(device) as memory:
         step()
-        peak = torch.cuda.max_memory_allocated() - before
-    else:
-        with _PeakRSS() as rss:
-            step()
-        peak = rss.peak - rss.base
     times = []
     for _ in range(args.repeats):
         t0 = time.perf_counter()
@@ -214,7 +178,7 @@ def _worker(kind: str, n: int, args: argparse.Namespace) -> dict:
         "n": n,
         "ms": 1e3 * times[len(times) // 2],
         "ms_min": 1e3 * times[0],
-        "peak_mb": peak / 2**20,
+        "peak_mb": memory.peak_mib,
     }
 
 
