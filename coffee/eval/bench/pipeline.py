@@ -126,7 +126,7 @@ def bench_coffee(
         timings["matcher"] -= refine
         timings["pose"] += refine
         if record:
-            rec.add_frame(timings, int(f1.mask.sum()), len(matches))
+            rec.add_frame(timings, int(matches.features1.mask.sum()), len(matches))  # the look kept
             looks.append("redetect" in inner)
 
     run_frames(rec, one, frames, device, repeats)
