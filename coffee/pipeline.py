@@ -33,6 +33,7 @@ from torch import nn
 
 from coffee.checks import as_tensor, check_count
 from coffee.data.photometric import RGB_LUMINANCE
+from coffee.geometry.determinacy import PoseCheck, determine_pose
 from coffee.geometry.pose import MIN_MATCHES, RelativePose, estimate_relative_pose
 from coffee.geometry.rotation import pose_matrix
 from coffee.matching.glue import MatcherOutput
@@ -49,6 +50,9 @@ from coffee.weights import (
 )
 
 __all__ = [
+    "COVARIANCE_FLOOR_DEG",
+    "COVARIANCE_SCALE",
+    "POSE_CHECK",
     "RETRY_MATCHES",
     "Coffee",
     "CoffeeFeatures",
@@ -62,6 +66,12 @@ ArrayLike = np.ndarray | torch.Tensor
 # Coffee.retry_matches: a pair the rule gives fewer matches is matched again at the detector's fallback edge
 # threshold (the shipped default, chosen on validation pairs through relative_pose).
 RETRY_MATCHES = 80
+# Coffee.pose_check: when a found pose counts as determined (coffee.geometry.determinacy); and the model of
+# its covariance, the solver's scaled plus a floor. Both chosen on validation sets, through relative_pose,
+# by `python -m coffee.eval.calibrate pose-check` (docs/pose.md, "Not determined").
+POSE_CHECK = PoseCheck(min_inlier_ratio=0.75, resamples=16, min_agreement=0.6, agreement_deg=5.0)
+COVARIANCE_SCALE = 1.0
+COVARIANCE_FLOOR_DEG = 0.75
 
 
 @dataclass
@@ -77,8 +87,11 @@ class PoseEstimate:
 
     ``rotation_covariance`` (3,3) is the covariance of the rotation error vector ``w`` (axis times angle,
     radians) with ``R_true = expm([w]x) @ R``, and ``translation_covariance`` (3,3) that of the unit
-    translation direction (rank 2), both in radians^2 and first-order in the inliers' epipolar residuals
-    (``coffee.geometry.pose_covariance``); infinite when there is no pose.
+    translation direction (rank 2), both in radians^2: first-order in the inliers' epipolar residuals
+    (``coffee.geometry.pose_covariance``), scaled, plus a floor for the error that does not average out
+    (``Coffee.covariance_scale``, ``covariance_floor_deg``); infinite when there is no pose.
+    ``agreement`` is the share of bootstrap resamples of the matches whose pose agrees with this one
+    (``coffee.geometry.determinacy``; nan when not measured).
     """
 
     R: np.ndarray
@@ -94,6 +107,7 @@ class PoseEstimate:
     points1: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     rotation_covariance: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.inf))
     translation_covariance: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.inf))
+    agreement: float = float("nan")
 
     @property
     def T_0to1(self) -> np.ndarray:
@@ -108,7 +122,11 @@ class PoseEstimate:
 
     @classmethod
     def of(
-        cls, pose: RelativePose, timings: dict[str, float], matches: Matches | None = None
+        cls,
+        pose: RelativePose,
+        timings: dict[str, float],
+        matches: Matches | None = None,
+        agreement: float = float("nan"),
     ) -> PoseEstimate:
         """The solver's result on ``matches`` (``timings`` get their ``total``)."""
         timings["total"] = total(timings)
@@ -127,6 +145,7 @@ class PoseEstimate:
             points1=empty if matches is None else matches.points1,
             rotation_covariance=pose.covariance.rotation,
             translation_covariance=pose.covariance.translation,
+            agreement=agreement,
         )
 
 
@@ -232,6 +251,12 @@ class Coffee(ModelLayers, nn.Module):
             matched again with both frames detected at the detector's ``fallback_edge_threshold`` (more,
             weaker shadow edges), and the attempt with more matches is kept. Few matches is what a wrong
             pose looks like before it is solved. 0, or a detector without a fallback threshold: one look.
+        pose_check: when a found pose counts as determined (`coffee.geometry.PoseCheck`: its inlier
+            ratio and its agreement over resamples of the matches); one that is not is "no pose" with the
+            reason. ``PoseCheck()``: every pose the solver finds.
+        covariance_scale, covariance_floor_deg: the reported covariance is ``scale^2`` times the solver's
+            plus ``floor^2`` on every axis (`coffee.geometry.PoseCovariance.inflated`): the matches' errors
+            are larger than their residuals show, and partly systematic.
     """
 
     def __init__(
@@ -244,6 +269,9 @@ class Coffee(ModelLayers, nn.Module):
         pose_trials: int = 3,
         pose_min_inliers: int = MIN_MATCHES,
         retry_matches: int = RETRY_MATCHES,
+        pose_check: PoseCheck = POSE_CHECK,
+        covariance_scale: float = COVARIANCE_SCALE,
+        covariance_floor_deg: float = COVARIANCE_FLOOR_DEG,
     ) -> None:
         super().__init__()
         if not isinstance(model, CoffeeModel):
@@ -258,6 +286,16 @@ class Coffee(ModelLayers, nn.Module):
         self.pose_trials = check_count(pose_trials, "pose_trials")
         self.pose_min_inliers = check_count(pose_min_inliers, "pose_min_inliers", MIN_MATCHES)
         self.retry_matches = check_count(retry_matches, "retry_matches", 0)
+        if not isinstance(pose_check, PoseCheck):
+            raise TypeError(f"pose_check must be a PoseCheck, got {type(pose_check).__name__}")
+        if not (covariance_scale > 0 and covariance_floor_deg >= 0):
+            raise ValueError(
+                "covariance_scale must be positive and covariance_floor_deg non-negative, got "
+                f"{covariance_scale} and {covariance_floor_deg}"
+            )
+        self.pose_check = pose_check
+        self.covariance_scale = float(covariance_scale)
+        self.covariance_floor_deg = float(covariance_floor_deg)
 
     @classmethod
     def from_pretrained(
@@ -279,7 +317,7 @@ class Coffee(ModelLayers, nn.Module):
                 in the package when it fits these weights (:func:`fitting_refiner`: trained on a model with
                 the same detector and working scale), else none; None: no refinement.
             kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine, pose_trials,
-                pose_min_inliers, retry_matches).
+                pose_min_inliers, retry_matches, pose_check, covariance_scale, covariance_floor_deg).
         """
         shipped = path is None or (isinstance(path, str) and path in SHIPPED_WEIGHTS)
         weights = weights_path(path or "reference")
@@ -436,7 +474,21 @@ class Coffee(ModelLayers, nn.Module):
                 trials=self.pose_trials,
                 min_inliers=self.pose_min_inliers,
             )
-        return PoseEstimate.of(pose, timings, matches)
+            if pose.ok:
+                floor = np.radians(self.covariance_floor_deg)
+                pose.covariance = pose.covariance.inflated(self.covariance_scale, floor, pose.t)
+            pose, agreement = determine_pose(
+                pose,
+                matches.points0,
+                matches.points1,
+                K0,
+                K1,
+                matches.frame_pixels(self.pose_threshold_px),
+                self.pose_check,
+                method=self.pose_method,
+                refine=self.pose_refine,
+            )
+        return PoseEstimate.of(pose, timings, matches, agreement)
 
     def _pose(
         self, f0: CoffeeFeatures, f1: CoffeeFeatures, K0, K1, range_m: float | None, timings: dict[str, float]

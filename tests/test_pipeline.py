@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from coffee import Coffee
-from coffee.geometry import rotation_error
+from coffee.geometry import PoseCheck, rotation_error
 
 SMALL = {
     # Dense edges (no NMS): at 128 px a minute's training needs every keypoint it can get.
@@ -58,7 +58,9 @@ def checkpoint(pairs, tmp_path_factory, quiet_trainer):
 
 @pytest.fixture(scope="module")
 def model(checkpoint) -> Coffee:
-    return Coffee.from_pretrained(checkpoint)
+    # Every pose the solver finds: the not-determined rule is chosen for the shipped model's matches, and
+    # these tests are about the path, not about a briefly trained model's certainty.
+    return Coffee.from_pretrained(checkpoint, pose_check=PoseCheck())
 
 
 def _numpy_pair(sample):
@@ -142,7 +144,7 @@ def test_the_solver_runs_as_many_trials_as_the_pipeline_asks(pairs, monkeypatch)
         pipeline, "estimate_relative_pose", lambda *a, **k: asked.append(k["trials"]) or real(*a, **k)
     )
     for trials in (1, 4):
-        c = Coffee(shipped.model, refiner=shipped.refiner, pose_trials=trials)
+        c = Coffee(shipped.model, refiner=shipped.refiner, pose_trials=trials, pose_check=PoseCheck())
         result = c.relative_pose(img0, img1, K, sun0, sun1)
         again = real(
             result.keypoints0[result.matches[:, 0]], result.points1, K, K,
@@ -330,9 +332,16 @@ def test_shipped_reference_model_loads_and_runs(pairs):
     model = Coffee.from_pretrained()
     assert model.matcher.n_layers == 9 and not model.training
     img0, img1, K, sun0, sun1 = _numpy_pair(pairs[0])
+    checked = model.relative_pose(img0, img1, K, sun0, sun1)
+    # Frames of 128 px, smaller than any it was validated on: it finds ~100 matches here, about 70 % of them
+    # inliers, and the not-determined rule (chosen at 256-512 px) may turn the pose down, saying why.
+    assert checked.ok or checked.reason.startswith("not determined:"), checked.reason
+    model.pose_check = PoseCheck(resamples=16)
     result = model.relative_pose(img0, img1, K, sun0, sun1)
-    # These frames are of the kind it was trained on: a pose, not a reason (it finds ~100 matches here).
     assert result.ok, result.reason
+    assert 0.0 <= result.agreement <= 1.0
+    if checked.ok:
+        np.testing.assert_allclose(checked.R, result.R, atol=1e-12)  # the rule decides, it does not move
     assert len(result.matches) >= 5 and result.inliers.sum() >= 5
     assert len(result.keypoints0) > 0 and {"extract0", "extract1"} <= set(result.timings)
     # The pose's uncertainty comes with it: a symmetric positive definite rotation covariance (rad^2) of
@@ -352,7 +361,8 @@ def test_shipped_fast_model_is_the_narrow_matcher_and_gives_a_pose(pairs):
 
     meta = json.loads(default_checkpoint("fast").with_suffix(".json").read_text())
     assert "LighterGlue" in meta["licence_note"] and "1551" in meta["validation_by_step"]
-    fast, reference = Coffee.from_pretrained("fast"), Coffee.from_pretrained("reference")
+    # Every pose the solver finds: the shipped not-determined rule is the reference model's (its matches).
+    fast, reference = Coffee.from_pretrained("fast", pose_check=PoseCheck()), Coffee.from_pretrained()
     assert (fast.matcher.n_layers, fast.matcher.descriptor_dim, fast.matcher.num_heads) == (6, 96, 1)
     assert fast.refiner is not None
     # The reference's descriptor weights (its batch-norm statistics moved a little in that run: the json).

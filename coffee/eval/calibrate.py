@@ -38,6 +38,18 @@
     The highest pooled best F1 wins; ``--write`` stores it in the refiner file (with the table in its
     provenance, and in the ``.json`` beside it). The set of matches the pose solver gets does not change.
 
+``pose-check ROOT:SPLIT [ROOT:SPLIT ...] [--resamples N] [--json OUT] [--plot OUT.png]``
+    The rule by which ``Coffee`` calls a found pose not determined (``coffee.geometry.PoseCheck``) and the
+    model of its covariance (``Coffee.covariance_scale``, ``covariance_floor_deg``). Every pair goes
+    through ``Coffee.relative_pose`` with a check that lets every pose through but measures its agreement
+    over ``--resamples`` resamples of the matches; then the grid of (inlier ratio, agreement) thresholds
+    gives the trade-off between poses more than 10 degrees off but returned as found and pairs without a
+    pose, pooled and per set (``--plot`` draws it). The rule kept is the one with the fewest pairs without a
+    pose among those with at most 0.5 % wrong but found (else the fewest wrong). On the poses it keeps, the
+    (scale, floor) grid of the covariance is scored by the coverage of the 95 % bound of ``w^T C^-1 w``
+    (chi-square, 3 degrees of freedom) on each set: the one whose worst set is nearest the 90-98 % band,
+    then whose pooled coverage is nearest 95 %, is kept.
+
 Run on validation sets only: the test splits stay for the final numbers.
 """
 
@@ -382,10 +394,16 @@ def main(argv: list[str] | None = None) -> None:
     mr = sub.add_parser("match-rule", help="sweep the match rule through the pose solver")
     cp = sub.add_parser("compare", help="weights files pair by pair through Coffee.relative_pose")
     rc = sub.add_parser("refiner-confidence", help="sweep the match refiner's confidence scale")
+    pc = sub.add_parser("pose-check", help="the not-determined rule and the covariance model")
+    pc.add_argument("sets", nargs="+", metavar="ROOT:SPLIT", help="validation sets, pooled")
+    pc.add_argument("--checkpoint", default=None, help="weights (.pt or .ckpt); default: the shipped model")
+    pc.add_argument("--resamples", type=int, default=16, help="resamples of the matches a pose (default 16)")
+    pc.add_argument("--json", type=Path, default=None, help="write every pair's measurements here")
+    pc.add_argument("--plot", type=Path, default=None, help="draw the trade-off here (PNG)")
     for q in (ws, mr):
         q.add_argument("root", type=Path, help="root of generated splits (python -m coffee.data.generate)")
         q.add_argument("--split", default="val")
-    for q in (ws, mr, cp, rc):
+    for q in (ws, mr, cp, rc, pc):
         q.add_argument("--pairs", type=int, default=None, help="first N pairs of each set (default: all)")
     rc.add_argument("sets", nargs="+", metavar="ROOT:SPLIT", help="validation sets, pooled")
     rc.add_argument("--checkpoint", default=None, help="weights (.pt or .ckpt); default: the shipped model")
@@ -439,6 +457,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.what == "refiner-confidence":
         _refiner_confidence(args, p)
         return
+    if args.what == "pose-check":
+        _pose_check(args, p)
+        return
     samples = load_pairs(args.root, args.split, args.pairs)
     if args.what == "working-scale":
         frames = [s[k] for s in samples for k in ("image0", "image1")]
@@ -477,6 +498,133 @@ def main(argv: list[str] | None = None) -> None:
         )
     if args.json is not None:
         args.json.write_text(json.dumps([r.__dict__ for r in results], indent=2))
+
+
+# The pose-check sweep's grids (python -m coffee.eval.calibrate pose-check).
+RATIOS = (0.0, 0.5, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9)
+AGREEMENTS = (0.0, 0.25, 0.4, 0.5, 0.6, 0.75)
+COVARIANCE_SCALES = (1.0, 1.5, 2.0, 3.0, 4.0)
+COVARIANCE_FLOORS_DEG = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5)
+WRONG_BAR = 0.005  # the target's share of wrong poses returned as found
+
+
+@dataclass
+class CheckedPose:
+    """One pair through ``relative_pose`` with a permissive check: what the rule and covariance read."""
+
+    set: str
+    ok: bool
+    error_deg: float
+    ratio: float
+    agreement: float
+    w: list[float]
+    covariance: list[list[float]]
+
+
+def pose_check_rows(coffee: Coffee, samples: Sequence[dict], names: Sequence[str], resamples: int) -> list:
+    """Every pair through ``coffee.relative_pose`` with a check that keeps every pose and measures its
+    agreement, with the solver's own covariance (scale 1, no floor)."""
+    from coffee.eval.data import sample_frames
+    from coffee.geometry import PoseCheck, rotation_vector
+
+    coffee.pose_check = PoseCheck(resamples=resamples)
+    coffee.covariance_scale, coffee.covariance_floor_deg = 1.0, 0.0
+    rows = []
+    for s, name in zip(samples, names):
+        f = sample_frames(s)
+        est = coffee.relative_pose(f.image0, f.image1, f.K0, f.sun0, f.sun1, K1=f.K1)
+        R_true = np.asarray(s["T_0to1"], np.float64).reshape(4, 4)[:3, :3]
+        w = rotation_vector(R_true @ est.R.T)  # R_true = expm([w]x) @ R
+        ratio = float(est.inliers.mean()) if len(est.inliers) else 0.0
+        cov = est.rotation_covariance.tolist()
+        error = math.degrees(float(np.linalg.norm(w)))
+        rows.append(CheckedPose(name, bool(est.ok), error, ratio, float(est.agreement), w.tolist(), cov))
+    return rows
+
+
+def check_outcome(
+    rows: Sequence[CheckedPose], ratio: float, agreement: float
+) -> tuple[np.ndarray, float, float]:
+    """Which poses a rule keeps (mask), and its shares of wrong-but-found and of no-pose pairs."""
+    kept = np.array([r.ok and r.ratio >= ratio and not (r.agreement < agreement) for r in rows], bool)
+    wrong = np.array([r.error_deg > 10.0 for r in rows])
+    n = max(len(rows), 1)
+    return kept, float((kept & wrong).sum() / n), float((~kept).sum() / n)
+
+
+def coverage(rows: Sequence[CheckedPose], scale: float, floor_deg: float) -> float:
+    """The share of poses whose ``w^T C^-1 w`` is inside the chi-square(3) 95 % bound (C scaled, floored)."""
+    from coffee.eval.bench.uncertainty import CHI2_95
+
+    inside = []
+    for r in rows:
+        C = scale**2 * np.asarray(r.covariance) + math.radians(floor_deg) ** 2 * np.eye(3)
+        w = np.asarray(r.w)
+        nees = float(w @ np.linalg.solve(C, w)) if np.isfinite(C).all() else math.inf
+        inside.append(nees < CHI2_95["rotation"])
+    return float(np.mean(inside)) if inside else float("nan")
+
+
+def _pose_check(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
+    samples, names = _pooled_sets(args.sets, args.pairs, p)
+    coffee = Coffee.from_pretrained(args.checkpoint)
+    rows = pose_check_rows(coffee, samples, names, args.resamples)
+    legend = list(dict.fromkeys(names))
+    found = sum(r.ok for r in rows)
+    print(f"{len(rows)} pairs, {found} found by the solver; wrong = more than 10 deg off but returned")
+    grid = []
+    for ratio, agreement in itertools.product(RATIOS, AGREEMENTS):
+        kept, wrong, none = check_outcome(rows, ratio, agreement)
+        by_set = {n: check_outcome([r for r in rows if r.set == n], ratio, agreement)[1:] for n in legend}
+        grid.append((ratio, agreement, wrong, none, by_set))
+    pareto = []
+    for g in sorted(grid, key=lambda g: (g[2], g[3])):
+        if not pareto or g[3] < pareto[-1][3]:
+            pareto.append(g)
+    print(
+        f"{'ratio':>6} {'agree':>6} {'wrong':>7} {'no pose':>8}  "
+        + "  ".join(f"[{i}]" for i in range(len(legend)))
+    )
+    for i, name in enumerate(legend):
+        print(f"  [{i}] {name}: {names.count(name)} pairs (wrong / no pose, %)")
+    for ratio, agreement, wrong, none, by_set in pareto:
+        cells = "  ".join(f"{100 * w:.0f}/{100 * n:.0f}" for w, n in by_set.values())
+        print(f"{ratio:>6.2f} {agreement:>6.2f} {100 * wrong:>6.1f}% {100 * none:>7.1f}%  {cells}")
+    meets = [g for g in grid if g[2] <= WRONG_BAR]
+    ratio, agreement, wrong, none, _ = min(
+        meets or grid, key=lambda g: (g[3], g[2]) if meets else (g[2], g[3])
+    )
+    print(
+        f"kept: PoseCheck(min_inlier_ratio={ratio}, resamples={args.resamples}, min_agreement={agreement}): "
+        f"{100 * wrong:.1f}% wrong but found, {100 * none:.1f}% no pose"
+    )
+    kept, _, _ = check_outcome(rows, ratio, agreement)
+    returned = [r for r, k in zip(rows, kept) if k]
+
+    def band(scale: float, floor: float) -> tuple[float, float]:
+        per_set = [coverage([r for r in returned if r.set == n], scale, floor) for n in legend]
+        per_set = [c for c in per_set if np.isfinite(c)]
+        outside = max([max(0.90 - c, c - 0.98, 0.0) for c in per_set] or [1.0])
+        return outside, abs(coverage(returned, scale, floor) - 0.95)
+
+    scale, floor = min(itertools.product(COVARIANCE_SCALES, COVARIANCE_FLOORS_DEG), key=lambda sf: band(*sf))
+    print(
+        "covariance: 95 % bound coverage of the returned poses, by set: "
+        + ", ".join(
+            f"[{i}] {100 * coverage([r for r in returned if r.set == n], scale, floor):.0f}%"
+            for i, n in enumerate(legend)
+        )
+        + f"; pooled {100 * coverage(returned, scale, floor):.0f}% (solver's alone: "
+        f"{100 * coverage(returned, 1.0, 0.0):.0f}%)"
+    )
+    print(f"kept: covariance_scale={scale}, covariance_floor_deg={floor}")
+    if args.json is not None:
+        args.json.write_text(json.dumps([r.__dict__ for r in rows]))
+    if args.plot is not None:
+        from coffee.eval.plots import plot_pose_check_tradeoff
+
+        plot_pose_check_tradeoff(grid, legend, (ratio, agreement), args.plot)
+        print(f"wrote {args.plot}")
 
 
 if __name__ == "__main__":

@@ -86,6 +86,36 @@ def plot_tradeoff(results: dict[str, Any], path: Path) -> Path:
     return _save(fig, path)
 
 
+def plot_pose_check_tradeoff(grid: list, sets: list[str], kept: tuple[float, float], path: Path) -> Path:
+    """The not-determined rule's trade-off (``python -m coffee.eval.calibrate pose-check``): for each
+    (inlier ratio, agreement) threshold pair, the pairs without a pose against the wrong poses returned as
+    found, pooled over the sets; the rule kept is ringed."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    by_agreement: dict[float, list] = {}
+    for ratio, agreement, wrong, none, _ in grid:
+        by_agreement.setdefault(agreement, []).append((none, wrong, ratio))
+    for agreement, points in sorted(by_agreement.items()):
+        points.sort(key=lambda p: p[2])
+        ax.plot([100 * p[0] for p in points], [100 * p[1] for p in points], "o-", ms=3,
+                label=f"agreement >= {agreement:.2f}")  # fmt: skip
+    for ratio, agreement, wrong, none, _ in grid:
+        if (ratio, agreement) == kept:
+            ax.scatter([100 * none], [100 * wrong], s=160, facecolors="none", edgecolors="black", zorder=3)
+            ax.annotate(f"ratio >= {ratio:.2f}", (100 * none, 100 * wrong), xytext=(6, 6),
+                        textcoords="offset points", fontsize=7)  # fmt: skip
+    ax.axhline(0.5, color="grey", lw=0.8, ls="--")
+    ax.set(
+        xlabel="pairs without a pose (%)",
+        ylabel="more than 10 deg off, returned as found (%)",
+        title=f"Not determined: the trade-off on {len(sets)} validation sets (lines: inlier ratio 0 to 0.9)",
+    )
+    ax.title.set_fontsize(8)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=6)
+    return _save(fig, path)
+
+
 def plot_bias(results: dict[str, Any], path: Path) -> Path:
     ks = results["meta"]["pose_ks"]
     plt = _pyplot()

@@ -27,7 +27,13 @@ import torch
 from coffee.eval import baselines
 from coffee.eval.baselines import FeatureMethod
 from coffee.eval.data import sample_frames
-from coffee.geometry import estimate_relative_pose, rotation_angle, rotation_error, rotation_vector
+from coffee.geometry import (
+    determine_pose,
+    estimate_relative_pose,
+    rotation_angle,
+    rotation_error,
+    rotation_vector,
+)
 from coffee.matching import ground_truth_matches, metrics
 from coffee.model import CoffeeFeatures
 from coffee.pipeline import Coffee, frame_pixels
@@ -190,6 +196,7 @@ def run_baseline(
     ratio: float = 0.8,
     refine: bool = False,
     oracle_px: float | None = None,
+    checked_as: Coffee | None = None,
 ) -> MethodRun:
     """A baseline's matches, the ``pose_k`` best into MAGSAC five-point (1 px), as the evaluation solves.
 
@@ -201,6 +208,9 @@ def run_baseline(
             pose: ``coffee.matching.metrics.pixel_errors``) puts within this many pixels of their partner,
             a perfect rejection of the wrong matches (the run is named so and counts the matches kept).
             None: every match, the baseline as users run it.
+        checked_as: a ``Coffee`` whose not-determined rule (``pose_check``) and covariance model
+            (``covariance_scale``, ``covariance_floor_deg``) the baseline's poses go through too, so that the
+            two are compared through the same rule (the run is named so). None: the solver's poses as found.
 
     Raises:
         ValueError: the method is unavailable here (its reason, e.g. the package to install).
@@ -229,10 +239,18 @@ def run_baseline(
             threshold_px=1.0,
             refine=refine,
         )
+        if checked_as is not None and pose.ok:
+            floor = math.radians(checked_as.covariance_floor_deg)
+            pose.covariance = pose.covariance.inflated(checked_as.covariance_scale, floor, pose.t)
+            kp0, kp1 = f0.keypoints[top[:, 0]], f1.keypoints[top[:, 1]]
+            pose, _ = determine_pose(
+                pose, kp0, kp1, f.K0, f.K1, 1.0, checked_as.pose_check, method="magsac", refine=refine
+            )
         n = len(matches) if oracle_px is None else len(top)
         return pose.ok, pose.R, n, pose.reason, pose.covariance.rotation
 
     name = method.name if oracle_px is None else f"{method.name}, matches within {oracle_px:g} px"
+    name += "" if checked_as is None else ", COFFEE's pose check"
     return timed_runs(samples, name, one)
 
 

@@ -31,6 +31,9 @@ _EXPORTS = {
     "RelativePoseEstimator": "coffee.geometry.pose",
     "estimate_relative_pose": "coffee.geometry.pose",
     "translation_angle_error": "coffee.geometry.pose",
+    "PoseCheck": "coffee.geometry.determinacy",
+    "determine_pose": "coffee.geometry.determinacy",
+    "pose_agreement": "coffee.geometry.determinacy",
     "PoseCovariance": "coffee.geometry.uncertainty",
     "pose_covariance": "coffee.geometry.uncertainty",
     "pose_matrix": "coffee.geometry.rotation",
@@ -42,12 +45,14 @@ _EXPORTS = {
 __all__ = [
     "POSE_METHODS",
     "LightDirection",
+    "PoseCheck",
     "PoseCovariance",
     "RelativePose",
     "RelativePoseEstimator",
     "SampsonError",
     "check_intrinsics",
     "check_sun",
+    "determine_pose",
     "essential_from_pose",
     "estimate_relative_pose",
     "fundamental_from_essential",
@@ -55,6 +60,7 @@ __all__ = [
     "light_direction_at",
     "light_frame",
     "pixel_grid",
+    "pose_agreement",
     "pose_covariance",
     "pose_matrix",
     "project",
@@ -71,6 +77,7 @@ __all__ = [
 
 if TYPE_CHECKING:  # static analysers and IDEs see the real names
     from coffee.geometry.camera import check_intrinsics, pixel_grid, project, transform_points, unproject
+    from coffee.geometry.determinacy import PoseCheck, determine_pose, pose_agreement
     from coffee.geometry.epipolar import (
         SampsonError,
         essential_from_pose,

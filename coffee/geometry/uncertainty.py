@@ -50,6 +50,19 @@ class PoseCovariance:
         """The rotation's 1-sigma error along its worst axis, in radians (inf when not determined)."""
         return rotation_std_rad(self.rotation)
 
+    def inflated(self, scale: float, floor_rad: float, t: np.ndarray) -> PoseCovariance:
+        """``scale^2 C + floor_rad^2 I``: the noise the residuals show, times ``scale``, and an error that
+        does not average out over the inliers (a systematic one: a bias of the matches, the surface's
+        own), ``floor_rad`` radians on every axis (of the direction: on the plane normal to ``t`` (3,))."""
+        t = np.asarray(t, np.float64).reshape(3)
+        tangent = np.eye(3) - np.outer(t, t) / max(float(t @ t), 1e-300)
+        return PoseCovariance(
+            rotation=scale**2 * self.rotation + floor_rad**2 * np.eye(3),
+            translation=scale**2 * self.translation + floor_rad**2 * tangent,
+            sigma=self.sigma,
+            num_inliers=self.num_inliers,
+        )
+
     @classmethod
     def undetermined(cls, num_inliers: int = 0) -> PoseCovariance:
         """An infinite covariance: too few inliers, or a degenerate set of them."""

@@ -9,7 +9,8 @@ normalised squared error ``e^T C^-1 e`` a chi-square: three degrees of freedom f
   covariance alone, for two geometries, the default approach (10 body radii, f = 3000 px) and a close one
   (3 radii, f = 1000 px).
 - ``--sets ROOT:SPLIT ...``: on rendered pairs, COFFEE through ``Coffee.relative_pose`` and SIFT + MAGSAC
-  through the same solver, per set: the median and the 95 % coverage of the rotation's ``w^T C^-1 w``, the
+  through the same solver, as found and through COFFEE's not-determined rule and covariance model
+  (``SIFT+check``), per set: the median and the 95 % coverage of the rotation's ``w^T C^-1 w``, the
   poses more than 10 degrees off but returned as found, and what a bound on the covariance's worst-axis
   1-sigma would trade (no pose against wrong but found). ``--plot`` draws the reliability plot (the quantiles
   of ``w^T C^-1 w`` against the chi-square's).
@@ -156,6 +157,7 @@ def _sets(args: argparse.Namespace) -> None:
         samples = load_pairs(root, split, args.pairs)
         runs[f"{spec} COFFEE"] = run_coffee(coffee, samples)
         runs[f"{spec} SIFT"] = run_baseline(samples, "sift", refine=args.pose_refine)
+        runs[f"{spec} SIFT+check"] = run_baseline(samples, "sift", refine=args.pose_refine, checked_as=coffee)
     rows = {label: run_calibration(run) for label, run in runs.items()}
     width = max(len(label) for label in rows) + 2
     keys = [k for k in next(iter(rows.values())) if not k.startswith("<")]

@@ -1,0 +1,175 @@
+"""Is a found pose determined by its matches? The rule that turns an undetermined pose into "no pose".
+
+A robust solver always returns the pose that explains the most matches, even when the matches cannot pin a
+pose down: a dozen weak matches on a smooth body, or a set of which a different pose explains nearly as much.
+Such a pose is often far off, and a navigation filter cannot tell it from a good one. Two measurements of the
+matches say whether the pose rests on them firmly:
+
+- the **inlier ratio**: the share of the matches the pose explains. A model whose match rule keeps confident
+  matches only gives nearly all of them to a right pose; a wrong pose explains a part of them.
+- the **agreement**: the share of bootstrap resamples of the matches (drawn with replacement) whose solved
+  pose lies within ``agreement_deg`` of the pose. A pose that the same solver finds again on most resamples
+  is a clear mode of the matches; one that it does not is one of several poses explaining them about
+  equally well (an ambiguous mode), or rests on a few matches that decide it alone.
+
+:class:`PoseCheck` holds the rule's thresholds; :func:`determine_pose` applies it to a solver's result.
+``coffee.Coffee`` applies the rule it ships with (``coffee.pipeline.POSE_CHECK``, chosen on validation sets
+by ``python -m coffee.eval.calibrate pose-check``); ``PoseCheck()`` lets every found pose through.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from coffee.checks import check_count
+from coffee.geometry.pose import RelativePose, estimate_relative_pose
+from coffee.geometry.rotation import rotation_angle
+
+__all__ = ["PoseCheck", "determine_pose", "pose_agreement"]
+
+
+@dataclass(frozen=True)
+class PoseCheck:
+    """When a found pose counts as determined (:func:`determine_pose`).
+
+    Attributes:
+        min_inlier_ratio: the fewest of the matches, as a fraction, the pose must explain (its inliers).
+        resamples: bootstrap resamples of the matches solved again to measure the pose's agreement; 0 skips
+            the measurement (and the agreement test).
+        min_agreement: the smallest fraction of the resamples whose pose must lie within ``agreement_deg``.
+        agreement_deg: how close, in degrees of rotation, a resample's pose must be to agree.
+        max_rotation_std_deg: the largest worst-axis 1-sigma of the pose's rotation covariance, in degrees.
+        seed: seed of the resampling (the same matches give the same verdict).
+    """
+
+    min_inlier_ratio: float = 0.0
+    resamples: int = 0
+    min_agreement: float = 0.0
+    agreement_deg: float = 5.0
+    max_rotation_std_deg: float = math.inf
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_count(self.resamples, "PoseCheck.resamples", 0)
+        for name in ("min_inlier_ratio", "min_agreement"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"PoseCheck.{name} is a fraction in [0, 1], got {value}")
+        if not self.agreement_deg > 0:
+            raise ValueError(f"PoseCheck.agreement_deg must be positive, got {self.agreement_deg}")
+        if not self.max_rotation_std_deg > 0:
+            raise ValueError(
+                f"PoseCheck.max_rotation_std_deg must be positive, got {self.max_rotation_std_deg}"
+            )
+        if self.min_agreement > 0 and self.resamples == 0:
+            raise ValueError("PoseCheck.min_agreement needs resamples > 0 to measure the agreement")
+
+
+def pose_agreement(
+    pose: RelativePose,
+    kpts0: np.ndarray,
+    kpts1: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    threshold_px: float,
+    resamples: int,
+    agreement_deg: float = 5.0,
+    method: str = "magsac",
+    refine: bool = False,
+    seed: int = 0,
+) -> float:
+    """The share of ``resamples`` bootstrap resamples of the matches whose pose is within ``agreement_deg``.
+
+    Each resample draws len(matches) of the matches with replacement and solves it with one run of the same
+    solver (``estimate_relative_pose`` with ``method``, ``threshold_px`` and ``refine``); a resample the
+    solver finds no pose on does not agree.
+
+    Args:
+        pose: the solver's pose on all the matches (``ok``).
+        kpts0, kpts1: (N,2) the matches' pixels in frames 0 and 1, as the solver was given them.
+        K0, K1: (3,3) intrinsics.
+
+    Returns:
+        A fraction in [0, 1] (nan when ``resamples`` is 0 or the pose was not found).
+    """
+    resamples = check_count(resamples, "resamples", 0)
+    if resamples == 0 or not pose.ok:
+        return float("nan")
+    p0, p1 = np.asarray(kpts0, np.float64).reshape(-1, 2), np.asarray(kpts1, np.float64).reshape(-1, 2)
+    if len(p0) != len(p1):
+        raise ValueError(f"kpts0 and kpts1 must have the same length, got {len(p0)} and {len(p1)}")
+    rng = np.random.default_rng(seed)
+    limit = math.radians(agreement_deg)
+    agree = 0
+    for _ in range(resamples):
+        rows = rng.integers(0, len(p0), len(p0))
+        again = estimate_relative_pose(
+            p0[rows], p1[rows], K0, K1, method=method, threshold_px=threshold_px, refine=refine, trials=1
+        )
+        agree += bool(again.ok and rotation_angle(again.R @ pose.R.T) <= limit)
+    return agree / resamples
+
+
+def determine_pose(
+    pose: RelativePose,
+    kpts0: np.ndarray,
+    kpts1: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    threshold_px: float,
+    check: PoseCheck,
+    method: str = "magsac",
+    refine: bool = False,
+) -> tuple[RelativePose, float]:
+    """The solver's pose if ``check`` finds it determined, else "no pose" with the reason; and its agreement.
+
+    Args:
+        pose: :func:`coffee.geometry.estimate_relative_pose` on the matches ``(kpts0, kpts1)`` (N,2) pixels.
+        K0, K1: (3,3) intrinsics; threshold_px, method, refine: the solver's settings (the resamples use
+            them too).
+        check: the rule.
+
+    Returns:
+        ``(pose, agreement)``: the pose itself or ``RelativePose.failure`` naming the test it failed
+        ("not determined: ..."), and the agreement measured (nan when not measured).
+    """
+    if not pose.ok:
+        return pose, float("nan")
+    n = len(pose.inliers)
+    ratio = pose.num_inliers / max(n, 1)
+    if ratio < check.min_inlier_ratio:
+        reason = (
+            f"not determined: the pose explains {pose.num_inliers} of {n} matches ({ratio:.0%}), "
+            f"under {check.min_inlier_ratio:.0%}"
+        )
+        return RelativePose.failure(reason, n, pose.method, pose.time_s), float("nan")
+    std_deg = math.degrees(pose.covariance.rotation_std_rad)
+    if std_deg > check.max_rotation_std_deg:
+        reason = (
+            f"not determined: rotation 1-sigma {std_deg:.2f} deg over {check.max_rotation_std_deg:g} deg "
+            "(the inliers pin the pose down poorly)"
+        )
+        return RelativePose.failure(reason, n, pose.method, pose.time_s), float("nan")
+    agreement = pose_agreement(
+        pose,
+        kpts0,
+        kpts1,
+        K0,
+        K1,
+        threshold_px,
+        check.resamples,
+        check.agreement_deg,
+        method,
+        refine,
+        check.seed,
+    )
+    if check.resamples and agreement < check.min_agreement:
+        reason = (
+            f"not determined: {agreement:.0%} of {check.resamples} resamples of the matches give a pose "
+            f"within {check.agreement_deg:g} deg of it, under {check.min_agreement:.0%} (an ambiguous pose)"
+        )
+        return RelativePose.failure(reason, n, pose.method, pose.time_s), agreement
+    return pose, agreement
