@@ -57,3 +57,4 @@ nav:
       - 2026-12-24 The results page before the 0.1 release: notes/2026-12-24-results-page.md
       - 2026-12-24 XFeat's LighterGlue as the matcher (coffee-fast.pt): notes/2026-12-24-xfeat-lighterglue.md
       - 2026-12-25 The 0.1 release, start-up and the pose covariance: notes/2026-12-25-release.md
+      - 2026-12-25 Not determined, and a covariance with a floor: notes/2026-12-25-not-determined.md

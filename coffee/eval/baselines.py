@@ -31,6 +31,7 @@ from omegaconf import OmegaConf
 
 from coffee.config import config_dir
 from coffee.eval.data import as_image
+from coffee.geometry.determinacy import PoseCheck
 from coffee.geometry.pose import MIN_MATCHES
 from coffee.matching import metrics
 
@@ -173,6 +174,10 @@ class FeatureMethod(ABC):
     def pose_min_inliers(self) -> int:
         """The fewest inliers the pose solver may rest this method's pose on (the five-point solver's 5)."""
         return MIN_MATCHES
+
+    def pose_check(self) -> PoseCheck:
+        """When this method's found pose counts as determined (``coffee.geometry.PoseCheck``): every one."""
+        return PoseCheck()
 
     def match_points(self, feats0: Features, feats1: Features, matches: np.ndarray) -> np.ndarray:
         """(L,2) frame-1 positions of matches (L,2), as the method hands them to the pose solver: the

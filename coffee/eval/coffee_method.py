@@ -18,6 +18,7 @@ import torch
 
 from coffee.checks import as_numpy
 from coffee.eval.baselines import FeatureMethod, Features
+from coffee.geometry import PoseCheck
 from coffee.model import CoffeeFeatures, CoffeeModel, MatchRule
 from coffee.pipeline import Coffee, Matches, frame_pixels
 
@@ -128,6 +129,10 @@ class CoffeeMethod(FeatureMethod):
     def pose_min_inliers(self) -> int:
         """The pipeline's own (``Coffee.pose_min_inliers``)."""
         return self.coffee.pose_min_inliers
+
+    def pose_check(self) -> PoseCheck:
+        """The pipeline's own not-determined rule (``Coffee.pose_check``)."""
+        return self.coffee.pose_check
 
     def pose_threshold(self, feats0: Features, feats1: Features, threshold_px: float) -> float:
         """``threshold_px`` (working-frame pixels, as the pipeline's) in this pair's pixels."""

@@ -32,7 +32,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from coffee.checks import as_numpy
 from coffee.eval import plots, report
 from coffee.eval.baselines import FeatureMethod
-from coffee.geometry import estimate_relative_pose
+from coffee.geometry import determine_pose, estimate_relative_pose
 from coffee.matching import metrics
 from coffee.timing import stage
 
@@ -113,6 +113,17 @@ def _evaluate_pair(
                 refine=refine,
                 trials=pose_trials,
                 min_inliers=method.pose_min_inliers(),
+            )
+            pose, _ = determine_pose(
+                pose,
+                f0.keypoints[matches[top, 0]],
+                points1[top],
+                K0,
+                K1,
+                threshold,
+                method.pose_check(),
+                method=pose_method,
+                refine=refine,
             )
         rec.t_pose.setdefault(k, []).append(pose_time["pose"])
         # No pose: the identity (RelativePose.R is the identity when ok is False).

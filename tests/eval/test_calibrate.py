@@ -6,12 +6,15 @@ import pytest
 
 from coffee.data import AsteroidPairs
 from coffee.eval import calibrate
+from coffee.geometry import PoseCheck
 from coffee.pipeline import Coffee
 
 
 @pytest.fixture(scope="module")
 def coffee() -> Coffee:
-    return Coffee.from_pretrained().eval()
+    # Every pose the solver finds: on the 128 px tiny pairs the not-determined rule turns most poses down,
+    # and these tests are about the sweeps' mechanics.
+    return Coffee.from_pretrained(pose_check=PoseCheck()).eval()
 
 
 def test_sweep_pools_sets_and_restores_the_rule(coffee: Coffee, tiny_pairs_root) -> None:
@@ -98,7 +101,9 @@ def test_paired_test_counts_and_ranks() -> None:
 def test_paired_errors_follow_the_pipeline(coffee: Coffee, tiny_pairs_root) -> None:
     val = AsteroidPairs(tiny_pairs_root, "val")
     samples = [val[0], val[1]]
-    loose = Coffee(coffee.model, pose_threshold_px=1e-4)  # the same matches, another pose
+    loose = Coffee(
+        coffee.model, pose_threshold_px=1e-4, pose_check=PoseCheck()
+    )  # the same matches, another pose
     e = calibrate.paired_rotation_errors([coffee, coffee, loose], samples)
     assert e.shape == (3, 2) and (e >= 0).all() and (e <= 180).all()
     assert (e[0] == e[1]).all()  # deterministic: the same model gives the same pose

@@ -1,4 +1,5 @@
-"""The not-determined rule (coffee.geometry.determinacy) and the covariance model (PoseCovariance.inflated)."""
+"""The not-determined rule (coffee.geometry.determinacy) and the covariance model
+(PoseCovariance.inflated)."""
 
 from __future__ import annotations
 

@@ -136,12 +136,16 @@ def _numpy(s: dict) -> tuple:
 
 def test_coffee_hands_the_solver_the_refined_positions(tiny_pairs):
     from coffee import Coffee
+    from coffee.geometry import PoseCheck
 
     shipped = Coffee.from_pretrained()  # the shipped refiner names the shipped weights: loaded
     assert isinstance(shipped.refiner, MatchRefiner) and shipped.refiner.iterations >= 1
-    bare = Coffee.from_pretrained(refiner=None)
-    zero = Coffee(bare.model, refiner=_constant(MatchRefiner(), 0.0, 0.0))
-    shift = Coffee(bare.model, refiner=_constant(MatchRefiner(iterations=1), 1.0, 0.0))
+    # Every pose the solver finds (128 px tiny pairs: the not-determined rule may turn them down).
+    bare = Coffee.from_pretrained(refiner=None, pose_check=PoseCheck())
+    zero = Coffee(bare.model, refiner=_constant(MatchRefiner(), 0.0, 0.0), pose_check=PoseCheck())
+    shift = Coffee(
+        bare.model, refiner=_constant(MatchRefiner(iterations=1), 1.0, 0.0), pose_check=PoseCheck()
+    )
     im0, im1, K, sun0, sun1 = _numpy(tiny_pairs[0])
     a, z, m = (c.relative_pose(im0, im1, K, sun0, sun1) for c in (bare, zero, shift))
     assert a.ok and len(a.matches) >= 5

@@ -45,6 +45,7 @@ def test_oracle_keeps_only_the_matches_the_truth_allows(tmp_path):
 def test_ceiling_hands_the_solver_every_ground_truth_match(tmp_path):
 
     from coffee.data import AsteroidPairs, make_tiny_split
+    from coffee.geometry import PoseCheck
     from coffee.geometry.working_frame import WorkingFrameSampler
     from coffee.matching import ground_truth_matches
     from coffee.model import REFERENCE_WORKING_SCALE
@@ -52,7 +53,9 @@ def test_ceiling_hands_the_solver_every_ground_truth_match(tmp_path):
 
     make_tiny_split(tmp_path / "data", "test", num_pairs=2, image_size=128, seed=4)
     samples = [AsteroidPairs(tmp_path / "data", "test")[i] for i in range(2)]
-    coffee = Coffee.from_pretrained()
+    # Every pose the solver finds: 13-32 true matches on 128 px frames are few enough for the not-determined
+    # rule to turn a pose down, and this test is about what the solver is handed.
+    coffee = Coffee.from_pretrained(pose_check=PoseCheck())
     # At the reference data's scale and its 1 px spacing (the shipped frame is twice as fine, its keypoints
     # 2 px apart): enough 1 px matches on 128 px frames.
     coffee.model.working = WorkingFrameSampler(REFERENCE_WORKING_SCALE)

@@ -23,10 +23,12 @@ def test_bench_uncertainty_on_rendered_sets_prints_both_methods_and_the_plot(tmp
     main(["uncertainty", "--sets", f"{tmp_path}:val", "--plot", str(plot)])
     out = capsys.readouterr().out
     rows = [line.split() for line in out.splitlines() if line.startswith(f"{tmp_path}:val")]
-    assert [r[1] for r in rows] == ["COFFEE", "SIFT"], out
+    assert [r[1] for r in rows] == ["COFFEE", "SIFT", "SIFT+check"], out
     for r in rows:
         assert int(r[2]) == 2 and 0 <= int(r[3]) <= 2  # pairs, poses
         assert len(r) == 2 + 5 + 5  # label, five figures, five bounds of the trade-off
+    # COFFEE's not-determined rule on SIFT's poses only ever turns poses down.
+    assert int(rows[2][3]) <= int(rows[1][3])
     assert plot.stat().st_size > 1000
 
 
