@@ -335,7 +335,7 @@ def test_shipped_reference_model_loads_and_runs(pairs):
     checked = model.relative_pose(img0, img1, K, sun0, sun1)
     # Frames of 128 px, smaller than any it was validated on: it finds ~100 matches here, about 70 % of them
     # inliers, and the not-determined rule (chosen at 256-512 px) may turn the pose down, saying why.
-    assert checked.ok or checked.reason.startswith("not determined:"), checked.reason
+    assert checked.ok or checked.reason.startswith("not determined, "), checked.reason
     model.pose_check = PoseCheck(resamples=16)
     result = model.relative_pose(img0, img1, K, sun0, sun1)
     assert result.ok, result.reason

@@ -134,7 +134,7 @@ def determine_pose(
 
     Returns:
         ``(pose, agreement)``: the pose itself or ``RelativePose.failure`` naming the test it failed
-        ("not determined: ..."), and the agreement measured (nan when not measured).
+        ("not determined, ambiguous: ..." and the like), and the agreement measured (nan when not measured).
     """
     if not pose.ok:
         return pose, float("nan")
@@ -142,15 +142,15 @@ def determine_pose(
     ratio = pose.num_inliers / max(n, 1)
     if ratio < check.min_inlier_ratio:
         reason = (
-            f"not determined: the pose explains {pose.num_inliers} of {n} matches ({ratio:.0%}), "
-            f"under {check.min_inlier_ratio:.0%}"
+            f"not determined, low inlier ratio: the pose explains {pose.num_inliers} of {n} matches "
+            f"({ratio:.0%}), under {check.min_inlier_ratio:.0%}"
         )
         return RelativePose.failure(reason, n, pose.method, pose.time_s), float("nan")
     std_deg = math.degrees(pose.covariance.rotation_std_rad)
     if std_deg > check.max_rotation_std_deg:
         reason = (
-            f"not determined: rotation 1-sigma {std_deg:.2f} deg over {check.max_rotation_std_deg:g} deg "
-            "(the inliers pin the pose down poorly)"
+            f"not determined, large covariance: rotation 1-sigma {std_deg:.2f} deg over "
+            f"{check.max_rotation_std_deg:g} deg (the inliers pin the pose down poorly)"
         )
         return RelativePose.failure(reason, n, pose.method, pose.time_s), float("nan")
     agreement = pose_agreement(
@@ -168,8 +168,8 @@ def determine_pose(
     )
     if check.resamples and agreement < check.min_agreement:
         reason = (
-            f"not determined: {agreement:.0%} of {check.resamples} resamples of the matches give a pose "
-            f"within {check.agreement_deg:g} deg of it, under {check.min_agreement:.0%} (an ambiguous pose)"
+            f"not determined, ambiguous: {agreement:.0%} of {check.resamples} resamples of the matches give "
+            f"a pose within {check.agreement_deg:g} deg of it, under {check.min_agreement:.0%}"
         )
         return RelativePose.failure(reason, n, pose.method, pose.time_s), agreement
     return pose, agreement

@@ -37,7 +37,7 @@ def test_a_pose_resting_on_many_clean_matches_is_determined_and_agrees_with_its_
 def test_a_pose_explaining_too_few_of_the_matches_is_not_determined():
     m = synthetic_matches(200, outlier_ratio=0.5, noise_px=0.5, distance=3.0, focal=1000.0, seed=4)
     pose, agreement = _determine(m)
-    assert not pose.ok and pose.reason.startswith("not determined: the pose explains")
+    assert not pose.ok and pose.reason.startswith("not determined, low inlier ratio: the pose explains")
     assert np.isnan(agreement)  # the cheaper test decided first
     assert not pose.inliers.any() and len(pose.inliers) == 200
     # Without the ratio test the same pose passes: the matches' inliers determine it.
@@ -60,7 +60,7 @@ def test_random_matches_give_a_pose_their_resamples_do_not_find_again():
             continue
         agreement = pose_agreement(pose, p0, p1, K, K, 1.0, resamples=16, refine=True)
         out, _ = determine_pose(pose, p0, p1, K, K, 1.0, PoseCheck(resamples=16, min_agreement=0.6))
-        assert agreement < 0.6 and not out.ok and "resamples" in out.reason
+        assert agreement < 0.6 and not out.ok and out.reason.startswith("not determined, ambiguous:")
         rejected += 1
     assert rejected >= 3
 
@@ -78,7 +78,7 @@ def test_the_agreement_is_reproducible_and_nan_when_not_measured():
 def test_a_large_covariance_is_not_determined():
     m = synthetic_matches(100, outlier_ratio=0.0, noise_px=0.5, distance=3.0, focal=1000.0, seed=7)
     pose, _ = _determine(m, PoseCheck(max_rotation_std_deg=1e-6))
-    assert not pose.ok and "1-sigma" in pose.reason
+    assert not pose.ok and pose.reason.startswith("not determined, large covariance:")
 
 
 @pytest.mark.parametrize(
