@@ -38,7 +38,7 @@
     The highest pooled best F1 wins; ``--write`` stores it in the refiner file (with the table in its
     provenance, and in the ``.json`` beside it). The set of matches the pose solver gets does not change.
 
-``pose-check ROOT:SPLIT [ROOT:SPLIT ...] [--resamples N] [--json OUT] [--plot OUT.png]``
+``pose-check ROOT:SPLIT [ROOT:SPLIT ...] [--resamples N] [--agreement-chi2 X] [--json OUT] [--plot PNG]``
     The rule by which ``Coffee`` calls a found pose not determined (``coffee.geometry.PoseCheck``) and the
     model of its covariance (``Coffee.covariance_scale``, ``covariance_floor_deg``). Every pair goes
     through ``Coffee.relative_pose`` with a check that lets every pose through but measures its agreement
@@ -398,6 +398,12 @@ def main(argv: list[str] | None = None) -> None:
     pc.add_argument("sets", nargs="+", metavar="ROOT:SPLIT", help="validation sets, pooled")
     pc.add_argument("--checkpoint", default=None, help="weights (.pt or .ckpt); default: the shipped model")
     pc.add_argument("--resamples", type=int, default=16, help="resamples of the matches a pose (default 16)")
+    pc.add_argument(
+        "--agreement-chi2",
+        type=float,
+        default=0.0,
+        help="a resample also agrees within this d^T C^-1 d of the pose's covariance (PoseCheck; default 0)",
+    )
     pc.add_argument("--json", type=Path, default=None, help="write every pair's measurements here")
     pc.add_argument("--plot", type=Path, default=None, help="draw the trade-off here (PNG)")
     for q in (ws, mr):
@@ -521,14 +527,17 @@ class CheckedPose:
     covariance: list[list[float]]
 
 
-def pose_check_rows(coffee: Coffee, samples: Sequence[dict], names: Sequence[str], resamples: int) -> list:
+def pose_check_rows(
+    coffee: Coffee, samples: Sequence[dict], names: Sequence[str], resamples: int, agreement_chi2: float = 0.0
+) -> list:
     """Every pair through ``coffee.relative_pose`` with a check that keeps every pose and measures its
-    agreement, with the solver's own covariance (scale 1, no floor)."""
+    agreement (with ``agreement_chi2``, under the pipeline's covariance model); each row keeps the solver's
+    own covariance (the model taken off again: scale 1, no floor)."""
     from coffee.eval.data import sample_frames
     from coffee.geometry import PoseCheck, rotation_vector
 
-    coffee.pose_check = PoseCheck(resamples=resamples)
-    coffee.covariance_scale, coffee.covariance_floor_deg = 1.0, 0.0
+    coffee.pose_check = PoseCheck(resamples=resamples, agreement_chi2=agreement_chi2)
+    scale, floor = coffee.covariance_scale, math.radians(coffee.covariance_floor_deg)
     rows = []
     for s, name in zip(samples, names):
         f = sample_frames(s)
@@ -536,7 +545,7 @@ def pose_check_rows(coffee: Coffee, samples: Sequence[dict], names: Sequence[str
         R_true = np.asarray(s["T_0to1"], np.float64).reshape(4, 4)[:3, :3]
         w = rotation_vector(R_true @ est.R.T)  # R_true = expm([w]x) @ R
         ratio = float(est.inliers.mean()) if len(est.inliers) else 0.0
-        cov = est.rotation_covariance.tolist()
+        cov = ((est.rotation_covariance - floor**2 * np.eye(3)) / scale**2).tolist()
         error = math.degrees(float(np.linalg.norm(w)))
         rows.append(CheckedPose(name, bool(est.ok), error, ratio, float(est.agreement), w.tolist(), cov))
     return rows
@@ -568,7 +577,7 @@ def coverage(rows: Sequence[CheckedPose], scale: float, floor_deg: float) -> flo
 def _pose_check(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     samples, names = _pooled_sets(args.sets, args.pairs, p)
     coffee = Coffee.from_pretrained(args.checkpoint)
-    rows = pose_check_rows(coffee, samples, names, args.resamples)
+    rows = pose_check_rows(coffee, samples, names, args.resamples, args.agreement_chi2)
     legend = list(dict.fromkeys(names))
     found = sum(r.ok for r in rows)
     print(f"{len(rows)} pairs, {found} found by the solver; wrong = more than 10 deg off but returned")
@@ -595,7 +604,8 @@ def _pose_check(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         meets or grid, key=lambda g: (g[3], g[2]) if meets else (g[2], g[3])
     )
     print(
-        f"kept: PoseCheck(min_inlier_ratio={ratio}, resamples={args.resamples}, min_agreement={agreement}): "
+        f"kept: PoseCheck(min_inlier_ratio={ratio}, resamples={args.resamples}, min_agreement={agreement}, "
+        f"agreement_chi2={args.agreement_chi2}): "
         f"{100 * wrong:.1f}% wrong but found, {100 * none:.1f}% no pose"
     )
     kept, _, _ = check_outcome(rows, ratio, agreement)

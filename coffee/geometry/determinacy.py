@@ -26,7 +26,7 @@ import numpy as np
 
 from coffee.checks import check_count
 from coffee.geometry.pose import RelativePose, estimate_relative_pose
-from coffee.geometry.rotation import rotation_angle
+from coffee.geometry.rotation import rotation_angle, rotation_vector
 
 __all__ = ["PoseCheck", "determine_pose", "pose_agreement"]
 
@@ -41,6 +41,10 @@ class PoseCheck:
             the measurement (and the agreement test).
         min_agreement: the smallest fraction of the resamples whose pose must lie within ``agreement_deg``.
         agreement_deg: how close, in degrees of rotation, a resample's pose must be to agree.
+        agreement_chi2: a resample whose rotation offset ``d`` from the pose is within the pose's own
+            rotation covariance, ``d^T C^-1 d <= agreement_chi2``, agrees too: a pose its matches determine
+            broadly but in one mode (a narrow field of view couples rotation and translation) is kept, with
+            the covariance that says so; 0: the angle alone.
         max_rotation_std_deg: the largest worst-axis 1-sigma of the pose's rotation covariance, in degrees.
         seed: seed of the resampling (the same matches give the same verdict).
     """
@@ -49,6 +53,7 @@ class PoseCheck:
     resamples: int = 0
     min_agreement: float = 0.0
     agreement_deg: float = 5.0
+    agreement_chi2: float = 0.0
     max_rotation_std_deg: float = math.inf
     seed: int = 0
 
@@ -60,6 +65,8 @@ class PoseCheck:
                 raise ValueError(f"PoseCheck.{name} is a fraction in [0, 1], got {value}")
         if not self.agreement_deg > 0:
             raise ValueError(f"PoseCheck.agreement_deg must be positive, got {self.agreement_deg}")
+        if not self.agreement_chi2 >= 0:
+            raise ValueError(f"PoseCheck.agreement_chi2 must be non-negative, got {self.agreement_chi2}")
         if not self.max_rotation_std_deg > 0:
             raise ValueError(
                 f"PoseCheck.max_rotation_std_deg must be positive, got {self.max_rotation_std_deg}"
@@ -80,8 +87,11 @@ def pose_agreement(
     method: str = "magsac",
     refine: bool = False,
     seed: int = 0,
+    agreement_chi2: float = 0.0,
 ) -> float:
-    """The share of ``resamples`` bootstrap resamples of the matches whose pose is within ``agreement_deg``.
+    """The share of ``resamples`` bootstrap resamples of the matches whose pose is within ``agreement_deg``
+    (or, with ``agreement_chi2`` > 0, within ``d^T C^-1 d <= agreement_chi2`` of the pose's rotation
+    covariance ``C``, ``d`` the resample's rotation offset: ``R_resample = expm([d]x) @ R``).
 
     Each resample draws len(matches) of the matches with replacement and solves it with one run of the same
     solver (``estimate_relative_pose`` with ``method``, ``threshold_px`` and ``refine``); a resample the
@@ -103,13 +113,22 @@ def pose_agreement(
         raise ValueError(f"kpts0 and kpts1 must have the same length, got {len(p0)} and {len(p1)}")
     rng = np.random.default_rng(seed)
     limit = math.radians(agreement_deg)
+    C = pose.covariance.rotation
+    inverse = np.linalg.pinv(C) if agreement_chi2 > 0 and np.isfinite(C).all() else None
     agree = 0
     for _ in range(resamples):
         rows = rng.integers(0, len(p0), len(p0))
         again = estimate_relative_pose(
             p0[rows], p1[rows], K0, K1, method=method, threshold_px=threshold_px, refine=refine, trials=1
         )
-        agree += bool(again.ok and rotation_angle(again.R @ pose.R.T) <= limit)
+        if not again.ok:
+            continue
+        offset = again.R @ pose.R.T
+        if rotation_angle(offset) <= limit:
+            agree += 1
+        elif inverse is not None:
+            d = rotation_vector(offset)
+            agree += bool(d @ inverse @ d <= agreement_chi2)
     return agree / resamples
 
 
@@ -165,6 +184,7 @@ def determine_pose(
         method,
         refine,
         check.seed,
+        check.agreement_chi2,
     )
     if check.resamples and agreement < check.min_agreement:
         reason = (

@@ -107,3 +107,16 @@ def test_the_inflated_covariance_is_scaled_plus_a_floor_normal_to_the_direction(
     assert abs(pose.t @ wide.translation @ pose.t) < 1e-12 * np.abs(wide.translation).max()
     assert np.linalg.matrix_rank(wide.translation, tol=1e-3 * floor**2) == 2
     assert np.trace(wide.translation) == pytest.approx(4.0 * np.trace(cov.translation) + 2 * floor**2)
+
+
+def test_a_resample_within_the_pose_covariance_agrees_too():
+    # A narrow field of view: rotation and translation trade off, and resamples scatter along that direction.
+    m = synthetic_matches(40, outlier_ratio=0.0, noise_px=2.0, distance=10.0, focal=3000.0, seed=9)
+    pose = _solve(m)
+    args = (pose, m["kpts0"], m["kpts1"], m["K"], m["K"], 1.0)
+    by_angle = pose_agreement(*args, resamples=12, agreement_deg=0.01)
+    pose.covariance = pose.covariance.inflated(1.0, math.radians(10.0), pose.t)  # 10 deg on every axis
+    by_covariance = pose_agreement(*args, resamples=12, agreement_deg=0.01, agreement_chi2=11.34)
+    assert by_angle < 0.5 and by_covariance > by_angle
+    with pytest.raises(ValueError, match="agreement_chi2 must be non-negative"):
+        PoseCheck(agreement_chi2=-1.0)
