@@ -37,6 +37,8 @@ nav:
   - Data: data.md
   - Training: training.md
   - Pose: pose.md
+  - Mission data: mission.md
+  - Sequences: sequence.md
   - Configuration: configuration.md
   - Results: results.md
   - Baselines: baselines.md
@@ -58,3 +60,5 @@ nav:
       - 2026-12-24 XFeat's LighterGlue as the matcher (coffee-fast.pt): notes/2026-12-24-xfeat-lighterglue.md
       - 2026-12-25 The 0.1 release, start-up and the pose covariance: notes/2026-12-25-release.md
       - 2026-12-25 Not determined, and a covariance with a floor: notes/2026-12-25-not-determined.md
+      - 2026-12-25 Mission frames, lens distortion and SPICE: notes/2026-12-25-mission.md
+      - 2026-12-25 Whole sequences, loop closures and the spin state: notes/2026-12-25-sequence.md

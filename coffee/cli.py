@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("coffee.lit.export", "a Lightning checkpoint to a weights file; grow a matcher"),
     "train-refiner": ("coffee.lit.refiner", "train the match refiner on a model's own matches"),
     "install-baselines": ("coffee.eval.install_baselines", "install the learned baselines' weight wheels"),
+    "mission-example": ("coffee.mission.example", "a small FITS + SPICE archive to try --spice on"),
 }
 
 

@@ -26,6 +26,7 @@ import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -48,6 +49,9 @@ from coffee.weights import (
     save_weights,
     weights_path,
 )
+
+if TYPE_CHECKING:
+    from coffee.sequence import SequenceEstimate, SequenceOptions
 
 __all__ = [
     "COVARIANCE_FLOOR_DEG",
@@ -516,6 +520,9 @@ class Coffee(ModelLayers, nn.Module):
         sun1: ArrayLike,
         K1: ArrayLike | None = None,
         range_m: float | None = None,
+        *,
+        dist0: ArrayLike | None = None,
+        dist1: ArrayLike | None = None,
     ) -> PoseEstimate:
         """The pose of camera 1 relative to camera 0 (``X1 = R @ X0 + t``) from two frames.
 
@@ -531,12 +538,20 @@ class Coffee(ModelLayers, nn.Module):
             K1: (3,3) intrinsics of frame 1 when they differ.
             range_m: distance to the target along the optical axis at frame 0 (from a range sensor): scales
                 the unit translation to metric. None keeps t a unit vector.
+            dist0, dist1: (4,) or (5,) lens distortion of each frame's camera, OpenCV's ``k1 k2 p1 p2 [k3]``
+                (``coffee.geometry.distortion``); ``dist1`` defaults to ``dist0``; None: a pinhole camera.
+                A distorted frame is resampled to the pinhole camera with its ``K`` before the detector
+                (so that the sun's vanishing point holds in it); the keypoints come back in the frame's
+                own, distorted pixels, the pose from the undistorted ones.
 
         Returns:
             A `PoseEstimate`; ``ok`` is False with a ``reason`` when no pose can be had (bad input, no body
             in a frame, no keypoints, too few matches, degenerate geometry).
         """
         K1 = K if K1 is None else K1
+        dist1 = dist0 if dist1 is None else dist1
+        if dist0 is not None or dist1 is not None:
+            return self._relative_pose_distorted(image0, image1, K, K1, sun0, sun1, range_m, dist0, dist1)
         timings: dict[str, float] = {}
         f0 = self._extract_or_reason(image0, K, sun0, timings, "extract0")
         if isinstance(f0, str):
@@ -545,6 +560,45 @@ class Coffee(ModelLayers, nn.Module):
         if isinstance(f1, str):
             return PoseEstimate.no_pose(f1, timings)
         return self._pose(f0, f1, K, K1, range_m, timings)
+
+    def _relative_pose_distorted(
+        self, image0, image1, K0, K1, sun0, sun1, range_m, dist0, dist1
+    ) -> PoseEstimate:
+        """:meth:`relative_pose` of frames through distorted cameras: each is undistorted to its pinhole
+        camera first, and the keypoints go back to its recorded pixels after the pose."""
+        from coffee.geometry.distortion import distort_points, undistort_image
+
+        timings: dict[str, float] = {}
+        ideal: list[ArrayLike] = []
+        cams = []
+        for key, image, K, dist in (("undistort0", image0, K0, dist0), ("undistort1", image1, K1, dist1)):
+            if dist is None:
+                ideal.append(image)
+                cams.append(None)
+                continue
+            try:
+                K_ = _as_batch(K, (3, 3), "K", "cpu", torch.float64)
+                d_ = as_tensor(dist, torch.float64).reshape(1, -1)
+                with stage(timings, key):
+                    img = undistort_image(_as_image(image, torch.device("cpu"), torch.float64), K_, d_)
+                    img = img.clamp_(0.0, 1.0)  # bicubic overshoot at the limb
+            except ValueError as err:
+                return PoseEstimate.no_pose(f"{key}: {err}", timings)
+            ideal.append(img)
+            cams.append((K_, d_))
+        est = self.relative_pose(ideal[0], ideal[1], K0, sun0, sun1, K1=K1, range_m=range_m)
+        est.timings = {**timings, **est.timings}
+        est.timings["total"] = total(est.timings)
+
+        def back(points: np.ndarray, cam) -> np.ndarray:
+            if cam is None or len(points) == 0:
+                return points
+            return distort_points(torch.from_numpy(points)[None].double(), *cam)[0].numpy()
+
+        est.keypoints0 = back(est.keypoints0, cams[0])
+        est.keypoints1 = back(est.keypoints1, cams[1])
+        est.points1 = back(est.points1, cams[1])
+        return est
 
     def track(
         self,
@@ -572,6 +626,37 @@ class Coffee(ModelLayers, nn.Module):
                     results.append(self._pose(prev, feats, K, K, r, timings))
             prev = feats
         return results
+
+    def track_sequence(
+        self,
+        frames: Sequence[ArrayLike],
+        K: ArrayLike,
+        suns: Sequence[ArrayLike],
+        options: SequenceOptions | None = None,
+    ) -> SequenceEstimate:
+        """Every frame's attitude and the body's spin state: keyframes, loop closures and a pose graph.
+
+        Each frame is described once (:meth:`extract`) and pairs of frames go through :meth:`match` and
+        :meth:`solve`, as in :meth:`relative_pose`; :func:`coffee.sequence.track_sequence` does the rest.
+
+        Args:
+            frames: N (H,W) float arrays in [0, 1].
+            K: (3,3) intrinsics of every frame.
+            suns: N (3,) vectors towards the sun, each frame's camera coordinates.
+            options: a `coffee.sequence.SequenceOptions` (defaults if None).
+
+        Returns:
+            A `coffee.sequence.SequenceEstimate`: ``rotations`` (N,3,3) camera 0 into camera i,
+            ``translations`` (N,3) up to one scale, ``ok`` (N,), ``spin_axis`` (3,) in camera frame 0,
+            ``spin_rate`` radians a frame, ``loop_closures`` [(i, j)].
+
+        Raises:
+            ValueError: bad input (fewer than 2 frames, K not (3,3), not one sun vector a frame).
+        """
+        from coffee.sequence import CoffeeFrontend
+        from coffee.sequence import track_sequence as _track
+
+        return _track(CoffeeFrontend(self), frames, K, suns, options)
 
 
 def _as_image(image: ArrayLike, device: torch.device, dtype: torch.dtype) -> torch.Tensor:

@@ -8,11 +8,30 @@ Two frames::
 A sequence (a folder or a glob of frames, sorted by name; one pose per successive pair)::
 
     python -m coffee.pose --sequence DIR_OR_GLOB --K FX FY CX CY (--sun X Y Z | --suns suns.csv)
-        [--csv OUT.csv]
+        [--csv OUT.csv] [--json OUT.json] [--plot OUT.png]
 
-Frames are PNG or TIFF (anything OpenCV reads works too), 8 or 16 bit, grey or RGB(A): colour becomes
+With ``--json`` or ``--plot`` a sequence also goes through ``Coffee.track_sequence`` (keyframes, loop
+closures, a pose graph, the spin fit; ``coffee.sequence``): the JSON holds its ``rotations``,
+``translations``, ``ok``, ``spin_axis``, ``spin_rate``, ``loop_closures`` and more, the figure the graph's
+edge residuals along the sequence and the spin axis.
+
+Mission frames and geometry (the ``mission`` extra: pip install "coffee[mission]")::
+
+    python -m coffee.pose IMAGE0.fits IMAGE1.fits --spice META.tm --target BODY --camera FRAME
+        [--utc T0 T1] [--K FX FY CX CY] [--dist K1 K2 P1 P2 [K3]]
+    python -m coffee.pose --sequence DIR --spice META.tm --target BODY --camera FRAME [--times times.csv]
+
+``--dist`` is the lens distortion in OpenCV's model (k1 k2 p1 p2 [k3]): the frames are undistorted to the
+pinhole camera --K before the detector. With ``--spice``, the sun vector of each frame comes from the
+kernels at its time (``--utc``, a ``--times`` CSV of name,utc rows, or else the frame's own header time),
+--K and --dist default to the camera's IK, and where the kernels hold the body's rotation and the camera's
+attitude the true pose and the errors against it are added to the JSON and CSV.
+
+Frames are PNG, TIFF, FITS (primary HDU or the first image extension), PDS4 (the .xml label) or PDS3
+(.lbl / .img); PNG and TIFF 8 or 16 bit, grey or RGB(A) (anything OpenCV reads works too): colour becomes
 its luminance (``coffee.data.photometric.RGB_LUMINANCE``), alpha is dropped, and integers are divided by
-their type's maximum (or by ``--white``, e.g. 4095 for a 12-bit sensor in 16-bit files) into float [0, 1].
+their type's maximum (or by ``--white``, e.g. 4095 for a 12-bit sensor in 16-bit files) into float [0, 1];
+mission frames have their scaling (BSCALE / BZERO) applied and are divided by their stored type's full scale.
 COFFEE works on frames linear in radiance (as sensors give them); ``--srgb`` decodes gamma-encoded ones
 first. ``--sun`` is the vector from the scene towards the sun in
 camera coordinates (OpenCV frame: x right, y down, z forward; any length).
@@ -43,19 +62,26 @@ from coffee.geometry.uncertainty import rotation_std_rad
 __all__ = [
     "InputError",
     "axis_angle_deg",
+    "check_distortion",
     "check_intrinsics",
     "check_sun",
     "list_frames",
     "main",
     "plot_matches",
     "read_frame",
+    "read_mission",
     "read_suns_csv",
+    "read_times_csv",
     "result_dict",
+    "truth_errors",
+    "undistort_frame",
 ]
 
 PROG = "python -m coffee.pose"
 _TIFF = (".tif", ".tiff")
 _FRAME_SUFFIXES = (".png", *_TIFF)
+# Mission frames a folder of a sequence lists (PDS3's .img goes with its .lbl; PDS4's data with its .xml).
+_MISSION_LISTED = (".fits", ".fit", ".fts", ".fits.gz", ".xml", ".lbl")
 _STATUS_POSE, _STATUS_NO_POSE, _STATUS_BAD_INPUT = 0, 1, 2
 
 
@@ -114,6 +140,9 @@ def read_frame(path: str | Path, white: float | None = None, srgb: bool = False)
     path = Path(path)
     if not path.is_file():
         raise InputError(f"no such file: {path}")
+    if _is_mission(path):
+        img = read_mission(path).normalised(white)
+        return np.clip(srgb_to_linear(img), 0.0, 1.0).astype(np.float32) if srgb else img
     try:
         a = _read_raw(path)
     except Exception as err:  # every decoder fails in its own way; the user needs the file and the why
@@ -148,6 +177,23 @@ def read_frame(path: str | Path, white: float | None = None, srgb: bool = False)
     return np.clip(img, 0.0, 1.0).astype(np.float32)
 
 
+def _is_mission(path: Path) -> bool:
+    return path.name.lower().endswith((*_MISSION_LISTED, ".img"))
+
+
+def read_mission(path: str | Path):
+    """A FITS / PDS4 / PDS3 frame as a ``coffee.mission.MissionFrame``; ``InputError`` naming the file (or
+    the missing extra)."""
+    from coffee.mission.images import read_mission_frame
+
+    try:
+        return read_mission_frame(path)
+    except ImportError as err:
+        raise InputError(str(err)) from err
+    except Exception as err:  # every decoder fails in its own way; the user needs the file and the why
+        raise InputError(f"cannot read {path}: {_one_line(err)}") from err
+
+
 def _natural_key(path: Path) -> list:
     """Sort key: digit runs compare as numbers (frame_2 before frame_10)."""
     return [int(s) if s.isdigit() else s for s in re.split(r"(\d+)", path.name)]
@@ -160,8 +206,13 @@ def list_frames(spec: str | Path) -> list[Path]:
     """
     p = Path(spec)
     if p.is_dir():
-        files = [f for f in p.iterdir() if f.is_file() and f.suffix.lower() in _FRAME_SUFFIXES]
-        where = f"PNG/TIFF files in {p}"
+        files = [
+            f
+            for f in p.iterdir()
+            if f.is_file()
+            and (f.suffix.lower() in _FRAME_SUFFIXES or f.name.lower().endswith(_MISSION_LISTED))
+        ]
+        where = f"PNG/TIFF/FITS/PDS files in {p}"
     else:
         files = [Path(f) for f in glob.glob(str(spec)) if Path(f).is_file()]
         where = f"files matching {spec!r}"
@@ -174,8 +225,15 @@ def list_frames(spec: str | Path) -> list[Path]:
 class _LazyFrames(Sequence):
     """Frames read on access, so that a long sequence is never all in memory."""
 
-    def __init__(self, paths: list[Path], white: float | None, shape: tuple[int, int], srgb: bool) -> None:
-        self.paths, self.white, self.shape, self.srgb = paths, white, shape, srgb
+    def __init__(
+        self,
+        paths: list[Path],
+        white: float | None,
+        shape: tuple[int, int],
+        srgb: bool,
+        camera: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> None:
+        self.paths, self.white, self.shape, self.srgb, self.camera = paths, white, shape, srgb, camera
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -185,7 +243,18 @@ class _LazyFrames(Sequence):
             return [self[j] for j in range(*i.indices(len(self)))]
         img = read_frame(self.paths[i], self.white, self.srgb)
         _check_same_size(img.shape, self.shape, self.paths[i], self.paths[0])
-        return img
+        return img if self.camera is None else undistort_frame(img, *self.camera)
+
+
+def undistort_frame(image: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """(H,W) frame of a distorted camera -> the pinhole camera ``K``'s (``coffee.geometry.distortion``)."""
+    import torch
+
+    from coffee.geometry.distortion import undistort_image
+
+    img = torch.from_numpy(np.ascontiguousarray(image, dtype=np.float64))[None, None]
+    out = undistort_image(img, torch.from_numpy(K)[None], torch.as_tensor(dist, dtype=torch.float64)[None])
+    return out[0, 0].clamp(0.0, 1.0).numpy().astype(np.float32)
 
 
 def _check_same_size(shape, ref, path, ref_path) -> None:
@@ -209,6 +278,16 @@ def check_intrinsics(values: Sequence[float]) -> np.ndarray:
     if fx <= 0 or fy <= 0:
         raise InputError(f"--K focal lengths must be positive pixels, got fx={fx} fy={fy}")
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def check_distortion(values: Sequence[float]) -> np.ndarray:
+    """(4,) or (5,) OpenCV distortion ``K1 K2 P1 P2 [K3]``; ``InputError`` for another count or non-finite."""
+    if len(values) not in (4, 5):
+        raise InputError(f"--dist takes 4 or 5 numbers K1 K2 P1 P2 [K3], got {len(values)}")
+    d = np.asarray([float(v) for v in values], dtype=np.float64)
+    if not np.isfinite(d).all():
+        raise InputError(f"--dist must be finite, got {' '.join(map(str, d))}")
+    return d
 
 
 def check_sun(values: Sequence[float], name: str = "--sun") -> np.ndarray:
@@ -419,12 +498,21 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("images", nargs="*", metavar="IMAGE", help="the two frames (PNG/TIFF), unless --sequence")
     p.add_argument("--sequence", metavar="DIR_OR_GLOB", help="a folder or a quoted glob of frames")
-    p.add_argument("--K", nargs=4, type=float, required=True, metavar=("FX", "FY", "CX", "CY"),
-                   help="pinhole intrinsics in pixels (origin: the top-left pixel centre)")  # fmt: skip
+    p.add_argument("--K", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"),
+                   help="pinhole intrinsics in pixels (origin: the top-left pixel centre); with --spice "
+                        "default: the camera's IK")  # fmt: skip
+    p.add_argument("--dist", nargs="+", type=float, metavar="K",
+                   help="lens distortion K1 K2 P1 P2 [K3], OpenCV's (--spice default: the IK's)")  # fmt: skip
     p.add_argument("--sun", nargs=3, type=float, metavar=("X", "Y", "Z"),
                    help="towards the sun, camera frame of frame 0 (sequence: of every frame)")  # fmt: skip
     p.add_argument("--sun1", nargs=3, type=float, metavar=("X", "Y", "Z"), help="frame 1's (default: --sun)")
     p.add_argument("--suns", metavar="CSV", help="sequence: one sun vector per frame (x,y,z or name,x,y,z)")
+    p.add_argument("--spice", metavar="METAKERNEL", help="geometry from SPICE kernels (the sun; the truth)")
+    p.add_argument("--target", metavar="BODY", help="--spice: the body's name or NAIF ID")
+    p.add_argument("--camera", metavar="FRAME_NAME", help="--spice: the camera's frame (OpenCV axes)")
+    p.add_argument("--utc", nargs=2, metavar=("T0", "T1"),
+                   help="--spice: the frames' UTC times (default: their headers')")  # fmt: skip
+    p.add_argument("--times", metavar="CSV", help="--spice --sequence: name,utc per frame (default: headers)")
     p.add_argument("--checkpoint", help="model weights (default: the reference model shipped with coffee)")
     p.add_argument("--white", type=float, help="stored value that maps to 1.0 (default: the type's maximum)")
     p.add_argument(
@@ -432,27 +520,41 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="the frames are sRGB-encoded (as most 8-bit PNG writers store renders): decode to linear first",
     )
-    p.add_argument("--json", metavar="OUT", help="write the result as JSON")
-    p.add_argument("--plot", metavar="OUT.png", help="draw the frames and their matches")
+    p.add_argument("--json", metavar="OUT", help="write the result as JSON (sequence: the pose graph's)")
+    p.add_argument(
+        "--plot", metavar="OUT.png", help="draw the matches (sequence: the graph's residuals, spin)"
+    )
     p.add_argument("--csv", metavar="OUT", help="sequence: write the rows here instead of to stdout")
     return p
 
 
 def _check_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> None:
+    if a.spice is None:
+        if a.K is None:
+            p.error("--K FX FY CX CY is required (or --spice with the camera's IK)")
+        for flag in ("target", "camera", "utc", "times"):
+            if getattr(a, flag) is not None:
+                p.error(f"--{flag} belongs to --spice")
+    else:
+        if a.target is None or a.camera is None:
+            p.error("--spice needs --target BODY and --camera FRAME_NAME")
+        for flag in ("sun", "sun1", "suns"):
+            if getattr(a, flag) is not None:
+                p.error(f"--{flag} and --spice both give the sun: choose one")
     if a.sequence is None:
         if len(a.images) != 2:
             p.error(f"give two frames IMAGE0 IMAGE1 (or --sequence), got {len(a.images)}")
-        if a.sun is None:
-            p.error("--sun X Y Z is required")
-        for flag in ("suns", "csv"):
+        if a.sun is None and a.spice is None:
+            p.error("--sun X Y Z is required (or --spice)")
+        for flag in ("suns", "csv", "times"):
             if getattr(a, flag) is not None:
                 p.error(f"--{flag} belongs to --sequence")
     else:
         if a.images:
             p.error("--sequence takes no IMAGE arguments")
-        if (a.sun is None) == (a.suns is None):
-            p.error("--sequence needs one of --sun X Y Z or --suns CSV")
-        for flag in ("sun1", "json", "plot"):
+        if a.spice is None and (a.sun is None) == (a.suns is None):
+            p.error("--sequence needs one of --sun X Y Z or --suns CSV (or --spice)")
+        for flag in ("sun1", "utc"):
             if getattr(a, flag) is not None:
                 p.error(f"--{flag} belongs to the two-frame form")
     if a.white is not None and not (math.isfinite(a.white) and a.white > 0):
@@ -479,22 +581,126 @@ def _write(path: str | Path, text: str) -> None:
         raise InputError(f"cannot write {path}: {_one_line(err)}") from err
 
 
+# --- SPICE ----------------------------------------------------------------------------------------------
+
+
+def _geometry(a: argparse.Namespace):
+    """The ``coffee.mission.SpiceGeometry`` of ``--spice``, or None; its errors as ``InputError``."""
+    if a.spice is None:
+        return None
+    try:
+        from coffee.mission.spice import SpiceGeometry
+
+        a.geometry = SpiceGeometry(a.spice, a.target, a.camera)  # main() unloads its kernels at the end
+        return a.geometry
+    except (ImportError, ValueError) as err:
+        raise InputError(_one_line(err)) from err
+
+
+def _spice(fn, *args):
+    try:
+        return fn(*args)
+    except ValueError as err:  # SpiceError: one line naming the kernel, frame, keyword or time
+        raise InputError(_one_line(err)) from err
+
+
+def _camera(a: argparse.Namespace, geo) -> tuple[np.ndarray, np.ndarray | None]:
+    """K and the distortion (or None): --K / --dist, else the IK's."""
+    K = check_intrinsics(a.K) if a.K is not None else None
+    dist = check_distortion(a.dist) if a.dist is not None else None
+    if geo is not None and (K is None or (dist is None and a.K is None)):
+        K_ik, dist_ik, _ = _spice(geo.camera_model)
+        K = K_ik if K is None else K
+        dist = dist_ik if dist is None and a.dist is None else dist
+    return K, dist
+
+
+def _frame_time(path: Path) -> str:
+    t = read_mission(path).time if _is_mission(path) else None
+    if t is None:
+        raise InputError(f"no time for {path}: its header has none (give --utc or --times)")
+    return t
+
+
+def read_times_csv(path: str | Path, frames: Sequence[Path]) -> list[str]:
+    """UTC times of a sequence's frames from a CSV file: ``name,utc`` rows (any order) or ``utc`` rows in
+    frame order; blank lines, ``#`` comments and a header row (``name,utc``) are skipped."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"no such file: {path}")
+    with path.open(newline="") as f:
+        rows = [[c.strip() for c in r] for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
+    if rows and rows[0][-1].lower() in ("utc", "time"):
+        rows = rows[1:]
+    if rows and len(rows[0]) == 2:
+        named = {r[0]: r[1] for r in rows}
+        missing = [f.name for f in frames if f.name not in named]
+        if missing:
+            raise InputError(f"{path} has no time for {len(missing)} frame(s), e.g. {missing[0]}")
+        return [named[f.name] for f in frames]
+    if len(rows) != len(frames):
+        raise InputError(f"{path} holds {len(rows)} times for {len(frames)} frames")
+    return [r[-1] for r in rows]
+
+
+def _truth(geo, utc0: str, utc1: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """The kernels' relative pose, or None (and a note on stderr) where they lack the body or attitude."""
+    if geo is None or not geo.has_pose:
+        return None
+    try:
+        return geo.relative_pose(utc0, utc1)
+    except ValueError as err:
+        print(f"{PROG}: no true pose: {_one_line(err)}", file=sys.stderr)
+        return None
+
+
+def truth_errors(est, R_true: np.ndarray, t_true: np.ndarray) -> dict[str, float | None]:
+    """The estimate's rotation error and translation direction error in degrees against a true pose, and the
+    true rotation angle (errors None without a pose)."""
+    from coffee.geometry.pose import translation_angle_error
+    from coffee.geometry.rotation import rotation_angle, rotation_error
+
+    ok = bool(est.ok)
+    return {
+        "true_angle_deg": float(np.degrees(rotation_angle(np.asarray(R_true)))),
+        "rotation_error_deg": float(np.degrees(rotation_error(np.asarray(est.R), R_true))) if ok else None,
+        "translation_error_deg": (
+            float(np.degrees(translation_angle_error(np.asarray(est.t), t_true))) if ok else None
+        ),
+    }
+
+
 def _run_pair(a: argparse.Namespace) -> int:
-    K = check_intrinsics(a.K)
-    sun0 = check_sun(a.sun, "--sun")
-    sun1 = sun0 if a.sun1 is None else check_sun(a.sun1, "--sun1")
+    geo = _geometry(a)
+    K, dist = _camera(a, geo)
     p0, p1 = Path(a.images[0]), Path(a.images[1])
+    utc: list[str] | None = None
+    if geo is not None:
+        utc = list(a.utc) if a.utc is not None else [_frame_time(p0), _frame_time(p1)]
+        sun0, sun1 = _spice(geo.sun, utc[0]), _spice(geo.sun, utc[1])
+    else:
+        sun0 = check_sun(a.sun, "--sun")
+        sun1 = sun0 if a.sun1 is None else check_sun(a.sun1, "--sun1")
     img0, img1 = read_frame(p0, a.white, a.srgb), read_frame(p1, a.white, a.srgb)
     _check_same_size(img1.shape, img0.shape, p1, p0)
     t0 = time.perf_counter()
     model = _load_model(a.checkpoint)
     load_s = time.perf_counter() - t0
-    est = model.relative_pose(img0, img1, K, sun0, sun1)
+    est = model.relative_pose(img0, img1, K, sun0, sun1, **({} if dist is None else {"dist0": dist}))
     print(f"frames: {p0} -> {p1} ({img0.shape[1]}x{img0.shape[0]} px); model loaded in {load_s:.1f} s")
     print(_format_result(est))
+    truth = None if utc is None else _truth(geo, utc[0], utc[1])
+    if truth is not None:
+        errors = truth_errors(est, *truth)
+        print("against the kernels' truth: " + ", ".join(f"{k} {v}" for k, v in errors.items()))
     if a.json:
         out = {**result_dict(est), "image0": str(p0), "image1": str(p1), "K": K.tolist(),
                "sun0": sun0.tolist(), "sun1": sun1.tolist()}  # fmt: skip
+        out["dist"] = None if dist is None else dist.tolist()
+        if utc is not None:
+            out["utc"] = utc
+        if truth is not None:
+            out["truth"] = {"R": truth[0].tolist(), "t_km": truth[1].tolist(), **truth_errors(est, *truth)}
         _write(a.json, json.dumps(out, indent=2) + "\n")
     if a.plot:
         try:
@@ -513,6 +719,9 @@ SEQUENCE_COLUMNS = (
 )
 
 
+TRUTH_COLUMNS = ("true_angle_deg", "rotation_error_deg", "translation_error_deg")
+
+
 def _sequence_row(i: int, frames: list[Path], est) -> list:
     axis, angle = axis_angle_deg(est.R)
     t = est.timings
@@ -528,13 +737,28 @@ def _sequence_row(i: int, frames: list[Path], est) -> list:
 
 
 def _run_sequence(a: argparse.Namespace) -> int:
-    K = check_intrinsics(a.K)
+    geo = _geometry(a)
+    K, dist = _camera(a, geo)
     frames = list_frames(a.sequence)
-    suns = read_suns_csv(a.suns, frames) if a.suns else [check_sun(a.sun, "--sun")] * len(frames)
+    utc: list[str] | None = None
+    if geo is not None:
+        utc = read_times_csv(a.times, frames) if a.times else [_frame_time(f) for f in frames]
+        suns = [_spice(geo.sun, u) for u in utc]
+    else:
+        suns = read_suns_csv(a.suns, frames) if a.suns else [check_sun(a.sun, "--sun")] * len(frames)
     first = read_frame(frames[0], a.white, a.srgb)  # fail on a bad first frame before loading the model
     model = _load_model(a.checkpoint)
-    results = model.track(_LazyFrames(frames, a.white, first.shape, a.srgb), K, suns)
+    camera = None if dist is None else (K, dist)
+    results = model.track(_LazyFrames(frames, a.white, first.shape, a.srgb, camera), K, suns)
     rows = [SEQUENCE_COLUMNS] + [_sequence_row(i, frames, est) for i, est in enumerate(results)]
+    if utc is not None:  # the frames' times and, where the kernels have it, the truth beside each row
+        truths = [_truth(geo, utc[i], utc[i + 1]) for i in range(len(results))]
+        extra = ["utc0", "utc1"] + (list(TRUTH_COLUMNS) if any(t is not None for t in truths) else [])
+        rows[0] = [*rows[0], *extra]
+        for i, (est, truth) in enumerate(zip(results, truths)):
+            errors = {} if truth is None else truth_errors(est, *truth)
+            cells = ["" if errors.get(k) is None else f"{errors[k]:.6f}" for k in extra[2:]]
+            rows[i + 1] = [*rows[i + 1], utc[i], utc[i + 1], *cells]
     if a.csv:
         try:
             with open(a.csv, "w", newline="") as f:
@@ -549,7 +773,30 @@ def _run_sequence(a: argparse.Namespace) -> int:
         f"{len(frames)} frames, {ok}/{len(results)} pairs with a pose",
         file=sys.stdout if a.csv else sys.stderr,
     )
+    if a.json or a.plot:  # the whole sequence through the pose graph (coffee.sequence), on top of the rows
+        _sequence_graph(a, model, _LazyFrames(frames, a.white, first.shape, a.srgb, camera), K, suns, frames)
     return _STATUS_POSE
+
+
+def _sequence_graph(a: argparse.Namespace, model, frames, K, suns, paths: list[Path]) -> None:
+    """``--sequence`` with ``--json`` / ``--plot``: ``Coffee.track_sequence``'s fields and its figure."""
+    try:
+        est = model.track_sequence(frames, K, suns)
+    except ValueError as err:
+        raise InputError(_one_line(err)) from err
+    if a.json:
+        _write(a.json, json.dumps({"frames": [str(f) for f in paths], **est.to_dict()}, indent=1))
+    if a.plot:
+        from coffee.sequence.plot import plot_sequence
+
+        try:
+            plot_sequence(est, a.plot)
+        except OSError as err:
+            raise InputError(f"cannot write {a.plot}: {_one_line(err)}") from err
+    out = sys.stdout if a.csv else sys.stderr
+    axis = ", ".join(f"{v:+.4f}" for v in est.spin_axis)
+    print(f"graph: {int(est.ok.sum())}/{len(est.ok)} frames, {len(est.loop_closures)} loop closures; spin "
+          f"{np.degrees(est.spin_rate):.4f} deg/frame about [{axis}] (camera 0)", file=out)  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -562,6 +809,9 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as err:
         print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
         return _STATUS_BAD_INPUT
+    finally:
+        if getattr(a, "geometry", None) is not None:
+            a.geometry.close()
 
 
 if __name__ == "__main__":

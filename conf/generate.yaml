@@ -9,6 +9,7 @@ defaults:
 root: data/asteroids
 split: train          # train | val | test (random relative rotations) | benchmark (tumbling Apophis)
                       # | bias (a low-relief body in a steady spin under a fixed sun)
+                      # | spin (a whole turn) | tumble (torque-free, uniform time steps, any length)
 num_pairs: 64
 image_size: 256
 seed: 0               # with the split name, fixes every shape, pose, sun and noise sample

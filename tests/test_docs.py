@@ -36,8 +36,8 @@ def _user_docs() -> list[Path]:
 
 README_COMMANDS = (
     "pip install torch==2.13.0 && pip install . && python -m coffee.train +experiment=quickstart",
-    'pip install torch==2.13.0 && pip install ".[dev,baselines]" && python -m coffee.eval.install_baselines'
-    " && python -m pytest -q",
+    'pip install torch==2.13.0 && pip install ".[dev,baselines,mission]"'
+    " && python -m coffee.eval.install_baselines && python -m pytest -q",
 )
 
 

@@ -11,7 +11,11 @@ of a pair; shape seeds are drawn from disjoint per-split seed streams so that no
 ``benchmark`` (the Apophis model in a torque-free tumble; pair k = frames k and k+1) and ``bias`` (the
 paper's bias experiment: a procedural body of little roughness and a few large craters and boulders,
 ``shapes.FEW_LARGE_FEATURES``, in a steady spin of ``step_deg`` per frame under a fixed sun; pair k =
-frames k and k+1).
+frames k and k+1), and the whole sequences of ``coffee.sequence`` (pair k = frames k and k+1; the true spin
+state in the manifest's ``tumbling``): ``spin`` (a procedural body in a steady spin of ``step_deg`` per frame
+about a tilted axis: ``num_pairs = 360 / step_deg`` is one whole turn, its last frame the first one's
+attitude) and ``tumble`` (the Apophis model in a torque-free tumble sampled at a uniform time step, about
+``step_deg`` a frame, any length).
 """
 
 from __future__ import annotations
@@ -36,8 +40,9 @@ from coffee.geometry.rotation import pose_matrix
 __all__ = ["SPLITS", "GenerateOptions", "default_model_path", "generate_split", "main", "plan_split"]
 
 # Each split draws from its own seed stream (SeedSequence spawn keys), so shapes never repeat across splits.
-SPLITS = {"train": 1, "val": 2, "test": 3, "benchmark": 4, "bias": 5}
-SEQUENCES = ("benchmark", "bias")  # splits whose pair k is frames k and k+1 of one body's motion
+SPLITS = {"train": 1, "val": 2, "test": 3, "benchmark": 4, "bias": 5, "spin": 6, "tumble": 7}
+# The splits whose pair k is frames k and k+1 of one body's motion.
+SEQUENCES = ("benchmark", "bias", "spin", "tumble")
 # The bias split's viewing geometry, fixed so that its sequence depends on the seed only through the body's
 # feature placement, its start attitude and its size in the frame. The spin axis is the image's "up"
 # tipped towards the camera, the sun comes from the image's left or right: the surface then slides across
@@ -46,6 +51,9 @@ SEQUENCES = ("benchmark", "bias")  # splits whose pair k is frames k and k+1 of 
 BIAS_PHASE_DEG = 75.0
 BIAS_SPIN_TILT_DEG = 20.0
 FORMAT_VERSION = 1
+# The spin split's axis: tipped this far from the image's up, at a random azimuth about it (a spin about the
+# line of sight would show the same face all along; one across it, every face).
+SPIN_TILT_DEG = 35.0
 
 
 def default_model_path() -> str:
@@ -215,6 +223,71 @@ def _plan_bias(num_pairs: int, seed: int, o: GenerateOptions) -> tuple[list, lis
     return [shape], frames, pairs, spin
 
 
+def _plan_spin(num_pairs: int, seed: int, o: GenerateOptions) -> tuple[list, list, list, dict]:
+    rng = _stream(seed, "spin", 0, 0)
+    shape = {
+        "kind": "procedural",
+        "seed": _seed_int(rng),
+        "subdivisions": o.subdivisions,
+        "params": sample_shape_params(rng, o.shape_ranges).to_dict(),
+    }
+    rng = _stream(seed, "spin", 1, 0)
+    R0 = motion.random_rotation(rng)  # body to camera at frame 0
+    t = np.array([0.0, 0.0, _distance_for_fill(rng.uniform(*o.fill), o.fov_deg)])
+    sun = _sun_at_phase(rng, rng.uniform(*o.phase_deg), -t)
+    tilt, azimuth = np.radians(SPIN_TILT_DEG), rng.uniform(0.0, 2.0 * np.pi)
+    axis = np.array([np.sin(tilt) * np.cos(azimuth), -np.cos(tilt), np.sin(tilt) * np.sin(azimuth)])
+    Rs = motion.steady_spin(axis, o.step_deg, num_pairs + 1, R0)
+    frames = [_frame(k, Rs[k], t, sun, _seed_int(rng)) for k in range(num_pairs + 1)]
+    spin = {
+        "kind": "steady spin",
+        "axis_camera": axis.tolist(),
+        "step_deg": o.step_deg,
+        "rate_rad_per_frame": float(np.radians(o.step_deg)),
+        "frames": "camera and sun fixed; frame k is Rot(axis_camera, k * step_deg) @ frame 0's R",
+    }
+    return [shape], frames, _sequence_pairs(Rs), spin
+
+
+def _plan_tumble(num_pairs: int, seed: int, o: GenerateOptions) -> tuple[list, list, list, dict]:
+    rng = _stream(seed, "tumble", 0, 0)
+    shape = {
+        "kind": "model",
+        "path": str(o.model_path or default_model_path()),
+        "seed": _seed_int(rng),
+        "min_faces": o.model_min_faces,
+        "principal_axes": True,
+        "params": sample_shape_params(rng, o.shape_ranges).to_dict(),
+    }
+    rng = _stream(seed, "tumble", 1, 0)
+    R_cw = motion.random_rotation(rng)  # world (inertial) to camera
+    t = np.array([0.0, 0.0, _distance_for_fill(rng.uniform(*o.fill), o.fov_deg)])
+    sun = _sun_at_phase(rng, rng.uniform(*o.phase_deg), -t)
+    tumble = motion.tumble_state(
+        num_pairs + 1, o.step_deg, o.spin_period_s, o.perturbation, R_camera_from_world=R_cw
+    )
+    Rs = tumble.pop("body_to_camera")
+    frames = [_frame(k, Rs[k], t, sun, _seed_int(rng)) for k in range(num_pairs + 1)]
+    for k, f in enumerate(frames):
+        f["time_s"] = tumble["times_s"][k]
+    tumble["frames"] = _principal_axes_note() + "; camera and sun fixed, frames at a uniform time step"
+    return [shape], frames, _sequence_pairs(Rs), tumble
+
+
+def _sequence_pairs(Rs: np.ndarray) -> list[dict]:
+    """Pair k = frames k and k+1 of body-to-camera attitudes (T,3,3)."""
+    return [
+        {
+            "index": k,
+            "file": f"pair_{k:06d}.npz",
+            "shape": 0,
+            "frames": [k, k + 1],
+            "angle_deg": float(np.degrees(motion.rotation_angle(Rs[k + 1] @ Rs[k].T))),
+        }
+        for k in range(len(Rs) - 1)
+    ]
+
+
 def _versions() -> dict:
     import importlib.metadata as md
 
@@ -239,6 +312,10 @@ def plan_split(split: str, num_pairs: int, image_size: int, seed: int, options: 
         shapes, frames, pairs, tumble = _plan_benchmark(num_pairs, seed, options)
     elif split == "bias":
         shapes, frames, pairs, tumble = _plan_bias(num_pairs, seed, options)
+    elif split == "spin":
+        shapes, frames, pairs, tumble = _plan_spin(num_pairs, seed, options)
+    elif split == "tumble":
+        shapes, frames, pairs, tumble = _plan_tumble(num_pairs, seed, options)
     else:
         shapes, frames, pairs = _plan_pairs(split, num_pairs, seed, options)
     return {
@@ -392,7 +469,7 @@ def generate_split(
 
     Args:
         root: dataset root.
-        split: ``train``, ``val``, ``test``, ``benchmark`` or ``bias``.
+        split: ``train``, ``val``, ``test``, ``benchmark``, ``bias``, ``spin`` or ``tumble``.
         num_pairs: pairs in the split.
         image_size: square image side in pixels.
         seed: master seed (with the split name, it determines every shape, pose and noise sample).

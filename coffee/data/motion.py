@@ -29,6 +29,7 @@ __all__ = [
     "select_frames",
     "simulate_tumbling",
     "steady_spin",
+    "tumble_state",
 ]
 
 
@@ -82,22 +83,24 @@ def euler_rhs(t: float, state: np.ndarray, inertia: np.ndarray) -> np.ndarray:
     """Time derivative of (omega (3) in the body frame, q (4) body-to-world) for a torque-free body.
 
     Euler's equations in principal axes, ``I w' = (I w) x w``, and the attitude kinematics
-    ``q' = 0.5 q (0, w)`` (body rates, Hamilton product).
+    ``q' = 0.5 q (0, w)`` (body rates, Hamilton product). ``state`` (..., 7) and ``inertia`` (..., 3)
+    broadcast: a batch of bodies integrates in one call.
     """
-    w = state[:3]
-    q = state[3:]
+    w = state[..., :3]
+    q = state[..., 3:]
     dw = np.cross(inertia * w, w) / inertia
-    qw, qx, qy, qz = q
-    wx, wy, wz = w
-    dq = 0.5 * np.array(
+    qw, qx, qy, qz = np.moveaxis(q, -1, 0)
+    wx, wy, wz = np.moveaxis(w, -1, 0)
+    dq = 0.5 * np.stack(
         [
             -qx * wx - qy * wy - qz * wz,
             qw * wx + qy * wz - qz * wy,
             qw * wy - qx * wz + qz * wx,
             qw * wz + qx * wy - qy * wx,
-        ]
+        ],
+        axis=-1,
     )
-    return np.concatenate([dw, dq])
+    return np.concatenate([dw, dq], axis=-1)
 
 
 def rotational_energy(omega: np.ndarray, inertia: np.ndarray) -> np.ndarray:
@@ -249,3 +252,54 @@ def select_frames(rotations: np.ndarray, min_deg: float, num_frames: int) -> np.
             f"{num_frames} requested: integrate for longer"
         )
     return np.asarray(chosen)
+
+
+def tumble_state(
+    num_frames: int,
+    step_deg: float,
+    period_s: float = 30.0,
+    perturbation: float = 0.05,
+    inertia: tuple[float, float, float] = APOPHIS_INERTIA,
+    R_camera_from_world: np.ndarray | None = None,
+) -> dict:
+    """A torque-free tumble sampled at a uniform time step, with its true spin state in a fixed camera.
+
+    The step is the time in which the initial rate turns the body by ``step_deg``; the camera and the sun
+    stay put in the world, so the camera frame of every frame is that of frame 0 and the angular momentum
+    is a constant vector in it.
+
+    Args:
+        num_frames: frames (>= 2).
+        step_deg: rotation between successive frames at the initial rate, degrees (> 0).
+        period_s, perturbation, inertia: of :func:`simulate_tumbling` (``spin_rate = 2 pi / period_s``).
+        R_camera_from_world: (3,3) world-to-camera rotation, identity by default.
+
+    Returns:
+        A JSON-ready dict: ``inertia`` (3,), ``dt_s``, ``times_s`` (T,), ``omega_body`` (T,3) rad/s,
+        ``omega_camera`` (T,3) rad/frame (the camera-frame angular velocity times the step),
+        ``momentum_direction_camera`` (3,) unit, ``spin_rate_rad_s``, ``perturbation``,
+        ``R_camera_from_world``; and ``body_to_camera`` (T,3,3) as an array (the frames' attitudes).
+    """
+    if num_frames < 2 or not step_deg > 0:
+        raise ValueError(f"need num_frames >= 2 and step_deg > 0, got {num_frames}, {step_deg}")
+    R_cw = np.eye(3) if R_camera_from_world is None else np.asarray(R_camera_from_world, np.float64)
+    rate = 2.0 * np.pi / period_s
+    dt = np.radians(step_deg) / rate
+    seq = simulate_tumbling(dt * (num_frames - 1), num_frames, inertia, rate, perturbation)
+    Rs = R_cw @ seq.rotations
+    omega_cam = np.einsum("tij,tj->ti", Rs, seq.omega) * dt
+    L = R_cw @ angular_momentum(seq.omega[0], seq.quat[0], seq.inertia)
+    return {
+        "kind": "torque-free tumble",
+        "inertia": seq.inertia.tolist(),
+        "spin_rate_rad_s": rate,
+        "perturbation": perturbation,
+        "step_deg": step_deg,
+        "dt_s": dt,
+        "times_s": seq.times.tolist(),
+        "omega_body": seq.omega.tolist(),
+        "omega_camera": omega_cam.tolist(),
+        "momentum_direction_camera": (L / np.linalg.norm(L)).tolist(),
+        "R_camera_from_world": R_cw.tolist(),
+        "body_to_camera": Rs,
+    }

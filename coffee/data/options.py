@@ -48,6 +48,9 @@ class GenerateOptions:
         chunk: benchmark and bias: consecutive pairs per worker task (shared frames are rendered once).
         spp, albedo, peak, noise, full_well, read_noise, bit_depth, variant: see ``RenderSettings``; with
             noise on, images are stored as ``bit_depth`` unsigned integers (uint8 or uint16).
+        distortion, distortion_oversample: the camera's lens distortion ``[k1, k2, p1, p2(, k3)]`` (OpenCV's
+            model; the manifest's ``K`` is the distorted camera's) and the renderer's oversampling for it
+            (``RenderSettings``); empty: a pinhole camera (``'options.distortion=[-0.2,0.05,0.001,0.001]'``).
         shard, num_shards: generate only tasks ``j`` with ``j % num_shards == shard`` (fan-out).
         threads: render threads per worker (default: cores / workers).
         progress: show a progress bar.
@@ -77,6 +80,8 @@ class GenerateOptions:
     read_noise: float = _RENDER.read_noise
     bit_depth: int = _RENDER.bit_depth
     variant: str | None = _RENDER.variant
+    distortion: list[float] = dataclasses.field(default_factory=list)
+    distortion_oversample: int = _RENDER.distortion_oversample
     shard: int = 0
     num_shards: int = 1
     threads: int | None = None
@@ -95,4 +100,6 @@ class GenerateOptions:
         skip = {"shard", "num_shards", "threads", "progress", "variant"}
         if not self.shape_ranges:  # the paper's ranges: manifests as they were before the option
             skip.add("shape_ranges")
+        if not self.distortion:  # a pinhole camera: manifests as they were before the option
+            skip |= {"distortion", "distortion_oversample"}
         return {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}

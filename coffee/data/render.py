@@ -15,6 +15,13 @@ The BSDF is Lambertian with a low albedo (a regolith stand-in: a Hapke or Lommel
 a Python BSDF plugin, far too slow in the scalar variant). The sun irradiance is set so that a surface
 facing the sun has radiance ``peak``. Optional sensor noise: shot noise (Poisson at ``full_well``
 electrons for radiance 1), Gaussian read noise, and quantisation to ``bit_depth`` bits (8 or 16).
+
+A camera with lens distortion (``RenderSettings.distortion``, OpenCV's ``k1 k2 p1 p2 [k3]``,
+``coffee.geometry.distortion``) is rendered as a pinhole frame that covers the distorted field at
+``distortion_oversample`` times the resolution, then resampled: each output pixel is the mean of
+``oversample x oversample`` samples spread over its own (distorted) footprint, each taken bilinearly where
+its ray meets the pinhole frame; the depth is read at the ray through the pixel's centre (nearest).
+Noise comes after the resampling, per output pixel.
 """
 
 from __future__ import annotations
@@ -142,9 +149,12 @@ class RenderSettings:
         read_noise: Gaussian read noise sigma, image units.
         bit_depth: sensor quantisation with noise on, 8 or 16 bits (the generator stores uint8 / uint16).
         variant: mitsuba variant override (None: automatic, see ``select_variant``).
+        distortion: the camera's lens distortion ``k1 k2 p1 p2 [k3]`` (OpenCV's model); empty: a pinhole.
+        distortion_oversample: with distortion, the pinhole render's resolution over the output's, and the
+            samples per output pixel along each axis.
 
     Raises:
-        ValueError: for a ``bit_depth`` other than 8 or 16.
+        ValueError: for a ``bit_depth`` other than 8 or 16, or a distortion of another length than 4 or 5.
     """
 
     spp: int = 8
@@ -155,10 +165,18 @@ class RenderSettings:
     read_noise: float = 0.004
     bit_depth: int = 8
     variant: str | None = None
+    distortion: tuple[float, ...] = ()
+    distortion_oversample: int = 2
 
     def __post_init__(self) -> None:
         if self.bit_depth not in BIT_DEPTHS:
             raise ValueError(f"bit_depth must be one of {BIT_DEPTHS}, got {self.bit_depth!r}")
+        dist = tuple(float(v) for v in (self.distortion or ()))
+        if len(dist) not in (0, 4, 5) or not np.isfinite(dist).all():
+            raise ValueError(f"distortion must be empty or k1 k2 p1 p2 [k3] (4 or 5 numbers), got {dist}")
+        object.__setattr__(self, "distortion", dist)  # frozen: a list from a config becomes a tuple
+        if int(self.distortion_oversample) < 1:
+            raise ValueError(f"distortion_oversample must be >= 1, got {self.distortion_oversample}")
 
 
 def add_sensor_noise(
@@ -212,6 +230,7 @@ class Renderer:
         self.variant = select_variant(self.settings.variant)
         self._mesh_obj = None
         self._scenes: dict[tuple[int, int], tuple] = {}
+        self._lens_maps: dict[tuple, tuple] = {}
 
     def _mesh(self):
         import drjit as dr
@@ -298,10 +317,82 @@ class Renderer:
 
         Returns:
             image (H,W) float32 in [0,1], depth (H,W) float32 camera z, 0 where there is no surface.
+            With ``settings.distortion``, both as the distorted camera records them.
         """
+        H, W = (int(v) for v in image_size)
+        s = self.settings
+        if s.distortion:
+            image, depth = self._render_distorted(R, t, K, sun, (H, W), seed)
+        else:
+            image, depth = self._render_pinhole(R, t, K, sun, (H, W), seed)
+        if s.noise:
+            image = add_sensor_noise(
+                image, np.random.default_rng(seed), s.full_well, s.read_noise, s.bit_depth
+            )
+        return image.astype(np.float32), depth
+
+    def _lens_map(self, K: np.ndarray, size: tuple[int, int]) -> tuple:
+        """The pinhole render that covers the distorted frame, and where each output sample falls in it.
+
+        Returns ``(K_pin, (H_pin, W_pin), samples (H,W,o*o,2), centres (H,W,2))``: xy pixels of the pinhole
+        render, of ``o x o`` samples spread over each output pixel and of each output pixel's centre.
+        """
+        import torch
+
+        from coffee.geometry.distortion import undistort_points
+
+        key = (tuple(np.round(K, 12).ravel()), size)
+        if key in self._lens_maps:
+            return self._lens_maps[key]
+        H, W = size
+        o = int(self.settings.distortion_oversample)
+        sub = (np.arange(o) + 0.5) / o - 0.5
+        ys, xs = np.meshgrid(np.arange(H, dtype=np.float64), np.arange(W, dtype=np.float64), indexing="ij")
+        grid = np.stack(
+            [
+                (xs[..., None, None] + sub[None, None, None, :]).repeat(o, 2),
+                (ys[..., None, None] + sub[None, None, :, None]).repeat(o, 3),
+            ],
+            -1,
+        ).reshape(H, W, o * o, 2)
+        pts = np.concatenate([grid.reshape(-1, 2), np.stack([xs, ys], -1).reshape(-1, 2)])
+        K_t = torch.from_numpy(K)[None]
+        dist_t = torch.tensor(self.settings.distortion, dtype=torch.float64)[None]
+        ideal = undistort_points(torch.from_numpy(pts)[None], K_t, dist_t)[0].numpy()
+        lo = np.floor(ideal.min(0)) - 2.0
+        hi = np.ceil(ideal.max(0)) + 2.0
+        # The pinhole render: the same focal length o times over, its origin at `lo`.
+        scale = float(o)
+        W_pin, H_pin = (int(np.ceil(scale * (hi - lo)[i])) + 1 for i in (0, 1))
+        K_pin = np.diag([scale, scale, 1.0]) @ K
+        K_pin[:2, 2] = scale * (K[:2, 2] - lo)
+        where = scale * (ideal - lo)
+        n = H * W * o * o
+        out = (K_pin, (H_pin, W_pin), where[:n].reshape(H, W, o * o, 2), where[n:].reshape(H, W, 2))
+        self._lens_maps[key] = out
+        return out
+
+    def _render_distorted(self, R, t, K, sun, size: tuple[int, int], seed: int):
+        import cv2
+
+        K = np.asarray(K, dtype=np.float64)
+        K_pin, size_pin, samples, centres = self._lens_map(K, size)
+        image, depth = self._render_pinhole(R, t, K_pin, sun, size_pin, seed)
+        H, W = size
+        o2 = samples.shape[2]
+        maps = samples.transpose(0, 2, 1, 3).reshape(H * o2, W, 2).astype(np.float32)
+        taken = cv2.remap(image.astype(np.float32), maps[..., 0], maps[..., 1], cv2.INTER_LINEAR)
+        out = taken.reshape(H, o2, W).mean(1).astype(np.float64)
+        c = centres.astype(np.float32)
+        # Nearest: a depth never blends across a silhouette.
+        z = cv2.remap(depth, c[..., 0], c[..., 1], cv2.INTER_NEAREST)
+        return np.clip(out, 0.0, 1.0), z.astype(np.float32)
+
+    def _render_pinhole(self, R, t, K, sun, size: tuple[int, int], seed: int):
+        """The noise-free pinhole frame: image (H,W) float64 in [0, 1] and depth (H,W) float32."""
         import mitsuba as mi
 
-        H, W = (int(v) for v in image_size)
+        H, W = size
         K = np.asarray(K, dtype=np.float64)
         R = np.asarray(R, dtype=np.float64)
         t = np.asarray(t, dtype=np.float64).reshape(3)
@@ -332,18 +423,12 @@ class Renderer:
             params["sensor.to_world"] = sensor_tf
             params["sun.to_world"] = sun_tf
             params.update()
-        s = self.settings
         image = np.array(mi.render(img_scene, seed=int(seed)), dtype=np.float64)[..., 0]
         aov = np.array(mi.render(aov_scene), dtype=np.float64)
         hit = np.linalg.norm(aov[..., 3:6], axis=-1) > 0.5  # misses have a zero normal
         z = aov[..., :3] @ R[2] + t[2]  # body-frame hit point -> camera z
         depth = np.where(hit, z, 0.0).astype(np.float32)
-        image = np.clip(image, 0.0, 1.0)
-        if s.noise:
-            image = add_sensor_noise(
-                image, np.random.default_rng(seed), s.full_well, s.read_noise, s.bit_depth
-            )
-        return image.astype(np.float32), depth
+        return np.clip(image, 0.0, 1.0), depth
 
 
 def render_frame(
