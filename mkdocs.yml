@@ -62,3 +62,4 @@ nav:
       - 2026-12-25 Not determined, and a covariance with a floor: notes/2026-12-25-not-determined.md
       - 2026-12-25 Mission frames, lens distortion and SPICE: notes/2026-12-25-mission.md
       - 2026-12-25 Whole sequences, loop closures and the spin state: notes/2026-12-25-sequence.md
+      - 2026-12-25 A low-rank matcher fitted to asteroid frames: notes/2026-12-25-low-rank-matcher.md

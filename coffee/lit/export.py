@@ -10,21 +10,24 @@ times the size of the network. Inference needs the model's config and weights on
   ``CoffeeModule.load_from_checkpoint`` still rebuilds, e.g. to fine-tune.
 
 ``--matcher-from aliked|xfeat`` replaces the matcher by a packaged, pretrained LightGlue (the start of a
-fine-tune that keeps what it learned on real image pairs; ``+experiment=shipped`` starts that way). A JSON
-of provenance (config, data seed, metrics) is written beside the output when given.
+fine-tune that keeps what it learned on real image pairs; ``+experiment=shipped`` starts that way).
+``--matcher-rank R --calibration ROOT:SPLIT[:N]`` writes the matcher compressed to rank ``R``, fitted on the
+first ``N`` (4) pairs of that split (``coffee.matching.compress``; a set other than the one it is judged on).
+A JSON of provenance (config, data seed, metrics) is written beside the output when given.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from coffee.geometry.working_frame import WorkingScale
+from coffee.matching.compress import compress_model
 from coffee.matching.pretrained import pretrained_matcher
 from coffee.model import REFERENCE_WORKING_SCALE, CoffeeModel, MatchRule
 from coffee.weights import read_weights, save_weights
@@ -78,6 +81,8 @@ def export_weights(
     nms_radius: int | None = None,
     match_rule: Mapping[str, Any] | None = None,
     matcher_from: str | None = None,
+    matcher_rank: int | None = None,
+    calibration: Sequence[Mapping[str, Any]] | None = None,
 ) -> Path:
     """Convert the Lightning checkpoint ``src`` into the weights file ``dst`` of ``Coffee.save_pretrained``.
 
@@ -97,11 +102,16 @@ def export_weights(
         matcher_from: replace the matcher by a packaged, pretrained LightGlue (``coffee.matching.pretrained
             .pretrained_matcher``: ``"aliked"``, 256 wide, or ``"xfeat"``, XFeat's 96-wide LighterGlue),
             its input projection made for this descriptor's width where that differs.
+        matcher_rank: compress the matcher to this rank (``coffee.matching.compress.compress_model``; the
+            file's config then names the factored maps, and ``Coffee.from_pretrained`` rebuilds them).
+        calibration: the pair samples ``matcher_rank`` is fitted on (``coffee.eval.data.load_pairs``).
 
     Raises:
         ValueError: ``src`` neither a checkpoint nor a weights file (naming it), a bad ``working_scale``,
-            or a factor without a working scale.
+            a factor without a working scale, or a ``matcher_rank`` without calibration pairs or below 1.
     """
+    if matcher_rank is not None and not calibration:
+        raise ValueError("matcher_rank needs calibration pairs (--calibration ROOT:SPLIT[:N])")
     choices = {"reference": REFERENCE_WORKING_SCALE.config, "none": None}
     if working_scale != "checkpoint" and working_scale not in choices:
         raise ValueError(f"working_scale must be 'checkpoint', 'reference' or 'none', got {working_scale!r}")
@@ -128,6 +138,8 @@ def export_weights(
         missing, unexpected = model.load_state_dict(state, strict=False)
         if unexpected or set(missing) != {"matcher.confidence_thresholds"}:  # a derived buffer
             raise ValueError(f"pretrained matcher: missing {missing[:3]}, unexpected {unexpected[:3]}")
+    if matcher_rank is not None:
+        model = compress_model(model, calibration, matcher_rank)
     out = save_weights(model, dst)
     _write_meta(out, metadata)
     return out
@@ -143,6 +155,22 @@ def _match_rule(values: list[str], parser: argparse.ArgumentParser) -> dict[str,
         }
     except ValueError:
         parser.error(f"--match-rule takes a probability and two whole numbers, got {values}")
+
+
+def _calibration(spec: str, parser: argparse.ArgumentParser) -> list[dict]:
+    """The pair samples of ``ROOT:SPLIT[:N]`` (N defaults to 4)."""
+    from coffee.eval.data import load_pairs
+
+    parts = spec.rsplit(":", 2)
+    if len(parts) == 3 and not parts[2].isdigit():
+        parts = [":".join(parts[:2]), parts[2]]
+    if len(parts) < 2 or not parts[0] or not parts[1]:
+        parser.error(f"--calibration takes ROOT:SPLIT[:N], got {spec!r}")
+    n = int(parts[2]) if len(parts) == 3 else 4
+    try:
+        return load_pairs(parts[0], parts[1], n)
+    except (FileNotFoundError, ValueError) as err:
+        parser.error(f"--calibration {spec}: {err}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -183,15 +211,32 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         help=".pt only: a packaged, pretrained LightGlue as the matcher (the start of a fine-tune)",
     )
+    parser.add_argument(
+        "--matcher-rank",
+        type=int,
+        default=None,
+        help=".pt only: compress the matcher to this rank, fitted on --calibration",
+    )
+    parser.add_argument(
+        "--calibration",
+        default=None,
+        metavar="ROOT:SPLIT[:N]",
+        help="pairs --matcher-rank is fitted on: the first N (4) of a generated split",
+    )
     args = parser.parse_args(argv)
     meta = json.loads(args.meta.read_text()) if args.meta else None
+    calibration = None
+    if args.calibration is not None:
+        if args.matcher_rank is None:
+            parser.error("--calibration goes with --matcher-rank")
+        calibration = _calibration(args.calibration, parser)
     if args.dst.suffix == ".ckpt":
         changes = (args.working_scale != "checkpoint", args.working_scale_factor != 1.0)
-        options = (args.nms_radius, args.match_rule, args.matcher_from)
+        options = (args.nms_radius, args.match_rule, args.matcher_from, args.matcher_rank)
         if any(changes) or any(o is not None for o in options):
             parser.error(
-                "--working-scale, --working-scale-factor, --nms-radius, --match-rule and --matcher-from "
-                "write a .pt weights file"
+                "--working-scale, --working-scale-factor, --nms-radius, --match-rule, --matcher-from and "
+                "--matcher-rank write a .pt weights file"
             )
         out = export_checkpoint(args.src, args.dst, meta)
     else:
@@ -200,7 +245,8 @@ def main(argv: list[str] | None = None) -> None:
             out = export_weights(
                 args.src, args.dst, meta, working_scale=args.working_scale,
                 working_scale_factor=args.working_scale_factor, nms_radius=args.nms_radius,
-                match_rule=rule, matcher_from=args.matcher_from,
+                match_rule=rule, matcher_from=args.matcher_from, matcher_rank=args.matcher_rank,
+                calibration=calibration,
             )  # fmt: skip
         except ValueError as err:
             parser.error(str(err))

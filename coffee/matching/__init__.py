@@ -3,6 +3,7 @@
 from coffee.matching.glue import (
     CoffeeGlue,
     FusedTransformerLayer,
+    LowRankLinear,
     MatcherOutput,
     masked_log_double_softmax,
     normalize_keypoints,
@@ -26,6 +27,7 @@ __all__ = [
     "GroundTruthMatcher",
     "LightGlueNLLLoss",
     "LossOutput",
+    "LowRankLinear",
     "MatchRefiner",
     "MatcherOutput",
     "PaperMatchingLoss",

@@ -40,6 +40,7 @@ from coffee.checks import check_same_batch, check_shape
 __all__ = [
     "CoffeeGlue",
     "FusedTransformerLayer",
+    "LowRankLinear",
     "MatcherOutput",
     "first_layers_state_dict",
     "masked_log_double_softmax",
@@ -233,6 +234,83 @@ def _filter(log_assignment: torch.Tensor, threshold: float, mask0, mask1):
     return m0, m1, s0, s1
 
 
+class LowRankLinear(nn.Module):
+    """A linear map stored as two factors, ``up(down(x))``: ``rank * (in + out)`` multiply-adds a token
+    instead of ``in * out``.
+
+    ``coffee.matching.compress.fit_low_rank`` fits the factors of a trained map to the subspace its outputs
+    use; :class:`CoffeeGlue` builds these in place of the maps its ``low_rank`` names, and its inference
+    layers (:class:`FusedTransformerLayer`) run the two factors as they are.
+
+    Args:
+        in_features: input width.
+        out_features: output width.
+        rank: width of the factors (>= 1).
+        device, dtype: of the factors, as ``nn.Linear``'s.
+    """
+
+    def __init__(self, in_features: int, out_features: int, rank: int, device=None, dtype=None) -> None:
+        super().__init__()
+        if isinstance(rank, bool) or not isinstance(rank, int) or rank < 1:
+            raise ValueError(f"rank must be a whole number >= 1, got {rank!r}")
+        self.in_features, self.out_features, self.rank = in_features, out_features, rank
+        self.down = nn.Linear(in_features, rank, device=device, dtype=dtype)
+        self.up = nn.Linear(rank, out_features, device=device, dtype=dtype)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., in_features) -> (..., out_features)."""
+        return self.up(self.down(x))
+
+    def dense(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The (out, in) weight and (out,) bias of the same affine map as one matrix."""
+        return self.up.weight @ self.down.weight, self.up.weight @ self.down.bias + self.up.bias
+
+    def extra_repr(self) -> str:
+        return f"in_features={self.in_features}, out_features={self.out_features}, rank={self.rank}"
+
+
+def _dense(module: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+    """(weight, bias) of an ``nn.Linear`` or :class:`LowRankLinear` as one affine map."""
+    if isinstance(module, LowRankLinear):
+        return module.dense()
+    return module.weight, module.bias
+
+
+# A fused map: its first product over the tokens, the output widths it splits into, and each part's second
+# product (None where the map is one matrix). Several maps of the same input share the first product.
+_Fused = tuple[tuple[torch.Tensor, torch.Tensor], list[int], list[tuple[torch.Tensor, torch.Tensor] | None]]
+
+
+def _fuse(modules: list[nn.Module], rows: torch.Tensor | None = None) -> _Fused:
+    """The maps ``modules`` of one input as one :data:`_Fused`; ``rows`` reorders a single map's outputs."""
+    firsts, sizes, seconds = [], [], []
+    for module in modules:
+        if isinstance(module, LowRankLinear):
+            first, second = (module.down.weight, module.down.bias), (module.up.weight, module.up.bias)
+            if rows is not None:
+                second = (second[0][rows], second[1][rows])
+        else:
+            first, second = (module.weight, module.bias), None
+            if rows is not None:
+                first = (first[0][rows], first[1][rows])
+        firsts.append(first)
+        sizes.append(first[0].shape[0])
+        seconds.append(None if second is None else (second[0].contiguous(), second[1].contiguous()))
+    if len(firsts) == 1:  # the map's own tensors, no copy
+        return (firsts[0][0].contiguous(), firsts[0][1].contiguous()), sizes, seconds
+    weight = torch.cat([w for w, _ in firsts]).contiguous()
+    bias = torch.cat([b for _, b in firsts]).contiguous()
+    return (weight, bias), sizes, seconds
+
+
+def _run(x: torch.Tensor, fused: _Fused) -> list[torch.Tensor]:
+    """Apply a :data:`_Fused` map: one output per map it holds."""
+    first, sizes, seconds = fused
+    y = F.linear(x, *first)
+    parts = y.split(sizes, -1) if len(sizes) > 1 else (y,)
+    return [p if s is None else F.linear(p, *s) for p, s in zip(parts, seconds)]
+
+
 class FusedTransformerLayer:
     """Inference form of one kornia ``TransformerLayer``: the same function in fewer matrix products.
 
@@ -241,7 +319,9 @@ class FusedTransformerLayer:
     its feed-forward net (the net's first map is linear, so
     ``W_1 [x; W_o m + b_o] + b_1 = [W_1a, W_1b W_o] [x; m] + (b_1 + W_1b b_o)``). That removes two of the
     nineteen ``d x d`` blocks of multiply-adds a token costs, and the products that are left are fewer
-    and larger. Equal to the layer up to float rounding (tested).
+    and larger. Equal to the layer up to float rounding (tested). A map stored as two factors
+    (:class:`LowRankLinear`) runs as its two products; folded into the feed-forward net, an output projection
+    becomes part of that net's first factor.
 
     The folded weights are derived from the layer's parameters without gradients and rebuilt whenever a
     parameter changes (a new tensor or an in-place update: an optimiser step, ``load_state_dict``); they
@@ -257,9 +337,9 @@ class FusedTransformerLayer:
     def __init__(self, layer: TransformerLayer) -> None:
         self.layer = layer
         self._key: tuple | None = None
-        self._w: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._w: dict[str, _Fused] = {}
 
-    def _weights(self) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    def _weights(self) -> dict[str, _Fused]:
         params = list(self.layer.parameters())
         if torch.is_grad_enabled() and any(p.requires_grad for p in params):
             raise RuntimeError(
@@ -275,24 +355,23 @@ class FusedTransformerLayer:
         d, h = sa.embed_dim, sa.num_heads
         with torch.no_grad():
             # kornia lays Wqkv's rows out as (head, head_dim, 3); (3, head, head_dim) gives q | k | v.
-            wqkv = sa.Wqkv.weight.view(h, d // h, 3, d).permute(2, 0, 1, 3).reshape(3 * d, d)
-            bqkv = sa.Wqkv.bias.view(h, d // h, 3).permute(2, 0, 1).reshape(3 * d)
+            rows = torch.arange(3 * d, device=params[0].device)
+            rows = rows.view(h, d // h, 3).permute(2, 0, 1).reshape(3 * d)
 
-            def fold(ffn: nn.Sequential, out: nn.Linear) -> tuple[torch.Tensor, torch.Tensor]:
-                w1b = ffn[0].weight[:, d:]
-                weight = torch.cat([ffn[0].weight[:, :d], w1b @ out.weight], 1)
-                return weight.contiguous(), ffn[0].bias + w1b @ out.bias
+            def fold(ffn: nn.Sequential, out: nn.Module) -> _Fused:
+                (w1, b1), sizes, seconds = _fuse([ffn[0]])
+                w_out, b_out = _dense(out)
+                w1b = w1[:, d:]
+                weight = torch.cat([w1[:, :d], w1b @ w_out], 1)
+                return (weight.contiguous(), b1 + w1b @ b_out), sizes, seconds
 
             self._w = {
-                "qkv": (wqkv.contiguous(), bqkv.contiguous()),
+                "qkv": _fuse([sa.Wqkv], rows),
                 "self_ffn1": fold(sa.ffn, sa.out_proj),
-                "self_ffn2": (sa.ffn[3].weight, sa.ffn[3].bias),
-                "qk_v": (
-                    torch.cat([ca.to_qk.weight, ca.to_v.weight]),
-                    torch.cat([ca.to_qk.bias, ca.to_v.bias]),
-                ),
+                "self_ffn2": _fuse([sa.ffn[3]]),
+                "qk_v": _fuse([ca.to_qk, ca.to_v]),
                 "cross_ffn1": fold(ca.ffn, ca.to_out),
-                "cross_ffn2": (ca.ffn[3].weight, ca.ffn[3].bias),
+                "cross_ffn2": _fuse([ca.ffn[3]]),
             }
         self._key = key
         return self._w
@@ -336,7 +415,8 @@ class FusedTransformerLayer:
 
         x = torch.cat([desc0, desc1], 1)
         enc = torch.cat([encoding0, encoding1], -2)
-        q, k, v = (split(t) for t in F.linear(x, *w["qkv"]).chunk(3, -1))
+        (qkv,) = _run(x, w["qkv"])
+        q, k, v = (split(t) for t in qkv.chunk(3, -1))
         q, k = apply_cached_rotary_emb(enc, q), apply_cached_rotary_emb(enc, k)
         ctx = torch.cat(
             [
@@ -346,17 +426,17 @@ class FusedTransformerLayer:
             2,
         )
         x = x + self._ffn(x, merge(ctx), w["self_ffn1"], sa.ffn[1], w["self_ffn2"])
-        qk, v = (split(t) for t in F.linear(x, *w["qk_v"]).chunk(2, -1))
+        qk, v = (split(t) for t in _run(x, w["qk_v"]))
         qk0, qk1 = qk[:, :, :n], qk[:, :, n:]
         msg = torch.cat([attn(qk0, qk1, v[:, :, n:], keys1), attn(qk1, qk0, v[:, :, :n], keys0)], 2)
         x = x + self._ffn(x, merge(msg), w["cross_ffn1"], self.layer.cross_attn.ffn[1], w["cross_ffn2"])
         return x[:, :n], x[:, n:]
 
     @staticmethod
-    def _ffn(x, message, first, norm: nn.LayerNorm, second) -> torch.Tensor:
-        y = F.linear(torch.cat([x, message], -1), *first)
+    def _ffn(x, message, first: _Fused, norm: nn.LayerNorm, second: _Fused) -> torch.Tensor:
+        (y,) = _run(torch.cat([x, message], -1), first)
         y = F.layer_norm(y, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
-        return F.linear(F.gelu(y), *second)
+        return _run(F.gelu(y), second)[0]
 
 
 class CoffeeGlue(nn.Module):
@@ -379,6 +459,10 @@ class CoffeeGlue(nn.Module):
         keypoint_bound: normalised keypoints are clamped to [-bound, bound] (see ``normalize_keypoints``).
         pruning_min_keypoints: prune only images with more points than this; None uses kornia's
             per-device defaults (-1 on CPU: always).
+        low_rank: linear maps stored as two factors (:class:`LowRankLinear`), by their names in this module
+            (``"transformers.0.self_attn.Wqkv"``) with their ranks; None: none. What
+            ``coffee.matching.compress.fit_low_rank`` writes, so that a weights file of a compressed matcher
+            rebuilds it.
 
     Attribute ``layer_outputs`` (True; not part of the config, training sets it from its loss): in training,
     also give every layer's log-assignment and token-confidence logits (deep supervision). False when the
@@ -397,6 +481,7 @@ class CoffeeGlue(nn.Module):
         filter_threshold: float = 0.1,
         keypoint_bound: float = 4.0,
         pruning_min_keypoints: int | None = None,
+        low_rank: Mapping[str, int] | None = None,
     ) -> None:
         super().__init__()
         if descriptor_dim % num_heads != 0:
@@ -432,6 +517,18 @@ class CoffeeGlue(nn.Module):
         # LightGlue's schedule: stricter confidence early, 0.8 at the end.
         thresholds = [min(max(0.8 + 0.1 * math.exp(-4.0 * i / n_layers), 0.0), 1.0) for i in range(n_layers)]
         self.register_buffer("confidence_thresholds", torch.tensor(thresholds))
+        self.low_rank = {str(k): int(v) for k, v in (low_rank or {}).items()}
+        for name, rank in self.low_rank.items():
+            parent, _, leaf = name.rpartition(".")
+            try:
+                owner = self.get_submodule(parent)
+                linear = getattr(owner, leaf)
+            except AttributeError:
+                linear = None
+            if not isinstance(linear, nn.Linear):
+                raise ValueError(f"low_rank names {name!r}, which is not a linear map of this matcher")
+            like = {"device": linear.weight.device, "dtype": linear.weight.dtype}
+            setattr(owner, leaf, LowRankLinear(linear.in_features, linear.out_features, rank, **like))
 
     # ----------------------------------------------------------------------------------------------
     def forward(

@@ -13,7 +13,10 @@ so that a change of a shared machine's load weighs on all of them alike. :func:`
 :class:`~coffee.eval.baselines.FeatureMethod`.
 
 COFFEE runs the shipped reference model (``Coffee.from_pretrained()``), or the weights of ``--checkpoint``;
-``--random-weights`` times the default architecture with random weights instead. The detector and
+``--random-weights`` times the default architecture with random weights instead. ``--matcher-rank R`` adds a
+row ``COFFEE rR`` in the same rounds: those weights with the matcher compressed to rank ``R``
+(``coffee.matching.compress``), fitted on ``--calibration ROOT:SPLIT[:N]`` or, by default, on 4 pairs of
+the val split rendered here (seed 1; the timed pairs: seed 0). The detector and
 descriptor do not depend on weights; the matcher's adaptive depth and width do (random weights rarely stop
 early, so its time is then an upper bound; ``--no-adaptive`` turns both off). Every pose stage solves on
 the same number of best matches (``--pose-k``) so that RANSAC sees the same work.
@@ -65,6 +68,7 @@ def bench_coffee(
     pose_trials: int = 3,
     retry_matches: int | None = None,
     model_config: Mapping[str, Any] | None = None,
+    name: str = "COFFEE",
 ) -> StageTimes:
     """Time COFFEE's stages on every pair (frame 1 described, matched with frame 0, pose solved).
 
@@ -83,6 +87,7 @@ def bench_coffee(
             ran.
         model_config: a ``CoffeeModel`` config to time with random weights instead of any weights file
             (``{}``: the default architecture).
+        name: the record's name before the device (``"COFFEE"``: the row the ratios refer to).
     """
     if model_config is not None:
         coffee = Coffee(CoffeeModel.from_config(model_config), pose_trials=pose_trials)
@@ -99,7 +104,7 @@ def bench_coffee(
     coffee = coffee.to(device).eval()
     model = coffee.model
     rec = StageTimes(
-        f"COFFEE ({device.type})", note=note + "; resample: to the working scale", device=device.type
+        f"{name} ({device.type})", note=note + "; resample: to the working scale", device=device.type
     )
 
     looks: list[bool] = []  # per recorded pair: did it take the second look
@@ -315,6 +320,14 @@ def bench_parser(prog: str, description: str) -> argparse.ArgumentParser:
         "--retry-matches", type=int, default=None, help="COFFEE's second look below this many matches "
         "(Coffee.retry_matches; default: as it ships, 0: one look)",
     )  # fmt: skip
+    p.add_argument(
+        "--matcher-rank", type=int, action="append", default=None, metavar="R",
+        help="also time COFFEE with its matcher compressed to rank R (coffee.matching.compress); repeatable",
+    )  # fmt: skip
+    p.add_argument(
+        "--calibration", default=None, metavar="ROOT:SPLIT[:N]",
+        help="pairs --matcher-rank is fitted on (default: 4 val pairs rendered here, seed 1)",
+    )  # fmt: skip
     return p
 
 
@@ -360,6 +373,21 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
         )
         for dev in devices
     ]
+    for rank, path in _compressed(args, w):
+        coffee += [
+            lambda dev=dev, rank=rank, path=path: bench_coffee(
+                frames,
+                dev,
+                path,
+                args.coffee_max_keypoints,
+                args.pose_k,
+                adaptive=not args.no_adaptive,
+                pose_trials=trials,
+                retry_matches=args.retry_matches,
+                name=f"COFFEE r{rank}",
+            )
+            for dev in devices
+        ]
     classical = [
         lambda name=name: bench_opencv(
             name, frames, args.max_keypoints, pose_k=args.pose_k, pose_trials=trials
@@ -378,6 +406,35 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
     print(report(records))
     _targets(records, w)
     return records
+
+
+def _compressed(args: argparse.Namespace, size: int) -> list[tuple[int, str]]:
+    """``(rank, weights file)`` of each ``--matcher-rank``: the timed weights with the matcher compressed,
+    written to a temporary directory (none without ``--matcher-rank``)."""
+    ranks = getattr(args, "matcher_rank", None) or []
+    if not ranks:
+        return []
+    if args.random_weights:
+        raise SystemExit("--matcher-rank compresses trained weights: drop --random-weights")
+    import tempfile
+    from pathlib import Path
+
+    from coffee.eval.data import load_pairs
+    from coffee.matching.compress import compress_model
+    from coffee.weights import load_weights, save_weights, weights_path
+
+    if args.calibration is None:
+        samples = render_pairs(None, "val", 4, size, seed=1)
+        source = "4 val pairs rendered here (seed 1)"
+    else:
+        root, _, rest = args.calibration.partition(":")
+        split, _, n = rest.partition(":")
+        samples = load_pairs(root, split or "val", int(n) if n else 4)
+        source = f"{len(samples)} pairs of {root}:{split or 'val'}"
+    base = load_weights(weights_path(args.checkpoint or "reference")).eval()
+    out = Path(tempfile.mkdtemp(prefix="coffee-rank-"))
+    print(f"matcher compressed to rank {', '.join(map(str, ranks))}, fitted on {source}")
+    return [(r, str(save_weights(compress_model(base, samples, r), out / f"rank{r}.pt"))) for r in ranks]
 
 
 def _targets(records: list[StageTimes], size: int) -> None:
