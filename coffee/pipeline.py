@@ -478,21 +478,33 @@ class Coffee(ModelLayers, nn.Module):
                 trials=self.pose_trials,
                 min_inliers=self.pose_min_inliers,
             )
-            if pose.ok:
-                floor = np.radians(self.covariance_floor_deg)
-                pose.covariance = pose.covariance.inflated(self.covariance_scale, floor, pose.t)
-            pose, agreement = determine_pose(
-                pose,
-                matches.points0,
-                matches.points1,
-                K0,
-                K1,
-                matches.frame_pixels(self.pose_threshold_px),
-                self.pose_check,
-                method=self.pose_method,
-                refine=self.pose_refine,
-            )
+            threshold = matches.frame_pixels(self.pose_threshold_px)
+            pose, agreement = self.check_pose(pose, matches.points0, matches.points1, K0, K1, threshold)
         return PoseEstimate.of(pose, timings, matches, agreement)
+
+    def check_pose(
+        self,
+        pose: RelativePose,
+        points0: np.ndarray,
+        points1: np.ndarray,
+        K0: np.ndarray,
+        K1: np.ndarray,
+        threshold_px: float,
+        method: str | None = None,
+        refine: bool | None = None,
+    ) -> tuple[RelativePose, float]:
+        """A solver's pose on the matches ``points0`` / ``points1`` (N,2) through this pipeline's covariance
+        model and not-determined rule (:attr:`pose_check`): the pose with its reported covariance, or "no
+        pose" with the reason, and its agreement (`coffee.geometry.determine_pose`). ``method`` and
+        ``refine`` are the solver's settings (default: the pipeline's own)."""
+        method = self.pose_method if method is None else method
+        refine = self.pose_refine if refine is None else refine
+        if pose.ok:
+            floor = np.radians(self.covariance_floor_deg)
+            pose.covariance = pose.covariance.inflated(self.covariance_scale, floor, pose.t)
+        return determine_pose(
+            pose, points0, points1, K0, K1, threshold_px, self.pose_check, method=method, refine=refine
+        )
 
     def _pose(
         self, f0: CoffeeFeatures, f1: CoffeeFeatures, K0, K1, range_m: float | None, timings: dict[str, float]

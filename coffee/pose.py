@@ -314,13 +314,7 @@ def read_suns_csv(path: str | Path, frames: Sequence[Path]) -> list[np.ndarray]:
             names that do not cover the frames.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"no such file: {path}")
-    try:
-        with path.open(newline="") as f:
-            rows = [(n, r) for n, r in enumerate(csv.reader(f), 1) if r and not r[0].lstrip().startswith("#")]
-    except (OSError, UnicodeDecodeError, csv.Error) as err:
-        raise InputError(f"cannot read {path}: {_one_line(err)}") from err
+    rows = _csv_rows(path)
     if rows and not _is_number(rows[0][1][-1]):
         rows = rows[1:]  # header
     if not rows:
@@ -341,13 +335,29 @@ def read_suns_csv(path: str | Path, frames: Sequence[Path]) -> list[np.ndarray]:
             suns[r[0].strip()] = v
         else:
             ordered.append(v)
-    if suns:
-        missing = [f.name for f in frames if f.name not in suns]
+    return _by_frame(path, frames, suns, ordered, "sun vector")
+
+
+def _csv_rows(path: Path) -> list[tuple[int, list[str]]]:
+    """A per-frame CSV file's rows with their line numbers, blank lines and ``#`` comments left out."""
+    if not path.is_file():
+        raise InputError(f"no such file: {path}")
+    try:
+        with path.open(newline="") as f:
+            return [(n, r) for n, r in enumerate(csv.reader(f), 1) if r and not r[0].lstrip().startswith("#")]
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise InputError(f"cannot read {path}: {_one_line(err)}") from err
+
+
+def _by_frame(path: Path, frames: Sequence[Path], named: dict, ordered: list, what: str) -> list:
+    """One value a frame: by the frames' file names where the rows were named, else in row order."""
+    if named:
+        missing = [f.name for f in frames if f.name not in named]
         if missing:
-            raise InputError(f"{path} has no sun vector for {len(missing)} frame(s), e.g. {missing[0]}")
-        return [suns[f.name] for f in frames]
+            raise InputError(f"{path} has no {what} for {len(missing)} frame(s), e.g. {missing[0]}")
+        return [named[f.name] for f in frames]
     if len(ordered) != len(frames):
-        raise InputError(f"{path} holds {len(ordered)} sun vectors for {len(frames)} frames")
+        raise InputError(f"{path} holds {len(ordered)} {what}s for {len(frames)} frames")
     return ordered
 
 
@@ -626,21 +636,11 @@ def read_times_csv(path: str | Path, frames: Sequence[Path]) -> list[str]:
     """UTC times of a sequence's frames from a CSV file: ``name,utc`` rows (any order) or ``utc`` rows in
     frame order; blank lines, ``#`` comments and a header row (``name,utc``) are skipped."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"no such file: {path}")
-    with path.open(newline="") as f:
-        rows = [[c.strip() for c in r] for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
+    rows = [[c.strip() for c in r] for _, r in _csv_rows(path)]
     if rows and rows[0][-1].lower() in ("utc", "time"):
         rows = rows[1:]
-    if rows and len(rows[0]) == 2:
-        named = {r[0]: r[1] for r in rows}
-        missing = [f.name for f in frames if f.name not in named]
-        if missing:
-            raise InputError(f"{path} has no time for {len(missing)} frame(s), e.g. {missing[0]}")
-        return [named[f.name] for f in frames]
-    if len(rows) != len(frames):
-        raise InputError(f"{path} holds {len(rows)} times for {len(frames)} frames")
-    return [r[-1] for r in rows]
+    named = {r[0]: r[1] for r in rows} if rows and len(rows[0]) == 2 else {}
+    return _by_frame(path, frames, named, [r[-1] for r in rows], "time")
 
 
 def _truth(geo, utc0: str, utc1: str) -> tuple[np.ndarray, np.ndarray] | None:

@@ -133,21 +133,27 @@ def _principal_axes_note() -> str:
     return "body frame = principal axes of the base model (I1 < I2 < I3), origin at its centre of mass"
 
 
-def _plan_benchmark(num_pairs: int, seed: int, o: GenerateOptions) -> tuple[list, list, list, dict]:
-    rng = _stream(seed, "benchmark", 0, 0)
-    path = o.model_path or default_model_path()
+def _model_scene(split: str, seed: int, o: GenerateOptions):
+    """The shape model of a tumbling split, and its fixed camera and sun: (shape, R_cw (world to camera),
+    t, sun, rng), with ``rng`` the split's stream for what it draws next."""
+    rng = _stream(seed, split, 0, 0)
     shape = {
         "kind": "model",
-        "path": str(path),
+        "path": str(o.model_path or default_model_path()),
         "seed": _seed_int(rng),
         "min_faces": o.model_min_faces,
         "principal_axes": True,
         "params": sample_shape_params(rng, o.shape_ranges).to_dict(),
     }
-    rng = _stream(seed, "benchmark", 1, 0)
+    rng = _stream(seed, split, 1, 0)
     R_cw = motion.random_rotation(rng)  # world (inertial) to camera
     t = np.array([0.0, 0.0, _distance_for_fill(rng.uniform(*o.fill), o.fov_deg)])
     sun = _sun_at_phase(rng, rng.uniform(*o.phase_deg), -t)
+    return shape, R_cw, t, sun, rng
+
+
+def _plan_benchmark(num_pairs: int, seed: int, o: GenerateOptions) -> tuple[list, list, list, dict]:
+    shape, R_cw, t, sun, rng = _model_scene("benchmark", seed, o)
     rate = 2.0 * np.pi / o.spin_period_s
     dt = np.radians(o.step_deg) / rate / 25.0  # fine grid: ~25 samples per frame step
     duration = 1.5 * (num_pairs + 1) * np.radians(o.step_deg) / rate
@@ -250,19 +256,7 @@ def _plan_spin(num_pairs: int, seed: int, o: GenerateOptions) -> tuple[list, lis
 
 
 def _plan_tumble(num_pairs: int, seed: int, o: GenerateOptions) -> tuple[list, list, list, dict]:
-    rng = _stream(seed, "tumble", 0, 0)
-    shape = {
-        "kind": "model",
-        "path": str(o.model_path or default_model_path()),
-        "seed": _seed_int(rng),
-        "min_faces": o.model_min_faces,
-        "principal_axes": True,
-        "params": sample_shape_params(rng, o.shape_ranges).to_dict(),
-    }
-    rng = _stream(seed, "tumble", 1, 0)
-    R_cw = motion.random_rotation(rng)  # world (inertial) to camera
-    t = np.array([0.0, 0.0, _distance_for_fill(rng.uniform(*o.fill), o.fov_deg)])
-    sun = _sun_at_phase(rng, rng.uniform(*o.phase_deg), -t)
+    shape, R_cw, t, sun, rng = _model_scene("tumble", seed, o)
     tumble = motion.tumble_state(
         num_pairs + 1, o.step_deg, o.spin_period_s, o.perturbation, R_camera_from_world=R_cw
     )

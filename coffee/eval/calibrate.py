@@ -532,22 +532,28 @@ def pose_check_rows(
 ) -> list:
     """Every pair through ``coffee.relative_pose`` with a check that keeps every pose and measures its
     agreement (with ``agreement_chi2``, under the pipeline's covariance model); each row keeps the solver's
-    own covariance (the model taken off again: scale 1, no floor)."""
+    own covariance (the model taken off again: scale 1, no floor). The pipeline's rule is put back."""
     from coffee.eval.data import sample_frames
     from coffee.geometry import PoseCheck, rotation_vector
 
-    coffee.pose_check = PoseCheck(resamples=resamples, agreement_chi2=agreement_chi2)
-    scale, floor = coffee.covariance_scale, math.radians(coffee.covariance_floor_deg)
-    rows = []
-    for s, name in zip(samples, names):
-        f = sample_frames(s)
-        est = coffee.relative_pose(f.image0, f.image1, f.K0, f.sun0, f.sun1, K1=f.K1)
-        R_true = np.asarray(s["T_0to1"], np.float64).reshape(4, 4)[:3, :3]
-        w = rotation_vector(R_true @ est.R.T)  # R_true = expm([w]x) @ R
-        ratio = float(est.inliers.mean()) if len(est.inliers) else 0.0
-        cov = ((est.rotation_covariance - floor**2 * np.eye(3)) / scale**2).tolist()
-        error = math.degrees(float(np.linalg.norm(w)))
-        rows.append(CheckedPose(name, bool(est.ok), error, ratio, float(est.agreement), w.tolist(), cov))
+    shipped, coffee.pose_check = (
+        coffee.pose_check,
+        PoseCheck(resamples=resamples, agreement_chi2=agreement_chi2),
+    )
+    try:
+        scale, floor = coffee.covariance_scale, math.radians(coffee.covariance_floor_deg)
+        rows = []
+        for s, name in zip(samples, names):
+            f = sample_frames(s)
+            est = coffee.relative_pose(f.image0, f.image1, f.K0, f.sun0, f.sun1, K1=f.K1)
+            R_true = np.asarray(s["T_0to1"], np.float64).reshape(4, 4)[:3, :3]
+            w = rotation_vector(R_true @ est.R.T)  # R_true = expm([w]x) @ R
+            ratio = float(est.inliers.mean()) if len(est.inliers) else 0.0
+            cov = ((est.rotation_covariance - floor**2 * np.eye(3)) / scale**2).tolist()
+            error = math.degrees(float(np.linalg.norm(w)))
+            rows.append(CheckedPose(name, bool(est.ok), error, ratio, float(est.agreement), w.tolist(), cov))
+    finally:  # the pipeline as it came
+        coffee.pose_check = shipped
     return rows
 
 

@@ -27,13 +27,7 @@ import torch
 from coffee.eval import baselines
 from coffee.eval.baselines import FeatureMethod
 from coffee.eval.data import sample_frames
-from coffee.geometry import (
-    determine_pose,
-    estimate_relative_pose,
-    rotation_angle,
-    rotation_error,
-    rotation_vector,
-)
+from coffee.geometry import estimate_relative_pose, rotation_angle, rotation_error, rotation_vector
 from coffee.matching import ground_truth_matches, metrics
 from coffee.model import CoffeeFeatures
 from coffee.pipeline import Coffee, frame_pixels
@@ -239,13 +233,9 @@ def run_baseline(
             threshold_px=1.0,
             refine=refine,
         )
-        if checked_as is not None and pose.ok:
-            floor = math.radians(checked_as.covariance_floor_deg)
-            pose.covariance = pose.covariance.inflated(checked_as.covariance_scale, floor, pose.t)
+        if checked_as is not None:
             kp0, kp1 = f0.keypoints[top[:, 0]], f1.keypoints[top[:, 1]]
-            pose, _ = determine_pose(
-                pose, kp0, kp1, f.K0, f.K1, 1.0, checked_as.pose_check, method="magsac", refine=refine
-            )
+            pose, _ = checked_as.check_pose(pose, kp0, kp1, f.K0, f.K1, 1.0, method="magsac", refine=refine)
         n = len(matches) if oracle_px is None else len(top)
         return pose.ok, pose.R, n, pose.reason, pose.covariance.rotation
 

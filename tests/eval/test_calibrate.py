@@ -217,3 +217,25 @@ def test_confidence_sweep_ranks_as_the_pipeline_and_writes_the_refiner(tiny_pair
     meta = json.loads(mine.with_suffix(".json").read_text())
     assert load_refiner(mine).confidence_scale == meta["confidence_scale"]["value"]
     assert len(meta["confidence_scale"]["sweep"]) == 1 + len(calibrate.CONFIDENCE_SCALES)
+
+
+def test_pose_check_outcome_and_coverage_count_what_the_rule_keeps() -> None:
+    import math
+
+    import numpy as np
+
+    small = (np.eye(3) * math.radians(1.0) ** 2).tolist()
+    w_in, w_out = [math.radians(0.5), 0.0, 0.0], [math.radians(20.0), 0.0, 0.0]
+    rows = [
+        calibrate.CheckedPose("a", True, 0.5, 0.95, 0.9, w_in, small),  # right, firm
+        calibrate.CheckedPose("a", True, 20.0, 0.95, 0.2, w_out, small),  # wrong, ambiguous
+        calibrate.CheckedPose("b", True, 20.0, 0.5, 0.9, w_out, small),  # wrong, low ratio
+        calibrate.CheckedPose("b", False, 15.0, 0.0, float("nan"), w_out, small),  # no pose
+    ]
+    kept, wrong, none = calibrate.check_outcome(rows, 0.0, 0.0)
+    assert kept.tolist() == [True, True, True, False] and (wrong, none) == (0.5, 0.25)
+    kept, wrong, none = calibrate.check_outcome(rows, 0.75, 0.6)
+    assert kept.tolist() == [True, False, False, False] and (wrong, none) == (0.0, 0.75)
+    # 0.5 deg inside a 1 deg covariance's 95 % bound, 20 deg outside; a 20 deg floor covers both.
+    assert calibrate.coverage(rows[:2], 1.0, 0.0) == 0.5
+    assert calibrate.coverage(rows[:2], 1.0, 20.0) == 1.0
