@@ -39,6 +39,7 @@ nav:
   - Pose: pose.md
   - Mission data: mission.md
   - Sequences: sequence.md
+  - ONNX: onnx.md
   - Configuration: configuration.md
   - Results: results.md
   - Baselines: baselines.md
@@ -63,3 +64,4 @@ nav:
       - 2026-12-25 Mission frames, lens distortion and SPICE: notes/2026-12-25-mission.md
       - 2026-12-25 Whole sequences, loop closures and the spin state: notes/2026-12-25-sequence.md
       - 2026-12-25 A low-rank matcher fitted to asteroid frames: notes/2026-12-25-low-rank-matcher.md
+      - 2026-12-25 Why a steady spin's pairs turn too little: notes/2026-12-25-pair-rotation-bias.md

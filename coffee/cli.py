@@ -24,7 +24,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "coffee.eval.calibrate",
         "choose the match rule and thresholds on validation sets",
     ),
-    "export": ("coffee.lit.export", "a Lightning checkpoint to a weights file; grow a matcher"),
+    "export": (
+        "coffee.export",
+        "ONNX graphs of a model (export onnx OUT_DIR); a Lightning checkpoint to a weights file",
+    ),
     "train-refiner": ("coffee.lit.refiner", "train the match refiner on a model's own matches"),
     "install-baselines": ("coffee.eval.install_baselines", "install the learned baselines' weight wheels"),
     "mission-example": ("coffee.mission.example", "a small FITS + SPICE archive to try --spice on"),

@@ -307,6 +307,8 @@ class Coffee(ModelLayers, nn.Module):
         path: str | Path | None = None,
         map_location: str | torch.device = "cpu",
         refiner: str | Path | None = "auto",
+        runtime: str = "torch",
+        onnx_dir: str | Path | None = None,
         **kwargs,
     ) -> Coffee:
         """Load a weights file of :meth:`save_pretrained` or a checkpoint of ``python -m coffee.train``.
@@ -320,9 +322,18 @@ class Coffee(ModelLayers, nn.Module):
             refiner: a match-refiner file (``python -m coffee.lit.refiner``); ``"auto"``: the one shipped
                 in the package when it fits these weights (:func:`fitting_refiner`: trained on a model with
                 the same detector and working scale), else none; None: no refinement.
+            runtime: ``"torch"``, or ``"onnx"``: the matcher and the refiner run as ONNX graphs under ONNX
+                Runtime on the CPU (``coffee.onnx``), the same poses up to float rounding. Its files are
+                ``onnx_dir``, else a folder shipped beside the weights (``NAME.onnx/``), else the cache's
+                (``$COFFEE_CACHE`` or ``~/.cache/coffee``), exported there on first use (about a minute).
+            onnx_dir: an export folder of these weights (``python -m coffee.export onnx OUT_DIR``).
             kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine, pose_trials,
                 pose_min_inliers, retry_matches, pose_check, covariance_scale, covariance_floor_deg).
         """
+        if runtime not in ("torch", "onnx"):
+            raise ValueError(f"runtime must be 'torch' or 'onnx', got {runtime!r}")
+        if onnx_dir is not None and runtime != "onnx":
+            raise ValueError("onnx_dir is for runtime='onnx'")
         shipped = path is None or (isinstance(path, str) and path in SHIPPED_WEIGHTS)
         weights = weights_path(path or "reference")
         if shipped and not weights.is_file():
@@ -335,7 +346,20 @@ class Coffee(ModelLayers, nn.Module):
         if isinstance(refiner, str) and refiner == "auto":
             refiner = fitting_refiner(model)
         refine = None if refiner is None else load_refiner(refiner, map_location)
-        return cls(model, refiner=refine, **kwargs).eval()
+        coffee = cls(model, refiner=refine, **kwargs).eval()
+        if runtime == "onnx":
+            from coffee.onnx import onnx_folder, use_onnx  # onnxruntime loads only when asked for
+
+            if torch.device(map_location).type != "cpu":
+                raise ValueError(f"runtime='onnx' runs on the CPU, got map_location={map_location!r}")
+            use_onnx(coffee, onnx_folder(coffee, onnx_dir, weights))
+        return coffee
+
+    @property
+    def runtime(self) -> str:
+        """``"onnx"`` when the matcher runs as ONNX graphs (:meth:`from_pretrained`'s ``runtime``), else
+        ``"torch"``."""
+        return "torch" if self.model.matcher.runtime is None else "onnx"
 
     def save_pretrained(self, path: str | Path) -> Path:
         """Write the model's config and weights to ``path`` (a plain ``torch.save``; see coffee.weights)."""

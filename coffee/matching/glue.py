@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import NamedTuple, Protocol
 
 import torch
 import torch.nn.functional as F
@@ -40,8 +41,11 @@ from coffee.checks import check_same_batch, check_shape
 __all__ = [
     "CoffeeGlue",
     "FusedTransformerLayer",
+    "LayerHeads",
     "LowRankLinear",
+    "MatcherKernels",
     "MatcherOutput",
+    "TorchKernels",
     "first_layers_state_dict",
     "masked_log_double_softmax",
     "normalize_keypoints",
@@ -439,6 +443,93 @@ class FusedTransformerLayer:
         return _run(F.gelu(y), second)[0]
 
 
+class LayerHeads(NamedTuple):
+    """What LightGlue's adaptive depth and width read after a layer (each (B,N) or (B,M)).
+
+    Attributes:
+        logits0, logits1: token-confidence logits of the layer's outputs (early stopping).
+        matchability0, matchability1: matchability probabilities of its assignment head (pruning).
+    """
+
+    logits0: torch.Tensor
+    logits1: torch.Tensor
+    matchability0: torch.Tensor
+    matchability1: torch.Tensor
+
+
+class MatcherKernels(Protocol):
+    """The arithmetic of :class:`CoffeeGlue`'s inference, by step; the matcher keeps the control flow
+    (when to stop, which points to prune, scattering back).
+
+    The matcher's own (:class:`TorchKernels`) runs its layers in PyTorch; ``coffee.onnx.OnnxMatcherKernels``
+    runs the same steps as ONNX graphs under ONNX Runtime (``CoffeeGlue.runtime``). Masks are (B,N) bool or
+    None (no padding).
+    """
+
+    def encode(
+        self, k0: torch.Tensor, k1: torch.Tensor, desc0: torch.Tensor, desc1: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Normalised (B,N,2) keypoints and input descriptors -> projected descriptors, rotary encodings."""
+        ...
+
+    def layer(
+        self,
+        i: int,
+        desc0: torch.Tensor,
+        desc1: torch.Tensor,
+        enc0: torch.Tensor,
+        enc1: torch.Tensor,
+        mask0: torch.Tensor | None,
+        mask1: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, LayerHeads | None]:
+        """Transformer layer ``i`` and, for every layer but the last, the heads on its outputs."""
+        ...
+
+    def assignment(
+        self,
+        i: int,
+        desc0: torch.Tensor,
+        desc1: torch.Tensor,
+        mask0: torch.Tensor | None,
+        mask1: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """Layer ``i``'s (B,N+1,M+1) log-assignment."""
+        ...
+
+
+class TorchKernels:
+    """:class:`MatcherKernels` of a :class:`CoffeeGlue` in PyTorch: its fused layers without gradients
+    (:class:`FusedTransformerLayer`), kornia's layers otherwise (and for FlashAttention on CUDA)."""
+
+    def __init__(self, glue: CoffeeGlue) -> None:
+        self.glue = glue
+
+    def encode(self, k0, k1, desc0, desc1):
+        return self.glue._encode(k0, k1, desc0, desc1)
+
+    def layer(self, i, desc0, desc1, enc0, enc1, mask0, mask1):
+        glue = self.glue
+        fused = not torch.is_grad_enabled() and not (glue.flash and desc0.device.type == "cuda")
+        if fused:
+            desc0, desc1 = glue._fused_layers()[i](desc0, desc1, enc0, enc1, mask0, mask1)
+        else:
+            am0, am1 = (None, None) if mask0 is None else (mask0[:, None, :, None], mask1[:, None, :, None])
+            desc0, desc1 = glue.transformers[i](desc0, desc1, enc0, enc1, mask0=am0, mask1=am1)
+        if i == glue.n_layers - 1:
+            return desc0, desc1, None
+        la = glue.log_assignment[i]
+        heads = LayerHeads(
+            glue._token_logits(i, desc0),
+            glue._token_logits(i, desc1),
+            la.get_matchability(desc0),
+            la.get_matchability(desc1),
+        )
+        return desc0, desc1, heads
+
+    def assignment(self, i, desc0, desc1, mask0, mask1):
+        return _assignment(self.glue.log_assignment[i], desc0, desc1, mask0, mask1)
+
+
 class CoffeeGlue(nn.Module):
     """LightGlue matcher whose forward keeps the graph back to the input descriptors.
 
@@ -463,6 +554,9 @@ class CoffeeGlue(nn.Module):
             (``"transformers.0.self_attn.Wqkv"``) with their ranks; None: none. What
             ``coffee.matching.compress.fit_low_rank`` writes, so that a weights file of a compressed matcher
             rebuilds it.
+
+    Attribute ``runtime`` (None; not part of the config): other :class:`MatcherKernels` to run inference on,
+    e.g. ``coffee.onnx.OnnxMatcherKernels`` (ONNX Runtime); training and gradients always run in PyTorch.
 
     Attribute ``layer_outputs`` (True; not part of the config, training sets it from its loss): in training,
     also give every layer's log-assignment and token-confidence logits (deep supervision). False when the
@@ -501,6 +595,7 @@ class CoffeeGlue(nn.Module):
         self.keypoint_bound = keypoint_bound
         self.pruning_min_keypoints = pruning_min_keypoints
         self.layer_outputs = True
+        self.runtime: MatcherKernels | None = None
 
         self.input_proj: nn.Module = (
             nn.Linear(input_dim, descriptor_dim) if input_dim != descriptor_dim else nn.Identity()
@@ -567,9 +662,9 @@ class CoffeeGlue(nn.Module):
         k1 = normalize_keypoints(kpts1, size1, self.keypoint_bound)
         if self.training:
             return self._forward_train(k0, k1, desc0, desc1, mask0, mask1)
-        prune = self.width_confidence > 0
-        if prune and b > 1:
-            # Pruning keeps a different number of points per pair: run the pairs one at a time.
+        if (self.width_confidence > 0 or not isinstance(self.kernels, TorchKernels)) and b > 1:
+            # Pruning keeps a different number of points per pair, and a runtime's graphs take no padding:
+            # run the pairs one at a time.
             outs = [
                 self._forward_eval(k0[i : i + 1], k1[i : i + 1], desc0[i : i + 1], desc1[i : i + 1],
                                    mask0[i : i + 1], mask1[i : i + 1])
@@ -687,12 +782,22 @@ class CoffeeGlue(nn.Module):
             return _PRUNING_MIN_KEYPOINTS["flash"]
         return _PRUNING_MIN_KEYPOINTS.get(device.type, -1)
 
+    @property
+    def kernels(self) -> MatcherKernels:
+        """What runs the inference steps: :attr:`runtime` when set and no gradient is recorded, else this
+        matcher in PyTorch."""
+        if self.runtime is not None and not torch.is_grad_enabled():
+            return self.runtime
+        return TorchKernels(self)
+
     def _forward_eval(self, k0, k1, desc0, desc1, mask0, mask1) -> MatcherOutput:
         b, n, m = k0.shape[0], k0.shape[1], k1.shape[1]
         device = k0.device
         prune = self.width_confidence > 0
-        if prune:
-            # Single pair: drop padding first, so that pruning only sees real points.
+        kernels = self.kernels
+        # Pruning, and a runtime's graphs (which take no padding), see a single pair's real points only.
+        compact = prune or not isinstance(kernels, TorchKernels)
+        if compact:
             assert b == 1
             keep0, keep1 = torch.nonzero(mask0[0]).squeeze(-1), torch.nonzero(mask1[0]).squeeze(-1)
             if keep0.numel() == 0 or keep1.numel() == 0:
@@ -704,48 +809,40 @@ class CoffeeGlue(nn.Module):
             vm1 = torch.ones((1, ind1.numel()), dtype=torch.bool, device=device)
         else:
             vm0, vm1 = mask0, mask1
-        desc0, desc1, enc0, enc1 = self._encode(k0, k1, desc0, desc1)
-        am0, am1 = self._attn_masks(vm0, vm1)
-        # Without gradients, the same layers in fewer matrix products.
-        fused = not torch.is_grad_enabled() and not (self.flash and device.type == "cuda")
-        layers = self._fused_layers() if fused else None
-        fm0, fm1 = (None, None) if am0 is None else (vm0, vm1)
+        desc0, desc1, enc0, enc1 = kernels.encode(k0, k1, desc0, desc1)
+        padded = not (compact or (bool(vm0.all()) and bool(vm1.all())))
+        fm0, fm1 = (vm0, vm1) if padded else (None, None)
         c0s, c1s = [], []
         min_prune = self._min_prune(device)
         i = 0
         for i in range(self.n_layers):
-            if layers is not None:
-                desc0, desc1 = layers[i](desc0, desc1, enc0, enc1, fm0, fm1)
-            else:
-                desc0, desc1 = self.transformers[i](desc0, desc1, enc0, enc1, mask0=am0, mask1=am1)
-            if i == self.n_layers - 1:
+            desc0, desc1, heads = kernels.layer(i, desc0, desc1, enc0, enc1, fm0, fm1)
+            if heads is None:  # the last layer
                 break
             t0 = t1 = None
             # As LightGlue: confidences only with early stopping; without it pruning uses matchability alone.
             if self.depth_confidence > 0:
-                c0, c1 = self._token_logits(i, desc0), self._token_logits(i, desc1)
-                c0s.append(c0)
-                c1s.append(c1)
-                t0, t1 = torch.sigmoid(c0), torch.sigmoid(c1)
+                c0s.append(heads.logits0)
+                c1s.append(heads.logits1)
+                t0, t1 = torch.sigmoid(heads.logits0), torch.sigmoid(heads.logits1)
             if self.depth_confidence > 0 and self._should_stop(t0, t1, vm0, vm1, i):
                 break
             if prune:
-                la = self.log_assignment[i]
                 if desc0.shape[1] > min_prune:
-                    keep = self._keep(t0, la.get_matchability(desc0), i)[0]
+                    keep = self._keep(t0, heads.matchability0, i)[0]
                     ind0, desc0, enc0 = ind0[keep], desc0[:, keep], enc0[..., keep, :]
                 if desc1.shape[1] > min_prune:
-                    keep = self._keep(t1, la.get_matchability(desc1), i)[0]
+                    keep = self._keep(t1, heads.matchability1, i)[0]
                     ind1, desc1, enc1 = ind1[keep], desc1[:, keep], enc1[..., keep, :]
                 vm0 = torch.ones((1, desc0.shape[1]), dtype=torch.bool, device=device)
                 vm1 = torch.ones((1, desc1.shape[1]), dtype=torch.bool, device=device)
         stop = i + 1
-        if prune and (desc0.shape[1] == 0 or desc1.shape[1] == 0):
+        if compact and (desc0.shape[1] == 0 or desc1.shape[1] == 0):
             out = self._empty(desc0.new_zeros((1, n, 1)), desc1.new_zeros((1, m, 1)), mask0, mask1)
             out.stop_layer = stop
             return out
-        la = _assignment(self.log_assignment[i], desc0, desc1, vm0, vm1)
-        if prune:
+        la = kernels.assignment(i, desc0, desc1, fm0, fm1)
+        if compact:
             la = self._scatter_assignment(la, ind0, ind1, n, m)
         return self._output(
             la,

@@ -69,6 +69,7 @@ def bench_coffee(
     retry_matches: int | None = None,
     model_config: Mapping[str, Any] | None = None,
     name: str = "COFFEE",
+    runtime: str = "torch",
 ) -> StageTimes:
     """Time COFFEE's stages on every pair (frame 1 described, matched with frame 0, pose solved).
 
@@ -88,13 +89,19 @@ def bench_coffee(
         model_config: a ``CoffeeModel`` config to time with random weights instead of any weights file
             (``{}``: the default architecture).
         name: the record's name before the device (``"COFFEE"``: the row the ratios refer to).
+        runtime: ``Coffee.from_pretrained``'s: ``"onnx"`` runs the matcher and refiner under ONNX Runtime
+            (exported into the cache first when needed, outside the timing).
     """
     if model_config is not None:
         coffee = Coffee(CoffeeModel.from_config(model_config), pose_trials=pose_trials)
         note = "random weights (timing of detector/descriptor does not depend on them; matcher: upper bound)"
     else:
-        coffee = Coffee.from_pretrained(checkpoint, map_location=device, pose_trials=pose_trials)
+        coffee = Coffee.from_pretrained(
+            checkpoint, map_location=device, pose_trials=pose_trials, runtime=runtime
+        )
         note = f"weights: {checkpoint or 'the shipped reference'}"
+        if runtime != "torch":
+            note += f"; matcher and refiner under {runtime}"
     if max_keypoints is not None:
         coffee.detector.max_keypoints = max_keypoints
     if not adaptive:
@@ -325,6 +332,10 @@ def bench_parser(prog: str, description: str) -> argparse.ArgumentParser:
         help="also time COFFEE with its matcher compressed to rank R (coffee.matching.compress); repeatable",
     )  # fmt: skip
     p.add_argument(
+        "--runtime", nargs="+", default=["torch"], choices=["torch", "onnx"],
+        help="COFFEE's runtimes to time (Coffee.from_pretrained's runtime; the first is the COFFEE row)",
+    )  # fmt: skip
+    p.add_argument(
         "--calibration", default=None, metavar="ROOT:SPLIT[:N]",
         help="pairs --matcher-rank is fitted on (default: 4 val pairs rendered here, seed 1)",
     )  # fmt: skip
@@ -359,8 +370,17 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
         f"pose on the {args.pose_k} best matches, {args.pose_trials} run(s) of the solver"
     )
     trials = args.pose_trials
+    runtimes = list(dict.fromkeys(getattr(args, "runtime", None) or ["torch"]))
+    if args.random_weights and runtimes != ["torch"]:
+        raise SystemExit("--runtime onnx runs trained weights: drop --random-weights")
+    # Each runtime's row; ONNX runs on the CPU only. The first runtime's is the "COFFEE" row.
+    variants = [(rt, dev) for rt in runtimes for dev in devices if rt == "torch" or dev.type == "cpu"]
+
+    def label(base: str, rt: str) -> str:
+        return base if rt == runtimes[0] else f"{base} {rt}"
+
     coffee = [
-        lambda dev=dev: bench_coffee(
+        lambda dev=dev, rt=rt: bench_coffee(
             frames,
             dev,
             args.checkpoint,
@@ -370,12 +390,14 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
             pose_trials=trials,
             retry_matches=args.retry_matches,
             model_config={} if args.random_weights else None,
+            name=label("COFFEE", rt),
+            runtime=rt,
         )
-        for dev in devices
+        for rt, dev in variants
     ]
     for rank, path in _compressed(args, w):
         coffee += [
-            lambda dev=dev, rank=rank, path=path: bench_coffee(
+            lambda dev=dev, rank=rank, path=path, rt=rt: bench_coffee(
                 frames,
                 dev,
                 path,
@@ -384,9 +406,10 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
                 adaptive=not args.no_adaptive,
                 pose_trials=trials,
                 retry_matches=args.retry_matches,
-                name=f"COFFEE r{rank}",
+                name=label(f"COFFEE r{rank}", rt),
+                runtime=rt,
             )
-            for dev in devices
+            for rt, dev in variants
         ]
     classical = [
         lambda name=name: bench_opencv(

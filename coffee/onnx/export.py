@@ -1,0 +1,225 @@
+"""Write a model's learned parts as ONNX files: :func:`export_onnx` (``python -m coffee.export onnx OUT``).
+
+A folder of one export holds, beside ``coffee-onnx.json`` (the manifest: what each file computes, its
+inputs and outputs, the digest of the weights it was made from, the versions that made it):
+
+- ``encoder.onnx``, ``layer{i}.onnx`` and ``assignment{i}.onnx`` for each of the matcher's layers
+  (``coffee.onnx.graphs``);
+- ``refiner.onnx`` when the pipeline has a match refiner.
+
+The graphs come from ``torch.onnx.export`` (the ``torch.export`` based exporter, opset 18) with the number
+of points dynamic. The manifest's digest is of the tensors themselves (:func:`matcher_digest`,
+:func:`refiner_digest`), so a folder is never run with weights other than its own.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import logging
+import shutil
+import tempfile
+import warnings
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from coffee.matching.glue import CoffeeGlue
+from coffee.matching.refine import MatchRefiner
+from coffee.onnx.graphs import AssignmentGraph, EncoderGraph, LayerGraph, RefinerGraph
+
+__all__ = [
+    "MANIFEST",
+    "ONNX_FORMAT",
+    "OPSET",
+    "export_onnx",
+    "matcher_digest",
+    "read_manifest",
+    "refiner_digest",
+]
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "coffee-onnx.json"
+ONNX_FORMAT = "coffee-onnx"
+ONNX_VERSION = 1
+OPSET = 18
+
+
+def _digest(module: nn.Module, config: Any) -> str:
+    h = hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode())
+    for name, tensor in sorted(module.state_dict().items()):
+        h.update(name.encode())
+        h.update(tensor.detach().to("cpu", torch.float32).contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def matcher_digest(glue: CoffeeGlue) -> str:
+    """First 16 hex digits of a sha256 of the matcher's architecture and tensors."""
+    arch = {k: getattr(glue, k) for k in ("descriptor_dim", "n_layers", "num_heads", "input_dim")}
+    return _digest(glue, {**arch, "low_rank": glue.low_rank})
+
+
+def refiner_digest(refiner: MatchRefiner) -> str:
+    """First 16 hex digits of a sha256 of the refiner's config and tensors."""
+    return _digest(refiner, refiner.config)
+
+
+def read_manifest(directory: str | Path) -> dict[str, Any]:
+    """The manifest of an export folder.
+
+    Raises:
+        FileNotFoundError: no manifest there. ValueError: not a coffee ONNX manifest, or a newer one.
+    """
+    path = Path(directory) / MANIFEST
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{directory} holds no ONNX export ({MANIFEST}): python -m coffee.export onnx"
+        )
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON ({err}): export again") from err
+    if not isinstance(manifest, dict) or manifest.get("format") != ONNX_FORMAT:
+        raise ValueError(f"{path} is not a coffee ONNX manifest (format {ONNX_FORMAT!r})")
+    if int(manifest.get("version", 0)) > ONNX_VERSION:
+        raise ValueError(f"{path} is version {manifest['version']}; this coffee reads up to {ONNX_VERSION}")
+    return manifest
+
+
+def _export(
+    graph: nn.Module,
+    example: tuple[torch.Tensor, ...],
+    dims: Sequence[dict[int, str]],
+    inputs: Sequence[str],
+    outputs: Sequence[str],
+    path: Path,
+) -> None:
+    """Trace ``graph`` on ``example`` and write it to ``path`` with the named dims dynamic."""
+    named: dict[str, torch.export.Dim] = {}
+    shapes = [{axis: named.setdefault(n, torch.export.Dim(n, min=1, max=1 << 16)) for axis, n in d.items()}
+              for d in dims]  # fmt: skip
+    quiet = logging.getLogger("torch.onnx")  # its notes on optional torchvision ops it skips
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
+    with torch.no_grad(), warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+        warnings.simplefilter("ignore")  # the exporter's notes on renamed dims and its own deprecations
+        program = torch.onnx.export(
+            graph,
+            example,
+            dynamo=True,
+            input_names=list(inputs),
+            output_names=list(outputs),
+            dynamic_shapes=tuple(shapes),
+            opset_version=OPSET,
+            external_data=False,
+            verbose=False,
+        )
+        program.save(str(path))
+    quiet.setLevel(level)
+
+
+def export_onnx(
+    matcher: CoffeeGlue,
+    out_dir: str | Path,
+    refiner: MatchRefiner | None = None,
+    provenance: dict[str, Any] | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> Path:
+    """Write the matcher (and refiner) as ONNX graphs and their manifest to ``out_dir``.
+
+    The folder is written beside ``out_dir`` and moved in place when complete: an interrupted export leaves
+    no partial folder that a runtime could pick up.
+
+    Args:
+        matcher: the model's matcher (``Coffee.model.matcher``).
+        out_dir: the folder to write (replaced when it exists).
+        refiner: the pipeline's match refiner, or None.
+        provenance: extra manifest entries (e.g. the weights file and its digest).
+        progress: called with a line before each graph (None: logged at INFO).
+
+    Returns:
+        ``out_dir``.
+    """
+    if not isinstance(matcher, CoffeeGlue):
+        raise TypeError(f"export_onnx exports a CoffeeGlue, got {type(matcher).__name__}")
+    say = progress or log.info
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=out_dir.name + ".", dir=out_dir.parent))
+    try:
+        files: dict[str, Any] = {}
+        d, h, n_in = matcher.descriptor_dim, matcher.num_heads, matcher.input_dim
+        n, m = 7, 9  # example sizes; every point dim is dynamic
+        k0, k1 = torch.rand(1, n, 2) * 2 - 1, torch.rand(1, m, 2) * 2 - 1
+        x0, x1 = torch.randn(1, n, n_in), torch.randn(1, m, n_in)
+        graph = EncoderGraph(matcher)
+        say("encoder")
+        io = (["kpts0", "kpts1", "desc0", "desc1"], ["desc0_out", "desc1_out", "encoding0", "encoding1"])
+        _export(graph, (k0, k1, x0, x1), [{1: "n"}, {1: "m"}, {1: "n"}, {1: "m"}], *io, tmp / "encoder.onnx")
+        files["encoder"] = {"file": "encoder.onnx", "inputs": io[0], "outputs": io[1]}
+        with torch.no_grad():
+            y0, y1, e0, e1 = graph(k0, k1, x0, x1)
+        layer_dims = [{1: "n"}, {1: "m"}, {3: "n"}, {3: "m"}]
+        for i in range(matcher.n_layers):
+            say(f"layer {i + 1} of {matcher.n_layers}")
+            outputs = ["desc0_out", "desc1_out"]
+            if i < matcher.n_layers - 1:
+                outputs += ["logits0", "logits1", "matchability0", "matchability1"]
+            inputs = ["desc0", "desc1", "encoding0", "encoding1"]
+            _export(
+                LayerGraph(matcher, i), (y0, y1, e0, e1), layer_dims, inputs, outputs, tmp / f"layer{i}.onnx"
+            )
+            files[f"layer{i}"] = {"file": f"layer{i}.onnx", "inputs": inputs, "outputs": outputs}
+            inputs, outputs = ["desc0", "desc1"], ["log_assignment"]
+            _export(AssignmentGraph(matcher, i), (y0, y1), [{1: "n"}, {1: "m"}], inputs, outputs,
+                    tmp / f"assignment{i}.onnx")  # fmt: skip
+            files[f"assignment{i}"] = {"file": f"assignment{i}.onnx", "inputs": inputs, "outputs": outputs}
+        manifest: dict[str, Any] = {
+            "format": ONNX_FORMAT,
+            "version": ONNX_VERSION,
+            "opset": OPSET,
+            "matcher": {
+                "digest": matcher_digest(matcher),
+                "descriptor_dim": d,
+                "num_heads": h,
+                "input_dim": n_in,
+                "n_layers": matcher.n_layers,
+                "low_rank": dict(matcher.low_rank),
+            },
+            "refiner": None,
+            "files": files,
+            "exported_with": {"torch": torch.__version__, **_versions()},
+            **(provenance or {}),
+        }
+        if refiner is not None:
+            say("refiner")
+            s = refiner.patch_size
+            p0, p1 = torch.rand(5, s, s), torch.rand(5, s, s)
+            inputs, outputs = ["patches0", "patches1"], ["offsets"]
+            _export(
+                RefinerGraph(refiner), (p0, p1), [{0: "m"}, {0: "m"}], inputs, outputs, tmp / "refiner.onnx"
+            )
+            files["refiner"] = {"file": "refiner.onnx", "inputs": inputs, "outputs": outputs}
+            manifest["refiner"] = {"digest": refiner_digest(refiner), **refiner.config}
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        tmp.replace(out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir
+
+
+def _versions() -> dict[str, str]:
+    import onnx
+
+    from coffee import __version__
+
+    return {"onnx": onnx.__version__, "coffee": __version__}

@@ -1,0 +1,212 @@
+"""coffee.onnx: the matcher's and refiner's graphs under ONNX Runtime give PyTorch's outputs, and a folder
+runs only with the weights it was exported from."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from coffee import Coffee
+from coffee.matching import CoffeeGlue, MatchRefiner
+from coffee.onnx import (
+    MANIFEST,
+    OnnxMatcherKernels,
+    OnnxMatchRefiner,
+    export_onnx,
+    onnx_folder,
+    read_manifest,
+    use_onnx,
+)
+
+pytest.importorskip("onnxruntime")
+
+# float32 on both sides; the graphs fold the layers' output projections, so the rounding differs.
+ATOL = 1e-4
+
+
+def _glue() -> CoffeeGlue:
+    torch.manual_seed(0)
+    return CoffeeGlue(descriptor_dim=32, n_layers=3, num_heads=2, input_dim=16).eval()
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    glue, refiner = _glue(), MatchRefiner(radius=4, widths=(8, 8), hidden=16).eval()
+    out = export_onnx(glue, tmp_path_factory.mktemp("onnx") / "tiny", refiner)
+    return glue, refiner, out
+
+
+def _inputs(n: int, m: int, b: int = 1, d: int = 16, seed: int = 1):
+    g = torch.Generator().manual_seed(seed)
+    k0, k1 = torch.rand(b, n, 2, generator=g) * 256, torch.rand(b, m, 2, generator=g) * 256
+    x0 = torch.nn.functional.normalize(torch.randn(b, n, d, generator=g), dim=-1)
+    x1 = torch.nn.functional.normalize(torch.randn(b, m, d, generator=g), dim=-1)
+    return k0, k1, x0, x1, torch.tensor([256.0, 256.0]), torch.tensor([256.0, 256.0])
+
+
+def _onnx_twin(glue: CoffeeGlue, folder) -> CoffeeGlue:
+    twin = _glue()
+    twin.load_state_dict(glue.state_dict())
+    twin.depth_confidence, twin.width_confidence = glue.depth_confidence, glue.width_confidence
+    twin.runtime = OnnxMatcherKernels(folder, threads=1)
+    return twin
+
+
+def test_the_export_writes_every_graph_and_a_manifest(exported):
+    glue, _, folder = exported
+    manifest = read_manifest(folder)
+    names = {"encoder", "refiner"} | {f"{k}{i}" for k in ("layer", "assignment") for i in range(3)}
+    assert set(manifest["files"]) == names
+    assert all((folder / entry["file"]).is_file() for entry in manifest["files"].values())
+    assert manifest["matcher"]["n_layers"] == glue.n_layers and manifest["opset"] == 18
+    # The last layer has no confidence head: its graph gives the descriptors only.
+    assert manifest["files"]["layer2"]["outputs"] == ["desc0_out", "desc1_out"]
+    assert len(manifest["files"]["layer0"]["outputs"]) == 6
+
+
+@pytest.mark.parametrize("n, m", [(40, 37), (1, 5), (3, 1), (200, 150)])
+def test_the_onnx_matcher_at_full_depth_is_the_torch_one(exported, n, m):
+    glue, _, folder = exported
+    glue.depth_confidence, glue.width_confidence = -1.0, -1.0
+    twin = _onnx_twin(glue, folder)
+    with torch.inference_mode():
+        want, got = glue(*_inputs(n, m)), twin(*_inputs(n, m))
+    assert got.log_assignment.shape == (1, n + 1, m + 1)
+    torch.testing.assert_close(got.log_assignment, want.log_assignment, atol=ATOL, rtol=0)
+    assert torch.equal(got.matches0, want.matches0) and got.stop_layer == want.stop_layer == 3
+
+
+@pytest.mark.parametrize("stop", [False, True], ids=["pruning", "early-stop"])
+def test_early_stopping_and_pruning_follow_the_same_control_flow(exported, stop):
+    glue, _, folder = exported
+    # Thresholds this random matcher crosses: points pruned by matchability alone (no early stopping), or
+    # every token confident after the first layer.
+    glue.depth_confidence, glue.width_confidence = (0.5 if stop else -1.0), 0.6
+    thresholds = glue.confidence_thresholds.clone()
+    if stop:
+        glue.confidence_thresholds.fill_(0.0)
+    twin = _onnx_twin(glue, folder)
+    twin.confidence_thresholds.copy_(glue.confidence_thresholds)
+    with torch.inference_mode():
+        want, got = glue(*_inputs(60, 50)), twin(*_inputs(60, 50))
+    glue.confidence_thresholds.copy_(thresholds)
+    assert got.stop_layer == want.stop_layer == (1 if stop else 3)
+    pruned = int((want.log_assignment[0, :-1, -1] == 0).sum())
+    assert stop or pruned > 5  # a pruned point's dustbin entry is log 1
+    torch.testing.assert_close(got.log_assignment, want.log_assignment, atol=ATOL, rtol=0)
+    assert torch.equal(got.matches0, want.matches0)
+
+
+def test_a_padded_batch_runs_pair_by_pair(exported):
+    glue, _, folder = exported
+    glue.depth_confidence, glue.width_confidence = -1.0, -1.0
+    twin = _onnx_twin(glue, folder)
+    k0, k1, x0, x1, s0, s1 = _inputs(30, 25, b=2)
+    mask0 = torch.ones(2, 30, dtype=torch.bool)
+    mask0[1, 20:] = False
+    mask1 = torch.ones(2, 25, dtype=torch.bool)
+    mask1[0, 18:] = False
+    with torch.inference_mode():
+        want = glue(k0, k1, x0, x1, s0, s1, mask0, mask1)
+        got = twin(k0, k1, x0, x1, s0, s1, mask0, mask1)
+    real = torch.zeros(2, 31, 26, dtype=torch.bool)
+    real[:, :-1, :-1] = mask0[:, :, None] & mask1[:, None, :]
+    torch.testing.assert_close(got.log_assignment[real], want.log_assignment[real], atol=ATOL, rtol=0)
+    assert torch.equal(got.matches0, want.matches0)
+
+
+def test_training_and_gradients_never_use_the_runtime(exported):
+    glue, _, folder = exported
+    twin = _onnx_twin(glue, folder)
+    k0, k1, x0, x1, s0, s1 = _inputs(20, 20)
+    x0.requires_grad_(True)
+    out = twin(k0, k1, x0, x1, s0, s1)  # eval mode, gradients on: PyTorch
+    out.log_assignment[0, :-1, :-1].logsumexp(-1).sum().backward()
+    assert x0.grad is not None and x0.grad.abs().sum() > 0
+    twin.train()
+    assert twin(k0, k1, x0, x1, s0, s1).layer_log_assignments  # deep supervision, in PyTorch
+
+
+def test_the_onnx_refiner_is_the_torch_one(exported):
+    _, refiner, folder = exported
+    twin = OnnxMatchRefiner(refiner, folder, threads=1)
+    g = torch.Generator().manual_seed(2)
+    p0, p1 = torch.rand(33, 9, 9, generator=g), torch.rand(33, 9, 9, generator=g)
+    with torch.inference_mode():
+        torch.testing.assert_close(twin(p0, p1), refiner(p0, p1), atol=ATOL, rtol=0)
+        assert twin(p0[:0], p1[:0]).shape == (0, 2)
+        with pytest.raises(ValueError, match="patches1"):
+            twin(p0, p1[:, :8])
+    assert twin.config == refiner.config
+
+
+def test_a_folder_of_other_weights_is_refused(exported, tmp_path):
+    _, refiner, folder = exported
+    other = _glue()
+    with torch.no_grad():
+        other.transformers[1].self_attn.Wqkv.weight.add_(1e-3)
+    coffee = Coffee.__new__(Coffee)  # only model.matcher and refiner are read
+    torch.nn.Module.__init__(coffee)
+    coffee.model = torch.nn.Module()
+    coffee.model.matcher, coffee.refiner = other, refiner
+    with pytest.raises(ValueError, match="matcher digest"):
+        use_onnx(coffee, folder)
+    with pytest.raises(ValueError, match="does not fit"):
+        onnx_folder(coffee, folder)
+
+
+def test_a_broken_folder_says_so(exported, tmp_path):
+    _, _, folder = exported
+    with pytest.raises(FileNotFoundError, match=r"python -m coffee\.export onnx"):
+        read_manifest(tmp_path)
+    broken = tmp_path / "broken"
+    shutil.copytree(folder, broken)
+    (broken / "layer1.onnx").unlink()
+    with pytest.raises(FileNotFoundError, match=r"layer1\.onnx is missing"):
+        OnnxMatcherKernels(broken)
+    (broken / MANIFEST).write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        read_manifest(broken)
+    (broken / MANIFEST).write_text(json.dumps({"format": "something-else"}))
+    with pytest.raises(ValueError, match="not a coffee ONNX manifest"):
+        read_manifest(broken)
+
+
+def test_from_pretrained_checks_its_runtime_arguments():
+    with pytest.raises(ValueError, match="runtime must be"):
+        Coffee.from_pretrained(runtime="tensorrt")
+    with pytest.raises(ValueError, match="onnx_dir is for"):
+        Coffee.from_pretrained(onnx_dir="somewhere")
+
+
+@pytest.mark.slow
+def test_the_shipped_model_under_onnx_gives_the_same_pose(tmp_path, monkeypatch):
+    """``Coffee.from_pretrained(runtime="onnx")`` exports the shipped weights into the cache once, and its
+    relative_pose is PyTorch's on a rendered pair."""
+    from coffee.data import AsteroidPairs, make_tiny_split
+
+    monkeypatch.setenv("COFFEE_CACHE", str(tmp_path / "cache"))
+    make_tiny_split(tmp_path / "pairs", "val", num_pairs=1, image_size=256, seed=4)
+    s = AsteroidPairs(tmp_path / "pairs", "val")[0]
+    frames = (
+        s["image0"][0].numpy(),
+        s["image1"][0].numpy(),
+        s["K0"].numpy(),
+        s["sun0"].numpy(),
+        s["sun1"].numpy(),
+    )
+    want = Coffee.from_pretrained().relative_pose(*frames)
+    onnx = Coffee.from_pretrained(runtime="onnx")
+    assert onnx.runtime == "onnx" and len(list((tmp_path / "cache" / "onnx").iterdir())) == 1
+    got = onnx.relative_pose(*frames)
+    assert got.ok == want.ok and got.reason == want.reason
+    np.testing.assert_array_equal(got.matches, want.matches)
+    np.testing.assert_allclose(got.points1, want.points1, atol=1e-3)
+    if want.ok:
+        assert np.degrees(np.arccos(np.clip((np.trace(got.R.T @ want.R) - 1) / 2, -1, 1))) < 0.05
+    # The second load finds the cached folder (no export: it takes well under the export's time).
+    assert Coffee.from_pretrained(runtime="onnx").runtime == "onnx"
