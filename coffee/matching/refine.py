@@ -29,6 +29,7 @@ __all__ = [
     "MatchRefiner",
     "from_light_axes",
     "light_patches",
+    "limit_shadow_context",
     "move_confidence",
     "to_light_axes",
 ]
@@ -84,6 +85,49 @@ def light_patches(
     return out[:, 0]
 
 
+def _check_shadow_context(shadow_context: int | None, radius: int) -> None:
+    if shadow_context is not None and (
+        int(shadow_context) != shadow_context or not 0 <= shadow_context <= radius
+    ):
+        raise ValueError(
+            f"shadow_context must be a whole number in [0, {radius}] or None, got {shadow_context}"
+        )
+
+
+def limit_shadow_context(patches: torch.Tensor, shadow_context: int | None) -> torch.Tensor:
+    """Light-aligned patches with the shadow side cut ``shadow_context`` samples past the keypoint.
+
+    Column ``u = radius + shadow_context`` (the light runs left to right, the keypoint at the centre) is
+    repeated to the patch's right edge, so that nothing farther down the light reaches a refiner: the
+    shadow's far end and its sides, which slide over the surface as the body turns under a fixed sun
+    (docs/notes/2026-12-25-pair-rotation-bias.md). The lit side and the casting edge are kept.
+
+    Args:
+        patches: (M,S,S) patches of :func:`light_patches`, S = 2 radius + 1 odd.
+        shadow_context: samples past the centre column to keep, in [0, radius]; None: the patches as
+            they are.
+
+    Returns:
+        (M,S,S) patches (a new tensor when cut).
+
+    Raises:
+        ValueError: patches that are not (M,S,S) with S odd, or ``shadow_context`` out of range.
+    """
+    check_shape(patches, ["M", "S", "S"], "patches")
+    size = patches.shape[-1]
+    if size % 2 != 1 or patches.shape[-2] != size:
+        raise ValueError(f"patches must be square with an odd side, got {tuple(patches.shape[1:])}")
+    if shadow_context is None:
+        return patches
+    radius = size // 2
+    _check_shadow_context(shadow_context, radius)
+    last = radius + int(shadow_context)
+    if last == size - 1:
+        return patches
+    edge = patches[..., last : last + 1]
+    return torch.cat([patches[..., : last + 1], edge.expand(*edge.shape[:-1], size - 1 - last)], -1)
+
+
 def move_confidence(offsets: torch.Tensor, scale: float | None) -> torch.Tensor:
     """(M,2) image vectors a refinement moved matches by (working-frame pixels) -> (M,) confidences in
     (0, 1]: ``exp(-(|offset| / scale)^2)``, or ones when ``scale`` is None."""
@@ -130,6 +174,13 @@ class MatchRefiner(nn.Module):
             frame-1 keypoint needs a large correction is less often the keypoint that truly corresponds;
             ``Coffee`` multiplies the matcher's probabilities by it. None: no confidence (all ones). Chosen
             on validation sets by ``python -m coffee.eval.calibrate refiner-confidence``.
+        shadow_context: samples past the keypoint along the light that :meth:`patches` keeps
+            (:func:`limit_shadow_context`); None (default, what the shipped refiner was trained on): the
+            whole patch. Cutting the shadow side takes about 40 % off the pair rotation bias on a steady
+            spin (a body turning under a fixed sun: the shadows slide over the surface, and a refiner that
+            aligns them follows them) at the cost of pose accuracy on random pairs for a refiner trained
+            on whole patches (docs/notes/2026-12-25-pair-rotation-bias.md); training reads
+            :meth:`patches` too, so a refiner can be trained with it.
     """
 
     def __init__(
@@ -141,6 +192,7 @@ class MatchRefiner(nn.Module):
         max_offset: float = 4.0,
         iterations: int = 2,
         confidence_scale: float | None = None,
+        shadow_context: int | None = None,
     ) -> None:
         super().__init__()
         if int(radius) != radius or radius < 1 or not step > 0 or not max_offset > 0:
@@ -154,6 +206,8 @@ class MatchRefiner(nn.Module):
             )
         if confidence_scale is not None and not confidence_scale > 0:
             raise ValueError(f"confidence_scale must be positive or None, got {confidence_scale}")
+        _check_shadow_context(shadow_context, radius)
+        self.shadow_context = None if shadow_context is None else int(shadow_context)
         self.iterations = int(iterations)
         self.confidence_scale = None if confidence_scale is None else float(confidence_scale)
         self.radius, self.step, self.max_offset = int(radius), float(step), float(max_offset)
@@ -179,6 +233,7 @@ class MatchRefiner(nn.Module):
             "max_offset": self.max_offset,
             "iterations": self.iterations,
             "confidence_scale": self.confidence_scale,
+            "shadow_context": self.shadow_context,
         }
 
     @property
@@ -204,8 +259,9 @@ class MatchRefiner(nn.Module):
         return move_confidence(offsets, self.confidence_scale)
 
     def patches(self, image: torch.Tensor, points: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
-        """This refiner's :func:`light_patches` (its radius and step)."""
-        return light_patches(image, points, directions, self.radius, self.step)
+        """This refiner's :func:`light_patches` (its radius and step), cut to its ``shadow_context``."""
+        patches = light_patches(image, points, directions, self.radius, self.step)
+        return limit_shadow_context(patches, self.shadow_context)
 
     def refine(
         self,
