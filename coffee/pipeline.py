@@ -95,7 +95,8 @@ class PoseEstimate:
     (``coffee.geometry.pose_covariance``), scaled, plus a floor for the error that does not average out
     (``Coffee.covariance_scale``, ``covariance_floor_deg``); infinite when there is no pose.
     ``agreement`` is the share of bootstrap resamples of the matches whose pose agrees with this one
-    (``coffee.geometry.determinacy``; nan when not measured).
+    (``coffee.geometry.determinacy``; nan when not measured), over the resamples run: the check stops as
+    soon as its verdict is certain (10 of 16 agreeing decide a clear pose).
     """
 
     R: np.ndarray

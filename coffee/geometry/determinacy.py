@@ -88,6 +88,7 @@ def pose_agreement(
     refine: bool = False,
     seed: int = 0,
     agreement_chi2: float = 0.0,
+    decide_at: float | None = None,
 ) -> float:
     """The share of ``resamples`` bootstrap resamples of the matches whose pose is within ``agreement_deg``
     (or, with ``agreement_chi2`` > 0, within ``d^T C^-1 d <= agreement_chi2`` of the pose's rotation
@@ -96,6 +97,11 @@ def pose_agreement(
     Each resample draws len(matches) of the matches with replacement and solves it with one run of the same
     solver (``estimate_relative_pose`` with ``method``, ``threshold_px`` and ``refine``); a resample the
     solver finds no pose on does not agree.
+
+    With ``decide_at`` (a threshold in (0, 1]), the resampling stops as soon as the share over all
+    ``resamples`` is certain to be at least ``decide_at`` or certain to be below it, and the share over the
+    resamples run is returned: the same verdict against ``decide_at`` as the full run (the resamples are
+    drawn in the same order), for about 60 % of the solves on a clear pose.
 
     Args:
         pose: the solver's pose on all the matches (``ok``).
@@ -115,9 +121,14 @@ def pose_agreement(
     limit = math.radians(agreement_deg)
     C = pose.covariance.rotation
     inverse = np.linalg.pinv(C) if agreement_chi2 > 0 and np.isfinite(C).all() else None
-    agree = 0
-    for _ in range(resamples):
+    # The fewest agreeing resamples of all `resamples` that reach decide_at.
+    needed = math.ceil(decide_at * resamples - 1e-9) if decide_at else None
+    agree = done = 0
+    while done < resamples:
+        if needed is not None and (agree >= needed or agree + resamples - done < needed):
+            break  # the verdict against decide_at can no longer change
         rows = rng.integers(0, len(p0), len(p0))
+        done += 1
         again = estimate_relative_pose(
             p0[rows], p1[rows], K0, K1, method=method, threshold_px=threshold_px, refine=refine, trials=1
         )
@@ -129,7 +140,7 @@ def pose_agreement(
         elif inverse is not None:
             d = rotation_vector(offset)
             agree += bool(d @ inverse @ d <= agreement_chi2)
-    return agree / resamples
+    return agree / done
 
 
 def determine_pose(
@@ -185,11 +196,12 @@ def determine_pose(
         refine,
         check.seed,
         check.agreement_chi2,
+        decide_at=check.min_agreement or None,
     )
     if check.resamples and agreement < check.min_agreement:
         reason = (
-            f"not determined, ambiguous: {agreement:.0%} of {check.resamples} resamples of the matches give "
-            f"a pose within {check.agreement_deg:g} deg of it, under {check.min_agreement:.0%}"
+            f"not determined, ambiguous: {agreement:.0%} of the resamples of the matches give a pose within "
+            f"{check.agreement_deg:g} deg of it, under {check.min_agreement:.0%}"
         )
         return RelativePose.failure(reason, n, pose.method, pose.time_s), agreement
     return pose, agreement

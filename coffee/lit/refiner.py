@@ -219,6 +219,7 @@ def _samples(
         "pairs": n,
         # What the samples depend on: the patch geometry and the bound that leaves wrong matches out.
         **{k: refiner.config[k] for k in ("radius", "step", "max_offset")},
+        **({"shadow_context": refiner.shadow_context} if refiner.shadow_context is not None else {}),
     }
     digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
     path = cache.with_name(f"{cache.name}.{split}-{digest}.pt")
@@ -234,14 +235,22 @@ def _samples(
 
 
 def _initial_refiner(
-    init: str | None, radius: int | None, max_offset: float | None
+    init: str | None, radius: int | None, max_offset: float | None, shadow_context: int | None = None
 ) -> tuple[MatchRefiner, dict]:
-    """A fresh refiner, or the one in the file ``init`` with its provenance (``{}`` for a fresh one)."""
+    """A fresh refiner, or the one in the file ``init`` with its provenance (``{}`` for a fresh one); with
+    ``shadow_context``, either reads its patches cut to it (``MatchRefiner.shadow_context``)."""
     if init is None:
         return MatchRefiner(
-            radius=14 if radius is None else radius, max_offset=4.0 if max_offset is None else max_offset
+            radius=14 if radius is None else radius,
+            max_offset=4.0 if max_offset is None else max_offset,
+            shadow_context=shadow_context,
         ), {}
-    refiner = load_refiner(init).train()
+    refiner = load_refiner(init)
+    if shadow_context is not None:
+        cut = MatchRefiner(**{**refiner.config, "shadow_context": shadow_context})
+        cut.load_state_dict(refiner.state_dict())
+        refiner = cut
+    refiner.train()
     for name, asked in (("radius", radius), ("max_offset", max_offset)):
         if asked is not None and asked != getattr(refiner, name):
             raise SystemExit(
@@ -272,6 +281,10 @@ def _parser() -> argparse.ArgumentParser:
         "--max-offset", type=float, default=None, help="bound of the offsets, working-frame pixels (4)"
     )
     p.add_argument("--init", default=None, help="start from this refiner file (keeps its patch geometry)")
+    p.add_argument(
+        "--shadow-context", type=int, default=None,
+        help="patches cut this many samples past the keypoint down the light (MatchRefiner.shadow_context)",
+    )  # fmt: skip
     p.add_argument("--max-passes", type=int, default=3, help="passes of inference to choose from")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads (0: leave as they are)")
@@ -291,7 +304,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     weights = Path(args.checkpoint) if args.checkpoint else default_checkpoint()
     digest = weights_digest(weights)
     coffee = Coffee.from_pretrained(args.checkpoint, refiner=None)
-    refiner, init = _initial_refiner(args.init, args.radius, args.max_offset)
+    refiner, init = _initial_refiner(args.init, args.radius, args.max_offset, args.shadow_context)
     cache = run / "samples"
     train = _samples(coffee, args.data, args.split, args.pairs, refiner, cache, digest)
     val = _samples(coffee, args.data, args.val_split, args.val_pairs, refiner, cache, digest)

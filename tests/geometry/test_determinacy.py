@@ -120,3 +120,31 @@ def test_a_resample_within_the_pose_covariance_agrees_too():
     assert by_angle < 0.5 and by_covariance > by_angle
     with pytest.raises(ValueError, match="agreement_chi2 must be non-negative"):
         PoseCheck(agreement_chi2=-1.0)
+
+
+def test_deciding_early_gives_the_full_runs_verdict_with_fewer_solves(monkeypatch):
+    import coffee.geometry.determinacy as D
+
+    calls = []
+    solve = D.estimate_relative_pose
+    monkeypatch.setattr(D, "estimate_relative_pose", lambda *a, **k: calls.append(1) or solve(*a, **k))
+    rng = np.random.default_rng(8)
+    K = np.array([[500.0, 0, 256], [0, 500.0, 256], [0, 0, 1]])
+    cases = [synthetic_matches(80, outlier_ratio=r, noise_px=1.0, distance=3.0, focal=1000.0, seed=s)
+             for s, r in ((9, 0.0), (10, 0.3), (11, 0.6))]  # fmt: skip
+    cases += [{"kpts0": rng.uniform(0, 512, (20, 2)), "kpts1": rng.uniform(0, 512, (20, 2)), "K": K}]
+    saved = 0
+    for m in cases:
+        pose = estimate_relative_pose(m["kpts0"], m["kpts1"], m["K"], m["K"], threshold_px=1.0)
+        if not pose.ok:
+            continue
+        args = (pose, m["kpts0"], m["kpts1"], m["K"], m["K"], 1.0)
+        calls.clear()
+        full = pose_agreement(*args, resamples=16)
+        assert len(calls) == 16
+        calls.clear()
+        early = pose_agreement(*args, resamples=16, decide_at=0.6)
+        assert (early >= 0.6) == (full >= 0.6)
+        assert len(calls) <= 16 and (full < 1.0 or len(calls) == 10)  # a clear pose: 10 of 16 decide it
+        saved += 16 - len(calls)
+    assert saved >= 6
