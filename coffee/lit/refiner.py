@@ -235,16 +235,24 @@ def _samples(
 
 
 def _initial_refiner(
-    init: str | None, radius: int | None, max_offset: float | None, shadow_context: int | None = None
+    init: str | None,
+    radius: int | None,
+    max_offset: float | None,
+    shadow_context: int | None = None,
+    widths: list[int] | None = None,
 ) -> tuple[MatchRefiner, dict]:
-    """A fresh refiner, or the one in the file ``init`` with its provenance (``{}`` for a fresh one); with
-    ``shadow_context``, either reads its patches cut to it (``MatchRefiner.shadow_context``)."""
+    """A fresh refiner (of ``widths``, default ``MatchRefiner``'s), or the one in the file ``init`` with its
+    provenance (``{}`` for a fresh one); with ``shadow_context``, either reads its patches cut to it
+    (``MatchRefiner.shadow_context``)."""
     if init is None:
         return MatchRefiner(
             radius=14 if radius is None else radius,
             max_offset=4.0 if max_offset is None else max_offset,
             shadow_context=shadow_context,
+            **({"widths": widths} if widths else {}),
         ), {}
+    if widths:
+        raise SystemExit(f"--init {init} keeps its network; leave out --widths")
     refiner = load_refiner(init)
     if shadow_context is not None:
         cut = MatchRefiner(**{**refiner.config, "shadow_context": shadow_context})
@@ -285,6 +293,10 @@ def _parser() -> argparse.ArgumentParser:
         "--shadow-context", type=int, default=None,
         help="patches cut this many samples past the keypoint down the light (MatchRefiner.shadow_context)",
     )  # fmt: skip
+    p.add_argument(
+        "--widths", type=int, nargs="+", default=None,
+        help="a fresh refiner's convolution widths (default 32 32 64 64); fewer, narrower ones run faster",
+    )  # fmt: skip
     p.add_argument("--max-passes", type=int, default=3, help="passes of inference to choose from")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads (0: leave as they are)")
@@ -304,7 +316,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     weights = Path(args.checkpoint) if args.checkpoint else default_checkpoint()
     digest = weights_digest(weights)
     coffee = Coffee.from_pretrained(args.checkpoint, refiner=None)
-    refiner, init = _initial_refiner(args.init, args.radius, args.max_offset, args.shadow_context)
+    refiner, init = _initial_refiner(
+        args.init, args.radius, args.max_offset, args.shadow_context, args.widths
+    )
     cache = run / "samples"
     train = _samples(coffee, args.data, args.split, args.pairs, refiner, cache, digest)
     val = _samples(coffee, args.data, args.val_split, args.val_pairs, refiner, cache, digest)

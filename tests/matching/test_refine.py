@@ -385,3 +385,24 @@ def test_the_refiners_confidence_ranks_the_rules_matches(tiny_pairs):
     np.testing.assert_allclose(scores, sb)
     np.testing.assert_allclose(method.match_points(g0, g1, matches), est.points1)
     np.testing.assert_allclose(method.match_points(g0, g1, matches[:3].copy()), est.points1[:3])
+
+
+def test_refiner_training_takes_widths_and_a_shadow_context(tmp_path):
+    from coffee.data import make_tiny_split
+    from coffee.lit import refiner as R
+
+    root = tmp_path / "data"
+    make_tiny_split(root, "train", num_pairs=2, image_size=128, seed=1)
+    make_tiny_split(root, "val", num_pairs=1, image_size=128, seed=2)
+    argv = ["--data", str(root), "--pairs", "2", "--val-pairs", "1", "--batch", "32", "--epochs", "1"]
+    argv += ["--radius", "5", "--widths", "8", "8", "--shadow-context", "2"]
+    R.main([*argv, "--out", str(tmp_path / "a.pt"), "--run-dir", str(tmp_path / "a")])
+    out = load_refiner(tmp_path / "a.pt")
+    assert out.widths == [8, 8] and out.shadow_context == 2
+    # Its samples were read cut: the patches' columns past the cut repeat the last one kept.
+    (cached,) = [p for p in (tmp_path / "a").glob("samples.train-*.pt")]
+    patches = torch.load(cached, weights_only=True)["patches0"].float()
+    assert len(patches) and torch.equal(patches[..., 8:], patches[..., 7:8].expand_as(patches[..., 8:]))
+    with pytest.raises(SystemExit, match="leave out --widths"):
+        b = ["--init", str(tmp_path / "a.pt"), "--widths", "4", "--out", str(tmp_path / "b.pt")]
+        R.main([*argv[:10], *b, "--run-dir", str(tmp_path / "b")])
