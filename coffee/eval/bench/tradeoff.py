@@ -81,22 +81,16 @@ def plot_speed_accuracy(rows: list[TradeoffRow], path: Path, title: str) -> Path
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.4))
     colours = {"COFFEE": "tab:red", "classical": "tab:blue", "learned": "tab:green"}
-    for ax, (key, label) in zip(
-        axes,
-        (
-            ("good_rate", f"pairs with a pose within {GOOD_DEG:g} deg (%)"),
-            ("median_deg", "median error (deg)"),
-        ),
-    ):
-        for row in rows:
-            y = 100 * row.good_rate if key == "good_rate" else row.median_deg
-            ax.scatter([row.ms_per_frame], [y], s=40, color=colours[row.family], edgecolors="black", zorder=3)
-            ax.annotate(
-                row.name, (row.ms_per_frame, y), textcoords="offset points", xytext=(4, 3), fontsize=7
-            )
+    good = f"pairs with a pose within {GOOD_DEG:g} deg (%)"
+    panels = (("good_rate", good), ("median_deg", "median error (deg)"))
+    for ax, (key, label) in zip(axes, panels):
+        for k, row in enumerate(rows):
+            x, y = row.ms_per_frame, 100 * row.good_rate if key == "good_rate" else row.median_deg
+            ax.scatter([x], [y], s=40, color=colours[row.family], edgecolors="black", zorder=3)
+            # Alternately above and below: the variants of one model lie close together.
+            offset = (5, 4 if k % 2 else -10)
+            ax.annotate(row.name, (x, y), textcoords="offset points", xytext=offset, fontsize=7)
         ax.set(xscale="log", xlabel="ms a frame (one thread, 512 px)", ylabel=label)
-        if key == "median_deg":
-            ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
     for family, colour in colours.items():
         axes[0].scatter([], [], color=colour, edgecolors="black", label=family)
