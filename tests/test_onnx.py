@@ -210,3 +210,13 @@ def test_the_shipped_model_under_onnx_gives_the_same_pose(tmp_path, monkeypatch)
         assert np.degrees(np.arccos(np.clip((np.trace(got.R.T @ want.R) - 1) / 2, -1, 1))) < 0.05
     # The second load finds the cached folder (no export: it takes well under the export's time).
     assert Coffee.from_pretrained(runtime="onnx").runtime == "onnx"
+
+
+def test_a_matcher_running_onnx_copies_into_a_graph_without_its_sessions(exported):
+    from coffee.onnx.graphs import frozen_copy
+
+    glue, _, folder = exported
+    twin = _onnx_twin(glue, folder)
+    copy = frozen_copy(twin)
+    assert copy.runtime is None and isinstance(twin.runtime, OnnxMatcherKernels)
+    assert not any(p.requires_grad for p in copy.parameters())

@@ -32,7 +32,15 @@ def frozen_copy(module: nn.Module) -> nn.Module:
     """A copy of ``module`` in eval mode whose parameters want no gradient (what a graph is traced from)."""
     import copy
 
-    out = copy.deepcopy(module).eval()
+    # A matcher already running ONNX graphs holds sessions that do not copy: the copy runs PyTorch.
+    runtime = getattr(module, "runtime", None)
+    if runtime is not None:
+        module.runtime = None
+    try:
+        out = copy.deepcopy(module).eval()
+    finally:
+        if runtime is not None:
+            module.runtime = runtime
     for p in out.parameters():
         p.requires_grad_(False)
     return out
