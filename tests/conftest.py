@@ -71,3 +71,9 @@ def quiet_trainer():
         )  # fmt: skip
 
     return make
+
+
+@pytest.fixture(scope="session")
+def onnx_cache(tmp_path_factory) -> Path:
+    """One ONNX cache folder for the session (``COFFEE_CACHE``): the shipped model is exported once."""
+    return tmp_path_factory.mktemp("coffee-cache")

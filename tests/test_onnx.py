@@ -184,12 +184,12 @@ def test_from_pretrained_checks_its_runtime_arguments():
 
 
 @pytest.mark.slow
-def test_the_shipped_model_under_onnx_gives_the_same_pose(tmp_path, monkeypatch):
+def test_the_shipped_model_under_onnx_gives_the_same_pose(tmp_path, monkeypatch, onnx_cache):
     """``Coffee.from_pretrained(runtime="onnx")`` exports the shipped weights into the cache once, and its
     relative_pose is PyTorch's on a rendered pair."""
     from coffee.data import AsteroidPairs, make_tiny_split
 
-    monkeypatch.setenv("COFFEE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("COFFEE_CACHE", str(onnx_cache))
     make_tiny_split(tmp_path / "pairs", "val", num_pairs=1, image_size=256, seed=4)
     s = AsteroidPairs(tmp_path / "pairs", "val")[0]
     frames = (
@@ -201,7 +201,7 @@ def test_the_shipped_model_under_onnx_gives_the_same_pose(tmp_path, monkeypatch)
     )
     want = Coffee.from_pretrained().relative_pose(*frames)
     onnx = Coffee.from_pretrained(runtime="onnx")
-    assert onnx.runtime == "onnx" and len(list((tmp_path / "cache" / "onnx").iterdir())) == 1
+    assert onnx.runtime == "onnx" and len(list((onnx_cache / "onnx").iterdir())) == 1
     got = onnx.relative_pose(*frames)
     assert got.ok == want.ok and got.reason == want.reason
     np.testing.assert_array_equal(got.matches, want.matches)

@@ -38,6 +38,8 @@ class CoffeeMethod(FeatureMethod):
         match_rule: another :class:`~coffee.model.MatchRule` (its dict) than the model's, for labelled
             extra rows of the evaluation.
         name: the method's name in the results.
+        runtime: ``Coffee.from_pretrained``'s runtime for a weights file: ``"torch"`` or ``"onnx"`` (the
+            matcher and refiner under ONNX Runtime, CPU only).
         coffee: an already built ``Coffee`` to evaluate (then the arguments above that build one are unused).
     """
 
@@ -53,6 +55,7 @@ class CoffeeMethod(FeatureMethod):
         match_rule: Mapping[str, Any] | None = None,
         name: str = "COFFEE",
         coffee: Coffee | None = None,
+        runtime: str = "torch",
     ) -> None:
         self.name = name
         self.ratio = float("nan")
@@ -63,7 +66,7 @@ class CoffeeMethod(FeatureMethod):
             if self.random_weights:
                 coffee = Coffee(CoffeeModel.from_config(dict(model_config or {})))
             else:
-                coffee = Coffee.from_pretrained(checkpoint)
+                coffee = Coffee.from_pretrained(checkpoint, runtime=runtime)
         self.coffee = coffee.to(torch.device(device)).eval()
         self._matched: tuple[Features, Features, Matches] | None = None  # the last match, for match_points
         if max_keypoints is not None:

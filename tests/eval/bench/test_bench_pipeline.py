@@ -54,6 +54,19 @@ def test_bench_pipeline_main_times_the_shipped_model(capsys):
     assert "weights: the shipped reference" in out and "random weights" not in out and "LightGlue" not in out
 
 
+@pytest.mark.slow
+def test_bench_pipeline_times_both_runtimes(capsys, monkeypatch, onnx_cache):
+    """``--runtime torch onnx``: a row for each, the first the COFFEE row the ratios and targets read."""
+    monkeypatch.setenv("COFFEE_CACHE", str(onnx_cache))
+    args = ["--size", "96", "--pairs", "1", "--repeats", "1", "--methods", "sift", "--no-learned"]
+    P.main([*args, "--runtime", "torch", "onnx"])
+    out = capsys.readouterr().out
+    assert "COFFEE (cpu)" in out and "COFFEE onnx (cpu)" in out and "matcher and refiner under onnx" in out
+    assert "target (CPU" in out
+    with pytest.raises(SystemExit, match="drop --random-weights"):
+        P.main([*args, "--runtime", "onnx", "--random-weights"])
+
+
 def test_bench_coffee_with_random_weights_only_when_asked(tiny_frames):
     small = {"matcher": {"descriptor_dim": 32, "n_layers": 1, "num_heads": 1}}
     rec = P.bench_coffee(tiny_frames, torch.device("cpu"), model_config=small, pose_k=50)
