@@ -326,7 +326,7 @@ class Coffee(ModelLayers, nn.Module):
             runtime: ``"torch"``, or ``"onnx"``: the matcher and the refiner run as ONNX graphs under ONNX
                 Runtime on the CPU (``coffee.onnx``), the same poses up to float rounding. Its files are
                 ``onnx_dir``, else a folder shipped beside the weights (``NAME.onnx/``), else the cache's
-                (``$COFFEE_CACHE`` or ``~/.cache/coffee``), exported there on first use (about a minute).
+                (``$COFFEE_CACHE`` or ``~/.cache/coffee``), exported there on first use (about 15 s).
             onnx_dir: an export folder of these weights (``python -m coffee.export onnx OUT_DIR``).
             kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine, pose_trials,
                 pose_min_inliers, retry_matches, pose_check, covariance_scale, covariance_floor_deg).

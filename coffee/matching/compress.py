@@ -281,6 +281,6 @@ def transformer_macs(matcher: CoffeeGlue) -> int:
     total = 0
     with torch.no_grad():
         for layer in matcher.transformers:
-            for first, _, seconds in FusedTransformerLayer(layer)._weights().values():
+            for first, _, seconds in FusedTransformerLayer(layer).maps().values():
                 total += first[0].numel() + sum(s[0].numel() for s in seconds if s is not None)
     return total

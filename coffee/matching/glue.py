@@ -315,6 +315,10 @@ def _run(x: torch.Tensor, fused: _Fused) -> list[torch.Tensor]:
     return [p if s is None else F.linear(p, *s) for p, s in zip(parts, seconds)]
 
 
+# The entries of FusedTransformerLayer's weights that are a layer norm's (weight, bias), not a fused map.
+_NORMS = ("self_norm", "cross_norm")
+
+
 class FusedTransformerLayer:
     """Inference form of one kornia ``TransformerLayer``: the same function in fewer matrix products.
 
@@ -376,9 +380,15 @@ class FusedTransformerLayer:
                 "qk_v": _fuse([ca.to_qk, ca.to_v]),
                 "cross_ffn1": fold(ca.ffn, ca.to_out),
                 "cross_ffn2": _fuse([ca.ffn[3]]),
+                "self_norm": (sa.ffn[1].weight, sa.ffn[1].bias),
+                "cross_norm": (ca.ffn[1].weight, ca.ffn[1].bias),
             }
         self._key = key
         return self._w
+
+    def maps(self) -> dict[str, _Fused]:
+        """The folded linear maps alone (the layer norms' weights left out)."""
+        return {k: v for k, v in self._weights().items() if k not in _NORMS}
 
     def __call__(
         self,
@@ -404,7 +414,20 @@ class FusedTransformerLayer:
             as kornia's masked layer at the real points (padded points attend to the real ones here
             instead of to none: their outputs are not defined).
         """
-        w = self._weights()
+        return self.forward_with(self._weights(), desc0, desc1, encoding0, encoding1, mask0, mask1)
+
+    def forward_with(
+        self,
+        w: dict,
+        desc0: torch.Tensor,
+        desc1: torch.Tensor,
+        encoding0: torch.Tensor,
+        encoding1: torch.Tensor,
+        mask0: torch.Tensor | None = None,
+        mask1: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The layer with folded weights ``w``: what :meth:`_weights` gives, or the same structure from
+        elsewhere (``coffee.onnx.graphs.LayerGraph`` passes them in as a graph's inputs)."""
         sa = self.layer.self_attn
         h, n = sa.num_heads, desc0.shape[1]
         split = lambda t: t.unflatten(-1, (h, -1)).transpose(1, 2)  # (B,T,D) -> (B,H,T,D/H)
@@ -429,17 +452,18 @@ class FusedTransformerLayer:
             ],
             2,
         )
-        x = x + self._ffn(x, merge(ctx), w["self_ffn1"], sa.ffn[1], w["self_ffn2"])
+        eps = (sa.ffn[1].eps, self.layer.cross_attn.ffn[1].eps)
+        x = x + self._ffn(x, merge(ctx), w["self_ffn1"], w["self_norm"], eps[0], w["self_ffn2"])
         qk, v = (split(t) for t in _run(x, w["qk_v"]))
         qk0, qk1 = qk[:, :, :n], qk[:, :, n:]
         msg = torch.cat([attn(qk0, qk1, v[:, :, n:], keys1), attn(qk1, qk0, v[:, :, :n], keys0)], 2)
-        x = x + self._ffn(x, merge(msg), w["cross_ffn1"], self.layer.cross_attn.ffn[1], w["cross_ffn2"])
+        x = x + self._ffn(x, merge(msg), w["cross_ffn1"], w["cross_norm"], eps[1], w["cross_ffn2"])
         return x[:, :n], x[:, n:]
 
     @staticmethod
-    def _ffn(x, message, first: _Fused, norm: nn.LayerNorm, second: _Fused) -> torch.Tensor:
+    def _ffn(x, message, first: _Fused, norm: tuple, eps: float, second: _Fused) -> torch.Tensor:
         (y,) = _run(torch.cat([x, message], -1), first)
-        y = F.layer_norm(y, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+        y = F.layer_norm(y, norm[0].shape, norm[0], norm[1], eps)
         return _run(F.gelu(y), second)[0]
 
 

@@ -26,7 +26,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import onnx
 import torch
+from onnx import numpy_helper
 from torch import nn
 
 from coffee.matching.glue import CoffeeGlue
@@ -98,30 +100,61 @@ def _export(
     dims: Sequence[dict[int, str]],
     inputs: Sequence[str],
     outputs: Sequence[str],
-    path: Path,
-) -> None:
-    """Trace ``graph`` on ``example`` and write it to ``path`` with the named dims dynamic."""
+    path: Path | None = None,
+) -> onnx.ModelProto:
+    """Trace ``graph`` on ``example`` with the named dims of its first inputs dynamic (the rest, its weights,
+    of fixed shape); the model, written to ``path`` when given."""
     named: dict[str, torch.export.Dim] = {}
-    shapes = [{axis: named.setdefault(n, torch.export.Dim(n, min=1, max=1 << 16)) for axis, n in d.items()}
-              for d in dims]  # fmt: skip
+
+    def dim(d: dict[int, str]) -> dict:
+        return {axis: named.setdefault(n, torch.export.Dim(n, min=1, max=1 << 16)) for axis, n in d.items()}
+
+    # An input past the dims named is a graph's list of weights (fixed shapes).
+    shapes: tuple = tuple(dim(d) for d in dims)
+    if len(example) > len(dims):
+        shapes += ([None] * len(example[len(dims)]),)
     quiet = logging.getLogger("torch.onnx")  # its notes on optional torchvision ops it skips
     level = quiet.level
     quiet.setLevel(logging.ERROR)
-    with torch.no_grad(), warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
-        warnings.simplefilter("ignore")  # the exporter's notes on renamed dims and its own deprecations
-        program = torch.onnx.export(
-            graph,
-            example,
-            dynamo=True,
-            input_names=list(inputs),
-            output_names=list(outputs),
-            dynamic_shapes=tuple(shapes),
-            opset_version=OPSET,
-            external_data=False,
-            verbose=False,
-        )
-        program.save(str(path))
-    quiet.setLevel(level)
+    try:
+        with torch.no_grad(), warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")  # the exporter's notes on renamed dims and its own deprecations
+            program = torch.onnx.export(
+                graph,
+                example,
+                dynamo=True,
+                input_names=list(inputs),
+                output_names=list(outputs),
+                dynamic_shapes=shapes,
+                opset_version=OPSET,
+                external_data=False,
+                verbose=False,
+            )
+    finally:
+        quiet.setLevel(level)
+    model = program.model_proto
+    if path is not None:
+        onnx.save(model, str(path))
+    return model
+
+
+def _bind(
+    template: onnx.ModelProto, names: Sequence[str], weights: Sequence[torch.Tensor], path: Path
+) -> None:
+    """Write ``template`` with its inputs ``names`` turned into initialisers holding ``weights``."""
+    model = onnx.ModelProto()
+    model.CopyFrom(template)
+    given = {i.name for i in model.graph.input}
+    if not set(names) <= given:
+        raise RuntimeError(f"the traced graph lost weight inputs {sorted(set(names) - given)}")
+    kept = [i for i in model.graph.input if i.name not in set(names)]
+    del model.graph.input[:]
+    model.graph.input.extend(kept)
+    model.graph.initializer.extend(
+        numpy_helper.from_array(w.detach().to(torch.float32).contiguous().numpy(), name)
+        for name, w in zip(names, weights, strict=True)
+    )
+    onnx.save(model, str(path))
 
 
 def export_onnx(
@@ -165,21 +198,37 @@ def export_onnx(
         files["encoder"] = {"file": "encoder.onnx", "inputs": io[0], "outputs": io[1]}
         with torch.no_grad():
             y0, y1, e0, e1 = graph(k0, k1, x0, x1)
-        layer_dims = [{1: "n"}, {1: "m"}, {3: "n"}, {3: "m"}]
+        # One trace of a layer (and of the last, which has no confidence head) and of an assignment head,
+        # each bound to every layer's weights.
+        data_dims = [{1: "n"}, {1: "m"}, {3: "n"}, {3: "m"}]
+        traced: dict[tuple[str, bool], onnx.ModelProto] = {}
         for i in range(matcher.n_layers):
             say(f"layer {i + 1} of {matcher.n_layers}")
+            last = i == matcher.n_layers - 1
             outputs = ["desc0_out", "desc1_out"]
-            if i < matcher.n_layers - 1:
+            if not last:
                 outputs += ["logits0", "logits1", "matchability0", "matchability1"]
             inputs = ["desc0", "desc1", "encoding0", "encoding1"]
-            _export(
-                LayerGraph(matcher, i), (y0, y1, e0, e1), layer_dims, inputs, outputs, tmp / f"layer{i}.onnx"
-            )
+            layer = LayerGraph(matcher, i)
+            if ("layer", last) not in traced:
+                example = (y0, y1, e0, e1, list(layer.weights))
+                names = inputs + layer.weight_names
+                traced["layer", last] = _export(layer, example, data_dims, names, outputs)
+            _bind(traced["layer", last], layer.weight_names, layer.weights, tmp / f"layer{i}.onnx")
             files[f"layer{i}"] = {"file": f"layer{i}.onnx", "inputs": inputs, "outputs": outputs}
-            inputs, outputs = ["desc0", "desc1"], ["log_assignment"]
-            _export(AssignmentGraph(matcher, i), (y0, y1), [{1: "n"}, {1: "m"}], inputs, outputs,
-                    tmp / f"assignment{i}.onnx")  # fmt: skip
-            files[f"assignment{i}"] = {"file": f"assignment{i}.onnx", "inputs": inputs, "outputs": outputs}
+            head = AssignmentGraph(matcher, i)
+            if ("assignment", False) not in traced:
+                dims = [{1: "n"}, {1: "m"}]
+                names = ["desc0", "desc1", *head.weight_names]
+                traced["assignment", False] = _export(
+                    head, (y0, y1, list(head.weights)), dims, names, ["log_assignment"]
+                )
+            _bind(traced["assignment", False], head.weight_names, head.weights, tmp / f"assignment{i}.onnx")
+            files[f"assignment{i}"] = {
+                "file": f"assignment{i}.onnx",
+                "inputs": ["desc0", "desc1"],
+                "outputs": ["log_assignment"],
+            }
         manifest: dict[str, Any] = {
             "format": ONNX_FORMAT,
             "version": ONNX_VERSION,
@@ -218,8 +267,6 @@ def export_onnx(
 
 
 def _versions() -> dict[str, str]:
-    import onnx
-
     from coffee import __version__
 
     return {"onnx": onnx.__version__, "coffee": __version__}

@@ -11,9 +11,12 @@ any ONNX runtime; the control flow stays with the caller (``CoffeeGlue``'s adapt
 - :class:`AssignmentGraph`: one layer's log-assignment (dual softmax with the matchability dustbins);
 - :class:`RefinerGraph`: the match refiner's network on two patch stacks.
 
-The graphs take one pair of frames with no padding (``B = 1``, every point real) and any number of points;
-the weights are constants of the graph. They are built from a model and traced once by the exporter; they
-are not for training (no gradient reaches the model's parameters).
+The layers' and the heads' weights are inputs of their graphs, so that one trace serves every layer: the
+exporter binds a copy of it to each layer's weights, as initialisers.
+
+The graphs take one pair of frames with no padding (``B = 1``, every point real) and any number of points.
+They are built from a model and traced by the exporter; they are not for training (no gradient reaches the
+model's parameters).
 """
 
 from __future__ import annotations
@@ -70,51 +73,109 @@ class EncoderGraph(nn.Module):
         )
 
 
+def _flatten(w: dict) -> tuple[list, list[torch.Tensor]]:
+    """A ``FusedTransformerLayer`` weights dict as a spec and a flat list of tensors (:func:`_unflatten`)."""
+    spec, flat = [], []
+    for key, value in w.items():
+        if len(value) == 2:  # a layer norm's (weight, bias)
+            spec.append((key, None, None))
+            flat += list(value)
+            continue
+        first, sizes, seconds = value
+        spec.append((key, list(sizes), [s is not None for s in seconds]))
+        flat += list(first)
+        for s in seconds:
+            if s is not None:
+                flat += list(s)
+    return spec, [t.detach().clone().contiguous() for t in flat]
+
+
+def _unflatten(spec: list, flat: tuple[torch.Tensor, ...]) -> dict:
+    out, k = {}, 0
+    for key, sizes, has_second in spec:
+        if sizes is None:
+            out[key] = (flat[k], flat[k + 1])
+            k += 2
+            continue
+        first = (flat[k], flat[k + 1])
+        k += 2
+        seconds = []
+        for has in has_second:
+            seconds.append((flat[k], flat[k + 1]) if has else None)
+            k += 2 * has
+        out[key] = (first, sizes, seconds)
+    return out
+
+
 class LayerGraph(nn.Module):
-    """Transformer layer ``index``: ``(desc0, desc1, encoding0, encoding1) -> (desc0, desc1[, logits0,
-    logits1, matchability0, matchability1])``, the last four (1,N) / (1,M) for every layer but the last."""
+    """Transformer layer ``index``: ``(desc0, desc1, encoding0, encoding1, weights) -> (desc0, desc1[,
+    logits0, logits1, matchability0, matchability1])``, the last four (1,N) / (1,M) for every layer but the
+    last.
+
+    The weights are inputs of the graph (:attr:`weights`, in order): every layer of a matcher has the same
+    graph, which the exporter traces once and binds to each layer's weights as initialisers.
+    """
 
     def __init__(self, glue: CoffeeGlue, index: int) -> None:
         super().__init__()
         glue = frozen_copy(glue)
         self.last = index == glue.n_layers - 1
-        # A plain attribute, not a sub-module: the folded weights are traced as the graph's constants.
+        # A plain attribute, not a sub-module: its arithmetic only, with the weights given to forward.
         self.__dict__["fused"] = FusedTransformerLayer(glue.transformers[index])
         with torch.no_grad():
-            self.fused._weights()
-        if not self.last:
-            token = glue.token_confidence[index].token[0]
-            match = glue.log_assignment[index].matchability
-            self.register_buffer("token_weight", token.weight.detach().clone())
-            self.register_buffer("token_bias", token.bias.detach().clone())
-            self.register_buffer("match_weight", match.weight.detach().clone())
-            self.register_buffer("match_bias", match.bias.detach().clone())
+            self.spec, self.weights = _flatten(self.fused._weights())
+            self.layer_weights = len(self.weights)
+            if not self.last:
+                token = glue.token_confidence[index].token[0]
+                match = glue.log_assignment[index].matchability
+                self.weights += [
+                    t.detach().clone() for t in (token.weight, token.bias, match.weight, match.bias)
+                ]
 
-    def forward(self, desc0, desc1, encoding0, encoding1):
-        desc0, desc1 = self.fused(desc0, desc1, encoding0, encoding1)
+    @property
+    def weight_names(self) -> list[str]:
+        return [f"weight{k}" for k in range(len(self.weights))]
+
+    def forward(self, desc0, desc1, encoding0, encoding1, weights: list[torch.Tensor]):
+        w = _unflatten(self.spec, weights[: self.layer_weights])
+        desc0, desc1 = self.fused.forward_with(w, desc0, desc1, encoding0, encoding1)
         if self.last:
             return desc0, desc1
-        logits = [F.linear(d, self.token_weight, self.token_bias).squeeze(-1) for d in (desc0, desc1)]
-        match = [
-            torch.sigmoid(F.linear(d, self.match_weight, self.match_bias)).squeeze(-1) for d in (desc0, desc1)
-        ]
+        tw, tb, mw, mb = weights[self.layer_weights :]
+        logits = [F.linear(d, tw, tb).squeeze(-1) for d in (desc0, desc1)]
+        match = [torch.sigmoid(F.linear(d, mw, mb)).squeeze(-1) for d in (desc0, desc1)]
         return desc0, desc1, *logits, *match
 
 
 class AssignmentGraph(nn.Module):
-    """Layer ``index``'s assignment head: ``(desc0, desc1) -> (1,N+1,M+1)`` log-assignment."""
+    """Layer ``index``'s assignment head: ``(desc0, desc1, weights) -> (1,N+1,M+1)`` log-assignment; the
+    weights (:attr:`weights`: the final projection's and the matchability's) are inputs, as
+    :class:`LayerGraph`'s."""
 
     def __init__(self, glue: CoffeeGlue, index: int) -> None:
         super().__init__()
-        head = frozen_copy(glue.log_assignment[index])
-        self.final_proj = head.final_proj
-        self.matchability = head.matchability
+        head = glue.log_assignment[index]
+        self.weights = [
+            t.detach().clone()
+            for t in (
+                head.final_proj.weight,
+                head.final_proj.bias,
+                head.matchability.weight,
+                head.matchability.bias,
+            )
+        ]
 
-    def forward(self, desc0, desc1):
-        m0, m1 = self.final_proj(desc0), self.final_proj(desc1)
+    @property
+    def weight_names(self) -> list[str]:
+        return [f"weight{k}" for k in range(len(self.weights))]
+
+    def forward(self, desc0, desc1, weights: list[torch.Tensor]):
+        proj_weight, proj_bias, match_weight, match_bias = weights
+        m0, m1 = F.linear(desc0, proj_weight, proj_bias), F.linear(desc1, proj_weight, proj_bias)
         scale = m0.shape[-1] ** -0.25
         sim = torch.einsum("bmd,bnd->bmn", m0 * scale, m1 * scale)
-        return masked_log_double_softmax(sim, self.matchability(desc0), self.matchability(desc1))
+        z0, z1 = F.linear(desc0, match_weight, match_bias), F.linear(desc1, match_weight, match_bias)
+        return masked_log_double_softmax(sim, z0, z1)
 
 
 class RefinerGraph(nn.Module):

@@ -209,7 +209,7 @@ def onnx_folder(
         except (FileNotFoundError, ValueError):
             continue
     folder = candidates[-1]
-    log.warning("exporting the model to ONNX once, into %s (about a minute)", folder)
+    log.warning("exporting the model to ONNX once, into %s (about 15 s)", folder)
     provenance = {} if weights is None else {"weights": str(weights)}
     return export_onnx(matcher, folder, refiner, provenance=provenance)
 
