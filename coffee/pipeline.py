@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +45,7 @@ from coffee.timing import stage, total
 from coffee.weights import (
     SHIPPED_WEIGHTS,
     fitting_refiner,
+    is_shipped,
     load_refiner,
     load_weights,
     save_weights,
@@ -66,6 +68,7 @@ __all__ = [
 ]
 
 ArrayLike = np.ndarray | torch.Tensor
+log = logging.getLogger(__name__)
 
 # Coffee.retry_matches: a pair the rule gives fewer matches is matched again at the detector's fallback edge
 # threshold (the shipped default, chosen on validation pairs through relative_pose).
@@ -308,7 +311,7 @@ class Coffee(ModelLayers, nn.Module):
         path: str | Path | None = None,
         map_location: str | torch.device = "cpu",
         refiner: str | Path | None = "auto",
-        runtime: str = "torch",
+        runtime: str = "auto",
         onnx_dir: str | Path | None = None,
         **kwargs,
     ) -> Coffee:
@@ -323,17 +326,21 @@ class Coffee(ModelLayers, nn.Module):
             refiner: a match-refiner file (``python -m coffee.lit.refiner``); ``"auto"``: the one shipped
                 in the package when it fits these weights (:func:`fitting_refiner`: trained on a model with
                 the same detector and working scale), else none; None: no refinement.
-            runtime: ``"torch"``, or ``"onnx"``: the matcher and the refiner run as ONNX graphs under ONNX
-                Runtime on the CPU (``coffee.onnx``), the same poses up to float rounding. Its files are
-                ``onnx_dir``, else a folder shipped beside the weights (``NAME.onnx/``), else the cache's
-                (``$COFFEE_CACHE`` or ``~/.cache/coffee``), exported there on first use (about 15 s).
+            runtime: ``"onnx"``: the matcher and the refiner run as ONNX graphs under ONNX Runtime on the
+                CPU (``coffee.onnx``), the same poses up to float rounding in about 0.6x the time. Its files
+                are ``onnx_dir``, else a folder shipped beside the weights (``NAME.onnx/``), else the
+                cache's (``$COFFEE_CACHE`` or ``~/.cache/coffee``), exported there on first use (about
+                15 s). ``"torch"``: PyTorch throughout. ``"auto"`` (default): ``"onnx"`` for the shipped
+                weights on the CPU (PyTorch when ONNX Runtime cannot run them, with a warning), ``"torch"``
+                for other weights (whose exports would pile up in the cache) and other devices. The runtime
+                runs CPU tensors only: after ``.to("cuda")`` the pipeline runs PyTorch.
             onnx_dir: an export folder of these weights (``python -m coffee.export onnx OUT_DIR``).
             kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine, pose_trials,
                 pose_min_inliers, retry_matches, pose_check, covariance_scale, covariance_floor_deg).
         """
-        if runtime not in ("torch", "onnx"):
-            raise ValueError(f"runtime must be 'torch' or 'onnx', got {runtime!r}")
-        if onnx_dir is not None and runtime != "onnx":
+        if runtime not in ("auto", "torch", "onnx"):
+            raise ValueError(f"runtime must be 'auto', 'torch' or 'onnx', got {runtime!r}")
+        if onnx_dir is not None and runtime == "torch":
             raise ValueError("onnx_dir is for runtime='onnx'")
         shipped = path is None or (isinstance(path, str) and path in SHIPPED_WEIGHTS)
         weights = weights_path(path or "reference")
@@ -348,12 +355,18 @@ class Coffee(ModelLayers, nn.Module):
             refiner = fitting_refiner(model)
         refine = None if refiner is None else load_refiner(refiner, map_location)
         coffee = cls(model, refiner=refine, **kwargs).eval()
-        if runtime == "onnx":
-            from coffee.onnx import onnx_folder, use_onnx  # onnxruntime loads only when asked for
+        cpu = torch.device(map_location).type == "cpu"
+        if runtime == "onnx" and not cpu:
+            raise ValueError(f"runtime='onnx' runs on the CPU, got map_location={map_location!r}")
+        if runtime == "onnx" or (runtime == "auto" and cpu and (onnx_dir is not None or is_shipped(weights))):
+            try:
+                from coffee.onnx import onnx_folder, use_onnx  # onnxruntime loads only when asked for
 
-            if torch.device(map_location).type != "cpu":
-                raise ValueError(f"runtime='onnx' runs on the CPU, got map_location={map_location!r}")
-            use_onnx(coffee, onnx_folder(coffee, onnx_dir, weights))
+                use_onnx(coffee, onnx_folder(coffee, onnx_dir, weights))
+            except (ImportError, RuntimeError, OSError) as err:
+                if runtime == "onnx":
+                    raise
+                log.warning("runtime='auto': ONNX Runtime cannot run these weights (%s): PyTorch runs", err)
         return coffee
 
     @property

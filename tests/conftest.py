@@ -73,7 +73,10 @@ def quiet_trainer():
     return make
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="session", autouse=True)
 def onnx_cache(tmp_path_factory) -> Path:
-    """One ONNX cache folder for the session (``COFFEE_CACHE``): the shipped model is exported once."""
-    return tmp_path_factory.mktemp("coffee-cache")
+    """One cache folder for the session (``COFFEE_CACHE``, subprocesses included): the shipped models'
+    ONNX exports (``Coffee.from_pretrained``'s runtime "auto") are made once, and never in the user's home."""
+    path = tmp_path_factory.mktemp("coffee-cache")
+    os.environ["COFFEE_CACHE"] = str(path)
+    return path

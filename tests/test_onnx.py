@@ -17,8 +17,10 @@ from coffee.onnx import (
     OnnxMatcherKernels,
     OnnxMatchRefiner,
     export_onnx,
+    matcher_digest,
     onnx_folder,
     read_manifest,
+    refiner_digest,
     use_onnx,
 )
 
@@ -180,16 +182,15 @@ def test_from_pretrained_checks_its_runtime_arguments():
     with pytest.raises(ValueError, match="runtime must be"):
         Coffee.from_pretrained(runtime="tensorrt")
     with pytest.raises(ValueError, match="onnx_dir is for"):
-        Coffee.from_pretrained(onnx_dir="somewhere")
+        Coffee.from_pretrained(runtime="torch", onnx_dir="somewhere")
 
 
 @pytest.mark.slow
-def test_the_shipped_model_under_onnx_gives_the_same_pose(tmp_path, monkeypatch, onnx_cache):
-    """``Coffee.from_pretrained(runtime="onnx")`` exports the shipped weights into the cache once, and its
-    relative_pose is PyTorch's on a rendered pair."""
+def test_the_shipped_model_under_onnx_gives_the_same_pose(tmp_path, onnx_cache):
+    """``Coffee.from_pretrained()`` (runtime "auto") runs the shipped weights under ONNX Runtime, exported
+    into the cache once; its relative_pose is PyTorch's on a rendered pair; on a GPU it runs PyTorch."""
     from coffee.data import AsteroidPairs, make_tiny_split
 
-    monkeypatch.setenv("COFFEE_CACHE", str(onnx_cache))
     make_tiny_split(tmp_path / "pairs", "val", num_pairs=1, image_size=256, seed=4)
     s = AsteroidPairs(tmp_path / "pairs", "val")[0]
     frames = (
@@ -199,17 +200,22 @@ def test_the_shipped_model_under_onnx_gives_the_same_pose(tmp_path, monkeypatch,
         s["sun0"].numpy(),
         s["sun1"].numpy(),
     )
-    want = Coffee.from_pretrained().relative_pose(*frames)
-    onnx = Coffee.from_pretrained(runtime="onnx")
-    assert onnx.runtime == "onnx" and len(list((onnx_cache / "onnx").iterdir())) == 1
+    torch_side = Coffee.from_pretrained(runtime="torch")
+    assert torch_side.runtime == "torch"
+    want = torch_side.relative_pose(*frames)
+    onnx = Coffee.from_pretrained()
+    folder = onnx_cache / "onnx" / f"{matcher_digest(onnx.model.matcher)}-{refiner_digest(onnx.refiner)}"
+    assert onnx.runtime == "onnx" and read_manifest(folder)["matcher"]["n_layers"] == 9
     got = onnx.relative_pose(*frames)
     assert got.ok == want.ok and got.reason == want.reason
     np.testing.assert_array_equal(got.matches, want.matches)
     np.testing.assert_allclose(got.points1, want.points1, atol=1e-3)
     if want.ok:
         assert np.degrees(np.arccos(np.clip((np.trace(got.R.T @ want.R) - 1) / 2, -1, 1))) < 0.05
-    # The second load finds the cached folder (no export: it takes well under the export's time).
-    assert Coffee.from_pretrained(runtime="onnx").runtime == "onnx"
+    # The second load finds the cached folder; other weights than the shipped ones run PyTorch unless asked.
+    assert Coffee.from_pretrained("fast", runtime="torch").runtime == "torch"
+    # Moved to another device, the pipeline runs PyTorch there: the runtime takes CPU tensors only.
+    assert onnx.model.matcher.kernels(torch.device("cuda")).__class__.__name__ == "TorchKernels"
 
 
 def test_a_matcher_running_onnx_copies_into_a_graph_without_its_sessions(exported):

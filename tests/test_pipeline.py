@@ -74,6 +74,11 @@ def _numpy_pair(sample):
 
 
 @pytest.mark.slow
+def test_a_users_checkpoint_runs_pytorch_unless_asked(model):
+    # runtime "auto" takes ONNX Runtime for the shipped weights only: other weights' exports would pile up.
+    assert model.runtime == "torch" and model.model.matcher.runtime is None
+
+
 def test_briefly_trained_model_returns_a_pose(model, pairs):
     errors = []
     for i in range(len(pairs)):

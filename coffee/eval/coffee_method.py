@@ -38,8 +38,8 @@ class CoffeeMethod(FeatureMethod):
         match_rule: another :class:`~coffee.model.MatchRule` (its dict) than the model's, for labelled
             extra rows of the evaluation.
         name: the method's name in the results.
-        runtime: ``Coffee.from_pretrained``'s runtime for a weights file: ``"torch"`` or ``"onnx"`` (the
-            matcher and refiner under ONNX Runtime, CPU only).
+        runtime: ``Coffee.from_pretrained``'s runtime for a weights file: ``"auto"`` (ONNX Runtime for the
+            shipped weights on the CPU), ``"torch"`` or ``"onnx"``.
         coffee: an already built ``Coffee`` to evaluate (then the arguments above that build one are unused).
     """
 
@@ -55,7 +55,7 @@ class CoffeeMethod(FeatureMethod):
         match_rule: Mapping[str, Any] | None = None,
         name: str = "COFFEE",
         coffee: Coffee | None = None,
-        runtime: str = "torch",
+        runtime: str = "auto",
     ) -> None:
         self.name = name
         self.ratio = float("nan")

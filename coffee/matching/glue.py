@@ -686,7 +686,7 @@ class CoffeeGlue(nn.Module):
         k1 = normalize_keypoints(kpts1, size1, self.keypoint_bound)
         if self.training:
             return self._forward_train(k0, k1, desc0, desc1, mask0, mask1)
-        if (self.width_confidence > 0 or not isinstance(self.kernels, TorchKernels)) and b > 1:
+        if (self.width_confidence > 0 or not isinstance(self.kernels(kpts0.device), TorchKernels)) and b > 1:
             # Pruning keeps a different number of points per pair, and a runtime's graphs take no padding:
             # run the pairs one at a time.
             outs = [
@@ -806,11 +806,10 @@ class CoffeeGlue(nn.Module):
             return _PRUNING_MIN_KEYPOINTS["flash"]
         return _PRUNING_MIN_KEYPOINTS.get(device.type, -1)
 
-    @property
-    def kernels(self) -> MatcherKernels:
-        """What runs the inference steps: :attr:`runtime` when set and no gradient is recorded, else this
-        matcher in PyTorch."""
-        if self.runtime is not None and not torch.is_grad_enabled():
+    def kernels(self, device: torch.device) -> MatcherKernels:
+        """What runs the inference steps on ``device``: :attr:`runtime` when set, on the CPU, with no
+        gradient recorded; else this matcher in PyTorch."""
+        if self.runtime is not None and device.type == "cpu" and not torch.is_grad_enabled():
             return self.runtime
         return TorchKernels(self)
 
@@ -818,7 +817,7 @@ class CoffeeGlue(nn.Module):
         b, n, m = k0.shape[0], k0.shape[1], k1.shape[1]
         device = k0.device
         prune = self.width_confidence > 0
-        kernels = self.kernels
+        kernels = self.kernels(device)
         # Pruning, and a runtime's graphs (which take no padding), see a single pair's real points only.
         compact = prune or not isinstance(kernels, TorchKernels)
         if compact:

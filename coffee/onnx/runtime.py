@@ -138,7 +138,7 @@ class OnnxMatchRefiner(MatchRefiner):
     """A :class:`MatchRefiner` whose network runs as ``refiner.onnx`` of an export folder.
 
     Its config and weights are the refiner's it was made from (the passes, the patches and the confidence
-    are read from them); without gradients ``forward`` runs the graph, with them PyTorch.
+    are read from them); ``forward`` runs the graph on CPU tensors without gradients, PyTorch otherwise.
 
     Args:
         refiner: the refiner the folder was exported from.
@@ -156,7 +156,7 @@ class OnnxMatchRefiner(MatchRefiner):
         self.graph = _Graph(Path(directory), entry, threads)
 
     def forward(self, patches0: torch.Tensor, patches1: torch.Tensor) -> torch.Tensor:
-        if torch.is_grad_enabled() or patches0.shape[0] == 0:
+        if torch.is_grad_enabled() or patches0.device.type != "cpu" or patches0.shape[0] == 0:
             return super().forward(patches0, patches1)
         S = self.patch_size
         if tuple(patches0.shape[1:]) != (S, S) or patches1.shape != patches0.shape:

@@ -36,6 +36,7 @@ __all__ = [
     "default_checkpoint",
     "default_refiner",
     "fitting_refiner",
+    "is_shipped",
     "keypoints_digest",
     "load_refiner",
     "load_weights",
@@ -82,6 +83,12 @@ def weights_path(path: str | Path) -> Path:
     if isinstance(path, str) and path in SHIPPED_WEIGHTS:
         return default_checkpoint(path)
     return Path(path).expanduser()
+
+
+def is_shipped(path: str | Path) -> bool:
+    """Whether a weights argument names a weights file shipped in the package (by name or by its path)."""
+    file = weights_path(path).resolve()
+    return any(file == default_checkpoint(name) for name in SHIPPED_WEIGHTS)
 
 
 def default_refiner() -> Path:

@@ -69,7 +69,7 @@ def bench_coffee(
     retry_matches: int | None = None,
     model_config: Mapping[str, Any] | None = None,
     name: str = "COFFEE",
-    runtime: str = "torch",
+    runtime: str = "auto",
 ) -> StageTimes:
     """Time COFFEE's stages on every pair (frame 1 described, matched with frame 0, pose solved).
 
@@ -89,8 +89,9 @@ def bench_coffee(
         model_config: a ``CoffeeModel`` config to time with random weights instead of any weights file
             (``{}``: the default architecture).
         name: the record's name before the device (``"COFFEE"``: the row the ratios refer to).
-        runtime: ``Coffee.from_pretrained``'s: ``"onnx"`` runs the matcher and refiner under ONNX Runtime
-            (exported into the cache first when needed, outside the timing).
+        runtime: ``Coffee.from_pretrained``'s: ``"auto"`` (as it ships: ONNX Runtime for the shipped weights
+            on the CPU), ``"torch"``, or ``"onnx"`` (exported into the cache first when needed, outside the
+            timing). The record's note says which ran.
     """
     if model_config is not None:
         coffee = Coffee(CoffeeModel.from_config(model_config), pose_trials=pose_trials)
@@ -99,9 +100,7 @@ def bench_coffee(
         coffee = Coffee.from_pretrained(
             checkpoint, map_location=device, pose_trials=pose_trials, runtime=runtime
         )
-        note = f"weights: {checkpoint or 'the shipped reference'}"
-        if runtime != "torch":
-            note += f"; matcher and refiner under {runtime}"
+        note = f"weights: {checkpoint or 'the shipped reference'}; runtime {coffee.runtime}"
     if max_keypoints is not None:
         coffee.detector.max_keypoints = max_keypoints
     if not adaptive:
@@ -332,8 +331,9 @@ def bench_parser(prog: str, description: str) -> argparse.ArgumentParser:
         help="also time COFFEE with its matcher compressed to rank R (coffee.matching.compress); repeatable",
     )  # fmt: skip
     p.add_argument(
-        "--runtime", nargs="+", default=["torch"], choices=["torch", "onnx"],
-        help="COFFEE's runtimes to time (Coffee.from_pretrained's runtime; the first is the COFFEE row)",
+        "--runtime", nargs="+", default=["auto"], choices=["auto", "torch", "onnx"],
+        help="COFFEE's runtimes to time (Coffee.from_pretrained's; default auto, as it ships: ONNX Runtime "
+        "for the shipped weights on a CPU); the first is the COFFEE row",
     )  # fmt: skip
     p.add_argument(
         "--calibration", default=None, metavar="ROOT:SPLIT[:N]",
@@ -370,11 +370,12 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
         f"pose on the {args.pose_k} best matches, {args.pose_trials} run(s) of the solver"
     )
     trials = args.pose_trials
-    runtimes = list(dict.fromkeys(getattr(args, "runtime", None) or ["torch"]))
-    if args.random_weights and runtimes != ["torch"]:
+    runtimes = list(dict.fromkeys(getattr(args, "runtime", None) or ["auto"]))
+    if args.random_weights and "onnx" in runtimes:
         raise SystemExit("--runtime onnx runs trained weights: drop --random-weights")
-    # Each runtime's row; ONNX runs on the CPU only. The first runtime's is the "COFFEE" row.
-    variants = [(rt, dev) for rt in runtimes for dev in devices if rt == "torch" or dev.type == "cpu"]
+    # Each runtime's row; ONNX runs on the CPU only (auto: PyTorch on a GPU). The first runtime's is the
+    # "COFFEE" row.
+    variants = [(rt, dev) for rt in runtimes for dev in devices if rt != "onnx" or dev.type == "cpu"]
 
     def label(base: str, rt: str) -> str:
         return base if rt == runtimes[0] else f"{base} {rt}"

@@ -52,16 +52,17 @@ def test_bench_pipeline_main_times_the_shipped_model(capsys):
     for name in ("COFFEE (cpu)", "SIFT", "ORB", "AKAZE", "fps vs SIFT", "COFFEE faster by", "target (CPU"):
         assert name in out, name
     assert "weights: the shipped reference" in out and "random weights" not in out and "LightGlue" not in out
+    assert "runtime onnx" in out  # as it ships: ONNX Runtime for the shipped weights on a CPU
 
 
 @pytest.mark.slow
-def test_bench_pipeline_times_both_runtimes(capsys, monkeypatch, onnx_cache):
+def test_bench_pipeline_times_both_runtimes(capsys):
     """``--runtime torch onnx``: a row for each, the first the COFFEE row the ratios and targets read."""
-    monkeypatch.setenv("COFFEE_CACHE", str(onnx_cache))
     args = ["--size", "96", "--pairs", "1", "--repeats", "1", "--methods", "sift", "--no-learned"]
     P.main([*args, "--runtime", "torch", "onnx"])
     out = capsys.readouterr().out
-    assert "COFFEE (cpu)" in out and "COFFEE onnx (cpu)" in out and "matcher and refiner under onnx" in out
+    assert "COFFEE (cpu)" in out and "COFFEE onnx (cpu)" in out
+    assert "runtime torch" in out and "runtime onnx" in out  # each row's note says which ran
     assert "target (CPU" in out
     with pytest.raises(SystemExit, match="drop --random-weights"):
         P.main([*args, "--runtime", "onnx", "--random-weights"])
