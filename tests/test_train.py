@@ -199,6 +199,10 @@ def test_conf_ships_in_the_wheel_and_works_from_a_plain_install(tmp_path):
     assert build.returncode == 0, build.stderr[-3000:]
     (wheel,) = wheels.glob("coffee-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
+    # setuptools' package list is explicit: every subpackage of the checkout must be on it.
+    packages = {init.parent.relative_to(REPO).as_posix() for init in (REPO / "coffee").rglob("__init__.py")}
+    missing = sorted(p for p in packages if f"{p}/__init__.py" not in names)
+    assert not missing, f"{missing} are not in {wheel.name}: add them to pyproject.toml's packages"
     for needed in ["coffee/conf/train.yaml", "coffee/conf/model/coffee.yaml", "coffee/conf/trainer/ddp.yaml",
                    "coffee/conf/experiment/quickstart.yaml", "coffee/conf/experiment/paper.yaml",
                    "coffee/conf/experiment/finetune.yaml", "coffee/conf/experiment/smoke.yaml",
