@@ -226,3 +226,19 @@ def test_a_matcher_running_onnx_copies_into_a_graph_without_its_sessions(exporte
     copy = frozen_copy(twin)
     assert copy.runtime is None and isinstance(twin.runtime, OnnxMatcherKernels)
     assert not any(p.requires_grad for p in copy.parameters())
+
+
+def test_the_onnx_pieces_copy_with_sessions_of_their_own(exported):
+    import copy
+    import pickle
+
+    glue, refiner, folder = exported
+    twin = OnnxMatchRefiner(refiner, folder, threads=1)
+    kernels = OnnxMatcherKernels(folder, threads=1)
+    for clone in (copy.deepcopy(twin), pickle.loads(pickle.dumps(twin))):
+        assert clone.graph.session is not twin.graph.session
+        p0 = torch.rand(3, 9, 9)
+        with torch.inference_mode():
+            torch.testing.assert_close(clone(p0, p0), twin(p0, p0))
+    again = copy.deepcopy(kernels)
+    assert len(again.layers) == glue.n_layers and again.layers[0].session is not kernels.layers[0].session

@@ -79,17 +79,28 @@ def _feed(names: list[str], tensors: tuple[torch.Tensor, ...]) -> dict[str, np.n
 
 
 class _Graph:
-    """One graph of an export folder: call it with tensors, get tensors."""
+    """One graph of an export folder: call it with tensors, get tensors. A copy (``copy.deepcopy``, pickle)
+    opens its own session on the same file."""
 
     def __init__(self, directory: Path, entry: Mapping[str, Any], threads: int | None) -> None:
+        self._open(Path(directory), dict(entry), threads)
+
+    def _open(self, directory: Path, entry: dict, threads: int | None) -> None:
         path = directory / entry["file"]
         if not path.is_file():
             raise FileNotFoundError(f"{path} is missing from the ONNX export: export again")
+        self.directory, self.entry, self.threads = directory, entry, threads
         self.session = session(path, threads)
         self.inputs, self.outputs = list(entry["inputs"]), list(entry["outputs"])
         got = [i.name for i in self.session.get_inputs()]
         if got != self.inputs:
             raise ValueError(f"{path} takes {got}, its manifest says {self.inputs}: export again")
+
+    def __getstate__(self) -> dict:
+        return {"directory": self.directory, "entry": self.entry, "threads": self.threads}
+
+    def __setstate__(self, state: dict) -> None:
+        self._open(state["directory"], state["entry"], state["threads"])
 
     def __call__(self, *tensors: torch.Tensor) -> list[torch.Tensor]:
         return [torch.from_numpy(o) for o in self.session.run(self.outputs, _feed(self.inputs, tensors))]
