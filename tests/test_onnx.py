@@ -242,3 +242,21 @@ def test_the_onnx_pieces_copy_with_sessions_of_their_own(exported):
             torch.testing.assert_close(clone(p0, p0), twin(p0, p0))
     again = copy.deepcopy(kernels)
     assert len(again.layers) == glue.n_layers and again.layers[0].session is not kernels.layers[0].session
+
+
+def test_a_matcher_whose_layers_factor_different_maps_exports_each_as_its_own(tmp_path):
+    # One layer factored in its self-attention, another in its cross-attention: three kinds of layer graph
+    # (with the last), each traced once and bound to its own weights.
+    torch.manual_seed(1)
+    ranks = {"transformers.0.self_attn.Wqkv": 4, "transformers.1.cross_attn.to_qk": 6}
+    glue = CoffeeGlue(descriptor_dim=32, n_layers=3, num_heads=2, input_dim=16, low_rank=ranks).eval()
+    glue.depth_confidence, glue.width_confidence = -1.0, -1.0
+    folder = export_onnx(glue, tmp_path / "low-rank")
+    assert read_manifest(folder)["matcher"]["low_rank"] == ranks
+    twin = CoffeeGlue(descriptor_dim=32, n_layers=3, num_heads=2, input_dim=16, low_rank=ranks).eval()
+    twin.load_state_dict(glue.state_dict())
+    twin.depth_confidence, twin.width_confidence = -1.0, -1.0
+    twin.runtime = OnnxMatcherKernels(folder, threads=1)
+    with torch.inference_mode():
+        want, got = glue(*_inputs(30, 20)), twin(*_inputs(30, 20))
+    torch.testing.assert_close(got.log_assignment, want.log_assignment, atol=ATOL, rtol=0)

@@ -198,10 +198,10 @@ def export_onnx(
         files["encoder"] = {"file": "encoder.onnx", "inputs": io[0], "outputs": io[1]}
         with torch.no_grad():
             y0, y1, e0, e1 = graph(k0, k1, x0, x1)
-        # One trace of a layer (and of the last, which has no confidence head) and of an assignment head,
-        # each bound to every layer's weights.
+        # One trace of each kind of layer (the last has no confidence head; a low-rank matcher's layers may
+        # factor other maps) and of an assignment head, each bound to every layer of its kind's weights.
         data_dims = [{1: "n"}, {1: "m"}, {3: "n"}, {3: "m"}]
-        traced: dict[tuple[str, bool], onnx.ModelProto] = {}
+        traced: dict[tuple, onnx.ModelProto] = {}
         for i in range(matcher.n_layers):
             say(f"layer {i + 1} of {matcher.n_layers}")
             last = i == matcher.n_layers - 1
@@ -210,20 +210,19 @@ def export_onnx(
                 outputs += ["logits0", "logits1", "matchability0", "matchability1"]
             inputs = ["desc0", "desc1", "encoding0", "encoding1"]
             layer = LayerGraph(matcher, i)
-            if ("layer", last) not in traced:
+            kind = ("layer", last, repr(layer.spec), tuple(tuple(w.shape) for w in layer.weights))
+            if kind not in traced:
                 example = (y0, y1, e0, e1, list(layer.weights))
-                names = inputs + layer.weight_names
-                traced["layer", last] = _export(layer, example, data_dims, names, outputs)
-            _bind(traced["layer", last], layer.weight_names, layer.weights, tmp / f"layer{i}.onnx")
+                traced[kind] = _export(layer, example, data_dims, inputs + layer.weight_names, outputs)
+            _bind(traced[kind], layer.weight_names, layer.weights, tmp / f"layer{i}.onnx")
             files[f"layer{i}"] = {"file": f"layer{i}.onnx", "inputs": inputs, "outputs": outputs}
             head = AssignmentGraph(matcher, i)
-            if ("assignment", False) not in traced:
+            kind = ("assignment", tuple(tuple(w.shape) for w in head.weights))
+            if kind not in traced:
                 dims = [{1: "n"}, {1: "m"}]
                 names = ["desc0", "desc1", *head.weight_names]
-                traced["assignment", False] = _export(
-                    head, (y0, y1, list(head.weights)), dims, names, ["log_assignment"]
-                )
-            _bind(traced["assignment", False], head.weight_names, head.weights, tmp / f"assignment{i}.onnx")
+                traced[kind] = _export(head, (y0, y1, list(head.weights)), dims, names, ["log_assignment"])
+            _bind(traced[kind], head.weight_names, head.weights, tmp / f"assignment{i}.onnx")
             files[f"assignment{i}"] = {
                 "file": f"assignment{i}.onnx",
                 "inputs": ["desc0", "desc1"],
