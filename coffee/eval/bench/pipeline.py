@@ -12,7 +12,9 @@ the learned rows. The methods take turns, one pass over the frames each per roun
 so that a change of a shared machine's load weighs on all of them alike. :func:`bench_method` times any
 :class:`~coffee.eval.baselines.FeatureMethod`.
 
-COFFEE runs the shipped reference model (``Coffee.from_pretrained()``), or the weights of ``--checkpoint``;
+COFFEE runs the shipped reference model (``Coffee.from_pretrained()``, its runtime as it ships: ONNX Runtime
+for the shipped weights on a CPU; ``--runtime torch onnx`` times both, one row each), or the weights of
+``--checkpoint``;
 ``--random-weights`` times the default architecture with random weights instead. ``--matcher-rank R`` adds a
 row ``COFFEE rR`` in the same rounds: those weights with the matcher compressed to rank ``R``
 (``coffee.matching.compress``), fitted on ``--calibration ROOT:SPLIT[:N]`` or, by default, on 4 pairs of
