@@ -208,16 +208,6 @@ def _plan_bias(num_pairs: int, seed: int, o: GenerateOptions) -> tuple[list, lis
     sun = np.cos(phase) * (-t / np.linalg.norm(t)) + np.sin(phase) * np.array([side, 0.0, 0.0])
     Rs = motion.steady_spin(axis, o.step_deg, num_pairs + 1, R0)
     frames = [_frame(k, Rs[k], t, sun, _seed_int(rng)) for k in range(num_pairs + 1)]
-    pairs = [
-        {
-            "index": k,
-            "file": f"pair_{k:06d}.npz",
-            "shape": 0,
-            "frames": [k, k + 1],
-            "angle_deg": float(np.degrees(motion.rotation_angle(Rs[k + 1] @ Rs[k].T))),
-        }
-        for k in range(num_pairs)
-    ]
     spin = {
         "kind": "steady spin",
         "axis_camera": axis.tolist(),
@@ -226,7 +216,7 @@ def _plan_bias(num_pairs: int, seed: int, o: GenerateOptions) -> tuple[list, lis
         "spin_tilt_deg": BIAS_SPIN_TILT_DEG,
         "frames": "camera and sun fixed; frame k is Rot(axis_camera, k * step_deg) @ frame 0's R",
     }
-    return [shape], frames, pairs, spin
+    return [shape], frames, _sequence_pairs(Rs), spin
 
 
 def _plan_spin(num_pairs: int, seed: int, o: GenerateOptions) -> tuple[list, list, list, dict]:

@@ -398,6 +398,7 @@ class FusedTransformerLayer:
         encoding1: torch.Tensor,
         mask0: torch.Tensor | None = None,
         mask1: torch.Tensor | None = None,
+        weights: dict | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Run the layer.
 
@@ -408,26 +409,15 @@ class FusedTransformerLayer:
             encoding1: (2,B,1,M,D/H).
             mask0: (B,N) bool, False for padding, or None (no padding); with it, ``mask1`` too.
             mask1: (B,M) bool or None.
+            weights: the folded weights to run with, in the structure of :meth:`_weights` (what it gives
+                when None); ``coffee.onnx.graphs.LayerGraph`` passes them in as a graph's inputs.
 
         Returns:
             The updated ``(desc0, desc1)``, as ``layer(desc0, desc1, encoding0, encoding1)``; with masks,
             as kornia's masked layer at the real points (padded points attend to the real ones here
             instead of to none: their outputs are not defined).
         """
-        return self.forward_with(self._weights(), desc0, desc1, encoding0, encoding1, mask0, mask1)
-
-    def forward_with(
-        self,
-        w: dict,
-        desc0: torch.Tensor,
-        desc1: torch.Tensor,
-        encoding0: torch.Tensor,
-        encoding1: torch.Tensor,
-        mask0: torch.Tensor | None = None,
-        mask1: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The layer with folded weights ``w``: what :meth:`_weights` gives, or the same structure from
-        elsewhere (``coffee.onnx.graphs.LayerGraph`` passes them in as a graph's inputs)."""
+        w = self._weights() if weights is None else weights
         sa = self.layer.self_attn
         h, n = sa.num_heads, desc0.shape[1]
         split = lambda t: t.unflatten(-1, (h, -1)).transpose(1, 2)  # (B,T,D) -> (B,H,T,D/H)

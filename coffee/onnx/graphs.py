@@ -21,6 +21,8 @@ model's parameters).
 
 from __future__ import annotations
 
+import copy
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -33,8 +35,6 @@ __all__ = ["AssignmentGraph", "EncoderGraph", "LayerGraph", "RefinerGraph", "fro
 
 def frozen_copy(module: nn.Module) -> nn.Module:
     """A copy of ``module`` in eval mode whose parameters want no gradient (what a graph is traced from)."""
-    import copy
-
     # A matcher already running ONNX graphs holds sessions that do not copy: the copy runs PyTorch.
     runtime = getattr(module, "runtime", None)
     if runtime is not None:
@@ -107,7 +107,18 @@ def _unflatten(spec: list, flat: tuple[torch.Tensor, ...]) -> dict:
     return out
 
 
-class LayerGraph(nn.Module):
+class _WeightInputs(nn.Module):
+    """A graph whose weights (:attr:`weights`, a list of tensors) are its last input."""
+
+    weights: list[torch.Tensor]
+
+    @property
+    def weight_names(self) -> list[str]:
+        """The weights' input names, in order."""
+        return [f"weight{k}" for k in range(len(self.weights))]
+
+
+class LayerGraph(_WeightInputs):
     """Transformer layer ``index``: ``(desc0, desc1, encoding0, encoding1, weights) -> (desc0, desc1[,
     logits0, logits1, matchability0, matchability1])``, the last four (1,N) / (1,M) for every layer but the
     last.
@@ -132,13 +143,9 @@ class LayerGraph(nn.Module):
                     t.detach().clone() for t in (token.weight, token.bias, match.weight, match.bias)
                 ]
 
-    @property
-    def weight_names(self) -> list[str]:
-        return [f"weight{k}" for k in range(len(self.weights))]
-
     def forward(self, desc0, desc1, encoding0, encoding1, weights: list[torch.Tensor]):
         w = _unflatten(self.spec, weights[: self.layer_weights])
-        desc0, desc1 = self.fused.forward_with(w, desc0, desc1, encoding0, encoding1)
+        desc0, desc1 = self.fused(desc0, desc1, encoding0, encoding1, weights=w)
         if self.last:
             return desc0, desc1
         tw, tb, mw, mb = weights[self.layer_weights :]
@@ -147,7 +154,7 @@ class LayerGraph(nn.Module):
         return desc0, desc1, *logits, *match
 
 
-class AssignmentGraph(nn.Module):
+class AssignmentGraph(_WeightInputs):
     """Layer ``index``'s assignment head: ``(desc0, desc1, weights) -> (1,N+1,M+1)`` log-assignment; the
     weights (:attr:`weights`: the final projection's and the matchability's) are inputs, as
     :class:`LayerGraph`'s."""
@@ -164,10 +171,6 @@ class AssignmentGraph(nn.Module):
                 head.matchability.bias,
             )
         ]
-
-    @property
-    def weight_names(self) -> list[str]:
-        return [f"weight{k}" for k in range(len(self.weights))]
 
     def forward(self, desc0, desc1, weights: list[torch.Tensor]):
         proj_weight, proj_bias, match_weight, match_bias = weights

@@ -130,8 +130,7 @@ class OnnxMatcherKernels:
             raise ValueError("the ONNX matcher graphs take no padding (CoffeeGlue runs them pair by pair)")
 
     def encode(self, k0, k1, desc0, desc1):
-        d0, d1, e0, e1 = self.encoder(k0, k1, desc0, desc1)
-        return d0, d1, e0, e1
+        return tuple(self.encoder(k0, k1, desc0, desc1))
 
     def layer(self, i, desc0, desc1, enc0, enc1, mask0, mask1):
         self._unpadded(mask0, mask1)
