@@ -38,7 +38,7 @@ from coffee.data.photometric import RGB_LUMINANCE
 from coffee.geometry.determinacy import PoseCheck, determine_pose
 from coffee.geometry.pose import MIN_MATCHES, RelativePose, estimate_relative_pose
 from coffee.geometry.rotation import pose_matrix
-from coffee.matching.glue import MatcherOutput
+from coffee.matching.glue import MatcherOutput, TorchKernels, cpu_multiplies_bfloat16
 from coffee.matching.refine import MatchRefiner
 from coffee.model import CoffeeFeatures, CoffeeModel, ModelLayers
 from coffee.timing import stage, total
@@ -79,6 +79,8 @@ RETRY_MATCHES = 80
 POSE_CHECK = PoseCheck(min_inlier_ratio=0.75, resamples=16, min_agreement=0.6, agreement_deg=5.0)
 COVARIANCE_SCALE = 1.0
 COVARIANCE_FLOOR_DEG = 0.75
+# What Coffee.from_pretrained(runtime=...) takes.
+RUNTIMES = ("auto", "torch", "onnx", "bf16")
 
 
 @dataclass
@@ -330,17 +332,25 @@ class Coffee(ModelLayers, nn.Module):
                 CPU (``coffee.onnx``), the same poses up to float rounding in about 0.6x the time. Its files
                 are ``onnx_dir``, else a folder shipped beside the weights (``NAME.onnx/``), else the
                 cache's (``$COFFEE_CACHE`` or ``~/.cache/coffee``), exported there on first use (about
-                15 s). ``"torch"``: PyTorch throughout. ``"auto"`` (default): ``"onnx"`` for the shipped
-                weights on the CPU (PyTorch when ONNX Runtime cannot run them, with a warning), ``"torch"``
-                for other weights (whose exports would pile up in the cache) and other devices. The runtime
-                runs CPU tensors only: after ``.to("cuda")`` the pipeline runs PyTorch.
+                15 s). ``"bf16"``: PyTorch, with the matcher's layers in bfloat16 (weights converted once
+                at load; ``TorchKernels``) and the refiner's network too (``MatchRefiner.inference_dtype``):
+                about ONNX Runtime's speed and 1.4x float32 PyTorch's where the CPU multiplies in bfloat16
+                (AVX-512 BF16 or AMX), far slower where it does not; the matches and poses differ from
+                float32's by rounding, level pair by pair on the validation sets (docs/onnx.md).
+                ``"torch"``: PyTorch in float32 throughout. ``"auto"`` (default), on the CPU: ``"onnx"``
+                for the shipped weights (PyTorch when ONNX Runtime cannot run them, with a warning); for
+                other weights (whose exports would pile up in the cache) ``"bf16"`` where the CPU
+                multiplies in bfloat16 (``coffee.matching.glue.cpu_multiplies_bfloat16``), else
+                ``"torch"``; ``"torch"`` on other devices. The log says which it chose, and so does
+                :attr:`runtime`. ONNX and bfloat16 run CPU tensors only: after ``.to("cuda")`` the
+                pipeline runs PyTorch in float32.
             onnx_dir: an export folder of these weights (``python -m coffee.export onnx OUT_DIR``).
             kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine, pose_trials,
                 pose_min_inliers, retry_matches, pose_check, covariance_scale, covariance_floor_deg).
         """
-        if runtime not in ("auto", "torch", "onnx"):
-            raise ValueError(f"runtime must be 'auto', 'torch' or 'onnx', got {runtime!r}")
-        if onnx_dir is not None and runtime == "torch":
+        if runtime not in RUNTIMES:
+            raise ValueError(f"runtime must be one of {', '.join(map(repr, RUNTIMES))}, got {runtime!r}")
+        if onnx_dir is not None and runtime in ("torch", "bf16"):
             raise ValueError("onnx_dir is for runtime='onnx'")
         shipped = path is None or (isinstance(path, str) and path in SHIPPED_WEIGHTS)
         weights = weights_path(path or "reference")
@@ -356,9 +366,16 @@ class Coffee(ModelLayers, nn.Module):
         refine = None if refiner is None else load_refiner(refiner, map_location)
         coffee = cls(model, refiner=refine, **kwargs).eval()
         cpu = torch.device(map_location).type == "cpu"
-        if runtime == "onnx" and not cpu:
-            raise ValueError(f"runtime='onnx' runs on the CPU, got map_location={map_location!r}")
-        if runtime == "onnx" or (runtime == "auto" and cpu and (onnx_dir is not None or is_shipped(weights))):
+        if runtime in ("onnx", "bf16") and not cpu:
+            raise ValueError(f"runtime={runtime!r} runs on the CPU, got map_location={map_location!r}")
+        onnx_auto = onnx_dir is not None or is_shipped(weights)
+        if runtime == "auto" and cpu and not onnx_auto and cpu_multiplies_bfloat16():
+            runtime = "bf16"
+        if runtime == "bf16":
+            coffee.model.matcher.runtime = TorchKernels(coffee.model.matcher, torch.bfloat16)
+            if coffee.refiner is not None:
+                coffee.refiner.inference_dtype = torch.bfloat16
+        elif runtime == "onnx" or (runtime == "auto" and cpu and onnx_auto):
             try:
                 from coffee.onnx import onnx_folder, use_onnx  # onnxruntime loads only when asked for
 
@@ -367,13 +384,19 @@ class Coffee(ModelLayers, nn.Module):
                 if runtime == "onnx":
                     raise
                 log.warning("runtime='auto': ONNX Runtime cannot run these weights (%s): PyTorch runs", err)
+        log.info("Coffee.from_pretrained: runtime %s", coffee.runtime)
         return coffee
 
     @property
     def runtime(self) -> str:
-        """``"onnx"`` when the matcher runs as ONNX graphs (:meth:`from_pretrained`'s ``runtime``), else
-        ``"torch"``."""
-        return "torch" if self.model.matcher.runtime is None else "onnx"
+        """What runs the matcher's inference (:meth:`from_pretrained`'s ``runtime``): ``"onnx"`` (ONNX
+        graphs), ``"bf16"`` (PyTorch in bfloat16) or ``"torch"`` (PyTorch in the weights' dtype)."""
+        kernels = self.model.matcher.runtime
+        if kernels is None:
+            return "torch"
+        if isinstance(kernels, TorchKernels):
+            return "bf16" if kernels.dtype == torch.bfloat16 else "torch"
+        return "onnx"
 
     def save_pretrained(self, path: str | Path) -> Path:
         """Write the model's config and weights to ``path`` (a plain ``torch.save``; see coffee.weights)."""

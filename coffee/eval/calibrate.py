@@ -28,7 +28,8 @@
     ``pose_trials`` the same way (the solver's runs, the best kept), ``--pose-min-inliers 5 10`` its
     ``pose_min_inliers`` (the fewest inliers a pose may rest on), ``--retry-matches 0 80`` its
     ``retry_matches`` (the second look at a pair with fewer matches), ``--refiner OLD.pt auto`` its match
-    refiner (a file, ``auto``: the shipped one when it fits the weights, or ``none``).
+    refiner (a file, ``auto``: the shipped one when it fits the weights, or ``none``), ``--runtime torch
+    bf16`` its runtime (``Coffee.from_pretrained``'s; the table names the one each ran).
 
 ``refiner-confidence ROOT:SPLIT [ROOT:SPLIT ...] [--scales PX ...] [--refiner FILE] [--write]``
     A sweep of the match refiner's ``confidence_scale`` (``coffee.matching.MatchRefiner.confidence``, by
@@ -75,7 +76,7 @@ from coffee.geometry.working_frame import calibrate_working_scale
 from coffee.matching import metrics
 from coffee.matching.refine import move_confidence
 from coffee.model import MatchRule
-from coffee.pipeline import RETRY_MATCHES, Coffee
+from coffee.pipeline import RETRY_MATCHES, RUNTIMES, Coffee
 from coffee.weights import fitting_refiner, refiner_metadata, save_refiner
 
 __all__ = [
@@ -318,24 +319,27 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     least = each(args.pose_min_inliers, "--pose-min-inliers")
     retry = each(args.retry_matches, "--retry-matches")
     refiners = each(args.refiner, "--refiner")
+    runtimes = each(args.runtime, "--runtime")
     coffees = [
         Coffee.from_pretrained(
             c,
             refiner=None if f == "none" else f,
+            runtime=rt,
             pose_refine=r == "on",
             pose_trials=n,
             pose_min_inliers=m,
             retry_matches=q,
         )
-        for c, f, r, n, m, q in zip(args.checkpoint, refiners, refine, trials, least, retry)
+        for c, f, rt, r, n, m, q in zip(args.checkpoint, refiners, runtimes, refine, trials, least, retry)
     ]
     e = paired_rotation_errors(coffees, samples)
     labels = [f"[{chr(65 + i)}]" for i in range(len(coffees))]
     print(f"{len(coffees)} models on {len(samples)} pairs, through Coffee.relative_pose; degrees")
-    for label, c, f, r, n, m, q in zip(
-        labels, args.checkpoint, refiners, refine, trials, least, retry, strict=True
+    for label, c, coffee, rt, f, r, n, m, q in zip(
+        labels, args.checkpoint, coffees, runtimes, refiners, refine, trials, least, retry, strict=True
     ):
         notes = [
+            f" (runtime {coffee.runtime})" if rt != "auto" else "",
             f" (refiner {f})" if f != "auto" else "",
             " (pose_refine off)" if r == "off" else "",
             f" (pose_trials {n})" if n != 3 else "",
@@ -366,6 +370,7 @@ def _compare(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
                     "pose_min_inliers": least,
                     "retry_matches": retry,
                     "refiner": refiners,
+                    "runtime": [c.runtime for c in coffees],
                     "sets": names,
                     "errors_deg": e.tolist(),
                 },
@@ -428,6 +433,8 @@ def main(argv: list[str] | None = None) -> None:
         "--retry-matches": {"type": int, "default": [RETRY_MATCHES], "metavar": "N"},
         # A match-refiner file, "auto" (the shipped one when it fits the weights) or "none".
         "--refiner": {"default": ["auto"], "metavar": "FILE"},
+        # Coffee.from_pretrained's runtime: the same weights under two runtimes compare their rounding.
+        "--runtime": {"choices": RUNTIMES, "default": ["auto"]},
     }
     for flag, kw in settings.items():
         name, default = flag[2:].replace("-", "_"), kw["default"][0]

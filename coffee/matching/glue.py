@@ -46,6 +46,7 @@ __all__ = [
     "MatcherKernels",
     "MatcherOutput",
     "TorchKernels",
+    "cpu_multiplies_bfloat16",
     "first_layers_state_dict",
     "masked_log_double_softmax",
     "normalize_keypoints",
@@ -315,6 +316,23 @@ def _run(x: torch.Tensor, fused: _Fused) -> list[torch.Tensor]:
     return [p if s is None else F.linear(p, *s) for p, s in zip(parts, seconds)]
 
 
+def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, keys: torch.Tensor | None) -> torch.Tensor:
+    """Scaled dot-product attention of (B,H,T,D/H) tensors; ``keys`` (B,1,1,S) bool masks padded keys.
+
+    In bfloat16 on the CPU, two batched products and a softmax: PyTorch's fused CPU kernel is slower than
+    that in bfloat16 (2.3 against 1.0 ms for 4 heads of 300 tokens, AVX-512 BF16). A query with no real
+    key gives NaN in both forms, zeroed as kornia does.
+    """
+    if q.dtype == torch.bfloat16 and q.device.type == "cpu":
+        logits = (q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)
+        if keys is not None:
+            logits = logits.masked_fill(~keys, float("-inf"))
+        out = logits.softmax(-1) @ v
+    else:
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=keys)
+    return out if keys is None else out.nan_to_num()
+
+
 # The entries of FusedTransformerLayer's weights that are a layer norm's (weight, bias), not a fused map.
 _NORMS = ("self_norm", "cross_norm")
 
@@ -426,10 +444,6 @@ class FusedTransformerLayer:
         keys0 = None if mask0 is None else mask0[:, None, None, :]
         keys1 = None if mask1 is None else mask1[:, None, None, :]
 
-        def attn(q, k, v, keys):
-            out = F.scaled_dot_product_attention(q, k, v, attn_mask=keys)
-            return out if keys is None else out.nan_to_num()
-
         x = torch.cat([desc0, desc1], 1)
         enc = torch.cat([encoding0, encoding1], -2)
         (qkv,) = _run(x, w["qkv"])
@@ -437,8 +451,8 @@ class FusedTransformerLayer:
         q, k = apply_cached_rotary_emb(enc, q), apply_cached_rotary_emb(enc, k)
         ctx = torch.cat(
             [
-                attn(q[:, :, :n], k[:, :, :n], v[:, :, :n], keys0),
-                attn(q[:, :, n:], k[:, :, n:], v[:, :, n:], keys1),
+                _attention(q[:, :, :n], k[:, :, :n], v[:, :, :n], keys0),
+                _attention(q[:, :, n:], k[:, :, n:], v[:, :, n:], keys1),
             ],
             2,
         )
@@ -446,7 +460,9 @@ class FusedTransformerLayer:
         x = x + self._ffn(x, merge(ctx), w["self_ffn1"], w["self_norm"], eps[0], w["self_ffn2"])
         qk, v = (split(t) for t in _run(x, w["qk_v"]))
         qk0, qk1 = qk[:, :, :n], qk[:, :, n:]
-        msg = torch.cat([attn(qk0, qk1, v[:, :, n:], keys1), attn(qk1, qk0, v[:, :, :n], keys0)], 2)
+        msg = torch.cat(
+            [_attention(qk0, qk1, v[:, :, n:], keys1), _attention(qk1, qk0, v[:, :, :n], keys0)], 2
+        )
         x = x + self._ffn(x, merge(msg), w["cross_ffn1"], w["cross_norm"], eps[1], w["cross_ffn2"])
         return x[:, :n], x[:, n:]
 
@@ -511,37 +527,86 @@ class MatcherKernels(Protocol):
         ...
 
 
+def cpu_multiplies_bfloat16() -> bool:
+    """Whether this CPU has bfloat16 matrix instructions (AVX-512 BF16 or AMX), which make
+    ``TorchKernels(glue, torch.bfloat16)`` faster than float32; without them PyTorch emulates bfloat16,
+    slower than float32."""
+    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+
+
 class TorchKernels:
     """:class:`MatcherKernels` of a :class:`CoffeeGlue` in PyTorch: its fused layers without gradients
-    (:class:`FusedTransformerLayer`), kornia's layers otherwise (and for FlashAttention on CUDA)."""
+    (:class:`FusedTransformerLayer`), kornia's layers otherwise (and for FlashAttention on CUDA).
 
-    def __init__(self, glue: CoffeeGlue) -> None:
+    Args:
+        glue: the matcher.
+        dtype: the dtype the fused layers run in, weights and descriptors, between the encoder and the
+            heads; None: the weights' own. ``torch.bfloat16`` keeps a bfloat16 copy of each layer's folded
+            weights (made once, again after the weights change) and runs the layers' products, attention
+            and norms in it: about 2.5x the float32 rate where the CPU multiplies in bfloat16 (AVX-512
+            BF16, AMX), and far slower where it does not. The keypoints' encoding is computed in float32
+            before it is rounded, and the heads (confidences, matchability, the log-assignment) run in
+            float32 on the layers' outputs. Only without gradients: training runs the weights' dtype.
+    """
+
+    def __init__(self, glue: CoffeeGlue, dtype: torch.dtype | None = None) -> None:
+        if dtype is not None and not dtype.is_floating_point:
+            raise ValueError(f"dtype must be a floating dtype, got {dtype}")
         self.glue = glue
+        self.dtype = dtype
+        self._cast: dict[int, tuple[tuple | None, dict]] = {}  # layer -> (key of its weights, the copy)
+
+    def _low(self, t: torch.Tensor) -> bool:
+        return self.dtype is not None and t.dtype != self.dtype and not torch.is_grad_enabled()
+
+    def _weights(self, i: int, fused: FusedTransformerLayer) -> dict | None:
+        """Layer ``i``'s folded weights in :attr:`dtype` (None: its own)."""
+        w = fused._weights()
+        if self.dtype is None or w["qkv"][0][0].dtype == self.dtype:
+            return None
+        key, copy = self._cast.get(i, (None, {}))
+        if key != fused._key:
+            pair = lambda t: None if t is None else (t[0].to(self.dtype), t[1].to(self.dtype))
+            copy = {
+                k: pair(v) if k in _NORMS else (pair(v[0]), v[1], [pair(s) for s in v[2]])
+                for k, v in w.items()
+            }
+            self._cast[i] = (fused._key, copy)
+        return copy
 
     def encode(self, k0, k1, desc0, desc1):
-        return self.glue._encode(k0, k1, desc0, desc1)
+        out = self.glue._encode(k0, k1, desc0, desc1)
+        return tuple(t.to(self.dtype) for t in out) if self._low(desc0) else out
 
     def layer(self, i, desc0, desc1, enc0, enc1, mask0, mask1):
         glue = self.glue
         fused = not torch.is_grad_enabled() and not (glue.flash and desc0.device.type == "cuda")
         if fused:
-            desc0, desc1 = glue._fused_layers()[i](desc0, desc1, enc0, enc1, mask0, mask1)
+            layer = glue._fused_layers()[i]
+            desc0, desc1 = layer(desc0, desc1, enc0, enc1, mask0, mask1, weights=self._weights(i, layer))
         else:
             am0, am1 = (None, None) if mask0 is None else (mask0[:, None, :, None], mask1[:, None, :, None])
             desc0, desc1 = glue.transformers[i](desc0, desc1, enc0, enc1, mask0=am0, mask1=am1)
         if i == glue.n_layers - 1:
             return desc0, desc1, None
         la = glue.log_assignment[i]
+        d0, d1 = self._heads_in(desc0), self._heads_in(desc1)
         heads = LayerHeads(
-            glue._token_logits(i, desc0),
-            glue._token_logits(i, desc1),
-            la.get_matchability(desc0),
-            la.get_matchability(desc1),
+            glue._token_logits(i, d0),
+            glue._token_logits(i, d1),
+            la.get_matchability(d0),
+            la.get_matchability(d1),
         )
         return desc0, desc1, heads
 
+    def _heads_in(self, desc: torch.Tensor) -> torch.Tensor:
+        """The heads' input: the layers' output in the heads' dtype."""
+        return desc.to(self.glue.log_assignment[0].final_proj.weight.dtype)
+
     def assignment(self, i, desc0, desc1, mask0, mask1):
-        return _assignment(self.glue.log_assignment[i], desc0, desc1, mask0, mask1)
+        return _assignment(
+            self.glue.log_assignment[i], self._heads_in(desc0), self._heads_in(desc1), mask0, mask1
+        )
 
 
 class CoffeeGlue(nn.Module):

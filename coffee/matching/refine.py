@@ -16,6 +16,7 @@ Keypt2Subpx (Kim et al., 2024) adds to detector-based matchers.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from typing import Any
 
@@ -221,6 +222,9 @@ class MatchRefiner(nn.Module):
         self.head = nn.Sequential(
             nn.Linear(c * 16, self.hidden), nn.ReLU(inplace=True), nn.Linear(self.hidden, 2)
         )
+        # Not part of the config: the dtype inference runs in on the CPU without gradients (a copy of the
+        # network, made once), e.g. bfloat16 for Coffee.from_pretrained(runtime="bf16"); None: the weights'.
+        self.inference_dtype: torch.dtype | None = None
 
     @property
     def config(self) -> dict[str, Any]:
@@ -252,7 +256,20 @@ class MatchRefiner(nn.Module):
         x = (x - x.mean((1, 2, 3), keepdim=True)) / (x.std((1, 2, 3), keepdim=True) + 1e-3)
         # Channels-last: oneDNN's convolutions on these small patches run about a quarter faster.
         x = torch.cat([x, x[:, 1:] - x[:, :1]], 1).contiguous(memory_format=torch.channels_last)
-        return self.max_offset * torch.tanh(self.head(self.features(x)))
+        features, head = self.features, self.head
+        if self.inference_dtype is not None and not torch.is_grad_enabled() and x.device.type == "cpu":
+            features, head = self._inference_copy()
+            x = x.to(self.inference_dtype)
+        return self.max_offset * torch.tanh(head(features(x)).to(patches0.dtype))
+
+    def _inference_copy(self) -> tuple[nn.Module, nn.Module]:
+        """The network in :attr:`inference_dtype`, made once (again after the weights change)."""
+        key = (self.inference_dtype, *((p.data_ptr(), p._version) for p in self.parameters()))
+        if getattr(self, "_copy_key", None) != key:
+            with torch.no_grad():
+                nets = copy.deepcopy(nn.ModuleList([self.features, self.head])).to(self.inference_dtype)
+            self._copy, self._copy_key = (nets[0], nets[1]), key
+        return self._copy
 
     def confidence(self, offsets: torch.Tensor) -> torch.Tensor:
         """:func:`move_confidence` at this refiner's ``confidence_scale``."""

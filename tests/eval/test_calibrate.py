@@ -166,6 +166,17 @@ def test_cli_compare(tiny_pairs_root, tmp_path, capsys, monkeypatch) -> None:
         and "[A] " + shipped + " (refiner none)" in out
         and "[B] " + shipped + "\n" in out
     )
+    monkeypatch.setattr(
+        calibrate,
+        "paired_rotation_errors",
+        lambda cs, ss: built.extend(c.runtime for c in cs) or real(cs, ss),
+    )
+    built.clear()
+    calibrate.main([*two, "--runtime", "torch", "bf16"])
+    out = capsys.readouterr().out
+    assert built == ["torch", "bf16"] and "[B] " + shipped + " (runtime bf16)" in out
+    with pytest.raises(SystemExit):
+        calibrate.main([*two, "--runtime", "fp8"])
     with pytest.raises(FileNotFoundError):
         calibrate.main([*two, "--refiner", str(tmp_path / "missing.pt")])
     with pytest.raises(SystemExit):  # three values for two checkpoints

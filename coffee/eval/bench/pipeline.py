@@ -13,7 +13,7 @@ so that a change of a shared machine's load weighs on all of them alike. :func:`
 :class:`~coffee.eval.baselines.FeatureMethod`.
 
 COFFEE runs the shipped reference model (``Coffee.from_pretrained()``, its runtime as it ships: ONNX Runtime
-for the shipped weights on a CPU; ``--runtime torch onnx`` times both, one row each), or the weights of
+for the shipped weights on a CPU; ``--runtime torch onnx bf16`` times each, one row each), or the weights of
 ``--checkpoint``;
 ``--random-weights`` times the default architecture with random weights instead. ``--matcher-rank R`` adds a
 row ``COFFEE rR`` in the same rounds: those weights with the matcher compressed to rank ``R``
@@ -49,7 +49,7 @@ from coffee.eval.timing import (
 from coffee.geometry import estimate_relative_pose
 from coffee.matching.metrics import rank_matches
 from coffee.model import CoffeeModel
-from coffee.pipeline import Coffee
+from coffee.pipeline import RUNTIMES, Coffee
 from coffee.timing import stage
 
 __all__ = ["bench_coffee", "bench_method", "bench_opencv", "bench_parser", "main", "report", "run_benchmarks"]
@@ -91,9 +91,9 @@ def bench_coffee(
         model_config: a ``CoffeeModel`` config to time with random weights instead of any weights file
             (``{}``: the default architecture).
         name: the record's name before the device (``"COFFEE"``: the row the ratios refer to).
-        runtime: ``Coffee.from_pretrained``'s: ``"auto"`` (as it ships: ONNX Runtime for the shipped weights
-            on the CPU), ``"torch"``, or ``"onnx"`` (exported into the cache first when needed, outside the
-            timing). The record's note says which ran.
+        runtime: ``Coffee.from_pretrained``'s: ``"auto"`` (as it ships), ``"torch"``, ``"bf16"``, or
+            ``"onnx"`` (exported into the cache first when needed, outside the timing). The record's note
+            says which ran.
     """
     if model_config is not None:
         coffee = Coffee(CoffeeModel.from_config(model_config), pose_trials=pose_trials)
@@ -333,7 +333,7 @@ def bench_parser(prog: str, description: str) -> argparse.ArgumentParser:
         help="also time COFFEE with its matcher compressed to rank R (coffee.matching.compress); repeatable",
     )  # fmt: skip
     p.add_argument(
-        "--runtime", nargs="+", default=["auto"], choices=["auto", "torch", "onnx"],
+        "--runtime", nargs="+", default=["auto"], choices=list(RUNTIMES),
         help="COFFEE's runtimes to time (Coffee.from_pretrained's; default auto, as it ships: ONNX Runtime "
         "for the shipped weights on a CPU); the first is the COFFEE row",
     )  # fmt: skip
@@ -375,9 +375,11 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
     runtimes = list(dict.fromkeys(getattr(args, "runtime", None) or ["auto"]))
     if args.random_weights and "onnx" in runtimes:
         raise SystemExit("--runtime onnx runs trained weights: drop --random-weights")
-    # Each runtime's row; ONNX runs on the CPU only (auto: PyTorch on a GPU). The first runtime's is the
-    # "COFFEE" row.
-    variants = [(rt, dev) for rt in runtimes for dev in devices if rt != "onnx" or dev.type == "cpu"]
+    # Each runtime's row; ONNX and bf16 run on the CPU only (auto: PyTorch on a GPU). The first runtime's is
+    # the "COFFEE" row.
+    variants = [
+        (rt, dev) for rt in runtimes for dev in devices if rt in ("auto", "torch") or dev.type == "cpu"
+    ]
 
     def label(base: str, rt: str) -> str:
         return base if rt == runtimes[0] else f"{base} {rt}"

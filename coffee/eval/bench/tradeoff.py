@@ -32,17 +32,29 @@ from coffee.eval.bench.pipeline import bench_coffee, bench_method, bench_opencv
 from coffee.eval.data import load_pairs, render_pairs
 from coffee.eval.pose_runs import MethodRun, run_baseline, run_coffee
 from coffee.eval.timing import run_rounds, set_threads
+from coffee.matching.glue import cpu_multiplies_bfloat16
 from coffee.pipeline import Coffee
 
-__all__ = ["COFFEE_VARIANTS", "TradeoffRow", "main", "plot_speed_accuracy"]
+__all__ = ["COFFEE_VARIANTS", "TradeoffRow", "default_variants", "main", "plot_speed_accuracy"]
 
-# name -> (weights, runtime): the shipped variants.
+# name -> (weights, runtime): the shipped variants. The bf16 ones are in the default set where the CPU
+# multiplies in bfloat16 (elsewhere PyTorch emulates it, slower than float32).
 COFFEE_VARIANTS = {
     "COFFEE": ("reference", "torch"),
     "COFFEE onnx": ("reference", "onnx"),
+    "COFFEE bf16": ("reference", "bf16"),
     "COFFEE fast": ("fast", "torch"),
     "COFFEE fast onnx": ("fast", "onnx"),
+    "COFFEE fast bf16": ("fast", "bf16"),
 }
+
+
+def default_variants() -> list[str]:
+    """The COFFEE variants a run has by default on this CPU."""
+    bf16 = cpu_multiplies_bfloat16()
+    return [name for name, (_, runtime) in COFFEE_VARIANTS.items() if runtime != "bf16" or bf16]
+
+
 GOOD_DEG = 5.0
 
 
@@ -110,7 +122,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default="sift,orb,akaze", help="OpenCV pipelines")
     p.add_argument("--learned", default="disk,aliked,xfeat", help="learned pipelines")
     p.add_argument("--no-learned", action="store_true", help="leave the learned pipelines out")
-    p.add_argument("--coffee", default=",".join(COFFEE_VARIANTS), help="COFFEE variants (names above)")
+    p.add_argument(
+        "--coffee",
+        default=None,
+        help="COFFEE variants, comma-separated (names above; default: all that suit this CPU)",
+    )
     p.add_argument("--plot", type=Path, default=None, help="write the chart here (.png)")
     p.add_argument("--json", type=Path, default=None, help="write every number here")
     return p
@@ -118,7 +134,11 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     args = _parser().parse_args(argv)
-    variants = [v.strip() for v in args.coffee.split(",") if v.strip()]
+    variants = (
+        default_variants()
+        if args.coffee is None
+        else [v.strip() for v in args.coffee.split(",") if v.strip()]
+    )
     unknown = [v for v in variants if v not in COFFEE_VARIANTS]
     if unknown:
         raise SystemExit(f"unknown COFFEE variants {unknown}; choose from {list(COFFEE_VARIANTS)}")

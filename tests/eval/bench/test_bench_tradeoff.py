@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from coffee.eval.bench import tradeoff
 from coffee.eval.bench.tradeoff import COFFEE_VARIANTS, TradeoffRow, main, plot_speed_accuracy
 from coffee.eval.pose_runs import MethodRun
 
@@ -44,3 +45,10 @@ def test_unknown_variants_and_sets_are_refused():
         main(["/tmp/x:val", "--coffee", "COFFEE,turbo"])
     with pytest.raises(SystemExit, match="ROOT:SPLIT"):
         main(["nosplit", "--coffee", "COFFEE", "--no-learned"])
+
+
+def test_the_bf16_variants_run_where_the_cpu_multiplies_bf16(monkeypatch):
+    monkeypatch.setattr(tradeoff, "cpu_multiplies_bfloat16", lambda: False)
+    assert "COFFEE onnx" in tradeoff.default_variants() and "COFFEE bf16" not in tradeoff.default_variants()
+    monkeypatch.setattr(tradeoff, "cpu_multiplies_bfloat16", lambda: True)
+    assert {"COFFEE bf16", "COFFEE fast bf16", "COFFEE onnx"} <= set(tradeoff.default_variants())
