@@ -66,3 +66,4 @@ nav:
       - 2026-12-25 A low-rank matcher fitted to asteroid frames: notes/2026-12-25-low-rank-matcher.md
       - 2026-12-25 Why a steady spin's pairs turn too little: notes/2026-12-25-pair-rotation-bias.md
       - 2026-12-25 ONNX Runtime, the pose stage, the speed-accuracy chart: notes/2026-12-25-onnx-and-the-pose-stage.md
+      - 2026-12-25 int8 and bfloat16, and the rule's thin margin: notes/2026-12-25-int8-and-bfloat16.md

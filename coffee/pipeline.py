@@ -38,7 +38,7 @@ from coffee.data.photometric import RGB_LUMINANCE
 from coffee.geometry.determinacy import PoseCheck, determine_pose
 from coffee.geometry.pose import MIN_MATCHES, RelativePose, estimate_relative_pose
 from coffee.geometry.rotation import pose_matrix
-from coffee.matching.glue import MatcherOutput, TorchKernels, cpu_multiplies_bfloat16
+from coffee.matching.glue import MatcherOutput, TorchKernels
 from coffee.matching.refine import MatchRefiner
 from coffee.model import CoffeeFeatures, CoffeeModel, ModelLayers
 from coffee.timing import stage, total
@@ -80,7 +80,7 @@ POSE_CHECK = PoseCheck(min_inlier_ratio=0.75, resamples=16, min_agreement=0.6, a
 COVARIANCE_SCALE = 1.0
 COVARIANCE_FLOOR_DEG = 0.75
 # What Coffee.from_pretrained(runtime=...) takes.
-RUNTIMES = ("auto", "torch", "onnx", "bf16")
+RUNTIMES = ("auto", "torch", "onnx", "int8", "bf16")
 
 
 @dataclass
@@ -332,18 +332,20 @@ class Coffee(ModelLayers, nn.Module):
                 CPU (``coffee.onnx``), the same poses up to float rounding in about 0.6x the time. Its files
                 are ``onnx_dir``, else a folder shipped beside the weights (``NAME.onnx/``), else the
                 cache's (``$COFFEE_CACHE`` or ``~/.cache/coffee``), exported there on first use (about
-                15 s). ``"bf16"``: PyTorch, with the matcher's layers in bfloat16 (weights converted once
-                at load; ``TorchKernels``) and the refiner's network too (``MatchRefiner.inference_dtype``):
-                about ONNX Runtime's speed and 1.4x float32 PyTorch's where the CPU multiplies in bfloat16
-                (AVX-512 BF16 or AMX), far slower where it does not; the matches and poses differ from
-                float32's by rounding, level pair by pair on the validation sets (docs/onnx.md).
-                ``"torch"``: PyTorch in float32 throughout. ``"auto"`` (default), on the CPU: ``"onnx"``
-                for the shipped weights (PyTorch when ONNX Runtime cannot run them, with a warning); for
-                other weights (whose exports would pile up in the cache) ``"bf16"`` where the CPU
-                multiplies in bfloat16 (``coffee.matching.glue.cpu_multiplies_bfloat16``), else
-                ``"torch"``; ``"torch"`` on other devices. The log says which it chose, and so does
-                :attr:`runtime`. ONNX and bfloat16 run CPU tensors only: after ``.to("cuda")`` the
-                pipeline runs PyTorch in float32.
+                15 s). ``"int8"``: ``"onnx"`` with the matcher's layers' matrices in int8 (dynamic
+                quantization; a folder of its own, ``NAME.int8.onnx/`` or the cache's): faster where the
+                CPU has VNNI, slower where it has AVX2 alone. ``"bf16"``: PyTorch, with the matcher's
+                layers and the refiner's network in bfloat16 (weights converted once at load;
+                ``TorchKernels``, ``MatchRefiner.inference_dtype``): faster than float32 where the CPU
+                multiplies in bfloat16 (AVX-512 BF16 or AMX), far slower where it does not. ``"torch"``:
+                PyTorch in float32 throughout. int8 and bfloat16 poses differ from float32's by rounding
+                and are level with them pair by pair on the validation sets, but the not-determined rule
+                passes a few wrong poses that it turns down in float32 (docs/onnx.md). ``"auto"``
+                (default): ``"onnx"`` for the shipped weights on the CPU (with ``onnx_dir``, that folder as
+                it was exported; PyTorch when ONNX Runtime cannot run them, with a warning), ``"torch"`` for
+                other weights (whose exports would pile up in the cache) and other devices; never a reduced
+                precision. The log says which it chose, and so does :attr:`runtime`. ONNX, int8 and
+                bfloat16 run CPU tensors only: after ``.to("cuda")`` the pipeline runs PyTorch in float32.
             onnx_dir: an export folder of these weights (``python -m coffee.export onnx OUT_DIR``).
             kwargs: passed to `Coffee` (pose_method, pose_threshold_px, pose_refine, pose_trials,
                 pose_min_inliers, retry_matches, pose_check, covariance_scale, covariance_floor_deg).
@@ -351,7 +353,7 @@ class Coffee(ModelLayers, nn.Module):
         if runtime not in RUNTIMES:
             raise ValueError(f"runtime must be one of {', '.join(map(repr, RUNTIMES))}, got {runtime!r}")
         if onnx_dir is not None and runtime in ("torch", "bf16"):
-            raise ValueError("onnx_dir is for runtime='onnx'")
+            raise ValueError("onnx_dir is for runtime 'onnx', 'int8' or 'auto'")
         shipped = path is None or (isinstance(path, str) and path in SHIPPED_WEIGHTS)
         weights = weights_path(path or "reference")
         if shipped and not weights.is_file():
@@ -366,22 +368,25 @@ class Coffee(ModelLayers, nn.Module):
         refine = None if refiner is None else load_refiner(refiner, map_location)
         coffee = cls(model, refiner=refine, **kwargs).eval()
         cpu = torch.device(map_location).type == "cpu"
-        if runtime in ("onnx", "bf16") and not cpu:
+        if runtime in ("onnx", "int8", "bf16") and not cpu:
             raise ValueError(f"runtime={runtime!r} runs on the CPU, got map_location={map_location!r}")
-        onnx_auto = onnx_dir is not None or is_shipped(weights)
-        if runtime == "auto" and cpu and not onnx_auto and cpu_multiplies_bfloat16():
-            runtime = "bf16"
+        chosen = runtime == "auto"
+        if chosen:  # float32 always: int8 and bfloat16 return wrong poses that float32 declares not found
+            runtime = "onnx" if cpu and (onnx_dir is not None or is_shipped(weights)) else "torch"
         if runtime == "bf16":
             coffee.model.matcher.runtime = TorchKernels(coffee.model.matcher, torch.bfloat16)
             if coffee.refiner is not None:
                 coffee.refiner.inference_dtype = torch.bfloat16
-        elif runtime == "onnx" or (runtime == "auto" and cpu and onnx_auto):
+        elif runtime in ("onnx", "int8"):
             try:
-                from coffee.onnx import onnx_folder, use_onnx  # onnxruntime loads only when asked for
+                from coffee.onnx import onnx_folder, read_manifest, use_onnx  # onnxruntime loads when asked
 
-                use_onnx(coffee, onnx_folder(coffee, onnx_dir, weights))
+                quantize = "int8" if runtime == "int8" else None
+                if chosen and onnx_dir is not None:  # the folder named is what runs, quantized or not
+                    quantize = read_manifest(onnx_dir).get("quantize")
+                use_onnx(coffee, onnx_folder(coffee, onnx_dir, weights, quantize))
             except (ImportError, RuntimeError, OSError) as err:
-                if runtime == "onnx":
+                if not chosen:
                     raise
                 log.warning("runtime='auto': ONNX Runtime cannot run these weights (%s): PyTorch runs", err)
         log.info("Coffee.from_pretrained: runtime %s", coffee.runtime)
@@ -390,13 +395,14 @@ class Coffee(ModelLayers, nn.Module):
     @property
     def runtime(self) -> str:
         """What runs the matcher's inference (:meth:`from_pretrained`'s ``runtime``): ``"onnx"`` (ONNX
-        graphs), ``"bf16"`` (PyTorch in bfloat16) or ``"torch"`` (PyTorch in the weights' dtype)."""
+        graphs), ``"int8"`` (ONNX graphs with int8 layers), ``"bf16"`` (PyTorch in bfloat16) or ``"torch"``
+        (PyTorch in the weights' dtype)."""
         kernels = self.model.matcher.runtime
         if kernels is None:
             return "torch"
         if isinstance(kernels, TorchKernels):
             return "bf16" if kernels.dtype == torch.bfloat16 else "torch"
-        return "onnx"
+        return "int8" if getattr(kernels, "quantize", None) == "int8" else "onnx"
 
     def save_pretrained(self, path: str | Path) -> Path:
         """Write the model's config and weights to ``path`` (a plain ``torch.save``; see coffee.weights)."""

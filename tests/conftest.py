@@ -80,12 +80,3 @@ def onnx_cache(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("coffee-cache")
     os.environ["COFFEE_CACHE"] = str(path)
     return path
-
-
-@pytest.fixture(scope="session", autouse=True)
-def float32_default():
-    """``runtime="auto"`` as on a CPU without bfloat16 instructions, so that the suite checks the same
-    defaults on every machine; tests/matching/test_bf16.py runs the bfloat16 runtime and the choice itself."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("coffee.pipeline.cpu_multiplies_bfloat16", lambda: False)
-        yield

@@ -178,6 +178,37 @@ def test_a_broken_folder_says_so(exported, tmp_path):
         read_manifest(broken)
 
 
+def test_an_int8_export_quantizes_the_layers_and_stays_close(exported, tmp_path):
+    import onnx
+
+    glue, refiner, float_folder = exported
+    folder = export_onnx(glue, tmp_path / "int8", refiner, quantize="int8")
+    assert read_manifest(folder)["quantize"] == "int8" and read_manifest(float_folder)["quantize"] is None
+    ops = {n.op_type for n in onnx.load(str(folder / "layer0.onnx")).graph.node}
+    assert "MatMulInteger" in ops and "DynamicQuantizeLinear" in ops  # the products run in int8
+    assert "MatMulInteger" not in {n.op_type for n in onnx.load(str(folder / "refiner.onnx")).graph.node}
+    twin = _onnx_twin(glue, folder)
+    assert twin.runtime.quantize == "int8"
+    with torch.inference_mode():
+        want, got = glue(*_inputs(40, 35)), twin(*_inputs(40, 35))
+    assert not torch.allclose(got.log_assignment, want.log_assignment, atol=ATOL)  # it did quantize
+    torch.testing.assert_close(got.log_assignment.exp(), want.log_assignment.exp(), atol=0.1, rtol=0)
+    # A folder is found for the quantization asked for only.
+    coffee = Coffee.__new__(Coffee)
+    torch.nn.Module.__init__(coffee)
+    coffee.model = torch.nn.Module()
+    coffee.model.matcher, coffee.refiner = glue, refiner
+    assert onnx_folder(coffee, folder, quantize="int8") == folder
+    with pytest.raises(ValueError, match="quantization is int8, not None"):
+        onnx_folder(coffee, folder)
+    with pytest.raises(ValueError, match="quantization is None, not int8"):
+        onnx_folder(coffee, float_folder, quantize="int8")
+    use_onnx(coffee, folder)  # the folder's own quantization
+    assert coffee.model.matcher.runtime.quantize == "int8"
+    with pytest.raises(ValueError, match="quantize must be"):
+        export_onnx(glue, tmp_path / "int4", refiner, quantize="int4")
+
+
 def test_from_pretrained_checks_its_runtime_arguments():
     with pytest.raises(ValueError, match="runtime must be"):
         Coffee.from_pretrained(runtime="tensorrt")
@@ -260,3 +291,18 @@ def test_a_matcher_whose_layers_factor_different_maps_exports_each_as_its_own(tm
     with torch.inference_mode():
         want, got = glue(*_inputs(30, 20)), twin(*_inputs(30, 20))
     torch.testing.assert_close(got.log_assignment, want.log_assignment, atol=ATOL, rtol=0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("weights", "int8"), [("fast", False), ("reference", True)])
+def test_the_export_command_checks_its_folder(tmp_path, capsys, weights: str, int8: bool):
+    """``python -m coffee.export onnx OUT [--int8]`` exports the networks themselves (not a runtime the
+    pipeline loaded with) and compares them with float32 PyTorch. (The fast model's narrow matcher is 0.27
+    apart in int8, outside the check's 0.1: its int8 export fails the check, as it should.)"""
+    from coffee.export import main
+
+    out = tmp_path / weights
+    main(["onnx", str(out), "--weights", weights, *(["--int8"] if int8 else [])])
+    printed = capsys.readouterr().out
+    assert read_manifest(out)["quantize"] == ("int8" if int8 else None)
+    assert "assignment probabilities" in printed and "(within" in printed, printed

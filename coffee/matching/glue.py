@@ -46,7 +46,6 @@ __all__ = [
     "MatcherKernels",
     "MatcherOutput",
     "TorchKernels",
-    "cpu_multiplies_bfloat16",
     "first_layers_state_dict",
     "masked_log_double_softmax",
     "normalize_keypoints",
@@ -525,13 +524,6 @@ class MatcherKernels(Protocol):
     ) -> torch.Tensor:
         """Layer ``i``'s (B,N+1,M+1) log-assignment."""
         ...
-
-
-def cpu_multiplies_bfloat16() -> bool:
-    """Whether this CPU has bfloat16 matrix instructions (AVX-512 BF16 or AMX), which make
-    ``TorchKernels(glue, torch.bfloat16)`` faster than float32; without them PyTorch emulates bfloat16,
-    slower than float32."""
-    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
 
 
 class TorchKernels:

@@ -10,6 +10,10 @@ inputs and outputs, the digest of the weights it was made from, the versions tha
 The graphs come from ``torch.onnx.export`` (the ``torch.export`` based exporter, opset 18) with the number
 of points dynamic. The manifest's digest is of the tensors themselves (:func:`matcher_digest`,
 :func:`refiner_digest`), so a folder is never run with weights other than its own.
+
+``quantize="int8"`` stores the layers' matrices as int8 (ONNX Runtime's dynamic quantization: each product
+quantizes its input per call and multiplies in int8, VNNI where the CPU has it); the manifest says so, and
+the encoder, the assignment heads, attention and the refiner stay float32.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ __all__ = [
     "MANIFEST",
     "ONNX_FORMAT",
     "OPSET",
+    "QUANTIZE",
     "export_onnx",
     "matcher_digest",
     "read_manifest",
@@ -51,6 +56,8 @@ MANIFEST = "coffee-onnx.json"
 ONNX_FORMAT = "coffee-onnx"
 ONNX_VERSION = 1
 OPSET = 18
+# What export_onnx(quantize=...) takes, besides None (float32 throughout).
+QUANTIZE = ("int8",)
 
 
 def _digest(module: nn.Module, config: Any) -> str:
@@ -163,6 +170,7 @@ def export_onnx(
     refiner: MatchRefiner | None = None,
     provenance: dict[str, Any] | None = None,
     progress: Callable[[str], None] | None = None,
+    quantize: str | None = None,
 ) -> Path:
     """Write the matcher (and refiner) as ONNX graphs and their manifest to ``out_dir``.
 
@@ -175,12 +183,15 @@ def export_onnx(
         refiner: the pipeline's match refiner, or None.
         provenance: extra manifest entries (e.g. the weights file and its digest).
         progress: called with a line before each graph (None: logged at INFO).
+        quantize: ``"int8"``: the layers' matrices in int8 (see the module's docstring); None: float32.
 
     Returns:
         ``out_dir``.
     """
     if not isinstance(matcher, CoffeeGlue):
         raise TypeError(f"export_onnx exports a CoffeeGlue, got {type(matcher).__name__}")
+    if quantize is not None and quantize not in QUANTIZE:
+        raise ValueError(f"quantize must be None or one of {QUANTIZE}, got {quantize!r}")
     say = progress or log.info
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -215,6 +226,8 @@ def export_onnx(
                 example = (y0, y1, e0, e1, list(layer.weights))
                 traced[kind] = _export(layer, example, data_dims, inputs + layer.weight_names, outputs)
             _bind(traced[kind], layer.weight_names, layer.weights, tmp / f"layer{i}.onnx")
+            if quantize == "int8":
+                _quantize_int8(tmp / f"layer{i}.onnx")
             files[f"layer{i}"] = {"file": f"layer{i}.onnx", "inputs": inputs, "outputs": outputs}
             head = AssignmentGraph(matcher, i)
             kind = ("assignment", tuple(tuple(w.shape) for w in head.weights))
@@ -241,6 +254,7 @@ def export_onnx(
                 "low_rank": dict(matcher.low_rank),
             },
             "refiner": None,
+            "quantize": quantize,
             "files": files,
             "exported_with": {"torch": torch.__version__, **_versions()},
             **(provenance or {}),
@@ -263,6 +277,32 @@ def export_onnx(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out_dir
+
+
+def _quantize_int8(path: Path) -> None:
+    """Store a graph's constant matrices as int8, in place (ONNX Runtime's dynamic quantization).
+
+    The bound graphs transpose their weights inside (they were traced with the weights as inputs), and the
+    quantizer takes only products by an initialiser: ONNX Runtime's basic optimisations fold those
+    transposes into constants first.
+    """
+    import onnxruntime as ort
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    folded = path.with_suffix(".folded.onnx")
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+    options.optimized_model_filepath = str(folded)
+    options.log_severity_level = 3
+    ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    quiet = logging.getLogger()  # the quantizer advises pre-processing on the root logger: not needed here
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        quantize_dynamic(folded, path, weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
+    finally:
+        quiet.setLevel(level)
+        folded.unlink(missing_ok=True)
 
 
 def _versions() -> dict[str, str]:

@@ -118,6 +118,7 @@ class OnnxMatcherKernels:
         self.directory = Path(directory)
         manifest = read_manifest(self.directory)
         self.manifest = manifest
+        self.quantize: str | None = manifest.get("quantize")  # None: float32
         files = manifest["files"]
         self.n_layers = int(manifest["matcher"]["n_layers"])
         self.encoder = _Graph(self.directory, files["encoder"], threads)
@@ -175,9 +176,14 @@ class OnnxMatchRefiner(MatchRefiner):
 
 
 def _check_digests(
-    manifest: Mapping[str, Any], matcher: CoffeeGlue, refiner: MatchRefiner | None
+    manifest: Mapping[str, Any],
+    matcher: CoffeeGlue,
+    refiner: MatchRefiner | None,
+    quantize: str | None = None,
 ) -> str | None:
-    """Why a folder does not fit these weights, or None when it does."""
+    """Why a folder does not fit these weights (or this quantization), or None when it does."""
+    if manifest.get("quantize") != quantize:
+        return f"its quantization is {manifest.get('quantize')}, not {quantize}"
     if manifest["matcher"]["digest"] != matcher_digest(matcher):
         return "its matcher digest is not this model's"
     if refiner is not None:
@@ -189,7 +195,10 @@ def _check_digests(
 
 
 def onnx_folder(
-    coffee: Coffee, directory: str | Path | None = None, weights: str | Path | None = None
+    coffee: Coffee,
+    directory: str | Path | None = None,
+    weights: str | Path | None = None,
+    quantize: str | None = None,
 ) -> Path:
     """The export folder of a pipeline's weights, exported into the cache when there is none yet.
 
@@ -198,40 +207,43 @@ def onnx_folder(
         directory: a folder to use (must fit the weights) or None to look beside ``weights`` and in the
             cache.
         weights: the weights file the pipeline was loaded from (where a shipped folder would lie).
+        quantize: the folder's quantization (``export_onnx``'s): None (float32) or ``"int8"``; a folder
+            of another one does not fit.
 
     Raises:
-        ValueError: ``directory`` does not fit the pipeline's weights.
+        ValueError: ``directory`` does not fit the pipeline's weights or ``quantize``.
     """
     matcher, refiner = coffee.model.matcher, coffee.refiner
     if directory is not None:
-        why = _check_digests(read_manifest(directory), matcher, refiner)
+        why = _check_digests(read_manifest(directory), matcher, refiner, quantize)
         if why:
             raise ValueError(f"{directory} does not fit these weights: {why}; export it from them")
         return Path(directory)
     key = matcher_digest(matcher) + ("" if refiner is None else "-" + refiner_digest(refiner))
-    candidates = [cache_root() / key]
-    if weights is not None:
-        candidates.insert(0, Path(weights).with_suffix(".onnx"))
+    candidates = [cache_root() / (key if quantize is None else f"{key}-{quantize}")]
+    if weights is not None:  # NAME.onnx/ or NAME.int8.onnx/ beside NAME.pt
+        candidates.insert(0, Path(weights).with_suffix(".onnx" if quantize is None else f".{quantize}.onnx"))
     for folder in candidates:
         try:
-            if _check_digests(read_manifest(folder), matcher, refiner) is None:
+            if _check_digests(read_manifest(folder), matcher, refiner, quantize) is None:
                 return folder
         except (FileNotFoundError, ValueError):
             continue
     folder = candidates[-1]
     log.warning("exporting the model to ONNX once, into %s (about 15 s)", folder)
     provenance = {} if weights is None else {"weights": str(weights)}
-    return export_onnx(matcher, folder, refiner, provenance=provenance)
+    return export_onnx(matcher, folder, refiner, provenance=provenance, quantize=quantize)
 
 
 def use_onnx(coffee: Coffee, directory: str | Path, threads: int | None = None) -> Coffee:
-    """Run ``coffee``'s matcher and refiner as the graphs of ``directory`` (in place; returns it).
+    """Run ``coffee``'s matcher and refiner as the graphs of ``directory`` (in place; returns it), float32
+    or quantized as the folder was exported.
 
     Raises:
         ValueError: the folder's digests are not those of the pipeline's weights.
     """
     manifest = read_manifest(directory)
-    why = _check_digests(manifest, coffee.model.matcher, coffee.refiner)
+    why = _check_digests(manifest, coffee.model.matcher, coffee.refiner, manifest.get("quantize"))
     if why:
         raise ValueError(f"{directory} does not fit these weights: {why}; export it from them")
     coffee.model.matcher.runtime = OnnxMatcherKernels(directory, threads)

@@ -1,5 +1,6 @@
 """The matcher in bfloat16 (``TorchKernels(glue, torch.bfloat16)``, ``runtime="bf16"``): its attention
-against PyTorch's, its output against float32's, the weights' copy, the runtime's choice."""
+against PyTorch's, its output against float32's, the weights' copy, the runtime's choice; and the shipped
+model's poses under the reduced-precision runtimes (bf16, int8) against float32's."""
 
 from __future__ import annotations
 
@@ -104,18 +105,16 @@ def test_bad_dtype() -> None:
         TorchKernels(_glue(), torch.int8)
 
 
-def test_the_runtime_auto_chooses(monkeypatch, tmp_path) -> None:
+def test_the_reduced_precision_runtimes_are_asked_for(tmp_path) -> None:
+    """``runtime="auto"`` stays float32 on any CPU (int8 and bfloat16 let through wrong poses that float32
+    declares not found); ``"bf16"`` converts the matcher and the refiner."""
     from coffee import Coffee
 
     weights = Coffee.from_pretrained(runtime="torch").save_pretrained(tmp_path / "mine.pt")  # not shipped
-
-    monkeypatch.setattr("coffee.pipeline.cpu_multiplies_bfloat16", lambda: True)
-    assert Coffee.from_pretrained().runtime == "onnx"  # as fast, and float32's poses
-    bf16 = Coffee.from_pretrained(weights)  # other weights: bfloat16, no export to keep
-    assert bf16.runtime == "bf16" and bf16.refiner.inference_dtype == torch.bfloat16
-    assert Coffee.from_pretrained(weights, runtime="torch").runtime == "torch"
-    monkeypatch.setattr("coffee.pipeline.cpu_multiplies_bfloat16", lambda: False)
     assert Coffee.from_pretrained(weights).runtime == "torch"
+    bf16 = Coffee.from_pretrained(weights, runtime="bf16")
+    assert bf16.runtime == "bf16" and bf16.refiner.inference_dtype == torch.bfloat16
+    assert isinstance(bf16.model.matcher.runtime, TorchKernels)
     with pytest.raises(ValueError, match="onnx_dir"):
         Coffee.from_pretrained(runtime="bf16", onnx_dir="somewhere")
     with pytest.raises(ValueError, match="runtime must be one of"):
@@ -123,9 +122,10 @@ def test_the_runtime_auto_chooses(monkeypatch, tmp_path) -> None:
 
 
 @pytest.mark.slow
-def test_bf16_relative_pose_agrees_with_float32(tmp_path) -> None:
-    """The shipped model under ``runtime="bf16"`` on a rendered pair: most of float32's matches, and its pose
-    within float32's uncertainty."""
+@pytest.mark.parametrize("runtime", ["bf16", "int8"])
+def test_reduced_precision_relative_pose_agrees_with_float32(tmp_path, runtime: str) -> None:
+    """The shipped model under ``runtime="bf16"`` or ``"int8"`` on a rendered pair: most of float32's
+    matches, and its pose within float32's uncertainty."""
     from coffee import Coffee
     from coffee.data import AsteroidPairs, make_tiny_split
     from coffee.geometry.rotation import rotation_vector
@@ -140,13 +140,13 @@ def test_bf16_relative_pose_agrees_with_float32(tmp_path) -> None:
         s["sun1"].numpy(),
     )
     want = Coffee.from_pretrained(runtime="torch").relative_pose(*frames)
-    bf16 = Coffee.from_pretrained(runtime="bf16")
-    assert bf16.runtime == "bf16"
-    got = bf16.relative_pose(*frames)
+    low = Coffee.from_pretrained(runtime=runtime)
+    assert low.runtime == runtime
+    got = low.relative_pose(*frames)
     assert want.ok and got.ok
     same = {tuple(p) for p in got.matches.tolist()} & {tuple(p) for p in want.matches.tolist()}
     assert len(same) >= 0.8 * len(want.matches), (len(same), len(want.matches))
     # The rounding moves a few matches, so the pose moves within its own uncertainty (about 1 degree a
-    # side on this pair), not to float rounding: w = log(R_bf16 R_float32^T) against float32's covariance.
+    # side on this pair), not to float rounding: w = log(R_low R_float32^T) against float32's covariance.
     w = rotation_vector(got.R @ want.R.T)
     assert float(w @ np.linalg.solve(want.rotation_covariance, w)) < 11.34, w  # chi-square 3, 99 %

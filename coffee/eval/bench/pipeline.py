@@ -13,8 +13,8 @@ so that a change of a shared machine's load weighs on all of them alike. :func:`
 :class:`~coffee.eval.baselines.FeatureMethod`.
 
 COFFEE runs the shipped reference model (``Coffee.from_pretrained()``, its runtime as it ships: ONNX Runtime
-for the shipped weights on a CPU; ``--runtime torch onnx bf16`` times each, one row each), or the weights of
-``--checkpoint``;
+for the shipped weights on a CPU; ``--runtime torch onnx int8 bf16`` times each, one row each), or the
+weights of ``--checkpoint``;
 ``--random-weights`` times the default architecture with random weights instead. ``--matcher-rank R`` adds a
 row ``COFFEE rR`` in the same rounds: those weights with the matcher compressed to rank ``R``
 (``coffee.matching.compress``), fitted on ``--calibration ROOT:SPLIT[:N]`` or, by default, on 4 pairs of
@@ -91,9 +91,9 @@ def bench_coffee(
         model_config: a ``CoffeeModel`` config to time with random weights instead of any weights file
             (``{}``: the default architecture).
         name: the record's name before the device (``"COFFEE"``: the row the ratios refer to).
-        runtime: ``Coffee.from_pretrained``'s: ``"auto"`` (as it ships), ``"torch"``, ``"bf16"``, or
-            ``"onnx"`` (exported into the cache first when needed, outside the timing). The record's note
-            says which ran.
+        runtime: ``Coffee.from_pretrained``'s: ``"auto"`` (as it ships), ``"torch"``, ``"bf16"``, ``"onnx"``
+            or ``"int8"`` (these two exported into the cache first when needed, outside the timing). The
+            record's note says which ran.
     """
     if model_config is not None:
         coffee = Coffee(CoffeeModel.from_config(model_config), pose_trials=pose_trials)
@@ -373,10 +373,10 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
     )
     trials = args.pose_trials
     runtimes = list(dict.fromkeys(getattr(args, "runtime", None) or ["auto"]))
-    if args.random_weights and "onnx" in runtimes:
-        raise SystemExit("--runtime onnx runs trained weights: drop --random-weights")
-    # Each runtime's row; ONNX and bf16 run on the CPU only (auto: PyTorch on a GPU). The first runtime's is
-    # the "COFFEE" row.
+    if args.random_weights and {"onnx", "int8"} & set(runtimes):
+        raise SystemExit("--runtime onnx / int8 run trained weights: drop --random-weights")
+    # Each runtime's row; ONNX, int8 and bf16 run on the CPU only (auto: PyTorch on a GPU). The first
+    # runtime's is the "COFFEE" row.
     variants = [
         (rt, dev) for rt in runtimes for dev in devices if rt in ("auto", "torch") or dev.type == "cpu"
     ]

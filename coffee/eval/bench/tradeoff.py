@@ -32,30 +32,30 @@ from coffee.eval.bench.pipeline import bench_coffee, bench_method, bench_opencv
 from coffee.eval.data import load_pairs, render_pairs
 from coffee.eval.pose_runs import MethodRun, run_baseline, run_coffee
 from coffee.eval.timing import run_rounds, set_threads
-from coffee.matching.glue import cpu_multiplies_bfloat16
+from coffee.hardware import cpu_multiplies_bfloat16, cpu_multiplies_int8
 from coffee.pipeline import Coffee
 
 __all__ = ["COFFEE_VARIANTS", "TradeoffRow", "default_variants", "main", "plot_speed_accuracy"]
 
-# name -> (weights, runtime): the shipped variants. The bf16 ones are in the default set where the CPU
-# multiplies in bfloat16 (elsewhere PyTorch emulates it, slower than float32).
+# name -> (weights, runtime): the shipped variants. The int8 and bf16 ones are in the default set where the
+# CPU has the instructions that make them pay (elsewhere they are slower than float32).
 COFFEE_VARIANTS = {
     "COFFEE": ("reference", "torch"),
     "COFFEE onnx": ("reference", "onnx"),
+    "COFFEE int8": ("reference", "int8"),
     "COFFEE bf16": ("reference", "bf16"),
     "COFFEE fast": ("fast", "torch"),
     "COFFEE fast onnx": ("fast", "onnx"),
+    "COFFEE fast int8": ("fast", "int8"),
     "COFFEE fast bf16": ("fast", "bf16"),
 }
+GOOD_DEG = 5.0
 
 
 def default_variants() -> list[str]:
     """The COFFEE variants a run has by default on this CPU."""
-    bf16 = cpu_multiplies_bfloat16()
-    return [name for name, (_, runtime) in COFFEE_VARIANTS.items() if runtime != "bf16" or bf16]
-
-
-GOOD_DEG = 5.0
+    pays = {"int8": cpu_multiplies_int8(), "bf16": cpu_multiplies_bfloat16()}
+    return [name for name, (_, runtime) in COFFEE_VARIANTS.items() if pays.get(runtime, True)]
 
 
 @dataclass

@@ -47,8 +47,13 @@ def test_unknown_variants_and_sets_are_refused():
         main(["nosplit", "--coffee", "COFFEE", "--no-learned"])
 
 
-def test_the_bf16_variants_run_where_the_cpu_multiplies_bf16(monkeypatch):
+def test_the_reduced_precision_variants_run_where_the_cpu_has_them(monkeypatch):
     monkeypatch.setattr(tradeoff, "cpu_multiplies_bfloat16", lambda: False)
-    assert "COFFEE onnx" in tradeoff.default_variants() and "COFFEE bf16" not in tradeoff.default_variants()
+    monkeypatch.setattr(tradeoff, "cpu_multiplies_int8", lambda: False)
+    names = tradeoff.default_variants()
+    assert "COFFEE onnx" in names and not {"COFFEE bf16", "COFFEE int8"} & set(names)
+    monkeypatch.setattr(tradeoff, "cpu_multiplies_int8", lambda: True)
+    names = tradeoff.default_variants()
+    assert {"COFFEE int8", "COFFEE fast int8"} <= set(names) and "COFFEE bf16" not in names
     monkeypatch.setattr(tradeoff, "cpu_multiplies_bfloat16", lambda: True)
     assert {"COFFEE bf16", "COFFEE fast bf16", "COFFEE onnx"} <= set(tradeoff.default_variants())
