@@ -150,3 +150,23 @@ def test_reduced_precision_relative_pose_agrees_with_float32(tmp_path, runtime: 
     # side on this pair), not to float rounding: w = log(R_low R_float32^T) against float32's covariance.
     w = rotation_vector(got.R @ want.R.T)
     assert float(w @ np.linalg.solve(want.rotation_covariance, w)) < 11.34, w  # chi-square 3, 99 %
+
+
+def test_the_refiner_runs_its_bfloat16_copy_without_gradients() -> None:
+    from coffee.matching import MatchRefiner
+
+    torch.manual_seed(0)
+    refiner = MatchRefiner(radius=6, widths=(8, 16), hidden=16).eval()
+    g = torch.Generator().manual_seed(2)
+    p0, p1 = torch.rand(20, 13, 13, generator=g), torch.rand(20, 13, 13, generator=g)
+    with torch.no_grad():
+        want = refiner(p0, p1)
+        refiner.inference_dtype = torch.bfloat16
+        got = refiner(p0, p1)
+    assert got.dtype == torch.float32 and not torch.equal(got, want)
+    torch.testing.assert_close(got, want, atol=0.05 * refiner.max_offset, rtol=0)
+    assert all(p.dtype == torch.float32 for p in refiner.parameters())  # the weights stay float32
+    assert "_copy" not in "".join(refiner.state_dict())
+    p0.requires_grad_(True)  # with gradients: float32, and they flow
+    refiner(p0, p1).sum().backward()
+    assert p0.grad is not None and float(p0.grad.abs().sum()) > 0
