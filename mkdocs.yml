@@ -64,6 +64,7 @@ nav:
       - 2026-12-25 Mission frames, lens distortion and SPICE: notes/2026-12-25-mission.md
       - 2026-12-25 Whole sequences, loop closures and the spin state: notes/2026-12-25-sequence.md
       - 2026-12-25 A low-rank matcher fitted to asteroid frames: notes/2026-12-25-low-rank-matcher.md
+      - 2026-12-25 A rank-32 matcher fine-tuned with the shipped matcher as teacher: notes/2026-12-25-low-rank-distilled.md
       - 2026-12-25 Why a steady spin's pairs turn too little: notes/2026-12-25-pair-rotation-bias.md
       - 2026-12-25 ONNX Runtime, the pose stage, the speed-accuracy chart: notes/2026-12-25-onnx-and-the-pose-stage.md
       - 2026-12-25 int8 and bfloat16, and the rule's thin margin: notes/2026-12-25-int8-and-bfloat16.md

@@ -56,8 +56,6 @@ def test_user_docs_have_no_git_show():
 
 
 REMOVED = (
-    "distill_weight",
-    "model.teacher",
     "position_frame",
     "--position-frame",
     "coffee-reference-v1",

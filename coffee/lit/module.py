@@ -174,7 +174,8 @@ class PairOutput:
 
     ``keypoints0`` / ``keypoints1`` are the frames' features (:class:`~coffee.model.CoffeeFeatures`, or the
     detector's output: anything with ``keypoints`` (B,N,2) and ``mask`` (B,N)), ``matches`` the matcher's
-    output and ``ground_truth`` the correspondences on the un-augmented keypoints.
+    output and ``ground_truth`` the correspondences on the un-augmented keypoints. ``teacher`` is the teacher
+    matcher's (B,N+1,M+1) log-assignment on the keypoints the matcher saw (training steps with a teacher).
     """
 
     keypoints0: Any
@@ -183,6 +184,7 @@ class PairOutput:
     descriptors1: torch.Tensor
     matches: Any
     ground_truth: Any
+    teacher: torch.Tensor | None = None
 
 
 class CoffeeModule(ModelLayers, L.LightningModule):
@@ -203,6 +205,13 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         loss_kwargs: extra keyword arguments of that loss.
         pose_loss_weight: weight of ``coffee.matching.pose_loss.pose_aware_loss``; 0 turns it off.
         pose_loss_kwargs: extra keyword arguments of the pose-aware loss (e.g. ``top_k``).
+        teacher: a weights file or checkpoint, or a shipped name (``"reference"``, ``"fast"``), whose
+            matcher teaches this one: in training steps it runs, frozen and at full depth, on the keypoints
+            and descriptors this matcher sees, and :func:`coffee.matching.losses.distillation_loss` pulls
+            this matcher's assignments towards its own (e.g. a low-rank copy of the shipped matcher learning
+            it back). It stays out of the optimiser, ``trainable_modules`` and the exported weights. Its
+            input width must be this descriptor's. None: no teacher.
+        distill_weight: weight of that loss (> 0 needs a ``teacher``); 0 turns it off.
         optimizer: called with the trainable parameters in ``configure_optimizers``: a ``functools.partial``
             (``partial(torch.optim.AdamW, lr=1e-3)``, what Hydra makes of a ``_partial_: true`` node) or its
             dict ``{"_target_": "torch.optim.AdamW", "lr": 1e-3}``; stored as that dict. The default is the
@@ -254,6 +263,8 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         loss_kwargs: Mapping[str, Any] | None = None,
         pose_loss_weight: float = 0.0,
         pose_loss_kwargs: Mapping[str, Any] | None = None,
+        teacher: str | None = None,
+        distill_weight: float = 0.0,
         optimizer: Mapping[str, Any] | Callable[..., torch.optim.Optimizer] = PAPER_OPTIMIZER,
         scheduler: Mapping[str, Any] | Callable[..., Any] | None = PAPER_SCHEDULER,
         scheduler_interval: str = "epoch",
@@ -277,6 +288,11 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             raise ValueError(f"scheduler_interval must be 'epoch' or 'step', got {scheduler_interval!r}")
         if pose_loss_weight < 0:
             raise ValueError(f"pose_loss_weight must be >= 0, got {pose_loss_weight}")
+        if distill_weight < 0:
+            raise ValueError(f"distill_weight must be >= 0, got {distill_weight}")
+        if distill_weight > 0 and not teacher:
+            raise ValueError(f"distill_weight={distill_weight} needs a teacher, the weights that teach")
+        teacher = str(teacher) if teacher else None
         # Plain containers only: hparams must pickle into a checkpoint and reload without Hydra.
         detector = layer_kwargs(detector, ShadowKeypointDetector, "detector")
         descriptor = layer_kwargs(descriptor, SparseResNetDescriptor, "descriptor")
@@ -319,6 +335,8 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             # so that DDP finds no parameter without a gradient and the optimiser skips them, as before.
             for head in [*self.matcher.log_assignment[:-1], *self.matcher.token_confidence]:
                 head.requires_grad_(False)
+        # Not under self.model: the exported weights (the model.* entries) are the student's alone.
+        self.teacher = None if teacher is None else self._load_teacher(teacher)
         self._pose_loss = None
         if pose_loss_weight > 0:
             from coffee.matching.pose_loss import pose_aware_loss
@@ -330,6 +348,20 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         self.val_tp, self.val_pred, self.val_gt = SumMetric(), SumMetric(), SumMetric()
         self.val_k_hit, self.val_k_sel = SumMetric(), SumMetric()
         self.val_pixel_error = CatMetric(nan_strategy="ignore")
+
+    def _load_teacher(self, path: str) -> CoffeeGlue:
+        """The matcher of the weights ``path`` (a file or a shipped name), frozen, at full depth and width."""
+        from coffee.weights import load_weights, weights_path
+
+        teacher = load_weights(weights_path(path)).matcher
+        if teacher.input_dim != self.matcher.input_dim:
+            raise ValueError(
+                f"the teacher {path} takes {teacher.input_dim}-d descriptors, this descriptor gives "
+                f"{self.matcher.input_dim}"
+            )
+        teacher.depth_confidence, teacher.width_confidence = -1.0, -1.0
+        teacher.layer_outputs = False  # only its final assignment is read
+        return teacher.requires_grad_(False).eval()
 
     # ---- the working scale, measured on the training frames ---------------------------------------------
 
@@ -422,13 +454,20 @@ class CoffeeModule(ModelLayers, L.LightningModule):
             )
             m0, m1 = f0.with_keypoints(pts0), f1.with_keypoints(pts1)
         out = self.model.match(m0, m1)
+        teacher = None
+        if self.teacher is not None and self.training and self.hparams.distill_weight > 0:
+            with torch.no_grad():
+                d0, d1 = m0.descriptors.detach(), m1.descriptors.detach()
+                teacher = self.teacher(
+                    m0.keypoints, m1.keypoints, d0, d1, m0.image_size, m1.image_size, m0.mask, m1.mask
+                ).log_assignment
         if gt is None:
             gt = self.ground_truth(f0, f1, batch)
             if use_cache:
                 self.detection_cache.store(
                     split, indices, f0.detections, f1.detections, gt, f0.support, f1.support
                 )
-        return PairOutput(f0, f1, f0.descriptors, f1.descriptors, out, gt)
+        return PairOutput(f0, f1, f0.descriptors, f1.descriptors, out, gt, teacher)
 
     def ground_truth(
         self, f0: CoffeeFeatures, f1: CoffeeFeatures, batch: Mapping[str, torch.Tensor]
@@ -474,6 +513,15 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         parts = {"matching": loss.detach(), "pairs_used": weight.mean(), "gt_matches": num_gt.float().mean()}
         for name, term in getattr(matching, "terms", {}).items():
             parts[f"matching_{name}"] = (term.detach() * weight).sum() / weight.sum().clamp(min=1)
+        if pair.teacher is not None:
+            from coffee.matching.losses import distillation_loss
+
+            # Every pair: the teacher needs no ground truth, so pairs with too little of it teach too.
+            distill = distillation_loss(pair.matches, pair.teacher)
+            loss = loss + self.hparams.distill_weight * distill.total
+            parts["distill"] = distill.total.detach()
+            for name, term in distill.terms.items():
+                parts[name] = term.float().mean()
         if self._pose_loss is not None:
             # Keypoints in the frames' own pixels, where K0 and K1 hold (resampled for training or not).
             pose = self._pose_loss(
@@ -604,6 +652,8 @@ class CoffeeModule(ModelLayers, L.LightningModule):
         super().train(mode)
         if not self.hparams.train_descriptor:
             self.descriptor.eval()  # frozen: its batch norms keep their running statistics
+        if self.teacher is not None:
+            self.teacher.eval()  # it always runs as at inference
         return self
 
     def configure_optimizers(self) -> dict[str, Any]:

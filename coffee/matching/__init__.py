@@ -14,6 +14,7 @@ from coffee.matching.losses import (
     LossOutput,
     PaperMatchingLoss,
     build_matching_loss,
+    distillation_loss,
     lightglue_nll_loss,
     paper_matching_loss,
 )
@@ -33,6 +34,7 @@ __all__ = [
     "PaperMatchingLoss",
     "PoseAwareLoss",
     "build_matching_loss",
+    "distillation_loss",
     "ground_truth_matches",
     "light_patches",
     "lightglue_nll_loss",

@@ -33,6 +33,7 @@ __all__ = [
     "PaperMatchingLoss",
     "build_matching_loss",
     "confidence_loss",
+    "distillation_loss",
     "lightglue_nll_loss",
     "nll_per_layer",
     "paper_matching_loss",
@@ -282,6 +283,61 @@ def lightglue_nll_loss(
     per = nll + confidence_weight * conf
     terms = {"nll": nll.detach(), "nll_final": final.detach(), "nll_pos": pos.detach(),
              "nll_neg": neg.detach(), "confidence": conf.detach()}  # fmt: skip
+    return LossOutput(per_sample=per, total=per.mean(), terms=terms)
+
+
+def distillation_loss(
+    student: MatcherOutput | list[torch.Tensor] | torch.Tensor,
+    teacher: torch.Tensor,
+    mask0: torch.Tensor | None = None,
+    mask1: torch.Tensor | None = None,
+    balancing: float = 0.5,
+) -> LossOutput:
+    """LightGlue's balanced NLL with a teacher's soft assignment in place of the ground truth.
+
+    A matcher taught by another (a compressed copy of it, a shallower one) learns from every point's full
+    distribution, the near misses along a shadow edge and the dustbins included, not only from the few
+    ground-truth pairs. With ``P = exp(teacher)``, per layer of the student ``S``:
+    ``pos = -sum_ij P_ij S_ij / sum_ij P_ij`` over the real block, ``neg`` the same over the two dustbins,
+    ``balancing * pos + (1 - balancing) * neg``; the mean over the student's layers (deep supervision, as
+    :func:`lightglue_nll_loss` with ``gamma=1``). A one-hot ``P`` gives that loss's NLL exactly.
+
+    Args:
+        student: the student's output in training mode (every layer's log-assignment), a list of
+            (B,N+1,M+1) log-assignments, or one.
+        teacher: (B,N+1,M+1) the teacher's log-assignment on the same keypoints (no gradient reaches it).
+        mask0: (B,N) bool, real points; from ``student`` when it is a MatcherOutput, else all.
+        mask1: (B,M) bool.
+        balancing: weight of the matched block against the dustbins, in [0, 1].
+
+    Returns:
+        :class:`LossOutput` with terms "distill_pos" and "distill_neg" (the student's last layer).
+    """
+    if not 0.0 <= balancing <= 1.0:
+        raise ValueError(f"balancing must be in [0, 1], got {balancing}")
+    layers, mask0, mask1 = _layers(student, mask0, mask1)
+    if teacher.shape != layers[-1].shape:
+        raise ValueError(f"teacher {tuple(teacher.shape)} and student {tuple(layers[-1].shape)} differ")
+    b, n1, m1 = teacher.shape
+    v0 = torch.ones((b, n1 - 1), dtype=torch.bool, device=teacher.device) if mask0 is None else mask0.bool()
+    v1 = torch.ones((b, m1 - 1), dtype=torch.bool, device=teacher.device) if mask1 is None else mask1.bool()
+    p = teacher.detach().exp()
+    pair = (v0[:, :, None] & v1[:, None, :]).to(p.dtype)
+    p_pos = p[:, :-1, :-1] * pair
+    p_bin0, p_bin1 = p[:, :-1, -1] * v0, p[:, -1, :-1] * v1
+    # The teacher's mass plays the ground truth's counts: a certain teacher gives nll_per_layer's means.
+    mass_pos = p_pos.sum((1, 2)).clamp(min=1e-6)
+    mass_neg = (p_bin0.sum(-1) + p_bin1.sum(-1)).clamp(min=1e-6)
+    total = teacher.new_zeros(b)
+    for la in layers:
+        # where(), not a product: a padded student entry may be -inf, and 0 * -inf is NaN.
+        pos = -torch.where(p_pos > 0, p_pos * la[:, :-1, :-1], 0.0).sum((1, 2)) / mass_pos
+        s0 = torch.where(p_bin0 > 0, p_bin0 * la[:, :-1, -1], 0.0).sum(-1)
+        s1 = torch.where(p_bin1 > 0, p_bin1 * la[:, -1, :-1], 0.0).sum(-1)
+        neg = -(s0 + s1) / mass_neg
+        total = total + balancing * pos + (1 - balancing) * neg
+    per = total / len(layers)
+    terms = {"distill_pos": pos.detach(), "distill_neg": neg.detach()}
     return LossOutput(per_sample=per, total=per.mean(), terms=terms)
 
 

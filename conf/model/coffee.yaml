@@ -27,6 +27,8 @@ loss: paper             # paper: -sum(S * G) with uniform noise on G | lightglue
 loss_kwargs: {}
 pose_loss_weight: 0.0   # > 0 adds the pose-aware loss through kornia's five-point solver
 pose_loss_kwargs: {}
+teacher: null           # weights (a file or reference / fast) whose matcher teaches this one
+distill_weight: 0.0     # > 0 (with a teacher) adds the distillation loss towards the teacher's assignments
 optimizer:              # the paper: Adam; the authors' code: AdamW at 1e-4
   _target_: torch.optim.Adam
   _partial_: true
