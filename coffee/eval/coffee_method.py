@@ -39,7 +39,7 @@ class CoffeeMethod(FeatureMethod):
             extra rows of the evaluation.
         name: the method's name in the results.
         runtime: ``Coffee.from_pretrained``'s runtime for a weights file: ``"auto"`` (ONNX Runtime for the
-            shipped weights on the CPU), ``"torch"``, ``"onnx"`` or ``"bf16"``.
+            shipped weights on the CPU), ``"torch"``, ``"onnx"``, ``"int8"`` or ``"bf16"``.
         coffee: an already built ``Coffee`` to evaluate (then the arguments above that build one are unused).
     """
 
