@@ -44,6 +44,18 @@ def tiny_pairs_root(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def rendered_frames(tmp_path_factory) -> tuple:
+    """One 256 px pair rendered by the data engine as ``relative_pose`` takes it: ``(image0, image1, K, sun0,
+    sun1)`` numpy arrays (the whole-pipeline checks of the runtimes)."""
+    from coffee.data import AsteroidPairs, make_tiny_split
+
+    root = tmp_path_factory.mktemp("pair256")
+    make_tiny_split(root, "val", num_pairs=1, image_size=256, seed=4)
+    s = AsteroidPairs(root, "val")[0]
+    return tuple(t.numpy() for t in (s["image0"][0], s["image1"][0], s["K0"], s["sun0"], s["sun1"]))
+
+
+@pytest.fixture(scope="session")
 def learned_packages() -> None:
     """Skip without the learned baselines' packages, except under CI (which installs them), where a skip
     would hide a missing step."""

@@ -217,20 +217,10 @@ def test_from_pretrained_checks_its_runtime_arguments():
 
 
 @pytest.mark.slow
-def test_the_shipped_model_under_onnx_gives_the_same_pose(tmp_path, onnx_cache):
+def test_the_shipped_model_under_onnx_gives_the_same_pose(rendered_frames, onnx_cache):
     """``Coffee.from_pretrained()`` (runtime "auto") runs the shipped weights under ONNX Runtime, exported
     into the cache once; its relative_pose is PyTorch's on a rendered pair; on a GPU it runs PyTorch."""
-    from coffee.data import AsteroidPairs, make_tiny_split
-
-    make_tiny_split(tmp_path / "pairs", "val", num_pairs=1, image_size=256, seed=4)
-    s = AsteroidPairs(tmp_path / "pairs", "val")[0]
-    frames = (
-        s["image0"][0].numpy(),
-        s["image1"][0].numpy(),
-        s["K0"].numpy(),
-        s["sun0"].numpy(),
-        s["sun1"].numpy(),
-    )
+    frames = rendered_frames
     torch_side = Coffee.from_pretrained(runtime="torch")
     assert torch_side.runtime == "torch"
     want = torch_side.relative_pose(*frames)

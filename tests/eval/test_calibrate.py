@@ -126,11 +126,15 @@ def test_cli_compare(tiny_pairs_root, tmp_path, capsys, monkeypatch) -> None:
     # The same weights with the polish off (on by default): labelled, each pipeline built with its setting.
     built = []
     real = calibrate.paired_rotation_errors
-    monkeypatch.setattr(
-        calibrate,
-        "paired_rotation_errors",
-        lambda cs, ss: built.extend((c.pose_refine, c.pose_trials) for c in cs) or real(cs, ss),
-    )
+
+    def record(setting) -> None:
+        """From now on, note ``setting(pipeline)`` of each pipeline compare builds (the list emptied)."""
+        built.clear()
+        monkeypatch.setattr(
+            calibrate, "paired_rotation_errors", lambda cs, ss: built.extend(map(setting, cs)) or real(cs, ss)
+        )
+
+    record(lambda c: (c.pose_refine, c.pose_trials))
     two = ["compare", f"{tiny_pairs_root}:val", "--checkpoint", shipped, "--checkpoint", shipped]
     calibrate.main([*two, "--pose-refine", "off", "on"])
     out = capsys.readouterr().out
@@ -142,23 +146,13 @@ def test_cli_compare(tiny_pairs_root, tmp_path, capsys, monkeypatch) -> None:
     assert built == [(True, 1), (True, 3)] and "[A] " + shipped + " (pose_trials 1)" in out
     calibrate.main([*two, "--pose-min-inliers", "10", "5"])
     assert "[A] " + shipped + " (pose_min_inliers 10)" in capsys.readouterr().out
-    monkeypatch.setattr(
-        calibrate,
-        "paired_rotation_errors",
-        lambda cs, ss: built.extend(c.retry_matches for c in cs) or real(cs, ss),
-    )
-    built.clear()
+    record(lambda c: c.retry_matches)
     calibrate.main([*two, "--retry-matches", "0", "80"])
     out = capsys.readouterr().out
     assert (
         built == [0, 80] and "[A] " + shipped + " (retry_matches 0)" in out and "[B] " + shipped + "\n" in out
     )
-    monkeypatch.setattr(
-        calibrate,
-        "paired_rotation_errors",
-        lambda cs, ss: built.extend(c.refiner is None for c in cs) or real(cs, ss),
-    )
-    built.clear()
+    record(lambda c: c.refiner is None)
     calibrate.main([*two, "--refiner", "none", "auto"])
     out = capsys.readouterr().out
     assert (
@@ -166,12 +160,7 @@ def test_cli_compare(tiny_pairs_root, tmp_path, capsys, monkeypatch) -> None:
         and "[A] " + shipped + " (refiner none)" in out
         and "[B] " + shipped + "\n" in out
     )
-    monkeypatch.setattr(
-        calibrate,
-        "paired_rotation_errors",
-        lambda cs, ss: built.extend(c.runtime for c in cs) or real(cs, ss),
-    )
-    built.clear()
+    record(lambda c: c.runtime)
     calibrate.main([*two, "--runtime", "torch", "bf16"])
     out = capsys.readouterr().out
     assert built == ["torch", "bf16"] and "[B] " + shipped + " (runtime bf16)" in out

@@ -123,22 +123,13 @@ def test_the_reduced_precision_runtimes_are_asked_for(tmp_path) -> None:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("runtime", ["bf16", "int8"])
-def test_reduced_precision_relative_pose_agrees_with_float32(tmp_path, runtime: str) -> None:
+def test_reduced_precision_relative_pose_agrees_with_float32(rendered_frames, runtime: str) -> None:
     """The shipped model under ``runtime="bf16"`` or ``"int8"`` on a rendered pair: most of float32's
     matches, and its pose within float32's uncertainty."""
     from coffee import Coffee
-    from coffee.data import AsteroidPairs, make_tiny_split
     from coffee.geometry.rotation import rotation_vector
 
-    make_tiny_split(tmp_path / "pairs", "val", num_pairs=1, image_size=256, seed=4)
-    s = AsteroidPairs(tmp_path / "pairs", "val")[0]
-    frames = (
-        s["image0"][0].numpy(),
-        s["image1"][0].numpy(),
-        s["K0"].numpy(),
-        s["sun0"].numpy(),
-        s["sun1"].numpy(),
-    )
+    frames = rendered_frames
     want = Coffee.from_pretrained(runtime="torch").relative_pose(*frames)
     low = Coffee.from_pretrained(runtime=runtime)
     assert low.runtime == runtime

@@ -373,8 +373,8 @@ def run_benchmarks(args: argparse.Namespace, opencv: list[str], learned: list[st
     )
     trials = args.pose_trials
     runtimes = list(dict.fromkeys(getattr(args, "runtime", None) or ["auto"]))
-    if args.random_weights and {"onnx", "int8"} & set(runtimes):
-        raise SystemExit("--runtime onnx / int8 run trained weights: drop --random-weights")
+    if args.random_weights and {"onnx", "int8", "bf16"} & set(runtimes):
+        raise SystemExit("--runtime onnx / int8 / bf16 run trained weights: drop --random-weights")
     # Each runtime's row; ONNX, int8 and bf16 run on the CPU only (auto: PyTorch on a GPU). The first
     # runtime's is the "COFFEE" row.
     variants = [

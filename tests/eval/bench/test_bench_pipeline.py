@@ -64,8 +64,9 @@ def test_bench_pipeline_times_both_runtimes(capsys):
     assert "COFFEE (cpu)" in out and "COFFEE onnx (cpu)" in out
     assert "runtime torch" in out and "runtime onnx" in out  # each row's note says which ran
     assert "target (CPU" in out
-    with pytest.raises(SystemExit, match="drop --random-weights"):
-        P.main([*args, "--runtime", "onnx", "--random-weights"])
+    for runtime in ("onnx", "int8", "bf16"):
+        with pytest.raises(SystemExit, match="drop --random-weights"):
+            P.main([*args, "--runtime", runtime, "--random-weights"])
 
 
 def test_bench_coffee_with_random_weights_only_when_asked(tiny_frames):
