@@ -46,10 +46,13 @@
     over ``--resamples`` resamples of the matches; then the grid of (inlier ratio, agreement) thresholds
     gives the trade-off between poses more than 10 degrees off but returned as found and pairs without a
     pose, pooled and per set (``--plot`` draws it). The rule kept is the one with the fewest pairs without a
-    pose among those with at most 0.5 % wrong but found (else the fewest wrong). On the poses it keeps, the
-    (scale, floor) grid of the covariance is scored by the coverage of the 95 % bound of ``w^T C^-1 w``
-    (chi-square, 3 degrees of freedom) on each set: the one whose worst set is nearest the 90-98 % band,
-    then whose pooled coverage is nearest 95 %, is kept.
+    pose among those with at most 0.5 % wrong but found (else the fewest wrong). On the poses it keeps, each
+    (scale, floor) of the covariance's grid is scored by the coverage of the 95 % bound of ``w^T C^-1 w``
+    (chi-square, 3 degrees of freedom) and by the Gaussian negative log-likelihood of the errors ``w``.
+    Among the models that are calibrated (at least 90 % coverage on every set, 90-98 % pooled) the one
+    with the lowest likelihood loss is kept: of the covariances that hold, the one that says most about
+    each pose (a constant floor holds too, but weighs a pose on 300 inliers as one on 30). If none is
+    calibrated, the one whose worst set is nearest the band, then whose pooled coverage is nearest 95 %.
 
 Run on validation sets only: the test splits stay for the final numbers.
 """
@@ -516,8 +519,9 @@ def main(argv: list[str] | None = None) -> None:
 # The pose-check sweep's grids (python -m coffee.eval.calibrate pose-check).
 RATIOS = (0.0, 0.5, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9)
 AGREEMENTS = (0.0, 0.25, 0.4, 0.5, 0.6, 0.75)
-COVARIANCE_SCALES = (1.0, 1.5, 2.0, 3.0, 4.0)
-COVARIANCE_FLOORS_DEG = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5)
+COVARIANCE_SCALES = (1.0, 1.5, 2.0, 2.5, 3.0, 4.0)
+COVARIANCE_FLOORS_DEG = (0.0, 0.1, 0.25, 0.5, 0.75, 1.0, 1.5)
+COVERAGE_BAND = (0.90, 0.98)  # the target's share of returned poses inside their 95 % bound
 WRONG_BAR = 0.005  # the target's share of wrong poses returned as found
 
 
@@ -574,17 +578,62 @@ def check_outcome(
     return kept, float((kept & wrong).sum() / n), float((~kept).sum() / n)
 
 
+def _modelled(r: CheckedPose, scale: float, floor_deg: float) -> np.ndarray:
+    """The pose's rotation covariance under the model: ``scale^2 C + floor^2 I`` (radians^2)."""
+    return scale**2 * np.asarray(r.covariance) + math.radians(floor_deg) ** 2 * np.eye(3)
+
+
 def coverage(rows: Sequence[CheckedPose], scale: float, floor_deg: float) -> float:
     """The share of poses whose ``w^T C^-1 w`` is inside the chi-square(3) 95 % bound (C scaled, floored)."""
     from coffee.eval.bench.uncertainty import CHI2_95
 
     inside = []
     for r in rows:
-        C = scale**2 * np.asarray(r.covariance) + math.radians(floor_deg) ** 2 * np.eye(3)
-        w = np.asarray(r.w)
+        C, w = _modelled(r, scale, floor_deg), np.asarray(r.w)
         nees = float(w @ np.linalg.solve(C, w)) if np.isfinite(C).all() else math.inf
         inside.append(nees < CHI2_95["rotation"])
     return float(np.mean(inside)) if inside else float("nan")
+
+
+def gaussian_nll(rows: Sequence[CheckedPose], scale: float, floor_deg: float) -> float:
+    """The mean negative log-likelihood of the poses' errors ``w`` under ``N(0, C)`` (C scaled, floored),
+    up to a constant: ``(w^T C^-1 w + log det C) / 2``. Lower is a covariance that is both wide enough and
+    no wider than it needs to be, pose by pose; inf when a covariance is singular or not finite."""
+    terms = []
+    for r in rows:
+        C, w = _modelled(r, scale, floor_deg), np.asarray(r.w)
+        sign, logdet = np.linalg.slogdet(C) if np.isfinite(C).all() else (0.0, 0.0)
+        if sign <= 0:
+            return math.inf
+        terms.append(0.5 * (float(w @ np.linalg.solve(C, w)) + logdet))
+    return float(np.mean(terms)) if terms else float("nan")
+
+
+def choose_covariance(rows: Sequence[CheckedPose], sets: Sequence[str]) -> tuple[float, float, bool]:
+    """The covariance model kept for returned poses ``rows`` of validation sets ``sets``: ``(scale,
+    floor_deg, calibrated)``. Among the grid's models with at least the band's low end of coverage on every
+    set and the pooled coverage inside :data:`COVERAGE_BAND`, the lowest :func:`gaussian_nll`; if none is,
+    the one whose worst set is nearest the band, then whose pooled coverage is nearest 95 %."""
+    low, high = COVERAGE_BAND
+    grid = list(itertools.product(COVARIANCE_SCALES, COVARIANCE_FLOORS_DEG))
+
+    def per_set(model: tuple[float, float]) -> list[float]:
+        values = [coverage([r for r in rows if r.set == n], *model) for n in sets]
+        return [c for c in values if np.isfinite(c)]
+
+    def calibrated(model: tuple[float, float]) -> bool:
+        pooled = coverage(rows, *model)
+        return all(c >= low for c in per_set(model)) and low <= pooled <= high
+
+    held = [m for m in grid if calibrated(m)]
+    if held:
+        return (*min(held, key=lambda m: gaussian_nll(rows, *m)), True)
+
+    def band(model: tuple[float, float]) -> tuple[float, float]:
+        outside = max([max(low - c, c - high, 0.0) for c in per_set(model)] or [1.0])
+        return outside, abs(coverage(rows, *model) - 0.95)
+
+    return (*min(grid, key=band), False)
 
 
 def _pose_check(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
@@ -624,13 +673,7 @@ def _pose_check(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     kept, _, _ = check_outcome(rows, ratio, agreement)
     returned = [r for r, k in zip(rows, kept) if k]
 
-    def band(scale: float, floor: float) -> tuple[float, float]:
-        per_set = [coverage([r for r in returned if r.set == n], scale, floor) for n in legend]
-        per_set = [c for c in per_set if np.isfinite(c)]
-        outside = max([max(0.90 - c, c - 0.98, 0.0) for c in per_set] or [1.0])
-        return outside, abs(coverage(returned, scale, floor) - 0.95)
-
-    scale, floor = min(itertools.product(COVARIANCE_SCALES, COVARIANCE_FLOORS_DEG), key=lambda sf: band(*sf))
+    scale, floor, calibrated = choose_covariance(returned, legend)
     print(
         "covariance: 95 % bound coverage of the returned poses, by set: "
         + ", ".join(
@@ -640,7 +683,14 @@ def _pose_check(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         + f"; pooled {100 * coverage(returned, scale, floor):.0f}% (solver's alone: "
         f"{100 * coverage(returned, 1.0, 0.0):.0f}%)"
     )
-    print(f"kept: covariance_scale={scale}, covariance_floor_deg={floor}")
+    shipped = (coffee.covariance_scale, coffee.covariance_floor_deg)
+    print(
+        f"likelihood loss (mean Gaussian NLL of the errors, lower says more): "
+        f"{gaussian_nll(returned, scale, floor):.3f}, the pipeline's own model ({shipped[0]}, {shipped[1]}) "
+        f"{gaussian_nll(returned, *shipped):.3f}"
+    )
+    held = "calibrated on every set" if calibrated else "no model in the grid is calibrated on every set"
+    print(f"kept: covariance_scale={scale}, covariance_floor_deg={floor} ({held})")
     if args.json is not None:
         args.json.write_text(json.dumps([r.__dict__ for r in rows]))
     if args.plot is not None:

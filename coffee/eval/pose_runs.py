@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from coffee.checks import as_numpy
 from coffee.eval import baselines
 from coffee.eval.baselines import FeatureMethod
 from coffee.eval.data import sample_frames
@@ -57,7 +58,9 @@ class MethodRun:
 
     ``R_est`` keeps each estimated rotation (None where there is no pose) and ``R_gt`` the truth, for
     measures beyond the geodesic error (the bias bench's signed error); ``rotation_covariance`` each pose's
-    (3,3) covariance of its rotation error vector (infinite where there is none), for :meth:`nees`.
+    (3,3) covariance of its rotation error vector (infinite where there is none), for :meth:`nees`; where
+    the method gives one, ``t_est`` / ``t_gt`` the unit translations and ``translation_covariance`` that of
+    the direction (None where not given), for :meth:`nees_direction`.
     """
 
     method: str
@@ -70,6 +73,9 @@ class MethodRun:
     R_est: list[np.ndarray | None] = field(default_factory=list)
     R_gt: list[np.ndarray] = field(default_factory=list)
     rotation_covariance: list[np.ndarray] = field(default_factory=list)
+    t_est: list[np.ndarray | None] = field(default_factory=list)
+    t_gt: list[np.ndarray | None] = field(default_factory=list)
+    translation_covariance: list[np.ndarray | None] = field(default_factory=list)
 
     def add(
         self,
@@ -80,6 +86,9 @@ class MethodRun:
         matches: int,
         reason: str,
         rotation_covariance: np.ndarray | None = None,
+        t: np.ndarray | None = None,
+        translation_covariance: np.ndarray | None = None,
+        t_gt: np.ndarray | None = None,
     ) -> None:
         self.ok.append(bool(ok))
         R_gt = np.asarray(R_gt, np.float64)
@@ -92,6 +101,12 @@ class MethodRun:
         self.R_gt.append(R_gt)
         cov = np.full((3, 3), np.inf) if rotation_covariance is None or not ok else rotation_covariance
         self.rotation_covariance.append(np.asarray(cov, np.float64))
+        direction = ok and t is not None and translation_covariance is not None and t_gt is not None
+        self.t_est.append(_unit(t) if direction else None)
+        self.t_gt.append(_unit(t_gt) if direction else None)
+        self.translation_covariance.append(
+            np.asarray(translation_covariance, np.float64) if direction else None
+        )
         if not ok:
             self.reasons[reason_kind(reason)] += 1
 
@@ -124,6 +139,17 @@ class MethodRun:
                 out.append(float(w @ np.linalg.solve(cov, w)))
         return np.asarray(out)
 
+    def nees_direction(self) -> np.ndarray:
+        """(P,) normalised squared errors ``d^T C^+ d`` of the translation directions with a finite
+        covariance, ``d`` the true unit direction minus the estimated one (its sign taken to the truth's
+        side): a chi-square of 2 degrees of freedom when the covariance is calibrated."""
+        out = []
+        for t, t_gt, cov in zip(self.t_est, self.t_gt, self.translation_covariance):
+            if t is not None and cov is not None and np.isfinite(cov).all():
+                d = t_gt - t * np.sign(t_gt @ t)
+                out.append(float(d @ np.linalg.pinv(cov) @ d))
+        return np.asarray(out)
+
     def summary(self, good_deg: float = GOOD_DEG) -> dict[str, float]:
         """Rates, errors (deg), mean matches and ms per pair; ``good_rate``: a pose within ``good_deg``."""
         e = np.asarray(self.rotation_error_deg)
@@ -151,6 +177,11 @@ class MethodRun:
         }
 
 
+def _unit(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, np.float64).reshape(3)
+    return v / max(float(np.linalg.norm(v)), 1e-300)
+
+
 def reason_kind(reason: str) -> str:
     """A no-pose reason without its numbers: "too few matches (0, need 5)" -> "too few matches"."""
     text = re.sub(r"\([^)]*\)", "", reason or "unknown")
@@ -159,15 +190,16 @@ def reason_kind(reason: str) -> str:
 
 
 def timed_runs(samples: Sequence[dict], name: str, one: Callable[[dict], tuple]) -> MethodRun:
-    """``one(sample) -> (ok, R, num_matches, reason[, rotation_covariance])`` over every sample after a
-    warm-up on the first."""
+    """``one(sample) -> (ok, R, num_matches, reason[, rotation_covariance[, t, translation_covariance]])``
+    over every sample after a warm-up on the first."""
     run = MethodRun(name)
     if samples:
         one(samples[0])  # lazy initialisation and allocations at this frame size stay out of the times
     for s in samples:
         t0 = time.perf_counter()
         ok, R, n, reason, *cov = one(s)
-        run.add(ok, R, sample_frames(s).R, time.perf_counter() - t0, n, reason, *cov)
+        seconds, t_gt = time.perf_counter() - t0, as_numpy(s["T_0to1"], np.float64)[:3, 3]
+        run.add(ok, R, sample_frames(s).R, seconds, n, reason, *cov, t_gt=t_gt if len(cov) == 3 else None)
     return run
 
 
@@ -177,7 +209,8 @@ def run_coffee(model: Coffee, samples: Sequence[dict]) -> MethodRun:
     def one(s: dict) -> tuple:
         f = sample_frames(s)
         est = model.relative_pose(f.image0, f.image1, f.K0, f.sun0, f.sun1)
-        return est.ok, est.R, len(est.matches), est.reason, est.rotation_covariance
+        cov = (est.rotation_covariance, est.t, est.translation_covariance)
+        return est.ok, est.R, len(est.matches), est.reason, *cov
 
     return timed_runs(samples, "COFFEE", one)
 
@@ -237,7 +270,7 @@ def run_baseline(
             kp0, kp1 = f0.keypoints[top[:, 0]], f1.keypoints[top[:, 1]]
             pose, _ = checked_as.check_pose(pose, kp0, kp1, f.K0, f.K1, 1.0, method="magsac", refine=refine)
         n = len(matches) if oracle_px is None else len(top)
-        return pose.ok, pose.R, n, pose.reason, pose.covariance.rotation
+        return pose.ok, pose.R, n, pose.reason, pose.covariance.rotation, pose.t, pose.covariance.translation
 
     name = method.name if oracle_px is None else f"{method.name}, matches within {oracle_px:g} px"
     name += "" if checked_as is None else ", COFFEE's pose check"

@@ -239,3 +239,33 @@ def test_pose_check_outcome_and_coverage_count_what_the_rule_keeps() -> None:
     # 0.5 deg inside a 1 deg covariance's 95 % bound, 20 deg outside; a 20 deg floor covers both.
     assert calibrate.coverage(rows[:2], 1.0, 0.0) == 0.5
     assert calibrate.coverage(rows[:2], 1.0, 20.0) == 1.0
+
+
+def test_the_covariance_kept_is_the_likeliest_of_those_calibrated_on_every_set() -> None:
+    import math
+
+    import numpy as np
+
+    # Errors drawn from 2.5^2 times each pose's own covariance, which varies 30-fold from pose to pose:
+    # a constant floor can cover them too, but only the scaled covariance is likely.
+    rng = np.random.default_rng(0)
+    rows = []
+    for i in range(400):
+        sd = math.radians(rng.uniform(0.05, 1.5))
+        C = np.diag([sd**2, (0.7 * sd) ** 2, (0.2 * sd) ** 2])
+        w = rng.multivariate_normal(np.zeros(3), 2.5**2 * C)
+        rows.append(
+            calibrate.CheckedPose(
+                "ab"[i % 2], True, math.degrees(np.linalg.norm(w)), 1.0, 1.0, w.tolist(), C.tolist()
+            )
+        )
+    assert calibrate.gaussian_nll(rows, 2.5, 0.0) < calibrate.gaussian_nll(rows, 1.0, 4.0)
+    scale, floor, held = calibrate.choose_covariance(rows, ["a", "b"])
+    assert held and scale == 2.5 and floor <= 0.1
+    assert 0.90 <= calibrate.coverage(rows, scale, floor) <= 0.98
+    # Errors no model of the grid covers (100 times the covariance): the nearest, flagged as not calibrated.
+    wild = [
+        calibrate.CheckedPose(r.set, True, 0.0, 1.0, 1.0, (100 * np.asarray(r.w)).tolist(), r.covariance)
+        for r in rows
+    ]
+    assert calibrate.choose_covariance(wild, ["a", "b"])[2] is False

@@ -102,8 +102,9 @@ def covariance_calibration(
 
 def run_calibration(run: MethodRun, bounds_deg: Sequence[float] = BOUNDS_DEG) -> dict[str, float]:
     """A run's covariance against its errors: how many poses, the median and the 95 % coverage of
-    ``w^T C^-1 w``, the share of pairs returned more than :data:`WRONG_DEG` off, and :func:`tradeoff`."""
-    nees = run.nees()
+    ``w^T C^-1 w``, that of the direction's (``dir 95 %``, chi-square with 2 degrees of freedom), the share
+    of pairs returned more than :data:`WRONG_DEG` off, and :func:`tradeoff`."""
+    nees, nees_direction = run.nees(), run.nees_direction()
     ok = np.asarray(run.ok, bool)
     wrong = ok & (np.asarray(run.rotation_error_deg) > WRONG_DEG)
     return {
@@ -111,6 +112,9 @@ def run_calibration(run: MethodRun, bounds_deg: Sequence[float] = BOUNDS_DEG) ->
         "poses": int(ok.sum()),
         "median": float(np.median(nees)) if len(nees) else float("nan"),
         "in 95 %": float(np.mean(nees < CHI2_95["rotation"])) if len(nees) else float("nan"),
+        "dir 95 %": (
+            float(np.mean(nees_direction < CHI2_95["direction"])) if len(nees_direction) else float("nan")
+        ),
         "wrong": float(wrong.mean()) if len(ok) else float("nan"),
         **{f"<{b:g} deg": tradeoff(run, b) for b in bounds_deg},
     }
@@ -163,7 +167,8 @@ def _sets(args: argparse.Namespace) -> None:
     keys = [k for k in next(iter(rows.values())) if not k.startswith("<")]
     bounds = [k for k in next(iter(rows.values())) if k.startswith("<")]
     print(
-        f"w^T C^-1 w of the rotation (calibrated: median {CHI2_MEDIAN['rotation']}, 95 % inside); wrong: "
+        f"w^T C^-1 w of the rotation (calibrated: median {CHI2_MEDIAN['rotation']}, 95 % inside); dir 95 %: "
+        "the translation direction's 95 % bound; wrong: "
         f"returned more than {WRONG_DEG:g} deg off; '<b deg': no pose / wrong, were poses with a worst-axis "
         "1-sigma over b turned into no pose"
     )

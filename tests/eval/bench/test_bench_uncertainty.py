@@ -26,7 +26,7 @@ def test_bench_uncertainty_on_rendered_sets_prints_both_methods_and_the_plot(tmp
     assert [r[1] for r in rows] == ["COFFEE", "SIFT", "SIFT+check"], out
     for r in rows:
         assert int(r[2]) == 2 and 0 <= int(r[3]) <= 2  # pairs, poses
-        assert len(r) == 2 + 5 + 5  # label, five figures, five bounds of the trade-off
+        assert len(r) == 2 + 6 + 5  # label, six figures, five bounds of the trade-off
     # COFFEE's not-determined rule on SIFT's poses only ever turns poses down.
     assert int(rows[2][3]) <= int(rows[1][3])
     assert plot.stat().st_size > 1000
@@ -49,3 +49,24 @@ def test_tradeoff_turns_uncertain_poses_into_no_pose():
     assert tradeoff(run, 5.0) == (0.25, 0.5)
     row = run_calibration(run)
     assert row["poses"] == 3 and row["wrong"] == 0.5 and row["in 95 %"] == 1 / 3
+
+
+def test_the_direction_bound_reads_the_translation_covariance_of_the_poses_that_give_one():
+    import numpy as np
+
+    from coffee.eval.bench.uncertainty import run_calibration
+    from coffee.eval.pose_runs import MethodRun
+
+    run = MethodRun("X")
+    truth = np.array([1.0, 0.0, 0.0])
+    off = np.array([np.cos(0.01), np.sin(0.01), 0.0])  # 0.01 rad from the truth, in the x-y plane
+    normal = np.diag([0.0, 1.0, 1.0])  # the direction's covariance lies in the plane normal to it
+    rot = np.eye(3) * 1e-4
+    run.add(True, np.eye(3), np.eye(3), 0.1, 50, "", rot, -off, 0.005**2 * normal, t_gt=2 * truth)  # 2 sigma
+    run.add(True, np.eye(3), np.eye(3), 0.1, 50, "", rot, off, 0.002**2 * normal, t_gt=truth)  # 5 sigma
+    run.add(True, np.eye(3), np.eye(3), 0.1, 50, "", rot)  # no direction given: not counted
+    run.add(False, np.eye(3), np.eye(3), 0.1, 2, "too few matches (2, need 5)", None, off, normal, t_gt=truth)
+    nees = run.nees_direction()
+    # The sign of t is the truth's side, the length of t_gt does not count: (0.01 / sigma)^2 each.
+    np.testing.assert_allclose(nees, [4.0, 25.0], rtol=1e-3)
+    assert run_calibration(run)["dir 95 %"] == 0.5  # 4 inside chi-square(2)'s 5.99, 25 outside
