@@ -77,7 +77,7 @@ RETRY_MATCHES = 80
 # its covariance, the solver's scaled plus a floor. Both chosen on validation sets, through relative_pose,
 # by `python -m coffee.eval.calibrate pose-check` (docs/pose.md, "Not determined").
 POSE_CHECK = PoseCheck(min_inlier_ratio=0.75, resamples=16, min_agreement=0.6, agreement_deg=5.0)
-COVARIANCE_SCALE = 2.5
+COVARIANCE_SCALE = 3.0
 COVARIANCE_FLOOR_DEG = 0.1
 # What Coffee.from_pretrained(runtime=...) takes.
 RUNTIMES = ("auto", "torch", "onnx", "int8", "bf16")

@@ -46,9 +46,13 @@
     over ``--resamples`` resamples of the matches; then the grid of (inlier ratio, agreement) thresholds
     gives the trade-off between poses more than 10 degrees off but returned as found and pairs without a
     pose, pooled and per set (``--plot`` draws it). The rule kept is the one with the fewest pairs without a
-    pose among those with at most 0.5 % wrong but found (else the fewest wrong). On the poses it keeps, each
+    pose among those whose rate of wrong but found poses is estimated at most 0.5 % (``(k + 1/2) / (n + 1)``
+    for k of n pairs, :func:`wrong_rate`: no wrong pose in a small set is not a rate of zero; else the fewest
+    wrong). On the poses it keeps, each
     (scale, floor) of the covariance's grid is scored by the coverage of the 95 % bound of ``w^T C^-1 w``
-    (chi-square, 3 degrees of freedom) and by the Gaussian negative log-likelihood of the errors ``w``.
+    (chi-square, 3 degrees of freedom) and by the Gaussian negative log-likelihood of the errors ``w``
+    (each pose's squared error capped at chi-square's 99.9 % point: a wrong pose the rule lets through would
+    otherwise decide the model alone).
     Among the models that are calibrated (at least 90 % coverage on every set, 90-98 % pooled) the one
     with the lowest likelihood loss is kept: of the covariances that hold, the one that says most about
     each pose (a constant floor holds too, but weighs a pose on 300 inliers as one on 30). If none is
@@ -523,6 +527,7 @@ COVARIANCE_SCALES = (1.0, 1.5, 2.0, 2.5, 3.0, 4.0)
 COVARIANCE_FLOORS_DEG = (0.0, 0.1, 0.25, 0.5, 0.75, 1.0, 1.5)
 COVERAGE_BAND = (0.90, 0.98)  # the target's share of returned poses inside their 95 % bound
 WRONG_BAR = 0.005  # the target's share of wrong poses returned as found
+NLL_CAP = 16.27  # chi-square(3)'s 99.9 % point: where gaussian_nll stops counting a pose's squared error
 
 
 @dataclass
@@ -595,17 +600,26 @@ def coverage(rows: Sequence[CheckedPose], scale: float, floor_deg: float) -> flo
     return float(np.mean(inside)) if inside else float("nan")
 
 
+def wrong_rate(wrong: int, pairs: int) -> float:
+    """The rate of wrong poses returned as found that ``wrong`` of ``pairs`` pairs estimate: the posterior
+    mean under Jeffreys' prior, ``(wrong + 1/2) / (pairs + 1)``. None of 128 is 0.4 %, none of 256 0.2 %,
+    one of 256 0.6 %."""
+    return (wrong + 0.5) / (pairs + 1)
+
+
 def gaussian_nll(rows: Sequence[CheckedPose], scale: float, floor_deg: float) -> float:
     """The mean negative log-likelihood of the poses' errors ``w`` under ``N(0, C)`` (C scaled, floored),
-    up to a constant: ``(w^T C^-1 w + log det C) / 2``. Lower is a covariance that is both wide enough and
-    no wider than it needs to be, pose by pose; inf when a covariance is singular or not finite."""
+    up to a constant: ``(min(w^T C^-1 w, NLL_CAP) + log det C) / 2``. Lower is a covariance that is both wide
+    enough and no wider than it needs to be, pose by pose. The cap (:data:`NLL_CAP`) makes a pose far
+    outside any sensible bound (a wrong pose) cost the same under every model, so that it does not choose the
+    model. inf when a covariance is singular or not finite."""
     terms = []
     for r in rows:
         C, w = _modelled(r, scale, floor_deg), np.asarray(r.w)
         sign, logdet = np.linalg.slogdet(C) if np.isfinite(C).all() else (0.0, 0.0)
         if sign <= 0:
             return math.inf
-        terms.append(0.5 * (float(w @ np.linalg.solve(C, w)) + logdet))
+        terms.append(0.5 * (min(float(w @ np.linalg.solve(C, w)), NLL_CAP) + logdet))
     return float(np.mean(terms)) if terms else float("nan")
 
 
@@ -661,7 +675,7 @@ def _pose_check(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     for ratio, agreement, wrong, none, by_set in pareto:
         cells = "  ".join(f"{100 * w:.0f}/{100 * n:.0f}" for w, n in by_set.values())
         print(f"{ratio:>6.2f} {agreement:>6.2f} {100 * wrong:>6.1f}% {100 * none:>7.1f}%  {cells}")
-    meets = [g for g in grid if g[2] <= WRONG_BAR]
+    meets = [g for g in grid if wrong_rate(round(g[2] * len(rows)), len(rows)) <= WRONG_BAR]
     ratio, agreement, wrong, none, _ = min(
         meets or grid, key=lambda g: (g[3], g[2]) if meets else (g[2], g[3])
     )

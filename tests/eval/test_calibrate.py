@@ -263,9 +263,21 @@ def test_the_covariance_kept_is_the_likeliest_of_those_calibrated_on_every_set()
     scale, floor, held = calibrate.choose_covariance(rows, ["a", "b"])
     assert held and scale == 2.5 and floor <= 0.1
     assert 0.90 <= calibrate.coverage(rows, scale, floor) <= 0.98
+    # A wrong pose let through (30 deg off, a 0.05 deg covariance) costs every model the same capped amount:
+    # uncapped, it alone would pull the choice to a 1.5 deg floor.
+    tight = (np.eye(3) * math.radians(0.05) ** 2).tolist()
+    wrong = calibrate.CheckedPose("a", True, 30.0, 1.0, 1.0, [math.radians(30.0), 0.0, 0.0], tight)
+    assert calibrate.choose_covariance([*rows, wrong], ["a", "b"])[:2] == (scale, floor)
     # Errors no model of the grid covers (100 times the covariance): the nearest, flagged as not calibrated.
     wild = [
         calibrate.CheckedPose(r.set, True, 0.0, 1.0, 1.0, (100 * np.asarray(r.w)).tolist(), r.covariance)
         for r in rows
     ]
     assert calibrate.choose_covariance(wild, ["a", "b"])[2] is False
+
+
+def test_the_wrong_rate_a_rule_is_held_to_counts_the_pairs_it_was_measured_on() -> None:
+    # None wrong of 128 pairs is within the 0.5 % bar, none of 64 is not yet evidence of it, one of 256 is
+    # over it.
+    assert calibrate.wrong_rate(0, 128) <= calibrate.WRONG_BAR < calibrate.wrong_rate(0, 64)
+    assert calibrate.wrong_rate(0, 256) < calibrate.WRONG_BAR < calibrate.wrong_rate(1, 256)
