@@ -30,6 +30,7 @@ _EXPORTS = {
     "RelativePose": "coffee.geometry.pose",
     "RelativePoseEstimator": "coffee.geometry.pose",
     "estimate_relative_pose": "coffee.geometry.pose",
+    "estimate_rotation": "coffee.geometry.pose",
     "translation_angle_error": "coffee.geometry.pose",
     "PoseCheck": "coffee.geometry.determinacy",
     "determine_pose": "coffee.geometry.determinacy",
@@ -55,6 +56,7 @@ __all__ = [
     "determine_pose",
     "essential_from_pose",
     "estimate_relative_pose",
+    "estimate_rotation",
     "fundamental_from_essential",
     "light_direction",
     "light_direction_at",
@@ -98,6 +100,7 @@ if TYPE_CHECKING:  # static analysers and IDEs see the real names
         RelativePose,
         RelativePoseEstimator,
         estimate_relative_pose,
+        estimate_rotation,
         translation_angle_error,
     )
     from coffee.geometry.rotation import pose_matrix, rotation_angle, rotation_error, rotation_vector

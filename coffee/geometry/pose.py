@@ -35,6 +35,7 @@ __all__ = [
     "RelativePose",
     "RelativePoseEstimator",
     "estimate_relative_pose",
+    "estimate_rotation",
     "rotation_error",
     "translation_angle_error",
 ]
@@ -433,6 +434,140 @@ def estimate_relative_pose(
         num_inliers=int(inliers.sum()),
         E=_skew(t) @ R,
         scale=scale,
+        method=method,
+        time_s=time.perf_counter() - start,
+        covariance=covariance,
+    )
+
+
+# estimate_rotation: its 2-point RANSAC's draws, and the passes of its refit on the inliers.
+_ROTATION_DRAWS = 200
+_ROTATION_REFITS = 3
+
+
+def _bearings(points: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(N,2) pixels -> (N,3) unit viewing rays of camera ``K``."""
+    rays = np.concatenate([points, np.ones((len(points), 1))], axis=1) @ np.linalg.inv(K).T
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def _kabsch(b0: np.ndarray, b1: np.ndarray) -> np.ndarray:
+    """The rotation ``R`` minimising ``sum |b1 - R b0|^2`` over (N,3) rays (SVD, a proper rotation)."""
+    U, _, Vt = np.linalg.svd(b1.T @ b0)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def _reprojected(b0: np.ndarray, R: np.ndarray, K1: np.ndarray) -> np.ndarray:
+    """(N,2) pixels of the rays ``b0`` turned by ``R`` in camera ``K1`` (NaN behind it)."""
+    X = b0 @ R.T @ K1.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(X[:, 2:] > 0, X[:, :2] / X[:, 2:], np.nan)
+
+
+def estimate_rotation(
+    kpts0: np.ndarray | torch.Tensor,
+    kpts1: np.ndarray | torch.Tensor,
+    K0: np.ndarray | torch.Tensor,
+    K1: np.ndarray | torch.Tensor,
+    threshold_px: float = 1.0,
+    min_inlier_ratio: float = 0.9,
+    seed: int = 0,
+) -> RelativePose:
+    """The rotation of camera 1 w.r.t. camera 0 when the two frames differ by a rotation alone (``t = 0``).
+
+    The five-point solver has no answer there: without parallax the essential matrix is undefined (a body
+    back at the attitude of an earlier frame under the same camera and sun, a slew of a camera far from the
+    scene). A pure rotation maps each frame-0 ray onto its frame-1 match, ``b1 = R b0``: two matches fix it.
+    A 2-point RANSAC (Kabsch on the rays) keeps the rotation whose reprojected frame-0 points land within
+    ``threshold_px`` of their matches for most of them, refitted on its inliers.
+
+    Args:
+        kpts0, kpts1: (N,2) matched pixels in frames 0 and 1.
+        K0, K1: (3,3) intrinsics.
+        threshold_px: reprojection distance in frame-1 pixels under which a match is an inlier.
+        min_inlier_ratio: the share of the matches a pure rotation must explain; fewer, and the frames differ
+            by more than a rotation (parallax): ``ok=False``.
+        seed: seed of the RANSAC draws.
+
+    Returns:
+        A :class:`RelativePose` with ``t`` zero and ``method="rotation"``, its covariance's rotation part the
+        Gauss-Newton covariance of the inliers' reprojection residuals (the translation's infinite); or
+        ``ok=False`` with the reason (bad input, too few matches, parallax).
+    """
+    start = time.perf_counter()
+    method = "rotation"
+    try:
+        p0, p1 = as_numpy(kpts0, np.float64), as_numpy(kpts1, np.float64)
+        K0n, K1n = as_numpy(K0, np.float64), as_numpy(K1, np.float64)
+    except (TypeError, ValueError) as err:
+        return _failure(0, f"inputs are not numeric arrays: {err}", method, start)
+    n = len(p0) if p0.ndim >= 1 else 0
+    why = _data_problem(p0, p1, K0n, K1n, None, None)
+    if why.startswith("too few matches"):
+        why = f"too few matches: {n} < {MIN_MATCHES}"
+    if why:
+        return _failure(n, why, method, start)
+    if not (threshold_px > 0 and 0.0 < min_inlier_ratio <= 1.0):
+        raise ValueError(
+            f"threshold_px must be positive and min_inlier_ratio in (0, 1], got {threshold_px}, "
+            f"{min_inlier_ratio}"
+        )
+    b0, b1 = _bearings(p0, K0n), _bearings(p1, K1n)
+
+    def inliers_of(R: np.ndarray) -> np.ndarray:
+        err = np.linalg.norm(_reprojected(b0, R, K1n) - p1, axis=1)
+        return np.nan_to_num(err, nan=np.inf) < threshold_px
+
+    rng = np.random.default_rng(seed)
+    best = np.zeros(n, bool)
+    for _ in range(_ROTATION_DRAWS):
+        pick = rng.choice(n, 2, replace=False)
+        if np.linalg.norm(np.cross(b0[pick[0]], b0[pick[1]])) < 1e-9:
+            continue  # two rays along one line fix no rotation
+        keep = inliers_of(_kabsch(b0[pick], b1[pick]))
+        if keep.sum() > best.sum():
+            best = keep
+    if best.sum() < MIN_MATCHES:
+        return _failure(n, f"no rotation explains {MIN_MATCHES} of the {n} matches", method, start)
+    for _ in range(_ROTATION_REFITS):
+        R = _kabsch(b0[best], b1[best])
+        keep = inliers_of(R)
+        if keep.sum() < MIN_MATCHES or np.array_equal(keep, best):
+            break
+        best = keep
+    R = _kabsch(b0[best], b1[best])
+    best = inliers_of(R)
+    ratio = best.sum() / n
+    if ratio < min_inlier_ratio:
+        return _failure(
+            n,
+            f"not a pure rotation: one explains {int(best.sum())} of {n} matches ({ratio:.0%}) within "
+            f"{threshold_px:g} px, under {min_inlier_ratio:.0%} (the frames have parallax)",
+            method,
+            start,
+        )
+    # Gauss-Newton on the reprojection residuals under R <- expm([d]x) R: d(R b0)/dd = -[R b0]x.
+    X = b0[best] @ R.T
+    fx, fy = K1n[0, 0], K1n[1, 1]
+    x, y, z = X[:, 0], X[:, 1], X[:, 2]
+    J_proj = np.zeros((len(X), 2, 3))
+    J_proj[:, 0, 0], J_proj[:, 0, 2] = fx / z, -fx * x / z**2
+    J_proj[:, 1, 1], J_proj[:, 1, 2] = fy / z, -fy * y / z**2
+    J = -J_proj @ np.stack([_skew(v) for v in X])
+    residuals = _reprojected(b0[best], R, K1n) - p1[best]
+    dof = max(2 * int(best.sum()) - 3, 1)
+    sigma2 = float((residuals**2).sum() / dof)
+    H = np.einsum("nki,nkj->ij", J, J)
+    rotation = sigma2 * np.linalg.pinv(H)
+    unknown = np.full((3, 3), np.inf)  # no translation to know
+    covariance = PoseCovariance(rotation, unknown, float(np.sqrt(sigma2)), int(best.sum()))
+    return RelativePose(
+        R=R,
+        t=np.zeros(3),
+        inliers=best,
+        ok=True,
+        num_inliers=int(best.sum()),
         method=method,
         time_s=time.perf_counter() - start,
         covariance=covariance,

@@ -13,7 +13,11 @@
   no rotation has no baseline and no essential matrix. A candidate is a loop closure when its pose rests on
   ``min_loop_inliers`` and agrees with the prediction within ``loop_gate_deg``; the graph is then solved
   again, so later predictions start from the closed loop. The loop pairs tried stay within
-  ``loop_budget`` a frame so far.
+  ``loop_budget`` a frame so far;
+- on a keyframe, an earlier keyframe predicted within ``still_deg`` of it (a whole turn back at the same
+  attitude under the same camera and sun, where the two frames differ by no motion at all), through the
+  frontend's pure-rotation solve (:meth:`Frontend.rotation`, when it has one): a loop closure when a pure
+  rotation explains the pair's matches, with the same inlier floor and gate.
 
 The edges go into :func:`coffee.sequence.graph.solve_pose_graph` (gtsam), the attitudes into
 :func:`coffee.sequence.spin.fit_spin` and, beyond the paper, :func:`coffee.sequence.spin.fit_torque_free`.
@@ -73,6 +77,10 @@ class Frontend(Protocol):
     def pose(self, f0: Any, f1: Any, K: np.ndarray) -> PairPose:
         """The pose of the second frame against the first."""
 
+    # Optional: rotation(f0, f1, K) -> PairPose, the rotation of two frames that differ by a rotation alone
+    # (``coffee.geometry.estimate_rotation``, t zero); the tracker tries it on a keyframe's zero-motion loop
+    # candidates and does without it when a frontend has none.
+
 
 def _pair_pose(ok: bool, R, t, cov_r, cov_t, inliers: int, reason: str) -> PairPose:
     return PairPose(
@@ -114,6 +122,19 @@ class CoffeeFrontend:
             est.reason,
         )
 
+    def rotation(self, f0, f1, K) -> PairPose:
+        """``coffee.geometry.estimate_rotation`` on ``Coffee.match``'s matches at the pipeline's threshold,
+        its covariance through the pipeline's covariance model (``Coffee.covariance_scale`` and floor)."""
+        from coffee.geometry import estimate_rotation
+
+        if not (f0.mask.any() and f1.mask.any()):
+            return _pair_pose(False, np.eye(3), np.zeros(3), np.full((3, 3), np.inf), None, 0, "no keypoints")
+        m, c = self.coffee.match(f0, f1), self.coffee
+        p = estimate_rotation(m.points0, m.points1, K, K, threshold_px=m.frame_pixels(c.pose_threshold_px))
+        floor = np.radians(c.covariance_floor_deg)
+        cov = c.covariance_scale**2 * p.covariance.rotation + floor**2 * np.eye(3)
+        return _pair_pose(p.ok, p.R, p.t, cov, p.covariance.translation, p.num_inliers, p.reason)
+
 
 class FeatureMethodFrontend:
     """A baseline's features (``coffee.eval.baselines.FeatureMethod``, e.g. SIFT), its ``pose_k`` best
@@ -130,21 +151,30 @@ class FeatureMethodFrontend:
 
     def pose(self, f0, f1, K) -> PairPose:
         from coffee.geometry import estimate_relative_pose
+
+        kp0, kp1 = self._matched(f0, f1)
+        p = estimate_relative_pose(
+            kp0, kp1, K, K, method="magsac", threshold_px=1.0, refine=self.method.pose_refine(self.refine)
+        )
+        cov = p.covariance
+        return _pair_pose(p.ok, p.R, p.t, cov.rotation, cov.translation, p.num_inliers, p.reason)
+
+    def rotation(self, f0, f1, K) -> PairPose:
+        """``coffee.geometry.estimate_rotation`` on the same matches, at the same 1 px."""
+        from coffee.geometry import estimate_rotation
+
+        kp0, kp1 = self._matched(f0, f1)
+        p = estimate_rotation(kp0, kp1, K, K, threshold_px=1.0)
+        cov = p.covariance
+        return _pair_pose(p.ok, p.R, p.t, cov.rotation, cov.translation, p.num_inliers, p.reason)
+
+    def _matched(self, f0, f1) -> tuple[np.ndarray, np.ndarray]:
+        """The ``pose_k`` best matches' pixels in both frames."""
         from coffee.matching import metrics
 
         matches, scores = self.method.match(f0, f1)
         top = matches[metrics.rank_matches(scores)[: self.pose_k]]
-        p = estimate_relative_pose(
-            f0.keypoints[top[:, 0]],
-            f1.keypoints[top[:, 1]],
-            K,
-            K,
-            method="magsac",
-            threshold_px=1.0,
-            refine=self.method.pose_refine(self.refine),
-        )
-        cov = p.covariance
-        return _pair_pose(p.ok, p.R, p.t, cov.rotation, cov.translation, p.num_inliers, p.reason)
+        return f0.keypoints[top[:, 0]], f1.keypoints[top[:, 1]]
 
 
 @dataclass
@@ -159,6 +189,11 @@ class SequenceOptions:
         loop_deg: largest predicted angle between a frame and a loop-closure candidate.
         min_loop_deg, max_loop_target_deg: the candidates' preferred angle is the sequence's median step,
             clamped to [min_loop_deg, max_loop_target_deg]; none is tried below ``min_loop_deg``.
+        still_deg: an earlier keyframe predicted within this of a keyframe's attitude is tried as the same
+            attitude come back (no motion: the frontend's pure-rotation solve). Only a turn that returns
+            to the very attitude has no parallax, so it is tight; it leaves the running estimate's drift
+            a few degrees (with 5 degrees, a tumble's near misses spent a fifth of its loop budget); 0 turns
+            it off.
         max_loops: candidates tried per keyframe.
         loop_interval: frames after a loop closure before the next keyframe looks for one.
         loop_budget: loop-closure pairs tried per frame so far, at most (the time beyond the chain's: the
@@ -175,6 +210,7 @@ class SequenceOptions:
     max_bridge: int = 2
     loop_deg: float = 35.0
     min_loop_deg: float = 5.0
+    still_deg: float = 3.0
     max_loop_target_deg: float = 20.0
     max_loops: int = 1
     loop_interval: int = 1
@@ -347,11 +383,12 @@ def track_sequence(
     keyframes: list[int] = []
     calls = 0
 
-    def pose(i: int, j: int) -> PairPose:
+    def pose(i: int, j: int, pure_rotation: bool = False) -> PairPose:
         nonlocal calls
         calls += 1
         t0 = time.perf_counter()
-        p = frontend.pose(feats[i], feats[j], K_)
+        solve = frontend.rotation if pure_rotation else frontend.pose  # type: ignore[attr-defined]
+        p = solve(feats[i], feats[j], K_)
         timings["pairs"] += time.perf_counter() - t0
         return p
 
@@ -416,12 +453,23 @@ def track_sequence(
             angle = np.degrees(rotation_angle(R[j] @ R[k].T))
             if o.min_loop_deg <= angle <= o.loop_deg:
                 cands.append((abs(angle - target), k))
+        # A keyframe predicted at the same attitude as this frame: no motion, so no essential matrix, but a
+        # rotation the frontend's pure-rotation solve can measure (the nearest in attitude first).
+        still = []
+        if hasattr(frontend, "rotation") and j - last_loop >= o.loop_interval:
+            for k in keyframes[:-1]:
+                if j - k >= o.min_loop_gap and known[k] and has[k]:
+                    angle = np.degrees(rotation_angle(R[j] @ R[k].T))
+                    if angle < o.still_deg:
+                        still.append((angle, k))
+        tries = [(k, False) for _, k in sorted(cands)[: o.max_loops]]
+        tries += [(k, True) for _, k in sorted(still)[:1]]
         closed = False
-        for _, k in sorted(cands)[: o.max_loops]:
+        for k, pure_rotation in tries:
             if loop_tries >= o.loop_budget * j:
                 break
             loop_tries += 1
-            p = pose(k, j)
+            p = pose(k, j, pure_rotation)
             if not p.ok or p.num_inliers < o.min_loop_inliers:
                 continue
             if rotation_angle(p.R @ (R[j] @ R[k].T).T) > np.radians(o.loop_gate_deg):

@@ -15,6 +15,7 @@ from coffee.geometry import (
     POSE_METHODS,
     RelativePoseEstimator,
     estimate_relative_pose,
+    estimate_rotation,
     rotation_error,
     translation_angle_error,
 )
@@ -273,6 +274,50 @@ def test_pure_rotation_is_reported(method: str) -> None:
     est = estimate_relative_pose(proj(X0), proj(X1), K, K, method=method)
     assert not est.ok
     assert "parallax" in est.reason
+
+
+def _rotated_scene(seed: int, t=(0.0, 0.0, 0.0), noise_px: float = 0.3, n: int = 120):
+    rng = np.random.default_rng(seed)
+    K = np.array([[1000.0, 0, 512], [0, 1000.0, 512], [0, 0, 1]])
+    X0 = np.c_[rng.uniform(-1, 1, (n, 2)), rng.uniform(2.5, 3.5, n)]
+    R = Rotation.from_rotvec(rng.normal(0.0, 0.05, 3)).as_matrix()
+
+    def proj(X):
+        x = X @ K.T
+        return x[:, :2] / x[:, 2:]
+
+    return proj(X0), proj(X0 @ R.T + np.asarray(t)) + rng.normal(0.0, noise_px, (n, 2)), K, R
+
+
+def test_a_pure_rotation_is_measured_with_a_covariance_as_wide_as_its_errors() -> None:
+    from coffee.geometry.rotation import rotation_vector
+
+    nees = []
+    for seed in range(60):
+        p0, p1, K, R = _rotated_scene(seed)
+        est = estimate_rotation(p0, p1, K, K, threshold_px=1.5)
+        assert est.ok and est.method == "rotation" and np.array_equal(est.t, np.zeros(3))
+        assert np.degrees(rotation_error(est.R, R)) < 0.05
+        w = rotation_vector(R @ est.R.T)
+        nees.append(w @ np.linalg.solve(est.covariance.rotation, w))
+    # Its covariance is the residuals': about as wide as the errors (chi-square, 3 dof: median 2.37).
+    assert 1.0 < np.median(nees) < 4.0 and np.mean(np.asarray(nees) < 7.815) > 0.8
+
+
+def test_a_rotation_with_outliers_and_one_with_parallax() -> None:
+    p0, p1, K, R = _rotated_scene(1, noise_px=0.0)
+    p1[:30] = np.random.default_rng(2).uniform(0, 1024, (30, 2))  # a quarter of the matches wrong
+    est = estimate_rotation(p0, p1, K, K, min_inlier_ratio=0.7)
+    assert est.ok and not est.inliers[:30].any() and est.inliers[30:].all()
+    assert np.degrees(rotation_error(est.R, R)) < 1e-6
+    assert not estimate_rotation(p0, p1, K, K).ok  # 75 % explained, under the default 90 %
+    p0, p1, K, _ = _rotated_scene(3, t=(0.3, 0.0, 0.0))  # the camera moved: parallax
+    est = estimate_rotation(p0, p1, K, K)
+    assert not est.ok and "parallax" in est.reason
+    est = estimate_rotation(p0[:3], p1[:3], K, K)
+    assert not est.ok and est.reason.startswith("too few matches")
+    with pytest.raises(ValueError, match="threshold_px"):
+        estimate_rotation(p0, p1, K, K, threshold_px=0.0)
 
 
 def test_unknown_method_raises() -> None:

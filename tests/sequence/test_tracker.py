@@ -45,6 +45,26 @@ class _KnownPoses:
         return PairPose(True, R, t / np.linalg.norm(t), cov, 1e-3 * np.eye(3), 100)
 
 
+class _KnownPosesAndRotations(_KnownPoses):
+    """As :class:`_KnownPoses`, and the pure-rotation solve: the truth (a tenth of the pair's noise) where
+    the two frames differ by under a degree, else no rotation (parallax)."""
+
+    def __init__(self, truth, **kw):
+        super().__init__(truth, **kw)
+        self.rotation_calls = 0
+
+    def rotation(self, i, j, K):
+        self.rotation_calls += 1
+        R_ij = self.truth[j] @ self.truth[i].T
+        if np.degrees(rotation_angle(R_ij)) > 1.0:
+            return PairPose(
+                False, np.eye(3), np.zeros(3), np.full((3, 3), np.inf), np.full((3, 3), np.inf), 0, "parallax"
+            )
+        R = rotation_exp(self.rng.normal(0.0, np.radians(0.1 * self.noise), 3)) @ R_ij
+        cov = np.radians(0.1 * self.noise) ** 2 * np.eye(3)
+        return PairPose(True, R, np.zeros(3), cov, np.full((3, 3), np.inf), 100)
+
+
 def _frames(n):
     return [np.full((4, 4), float(k)) for k in range(n)]
 
@@ -72,6 +92,19 @@ def test_a_whole_turn_closes_its_loop_and_beats_chaining():
     assert np.allclose(est.rotations[0], np.eye(3)) and np.allclose(est.translations[0], 0.0)
     d = est.to_dict()
     assert {"rotations", "translations", "ok", "spin_axis", "spin_rate", "loop_closures"} <= set(d)
+
+
+def test_a_whole_turn_back_at_the_first_attitude_closes_on_a_pure_rotation():
+    axis = np.array([0.2, -0.95, 0.1])
+    axis /= np.linalg.norm(axis)
+    truth = steady_spin(axis, 10.0, 37)  # frame 36 is frame 0's attitude: no motion between them
+    plain = _run(_KnownPoses(truth), 37)
+    fe = _KnownPosesAndRotations(truth)
+    est = _run(fe, 37)
+    assert (0, 36) in est.loop_closures and (0, 36) not in plain.loop_closures and fe.rotation_calls >= 1
+    last = np.degrees(rotation_error(est.rotations[-1], truth[-1]))
+    assert last < 0.1 < np.degrees(rotation_error(plain.rotations[-1], truth[-1]))
+    assert est.pair_calls == fe.calls + fe.rotation_calls
 
 
 def test_a_frame_without_features_is_bridged_and_reported():
