@@ -68,4 +68,4 @@ nav:
       - 2026-12-25 Why a steady spin's pairs turn too little: notes/2026-12-25-pair-rotation-bias.md
       - 2026-12-25 ONNX Runtime, the pose stage, the speed-accuracy chart: notes/2026-12-25-onnx-and-the-pose-stage.md
       - 2026-12-25 int8 and bfloat16, and the rule's thin margin: notes/2026-12-25-int8-and-bfloat16.md
-      - 2026-12-25 A covariance chosen by its likelihood, the pose graph, two diagnoses: notes/2026-12-25-covariance-likelihood.md
+      - 2026-12-25 A covariance chosen by its likelihood, the pose graph, a loop on frame 0, two diagnoses: notes/2026-12-25-covariance-likelihood.md
