@@ -446,22 +446,17 @@ def track_sequence(
         w = _step(R, known, j)
         target = np.clip(np.degrees(np.linalg.norm(w)) if w is not None else 10.0, o.min_loop_deg,
                          o.max_loop_target_deg)  # fmt: skip
-        cands = []
+        # A keyframe predicted at this frame's very attitude is "still": no motion, so no essential matrix,
+        # but a rotation the frontend's pure-rotation solve can measure (the nearest in attitude first).
+        cands, still = [], []
         for k in keyframes[:-1] if j - last_loop >= o.loop_interval else []:
             if j - k < o.min_loop_gap or not (known[k] and has[k]):
                 continue
             angle = np.degrees(rotation_angle(R[j] @ R[k].T))
             if o.min_loop_deg <= angle <= o.loop_deg:
                 cands.append((abs(angle - target), k))
-        # A keyframe predicted at the same attitude as this frame: no motion, so no essential matrix, but a
-        # rotation the frontend's pure-rotation solve can measure (the nearest in attitude first).
-        still = []
-        if hasattr(frontend, "rotation") and j - last_loop >= o.loop_interval:
-            for k in keyframes[:-1]:
-                if j - k >= o.min_loop_gap and known[k] and has[k]:
-                    angle = np.degrees(rotation_angle(R[j] @ R[k].T))
-                    if angle < o.still_deg:
-                        still.append((angle, k))
+            elif angle < o.still_deg and hasattr(frontend, "rotation"):
+                still.append((angle, k))
         tries = [(k, False) for _, k in sorted(cands)[: o.max_loops]]
         tries += [(k, True) for _, k in sorted(still)[:1]]
         closed = False
