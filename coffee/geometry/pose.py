@@ -10,7 +10,8 @@ different intrinsics, and a pixel threshold is converted with the mean focal len
 
 ``estimate_relative_pose`` never raises on bad data: it returns ``ok=False``, a human-readable ``reason``,
 ``R = I`` and ``t = 0``. Wrong *types or call signatures* (e.g. an unknown backend name) still raise, since
-those are programming errors, not data.
+those are programming errors, not data. ``estimate_rotation`` is the same for frames that differ by a
+rotation alone, where the five-point solver has no answer.
 """
 
 from __future__ import annotations
