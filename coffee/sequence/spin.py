@@ -92,8 +92,10 @@ def fit_spin(
 
     Started from the median step ``log(R_{i+1} R_i^T)`` over successive frames, the residual of frame ``i``
     is ``log(expm(i [omega]x) R_i^T)``, whitened by its covariance when given. The covariance of ``omega`` is
-    ``s^2 (J^T J)^-1`` with ``s^2`` the residuals' own variance; the frames' errors are taken as independent,
-    which a graph's attitudes are not quite.
+    ``s^2 (J^T J)^-1`` with ``s^2`` the residuals' own variance, times ``(1 + rho) / (1 - rho)`` when the
+    residuals of successive frames correlate (``rho``, their lag-one autocorrelation, :func:`_correlation`):
+    a graph's attitudes drift together between its loop closures, and read as independent they would make
+    the axis look several times surer than it is.
 
     Args:
         rotations: (N,3,3) attitudes, ``R_0 = I``.
@@ -124,6 +126,8 @@ def fit_spin(
     axis = omega / rate if rate > 0 else np.array([0.0, 0.0, 1.0])
     dof = max(sol.fun.size - 3, 1)
     s2 = float(sol.fun @ sol.fun) / dof
+    rho = _correlation(sol.fun.reshape(-1, 3), idx)
+    s2 *= (1.0 + rho) / (1.0 - rho)
     try:
         cov = s2 * np.linalg.inv(sol.jac.T @ sol.jac)
     except np.linalg.LinAlgError:
@@ -140,6 +144,21 @@ def fit_spin(
         residual_rms_deg=float(np.degrees(np.sqrt(np.mean(np.square(err))))),
         num_frames=len(idx),
     )
+
+
+# The largest lag-one autocorrelation fit_spin counts: (1 + rho) / (1 - rho) is then 39 (6.2x the sd).
+_MAX_CORRELATION = 0.95
+
+
+def _correlation(residuals: np.ndarray, frames: np.ndarray) -> float:
+    """Lag-one autocorrelation of (M,3) residual vectors of frames ``frames`` (M,), over the successive
+    ones, clipped to [0, :data:`_MAX_CORRELATION`] (0 with fewer than two successive frames)."""
+    pairs = [(a, a + 1) for a in range(len(frames) - 1) if frames[a + 1] == frames[a] + 1]
+    energy = float((residuals**2).sum())
+    if not pairs or energy <= 0:
+        return 0.0
+    rho = sum(float(residuals[a] @ residuals[b]) for a, b in pairs) / energy
+    return float(np.clip(rho, 0.0, _MAX_CORRELATION))
 
 
 def angular_velocities(rotations: np.ndarray, ok: np.ndarray | None = None) -> np.ndarray:

@@ -36,6 +36,35 @@ def test_spin_fit_recovers_axis_and_rate_with_honest_uncertainty(step):
     assert np.allclose(spin_rotations(fit.axis, fit.rate, 3)[0], np.eye(3))
 
 
+def _drifting(axis, rho, sigma_deg, seed, n=37):
+    """A 10-degree spin whose attitudes' errors drift: an AR(1) walk (lag-one correlation ``rho``), as a
+    graph's attitudes drift together between loop closures."""
+    rng = np.random.default_rng(seed)
+    R, e = steady_spin(axis, 10.0, n), np.zeros(3)
+    for k in range(1, n):
+        e = rho * e + np.sqrt(1 - rho**2) * rng.normal(0.0, np.radians(sigma_deg), 3)
+        R[k] = rotation_exp(e) @ R[k]
+    return R
+
+
+def test_spin_fit_widens_its_axis_uncertainty_for_errors_that_drift(monkeypatch):
+    import coffee.sequence.spin as spin
+
+    def z_scores():  # the axis error in units of the reported 1-sigma, over random axes
+        out = []
+        for seed in range(40):
+            axis = np.random.default_rng(100 + seed).normal(size=3)
+            axis /= np.linalg.norm(axis)
+            fit = fit_spin(_drifting(axis, 0.9, 0.3, seed))
+            out.append(np.radians(_angle_deg(fit.axis, axis)) / fit.axis_std_rad)
+        return np.asarray(out)
+
+    z = z_scores()
+    assert np.median(z) < 2.5  # a 2-D Gaussian's median is 1.18 sigma
+    monkeypatch.setattr(spin, "_MAX_CORRELATION", 0.0)  # the errors read as independent
+    assert np.median(z_scores()) > 2 * np.median(z)
+
+
 def test_spin_fit_skips_frames_without_attitude_and_raises_on_too_few():
     axis = np.array([0.0, 1.0, 0.0])
     R = _noisy(steady_spin(axis, 12.0, 20), 0.05, seed=2)
