@@ -286,7 +286,8 @@ def fit_torque_free(
     system in ``J`` (6) and ``L`` (3) solved by its least singular vector. ``J``'s eigenvectors are the
     principal axes, its eigenvalues' ratios the moments'. Then (nonlinear): the principal axes at frame 0, the
     body rates and the two ratios refined by integrating Euler's equations (:func:`coffee.data.motion.
-    euler_rhs`, one time unit a frame) against the attitudes, whitened by their covariances when given.
+    euler_rhs`, one time unit a frame) against the attitudes, whitened by their covariances when given. The
+    parameters' covariance is widened for correlated residuals as :func:`fit_spin`'s is.
 
     Args:
         rotations: (N,3,3) attitudes, ``R_0 = I``.
@@ -339,8 +340,9 @@ def fit_torque_free(
     L = _momentum(p)
     cov = np.full((8, 8), np.inf)
     dof = max(sol.fun.size - 8, 1)
+    rho = _correlation(sol.fun.reshape(-1, 3), idx)  # the attitudes' drift, as in fit_spin
     with contextlib.suppress(np.linalg.LinAlgError):
-        cov = float(sol.fun @ sol.fun) / dof * np.linalg.inv(sol.jac.T @ sol.jac)
+        cov = float(sol.fun @ sol.fun) / dof * (1.0 + rho) / (1.0 - rho) * np.linalg.inv(sol.jac.T @ sol.jac)
     # First-order spread of L's direction through the parameters' covariance (central differences).
     G = np.zeros((3, 8))
     for c in range(8):

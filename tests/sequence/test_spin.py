@@ -65,6 +65,22 @@ def test_spin_fit_widens_its_axis_uncertainty_for_errors_that_drift(monkeypatch)
     assert np.median(z_scores()) > 2 * np.median(z)
 
 
+def test_the_residuals_correlation_counts_successive_frames_only():
+    from coffee.sequence.spin import _MAX_CORRELATION, _correlation
+
+    rng = np.random.default_rng(0)
+    white = rng.normal(size=(2000, 3))
+    walk = np.zeros_like(white)
+    for k in range(1, len(walk)):
+        walk[k] = 0.8 * walk[k - 1] + white[k]
+    frames = np.arange(2000)
+    assert abs(_correlation(white, frames)) < 0.05
+    assert abs(_correlation(walk, frames) - 0.8) < 0.05
+    assert _correlation(walk, 2 * frames) == 0.0  # no two frames in succession
+    assert _correlation(np.cumsum(white, axis=0), frames) == _MAX_CORRELATION  # a random walk: capped
+    assert _correlation(-walk[::-1] * np.resize([1, -1], (2000, 1)), frames) == 0.0  # alternating: none
+
+
 def test_spin_fit_skips_frames_without_attitude_and_raises_on_too_few():
     axis = np.array([0.0, 1.0, 0.0])
     R = _noisy(steady_spin(axis, 12.0, 20), 0.05, seed=2)
