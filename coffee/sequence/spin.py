@@ -124,10 +124,7 @@ def fit_spin(
     omega = sol.x
     rate = float(np.linalg.norm(omega))
     axis = omega / rate if rate > 0 else np.array([0.0, 0.0, 1.0])
-    dof = max(sol.fun.size - 3, 1)
-    s2 = float(sol.fun @ sol.fun) / dof
-    rho = _correlation(sol.fun.reshape(-1, 3), idx)
-    s2 *= (1.0 + rho) / (1.0 - rho)
+    s2 = _residual_variance(sol.fun, idx, 3)
     try:
         cov = s2 * np.linalg.inv(sol.jac.T @ sol.jac)
     except np.linalg.LinAlgError:
@@ -159,6 +156,14 @@ def _correlation(residuals: np.ndarray, frames: np.ndarray) -> float:
         return 0.0
     rho = sum(float(residuals[a] @ residuals[b]) for a, b in pairs) / energy
     return float(np.clip(rho, 0.0, _MAX_CORRELATION))
+
+
+def _residual_variance(residuals: np.ndarray, frames: np.ndarray, num_params: int) -> float:
+    """The noise variance of a fit's whitened residuals (3 a frame, of frames ``frames``) with
+    ``num_params`` parameters, widened by ``(1 + rho) / (1 - rho)`` for their lag-one autocorrelation
+    (:func:`_correlation`)."""
+    rho = _correlation(residuals.reshape(-1, 3), frames)
+    return float(residuals @ residuals) / max(residuals.size - num_params, 1) * (1.0 + rho) / (1.0 - rho)
 
 
 def angular_velocities(rotations: np.ndarray, ok: np.ndarray | None = None) -> np.ndarray:
@@ -339,10 +344,8 @@ def fit_torque_free(
     moments_fit = inertia[order]
     L = _momentum(p)
     cov = np.full((8, 8), np.inf)
-    dof = max(sol.fun.size - 8, 1)
-    rho = _correlation(sol.fun.reshape(-1, 3), idx)  # the attitudes' drift, as in fit_spin
     with contextlib.suppress(np.linalg.LinAlgError):
-        cov = float(sol.fun @ sol.fun) / dof * (1.0 + rho) / (1.0 - rho) * np.linalg.inv(sol.jac.T @ sol.jac)
+        cov = _residual_variance(sol.fun, idx, 8) * np.linalg.inv(sol.jac.T @ sol.jac)
     # First-order spread of L's direction through the parameters' covariance (central differences).
     G = np.zeros((3, 8))
     for c in range(8):
