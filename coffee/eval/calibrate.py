@@ -39,7 +39,8 @@
     The highest pooled best F1 wins; ``--write`` stores it in the refiner file (with the table in its
     provenance, and in the ``.json`` beside it). The set of matches the pose solver gets does not change.
 
-``pose-check ROOT:SPLIT [ROOT:SPLIT ...] [--resamples N] [--agreement-chi2 X] [--json OUT] [--plot PNG]``
+``pose-check ROOT:SPLIT [ROOT:SPLIT ...] [--resamples N] [--agreement-chi2 X] [--compare SCALE FLOOR_DEG]
+[--json OUT] [--plot PNG]``
     The rule by which ``Coffee`` calls a found pose not determined (``coffee.geometry.PoseCheck``) and the
     model of its covariance (``Coffee.covariance_scale``, ``covariance_floor_deg``). Every pair goes
     through ``Coffee.relative_pose`` with a check that lets every pose through but measures its agreement
@@ -418,6 +419,15 @@ def main(argv: list[str] | None = None) -> None:
     )
     pc.add_argument("--json", type=Path, default=None, help="write every pair's measurements here")
     pc.add_argument("--plot", type=Path, default=None, help="draw the trade-off here (PNG)")
+    pc.add_argument(
+        "--compare",
+        type=float,
+        nargs=2,
+        action="append",
+        default=[],
+        metavar=("SCALE", "FLOOR_DEG"),
+        help="also print this covariance model's likelihood loss and coverage (repeatable)",
+    )
     for q in (ws, mr):
         q.add_argument("root", type=Path, help="root of generated splits (python -m coffee.data.generate)")
         q.add_argument("--split", default="val")
@@ -697,12 +707,19 @@ def _pose_check(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         + f"; pooled {100 * coverage(returned, scale, floor):.0f}% (solver's alone: "
         f"{100 * coverage(returned, 1.0, 0.0):.0f}%)"
     )
-    shipped = (coffee.covariance_scale, coffee.covariance_floor_deg)
-    print(
-        f"likelihood loss (mean Gaussian NLL of the errors, lower says more): "
-        f"{gaussian_nll(returned, scale, floor):.3f}, the pipeline's own model ({shipped[0]}, {shipped[1]}) "
-        f"{gaussian_nll(returned, *shipped):.3f}"
-    )
+    print("likelihood loss (mean Gaussian NLL of the errors, lower says more) and coverage by set, pooled:")
+    models = {(scale, floor): "kept"}
+    models.setdefault((coffee.covariance_scale, coffee.covariance_floor_deg), "the pipeline's")
+    for model in map(tuple, args.compare):
+        models.setdefault(model, "asked")
+    for (sc, fl), what in models.items():
+        by_set = " ".join(
+            f"{100 * coverage([r for r in returned if r.set == n], sc, fl):.0f}" for n in legend
+        )
+        print(
+            f"  scale {sc:g}, floor {fl:g} deg ({what}): {gaussian_nll(returned, sc, fl):.3f}; "
+            f"{by_set} %; {100 * coverage(returned, sc, fl):.1f} %"
+        )
     held = "calibrated on every set" if calibrated else "no model in the grid is calibrated on every set"
     print(f"kept: covariance_scale={scale}, covariance_floor_deg={floor} ({held})")
     if args.json is not None:

@@ -448,7 +448,7 @@ _ROTATION_REFITS = 3
 
 def _bearings(points: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(N,2) pixels -> (N,3) unit viewing rays of camera ``K``."""
-    rays = np.concatenate([points, np.ones((len(points), 1))], axis=1) @ np.linalg.inv(K).T
+    rays = np.concatenate([_normalise(points, K), np.ones((len(points), 1))], axis=1)
     return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 
 

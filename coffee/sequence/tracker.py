@@ -131,9 +131,8 @@ class CoffeeFrontend:
             return _pair_pose(False, np.eye(3), np.zeros(3), np.full((3, 3), np.inf), None, 0, "no keypoints")
         m, c = self.coffee.match(f0, f1), self.coffee
         p = estimate_rotation(m.points0, m.points1, K, K, threshold_px=m.frame_pixels(c.pose_threshold_px))
-        floor = np.radians(c.covariance_floor_deg)
-        cov = c.covariance_scale**2 * p.covariance.rotation + floor**2 * np.eye(3)
-        return _pair_pose(p.ok, p.R, p.t, cov, p.covariance.translation, p.num_inliers, p.reason)
+        cov = p.covariance.inflated(c.covariance_scale, np.radians(c.covariance_floor_deg), p.t)
+        return _pair_pose(p.ok, p.R, p.t, cov.rotation, cov.translation, p.num_inliers, p.reason)
 
 
 class FeatureMethodFrontend:

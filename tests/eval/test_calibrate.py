@@ -281,3 +281,11 @@ def test_the_wrong_rate_a_rule_is_held_to_counts_the_pairs_it_was_measured_on() 
     # over it.
     assert calibrate.wrong_rate(0, 128) <= calibrate.WRONG_BAR < calibrate.wrong_rate(0, 64)
     assert calibrate.wrong_rate(0, 256) < calibrate.WRONG_BAR < calibrate.wrong_rate(1, 256)
+
+
+def test_pose_check_prints_the_kept_rule_and_the_models_asked_for(tiny_pairs_root, capsys) -> None:
+    calibrate.main(["pose-check", f"{tiny_pairs_root}:val", "--pairs", "2", "--resamples", "4",
+                    "--compare", "1", "0.75"])  # fmt: skip
+    out = capsys.readouterr().out
+    assert "kept: PoseCheck(" in out and "kept: covariance_scale=" in out
+    assert "scale 1, floor 0.75 deg (asked)" in out and "(kept)" in out

@@ -78,7 +78,7 @@ def test_the_residuals_correlation_counts_successive_frames_only():
     assert abs(_correlation(walk, frames) - 0.8) < 0.05
     assert _correlation(walk, 2 * frames) == 0.0  # no two frames in succession
     assert _correlation(np.cumsum(white, axis=0), frames) == _MAX_CORRELATION  # a random walk: capped
-    assert _correlation(-walk[::-1] * np.resize([1, -1], (2000, 1)), frames) == 0.0  # alternating: none
+    assert _correlation(walk * np.resize([1.0, -1.0], (2000, 1)), frames) == 0.0  # alternating: negative
 
 
 def test_spin_fit_skips_frames_without_attitude_and_raises_on_too_few():
